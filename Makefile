@@ -1,0 +1,27 @@
+# The two commands of this project (see README.md):
+#   make demo   sets up .venv and runs the main job on its embedded default
+#   make test   sets up .venv and runs the test suite
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PYTHON ?= python3
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q -U pip
+	# The CPU build of torch (a plain `torch` requirement would pull a multi-GB CUDA build).
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev,export,sim,drivers,onnx,tflite,signing]'
+	touch $@
+
+setup: $(VENV)/.installed
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+test-fast: $(VENV)/.installed
+	$(PY) -m pytest -q -m "not slow"
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/edge bench models/roll_sideslip.edgebundle --rate 50 --duration 5 --compare auto,onnx
+
+.PHONY: setup test test-fast demo

@@ -1,0 +1,1 @@
+"""Wired pipelines (balancer, vehicle estimators) that ``edge run`` starts. Apps are handed their devices."""
