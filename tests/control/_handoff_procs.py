@@ -1,0 +1,97 @@
+"""Process bodies for the handoff tests (importable by ``multiprocessing`` spawn children)."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+import time
+
+STRESS_FIELDS = ("i", "neg_i", "scaled", "mixed", "check")
+
+
+def stress_payload(i: int) -> tuple[float, ...]:
+    """Five fields that are all functions of ``i``, plus a checksum field over the other four."""
+    a, b, c, d = float(i), -float(i), i * 0.5 + 3.0, float((i * 2654435761) % 1000003)
+    return a, b, c, d, a + 2.0 * b + 3.0 * c + 5.0 * d
+
+
+def stress_writer(name_queue, n_updates: int, start_event, release_event) -> None:
+    from edge.control.handoff import SlotWriter
+
+    w = SlotWriter(STRESS_FIELDS, label="stress")
+    name_queue.put(w.name)
+    start_event.wait(60)
+    write = w.write_values
+    t0 = time.perf_counter()
+    for i in range(1, n_updates + 1):
+        write(stress_payload(i))
+    name_queue.put(("done", w.seq, time.perf_counter() - t0))
+    release_event.wait(120)  # keep the segment linked until the readers have seen the end
+    w.close()
+
+
+def stress_reader(name: str, n_updates: int, result_queue, start_event) -> None:
+    from edge.control.handoff import SlotReader
+
+    r = SlotReader(name, fields=STRESS_FIELDS)
+    start_event.wait(60)
+    torn = reads = distinct = 0
+    last_seq = 0
+    non_monotonic = 0
+    deadline = time.monotonic() + 60
+    while last_seq < n_updates and time.monotonic() < deadline:
+        s = r.read()
+        reads += 1
+        if s.seq == 0:
+            continue
+        a, b, c, d, check = s.values
+        i = int(a)
+        expected = stress_payload(i)
+        if s.values != expected or check != a + 2.0 * b + 3.0 * c + 5.0 * d or i != s.seq:
+            torn += 1
+        if s.seq < last_seq:
+            non_monotonic += 1
+        if s.seq != last_seq:
+            distinct += 1
+        last_seq = s.seq
+    result_queue.put({"reads": reads, "torn": torn, "distinct": distinct, "last_seq": last_seq,
+                      "non_monotonic": non_monotonic, **{f"stats_{k}": v for k, v in r.stats.as_dict().items()}})
+    r.close()
+
+
+def paced_writer_main(name: str, period_s: float) -> None:
+    """``python -m`` style entry: write a counter into slot ``name`` every ``period_s`` until killed."""
+    from edge.control.handoff import SlotWriter
+
+    w = SlotWriter(("angle_rad",), name=name)
+    print("ready", flush=True)
+    i = 0
+    while True:
+        i += 1
+        w.write_values((math.sin(i * 0.01),))
+        time.sleep(period_s)
+
+
+if __name__ == "__main__":
+    if sys.argv[1] == "paced":
+        paced_writer_main(sys.argv[2], float(sys.argv[3]))
+    elif sys.argv[1] == "create-and-hang":
+        # Create a slot, optionally hide it from the resource tracker (as if the tracker died too), hang.
+        from multiprocessing import resource_tracker
+
+        from edge.control.handoff import SlotWriter
+
+        w = SlotWriter(("x",), name=sys.argv[2])
+        w.write_values((1.0,))
+        if sys.argv[3] == "untracked":
+            resource_tracker.unregister("/" + w.name, "shared_memory")
+        print("ready", flush=True)
+        signal.pause()
+    elif sys.argv[1] == "attach-and-exit":
+        from edge.control.handoff import SlotReader
+
+        r = SlotReader(sys.argv[2])
+        print(r.read().values[0], flush=True)
+        os._exit(0) if sys.argv[3] == "hard" else None

@@ -1,0 +1,322 @@
+"""The shared-memory latest-value slot: protocol, lifecycle, crash safety and a cross-process torn-read stress."""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import signal
+import subprocess
+import sys
+import time
+from multiprocessing import shared_memory
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import _handoff_procs as procs
+from edge.control.failsafe import Failsafe
+from edge.control.handoff import (
+    FrameRingReader,
+    FrameRingWriter,
+    SlotReader,
+    SlotWriter,
+    sweep_stale_segments,
+)
+from edge.errors import EdgeValueError, InitialisationError, OperationError
+
+ROOT = Path(__file__).resolve().parents[2]
+PROCS = Path(procs.__file__).resolve()
+
+
+class FakeClock:
+    def __init__(self, t: float = 100.0):
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, deadline_s: float) -> None:
+        self.t = max(self.t, deadline_s)
+
+    def sleep(self, duration_s: float) -> None:
+        self.t += duration_s
+
+
+def _shm_exists(name: str) -> bool:
+    return os.path.exists(f"/dev/shm/{name}")
+
+
+def _wait_for(predicate, timeout_s: float = 10.0, poll_s: float = 0.01) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return predicate()
+
+
+def _spawn(*args: str) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(PROCS.parent)]))
+    # stderr dropped: the killed helpers' resource trackers announce the cleanup we are testing for
+    p = subprocess.Popen([sys.executable, str(PROCS), *args], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env, cwd=ROOT)
+    line = p.stdout.readline().strip()
+    assert line == "ready", f"helper process did not start: {line!r}"
+    return p
+
+
+def _unique(label: str) -> str:
+    return f"edge_test_{label}_{os.getpid()}_{time.monotonic_ns() % 10**9}"
+
+
+# -- the protocol in one process ------------------------------------------------------------------
+
+
+def test_roundtrip_named_fields_and_age():
+    clock = FakeClock()
+    with SlotWriter(("roll_rad", "sideslip_rad"), clock=clock) as w, SlotReader(w.name, clock=clock) as r:
+        s = r.read()
+        assert s.seq == 0 and not s.valid and s.age_s == math.inf and all(math.isnan(v) for v in s.values)
+        assert w.write(roll_rad=0.25, sideslip_rad=-0.125) == 1
+        clock.t += 0.004
+        s = r.read()
+        assert (s.seq, s.values, s["sideslip_rad"]) == (1, (0.25, -0.125), -0.125)
+        assert s.age_s == pytest.approx(0.004) and s.valid and s.finite
+        assert s.as_dict() == {"roll_rad": 0.25, "sideslip_rad": -0.125}
+        w.write((1.0, 2.0), stamp_s=50.0)  # a capture time given by the writer
+        assert r.read().age_s == pytest.approx(clock.t - 50.0)
+        assert r.stats.reads == 3 and r.stats.retries == 0 and r.stats.crc_rejects == 0
+        with pytest.raises(KeyError, match="roll_rad"):
+            s["yaw"]
+
+
+def test_write_validation_loses_nothing():
+    with SlotWriter(("a", "b")) as w, SlotReader(w.name, fields=("a", "b")) as r:
+        w.write(a=1.0, b=2.0)
+        for bad in ({"a": 1.0}, {"a": 1.0, "b": 2.0, "c": 3.0}, (1.0,), (1.0, 2.0, 3.0)):
+            with pytest.raises(EdgeValueError):
+                w.write(bad)
+        assert r.read().values == (1.0, 2.0) and w.seq == 1
+    with pytest.raises(EdgeValueError):
+        SlotWriter(())
+    with pytest.raises(EdgeValueError):
+        SlotWriter(("a", "a"))
+    with pytest.raises(EdgeValueError):
+        SlotWriter(("not an identifier",))
+    with pytest.raises(EdgeValueError):
+        SlotWriter(("a",), name="bad/name")
+
+
+def test_reader_checks_fields_and_missing_name():
+    with SlotWriter(("angle_rad",)) as w:
+        with pytest.raises(InitialisationError, match="fields"):
+            SlotReader(w.name, fields=("roll_rad",))
+    with pytest.raises(InitialisationError, match="start the writer"):
+        SlotReader(_unique("missing"))
+
+
+def test_close_twice_and_use_after_close():
+    w = SlotWriter(("x",))
+    r = SlotReader(w.name)
+    r.close()
+    r.close()
+    with pytest.raises(OperationError):
+        r.read()
+    name = w.name
+    w.close()
+    w.close()
+    assert not _shm_exists(name)
+    with pytest.raises(OperationError):
+        w.write_values((1.0,))
+
+
+def test_writer_dead_mid_write_gives_previous_value_with_growing_age():
+    clock = FakeClock()
+    w = SlotWriter(("angle_rad",), clock=clock)
+    r = SlotReader(w.name, clock=clock, max_retries=4)
+    try:
+        w.write_values((0.5,))
+        assert r.read().values == (0.5,)
+        # A writer killed between its two sequence stores leaves seq odd forever.
+        off = w._off
+        seq = int.from_bytes(w._seg.buf[off:off + 8], "little")
+        w._seg.buf[off:off + 8] = (seq + 1).to_bytes(8, "little")
+        w._seg.buf[off + 24:off + 32] = np.float64(99.0).tobytes()  # half-written payload
+        clock.t += 0.5
+        s = r.read()
+        assert s.values == (0.5,) and s.seq == 1 and s.age_s == pytest.approx(0.5)
+        assert r.stats.fallbacks == 1 and r.stats.retries == 5
+        fresh = SlotReader(w.name, clock=clock, max_retries=2)  # a reader that never saw a value
+        assert fresh.read().age_s == math.inf
+        fresh.close()
+    finally:
+        r.close()
+        w.close()
+
+
+def test_crc_rejects_a_corrupt_payload_even_with_matching_sequence():
+    with SlotWriter(("a", "b")) as w, SlotReader(w.name, max_retries=3) as r:
+        w.write_values((1.0, 2.0))
+        assert r.read().values == (1.0, 2.0)
+        w.write_values((3.0, 4.0))
+        # Flip one payload byte behind the protocol's back: what a reordered (ARM) store could expose.
+        w._seg.buf[w._off + 32] ^= 0xFF
+        s = r.read()
+        assert s.values == (1.0, 2.0) and r.stats.crc_rejects == 4 and r.stats.fallbacks == 1
+
+
+def test_fixed_name_collision_with_live_writer_is_refused():
+    name = _unique("live")
+    with SlotWriter(("x",), name=name):
+        with pytest.raises(InitialisationError, match="alive"):
+            SlotWriter(("x",), name=name)
+
+
+def test_fixed_name_of_a_foreign_segment_is_refused():
+    name = _unique("foreign")
+    shm = shared_memory.SharedMemory(name=name, create=True, size=128)
+    try:
+        with pytest.raises(InitialisationError, match="not an edge handoff segment"):
+            SlotWriter(("x",), name=name)
+    finally:
+        shm.close()
+        shm.unlink()
+
+
+def test_random_names_do_not_collide():
+    writers = [SlotWriter(("x",), label="many") for _ in range(20)]
+    try:
+        assert len({w.name for w in writers}) == 20
+    finally:
+        for w in writers:
+            w.close()
+
+
+# -- lifecycle across processes ---------------------------------------------------------------------
+
+
+def test_killed_writer_segment_is_removed_by_its_tracker():
+    name = _unique("crash")
+    p = _spawn("create-and-hang", name, "tracked")
+    assert _shm_exists(name)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    # The writer's resource tracker sees its last client gone and unlinks what was left.
+    assert _wait_for(lambda: not _shm_exists(name), timeout_s=15)
+
+
+def test_sweep_removes_a_dead_writers_untracked_segment_and_name_is_reclaimed():
+    name = _unique("untracked")
+    p = _spawn("create-and-hang", name, "untracked")
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert _shm_exists(name)  # nobody else would clean this one up
+    with SlotWriter(("x",), name=name) as w:  # a dead writer's fixed name is reclaimed
+        assert w.seq == 0
+    p = _spawn("create-and-hang", name, "untracked")
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    removed = sweep_stale_segments(prefix="edge_test_untracked")
+    assert name in removed and not _shm_exists(name)
+
+
+def test_a_reader_exiting_never_unlinks_the_writers_segment():
+    with SlotWriter(("x",)) as w:
+        w.write_values((7.0,))
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(PROCS.parent)]))
+        for how in ("clean", "hard"):
+            out = subprocess.run([sys.executable, str(PROCS), "attach-and-exit", w.name, how], env=env,
+                                 capture_output=True, text=True, timeout=60)
+            assert out.stdout.strip() == "7.0", out.stderr
+        time.sleep(0.2)
+        assert _shm_exists(w.name)
+        assert SlotReader(w.name).read().values == (7.0,)
+
+
+def test_killed_writer_trips_the_failsafe_and_a_restarted_writer_recovers_it():
+    name = _unique("failsafe")
+    writer = _spawn("paced", name, "0.001")
+    braked = []
+    guard = Failsafe(max_age_s=0.05, safe_action=lambda: braked.append(time.monotonic()))
+    reader = SlotReader(name, fields=("angle_rad",))
+    try:
+        assert _wait_for(lambda: guard.check(reader.read()), timeout_s=10)
+        assert guard.state == "ok" and guard.lost_events == 0
+        braked_before = len(braked)  # the safe action also ran while waiting for the first value
+        writer.send_signal(signal.SIGKILL)
+        writer.wait()
+        age_then = reader.read().age_s
+        assert _wait_for(lambda: not guard.check(reader.read()), timeout_s=10)
+        assert guard.lost_events == 1 and guard.stale_events == 1 and len(braked) == braked_before + 1
+        assert reader.read().age_s > age_then  # a dead writer shows as growing age
+        assert not reader.writer_alive()
+        # A new writer takes the name over; the reader switches to it and control resumes.
+        writer = _spawn("paced", name, "0.001")
+        assert _wait_for(lambda: reader.reconnect() or reader.writer_alive(), timeout_s=10)
+        assert _wait_for(lambda: guard.check(reader.read()), timeout_s=10)
+        assert guard.recoveries == 1 and guard.lost_events == 1
+    finally:
+        reader.close()
+        writer.send_signal(signal.SIGKILL)
+        writer.wait()
+
+
+@pytest.mark.slow
+def test_torn_read_stress_one_million_updates_across_processes():
+    """Writer and two readers in separate processes; every payload carries its own checksum field."""
+    n_updates = 1_000_000
+    n_readers = 2
+    ctx = mp.get_context("spawn")
+    names, results = ctx.Queue(), ctx.Queue()
+    start, release = ctx.Event(), ctx.Event()
+    writer = ctx.Process(target=procs.stress_writer, args=(names, n_updates, start, release))
+    writer.start()
+    readers = []
+    try:
+        name = names.get(timeout=60)
+        readers = [ctx.Process(target=procs.stress_reader, args=(name, n_updates, results, start)) for _ in range(n_readers)]
+        for p in readers:
+            p.start()
+        time.sleep(0.5)  # let the readers attach
+        start.set()
+        _, written, write_s = names.get(timeout=120)
+        reports = [results.get(timeout=120) for _ in readers]
+    finally:
+        release.set()
+        for p in readers + [writer]:
+            p.join(30)
+            if p.is_alive():
+                p.kill()
+    assert written == n_updates
+    for rep in reports:
+        assert rep["torn"] == 0, rep
+        assert rep["non_monotonic"] == 0, rep
+        assert rep["last_seq"] == n_updates, rep  # every reader saw the final value
+        assert rep["distinct"] > 1000, rep  # and really ran concurrently with the writer
+        assert rep["stats_crc_rejects"] == 0, rep  # x86: the sequence check alone already excludes tearing
+    print(f"\n{n_updates} updates in {write_s:.2f} s; readers: {reports}")
+
+
+# -- frame ring ----------------------------------------------------------------------------------
+
+
+def test_frame_ring_roundtrip_and_latest_wins():
+    rng = np.random.default_rng(0)
+    clock = FakeClock()
+    with FrameRingWriter((8, 6, 3), np.uint8, cells=3, clock=clock) as w, FrameRingReader(w.name, clock=clock) as r:
+        assert not r.latest().valid and r.read_new(0) is None
+        frames = [rng.integers(0, 255, (8, 6, 3), dtype=np.uint8) for _ in range(5)]
+        for f in frames[:4]:
+            w.write(f)
+        got = r.latest()
+        assert got.seq == 4 and np.array_equal(got.data, frames[3]) and got.data.shape == (8, 6, 3)
+        assert r.read_new(4) is None
+        clock.t += 0.02
+        w.write(frames[4], stamp_s=clock.t - 0.005)
+        got = r.read_new(4)
+        assert got.seq == 5 and np.array_equal(got.data, frames[4]) and got.age_s == pytest.approx(0.005)
+        with pytest.raises(EdgeValueError):
+            w.write(np.zeros((8, 6), np.uint8))
+        with pytest.raises(InitialisationError, match="frame ring"):
+            SlotReader(w.name)
