@@ -305,14 +305,13 @@ class CascadePID:
         if not (dt_s > 0 and _isfinite(dt_s)):
             raise EdgeValueError(f"cascade: dt_s must be a finite time step > 0 s, got {dt_s!r}")
         self._outer_dt += dt_s
-        self._count += 1
-        if self._count >= self.outer_divider:
+        if self._count == 0:  # the outer loop runs on the first update and every outer_divider-th after
             if self.inner.manual and _isfinite(inner_measurement):
                 # Track: resuming automatic mode starts from "hold the present angle".
                 self.outer.set_manual(inner_measurement - self.inner_offset)
             self._inner_setpoint = self.inner_offset + self.outer.update(outer_measurement, self._outer_dt, setpoint)
-            self._count = 0
             self._outer_dt = 0.0
+        self._count = (self._count + 1) % self.outer_divider
         return self.inner.update(inner_measurement, dt_s, self._inner_setpoint)
 
     __call__ = update
