@@ -50,6 +50,7 @@ import re
 import secrets
 import struct
 import sys
+import warnings
 import zlib
 from typing import Iterable, Mapping, Sequence
 
@@ -81,8 +82,10 @@ _HEADER_BYTES = 64
 _META_MAX = 4096 - _HEADER_BYTES
 _CELL_HEAD = 24  # seq u64, crc u32, pad u32, stamp f64
 _SEQ = struct.Struct("<Q")
+_NEVER_WRITTEN = bytes(8)
 _CRC = struct.Struct("<I")
 _STAMP = struct.Struct("<d")
+_crc32 = zlib.crc32
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,120}$")
 _FIELD_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -382,20 +385,8 @@ class ReaderStats:
         return "ReaderStats(" + ", ".join(f"{k}={v}" for k, v in self.as_dict().items()) + ")"
 
 
-def _write_cell(buf: memoryview, off: int, seq: int, stamp_and_payload) -> None:
-    """Seqlock write of one cell. ``seq`` is the final (even) sequence number; ``stamp_and_payload`` a
-    bytes-like of 8 bytes stamp then the payload."""
-    _SEQ.pack_into(buf, off, seq - 1)  # odd: write in progress
-    seq_bytes = _SEQ.pack(seq)
-    crc = zlib.crc32(stamp_and_payload, zlib.crc32(seq_bytes))
-    end = off + 16 + len(stamp_and_payload)
-    buf[off + 16:end] = stamp_and_payload
-    _CRC.pack_into(buf, off + 8, crc)
-    buf[off:off + 8] = seq_bytes  # even: published
-
-
 def _read_cell(buf: memoryview, off: int, body_len: int, max_retries: int, stats: ReaderStats) -> tuple[bytes, bytes] | None:
-    """Seqlock read of one cell: returns (seq bytes, crc+pad+stamp+payload copy) or None if no
+    """Seqlock read of one cell (the protocol in the module docstring): returns (seq bytes, crc+pad+stamp+payload copy) or None if no
     consistent copy was had within ``max_retries`` attempts. Never waits. ``body_len``: bytes after
     the sequence number (crc, pad, stamp, payload)."""
     end = off + 8 + body_len
@@ -464,6 +455,8 @@ class SlotWriter:
         self._seg = _create_segment(name, label, _KIND_SLOT, 8 * len(self.fields), 1, meta)
         self.name = self._seg.name
         self._off = _align64(_HEADER_BYTES + len(json.dumps(meta, separators=(",", ":")).encode()))
+        self._seq_slice = slice(self._off, self._off + 8)
+        self._body_slice = slice(self._off + 16, self._off + 16 + self._body.size)
 
     @property
     def seq(self) -> int:
@@ -490,12 +483,21 @@ class SlotWriter:
         return self.write_values(vals, stamp_s)
 
     def write_values(self, values: Sequence[float], stamp_s: float | None = None) -> int:
-        """Fast path: ``values`` already in field order and of the right length (not re-checked beyond
-        what ``struct`` checks)."""
-        buf = self._buffer()
-        stamp = self._clock.now() if stamp_s is None else float(stamp_s)
+        """Fast path: ``values`` already in field order and of the right length (``struct`` checks
+        count and type before anything reaches shared memory). Inlined: it is the writer's hot path."""
+        seg = self._seg
+        if seg is None or seg.buf is None:
+            raise OperationError(f"slot writer {getattr(self, 'name', '?')!r} is closed; create a new SlotWriter")
+        buf = seg.buf
+        body = self._body.pack(self._clock.now() if stamp_s is None else stamp_s, *values)
         seq = self._seq + 1
-        _write_cell(buf, self._off, 2 * seq, self._body.pack(stamp, *values))
+        seq_bytes = _SEQ.pack(seq << 1)
+        crc = _crc32(body, _crc32(seq_bytes))
+        off = self._off
+        _SEQ.pack_into(buf, off, (seq << 1) - 1)  # odd: write in progress
+        buf[self._body_slice] = body
+        _CRC.pack_into(buf, off + 8, crc)
+        buf[self._seq_slice] = seq_bytes  # even: published
         self._seq = seq
         return seq
 
@@ -520,8 +522,6 @@ class SlotWriter:
 
     def __del__(self) -> None:
         if getattr(self, "_seg", None) is not None:
-            import warnings
-
             warnings.warn(f"SlotWriter {self.name!r} was not closed; closing it", ResourceWarning, stacklevel=1)
             self.close()
 
@@ -572,26 +572,59 @@ class SlotReader:
         self._body = struct.Struct(f"<d{len(self.fields)}d")
         self._body_len = 8 + self._body.size  # crc + pad + stamp + payload
         self._off = _align64(_HEADER_BYTES + len(json.dumps(meta, separators=(",", ":")).encode()))
+        self._seq_slice = slice(self._off, self._off + 8)
+        self._body_slice = slice(self._off + 8, self._off + 8 + self._body_len)
         nan = (math.nan,) * len(self.fields)
+        self._last_raw = _NEVER_WRITTEN
         self._last_seq = 0
         self._last_stamp = -math.inf
         self._last_values: tuple = nan
 
     def read(self) -> Sample:
         """The newest consistent value and its age. Before the first write: ``seq == 0``, values NaN,
-        ``age_s == inf``."""
+        ``age_s == inf``. Never waits: at most ``max_retries + 1`` copies of a few dozen bytes."""
         seg = self._seg
         if seg is None or seg.buf is None:
             raise OperationError(f"slot reader {self.name!r} is closed; attach a new SlotReader")
-        got = _read_cell(seg.buf, self._off, self._body_len, self.max_retries, self.stats)
-        if got is not None:
-            seq_bytes, body = got
-            seq = _SEQ.unpack(seq_bytes)[0] >> 1
-            if seq:
+        buf = seg.buf
+        seq_sl, body_sl = self._seq_slice, self._body_slice
+        stats = self.stats
+        for _ in range(self.max_retries + 1):  # the seqlock read, inlined (see _read_cell)
+            seq1 = buf[seq_sl].tobytes()
+            if seq1[0] & 1:
+                stats.retries += 1
+                continue
+            body = buf[body_sl].tobytes()
+            if buf[seq_sl].tobytes() != seq1:
+                stats.retries += 1
+                continue
+            stats.reads += 1
+            if seq1 == _NEVER_WRITTEN:
+                break
+            if _crc32(memoryview(body)[8:], _crc32(seq1)) != _CRC.unpack_from(body, 0)[0]:
+                stats.reads -= 1
+                stats.crc_rejects += 1
+                continue
+            if seq1 != self._last_raw:  # unchanged since the last read: nothing to unpack
                 stamp, *vals = self._body.unpack_from(body, 8)
-                self._last_seq, self._last_stamp, self._last_values = seq, stamp, tuple(vals)
-            self.stats.reads += 1
+                self._last_seq, self._last_stamp, self._last_values = _SEQ.unpack(seq1)[0] >> 1, stamp, tuple(vals)
+                self._last_raw = seq1
+            break
+        else:
+            stats.fallbacks += 1
         return Sample(self._last_seq, self._last_stamp, self._clock.now() - self._last_stamp, self._last_values, self._index)
+
+    def read_new(self, after_seq: int) -> Sample | None:
+        """The newest value if its ``seq`` is above ``after_seq``, else None. Checks the sequence
+        number first (one 8-byte copy), so polling for new data is cheap."""
+        seg = self._seg
+        if seg is None or seg.buf is None:
+            raise OperationError(f"slot reader {self.name!r} is closed; attach a new SlotReader")
+        raw = _SEQ.unpack_from(seg.buf, self._off)[0]
+        if raw >> 1 <= after_seq:  # nothing newer published (an odd value is still being written)
+            return None
+        s = self.read()
+        return s if s.seq > after_seq else None
 
     def writer_alive(self) -> bool:
         """Whether the writer process still exists (a diagnostic; :attr:`Sample.age_s` is the signal to act on)."""
@@ -625,6 +658,7 @@ class SlotReader:
         old, self._seg = self._seg, seg
         old.close()
         self.writer_pid, self._token = pid, token
+        self._last_raw = _NEVER_WRITTEN  # the new writer counts from 1 again
         return True
 
     def close(self) -> None:

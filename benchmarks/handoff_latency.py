@@ -1,0 +1,186 @@
+"""Handoff latency and throughput between processes: the seqlock slot vs multiprocessing.Queue and Pipe.
+
+Latency is write-to-visible: the writer process stamps ``time.monotonic()`` (a clock every process on
+the machine shares) and publishes; the reader process notes ``time.monotonic()`` when it first sees
+that value. The slot reader polls (that is how the control loop uses it: it never blocks); Queue and
+Pipe readers block in ``get()``/``recv()``, their natural use. The writer waits 0.5-1.5 ms (random)
+between writes with ``MonotonicClock.sleep_until`` (sleep, then spin the last 0.3 ms, as a busy
+inference process is awake when it publishes), so each write is measured alone, not queued behind
+the previous one. Queue's feeder thread gets the GIL during the sleep part, right after ``put``.
+Writer and reader are pinned to different CPUs when there are two (``--no-pin`` to turn it off).
+
+Throughput: the writer publishes as fast as it can for a fixed count. For Queue/Pipe every message
+is delivered; the slot keeps only the latest value by design, so its figure is updates published per
+second while a reader polls it concurrently.
+
+    python benchmarks/handoff_latency.py            # ~10 s; prints a table and the ratios
+    python benchmarks/handoff_latency.py --samples 5000 --throughput 200000
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import random
+import time
+
+import numpy as np
+
+
+def _pin(cpu: int | None) -> None:
+    if cpu is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {cpu})
+
+
+def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int | None) -> None:
+    from edge.clock import MonotonicClock
+
+    _pin(cpu)
+    rng = random.Random(seed)
+    clock = MonotonicClock()  # sleeps, then spins the last 0.3 ms: the writer is awake when it writes
+    if kind == "slot":
+        from edge.control.handoff import SlotWriter
+
+        w = SlotWriter(("value",), label="bench")
+        chan.put(w.name)
+        ready.set()
+        go.wait(60)
+        t0 = time.perf_counter()
+        for i in range(1, n + 1):
+            if paced:
+                clock.sleep_until(time.monotonic() + rng.uniform(0.0005, 0.0015))
+            w.write_values((float(i),), stamp_s=time.monotonic())
+        elapsed = time.perf_counter() - t0
+        chan.put(elapsed)
+        time.sleep(1.0)  # let the reader see the last value before the segment goes
+        w.close()
+        return
+    send = chan.put if kind == "queue" else chan.send
+    ready.set()
+    go.wait(60)
+    t0 = time.perf_counter()
+    for i in range(1, n + 1):
+        if paced:
+            clock.sleep_until(time.monotonic() + rng.uniform(0.0005, 0.0015))
+        send((i, time.monotonic()))
+    if kind == "queue":
+        chan.put(("elapsed", time.perf_counter() - t0))
+    else:
+        chan.send(("elapsed", time.perf_counter() - t0))
+    time.sleep(0.5)
+
+
+WRITER_CPU: int | None = None
+
+
+def run_slot(n: int, paced: bool, ctx, poll: str = "read_new") -> dict:
+    from edge.control.handoff import SlotReader
+
+    q, ready, go = ctx.Queue(), ctx.Event(), ctx.Event()
+    p = ctx.Process(target=_writer, args=("slot", q, ready, go, n, paced, 1, WRITER_CPU))
+    p.start()
+    name = q.get(timeout=60)
+    ready.wait(60)
+    r = SlotReader(name)
+    lat = []
+    seen = 0
+    reads = 0
+    read, read_new = r.read, r.read_new
+    go.set()
+    t0 = time.perf_counter()
+    deadline = time.monotonic() + 120
+    while seen < n and time.monotonic() < deadline:
+        if poll == "read_new":
+            s = read_new(seen)  # cheap sequence check first, full seqlock read when it moved
+            if s is None:
+                continue
+        else:
+            s = read()  # a full consistent read every time
+        reads += 1
+        if s.seq != seen:
+            if paced:
+                lat.append(time.monotonic() - s.stamp_s)
+            seen = s.seq
+    wall = time.perf_counter() - t0
+    write_s = q.get(timeout=60)
+    r.close()
+    p.join(10)
+    return {"lat": np.array(lat), "rate": n / write_s, "reads_per_s": reads / wall}
+
+
+def run_msg(kind: str, n: int, paced: bool, ctx) -> dict:
+    ready, go = ctx.Event(), ctx.Event()
+    if kind == "queue":
+        chan = ctx.Queue()
+        recv = chan.get
+        wchan = chan
+    else:
+        recv_end, send_end = ctx.Pipe(duplex=False)
+        recv = recv_end.recv
+        wchan = send_end
+    p = ctx.Process(target=_writer, args=(kind, wchan, ready, go, n, paced, 1, WRITER_CPU))
+    p.start()
+    ready.wait(60)
+    lat = []
+    go.set()
+    t0 = time.perf_counter()
+    got = 0
+    while got < n:
+        i, t = recv()
+        lat.append(time.monotonic() - t)
+        got += 1
+    wall = time.perf_counter() - t0
+    _tag, _elapsed = recv()
+    p.join(10)
+    return {"lat": np.array(lat), "rate": n / wall}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--samples", type=int, default=2000, help="paced writes per transport for latency")
+    ap.add_argument("--throughput", type=int, default=100_000, help="unpaced writes per transport for throughput")
+    ap.add_argument("--no-pin", action="store_true", help="do not pin writer and reader to different CPUs")
+    args = ap.parse_args(argv)
+    global WRITER_CPU
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if not args.no_pin and len(cpus) >= 2:
+        # Writer and reader on different cores, as inference and control run on a Pi.
+        WRITER_CPU = cpus[0]
+        _pin(cpus[1])
+    ctx = mp.get_context("spawn")
+    res = {}
+    runs = {
+        "slot": lambda n, paced: run_slot(n, paced, ctx, "read_new"),
+        "slot_read": lambda n, paced: run_slot(n, paced, ctx, "read"),
+        "queue": lambda n, paced: run_msg("queue", n, paced, ctx),
+        "pipe": lambda n, paced: run_msg("pipe", n, paced, ctx),
+    }
+    for kind, fn in runs.items():
+        lat = fn(args.samples, True)
+        thr = fn(args.throughput, False) if kind != "slot_read" else {"rate": float("nan")}
+        res[kind] = {"p50": np.percentile(lat["lat"], 50), "p99": np.percentile(lat["lat"], 99),
+                     "max": lat["lat"].max(), "rate": thr["rate"], "n": lat["lat"].size}
+    print(f"\nhandoff between two processes: {args.samples} paced writes (latency), {args.throughput} unpaced (throughput)"
+          + (f"; writer on CPU {WRITER_CPU}, reader on CPU {cpus[1]}" if WRITER_CPU is not None else "; not pinned"))
+    print(f"{'transport':<26}{'p50 us':>10}{'p99 us':>10}{'max us':>10}{'writes/s':>14}")
+    labels = {"slot": "seqlock slot (read_new)", "slot_read": "seqlock slot (read)",
+              "queue": "mp.Queue (get)", "pipe": "mp.Pipe (recv)"}
+    for kind, v in res.items():
+        rate = "" if v["rate"] != v["rate"] else f"{v['rate']:,.0f}"
+        print(f"{labels[kind]:<26}{v['p50'] * 1e6:>10.1f}{v['p99'] * 1e6:>10.1f}{v['max'] * 1e6:>10.1f}{rate:>14}")
+    print("\nratios (alternative / slot; > 1 means the slot is better):")
+    for slot_kind in ("slot", "slot_read"):
+        s = res[slot_kind]
+        for kind in ("queue", "pipe"):
+            v = res[kind]
+            thr = f"   throughput {s['rate'] / v['rate']:6.1f}x" if s["rate"] == s["rate"] else ""
+            print(f"  {kind:<6} vs {labels[slot_kind]:<24} p50 {v['p50'] / s['p50']:6.1f}x   p99 {v['p99'] / s['p99']:6.1f}x{thr}")
+    s = res["slot"]
+    ok = res["queue"]["p50"] / s["p50"] >= 20 and res["queue"]["p99"] / s["p99"] >= 20
+    print(f"\ntarget (>= 20x lower p50 and p99 than Queue, read_new polling): {'met' if ok else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
