@@ -79,6 +79,7 @@ _KIND_RING = 2
 # magic, version, kind, writer_pid, payload_bytes, n_cells, meta_len, cell_stride, incarnation token
 _HEADER = struct.Struct("<8sIIQIIIIQ")
 _HEADER_BYTES = 64
+_WRITER_PID_AT = 16
 _META_MAX = 4096 - _HEADER_BYTES
 _CELL_HEAD = 24  # seq u64, crc u32, pad u32, stamp f64
 _SEQ = struct.Struct("<Q")
@@ -145,6 +146,8 @@ class _Segment:
                 if size <= 0:
                     raise FileNotFoundError(f"shared memory segment {name!r} is empty (being created?)")
                 seg._mmap = mmap.mmap(seg._fd, size)
+                os.close(seg._fd)  # mmap keeps its own duplicate of the descriptor
+                seg._fd = -1
                 seg.buf = memoryview(seg._mmap)
         except BaseException:
             seg.close()
@@ -170,6 +173,14 @@ class _Segment:
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
+
+    def untrack(self) -> None:
+        """Leave the segment behind on purpose: stop the resource tracker from unlinking it at exit."""
+        if self.owner and self._shm is not None:
+            from multiprocessing import resource_tracker
+
+            resource_tracker.unregister(self._shm._name, "shared_memory")
+            self._shm = None
 
     def unlink(self) -> None:
         if self.owner and self._shm is not None:
@@ -507,12 +518,18 @@ class SlotWriter:
         return self._seg.buf
 
     def close(self, unlink: bool = True) -> None:
-        """Unmap and (by default) unlink the segment. Safe to call twice."""
+        """Unmap and (by default) unlink the segment. ``unlink=False`` leaves it, last value included,
+        for a successor writer (nothing then removes it at exit: :func:`sweep_stale_segments` does,
+        once this process is gone). Safe to call twice."""
         seg, self._seg = self._seg, None
         if seg is not None:
+            if not unlink and seg.buf is not None:
+                _SEQ.pack_into(seg.buf, _WRITER_PID_AT, 0)  # no live writer: a successor may take the name
             seg.close()
             if unlink:
                 seg.unlink()
+            else:
+                seg.untrack()
 
     def __enter__(self) -> "SlotWriter":
         return self
@@ -760,11 +777,16 @@ class FrameRingWriter:
         return seq
 
     def close(self, unlink: bool = True) -> None:
+        """Unmap and (by default) unlink the ring (see :meth:`SlotWriter.close`). Safe to call twice."""
         seg, self._seg = self._seg, None
         if seg is not None:
+            if not unlink and seg.buf is not None:
+                _SEQ.pack_into(seg.buf, _WRITER_PID_AT, 0)  # no live writer: a successor may take the name
             seg.close()
             if unlink:
                 seg.unlink()
+            else:
+                seg.untrack()
 
     def __enter__(self) -> "FrameRingWriter":
         return self

@@ -26,7 +26,7 @@ import math
 import signal
 import threading
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -45,8 +45,7 @@ def _ns(t_s: float) -> int:
     return int(round(t_s * 1e9))
 
 
-@dataclass(frozen=True)
-class Tick:
+class Tick(NamedTuple):
     """What a step is told about its cycle. Times in clock seconds.
 
     ``index``: the deadline number (``t0 + index * period_s``; skipped deadlines are counted too).
@@ -350,6 +349,9 @@ class FixedRateLoop:
         restore = []
 
         def handler(signum, _frame):
+            if self._stop.is_set() and signum == signal.SIGINT:
+                # A second Ctrl-C while a step hangs: escape (the safe action still runs).
+                raise KeyboardInterrupt
             self.request_stop(f"signal {signal.Signals(signum).name}")
 
         for signum in (signal.SIGINT, signal.SIGTERM):

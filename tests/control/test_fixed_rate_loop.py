@@ -184,3 +184,17 @@ def test_monotonic_clock_loop_keeps_its_schedule_absolute():
         assert t.start_s >= t.deadline_s
         assert t.deadline_s == pytest.approx(t0 + t.index * 0.001, abs=1e-9)
     assert stats.cycles == 50 and stats.overruns + stats.missed_cycles >= 0
+
+
+def test_second_ctrl_c_escapes_a_hanging_step_and_still_brakes():
+    calls = []
+
+    def step(tick):
+        if tick.index == 2:
+            os.kill(os.getpid(), signal.SIGINT)  # first: a clean stop at the next boundary...
+            os.kill(os.getpid(), signal.SIGINT)  # ...second, while the step still runs: escape now
+
+    loop = FixedRateLoop(0.01, clock=SimClock(), safe_action=lambda: calls.append(1))
+    with pytest.raises(KeyboardInterrupt):
+        loop.run(step, cycles=100)
+    assert calls == [1] and loop.stats().cycles == 2

@@ -320,3 +320,17 @@ def test_frame_ring_roundtrip_and_latest_wins():
             w.write(np.zeros((8, 6), np.uint8))
         with pytest.raises(InitialisationError, match="frame ring"):
             SlotReader(w.name)
+
+
+def test_close_without_unlink_hands_the_name_to_a_successor():
+    name = _unique("handover")
+    w = SlotWriter(("x",), name=name)
+    w.write_values((3.0,))
+    w.close(unlink=False)
+    r = SlotReader(name)
+    assert r.read().values == (3.0,) and not r.writer_alive()  # the last value stays readable
+    with SlotWriter(("x",), name=name) as successor:  # no live writer: the name is taken over
+        successor.write_values((4.0,))
+        assert r.reconnect() and r.read().values == (4.0,)
+    r.close()
+    assert not _shm_exists(name)
