@@ -2,7 +2,9 @@
 
 Latency is write-to-visible: the writer process stamps ``time.monotonic()`` (a clock every process on
 the machine shares) and publishes; the reader process notes ``time.monotonic()`` when it first sees
-that value. The slot reader polls (that is how the control loop uses it: it never blocks); Queue and
+that value. The slot reader polls, with ``read()`` (the control loop's call) or ``read_new()`` (a
+sequence peek first; it polls the cache line harder, which slows the writer's stores, so it is not
+faster here); Queue and
 Pipe readers block in ``get()``/``recv()``, their natural use. The writer waits 0.5-1.5 ms (random)
 between writes with ``MonotonicClock.sleep_until`` (sleep, then spin the last 0.3 ms, as a busy
 inference process is awake when it publishes), so each write is measured alone, not queued behind
@@ -15,6 +17,7 @@ second while a reader polls it concurrently.
 
     python benchmarks/handoff_latency.py            # ~10 s; prints a table and the ratios
     python benchmarks/handoff_latency.py --samples 5000 --throughput 200000
+    python benchmarks/handoff_latency.py --fifo 20   # all processes SCHED_FIFO, where permitted
 """
 
 from __future__ import annotations
@@ -28,15 +31,19 @@ import time
 import numpy as np
 
 
-def _pin(cpu: int | None) -> None:
+def _pin(cpu: int | None, fifo: int | None = None) -> None:
     if cpu is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {cpu})
+    if fifo is not None:
+        from edge.control.realtime import RealtimeOptions, apply_realtime
+
+        apply_realtime(RealtimeOptions(fifo_priority=fifo))
 
 
-def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int | None) -> None:
+def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int | None, fifo: int | None) -> None:
     from edge.clock import MonotonicClock
 
-    _pin(cpu)
+    _pin(cpu, fifo)
     rng = random.Random(seed)
     clock = MonotonicClock()  # sleeps, then spins the last 0.3 ms: the writer is awake when it writes
     if kind == "slot":
@@ -72,13 +79,14 @@ def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int
 
 
 WRITER_CPU: int | None = None
+FIFO: int | None = None
 
 
 def run_slot(n: int, paced: bool, ctx, poll: str = "read_new") -> dict:
     from edge.control.handoff import SlotReader
 
     q, ready, go = ctx.Queue(), ctx.Event(), ctx.Event()
-    p = ctx.Process(target=_writer, args=("slot", q, ready, go, n, paced, 1, WRITER_CPU))
+    p = ctx.Process(target=_writer, args=("slot", q, ready, go, n, paced, 1, WRITER_CPU, FIFO))
     p.start()
     name = q.get(timeout=60)
     ready.wait(60)
@@ -119,7 +127,7 @@ def run_msg(kind: str, n: int, paced: bool, ctx) -> dict:
         recv_end, send_end = ctx.Pipe(duplex=False)
         recv = recv_end.recv
         wchan = send_end
-    p = ctx.Process(target=_writer, args=(kind, wchan, ready, go, n, paced, 1, WRITER_CPU))
+    p = ctx.Process(target=_writer, args=(kind, wchan, ready, go, n, paced, 1, WRITER_CPU, FIFO))
     p.start()
     ready.wait(60)
     lat = []
@@ -141,9 +149,19 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=2000, help="paced writes per transport for latency")
     ap.add_argument("--throughput", type=int, default=100_000, help="unpaced writes per transport for throughput")
     ap.add_argument("--no-pin", action="store_true", help="do not pin writer and reader to different CPUs")
+    ap.add_argument("--fifo", type=int, default=None, metavar="PRIORITY",
+                    help="run writer and reader of every transport under SCHED_FIFO (as the control process would)")
     args = ap.parse_args(argv)
-    global WRITER_CPU
+    global WRITER_CPU, FIFO
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if args.fifo is not None:
+        from edge.control.realtime import RealtimeOptions, apply_realtime
+
+        report = apply_realtime(RealtimeOptions(fifo_priority=args.fifo))
+        if report.refused:
+            print(f"--fifo ignored: {report.refused[0]}")
+        else:
+            FIFO = args.fifo
     if not args.no_pin and len(cpus) >= 2:
         # Writer and reader on different cores, as inference and control run on a Pi.
         WRITER_CPU = cpus[0]
@@ -151,18 +169,19 @@ def main(argv=None) -> int:
     ctx = mp.get_context("spawn")
     res = {}
     runs = {
-        "slot": lambda n, paced: run_slot(n, paced, ctx, "read_new"),
         "slot_read": lambda n, paced: run_slot(n, paced, ctx, "read"),
+        "slot": lambda n, paced: run_slot(n, paced, ctx, "read_new"),
         "queue": lambda n, paced: run_msg("queue", n, paced, ctx),
         "pipe": lambda n, paced: run_msg("pipe", n, paced, ctx),
     }
     for kind, fn in runs.items():
         lat = fn(args.samples, True)
-        thr = fn(args.throughput, False) if kind != "slot_read" else {"rate": float("nan")}
+        thr = fn(args.throughput, False) if kind != "slot" else {"rate": float("nan")}
         res[kind] = {"p50": np.percentile(lat["lat"], 50), "p99": np.percentile(lat["lat"], 99),
                      "max": lat["lat"].max(), "rate": thr["rate"], "n": lat["lat"].size}
     print(f"\nhandoff between two processes: {args.samples} paced writes (latency), {args.throughput} unpaced (throughput)"
-          + (f"; writer on CPU {WRITER_CPU}, reader on CPU {cpus[1]}" if WRITER_CPU is not None else "; not pinned"))
+          + (f"; writer on CPU {WRITER_CPU}, reader on CPU {cpus[1]}" if WRITER_CPU is not None else "; not pinned")
+          + (f"; SCHED_FIFO {FIFO}" if FIFO is not None else "; normal priority"))
     print(f"{'transport':<26}{'p50 us':>10}{'p99 us':>10}{'max us':>10}{'writes/s':>14}")
     labels = {"slot": "seqlock slot (read_new)", "slot_read": "seqlock slot (read)",
               "queue": "mp.Queue (get)", "pipe": "mp.Pipe (recv)"}
@@ -170,15 +189,15 @@ def main(argv=None) -> int:
         rate = "" if v["rate"] != v["rate"] else f"{v['rate']:,.0f}"
         print(f"{labels[kind]:<26}{v['p50'] * 1e6:>10.1f}{v['p99'] * 1e6:>10.1f}{v['max'] * 1e6:>10.1f}{rate:>14}")
     print("\nratios (alternative / slot; > 1 means the slot is better):")
-    for slot_kind in ("slot", "slot_read"):
+    for slot_kind in ("slot_read", "slot"):
         s = res[slot_kind]
         for kind in ("queue", "pipe"):
             v = res[kind]
             thr = f"   throughput {s['rate'] / v['rate']:6.1f}x" if s["rate"] == s["rate"] else ""
             print(f"  {kind:<6} vs {labels[slot_kind]:<24} p50 {v['p50'] / s['p50']:6.1f}x   p99 {v['p99'] / s['p99']:6.1f}x{thr}")
-    s = res["slot"]
+    s = res["slot_read"]
     ok = res["queue"]["p50"] / s["p50"] >= 20 and res["queue"]["p99"] / s["p99"] >= 20
-    print(f"\ntarget (>= 20x lower p50 and p99 than Queue, read_new polling): {'met' if ok else 'NOT met'}")
+    print(f"\ntarget (>= 20x lower p50 and p99 than Queue, polling read()): {'met' if ok else 'NOT met'}")
     return 0
 
 
