@@ -1,0 +1,467 @@
+"""InvenSense MPU-6050 accelerometer + gyroscope over an ``smbus2.SMBus``-like I2C bus.
+
+The driver takes its bus (``smbus2.SMBus(1)`` on a Pi, ``hil_sim.devices.VirtualSMBus`` in tests) and
+speaks the register protocol of the MPU-6000/6050 Register Map (RM-MPU-6000A-00 rev 4.2): WHO_AM_I
+probe, reset and wake with the PLL clock, sample-rate divider, digital low-pass filter, full-scale
+ranges with the datasheet sensitivities, the 14-byte burst at ACCEL_XOUT_H (0x3B) and optionally the
+FIFO with overflow detection.
+
+Units: specific force in m/s² (at rest, level, +Z up reads about +9.81), angular rate in rad/s,
+temperature in °C, time in seconds of the injected clock.
+
+Wiring (Pi): VCC → 3V3 (pin 1), GND → pin 6, SDA → GPIO2 (pin 3), SCL → GPIO3 (pin 5); AD0 low gives
+address 0x68, AD0 high 0x69. Enable I2C (``raspi-config``) and check with ``i2cdetect -y 1``.
+
+Safety: a bus error (``OSError`` EIO/EREMOTEIO...) is retried ``retries`` times, then raised as
+:class:`~edge.errors.OperationError` with the cause; the first sample after a failed read is marked
+invalid (the chip may have browned out and reset, so the driver re-verifies its configuration
+before trusting data again). A burst that repeats bit for bit ``stuck_after`` times is marked stuck.
+
+Example::
+
+    from smbus2 import SMBus
+    with MPU6050(SMBus(1), dlpf_cfg=3, sample_rate_hz=200) as imu:
+        imu.calibrate_gyro()
+        sample = imu.read()   # ImuSample(t_s, accel_mps2, gyro_rads, temp_c, valid, status, seq)
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from edge.clock import Clock, MonotonicClock
+from edge.errors import EdgeValueError, InitialisationError, OperationError
+
+# Register addresses (Register Map rev 4.2).
+SMPLRT_DIV = 0x19
+CONFIG = 0x1A
+GYRO_CONFIG = 0x1B
+ACCEL_CONFIG = 0x1C
+FIFO_EN = 0x23
+INT_ENABLE = 0x38
+INT_STATUS = 0x3A
+ACCEL_XOUT_H = 0x3B
+TEMP_OUT_H = 0x41
+GYRO_XOUT_H = 0x43
+SIGNAL_PATH_RESET = 0x68
+USER_CTRL = 0x6A
+PWR_MGMT_1 = 0x6B
+PWR_MGMT_2 = 0x6C
+FIFO_COUNTH = 0x72
+FIFO_R_W = 0x74
+WHO_AM_I = 0x75
+
+WHO_AM_I_VALUE = 0x68
+PWR_MGMT_1_DEVICE_RESET = 0x80
+PWR_MGMT_1_SLEEP = 0x40
+CLKSEL_PLL_XGYRO = 0x01
+USER_CTRL_FIFO_EN = 0x40
+USER_CTRL_FIFO_RESET = 0x04
+FIFO_EN_ACCEL_GYRO = 0x78  # XG | YG | ZG | ACCEL: 12 bytes per sample, no temperature
+INT_STATUS_FIFO_OFLOW = 0x10
+FIFO_CAPACITY_BYTES = 1024
+FIFO_PACKET_BYTES = 12
+SMBUS_BLOCK_MAX = 32
+
+STANDARD_GRAVITY_MPS2 = 9.80665
+#: full scale in g -> (AFS_SEL, LSB per g)
+ACCEL_RANGES = {2: (0, 16384.0), 4: (1, 8192.0), 8: (2, 4096.0), 16: (3, 2048.0)}
+#: full scale in °/s -> (FS_SEL, LSB per °/s)
+GYRO_RANGES = {250: (0, 131.0), 500: (1, 65.5), 1000: (2, 32.8), 2000: (3, 16.4)}
+#: DLPF_CFG -> (accel bandwidth Hz, accel delay s, gyro bandwidth Hz, gyro delay s, gyro output rate Hz)
+DLPF_TABLE = {
+    0: (260.0, 0.0, 256.0, 0.00098, 8000.0),
+    1: (184.0, 0.0020, 188.0, 0.0019, 1000.0),
+    2: (94.0, 0.0030, 98.0, 0.0028, 1000.0),
+    3: (44.0, 0.0049, 42.0, 0.0048, 1000.0),
+    4: (21.0, 0.0085, 20.0, 0.0083, 1000.0),
+    5: (10.0, 0.0138, 10.0, 0.0134, 1000.0),
+    6: (5.0, 0.0190, 5.0, 0.0186, 1000.0),
+}
+TEMP_LSB_PER_C = 340.0
+TEMP_OFFSET_C = 36.53
+
+_BURST = struct.Struct(">7h")
+_FIFO_PACKET = struct.Struct(">6h")
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass
+class ImuSample:
+    """One decoded reading. ``valid`` is False for anything a controller must not use.
+
+    ``status``: ``ok``; ``saturated`` (valid, but an axis sits at full scale); ``recovering`` (first
+    sample after a bus error); ``stuck`` (the burst repeated bit for bit); ``bus_error`` (no data).
+    """
+
+    t_s: float
+    accel_mps2: np.ndarray
+    gyro_rads: np.ndarray
+    temp_c: float
+    valid: bool
+    status: str = "ok"
+    seq: int = 0
+    error: str = ""
+
+
+@dataclass
+class FifoBatch:
+    """Samples drained from the FIFO, oldest first: ``accel_mps2`` and ``gyro_rads`` are (n, 3),
+    ``t_s`` (n,) is back-dated from the read time by the sample period. ``overflowed`` means samples
+    were lost (the FIFO was reset and this batch is empty)."""
+
+    t_s: np.ndarray
+    accel_mps2: np.ndarray
+    gyro_rads: np.ndarray
+    overflowed: bool
+
+
+@dataclass
+class ImuStats:
+    """Counters since construction."""
+
+    reads: int = 0
+    retries: int = 0
+    failures: int = 0
+    invalid: int = 0
+    reinits: int = 0
+    fifo_overflows: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+def orientation_matrix(spec: Any) -> np.ndarray:
+    """The 3×3 rotation that maps sensor axes onto body axes (``body = R @ sensor``).
+
+    ``spec`` is a 3×3 array, ``None`` (identity) or three signed axis names giving, for each body
+    axis, the sensor axis it reads, e.g. ``("-y", "x", "z")`` for a chip turned 90° about Z.
+    """
+    if spec is None:
+        return np.eye(3)
+    if isinstance(spec, str):
+        spec = [s.strip() for s in spec.split(",")]
+    if len(spec) == 3 and all(isinstance(s, str) for s in spec):
+        r = np.zeros((3, 3))
+        for row, name in enumerate(spec):
+            sign = -1.0 if name.startswith("-") else 1.0
+            axis = name.lstrip("+-").lower()
+            if axis not in _AXES:
+                raise EdgeValueError(f"orientation axis must be one of x, y, z with optional sign, got {name!r}")
+            r[row, _AXES[axis]] = sign
+    else:
+        r = np.asarray(spec, dtype=float)
+    if r.shape != (3, 3) or not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or not np.isclose(np.linalg.det(r), 1.0):
+        raise EdgeValueError(f"orientation must be a proper rotation (3x3, orthonormal, det +1), got {spec!r}")
+    return r
+
+
+class MPU6050:
+    """MPU-6050 driver over an ``smbus2.SMBus``-like bus (``read_byte_data``, ``write_byte_data``,
+    ``read_i2c_block_data``).
+
+    Parameters: ``accel_range_g`` in {2, 4, 8, 16}; ``gyro_range_dps`` in {250, 500, 1000, 2000};
+    ``dlpf_cfg`` 0..6 (bandwidth/delay per :data:`DLPF_TABLE`); ``sample_rate_hz`` sets SMPLRT_DIV
+    (rate = gyro output rate / (1 + div)); ``orientation`` maps sensor to body axes
+    (:func:`orientation_matrix`); ``retries`` bounded retries per bus transfer; ``stuck_after``
+    identical bursts before a sample is marked stuck (0 disables); ``bus_name`` only names the bus
+    in error messages.
+    """
+
+    def __init__(
+        self,
+        bus: Any,
+        address: int = 0x68,
+        *,
+        accel_range_g: int = 2,
+        gyro_range_dps: int = 250,
+        dlpf_cfg: int = 3,
+        sample_rate_hz: float = 1000.0,
+        orientation: Any = None,
+        retries: int = 3,
+        stuck_after: int = 25,
+        clock: Clock | None = None,
+        bus_name: str = "/dev/i2c-1",
+    ):
+        self._bus = None
+        if accel_range_g not in ACCEL_RANGES:
+            raise EdgeValueError(f"accel_range_g must be one of {sorted(ACCEL_RANGES)}, got {accel_range_g}")
+        if gyro_range_dps not in GYRO_RANGES:
+            raise EdgeValueError(f"gyro_range_dps must be one of {sorted(GYRO_RANGES)}, got {gyro_range_dps}")
+        if dlpf_cfg not in DLPF_TABLE:
+            raise EdgeValueError(f"dlpf_cfg must be 0..6, got {dlpf_cfg}")
+        if retries < 0:
+            raise EdgeValueError(f"retries must be >= 0, got {retries}")
+        self.address = int(address)
+        self.bus_name = bus_name
+        self.clock = clock if clock is not None else MonotonicClock()
+        self.retries = int(retries)
+        self.stuck_after = int(stuck_after)
+        self.accel_range_g = accel_range_g
+        self.gyro_range_dps = gyro_range_dps
+        self.dlpf_cfg = dlpf_cfg
+        gyro_rate_hz = DLPF_TABLE[dlpf_cfg][4]
+        if not 0 < sample_rate_hz <= gyro_rate_hz:
+            raise EdgeValueError(f"sample_rate_hz must be in (0, {gyro_rate_hz}] for dlpf_cfg={dlpf_cfg}, got {sample_rate_hz}")
+        self.smplrt_div = min(255, max(0, round(gyro_rate_hz / sample_rate_hz) - 1))
+        self.sample_rate_hz = gyro_rate_hz / (1 + self.smplrt_div)
+        self.rotation = orientation_matrix(orientation)
+        afs_sel, accel_lsb = ACCEL_RANGES[accel_range_g]
+        fs_sel, gyro_lsb = GYRO_RANGES[gyro_range_dps]
+        self._expected_config = {
+            PWR_MGMT_1: CLKSEL_PLL_XGYRO,
+            SMPLRT_DIV: self.smplrt_div,
+            CONFIG: dlpf_cfg,
+            GYRO_CONFIG: fs_sel << 3,
+            ACCEL_CONFIG: afs_sel << 3,
+        }
+        # Body-frame scale matrices: one matmul turns raw counts into physical units.
+        self._accel_scale = self.rotation * (STANDARD_GRAVITY_MPS2 / accel_lsb)
+        self._gyro_scale = self.rotation * (math.pi / 180.0 / gyro_lsb)
+        self.gyro_bias_rads = np.zeros(3)
+        self.stats = ImuStats()
+        self._seq = 0
+        self._recovering = False
+        self._last_raw: bytes | None = None
+        self._repeat_count = 0
+        self._fifo_enabled = False
+        self._bus = bus
+        try:
+            self._initialise()
+        except BaseException:
+            self._bus = None
+            raise
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def close(self) -> None:
+        """Put the chip to sleep and release the bus reference. Safe to call twice. The bus itself
+        belongs to the caller (it may carry other devices) and is not closed."""
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            try:
+                bus.write_byte_data(self.address, PWR_MGMT_1, PWR_MGMT_1_SLEEP)
+            except OSError:
+                pass  # closing after a dead bus must not raise
+
+    def __enter__(self) -> "MPU6050":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- bus access with bounded retries -----------------------------------------------------
+    def _transfer(self, what: str, fn, *args):
+        if self._bus is None:
+            raise OperationError(f"MPU-6050 at 0x{self.address:02x} on {self.bus_name} is closed; open a new driver")
+        last: OSError | None = None
+        for attempt in range(self.retries + 1):
+            try:
+                return fn(self.address, *args)
+            except OSError as exc:
+                last = exc
+                if attempt < self.retries:
+                    self.stats.retries += 1
+        self.stats.failures += 1
+        self._recovering = True
+        err = OperationError(
+            f"MPU-6050 at 0x{self.address:02x} on {self.bus_name}: {what} failed {self.retries + 1} times "
+            f"({last}); check wiring, pull-ups and bus speed, and `i2cdetect -y 1`"
+        )
+        raise err from last
+
+    def _read_reg(self, reg: int) -> int:
+        return self._transfer(f"read of register 0x{reg:02x}", self._bus.read_byte_data, reg)
+
+    def _write_reg(self, reg: int, value: int) -> None:
+        self._transfer(f"write of 0x{value:02x} to register 0x{reg:02x}", self._bus.write_byte_data, reg, value)
+
+    def _read_block(self, reg: int, length: int) -> list[int]:
+        return self._transfer(f"read of {length} bytes at 0x{reg:02x}", self._bus.read_i2c_block_data, reg, length)
+
+    # ---- set-up -------------------------------------------------------------------------
+    def _initialise(self) -> None:
+        try:
+            who = self._bus.read_byte_data(self.address, WHO_AM_I)
+        except OSError as exc:
+            raise InitialisationError(
+                f"no MPU-6050 answered at address 0x{self.address:02x} on {self.bus_name} ({exc}); "
+                "check power and wiring (SDA GPIO2, SCL GPIO3), the AD0 level (0x68 low, 0x69 high), "
+                "and run `i2cdetect -y 1`"
+            ) from exc
+        if who != WHO_AM_I_VALUE:
+            raise InitialisationError(
+                f"expected WHO_AM_I 0x{WHO_AM_I_VALUE:02x} at address 0x{self.address:02x} on {self.bus_name}, "
+                f"read 0x{who:02x}; this is not an MPU-6050 (0x70 is an MPU-6500, 0x71 an MPU-9250); "
+                "check the part and `i2cdetect -y 1`"
+            )
+        self._write_reg(PWR_MGMT_1, PWR_MGMT_1_DEVICE_RESET)
+        self.clock.sleep(0.100)  # the register map asks for 100 ms after DEVICE_RESET
+        self._configure()
+
+    def _configure(self) -> None:
+        # Wake with the PLL on the X gyro as clock: more stable than the internal 8 MHz oscillator.
+        self._write_reg(PWR_MGMT_1, CLKSEL_PLL_XGYRO)
+        self.clock.sleep(0.010)
+        for reg in (SMPLRT_DIV, CONFIG, GYRO_CONFIG, ACCEL_CONFIG):
+            self._write_reg(reg, self._expected_config[reg])
+        self._verify_config(raise_on_mismatch=True)
+        if self._fifo_enabled:
+            self.enable_fifo()
+
+    def _verify_config(self, raise_on_mismatch: bool) -> bool:
+        for reg, expected in self._expected_config.items():
+            got = self._read_reg(reg)
+            if got != expected:
+                if raise_on_mismatch:
+                    raise InitialisationError(
+                        f"MPU-6050 at 0x{self.address:02x} on {self.bus_name}: register 0x{reg:02x} reads "
+                        f"0x{got:02x} after writing 0x{expected:02x}; the chip is not accepting writes "
+                        "(check power and bus noise)"
+                    )
+                return False
+        return True
+
+    # ---- reading ----------------------------------------------------------------------------
+    def read(self) -> ImuSample:
+        """Read and decode one sample (14-byte burst at 0x3B). Raises
+        :class:`~edge.errors.OperationError` after ``retries`` failed attempts; the next sample after
+        that is returned with ``valid=False, status="recovering"``."""
+        if self._recovering:
+            self._recover()
+        raw = bytes(self._read_block(ACCEL_XOUT_H, 14))
+        t_s = self.clock.now()
+        self.stats.reads += 1
+        self._seq += 1
+        status = "ok"
+        if self._recovering:
+            status = "recovering"
+            self._recovering = False
+        elif self.stuck_after and raw == self._last_raw:
+            self._repeat_count += 1
+            if self._repeat_count >= self.stuck_after:
+                status = "stuck"
+        else:
+            self._repeat_count = 0
+        self._last_raw = raw
+        return self._decode(raw, t_s, status)
+
+    def try_read(self) -> ImuSample:
+        """Like :meth:`read` but a bus failure returns an invalid sample (``status="bus_error"``,
+        NaN values, the error text) instead of raising: for loops that must keep their rate."""
+        try:
+            return self.read()
+        except OperationError as exc:
+            self._seq += 1
+            self.stats.invalid += 1
+            nan3 = np.full(3, np.nan)
+            return ImuSample(self.clock.now(), nan3, nan3.copy(), math.nan, False, "bus_error", self._seq, str(exc))
+
+    def _decode(self, raw: bytes, t_s: float, status: str) -> ImuSample:
+        counts = _BURST.unpack(raw)
+        if status == "ok" and (32767 in counts[:3] or -32768 in counts[:3] or 32767 in counts[4:] or -32768 in counts[4:]):
+            status = "saturated"
+        accel = self._accel_scale @ np.array(counts[0:3], dtype=float)
+        gyro = self._gyro_scale @ np.array(counts[4:7], dtype=float) - self.gyro_bias_rads
+        temp_c = counts[3] / TEMP_LSB_PER_C + TEMP_OFFSET_C
+        valid = status in ("ok", "saturated")
+        if not valid:
+            self.stats.invalid += 1
+        return ImuSample(t_s, accel, gyro, temp_c, valid, status, self._seq)
+
+    def _recover(self) -> None:
+        # After a failure the chip may have reset (brown-out): it then sleeps with default ranges
+        # and its data would be zeros or wrong-scaled. Verify, and re-initialise if needed.
+        if not self._verify_config(raise_on_mismatch=False):
+            self.stats.reinits += 1
+            self._configure()
+
+    def calibrate_gyro(self, n_samples: int = 200, max_std_rads: float = 0.01) -> np.ndarray:
+        """Measure the gyro bias at rest (the robot must be still) and subtract it from then on.
+
+        Reads ``n_samples`` at the sample rate and raises :class:`~edge.errors.EdgeValueError` if the
+        rate spread shows motion (std above ``max_std_rads`` on any axis). Returns the bias in rad/s.
+        """
+        if n_samples < 10:
+            raise EdgeValueError(f"n_samples must be >= 10 for a bias estimate, got {n_samples}")
+        previous = self.gyro_bias_rads
+        self.gyro_bias_rads = np.zeros(3)
+        rates = []
+        period_s = 1.0 / self.sample_rate_hz
+        try:
+            next_s = self.clock.now()
+            while len(rates) < n_samples:
+                next_s += period_s
+                self.clock.sleep_until(next_s)
+                sample = self.read()
+                if sample.valid:
+                    rates.append(sample.gyro_rads)
+        except BaseException:
+            self.gyro_bias_rads = previous
+            raise
+        rates_arr = np.array(rates)
+        spread = rates_arr.std(axis=0)
+        if np.any(spread > max_std_rads):
+            self.gyro_bias_rads = previous
+            raise EdgeValueError(
+                f"gyro calibration needs the sensor at rest: rate std {np.round(spread, 4).tolist()} rad/s "
+                f"exceeds {max_std_rads} rad/s; keep the robot still and retry"
+            )
+        self.gyro_bias_rads = rates_arr.mean(axis=0)
+        return self.gyro_bias_rads.copy()
+
+    # ---- FIFO ------------------------------------------------------------------------------
+    def enable_fifo(self) -> None:
+        """Route accel + gyro samples (12 bytes each, no temperature) into the 1024-byte FIFO."""
+        self._write_reg(USER_CTRL, USER_CTRL_FIFO_RESET)
+        self._write_reg(FIFO_EN, FIFO_EN_ACCEL_GYRO)
+        self._write_reg(USER_CTRL, USER_CTRL_FIFO_EN)
+        self._read_reg(INT_STATUS)  # clear a stale overflow flag
+        self._fifo_enabled = True
+
+    def read_fifo(self, max_samples: int | None = None) -> FifoBatch:
+        """Drain whole packets from the FIFO. On overflow (INT_STATUS.FIFO_OFLOW) the FIFO's packet
+        alignment is lost (1024 is not a multiple of 12), so it is reset and an empty batch with
+        ``overflowed=True`` is returned: samples were lost and the caller must know."""
+        if not self._fifo_enabled:
+            raise OperationError("read_fifo() needs enable_fifo() first")
+        status = self._read_reg(INT_STATUS)
+        count_hl = self._read_block(FIFO_COUNTH, 2)
+        t_s = self.clock.now()
+        count = (count_hl[0] << 8) | count_hl[1]
+        if status & INT_STATUS_FIFO_OFLOW or count >= FIFO_CAPACITY_BYTES:
+            self.stats.fifo_overflows += 1
+            self._write_reg(USER_CTRL, USER_CTRL_FIFO_RESET | USER_CTRL_FIFO_EN)
+            empty = np.zeros((0, 3))
+            return FifoBatch(np.zeros(0), empty, empty.copy(), True)
+        n = count // FIFO_PACKET_BYTES
+        if max_samples is not None:
+            n = min(n, max_samples)
+        data = bytearray()
+        remaining = n * FIFO_PACKET_BYTES
+        while remaining:
+            chunk = min(remaining, SMBUS_BLOCK_MAX - SMBUS_BLOCK_MAX % FIFO_PACKET_BYTES)
+            data += bytes(self._read_block(FIFO_R_W, chunk))
+            remaining -= chunk
+        counts = np.array([_FIFO_PACKET.unpack_from(data, i * FIFO_PACKET_BYTES) for i in range(n)], dtype=float).reshape(n, 6)
+        accel = counts[:, 0:3] @ self._accel_scale.T
+        gyro = counts[:, 3:6] @ self._gyro_scale.T - self.gyro_bias_rads
+        times = t_s - (n - 1 - np.arange(n)) / self.sample_rate_hz
+        self.stats.reads += n
+        return FifoBatch(times, accel, gyro, False)
+
+    def __repr__(self) -> str:
+        return (
+            f"MPU6050(address=0x{self.address:02x}, bus={self.bus_name!r}, ±{self.accel_range_g} g, "
+            f"±{self.gyro_range_dps} °/s, dlpf={self.dlpf_cfg}, {self.sample_rate_hz:g} Hz)"
+        )
+
+
+def sample_from_counts(counts: Sequence[int], accel_range_g: int = 2, gyro_range_dps: int = 250) -> tuple[np.ndarray, np.ndarray, float]:
+    """Decode seven raw int16 counts (ax, ay, az, temp, gx, gy, gz) into (m/s², rad/s, °C), sensor frame."""
+    a_lsb = ACCEL_RANGES[accel_range_g][1]
+    g_lsb = GYRO_RANGES[gyro_range_dps][1]
+    c = np.asarray(counts, dtype=float)
+    return c[0:3] / a_lsb * STANDARD_GRAVITY_MPS2, np.radians(c[4:7] / g_lsb), c[3] / TEMP_LSB_PER_C + TEMP_OFFSET_C

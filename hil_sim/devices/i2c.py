@@ -1,0 +1,312 @@
+"""A virtual I2C bus with the ``smbus2.SMBus`` methods drivers use, and a register-level MPU-6050.
+
+:class:`VirtualSMBus` routes each transfer to the device at its address (a missing address NACKs with
+``OSError(EREMOTEIO)``, as ``smbus2`` on ``/dev/i2c-1`` does). :class:`VirtualMPU6050` answers the
+chip's register protocol from a plant's true specific force and angular rate:
+
+- WHO_AM_I 0x68; PWR_MGMT_1 reset value 0x40 (asleep): while SLEEP is set the data registers hold
+  their last values; DEVICE_RESET restores every register's reset value; SIGNAL_PATH_RESET zeroes data.
+- Full-scale bits of GYRO_CONFIG/ACCEL_CONFIG give the datasheet sensitivities; values clip at int16.
+- Data registers update at the sample rate (gyro output rate / (1 + SMPLRT_DIV)); a read returns the
+  latest sample, so reading faster than the rate repeats it, as the chip does.
+- The DLPF (CONFIG.DLPF_CFG) is modelled as the datasheet table's delay (truth evaluated at
+  ``t - delay``) and sets the noise bandwidth (noise std = density × √bandwidth).
+- Burst reads auto-increment and come from one sample (the chip's shadow registers); reads of
+  FIFO_R_W do not increment and pop FIFO bytes; the FIFO holds 1024 bytes, overwrites its oldest data
+  when full and sets INT_STATUS.FIFO_OFLOW, cleared by reading INT_STATUS.
+
+Not modelled: the DMP, self-test, motion interrupts, the auxiliary I2C master, cycle mode, clock
+source differences, and the DLPF's amplitude response (only its delay).
+
+Example::
+
+    clock = SimClock()
+    chip = VirtualMPU6050(lambda t: (np.array([0, 0, 9.81]), np.zeros(3)), clock)
+    bus = VirtualSMBus({0x68: chip})
+    imu = MPU6050(bus, clock=clock)
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import os
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from edge.drivers import mpu6050 as reg
+from hil_sim.faults import FaultSchedule
+
+Truth = Callable[[float], "tuple[np.ndarray, np.ndarray]"]
+
+#: datasheet noise densities: accel 400 µg/√Hz, gyro 0.005 °/s/√Hz
+ACCEL_NOISE_DENSITY_MPS2 = 400e-6 * reg.STANDARD_GRAVITY_MPS2
+GYRO_NOISE_DENSITY_RADS = math.radians(0.005)
+
+_ACCEL_LSB_PER_G = [lsb for _, (_, lsb) in sorted(reg.ACCEL_RANGES.items())]
+_GYRO_LSB_PER_DPS = [lsb for _, (_, lsb) in sorted(reg.GYRO_RANGES.items())]
+_READ_ONLY = set(range(reg.ACCEL_XOUT_H, reg.ACCEL_XOUT_H + 14)) | {reg.WHO_AM_I, reg.INT_STATUS, 0x72, 0x73}
+
+
+class VirtualMPU6050:
+    """Register-level MPU-6050 fed by ``truth(t_s) -> (specific_force_mps2 (3,), angular_rate_rads (3,))``
+    in the chip's frame (or in a body frame with ``mounting``: chip = mountingᵀ @ body, the inverse of
+    the driver's ``orientation``).
+
+    Errors of a real part, all optional: ``accel_bias_mps2``, ``gyro_bias_rads`` (3,), ``scale_error``
+    (fractional, scalar or (6,) for ax..gz), ``noise`` (multiplier on the datasheet densities; 0 for
+    exact values). ``temperature_c`` is a constant or a callable of time. ``faults`` with ``name``
+    as target inject the I2C faults of :mod:`hil_sim.faults`.
+    """
+
+    def __init__(
+        self,
+        truth: Truth,
+        clock: Any,
+        *,
+        mounting: Any = None,
+        noise: float = 1.0,
+        accel_bias_mps2: Any = (0.0, 0.0, 0.0),
+        gyro_bias_rads: Any = (0.0, 0.0, 0.0),
+        scale_error: Any = 0.0,
+        temperature_c: float | Callable[[float], float] = 25.0,
+        seed: int = 0,
+        faults: FaultSchedule | None = None,
+        name: str = "imu",
+    ):
+        self.truth = truth
+        self.clock = clock
+        self.mounting = reg.orientation_matrix(mounting)
+        self.noise = float(noise)
+        self.accel_bias_mps2 = np.asarray(accel_bias_mps2, dtype=float)
+        self.gyro_bias_rads = np.asarray(gyro_bias_rads, dtype=float)
+        self.scale = 1.0 + np.broadcast_to(np.asarray(scale_error, dtype=float), (6,))
+        self.temperature_c = temperature_c
+        self.rng = np.random.default_rng(seed)
+        self.faults = faults if faults is not None else FaultSchedule()
+        self.name = name
+        self.regs = bytearray(128)
+        self.fifo = bytearray()
+        self.samples_taken = 0
+        self._reset_registers()
+
+    # ---- the wire --------------------------------------------------------------------------
+    def read_register(self, address: int) -> int:
+        self._update()
+        if address == reg.FIFO_R_W:
+            return self._pop_fifo()
+        value = self.regs[address & 0x7F]
+        if address == reg.INT_STATUS:
+            self.regs[reg.INT_STATUS] &= ~reg.INT_STATUS_FIFO_OFLOW & 0xFF  # cleared by the read
+        return value
+
+    def read_block(self, address: int, length: int) -> list[int]:
+        self._update()
+        if address == reg.FIFO_R_W:
+            return [self._pop_fifo() for _ in range(length)]
+        out = []
+        for i in range(length):  # one snapshot: no _update() between bytes of a burst
+            a = (address + i) & 0x7F
+            out.append(self.regs[a])
+            if a == reg.INT_STATUS:
+                self.regs[a] &= ~reg.INT_STATUS_FIFO_OFLOW & 0xFF
+        return out
+
+    def write_register(self, address: int, value: int) -> None:
+        self._update()
+        value &= 0xFF
+        if address == reg.PWR_MGMT_1 and value & reg.PWR_MGMT_1_DEVICE_RESET:
+            self._reset_registers()
+            return
+        if address == reg.USER_CTRL and value & reg.USER_CTRL_FIFO_RESET:
+            self.fifo.clear()
+            value &= ~reg.USER_CTRL_FIFO_RESET & 0xFF  # self-clearing
+        if address == reg.SIGNAL_PATH_RESET:
+            self.regs[reg.ACCEL_XOUT_H : reg.ACCEL_XOUT_H + 14] = bytes(14)
+            return
+        if address == reg.FIFO_R_W:
+            return
+        if address in _READ_ONLY:
+            return
+        was_asleep = self.asleep
+        self.regs[address] = value
+        if was_asleep and not self.asleep:
+            self._last_sample_s = self.clock.now()  # sampling starts at wake-up
+
+    def write_block(self, address: int, values: list[int]) -> None:
+        for i, v in enumerate(values):
+            self.write_register((address + i) & 0x7F, v)
+
+    def check_transfer(self) -> None:
+        """Raise the OSError a faulty chip or wire would give for this transfer, if any."""
+        t_s = self.clock.now()
+        if self.faults.is_active("sensor_off", t_s, self.name):
+            raise OSError(errno.EREMOTEIO, os.strerror(errno.EREMOTEIO))
+        if self.faults.chance("i2c_error_rate", t_s, self.name):
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    # ---- state -----------------------------------------------------------------------------
+    @property
+    def asleep(self) -> bool:
+        return bool(self.regs[reg.PWR_MGMT_1] & reg.PWR_MGMT_1_SLEEP)
+
+    @property
+    def sample_rate_hz(self) -> float:
+        dlpf = self.regs[reg.CONFIG] & 0x07
+        gyro_rate = 8000.0 if dlpf in (0, 7) else 1000.0
+        return gyro_rate / (1 + self.regs[reg.SMPLRT_DIV])
+
+    def _reset_registers(self) -> None:
+        self.regs[:] = bytes(128)
+        self.regs[reg.PWR_MGMT_1] = reg.PWR_MGMT_1_SLEEP
+        self.regs[reg.WHO_AM_I] = reg.WHO_AM_I_VALUE
+        self.fifo.clear()
+        self._last_sample_s = 0.0
+
+    def _update(self) -> None:
+        """Bring the data registers (and the FIFO) up to the current time."""
+        if self.asleep:
+            return
+        t_now = self.clock.now()
+        rate = self.sample_rate_hz
+        # Samples fall on the grid k / rate; those after the last one taken and not after now are due.
+        first = math.floor(self._last_sample_s * rate + 1e-6) + 1
+        last = math.floor(t_now * rate + 1e-6)
+        if last < first:
+            return
+        fifo_on = bool(self.regs[reg.USER_CTRL] & reg.USER_CTRL_FIFO_EN) and bool(self.regs[reg.FIFO_EN] & 0x78)
+        # Only samples that can still matter are computed: the newest one, or a FIFO's worth.
+        keep = reg.FIFO_CAPACITY_BYTES // reg.FIFO_PACKET_BYTES + 1 if fifo_on else 1
+        if last - first + 1 > keep:
+            if fifo_on:  # the samples skipped over would have overflowed the FIFO
+                self.regs[reg.INT_STATUS] |= reg.INT_STATUS_FIFO_OFLOW
+            first = last - keep + 1
+        stuck = self.faults.is_active("stuck", t_now, self.name)
+        for k in range(first, last + 1):
+            counts = self._sample_counts(k / rate)
+            if not stuck:
+                self.regs[reg.ACCEL_XOUT_H : reg.ACCEL_XOUT_H + 14] = counts
+            if fifo_on:
+                self._push_fifo(counts)
+            self.regs[reg.INT_STATUS] |= 0x01  # DATA_RDY
+            self.samples_taken += 1
+        self._last_sample_s = last / rate
+
+    def _sample_counts(self, t_s: float) -> bytes:
+        dlpf = self.regs[reg.CONFIG] & 0x07
+        a_bw, a_delay, g_bw, g_delay, _ = reg.DLPF_TABLE.get(dlpf, reg.DLPF_TABLE[0])
+        force_body, rate_body = self.truth(t_s - a_delay)
+        if g_delay != a_delay:
+            _, rate_body = self.truth(t_s - g_delay)
+        force = self.mounting.T @ np.asarray(force_body, dtype=float) + self.accel_bias_mps2
+        rate = self.mounting.T @ np.asarray(rate_body, dtype=float) + self.gyro_bias_rads
+        noise_gain = self.noise * self.faults.magnitude("noise_burst", t_s, self.name, default=1.0)
+        if noise_gain:
+            force = force + self.rng.normal(0.0, ACCEL_NOISE_DENSITY_MPS2 * math.sqrt(a_bw) * noise_gain, 3)
+            rate = rate + self.rng.normal(0.0, GYRO_NOISE_DENSITY_RADS * math.sqrt(g_bw) * noise_gain, 3)
+        for fault in self.faults.active("bias_drift", t_s, self.name):
+            rate = rate + fault.magnitude * (t_s - fault.onset_s)
+        afs = (self.regs[reg.ACCEL_CONFIG] >> 3) & 0x03
+        fs = (self.regs[reg.GYRO_CONFIG] >> 3) & 0x03
+        accel_lsb_per_mps2 = _ACCEL_LSB_PER_G[afs] / reg.STANDARD_GRAVITY_MPS2
+        gyro_lsb_per_rads = _GYRO_LSB_PER_DPS[fs] * 180.0 / math.pi
+        temp = self.temperature_c(t_s) if callable(self.temperature_c) else self.temperature_c
+        values = np.concatenate([
+            force * accel_lsb_per_mps2 * self.scale[:3],
+            [(temp - reg.TEMP_OFFSET_C) * reg.TEMP_LSB_PER_C],
+            rate * gyro_lsb_per_rads * self.scale[3:],
+        ])
+        counts = np.clip(np.round(values), -32768, 32767).astype(">i2")
+        return counts.tobytes()
+
+    def _push_fifo(self, counts: bytes) -> None:
+        en = self.regs[reg.FIFO_EN]
+        packet = b""
+        if en & 0x08:
+            packet += counts[0:6]
+        if en & 0x80:
+            packet += counts[6:8]
+        for bit, off in ((0x40, 8), (0x20, 10), (0x10, 12)):
+            if en & bit:
+                packet += counts[off : off + 2]
+        self.fifo += packet
+        overflow = len(self.fifo) - reg.FIFO_CAPACITY_BYTES
+        if overflow > 0:  # the oldest bytes are overwritten, alignment is lost
+            del self.fifo[:overflow]
+            self.regs[reg.INT_STATUS] |= reg.INT_STATUS_FIFO_OFLOW
+        self._set_fifo_count()
+
+    def _pop_fifo(self) -> int:
+        if not self.fifo:
+            return 0xFF  # reading an empty FIFO returns the last byte on the chip; 0xFF is as wrong
+        value = self.fifo.pop(0)
+        self._set_fifo_count()
+        return value
+
+    def _set_fifo_count(self) -> None:
+        n = len(self.fifo)
+        self.regs[0x72] = (n >> 8) & 0xFF
+        self.regs[0x73] = n & 0xFF
+
+
+class VirtualSMBus:
+    """The ``smbus2.SMBus`` methods a driver uses, routed to virtual devices by 7-bit address.
+
+    ``devices`` maps address → an object with ``read_register``, ``read_block``, ``write_register``,
+    ``write_block`` and ``check_transfer`` (see :class:`VirtualMPU6050`). Counts every transfer in
+    ``transfers``. ``bus_number`` is only for ``repr``.
+
+    Example::
+
+        bus = VirtualSMBus({0x68: chip})
+        bus.read_byte_data(0x68, 0x75)   # -> 0x68
+    """
+
+    def __init__(self, devices: Mapping[int, Any] | None = None, bus_number: int = 1):
+        self.devices: dict[int, Any] = dict(devices or {})
+        self.bus_number = bus_number
+        self.transfers = 0
+        self.fd: int | None = -1  # smbus2 exposes fd; -1 means "open, not a real file"
+
+    def _device(self, i2c_addr: int) -> Any:
+        if self.fd is None:
+            raise OSError(errno.EBADF, "virtual SMBus is closed")
+        self.transfers += 1
+        dev = self.devices.get(i2c_addr)
+        if dev is None:
+            raise OSError(errno.EREMOTEIO, os.strerror(errno.EREMOTEIO))
+        dev.check_transfer()
+        return dev
+
+    def read_byte_data(self, i2c_addr: int, register: int, force: bool | None = None) -> int:
+        return self._device(i2c_addr).read_register(register)
+
+    def write_byte_data(self, i2c_addr: int, register: int, value: int, force: bool | None = None) -> None:
+        self._device(i2c_addr).write_register(register, value)
+
+    def read_i2c_block_data(self, i2c_addr: int, register: int, length: int, force: bool | None = None) -> list[int]:
+        if length > 32:
+            raise ValueError("Desired block length over 32 bytes")  # smbus2's own limit and message
+        return self._device(i2c_addr).read_block(register, length)
+
+    def write_i2c_block_data(self, i2c_addr: int, register: int, data: list[int], force: bool | None = None) -> None:
+        if len(data) > 32:
+            raise ValueError("Data length cannot exceed 32 bytes")
+        self._device(i2c_addr).write_block(register, list(data))
+
+    def read_word_data(self, i2c_addr: int, register: int, force: bool | None = None) -> int:
+        lo, hi = self._device(i2c_addr).read_block(register, 2)  # SMBus words are little-endian
+        return lo | (hi << 8)
+
+    def close(self) -> None:
+        self.fd = None
+
+    def __enter__(self) -> "VirtualSMBus":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"VirtualSMBus({self.bus_number}, devices={[hex(a) for a in self.devices]})"
