@@ -82,8 +82,11 @@ class Fault:
     def active(self, t_s: float) -> bool:
         return self.onset_s <= t_s < self.end_s
 
-    def matches(self, target: str | None) -> bool:
-        return self.target is None or target is None or self.target == target
+    def matches(self, target: str | tuple[str, ...] | None) -> bool:
+        """True for a fault without target, a query without target, or a target among ``target``."""
+        if self.target is None or target is None:
+            return True
+        return self.target in target if isinstance(target, tuple) else self.target == target
 
 
 class FaultSchedule:
@@ -97,19 +100,19 @@ class FaultSchedule:
         self.faults.append(fault)
         return fault
 
-    def active(self, kind: str, t_s: float, target: str | None = None) -> list[Fault]:
-        """The faults of ``kind`` active at ``t_s`` for ``target``."""
+    def active(self, kind: str, t_s: float, target: str | tuple[str, ...] | None = None) -> list[Fault]:
+        """The faults of ``kind`` active at ``t_s`` for ``target`` (a name or a tuple of names)."""
         return [f for f in self.faults if f.kind == kind and f.active(t_s) and f.matches(target)]
 
-    def is_active(self, kind: str, t_s: float, target: str | None = None) -> bool:
+    def is_active(self, kind: str, t_s: float, target: str | tuple[str, ...] | None = None) -> bool:
         return bool(self.active(kind, t_s, target))
 
-    def magnitude(self, kind: str, t_s: float, target: str | None = None, default: float = 0.0) -> float:
+    def magnitude(self, kind: str, t_s: float, target: str | tuple[str, ...] | None = None, default: float = 0.0) -> float:
         """The largest magnitude of the active faults of ``kind``, or ``default`` when none is active."""
         active = self.active(kind, t_s, target)
         return max(f.magnitude for f in active) if active else default
 
-    def chance(self, kind: str, t_s: float, target: str | None = None) -> bool:
+    def chance(self, kind: str, t_s: float, target: str | tuple[str, ...] | None = None) -> bool:
         """Draw once: True with the probability given by the active faults' magnitude (0 when none)."""
         p = self.magnitude(kind, t_s, target)
         return p > 0 and (p >= 1 or self.rng.random() < p)

@@ -1,0 +1,494 @@
+"""CAN signals in and estimates out: a ``can.BusABC`` plus a ``cantools`` database.
+
+:class:`CanSource` drains the bus, decodes the configured signals into a latest-value table (value and
+receive time per signal; stale when its frame stops arriving), sends and periodically sends frames
+defined in the DBC (the estimators publish this way), and reports bus errors and bus-off. A mapping
+file (:class:`SignalMapping`) maps DBC signal names to the feature names a model expects, so a user
+brings their own vehicle's DBC and a JSON file, not code.
+
+Timestamps are the injected clock's time at the :meth:`CanSource.poll` that decoded the frame (a poll
+each control period bounds the error by that period), so one clock ages CAN values, IMU samples and
+camera frames alike.
+
+Robustness: unknown ids are dropped with one dict miss; a frame whose length differs from the DBC's
+is counted (``bad_dlc``) and dropped; a decoded value outside the DBC's [min, max] is counted
+(``out_of_range``) and dropped (the signal keeps its previous value and ages); error frames are
+counted, and bus-off (an error frame with CAN_ERR_BUSOFF, or failing sends) holds transmissions until
+the bus restarts (CAN_ERR_RESTARTED, a received data frame, a successful probe, or an optional
+``restart`` callback).
+
+Wiring (Pi + MCP2515 HAT): ``dtoverlay=mcp2515-can0,oscillator=16000000,interrupt=25`` in
+``config.txt``, then ``ip link set can0 up type can bitrate 500000 restart-ms 100``.
+
+Example::
+
+    bus = can.Bus(interface="socketcan", channel="can0")        # or interface="edge_sim" in HIL
+    src = CanSource(bus, load_database("vehicles.dbc"), load_mapping("van.mapping.json"))
+    src.poll(); x, stale = src.features()                        # model inputs in mapping order
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+
+from edge.clock import Clock, MonotonicClock
+from edge.errors import EdgeValueError, OperationError, missing_extra
+
+# linux/can/error.h: error classes carried in an error frame's id.
+CAN_ERR_BUSOFF = 0x00000040
+CAN_ERR_RESTARTED = 0x00000100
+_EXTENDED_KEY = 0x80000000
+
+
+@dataclass
+class SignalMapping:
+    """Feature name → ``"MESSAGE.Signal"`` for model inputs (``features``, in model order), training
+    targets (``targets``) and published outputs (``outputs``). ``dbc`` is the DBC file the mapping was
+    written for (relative to the mapping file)."""
+
+    features: dict[str, str]
+    outputs: dict[str, str] = field(default_factory=dict)
+    targets: dict[str, str] = field(default_factory=dict)
+    dbc: str | None = None
+    stale_after_s: float | None = None
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], base_dir: str | None = None) -> "SignalMapping":
+        if not isinstance(data, Mapping) or not isinstance(data.get("features"), Mapping):
+            raise EdgeValueError(
+                "a CAN mapping must be a JSON object with a 'features' object mapping feature names to "
+                f"'MESSAGE.Signal'; got keys {sorted(data) if isinstance(data, Mapping) else type(data).__name__}"
+            )
+        dbc = data.get("dbc")
+        if dbc and base_dir and not os.path.isabs(dbc):
+            dbc = os.path.join(base_dir, dbc)
+        for section in ("features", "outputs", "targets"):
+            for feat, sig in dict(data.get(section, {})).items():
+                if not isinstance(sig, str) or sig.count(".") != 1:
+                    raise EdgeValueError(f"mapping {section}[{feat!r}] must be 'MESSAGE.Signal', got {sig!r}")
+        return cls(
+            features=dict(data["features"]),
+            outputs=dict(data.get("outputs", {})),
+            targets=dict(data.get("targets", {})),
+            dbc=dbc,
+            stale_after_s=data.get("stale_after_s"),
+        )
+
+
+def load_mapping(path: str) -> SignalMapping:
+    """Read a mapping JSON file (see :class:`SignalMapping`)."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise EdgeValueError(f"cannot read CAN mapping {path!r}: {exc}; expected a JSON file with 'features'") from exc
+    return SignalMapping.from_dict(data, base_dir=os.path.dirname(os.path.abspath(path)))
+
+
+def load_database(path: str) -> Any:
+    """Load a DBC (or any format cantools reads) as a ``cantools.database.Database``."""
+    try:
+        import cantools
+    except ImportError as exc:
+        raise missing_extra("cantools", "drivers", exc) from exc
+    try:
+        return cantools.database.load_file(path)
+    except Exception as exc:  # cantools raises its own parse errors and OSError
+        raise EdgeValueError(f"cannot load CAN database {path!r}: {exc}") from exc
+
+
+@dataclass
+class SignalValue:
+    """The latest value of one signal: ``value`` (DBC units, NaN before the first frame), ``t_s``
+    (receive time on the source's clock), ``age_s`` and ``stale`` (older than its limit)."""
+
+    value: float
+    t_s: float
+    age_s: float
+    stale: bool
+
+
+@dataclass
+class CanStats:
+    """Counters since construction. ``unknown_id`` counts frames whose id carries no tracked signal
+    (dropped after one dict miss)."""
+
+    frames: int = 0
+    decoded: int = 0
+    unknown_id: int = 0
+    bad_dlc: int = 0
+    out_of_range: int = 0
+    decode_errors: int = 0
+    error_frames: int = 0
+    bus_errors: int = 0
+    sent: int = 0
+    send_errors: int = 0
+    held_sends: int = 0
+    bus_off_events: int = 0
+    recoveries: int = 0
+
+
+class PeriodicSend:
+    """A message sent every ``period_s`` from :meth:`CanSource.poll`, with values from a dict or a
+    callable returning one. ``update()`` replaces the values, ``stop()`` ends it."""
+
+    def __init__(self, source: "CanSource", message: Any, values: Any, period_s: float, first_s: float):
+        self._source = source
+        self.message = message
+        self.values = values
+        self.period_s = period_s
+        self.next_s = first_s
+        self.active = True
+
+    def update(self, values: Any) -> None:
+        self.values = values
+
+    def stop(self) -> None:
+        self.active = False
+
+
+class CanSource:
+    """Latest-value CAN reader and sender over a ``can.BusABC`` and a ``cantools`` database.
+
+    ``mapping`` (a :class:`SignalMapping` or a path) names the tracked signals; ``signals`` adds more
+    ``"MESSAGE.Signal"`` names. A signal is stale when older than ``stale_after_s`` (default
+    ``stale_cycles`` × its message's DBC cycle time, or 0.1 s without one). ``restart(bus)`` is called
+    during bus-off every ``restart_after_s`` and may return a new bus.
+    """
+
+    def __init__(
+        self,
+        bus: Any,
+        db: Any,
+        mapping: SignalMapping | str | None = None,
+        *,
+        signals: Iterable[str] = (),
+        clock: Clock | None = None,
+        stale_after_s: float | None = None,
+        stale_cycles: float = 3.0,
+        restart: Callable[[Any], Any] | None = None,
+        restart_after_s: float = 0.5,
+        send_timeout_s: float | None = 0.0,
+    ):
+        self._bus = None
+        if isinstance(mapping, (str, os.PathLike)):
+            mapping = load_mapping(str(mapping))
+        self.mapping = mapping if mapping is not None else SignalMapping(features={})
+        self.db = db
+        self.clock = clock if clock is not None else MonotonicClock()
+        self.stats = CanStats()
+        self.restart = restart
+        self.restart_after_s = float(restart_after_s)
+        self.send_timeout_s = send_timeout_s
+        self.bus_off = False
+        self.last_error: str = ""
+        self._bus_off_since_s = 0.0
+        self._last_restart_s = -math.inf
+        self._probe = False
+        self._consecutive_send_errors = 0
+        self._periodic: list[PeriodicSend] = []
+        self._published: dict[str, dict[str, float]] = {}
+
+        # The table: one slot per tracked signal; names are "MESSAGE.Signal" and feature aliases.
+        names: list[str] = []
+        for section in (self.mapping.features, self.mapping.targets):
+            names += [s for s in section.values() if s not in names]
+        names += [s for s in signals if s not in names]
+        self._index: dict[str, int] = {}
+        limit = stale_after_s if stale_after_s is not None else self.mapping.stale_after_s
+        stale = []
+        by_frame: dict[int, list[tuple[str, int, float, float]]] = {}
+        self._messages: dict[int, Any] = {}
+        for i, qualified in enumerate(names):
+            message, signal = self._lookup(qualified)
+            self._index[qualified] = i
+            key = _frame_key(message.frame_id, message.is_extended_frame)
+            self._messages[key] = message
+            lo = -math.inf if signal.minimum is None else float(signal.minimum)
+            hi = math.inf if signal.maximum is None else float(signal.maximum)
+            by_frame.setdefault(key, []).append((signal.name, i, lo, hi))
+            cycle_s = (message.cycle_time or 0) / 1000.0
+            stale.append(limit if limit is not None else (stale_cycles * cycle_s if cycle_s > 0 else 0.1))
+        for feature, qualified in list(self.mapping.features.items()) + list(self.mapping.targets.items()):
+            self._index.setdefault(feature, self._index[qualified])
+        self._decoders = by_frame
+        self._names = names
+        self.values = np.full(len(names), np.nan)
+        self.times_s = np.full(len(names), -np.inf)
+        self.stale_after_s = np.array(stale, dtype=float)
+        self._feature_idx = np.array([self._index[f] for f in self.mapping.features], dtype=int)
+        try:
+            import can
+        except ImportError as exc:
+            raise missing_extra("python-can", "drivers", exc) from exc
+        self._can = can
+        self._bus = bus
+
+    # ---- set-up helpers --------------------------------------------------------------------
+    def _lookup(self, qualified: str) -> tuple[Any, Any]:
+        msg_name, _, sig_name = qualified.partition(".")
+        try:
+            message = self.db.get_message_by_name(msg_name)
+        except KeyError:
+            raise EdgeValueError(
+                f"CAN signal {qualified!r}: no message {msg_name!r} in the database; it has "
+                f"{', '.join(m.name for m in self.db.messages)}"
+            ) from None
+        for signal in message.signals:
+            if signal.name == sig_name:
+                return message, signal
+        raise EdgeValueError(
+            f"CAN signal {qualified!r}: message {msg_name} has no signal {sig_name!r}; it has "
+            f"{', '.join(s.name for s in message.signals)}"
+        )
+
+    @property
+    def bus(self) -> Any:
+        return self._bus
+
+    # ---- lifecycle ---------------------------------------------------------------------------
+    def close(self) -> None:
+        """Stop periodic sends and drop the bus reference (the caller owns and shuts down the bus).
+        Safe to call twice."""
+        for task in self._periodic:
+            task.stop()
+        self._periodic.clear()
+        self._bus = None
+
+    def __enter__(self) -> "CanSource":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- receiving ---------------------------------------------------------------------------
+    def poll(self, timeout_s: float = 0.0, max_frames: int = 1000) -> int:
+        """Decode every frame waiting on the bus (waiting up to ``timeout_s`` for the first), then send
+        the periodic messages that are due. Returns the number of frames read."""
+        if self._bus is None:
+            raise OperationError("CanSource is closed; create a new one")
+        n = 0
+        timeout = timeout_s
+        while n < max_frames:
+            try:
+                msg = self._bus.recv(timeout)
+            except self._can.CanError as exc:
+                self.stats.bus_errors += 1
+                self.last_error = f"receive failed: {exc}"
+                break
+            if msg is None:
+                break
+            timeout = 0.0
+            n += 1
+            self.handle(msg)
+        self._service_periodic()
+        return n
+
+    def handle(self, msg: Any) -> None:
+        """Decode one ``can.Message`` into the table (what :meth:`poll` does per frame; public so a
+        ``can.Notifier`` listener can feed it)."""
+        stats = self.stats
+        stats.frames += 1
+        if msg.is_error_frame:
+            self._on_error_frame(msg.arbitration_id)
+            return
+        key = msg.arbitration_id | _EXTENDED_KEY if msg.is_extended_id else msg.arbitration_id
+        decoders = self._decoders.get(key)
+        if decoders is None:
+            stats.unknown_id += 1
+            return
+        if self.bus_off:
+            self._end_bus_off("a data frame arrived")
+        message = self._messages[key]
+        data = msg.data
+        if len(data) != message.length:
+            stats.bad_dlc += 1
+            return
+        try:
+            decoded = message.decode(data, decode_choices=False)
+        except Exception:  # cantools raises DecodeError and struct errors on garbage
+            stats.decode_errors += 1
+            return
+        t_s = self.clock.now()
+        values, times = self.values, self.times_s
+        for name, i, lo, hi in decoders:
+            v = decoded[name]
+            if lo <= v <= hi:
+                values[i] = v
+                times[i] = t_s
+            else:
+                stats.out_of_range += 1
+        stats.decoded += 1
+
+    def _on_error_frame(self, err_class: int) -> None:
+        self.stats.error_frames += 1
+        if err_class & CAN_ERR_RESTARTED:
+            self._end_bus_off("the controller restarted")
+        elif err_class & CAN_ERR_BUSOFF:
+            self._enter_bus_off("error frame CAN_ERR_BUSOFF")
+
+    def _enter_bus_off(self, why: str) -> None:
+        if not self.bus_off:
+            self.bus_off = True
+            self.stats.bus_off_events += 1
+            self._bus_off_since_s = self.clock.now()
+            self._last_restart_s = self._bus_off_since_s
+        self.last_error = f"bus-off: {why}"
+
+    def _end_bus_off(self, why: str) -> None:
+        if self.bus_off:
+            self.bus_off = False
+            self.stats.recoveries += 1
+            self.last_error = f"recovered from bus-off: {why}"
+
+    # ---- reading the table -------------------------------------------------------------------
+    def value(self, name: str) -> SignalValue:
+        """The latest value of a feature name or ``"MESSAGE.Signal"``."""
+        try:
+            i = self._index[name]
+        except KeyError:
+            raise EdgeValueError(f"CAN signal {name!r} is not tracked; tracked: {', '.join(self._index)}") from None
+        age = self.clock.now() - self.times_s[i]
+        return SignalValue(float(self.values[i]), float(self.times_s[i]), float(age), bool(age > self.stale_after_s[i]))
+
+    def features(self, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The mapping's features in order as float32 (into ``out`` if given) and a bool stale mask.
+        A signal never received is NaN and stale."""
+        idx = self._feature_idx
+        if out is None:
+            out = np.empty(len(idx), dtype=np.float32)
+        out[:] = self.values[idx]
+        age = self.clock.now() - self.times_s[idx]
+        return out, age > self.stale_after_s[idx]
+
+    def fresh(self) -> bool:
+        """True when every mapped feature is fresh."""
+        return not bool(self.features()[1].any())
+
+    @property
+    def feature_names(self) -> list[str]:
+        return list(self.mapping.features)
+
+    # ---- sending -------------------------------------------------------------------------
+    def send(self, message_name: str, values: Mapping[str, float]) -> bool:
+        """Encode ``values`` (DBC signal names) as ``message_name`` and send it. Values outside the
+        DBC range are clipped (the receiver would drop them). Returns False when the frame was not
+        sent (bus-off, or a send error, counted and kept in ``last_error``)."""
+        message = self._message(message_name)
+        data = self._encode(message, values)
+        return self._send_frame(message, data)
+
+    def publish(self, outputs: Mapping[str, float]) -> bool:
+        """Send model outputs by their mapping names (``mapping.outputs``), grouping signals into their
+        messages; signals not given keep the value last published (0 at first)."""
+        grouped: dict[str, dict[str, float]] = {}
+        for name, value in outputs.items():
+            qualified = self.mapping.outputs.get(name)
+            if qualified is None:
+                raise EdgeValueError(f"output {name!r} is not in the mapping's outputs ({', '.join(self.mapping.outputs)})")
+            msg_name, _, sig_name = qualified.partition(".")
+            grouped.setdefault(msg_name, {})[sig_name] = float(value)
+        ok = True
+        for msg_name, sigs in grouped.items():
+            previous = self._published.setdefault(msg_name, {})
+            previous.update(sigs)
+            ok = self.send(msg_name, previous) and ok
+        return ok
+
+    def start_periodic(self, message_name: str, values: Mapping[str, float] | Callable[[], Mapping[str, float]], period_s: float | None = None) -> PeriodicSend:
+        """Send ``message_name`` every ``period_s`` (default: its DBC cycle time) from :meth:`poll`."""
+        message = self._message(message_name)
+        if period_s is None:
+            if not message.cycle_time:
+                raise EdgeValueError(f"message {message_name} has no cycle time in the DBC; pass period_s")
+            period_s = message.cycle_time / 1000.0
+        if period_s <= 0:
+            raise EdgeValueError(f"period_s must be > 0, got {period_s}")
+        task = PeriodicSend(self, message, values, float(period_s), self.clock.now())
+        self._periodic.append(task)
+        return task
+
+    def _service_periodic(self) -> None:
+        if not self._periodic:
+            return
+        now = self.clock.now()
+        if self.bus_off:
+            self._try_restart(now)
+        for task in list(self._periodic):
+            if not task.active:
+                self._periodic.remove(task)
+                continue
+            if now + 1e-9 >= task.next_s:
+                values = task.values() if callable(task.values) else task.values
+                self._send_frame(task.message, self._encode(task.message, values))
+                task.next_s += task.period_s
+                if task.next_s < now:  # fell far behind: do not burst, resume the cadence from now
+                    task.next_s = now + task.period_s
+
+    def _try_restart(self, now: float) -> None:
+        if now - self._last_restart_s < self.restart_after_s:
+            return
+        self._last_restart_s = now
+        if self.restart is not None:
+            new_bus = self.restart(self._bus)
+            if new_bus is not None:
+                self._bus = new_bus
+        self._probe = True
+
+    def _message(self, name: str) -> Any:
+        try:
+            return self.db.get_message_by_name(name)
+        except KeyError:
+            raise EdgeValueError(f"no message {name!r} in the CAN database; it has {', '.join(m.name for m in self.db.messages)}") from None
+
+    @staticmethod
+    def _encode(message: Any, values: Mapping[str, float]) -> bytes:
+        clipped = {}
+        for signal in message.signals:
+            if signal.name not in values:
+                raise EdgeValueError(f"message {message.name} needs signal {signal.name}; got {', '.join(values)}")
+            v = float(values[signal.name])
+            if signal.minimum is not None:
+                v = max(v, float(signal.minimum))
+            if signal.maximum is not None:
+                v = min(v, float(signal.maximum))
+            clipped[signal.name] = v
+        return message.encode(clipped, scaling=True, strict=False)
+
+    def _send_frame(self, message: Any, data: bytes) -> bool:
+        if self._bus is None:
+            raise OperationError("CanSource is closed; create a new one")
+        if self.bus_off and not self._probe:
+            self.stats.held_sends += 1
+            return False
+        self._probe = False
+        msg = self._can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=message.is_extended_frame)
+        try:
+            self._bus.send(msg, timeout=self.send_timeout_s)
+        except self._can.CanError as exc:
+            self.stats.send_errors += 1
+            self._consecutive_send_errors += 1
+            self.last_error = f"send of {message.name} failed: {exc}"
+            # One failure can be a full transmit queue; a controller in bus-off fails every send.
+            state = getattr(self._bus, "state", None)
+            if state == self._can.BusState.ERROR or self._consecutive_send_errors >= 3:
+                self._enter_bus_off(f"send of {message.name} failed: {exc}")
+            return False
+        self._consecutive_send_errors = 0
+        self.stats.sent += 1
+        if self.bus_off:
+            self._end_bus_off("a send succeeded")
+        return True
+
+    def __repr__(self) -> str:
+        return f"CanSource({len(self._names)} signals, {len(self._decoders)} frame ids, bus_off={self.bus_off})"
+
+
+def _frame_key(frame_id: int, extended: bool) -> int:
+    return frame_id | _EXTENDED_KEY if extended else frame_id
