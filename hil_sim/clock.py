@@ -11,12 +11,17 @@ Example::
     clock = SimClock()
     clock.add_ticker(0.001, plant.step)      # 1 kHz plant
     loop = FixedRateLoop(0.01, clock=clock)  # 100 Hz controller, lockstep with the plant
+
+:class:`RealTimeClock` is the same ticker machinery paced by the wall clock, for runs where the plant
+and the device code live in different processes (the plant process fires its tickers in real time;
+the device process uses a RealTimeClock with the same ``epoch_s`` so both read one time axis).
 """
 
 from __future__ import annotations
 
 import heapq
 import itertools
+import time
 from typing import Callable
 
 
@@ -47,7 +52,7 @@ class SimClock:
         period_ns = _to_ns(period_s)
         if period_ns <= 0:
             raise ValueError(f"ticker period must be > 0 s, got {period_s}")
-        first_ns = self._now_ns + period_ns if first_s is None else _to_ns(first_s)
+        first_ns = self._current_ns() + period_ns if first_s is None else _to_ns(first_s)
         handle = next(self._handles)
         heapq.heappush(self._heap, (first_ns, next(self._order), handle, period_ns, callback))
         return handle
@@ -63,10 +68,18 @@ class SimClock:
             if handle in self._cancelled:
                 self._cancelled.discard(handle)
                 continue
+            self._wait_ns(due_ns)
             self._now_ns = max(self._now_ns, due_ns)
             heapq.heappush(self._heap, (due_ns + period_ns, next(self._order), handle, period_ns, callback))
             callback(due_ns * 1e-9)
+        self._wait_ns(target_ns)
         self._now_ns = max(self._now_ns, target_ns)
+
+    def _current_ns(self) -> int:
+        return self._now_ns
+
+    def _wait_ns(self, t_ns: int) -> None:
+        """Hook: simulated time does not wait (RealTimeClock waits for the wall clock here)."""
 
     def sleep_until(self, deadline_s: float) -> None:
         self.advance_to(deadline_s)
@@ -79,6 +92,55 @@ class SimClock:
     def spend(self, duration_s: float) -> None:
         """Model computation time: advance the clock as if the caller had worked for ``duration_s``.
         Used to inject slow cycles (overruns) into a simulated loop."""
+        self.sleep(duration_s)
+
+
+class RealTimeClock(SimClock):
+    """Tickers fired at their due times on the wall clock: ``now() = (monotonic() - epoch_s) * rate``.
+
+    ``epoch_s`` is a ``time.monotonic()`` value (default: now). CLOCK_MONOTONIC is shared by every
+    process on the machine, so a child process given the parent's ``epoch_s`` and ``rate`` reads the
+    same time axis and can age the parent's timestamps. ``rate`` > 1 runs faster than real time.
+    A ticker that falls behind fires late (never skipped), in order; ``lag_s`` is the worst lateness.
+
+    Example::
+
+        clock = RealTimeClock()
+        clock.add_ticker(0.001, plant.step)
+        child = multiprocessing.Process(target=device_main, args=(clock.epoch_s,))
+    """
+
+    def __init__(self, epoch_s: float | None = None, rate: float = 1.0, spin_s: float = 0.0003):
+        if rate <= 0:
+            raise ValueError(f"rate must be > 0, got {rate}")
+        self.epoch_s = time.monotonic() if epoch_s is None else float(epoch_s)
+        self.rate = float(rate)
+        self.spin_s = float(spin_s)
+        self.lag_s = 0.0
+        super().__init__(start_s=0.0)
+        self._now_ns = self._current_ns()
+
+    def now(self) -> float:
+        return (time.monotonic() - self.epoch_s) * self.rate
+
+    @property
+    def now_ns(self) -> int:
+        return self._current_ns()
+
+    def _current_ns(self) -> int:
+        return _to_ns(self.now())
+
+    def _wait_ns(self, t_ns: int) -> None:
+        deadline_wall = self.epoch_s + t_ns * 1e-9 / self.rate
+        remaining = deadline_wall - time.monotonic()
+        if remaining > self.spin_s:
+            time.sleep(remaining - self.spin_s)
+        while time.monotonic() < deadline_wall:
+            pass
+        self.lag_s = max(self.lag_s, -remaining if remaining < 0 else 0.0)
+
+    def spend(self, duration_s: float) -> None:
+        """In real time, computation takes the time it takes: this only waits."""
         self.sleep(duration_s)
 
 
