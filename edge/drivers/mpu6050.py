@@ -253,9 +253,10 @@ class MPU6050:
         self.close()
 
     # ---- bus access with bounded retries -----------------------------------------------------
-    def _transfer(self, what: str, fn, *args):
+    def _transfer(self, what: str, method: str, *args):
         if self._bus is None:
             raise OperationError(f"MPU-6050 at 0x{self.address:02x} on {self.bus_name} is closed; open a new driver")
+        fn = getattr(self._bus, method)
         last: OSError | None = None
         for attempt in range(self.retries + 1):
             try:
@@ -273,13 +274,13 @@ class MPU6050:
         raise err from last
 
     def _read_reg(self, reg: int) -> int:
-        return self._transfer(f"read of register 0x{reg:02x}", self._bus.read_byte_data, reg)
+        return self._transfer(f"read of register 0x{reg:02x}", "read_byte_data", reg)
 
     def _write_reg(self, reg: int, value: int) -> None:
-        self._transfer(f"write of 0x{value:02x} to register 0x{reg:02x}", self._bus.write_byte_data, reg, value)
+        self._transfer(f"write of 0x{value:02x} to register 0x{reg:02x}", "write_byte_data", reg, value)
 
     def _read_block(self, reg: int, length: int) -> list[int]:
-        return self._transfer(f"read of {length} bytes at 0x{reg:02x}", self._bus.read_i2c_block_data, reg, length)
+        return self._transfer(f"read of {length} bytes at 0x{reg:02x}", "read_i2c_block_data", reg, length)
 
     # ---- set-up -------------------------------------------------------------------------
     def _initialise(self) -> None:
