@@ -396,7 +396,9 @@ class CanSource:
             grouped.setdefault(msg_name, {})[sig_name] = float(value)
         ok = True
         for msg_name, sigs in grouped.items():
-            previous = self._published.setdefault(msg_name, {})
+            previous = self._published.get(msg_name)
+            if previous is None:
+                previous = self._published[msg_name] = {s.name: 0.0 for s in self._message(msg_name).signals}
             previous.update(sigs)
             ok = self.send(msg_name, previous) and ok
         return ok

@@ -1,10 +1,14 @@
 """``edge_sim``: a python-can interface that works across processes without a kernel vcan.
 
 Registered by entry point (``[project.entry-points."can.interface"] edge_sim``), so a driver opens it
-unchanged with ``can.Bus(interface="edge_sim", channel="vehicle0")``. Every bus object binds a Unix
-datagram socket in ``<root>/<channel>/``; ``send`` delivers a copy of the frame to every other socket
-in that directory (a broadcast medium, like CAN), so peers in any process on the machine see each
-other with no broker. ``root`` is ``$EDGE_SIM_CAN_DIR`` or ``<tmp>/edge_sim_can-<uid>``.
+unchanged with ``can.Bus(interface="edge_sim", channel="vehicle0")``. Every bus object listens on a
+Unix stream socket in ``<root>/<channel>/``; ``send`` writes a copy of the frame (a fixed-size record)
+to every other socket in that directory over a connection it keeps per peer (a broadcast medium,
+like CAN), so peers in any process on the machine see each other with no broker. ``root`` is
+``$EDGE_SIM_CAN_DIR`` or ``<tmp>/edge_sim_can-<uid>``. Stream rather than datagram sockets because
+Linux caps a Unix datagram queue at ``net.unix.max_dgram_qlen`` (10 by default) frames; a stream
+buffers by bytes (a few hundred frames per sender, about what a SocketCAN socket's receive buffer
+holds).
 
 Frames carry id, flags (extended, remote, error, FD, BRS, ESI), DLC and data. Error frames are the
 wire's way of saying bus-off (error class CAN_ERR_BUSOFF) and restart (CAN_ERR_RESTARTED), as
@@ -12,8 +16,10 @@ SocketCAN delivers them: a bus object that receives them also moves its :attr:`s
 ``BusState.ERROR`` / ``ACTIVE``, and its ``send`` raises ``CanOperationError`` while in bus-off.
 
 Not modelled: arbitration, bit timing and bus load (frames are delivered in send order, instantly),
-acknowledgement, error counters and error-passive. A receiver whose socket queue is full loses the
-frame (counted in the sender's ``dropped``), as a CAN controller overruns; the sender never blocks.
+acknowledgement, error counters and error-passive. Frames from one sender arrive in order; frames
+from different senders are interleaved per read, not by send instant. A receiver whose buffer is full
+loses the frame (counted in the sender's ``dropped``), as a CAN socket overruns; the sender does not
+block.
 
 Example::
 
@@ -24,6 +30,8 @@ Example::
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import errno
 import itertools
 import os
@@ -40,7 +48,8 @@ from can import BusABC, BusState, CanOperationError, Message
 CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_RESTARTED = 0x00000100
 
-_HEADER = struct.Struct("<dIBB")  # timestamp, arbitration id, flags, dlc
+_HEADER = struct.Struct("<dIBBxx")  # timestamp, arbitration id, flags, dlc, padding
+RECORD_SIZE = _HEADER.size + 64  # fixed-size records keep the stream aligned without a length prefix
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
 _counter = itertools.count()
 
@@ -59,11 +68,11 @@ def encode_frame(msg: Message) -> bytes:
         | (_F_ESI if msg.error_state_indicator else 0)
     )
     data = bytes(msg.data or b"")
-    return _HEADER.pack(msg.timestamp or time.time(), msg.arbitration_id, flags, msg.dlc) + data
+    return _HEADER.pack(msg.timestamp or time.time(), msg.arbitration_id, flags, len(data)) + data.ljust(64, b"\0")
 
 
 def decode_frame(raw: bytes, channel: str) -> Message:
-    ts, arb_id, flags, dlc = _HEADER.unpack_from(raw)
+    ts, arb_id, flags, length = _HEADER.unpack_from(raw)
     return Message(
         timestamp=time.time(),  # receive time, as SocketCAN stamps frames
         arbitration_id=arb_id,
@@ -73,15 +82,15 @@ def decode_frame(raw: bytes, channel: str) -> Message:
         is_fd=bool(flags & _F_FD),
         bitrate_switch=bool(flags & _F_BRS),
         error_state_indicator=bool(flags & _F_ESI),
-        dlc=dlc,
-        data=raw[_HEADER.size :],
+        dlc=length,
+        data=raw[_HEADER.size : _HEADER.size + length],
         channel=channel,
         is_rx=True,
     )
 
 
 class EdgeSimBus(BusABC):
-    """A python-can bus over Unix datagram sockets in a shared directory (see the module docstring).
+    """A python-can bus over Unix stream sockets in a shared directory (see the module docstring).
 
     ``channel`` names the medium (default ``"vcan0"``); ``root`` overrides the directory;
     ``receive_own_messages`` also delivers a bus object's frames to itself.
@@ -96,7 +105,10 @@ class EdgeSimBus(BusABC):
         can_filters: Any = None,
         **kwargs: Any,
     ):
-        self._sock: socket.socket | None = None
+        self._listener: socket.socket | None = None
+        self._inbound: dict[socket.socket, bytearray] = {}
+        self._outbound: dict[str, socket.socket] = {}
+        self._rx: collections.deque[bytes] = collections.deque()
         self.channel = str(channel or "vcan0")
         self.channel_info = f"edge_sim channel {self.channel}"
         if os.sep in self.channel or self.channel.startswith("."):
@@ -107,43 +119,77 @@ class EdgeSimBus(BusABC):
         self._state = BusState.ACTIVE
         try:
             os.makedirs(self.directory, mode=0o700, exist_ok=True)
-            self.path = os.path.join(self.directory, f"{os.getpid()}-{next(_counter)}-{id(self):x}.sock")
-            sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            sock.bind(self.path)
-            sock.setblocking(False)
+            self.path = os.path.join(self.directory, f"{os.getpid()}-{next(_counter)}.sock")
+            if len(self.path.encode()) > 107:  # sockaddr_un.sun_path is 108 bytes with the NUL
+                raise OSError(errno.ENAMETOOLONG, f"socket path {self.path!r} is longer than 107 bytes; set EDGE_SIM_CAN_DIR or root= to a shorter directory")
+            if os.path.exists(self.path):  # left by a dead process that had our pid: stale
+                os.unlink(self.path)
+            listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            listener.bind(self.path)
+            listener.listen(128)
+            listener.setblocking(False)
         except OSError as exc:
             raise can.CanInitializationError(f"edge_sim cannot bind a socket in {self.directory}: {exc}") from exc
-        self._sock = sock
+        self._listener = listener
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
-    # ---- the medium --------------------------------------------------------------------------
-    def _broadcast(self, raw: bytes) -> None:
-        assert self._sock is not None
+    # ---- the medium: one stream connection per (sender, receiver), fixed-size records ----------
+    def _connection(self, path: str) -> socket.socket | None:
+        conn = self._outbound.get(path)
+        if conn is not None:
+            return conn
+        conn = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            conn.connect(path)
+        except (ConnectionRefusedError, FileNotFoundError):
+            conn.close()
+            # A peer that died without unlinking its socket: tidy up so nobody sends there again.
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+            return None
+        except OSError:
+            conn.close()
+            return None
+        conn.setblocking(False)
+        self._outbound[path] = conn
+        return conn
+
+    def _broadcast(self, record: bytes) -> None:
         # The peer list is read on every send (a few µs): caching on the directory's mtime would miss
         # a peer that joins within the file system's timestamp granularity.
         for name in os.listdir(self.directory):
             if not name.endswith(".sock"):
                 continue
             path = os.path.join(self.directory, name)
-            if path == self.path and not self.receive_own_messages:
+            if path == self.path:
+                if self.receive_own_messages:
+                    self._rx.append(record)
+                continue
+            conn = self._connection(path)
+            if conn is None:
                 continue
             try:
-                self._sock.sendto(raw, path)
+                sent = conn.send(record, socket.MSG_NOSIGNAL)
             except BlockingIOError:
-                self.dropped += 1  # the receiver's queue is full: it overruns, we do not block
-            except (ConnectionRefusedError, FileNotFoundError):
-                # A peer that died without unlinking its socket: tidy up so nobody sends there again.
+                self.dropped += 1  # the receiver's buffer is full: it overruns, we do not block
+                continue
+            except OSError:  # the peer went away
+                conn.close()
+                del self._outbound[path]
+                continue
+            if sent < len(record):
+                # Rare: a partial write into a nearly full buffer. Finish the record (records are
+                # fixed-size, the stream must stay aligned) or give up on this peer.
                 try:
-                    os.unlink(path)
+                    conn.settimeout(0.1)
+                    conn.sendall(record[sent:], socket.MSG_NOSIGNAL)
+                    conn.setblocking(False)
                 except OSError:
-                    pass
-            except OSError as exc:
-                if exc.errno not in (errno.ENOBUFS, errno.EAGAIN):
-                    raise CanOperationError(f"edge_sim send to {path} failed: {exc}") from exc
-                self.dropped += 1
+                    conn.close()
+                    del self._outbound[path]
 
     def send(self, msg: Message, timeout: float | None = None) -> None:
-        if self._sock is None:
+        if self._listener is None:
             raise CanOperationError("edge_sim bus is shut down")
         if self._state == BusState.ERROR and not msg.is_error_frame:
             raise CanOperationError(f"edge_sim channel {self.channel}: controller is bus-off (ENOBUFS)", errno.ENOBUFS)
@@ -153,19 +199,48 @@ class EdgeSimBus(BusABC):
         """Put an error frame on the wire (e.g. ``CAN_ERR_BUSOFF``), as a failing controller would."""
         self.send(Message(arbitration_id=error_class, is_error_frame=True, is_extended_id=False, dlc=8, data=bytes(8)))
 
+    def _pump(self) -> None:
+        """Accept new senders and move every complete record waiting in the kernel into ``_rx``."""
+        assert self._listener is not None
+        while True:
+            try:
+                conn, _ = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                break
+            conn.setblocking(False)
+            self._inbound[conn] = bytearray()
+        for conn, buf in list(self._inbound.items()):
+            while True:
+                try:
+                    chunk = conn.recv(65536)
+                except BlockingIOError:
+                    break
+                except OSError:
+                    chunk = b""
+                if not chunk:  # the sender closed: drop any partial record with it
+                    conn.close()
+                    del self._inbound[conn]
+                    break
+                buf += chunk
+            n = len(buf) - len(buf) % RECORD_SIZE
+            for i in range(0, n, RECORD_SIZE):
+                self._rx.append(bytes(buf[i : i + RECORD_SIZE]))
+            del buf[:n]
+
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
-        if self._sock is None:
+        if self._listener is None:
             raise CanOperationError("edge_sim bus is shut down")
-        try:
-            raw = self._sock.recv(_HEADER.size + 64)
-        except BlockingIOError:
-            if timeout == 0:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            if not self._rx:
+                self._pump()
+            if self._rx:
+                break
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
                 return None, False
-            ready, _, _ = select.select([self._sock], [], [], timeout)
-            if not ready:
-                return None, False
-            raw = self._sock.recv(_HEADER.size + 64)
-        msg = decode_frame(raw, self.channel)
+            select.select([self._listener, *self._inbound], [], [], remaining)
+        msg = decode_frame(self._rx.popleft(), self.channel)
         if msg.is_error_frame:
             if msg.arbitration_id & CAN_ERR_RESTARTED:
                 self._state = BusState.ACTIVE
@@ -181,19 +256,16 @@ class EdgeSimBus(BusABC):
     def state(self, new_state: BusState) -> None:
         self._state = new_state
 
-    def fileno(self) -> int:
-        if self._sock is None:
-            return -1
-        return self._sock.fileno()
-
     def shutdown(self) -> None:
-        sock, self._sock = self._sock, None
-        if sock is not None:
-            sock.close()
-            try:
+        listener, self._listener = self._listener, None
+        if listener is not None:
+            listener.close()
+            with contextlib.suppress(OSError):
                 os.unlink(self.path)
-            except OSError:
-                pass
+            for conn in [*self._inbound, *self._outbound.values()]:
+                conn.close()
+            self._inbound.clear()
+            self._outbound.clear()
         super().shutdown()
 
     @staticmethod
