@@ -332,6 +332,7 @@ class Camera:
         self._last_t_s = -math.inf
         self._last_new_s = self.clock.now()
         self._last_image: np.ndarray | None = None
+        self._last_frame = Frame(None, -math.inf, 0, "none")
         self._same_pixels = 0
         self._latest: tuple[np.ndarray, float] | None = None
         self._thread: threading.Thread | None = None
@@ -374,15 +375,11 @@ class Camera:
             raise
         now = self.clock.now()
         if got is None or got[1] == self._last_t_s:
-            # Nothing new: repeat the last frame while within the freeze limit.
-            stalled = now - self._last_new_s > self.freeze_periods * self.period_s + 1e-9
-            if self._last_image is None:
-                status = "frozen" if stalled else "none"
-            else:
-                status = "frozen" if stalled else "ok"
-            if status == "frozen":
+            # Nothing new: repeat the last frame (with its status) while within the freeze limit.
+            if now - self._last_new_s > self.freeze_periods * self.period_s + 1e-9:
                 self.stats.frozen += 1
-            return Frame(self._last_image, self._last_t_s, self._seq, status)
+                return Frame(self._last_image, self._last_t_s, self._seq, "frozen")
+            return self._last_frame
         image, t_s = got
         self._seq += 1
         self.stats.new_frames += 1
@@ -398,7 +395,8 @@ class Camera:
             if status == "ok" and self._same_pixels >= self.freeze_periods:
                 status = "frozen"
                 self.stats.frozen += 1
-        return Frame(image if status != "corrupt" else None, t_s, self._seq, status)
+        self._last_frame = Frame(image if status != "corrupt" else None, t_s, self._seq, status)
+        return self._last_frame
 
     def _check(self, image: Any) -> str:
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3) or image.size == 0:

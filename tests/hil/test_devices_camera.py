@@ -1,0 +1,80 @@
+"""The scene renderer: purity, variety, the rotation convention, sizes and augmentations."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from hil_sim.devices.camera import Augment, VirtualCamera, render
+from hil_sim.clock import SimClock
+
+
+def test_render_is_pure_and_seeds_make_different_rooms():
+    a = render(0.1, 96, scene_seed=4)
+    assert np.array_equal(a, render(0.1, 96, scene_seed=4))
+    others = [render(0.1, 96, scene_seed=s) for s in range(5, 10)]
+    assert all(np.abs(a.astype(int) - o).mean() > 10 for o in others)
+
+
+@pytest.mark.parametrize("size", [64, 96, 128, (320, 240)])
+def test_sizes_and_dtype(size):
+    img = render(-0.3, size, scene_seed=1)
+    w, h = (size, size) if isinstance(size, int) else size
+    assert img.shape == (h, w, 3) and img.dtype == np.uint8
+    assert img.std() > 15  # textured, not flat
+
+
+def test_positive_angle_rotates_the_content_clockwise():
+    """Rendering at θ equals rotating the θ = 0 view clockwise by θ about the centre (in the middle
+    of the image, where both are defined)."""
+    theta = math.radians(20)
+    upright = render(0.0, 128, scene_seed=2).astype(np.float32)
+    m = cv2.getRotationMatrix2D((63.5, 63.5), -math.degrees(theta), 1.0)  # OpenCV: positive = counter-clockwise
+    expected = cv2.warpAffine(upright, m, (128, 128))
+    got = render(theta, 128, scene_seed=2).astype(np.float32)
+    centre = (slice(34, 94), slice(34, 94))
+    err_cw = np.abs(got[centre] - expected[centre]).mean()
+    m_ccw = cv2.getRotationMatrix2D((63.5, 63.5), math.degrees(theta), 1.0)
+    err_ccw = np.abs(got[centre] - cv2.warpAffine(upright, m_ccw, (128, 128))[centre]).mean()
+    assert err_cw < 6 and err_ccw > 3 * err_cw
+
+
+def test_angles_are_distinguishable_a_cnn_has_something_to_learn():
+    base = render(0.0, 64, scene_seed=3).astype(int)
+    diffs = [np.abs(render(math.radians(d), 64, scene_seed=3).astype(int) - base).mean() for d in (1, 5, 15)]
+    assert 0 < diffs[0] < diffs[1] < diffs[2]
+
+
+def test_augmentations_change_the_image_deterministically():
+    clean = render(0.2, 96, scene_seed=5)
+    aug = Augment(exposure=0.5, blur_sigma_px=1.5, noise_std=8, vignette=0.3, motion_blur_px=5, seed=9)
+    a = render(0.2, 96, scene_seed=5, augment=aug)
+    assert np.array_equal(a, render(0.2, 96, scene_seed=5, augment=aug))
+    assert a.mean() < 0.7 * clean.mean()  # darker exposure
+    lap = lambda im: cv2.Laplacian(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), cv2.CV_64F).var()
+    assert lap(render(0.2, 96, scene_seed=5, augment=Augment(blur_sigma_px=2.0))) < 0.5 * lap(clean)
+    rng = np.random.default_rng(0)
+    randoms = [Augment.random(rng) for _ in range(20)]
+    assert len({r.seed for r in randoms}) == 20 and all(r.exposure > 0 for r in randoms)
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError):
+        render(float("nan"))
+    with pytest.raises(ValueError):
+        render(0.0, 4)
+
+
+def test_virtual_camera_renders_the_pose_at_frame_times():
+    clock = SimClock()
+    asked = []
+    cam = VirtualCamera(lambda t: asked.append(t) or {"angle_rad": 0.1, "offset_px": (2.0, 0.0)}, clock, size=32, fps=50, noise_std=0)
+    clock.sleep(0.05)
+    image, t_s = cam.capture()
+    assert t_s == pytest.approx(0.04) and asked == [pytest.approx(0.04)]
+    assert np.array_equal(image, render(0.1, 32, scene_seed=0, offset_px=(2.0, 0.0)))  # noise off: the pure render
+    again = cam.capture()
+    assert again[1] == t_s and len(asked) == 1  # the same frame until the next one is due

@@ -1,0 +1,129 @@
+"""Virtual SMBus and edge_sim bus specifics that the driver tests do not reach."""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+import tempfile
+
+import can
+import numpy as np
+import pytest
+
+from hil_sim.clock import SimClock
+from hil_sim.devices.can_bus import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, EdgeSimBus
+from hil_sim.devices.i2c import VirtualMPU6050, VirtualSMBus
+
+
+def chip_bus():
+    clock = SimClock()
+    chip = VirtualMPU6050(lambda t: (np.array([0.0, 0.0, 9.81]), np.zeros(3)), clock, noise=0.0)
+    return VirtualSMBus({0x68: chip}), chip, clock
+
+
+def test_smbus_limits_and_closed_bus_behave_like_smbus2():
+    bus, chip, clock = chip_bus()
+    with pytest.raises(ValueError, match="32"):
+        bus.read_i2c_block_data(0x68, 0x3B, 33)
+    with pytest.raises(OSError) as info:
+        bus.read_byte_data(0x69, 0x75)
+    assert info.value.errno == errno.EREMOTEIO
+    bus.write_byte_data(0x68, 0x6B, 0x00)
+    clock.sleep(0.01)
+    assert bus.read_word_data(0x68, 0x3F) == (chip.regs[0x3F] | chip.regs[0x40] << 8)  # SMBus words: first byte is the low one
+    with bus:
+        pass
+    with pytest.raises(OSError):
+        bus.read_byte_data(0x68, 0x75)
+
+
+def test_who_am_i_and_data_registers_are_read_only():
+    bus, chip, _ = chip_bus()
+    bus.write_byte_data(0x68, 0x75, 0x12)
+    bus.write_byte_data(0x68, 0x3B, 0x34)
+    assert bus.read_byte_data(0x68, 0x75) == 0x68 and chip.regs[0x3B] == 0
+
+
+def test_fifo_overflow_flag_is_cleared_by_reading_int_status():
+    bus, chip, clock = chip_bus()
+    bus.write_byte_data(0x68, 0x6B, 0x01)
+    bus.write_byte_data(0x68, 0x23, 0x78)
+    bus.write_byte_data(0x68, 0x6A, 0x40)
+    clock.sleep(0.2)  # 200 samples × 12 bytes at 1 kHz: far over 1024 bytes
+    assert (bus.read_i2c_block_data(0x68, 0x72, 2)[0] << 8 | bus.read_i2c_block_data(0x68, 0x72, 2)[1]) == 1024
+    assert bus.read_byte_data(0x68, 0x3A) & 0x10
+    assert not bus.read_byte_data(0x68, 0x3A) & 0x10
+
+
+@pytest.fixture
+def root():
+    r = tempfile.mkdtemp(prefix="es", dir="/tmp")
+    yield r
+    shutil.rmtree(r, ignore_errors=True)
+
+
+def test_edge_sim_broadcasts_to_every_peer_and_optionally_to_itself(root):
+    a = can.Bus(interface="edge_sim", channel="c", root=root, receive_own_messages=True)
+    b = can.Bus(interface="edge_sim", channel="c", root=root)
+    c = can.Bus(interface="edge_sim", channel="c", root=root)
+    other = can.Bus(interface="edge_sim", channel="d", root=root)
+    try:
+        a.send(can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, data=b"\x01\x02"))
+        for bus in (a, b, c):
+            m = bus.recv(1.0)
+            assert m.arbitration_id == 0x1ABCDE and m.is_extended_id and bytes(m.data) == b"\x01\x02" and m.dlc == 2
+        assert other.recv(0.05) is None
+    finally:
+        for bus in (a, b, c, other):
+            bus.shutdown()
+    assert os.listdir(os.path.join(root, "c")) == []
+
+
+def test_error_frames_move_the_receiver_to_bus_off_and_back(root):
+    ecu = can.Bus(interface="edge_sim", channel="e", root=root)
+    dev = can.Bus(interface="edge_sim", channel="e", root=root)
+    try:
+        ecu.signal_error(CAN_ERR_BUSOFF)
+        assert dev.recv(1.0).is_error_frame and dev.state == can.BusState.ERROR
+        with pytest.raises(can.CanOperationError, match="bus-off"):
+            dev.send(can.Message(arbitration_id=1, data=b"x", is_extended_id=False))
+        ecu.signal_error(CAN_ERR_RESTARTED)
+        dev.recv(1.0)
+        assert dev.state == can.BusState.ACTIVE
+        dev.send(can.Message(arbitration_id=1, data=b"x", is_extended_id=False))
+        assert ecu.recv(1.0).arbitration_id == 1
+    finally:
+        ecu.shutdown()
+        dev.shutdown()
+
+
+def test_stale_sockets_of_dead_peers_are_cleaned_and_overruns_counted(root):
+    os.makedirs(os.path.join(root, "s"))
+    dead = os.path.join(root, "s", "999999-0.sock")
+    import socket
+
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.bind(dead)
+    s.close()  # the file stays, nobody listens: a crashed process's leftover
+    tx = EdgeSimBus("s", root=root)
+    rx = EdgeSimBus("s", root=root)
+    try:
+        tx.send(can.Message(arbitration_id=2, data=bytes(8), is_extended_id=False))
+        assert not os.path.exists(dead)
+        for _ in range(20000):  # nobody reads rx: its buffer fills, then frames are dropped, never blocking
+            tx.send(can.Message(arbitration_id=3, data=bytes(8), is_extended_id=False))
+        assert tx.dropped > 0
+        n = 0
+        while rx.recv(0) is not None:
+            n += 1
+        assert 100 < n < 20001
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+        tx.shutdown()
+
+
+def test_channel_names_are_plain():
+    with pytest.raises(can.CanInitializationError):
+        EdgeSimBus("../escape")
