@@ -103,6 +103,28 @@ def load_database(path: str) -> Any:
         raise EdgeValueError(f"cannot load CAN database {path!r}: {exc}") from exc
 
 
+def open_can_bus(interface: str = "socketcan", channel: str = "can0", **kwargs: Any) -> Any:
+    """``can.Bus(interface=..., channel=...)`` with the failure explained (the device-side factory).
+    ``interface="edge_sim"`` gives the HIL's cross-process virtual bus once hil_sim is installed."""
+    try:
+        import can
+    except ImportError as exc:
+        raise missing_extra("python-can", "drivers", exc) from exc
+    try:
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except (can.CanInterfaceNotImplementedError, ImportError) as exc:
+        from edge.errors import UnavailableError
+
+        raise UnavailableError(f"CAN interface {interface!r} is not available ({exc}); for SocketCAN install python-can, for edge_sim install this package with its sim extra") from exc
+    except (can.CanInitializationError, OSError) as exc:
+        from edge.errors import InitialisationError
+
+        raise InitialisationError(
+            f"cannot open CAN {interface}:{channel} ({exc}); for SocketCAN bring the link up: "
+            f"`sudo ip link set {channel} up type can bitrate 500000 restart-ms 100`"
+        ) from exc
+
+
 @dataclass
 class SignalValue:
     """The latest value of one signal: ``value`` (DBC units, NaN before the first frame), ``t_s``

@@ -460,6 +460,28 @@ class MPU6050:
         )
 
 
+def open_mpu6050(bus_number: int = 1, address: int = 0x68, **kwargs: Any) -> MPU6050:
+    """Open the real chip on ``/dev/i2c-<bus_number>`` through smbus2 (the device-side factory).
+    The driver does not own the bus: close it with ``imu.close(); bus.close()``, or keep using it."""
+    try:
+        from smbus2 import SMBus
+    except ImportError as exc:
+        from edge.errors import missing_extra
+
+        raise missing_extra("smbus2", "drivers", exc) from exc
+    try:
+        bus = SMBus(bus_number)
+    except OSError as exc:
+        raise InitialisationError(
+            f"cannot open /dev/i2c-{bus_number} ({exc}); enable I2C with raspi-config and check `ls /dev/i2c-*`"
+        ) from exc
+    try:
+        return MPU6050(bus, address, bus_name=f"/dev/i2c-{bus_number}", **kwargs)
+    except BaseException:
+        bus.close()
+        raise
+
+
 def sample_from_counts(counts: Sequence[int], accel_range_g: int = 2, gyro_range_dps: int = 250) -> tuple[np.ndarray, np.ndarray, float]:
     """Decode seven raw int16 counts (ax, ay, az, temp, gx, gy, gz) into (m/s², rad/s, °C), sensor frame."""
     a_lsb = ACCEL_RANGES[accel_range_g][1]

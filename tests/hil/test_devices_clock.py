@@ -52,3 +52,27 @@ def test_child_process_shares_the_time_axis():
 def test_rate_must_be_positive():
     with pytest.raises(ValueError):
         RealTimeClock(rate=0)
+
+
+def test_lockstep_imu_run_is_identical_twice():
+    """Seeded noise on a SimClock: the same closed loop gives bit-identical samples every run."""
+    import numpy as np
+
+    from edge.drivers.mpu6050 import MPU6050
+    from hil_sim.devices.i2c import VirtualMPU6050, VirtualSMBus
+    from hil_sim.faults import Fault, FaultSchedule
+
+    def run():
+        clock = SimClock()
+        faults = FaultSchedule([Fault("i2c_error_rate", 0.2, 0.5, magnitude=0.2)], seed=5)
+        chip = VirtualMPU6050(lambda t: (np.array([0.0, np.sin(t), 9.8]), np.array([0.0, 0.0, np.cos(3 * t)])), clock, seed=2, faults=faults)
+        imu = MPU6050(VirtualSMBus({0x68: chip}), clock=clock, sample_rate_hz=200)
+        out = []
+        for _ in range(200):
+            clock.sleep(0.005)
+            s = imu.try_read()
+            out.append(repr((s.status, s.accel_mps2.tolist(), s.gyro_rads.tolist())))  # repr: NaN == NaN
+        return out
+
+    first, second = run(), run()
+    assert first == second
