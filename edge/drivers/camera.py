@@ -479,8 +479,12 @@ class Preprocessor:
         std_arr = np.broadcast_to(np.asarray(std, dtype=np.float32), (c,))
         if np.any(std_arr == 0):
             raise EdgeValueError("std must be non-zero")
-        self._mean = np.broadcast_to(np.asarray(mean, dtype=np.float32), (c,)).copy()
-        self._inv_std = (1.0 / std_arr).astype(np.float32)
+        mean_arr = np.broadcast_to(np.asarray(mean, dtype=np.float32), (c,))
+        # Per-pixel tiles of mean and 1/std: numpy's broadcast over a last axis of 3 runs a 3-long
+        # inner loop per pixel (about 10x slower than one flat pass over tiled operands).
+        n_px = self.out_h * self.out_w
+        self._mean_flat = np.tile(mean_arr, n_px)
+        self._scale_flat = np.tile((1.0 / std_arr).astype(np.float32), n_px)
         self._resized = np.empty((self.out_h, self.out_w, 3), dtype=np.uint8)
         self._gray = np.empty((self.out_h, self.out_w), dtype=np.uint8)
         self._work = np.empty((self.out_h, self.out_w, c), dtype=np.float32)
@@ -514,8 +518,10 @@ class Preprocessor:
         else:
             src = self._resized
         work = self.output[0] if self.layout == "nhwc" else self._work
-        np.subtract(src, self._mean, out=work, casting="unsafe")
-        np.multiply(work, self._inv_std, out=work)
+        np.copyto(work, src, casting="unsafe")
+        flat = work.reshape(-1)  # a view: work is contiguous
+        np.subtract(flat, self._mean_flat, out=flat)
+        np.multiply(flat, self._scale_flat, out=flat)
         if self.layout == "nchw":
             self.output[0] = self._work.transpose(2, 0, 1)
         return self.output

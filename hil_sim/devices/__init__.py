@@ -44,6 +44,7 @@ _EXPORTS = {
     "EdgeSimBus": "hil_sim.devices.can_bus",
     "VirtualCanNode": "hil_sim.devices.can_node",
     "load_vehicle_db": "hil_sim.devices.can_node",
+    "vehicle_mapping": "hil_sim.devices.can_node",
     "VirtualCamera": "hil_sim.devices.camera",
     "render": "hil_sim.devices.camera",
     "Augment": "hil_sim.devices.camera",
