@@ -111,16 +111,19 @@ def mpu_rows(n: int) -> list[dict]:
 
 def can_rows(n: int) -> list[dict]:
     db = load_vehicle_db()
-    src = CanSource(can.Bus(interface="virtual", channel="bench"), db, vehicle_mapping("van"), clock=SimClock())
+    bus = can.Bus(interface="virtual", channel="bench")
+    src = CanSource(bus, db, vehicle_mapping("van"), clock=SimClock())
     message = db.get_message_by_name("VAN_IMU")
     data = message.encode({"AccelX": 1.0, "AccelY": -2.0, "RollRate": 0.1, "YawRate": 0.2})
     tracked = can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False)
     unknown = can.Message(arbitration_id=0x7AB, data=data, is_extended_id=False)
-    return [
+    rows = [
         {"row": "CAN frame into CanSource table (4 signals)", "us": per_call_us(lambda: src.handle(tracked), n)},
         {"row": "CAN bare cantools decode_message", "us": per_call_us(lambda: db.decode_message(message.frame_id, data), n)},
         {"row": "CAN unknown id dropped by CanSource", "us": per_call_us(lambda: src.handle(unknown), n)},
     ]
+    bus.shutdown()
+    return rows
 
 
 def camera_rows(n: int) -> list[dict]:

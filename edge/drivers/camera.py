@@ -482,9 +482,12 @@ class Preprocessor:
         mean_arr = np.broadcast_to(np.asarray(mean, dtype=np.float32), (c,))
         # Per-pixel tiles of mean and 1/std: numpy's broadcast over a last axis of 3 runs a 3-long
         # inner loop per pixel (about 10x slower than one flat pass over tiled operands).
+        # Uniform values (the usual case) stay scalars: one flat pass each, the mean pass skipped at 0.
         n_px = self.out_h * self.out_w
-        self._mean_flat = np.tile(mean_arr, n_px)
-        self._scale_flat = np.tile((1.0 / std_arr).astype(np.float32), n_px)
+        uniform = bool(np.all(mean_arr == mean_arr[0]) and np.all(std_arr == std_arr[0]))
+        self._mean_flat = np.float32(mean_arr[0]) if uniform else np.tile(mean_arr, n_px)
+        self._scale_flat = np.float32(1.0 / std_arr[0]) if uniform else np.tile((1.0 / std_arr).astype(np.float32), n_px)
+        self._subtract = not (uniform and mean_arr[0] == 0)
         self._resized = np.empty((self.out_h, self.out_w, 3), dtype=np.uint8)
         self._gray = np.empty((self.out_h, self.out_w), dtype=np.uint8)
         self._work = np.empty((self.out_h, self.out_w, c), dtype=np.float32)
@@ -520,7 +523,8 @@ class Preprocessor:
         work = self.output[0] if self.layout == "nhwc" else self._work
         np.copyto(work, src, casting="unsafe")
         flat = work.reshape(-1)  # a view: work is contiguous
-        np.subtract(flat, self._mean_flat, out=flat)
+        if self._subtract:
+            np.subtract(flat, self._mean_flat, out=flat)
         np.multiply(flat, self._scale_flat, out=flat)
         if self.layout == "nchw":
             self.output[0] = self._work.transpose(2, 0, 1)

@@ -221,6 +221,13 @@ class MPU6050:
         # Body-frame scale matrices: one matmul turns raw counts into physical units.
         self._accel_scale = self.rotation * (STANDARD_GRAVITY_MPS2 / accel_lsb)
         self._gyro_scale = self.rotation * (math.pi / 180.0 / gyro_lsb)
+        # One 7x7 affine map turns the burst's counts (ax ay az t gx gy gz) into (accel, temp, gyro):
+        # a single matmul per sample instead of slicing and scaling each part.
+        self._decode_matrix = np.zeros((7, 7))
+        self._decode_matrix[0:3, 0:3] = self._accel_scale
+        self._decode_matrix[3, 3] = 1.0 / TEMP_LSB_PER_C
+        self._decode_matrix[4:7, 4:7] = self._gyro_scale
+        self._decode_offset = np.zeros(7)
         self.gyro_bias_rads = np.zeros(3)
         self.stats = ImuStats()
         self._seq = 0
@@ -360,13 +367,25 @@ class MPU6050:
             nan3 = np.full(3, np.nan)
             return ImuSample(self.clock.now(), nan3, nan3.copy(), math.nan, False, "bus_error", self._seq, str(exc))
 
+    @property
+    def gyro_bias_rads(self) -> np.ndarray:
+        """The gyro bias (body frame, rad/s) subtracted from every sample; set by :meth:`calibrate_gyro`."""
+        return self._gyro_bias_rads
+
+    @gyro_bias_rads.setter
+    def gyro_bias_rads(self, bias: Any) -> None:
+        self._gyro_bias_rads = np.array(bias, dtype=float).reshape(3)
+        self._decode_offset[3] = TEMP_OFFSET_C
+        self._decode_offset[4:7] = -self._gyro_bias_rads
+
     def _decode(self, raw: bytes, t_s: float, status: str) -> ImuSample:
         counts = _BURST.unpack(raw)
-        if status == "ok" and (32767 in counts[:3] or -32768 in counts[:3] or 32767 in counts[4:] or -32768 in counts[4:]):
-            status = "saturated"
-        accel = self._accel_scale @ np.array(counts[0:3], dtype=float)
-        gyro = self._gyro_scale @ np.array(counts[4:7], dtype=float) - self.gyro_bias_rads
-        temp_c = counts[3] / TEMP_LSB_PER_C + TEMP_OFFSET_C
+        if status == "ok" and (32767 in counts or -32768 in counts):  # cheap test first, then without temp
+            axes = counts[:3] + counts[4:]
+            if 32767 in axes or -32768 in axes:
+                status = "saturated"
+        values = self._decode_matrix @ np.array(counts, dtype=float) + self._decode_offset
+        accel, temp_c, gyro = values[0:3], float(values[3]), values[4:7]
         valid = status in ("ok", "saturated")
         if not valid:
             self.stats.invalid += 1

@@ -148,6 +148,13 @@ def test_preprocessor_matches_a_plain_reference_into_one_buffer(rng):
     assert pre(image[::-1].copy()) is out  # the same preallocated buffer every call
 
 
+def test_preprocessor_per_channel_normalisation(rng):
+    image = rng.integers(0, 256, (40, 40, 3), dtype=np.uint8)
+    mean, std = (10.0, 20.0, 30.0), (50.0, 60.0, 70.0)
+    out = Preprocessor((40, 40), mean=mean, std=std)(image)
+    np.testing.assert_allclose(out[0], (image.astype(np.float32) - mean) / std, rtol=1e-5, atol=1e-5)
+
+
 def test_preprocessor_layouts_gray_and_explicit_crop(rng):
     image = rng.integers(0, 256, (100, 100, 3), dtype=np.uint8)
     nchw = Preprocessor((32, 16), crop=(10, 20, 50, 40), layout="nchw")(image)
