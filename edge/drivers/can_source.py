@@ -393,6 +393,17 @@ class CanSource:
         """True when every mapped feature is fresh."""
         return not bool(self.features()[1].any())
 
+    def health(self) -> dict[str, Any]:
+        """A summary for logs and safe-state decisions: bus-off, the last error, stale features."""
+        _, stale = self.features()
+        return {
+            "bus_off": self.bus_off,
+            "last_error": self.last_error,
+            "stale_features": [f for f, s in zip(self.mapping.features, stale) if s],
+            "frames": self.stats.frames,
+            "dropped": self.stats.unknown_id + self.stats.bad_dlc + self.stats.out_of_range + self.stats.decode_errors,
+        }
+
     @property
     def feature_names(self) -> list[str]:
         return list(self.mapping.features)
@@ -442,8 +453,6 @@ class CanSource:
         if not self._periodic:
             return
         now = self.clock.now()
-        if self.bus_off:
-            self._try_restart(now)
         for task in list(self._periodic):
             if not task.active:
                 self._periodic.remove(task)
@@ -488,9 +497,11 @@ class CanSource:
     def _send_frame(self, message: Any, data: bytes) -> bool:
         if self._bus is None:
             raise OperationError("CanSource is closed; create a new one")
-        if self.bus_off and not self._probe:
-            self.stats.held_sends += 1
-            return False
+        if self.bus_off:
+            self._try_restart(self.clock.now())
+            if not self._probe:
+                self.stats.held_sends += 1
+                return False
         self._probe = False
         msg = self._can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=message.is_extended_frame)
         try:

@@ -10,8 +10,9 @@ Interfaces to the plants (``hil_sim.plants``) — small callables, so a plant ne
 - **MPU-6050** (:class:`VirtualMPU6050` on a :class:`VirtualSMBus`):
   ``truth(t_s) -> (specific_force_mps2: ndarray (3,), angular_rate_rads: ndarray (3,))`` in the
   sensor's frame (or the body frame with ``mounting=`` the driver's ``orientation``). Specific force is
-  acceleration minus gravity: a level chip at rest reads (0, 0, +9.81). Temperature is a constant or a
-  callable of ``t_s``.
+  acceleration minus gravity: a level chip at rest reads (0, 0, +9.81); :func:`specific_force` computes
+  it from a world-frame acceleration and the body's attitude. Temperature is a constant or a callable
+  of ``t_s``.
 - **L298N + motors** (:class:`L298NBridge`): reads the mock pin levels (IN1, IN2, ENA duty) that
   gpiozero drives and calls ``on_voltage(side: str, volts: float)`` with the signed mean terminal
   voltage ``duty × (supply_v − drop_v)``; brake gives 0 V (terminals shorted), coast gives 0 V and
@@ -41,6 +42,7 @@ from typing import Any
 _EXPORTS = {
     "VirtualSMBus": "hil_sim.devices.i2c",
     "VirtualMPU6050": "hil_sim.devices.i2c",
+    "specific_force": "hil_sim.devices.i2c",
     "EdgeSimBus": "hil_sim.devices.can_bus",
     "VirtualCanNode": "hil_sim.devices.can_node",
     "load_vehicle_db": "hil_sim.devices.can_node",

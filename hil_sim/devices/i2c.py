@@ -49,6 +49,18 @@ _GYRO_LSB_PER_DPS = [lsb for _, (_, lsb) in sorted(reg.GYRO_RANGES.items())]
 _READ_ONLY = set(range(reg.ACCEL_XOUT_H, reg.ACCEL_XOUT_H + 14)) | {reg.WHO_AM_I, reg.INT_STATUS, 0x72, 0x73}
 
 
+STANDARD_GRAVITY_WORLD_MPS2 = np.array([0.0, 0.0, -reg.STANDARD_GRAVITY_MPS2])  # z up
+
+
+def specific_force(accel_world_mps2: Any, body_from_world: Any) -> np.ndarray:
+    """What an accelerometer measures: acceleration minus gravity, in the body frame.
+
+    ``accel_world_mps2`` (3,) in a z-up world frame, ``body_from_world`` the 3×3 rotation taking world
+    vectors into the body frame. At rest and level this gives (0, 0, +9.81).
+    """
+    return np.asarray(body_from_world, dtype=float) @ (np.asarray(accel_world_mps2, dtype=float) - STANDARD_GRAVITY_WORLD_MPS2)
+
+
 class VirtualMPU6050:
     """Register-level MPU-6050 fed by ``truth(t_s) -> (specific_force_mps2 (3,), angular_rate_rads (3,))``
     in the chip's frame (or in a body frame with ``mounting``: chip = mountingᵀ @ body, the inverse of

@@ -278,3 +278,10 @@ def test_round_trip_across_two_processes(can_root, db):
             child.kill()
             child.communicate()
         bus.shutdown()
+
+
+def test_health_names_the_stale_features(buses, db):
+    clock = SimClock()
+    src = CanSource(buses(), db, vehicle_mapping("van"), clock=clock)
+    h = src.health()
+    assert h["stale_features"] == list(vehicle_mapping("van").features) and not h["bus_off"]

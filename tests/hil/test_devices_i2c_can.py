@@ -127,3 +127,15 @@ def test_stale_sockets_of_dead_peers_are_cleaned_and_overruns_counted(root):
 def test_channel_names_are_plain():
     with pytest.raises(can.CanInitializationError):
         EdgeSimBus("../escape")
+
+
+def test_specific_force_of_a_pitched_body_at_rest_and_in_free_fall():
+    import math
+
+    from hil_sim.devices.i2c import specific_force
+
+    theta = math.radians(30)  # pitched nose-up about y
+    body_from_world = np.array([[math.cos(theta), 0, -math.sin(theta)], [0, 1, 0], [math.sin(theta), 0, math.cos(theta)]])
+    np.testing.assert_allclose(specific_force([0, 0, 0], np.eye(3)), [0, 0, 9.80665])
+    np.testing.assert_allclose(specific_force([0, 0, 0], body_from_world), 9.80665 * np.array([-math.sin(theta), 0, math.cos(theta)]))
+    np.testing.assert_allclose(specific_force([0, 0, -9.80665], body_from_world), 0, atol=1e-12)  # free fall reads zero
