@@ -310,7 +310,9 @@ class VirtualCamera(FrameSource):
 
     ``size`` one side or (w, h) px; ``scene_seed`` the room; ``augment`` fixed conditions (its
     noise is replaced by ``noise_std`` sensor noise drawn fresh per frame from ``seed``); faults
-    ``camera_freeze`` / ``black_frames`` / ``camera_corrupt`` targeted at ``name``.
+    ``camera_freeze`` / ``black_frames`` / ``camera_corrupt`` targeted at ``name``. On a clock with
+    tickers the pose is taken when each frame falls due (``record_pose``), so a stateful plant is
+    asked only about its present; otherwise ``pose(t)`` is called at read time for the frame's time.
     """
 
     name = "virtual"
@@ -328,6 +330,7 @@ class VirtualCamera(FrameSource):
         seed: int = 0,
         faults: FaultSchedule | None = None,
         name: str = "camera",
+        record_pose: bool = True,
     ):
         if fps <= 0:
             raise ValueError(f"fps must be > 0, got {fps}")
@@ -344,6 +347,30 @@ class VirtualCamera(FrameSource):
         self.frames_rendered = 0
         self._k = None
         self._latest: tuple[np.ndarray, float] | None = None
+        # A stateful plant answers only for "now": on a clock with tickers the pose is recorded when
+        # each frame falls due (the exposure instant) and rendered later, when a frame is read.
+        self._poses: dict[int, Any] = {}
+        self._ticker = None
+        if record_pose and hasattr(clock, "add_ticker"):
+            k0 = math.ceil(clock.now() * self.fps - 1e-9)
+            self._ticker = clock.add_ticker(1.0 / self.fps, self._record, first_s=k0 / self.fps)
+
+    def _record(self, t_s: float) -> None:
+        k = round(t_s * self.fps)
+        self._poses[k] = self.pose(t_s)
+        for old in [j for j in self._poses if j < k - 1]:
+            del self._poses[old]
+
+    def _pose_at(self, k: int) -> Any:
+        if self._ticker is not None and k in self._poses:
+            return self._poses[k]
+        return self.pose(k / self.fps)
+
+    def detach(self) -> None:
+        """Stop recording poses (removes the clock ticker). Safe to call twice."""
+        if self._ticker is not None:
+            self.clock.remove_ticker(self._ticker)
+            self._ticker = None
 
     def _capture(self, timeout_s: float | None) -> tuple[np.ndarray, float] | None:
         k = math.floor(self.clock.now() * self.fps + 1e-9)
@@ -357,7 +384,7 @@ class VirtualCamera(FrameSource):
         if self.faults.is_active("black_frames", t_s, self.name):
             image = np.clip(self.rng.normal(2.0, self.noise_std, (h, w, 3)), 0, 255).astype(np.uint8)
         else:
-            p = self.pose(t_s)
+            p = self._pose_at(k)
             angle, offset = (float(p.get("angle_rad", 0.0)), tuple(p.get("offset_px", (0.0, 0.0)))) if isinstance(p, dict) else (float(p), (0.0, 0.0))
             aug = Augment(**{**self.augment.__dict__, "noise_std": self.noise_std, "seed": int(self.rng.integers(0, 2**31 - 1))})
             image = render(angle, self.size, scene_seed=self.scene_seed, augment=aug, offset_px=offset)

@@ -98,9 +98,10 @@ class L298NBridge:
     """Reads the IN1/IN2/ENA mock pins of each motor side and reports terminal voltages.
 
     ``channels`` maps side name → (in1, in2, ena) pins. ``on_voltage(side, volts)`` is called by
-    :meth:`update`, or give ``per_side={"left": fn, ...}`` callables ``fn(volts)``. ``supply_v`` is the
-    motor supply, ``drop_v`` the bridge's saturation drop (1.4 V specified for the WIP's module;
-    the L298's datasheet gives 1.8–3.2 V total at 1 A).
+    :meth:`update`, or give ``per_side={"left": fn, ...}`` callables ``fn(volts)``; ``with_coast``
+    also passes ``coast=True/False`` to ``on_voltage`` (an open circuit for plants that model it).
+    ``supply_v`` is the motor supply, ``drop_v`` the bridge's saturation drop (1.4 V specified for
+    the WIP's module; the L298's datasheet gives 1.8–3.2 V total at 1 A).
     """
 
     def __init__(
@@ -112,6 +113,7 @@ class L298NBridge:
         per_side: Mapping[str, Callable[[float], None]] | None = None,
         supply_v: float = 12.0,
         drop_v: float = 1.4,
+        with_coast: bool = False,
     ):
         if drop_v < 0 or drop_v >= supply_v:
             raise ValueError(f"drop_v must be in [0, supply_v), got {drop_v} with supply_v={supply_v}")
@@ -121,6 +123,7 @@ class L298NBridge:
         self.per_side = dict(per_side or {})
         self.supply_v = float(supply_v)
         self.drop_v = float(drop_v)
+        self.with_coast = bool(with_coast)
 
     def _levels(self, side: str) -> tuple[bool, bool, float]:
         in1, in2, ena = self.channels[side]
@@ -151,7 +154,10 @@ class L298NBridge:
             if side in self.per_side:
                 self.per_side[side](v)
             if self.on_voltage is not None:
-                self.on_voltage(side, v)
+                if self.with_coast:  # e.g. WipRobot.set_wheel_voltage(side, volts, coast=...)
+                    self.on_voltage(side, v, coast=self.mode(side) == "coast")
+                else:
+                    self.on_voltage(side, v)
         return volts
 
     def attach(self, clock: Any, period_s: float = 0.001) -> int:

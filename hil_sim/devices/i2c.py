@@ -28,6 +28,7 @@ Example::
 
 from __future__ import annotations
 
+import bisect
 import errno
 import math
 import os
@@ -66,6 +67,11 @@ class VirtualMPU6050:
     in the chip's frame (or in a body frame with ``mounting``: chip = mountingᵀ @ body, the inverse of
     the driver's ``orientation``).
 
+    On a clock with tickers (SimClock) the truth is recorded every ``record_period_s`` (the plant's
+    present state, as a stateful plant can only answer for now) and samples are interpolated from
+    that history; ``record_period_s=None`` calls ``truth(t)`` directly at each sample's (delayed)
+    time, for analytic truths.
+
     Errors of a real part, all optional: ``accel_bias_mps2``, ``gyro_bias_rads`` (3,), ``scale_error``
     (fractional, scalar or (6,) for ax..gz), ``noise`` (multiplier on the datasheet densities; 0 for
     exact values: then a constant truth gives bit-identical bursts, which the driver's stuck
@@ -87,6 +93,7 @@ class VirtualMPU6050:
         seed: int = 0,
         faults: FaultSchedule | None = None,
         name: str = "imu",
+        record_period_s: float | None = 0.001,
     ):
         self.truth = truth
         self.clock = clock
@@ -103,6 +110,46 @@ class VirtualMPU6050:
         self.fifo = bytearray()
         self.samples_taken = 0
         self._reset_registers()
+        # A stateful plant answers only for "now": on a clock with tickers the chip records the truth
+        # every record_period_s and samples that history (linear interpolation) at t - DLPF delay.
+        # Without tickers, or with record_period_s=None, truth(t) is asked directly (analytic truths).
+        self._hist_t: list[float] = []
+        self._hist_v: list[np.ndarray] = []
+        self._ticker = None
+        if record_period_s is not None and hasattr(clock, "add_ticker"):
+            self._hist_keep = max(8, int(math.ceil(0.25 / record_period_s)) + 2)
+            self._record(clock.now())
+            self._ticker = clock.add_ticker(record_period_s, self._record)
+
+    def _record(self, t_s: float) -> None:
+        force, rate = self.truth(t_s)
+        self._hist_t.append(float(t_s))
+        self._hist_v.append(np.concatenate([np.asarray(force, dtype=float), np.asarray(rate, dtype=float)]))
+        if len(self._hist_t) > 2 * self._hist_keep:  # amortised trim
+            del self._hist_t[: self._hist_keep]
+            del self._hist_v[: self._hist_keep]
+
+    def _truth_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._ticker is None:
+            force, rate = self.truth(t_s)
+            return np.asarray(force, dtype=float), np.asarray(rate, dtype=float)
+        times = self._hist_t
+        i = bisect.bisect_right(times, t_s)
+        if i == 0:
+            v = self._hist_v[0]
+        elif i == len(times):
+            v = self._hist_v[-1]  # between records: hold the newest
+        else:
+            t0, t1 = times[i - 1], times[i]
+            w = (t_s - t0) / (t1 - t0) if t1 > t0 else 1.0
+            v = self._hist_v[i - 1] * (1.0 - w) + self._hist_v[i] * w
+        return v[0:3], v[3:6]
+
+    def detach(self) -> None:
+        """Stop recording the truth (removes the clock ticker). Safe to call twice."""
+        if self._ticker is not None:
+            self.clock.remove_ticker(self._ticker)
+            self._ticker = None
 
     # ---- the wire --------------------------------------------------------------------------
     def read_register(self, address: int) -> int:
@@ -209,9 +256,9 @@ class VirtualMPU6050:
     def _sample_counts(self, t_s: float) -> bytes:
         dlpf = self.regs[reg.CONFIG] & 0x07
         a_bw, a_delay, g_bw, g_delay, _ = reg.DLPF_TABLE.get(dlpf, reg.DLPF_TABLE[0])
-        force_body, rate_body = self.truth(t_s - a_delay)
+        force_body, rate_body = self._truth_at(t_s - a_delay)
         if g_delay != a_delay:
-            _, rate_body = self.truth(t_s - g_delay)
+            _, rate_body = self._truth_at(t_s - g_delay)
         force = self.mounting.T @ np.asarray(force_body, dtype=float) + self.accel_bias_mps2
         rate = self.mounting.T @ np.asarray(rate_body, dtype=float) + self.gyro_bias_rads
         noise_gain = self.noise * self.faults.magnitude("noise_burst", t_s, self.name, default=1.0)

@@ -68,13 +68,23 @@ def test_bad_arguments_are_refused():
         render(0.0, 4)
 
 
-def test_virtual_camera_renders_the_pose_at_frame_times():
+def test_virtual_camera_takes_the_pose_at_each_frame_instant():
     clock = SimClock()
     asked = []
     cam = VirtualCamera(lambda t: asked.append(t) or {"angle_rad": 0.1, "offset_px": (2.0, 0.0)}, clock, size=32, fps=50, noise_std=0)
     clock.sleep(0.05)
+    assert asked == [pytest.approx(t) for t in (0.0, 0.02, 0.04)]  # on the frame grid, as they fall due
     image, t_s = cam.capture()
-    assert t_s == pytest.approx(0.04) and asked == [pytest.approx(0.04)]
+    assert t_s == pytest.approx(0.04) and len(asked) == 3  # rendering reuses the recorded pose
     assert np.array_equal(image, render(0.1, 32, scene_seed=0, offset_px=(2.0, 0.0)))  # noise off: the pure render
     again = cam.capture()
-    assert again[1] == t_s and len(asked) == 1  # the same frame until the next one is due
+    assert again[1] == t_s and again[0] is image  # the same frame until the next one is due
+
+
+def test_virtual_camera_without_recording_asks_the_pose_for_the_read_frame():
+    clock = SimClock()
+    asked = []
+    cam = VirtualCamera(lambda t: asked.append(t) or 0.0, clock, size=16, fps=50, record_pose=False)
+    clock.sleep(0.05)
+    cam.capture()
+    assert asked == [pytest.approx(0.04)]
