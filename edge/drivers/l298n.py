@@ -30,6 +30,7 @@ import contextlib
 import math
 import signal
 import threading
+import warnings
 import weakref
 from typing import Any, Iterator
 
@@ -203,10 +204,12 @@ class L298N:
         self.close()
 
     def __del__(self) -> None:
+        # At most warn (gpiozero releases the pins itself); never raise, even at interpreter shutdown.
         if getattr(self, "_ena", None) is not None:
-            import warnings
-
-            warnings.warn(f"L298N {self.name} was not closed; call close() or use it as a context manager", ResourceWarning, stacklevel=2)
+            try:
+                warnings.warn(f"L298N {self.name} was not closed; call close() or use it as a context manager", ResourceWarning, stacklevel=2)
+            except Exception:
+                pass
 
     def __repr__(self) -> str:
         return f"L298N({self.name}, mode={self.mode}, command={self.command:+.3f})"

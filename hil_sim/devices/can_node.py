@@ -2,8 +2,9 @@
 
 :class:`VirtualCanNode` takes any ``can.BusABC`` (``edge_sim`` across processes, python-can's
 ``virtual`` in-process), the same ``cantools`` database the driver decodes, and the plant's
-``signals(t_s) -> dict[str, float]``. Keys are a mapping's feature names (``signal_map``), DBC
-``"MESSAGE.Signal"`` names or bare signal names, looked up in that order. Signals named ``*Counter``
+``signals(t_s) -> dict[str, float]`` (or ``signals()``, e.g. ``VehicleModel.signals``; values may be
+(B,) arrays of a batched plant, ``batch_index`` picks the run). Keys are a mapping's feature names
+(``signal_map``), DBC ``"MESSAGE.Signal"`` names or bare signal names, looked up in that order. Signals named ``*Counter``
 are filled by the node (alive counters). Values outside the DBC range are clipped, as an ECU saturates.
 
 Timing: on a :class:`~hil_sim.clock.SimClock` each message is a ticker with its DBC cycle time, so
@@ -24,12 +25,14 @@ Example::
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import threading
 from typing import Any, Callable, Iterable, Mapping
 
 import can
+import numpy as np
 
 from edge.drivers.can_source import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, SignalMapping, load_database, load_mapping
 from edge.errors import EdgeValueError
@@ -56,6 +59,14 @@ def vehicle_mapping(vehicle: str) -> SignalMapping:
     return load_mapping(MAPPINGS[vehicle])
 
 
+def _takes_an_argument(fn: Callable[..., Any]) -> bool:
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):  # builtins without a signature: assume they take the time
+        return True
+    return any(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD, p.VAR_POSITIONAL) for p in params)
+
+
 class VirtualCanNode:
     """Sends ``messages`` from ``signals(t_s)`` at their DBC cycle times (see the module docstring)."""
 
@@ -71,10 +82,13 @@ class VirtualCanNode:
         faults: FaultSchedule | None = None,
         name: str = "can",
         start: bool = True,
+        batch_index: int = 0,
     ):
         self.bus = bus
         self.db = db
-        self.signals = signals
+        # A plant's signals() may take the time or not (it answers for its present either way).
+        self.signals = signals if _takes_an_argument(signals) else (lambda t_s, f=signals: f())
+        self.batch_index = int(batch_index)
         self.clock = clock
         self.faults = faults if faults is not None else FaultSchedule()
         self.name = name
@@ -184,6 +198,8 @@ class VirtualCanNode:
                     f"plant signals for {message.name} lack {signal.name!r} (also tried {qualified!r}"
                     + (f", {alias!r}" if alias else "") + f"); got {', '.join(self._cache)}"
                 )
+            if isinstance(v, np.ndarray):  # a batched plant: (B,) arrays, one run per node
+                v = v.item() if v.size == 1 else v[self.batch_index]
             v = float(v)
             if math.isnan(v):
                 v = 0.0

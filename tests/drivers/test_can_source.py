@@ -61,7 +61,9 @@ def plant_signals(mapping: SignalMapping, rng_seed: int = 0):
     def signals(t: float) -> dict[str, float]:
         out = {}
         for name, ph in zip(names, phases):
-            centre, amp = (20.0, 5.0) if ("speed" in name or "vx" in name or "voltage" in name or "rpm" in name or "soc" in name or "pct" in name) else (0.0, 0.5)
+            centre, amp = (20.0, 5.0) if ("speed" in name or "vx" in name or "voltage" in name or "rpm" in name or "soc" in name) else (0.0, 0.5)
+            if name in ("throttle", "brake"):
+                centre, amp = 0.5, 0.3  # pedal fractions
             out[name] = centre + amp * math.sin(2 * math.pi * 0.5 * t + ph)
         return out
 
@@ -175,7 +177,7 @@ def test_unknown_ids_bad_dlc_and_out_of_range_are_counted_and_dropped(buses, db)
     assert src.stats.unknown_id == 1 and src.stats.bad_dlc == 1 and src.stats.out_of_range == 1
     assert src.value("ax_mps2").value == pytest.approx(1.0)
     assert math.isnan(src.value("vx_mps").value)  # dropped, never received a good one
-    assert src.value("steering_angle_rad").value == pytest.approx(0.1)  # the in-range signal of that frame is kept
+    assert src.value("road_wheel_angle_rad").value == pytest.approx(0.1)  # the in-range signal of that frame is kept
 
 
 def test_periodic_send_keeps_the_dbc_cadence_and_publish_maps_outputs(buses, db):
@@ -237,7 +239,7 @@ CHILD = textwrap.dedent(
     clock = RealTimeClock(epoch_s=epoch)
     bus = can.Bus(interface="edge_sim", channel="xproc", root=root)
     signals = lambda t: {"ax_mps2": 1.5, "ay_mps2": -0.5, "roll_rate_rads": 0.01, "yaw_rate_rads": 0.02,
-                         "steering_angle_rad": 0.05, "vx_mps": t}
+                         "road_wheel_angle_rad": 0.05, "vx_mps": t}
     node = VirtualCanNode(bus, load_vehicle_db(), signals, clock, messages=["VAN_IMU", "VAN_CHASSIS"],
                           signal_map=vehicle_mapping("van"), start=False)
     print("ready", flush=True)

@@ -50,7 +50,7 @@ class SwingPlant:
 
     def can_signals(self, t_s):
         self._check(t_s)
-        return {"ax_mps2": self.theta, "ay_mps2": 0.0, "roll_rate_rads": 0.0, "yaw_rate_rads": 0.0, "steering_angle_rad": 0.0, "vx_mps": 10.0}
+        return {"ax_mps2": self.theta, "ay_mps2": 0.0, "roll_rate_rads": 0.0, "yaw_rate_rads": 0.0, "road_wheel_angle_rad": 0.0, "vx_mps": 10.0}
 
 
 def test_imu_with_long_dlpf_delay_and_fifo_never_asks_the_past():
@@ -91,3 +91,17 @@ def test_can_node_asks_the_plant_at_tick_times():
     src.poll()
     assert src.value("ax_mps2").value == pytest.approx(0.3 * math.sin(2.0 * 0.5), abs=1e-3)
     assert node.sent == 50
+
+
+def test_can_node_takes_a_batched_plant_without_time_argument():
+    clock = SimClock()
+    db = load_vehicle_db()
+    mapping = vehicle_mapping("van")
+    runs = {"ax_mps2": np.array([0.1, 0.2, 0.3]), "ay_mps2": np.array([0.0, -1.0, 0.0]), "roll_rate_rads": np.zeros(3),
+            "yaw_rate_rads": np.zeros(3), "road_wheel_angle_rad": np.zeros(3), "vx_mps": np.array([5.0, 6.0, 7.0])}
+    node = VirtualCanNode(can.Bus(interface="virtual", channel="bp"), db, lambda: runs, clock, messages=["VAN_IMU", "VAN_CHASSIS"], signal_map=mapping, batch_index=1)
+    src = CanSource(can.Bus(interface="virtual", channel="bp"), db, mapping, clock=clock)
+    clock.sleep(0.05)
+    src.poll()
+    assert src.value("ay_mps2").value == pytest.approx(-1.0) and src.value("vx_mps").value == pytest.approx(6.0)
+    assert node.sent == 4
