@@ -75,8 +75,9 @@ class VirtualMPU6050:
     Errors of a real part, all optional: ``accel_bias_mps2``, ``gyro_bias_rads`` (3,), ``scale_error``
     (fractional, scalar or (6,) for ax..gz), ``noise`` (multiplier on the datasheet densities; 0 for
     exact values: then a constant truth gives bit-identical bursts, which the driver's stuck
-    detection flags after ``stuck_after`` reads, as it would on a real part; pass ``stuck_after=0``). ``temperature_c`` is a constant or a callable of time. ``faults`` with ``name``
-    as target inject the I2C faults of :mod:`hil_sim.faults`.
+    detection flags after ``stuck_after`` reads, as it would on a real part; pass ``stuck_after=0``).
+    ``temperature_c`` is a constant or a callable of time. ``faults`` with ``name`` as target inject
+    the I2C faults of :mod:`hil_sim.faults`.
     """
 
     def __init__(
