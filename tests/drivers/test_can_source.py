@@ -267,8 +267,9 @@ def test_round_trip_across_two_processes(can_root, db):
         while not src.fresh() and time.monotonic() < deadline:
             src.poll(timeout_s=0.05)
         assert src.fresh(), f"no frames from the child: {src.stats}"
-        # vx carries the child's send time on the shared axis: it lags our clock by at most a cycle or so
-        assert -0.006 <= clock.now() - src.value("vx_mps").value < 0.1  # VehicleSpeed resolves 0.01
+        # vx carries the child's send time on the shared axis (with its own epoch it would be about
+        # a second behind: the child's start-up); the bound is loose so a loaded machine passes
+        assert -0.006 <= clock.now() - src.value("vx_mps").value < 0.5  # VehicleSpeed resolves 0.01
         assert src.value("ax_mps2").value == pytest.approx(1.5)
         src.publish({"roll_rad": 0.0123, "sideslip_rad": -0.0045, "estimate_valid": 1})
         out, err = child.communicate(timeout=15)
