@@ -256,7 +256,7 @@ CHILD = textwrap.dedent(
 
 
 def test_round_trip_across_two_processes(can_root, db):
-    clock = RealTimeClock()
+    clock = RealTimeClock(epoch_s=time.monotonic() - 30.0)  # the shared axis starts 30 s ago
     env = {**os.environ, "PYTHONPATH": REPO + os.pathsep + os.environ.get("PYTHONPATH", "")}
     child = subprocess.Popen([sys.executable, "-c", CHILD, repr(clock.epoch_s), can_root], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     bus = can.Bus(interface="edge_sim", channel="xproc", root=can_root)
@@ -267,8 +267,9 @@ def test_round_trip_across_two_processes(can_root, db):
         while not src.fresh() and time.monotonic() < deadline:
             src.poll(timeout_s=0.05)
         assert src.fresh(), f"no frames from the child: {src.stats}"
-        # vx carries the child's send time on the shared axis (with its own epoch it would be about
-        # a second behind: the child's start-up); the bound is loose so a loaded machine passes
+        # vx carries the child's send time on the shared axis (about 30 s; with an epoch of its own
+        # it would be near 0); the bound is loose so a loaded machine passes
+        assert src.value("vx_mps").value > 29.0
         assert -0.006 <= clock.now() - src.value("vx_mps").value < 0.5  # VehicleSpeed resolves 0.01
         assert src.value("ax_mps2").value == pytest.approx(1.5)
         src.publish({"roll_rad": 0.0123, "sideslip_rad": -0.0045, "estimate_valid": 1})
