@@ -73,6 +73,9 @@ def test_reversal_order_never_changes_direction_while_enabled(motor, factory):
         (ENA, 0.0), (IN1, 0.0), (ENA, 1.0),                   # brake: both low, enabled
         (ENA, 0.0), (IN2, 1.0), (ENA, 1.0),                   # reverse from brake
     ]
+    # gpiozero's own per-pin histories agree (they cannot order changes across pins, the log can)
+    assert [st.state for st in factory.pin(ENA).states] == [0.0, 0.8, 0.0, 0.8, 0.0, 0.3, 0.0, 1.0, 0.0, 1.0]
+    assert [bool(st.state) for st in factory.pin(IN2).states][-4:] == [False, True, False, True]
     # The invariant behind it, checked at every instant: no input changes while ENA is on, and
     # IN1 and IN2 are never both high.
     state = {IN1: 0.0, IN2: 0.0, ENA: 0.0}
