@@ -1,0 +1,1 @@
+"""Physical plants of the HIL simulator (pure numpy, deterministic, fixed-step)."""
