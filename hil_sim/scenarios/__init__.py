@@ -1,8 +1,10 @@
-"""Driver inputs over time that exercise the plants, and the runner that turns them into datasets.
+"""Driver inputs over time that exercise the plants, and the runners that turn them into datasets.
 
 - :mod:`hil_sim.scenarios.manoeuvres` — the seeds' manoeuvre grids (double lane change, J-turn,
   sine steer, slalom, constant radius, random steer) and the Formula-Student traction-loss events.
 - :mod:`hil_sim.scenarios.drivers` — path/circle followers, open-loop steering, speed hold, pedals.
 - :mod:`hil_sim.scenarios.dataset` — :func:`run_manoeuvre` → columnar dataset, ``.npz`` I/O.
 - :mod:`hil_sim.scenarios.labels` — seed 001's slip-hysteresis traction-loss labels.
+- :mod:`hil_sim.scenarios.ev_cycles` — random urban braking cycles for the EV (seed 002).
+- :mod:`hil_sim.scenarios.bumps` — speed-bump tracks for the quarter car (seed 003).
 """
