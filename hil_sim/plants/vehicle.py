@@ -341,7 +341,7 @@ class VehicleModel:
     def __init__(self, params: VehicleParams, batch: int = 1, road: Road | None = None, max_step_s: float = 0.005):
         if batch < 1:
             raise EdgeValueError(f"batch must be >= 1, got {batch}")
-        self.params = params
+        self._params = params
         self.batch = int(batch)
         self.road = road if road is not None else Road()
         if self.road.mu.size not in (1, self.batch):
@@ -410,6 +410,11 @@ class VehicleModel:
         n = max(1, math.ceil(dt_total / self.max_step_s - 1e-9))
         for _ in range(n):
             self._step_once(dt_total / n)
+
+    @property
+    def params(self) -> VehicleParams:
+        """The parameters (fixed for the model's life: derived constants are cached at construction)."""
+        return self._params
 
     # The state lives in one (20, B) array; these read-only views name its rows.
     vx = property(lambda self: self._y[0], doc="longitudinal speed at the CG, body frame, m/s (B,)")
