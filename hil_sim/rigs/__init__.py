@@ -1,0 +1,8 @@
+"""Rigs: a plant, its virtual devices and an app from ``edge.apps``, wired together for a closed-loop run.
+
+A rig is the HIL's half of ``edge run APP --sim``: it builds the plant and the virtual devices, hands
+them to the app's roles exactly as a device would hand them real ones, runs the loop (lockstep on a
+:class:`hil_sim.clock.SimClock`, or in real time across processes) and reports against the plant's truth.
+
+- :mod:`hil_sim.rigs.balancer` — the camera-balanced two-wheeled robot (``edge run balancer --sim``).
+"""
