@@ -22,6 +22,6 @@ test-fast: $(VENV)/.installed
 	$(PY) -m pytest -q -m "not slow"
 
 demo: $(VENV)/.installed
-	$(VENV)/bin/edge bench models/roll_sideslip.edgebundle --rate 50 --duration 5 --compare auto,onnx
+	$(VENV)/bin/edge run balancer --sim
 
 .PHONY: setup test test-fast demo

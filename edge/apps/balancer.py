@@ -554,6 +554,7 @@ class ControlRole:
         self._prev_angle_t: float | None = None
         self._imu_last_t: float | None = None
         self._kf_started = False
+        self._last_camera_fix_s = -math.inf
 
     # -- safety ------------------------------------------------------------------------------------
     def stop_motors(self) -> None:
@@ -576,6 +577,7 @@ class ControlRole:
         self._speed_filter.reset()
         self._rate_filter.reset()
         self._prev_angle = None
+        self.rate_rads = 0.0
 
     def rearm(self) -> None:
         """The explicit reset after a fall: control resumes with fresh PIDs once the estimate is good
@@ -667,10 +669,12 @@ class ControlRole:
                                          angle_rad=sample.values[0], initial_variance=(cfg.kalman_r_camera_rad2, 0.01),
                                          t0_s=now, history=64)
             self._kf_started = True
+            self._last_camera_fix_s = sample.stamp_s
         self._kf.predict(gyro_rate, dt, t_s=now)
         if new_frame and math.isfinite(sample.values[0]):
             self._kf.update(sample.values[0], t_s=sample.stamp_s)
-        age = sample.age_s if sample is not None else math.inf
+            self._last_camera_fix_s = sample.stamp_s
+        age = now - self._last_camera_fix_s          # since the last *usable* camera angle (NaN frames don't count)
         usable = self.failsafe.check_values(age, (self._kf.angle_rad, gyro_rate))
         if usable:
             self.angle_rad = self._kf.angle_rad
@@ -731,7 +735,7 @@ def format_latency_table(rows: list[dict[str, Any]], period_s: float, clock_note
 
 def inference_process_main(slot_name: str, model_path: str, config: BalancerConfig, camera_factory: Callable[..., Any],
                            clock_factory: Callable[[], Clock] | None = None, backend: str = "auto",
-                           ready: Any = None) -> None:
+                           precision: str | None = None, ready: Any = None) -> None:
     """Entry point of the inference process: build the camera with ``camera_factory(clock)`` (a
     picklable callable handed in by the caller: the Pi camera on a device, a virtual one in HIL), load
     the model, create the slot ``slot_name`` and run until SIGTERM. ``ready`` (an Event) is set once
@@ -743,7 +747,7 @@ def inference_process_main(slot_name: str, model_path: str, config: BalancerConf
     from edge.drivers.camera import Camera
 
     clock = clock_factory() if clock_factory is not None else MonotonicClock()
-    model = edge.runtime.load(model_path, backend=backend, num_threads=1)
+    model = edge.runtime.load(model_path, backend=backend, precision=precision, num_threads=1)
     source = camera_factory(clock)
     camera = Camera(source, period_s=config.frame_period_s, clock=clock, threaded=_blocking_source(source))
     writer = SlotWriter(SLOT_FIELDS, name=slot_name, clock=clock, label="angle")
@@ -782,7 +786,8 @@ class _CameraFactory:
 
 
 def run_device(config: BalancerConfig, *, bundle: str | os.PathLike | None = None, duration_s: float | None = None,
-               camera_size_px: int = 128, backend: str = "auto", progress: Callable[[str], None] | None = print,
+               camera_size_px: int = 128, backend: str = "auto", precision: str | None = None,
+               progress: Callable[[str], None] | None = print,
                realtime: Any = None) -> dict[str, Any]:
     """Run the balancer on the robot: the inference process on the real camera, the control loop here
     on the real pins (and I2C for ``imu``/``fusion``). Returns the loop statistics and counters."""
@@ -806,7 +811,7 @@ def run_device(config: BalancerConfig, *, bundle: str | os.PathLike | None = Non
             ready = ctx.Event()
             proc = ctx.Process(target=inference_process_main, name="edge-inference",
                                args=(slot_name, model_path, config, _pi_camera(camera_size_px, 1.0 / config.frame_period_s)),
-                               kwargs={"backend": backend, "ready": ready}, daemon=True)
+                               kwargs={"backend": backend, "precision": precision, "ready": ready}, daemon=True)
             proc.start()
             if not ready.wait(60.0):
                 raise InitialisationError("the inference process did not come up within 60 s (camera or model failed; see its error)")

@@ -66,6 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="camera: the CNN alone (default); imu: complementary filter on the MPU-6050; fusion: gyro + camera Kalman filter")
     p.add_argument("--bundle", default=None, metavar="PATH", help="camera-angle bundle (default models/camera_angle_64.edgebundle)")
     p.add_argument("--backend", default="auto", choices=("auto", "tflite", "onnx", "edgetpu"), help="inference backend (default auto)")
+    p.add_argument("--precision", default=None, choices=("int8", "fp32"), help="model precision (default: INT8 where the backend has it)")
     p.add_argument("--fps", type=float, default=100.0, help="camera frame rate (default 100)")
     p.add_argument("--max-age-ms", type=float, default=None, help="failsafe: an estimate older than this stops the motors (default 35)")
     p.add_argument("--tilt-limit-deg", type=float, default=30.0, help="failsafe: a lean beyond this is a fall (default 30)")
@@ -105,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.sim:
         from edge.apps.balancer import format_latency_table, run_device
 
-        result = run_device(config, bundle=args.bundle, duration_s=args.duration, backend=args.backend)
+        result = run_device(config, bundle=args.bundle, duration_s=args.duration, backend=args.backend,
+                            precision=args.precision)
         print(f"failsafe {result['failsafe']}; falls {result['falls']}")
         if config.estimator != "imu":
             print(format_latency_table(result["latency"], config.control_period_s, clock_note="wall clock"))
@@ -121,13 +123,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"edge run balancer --sim: {duration:g} s, estimator {config.estimator}, "
           f"{'real time, two processes' if args.realtime else 'lockstep (simulated clock)'}", flush=True)
     if args.realtime:
-        run_ = run_realtime(config, bundle=args.bundle, backend=args.backend, duration_s=duration,
+        run_ = run_realtime(config, bundle=args.bundle, backend=args.backend, precision=args.precision, duration_s=duration,
                             theta0_rad=math.radians(args.theta0_deg), pushes=pushes, camera_noise_std=args.camera_noise,
                             scene_seed=args.scene, kill_inference_at_s=args.kill_inference_at, progress_every_s=every,
                             on_progress=lambda line: print(line, flush=True))
     else:
         faults = FaultSchedule([Fault("camera_freeze", t, d, target="camera") for t, d in args.freeze])
-        with BalancerRig(config, bundle=args.bundle, backend=args.backend, theta0_rad=math.radians(args.theta0_deg),
+        with BalancerRig(config, bundle=args.bundle, backend=args.backend, precision=args.precision, theta0_rad=math.radians(args.theta0_deg),
                          inference_latency_s=args.latency, camera_noise_std=args.camera_noise, scene_seed=args.scene,
                          faults=faults, pushes=pushes, kill_inference_at_s=args.kill_inference_at,
                          max_duration_s=max(duration, 1.0)) as rig:

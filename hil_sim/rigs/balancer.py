@@ -156,7 +156,7 @@ class _PlantSide:
         self.devices.close()
 
 
-def _load_model(bundle: str | os.PathLike | None, backend: str) -> Any:
+def _load_model(bundle: str | os.PathLike | None, backend: str, precision: str | None = None) -> Any:
     import edge.runtime
 
     path = Path(bundle) if bundle is not None else default_bundle_path(64)
@@ -165,7 +165,7 @@ def _load_model(bundle: str | os.PathLike | None, backend: str) -> Any:
             f"no camera-angle bundle at {path}; the camera estimator needs the shipped CNN "
             "(models/camera_angle_64.edgebundle) or --bundle PATH; --estimator imu runs without one"
         )
-    return edge.runtime.load(path, backend=backend, num_threads=1)
+    return edge.runtime.load(path, backend=backend, precision=precision, num_threads=1)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -193,6 +193,7 @@ class BalancerRig:
         bundle: str | os.PathLike | None = None,
         model: Any = None,
         backend: str = "auto",
+        precision: str | None = None,
         theta0_rad: float = math.radians(2.0),
         inference_latency_s: float | str = "frame",
         camera_size_px: int | None = None,
@@ -232,7 +233,7 @@ class BalancerRig:
             self.plant = _PlantSide(cfg, self.clock, theta0_rad=theta0_rad, params=robot_params, faults=self.faults,
                                     imu_noise=imu_noise, gyro_bias_rads=gyro_bias_rads, capacity_s=max_duration_s + 1.0)
             if cfg.estimator in ("camera", "fusion"):
-                self._build_inference(bundle, model, backend, camera_size_px, scene_seed, camera_noise_std, camera_seed)
+                self._build_inference(bundle, model, backend, precision, camera_size_px, scene_seed, camera_noise_std, camera_seed)
             self.telemetry = Telemetry(cycles=int(max_duration_s / cfg.control_period_s) + 16,
                                        frames=int(max_duration_s / cfg.frame_period_s) + 16)
             self.control = ControlRole(self.reader, self.plant.devices, cfg, clock=self.clock, telemetry=self.telemetry)
@@ -251,12 +252,12 @@ class BalancerRig:
         self.inference_killed_at_s = math.nan
         self.estimates: list[tuple[float, float, str, float]] = []   # capture_t_s, angle_rad, status, compute_s
 
-    def _build_inference(self, bundle, model, backend, camera_size_px, scene_seed, noise_std, seed) -> None:
+    def _build_inference(self, bundle, model, backend, precision, camera_size_px, scene_seed, noise_std, seed) -> None:
         from edge.drivers.camera import Camera
         from hil_sim.devices.camera import VirtualCamera
 
         cfg = self.config
-        self.model = model if model is not None else _load_model(bundle, backend)
+        self.model = model if model is not None else _load_model(bundle, backend, precision)
         size = camera_size_px if camera_size_px is not None else int(self.model.inputs[0].shape[1])
         vcam = VirtualCamera(self.plant.robot.pose, self.clock, size=size, fps=1.0 / cfg.frame_period_s,
                              scene_seed=scene_seed, noise_std=noise_std, seed=seed, faults=self.faults, name="camera")
@@ -593,6 +594,20 @@ class PoseSlotCamera:
                              scene_seed=self.scene_seed, noise_std=self.noise_std, seed=self.seed, record_pose=False)
 
 
+def _reclaim_slot(name: str) -> None:
+    """Unlink the slot of an inference process that was killed (it could not unlink it itself) and
+    tell the resource tracker it shares with us, so it does not warn about a leak at exit."""
+    from multiprocessing import resource_tracker
+
+    from edge.control.handoff import sweep_stale_segments
+
+    if name in sweep_stale_segments():
+        try:
+            resource_tracker.unregister("/" + name, "shared_memory")
+        except Exception:
+            pass
+
+
 class _RealtimeRig:
     """What :class:`BalancerRun` reads from a real-time run (the same attributes as a lockstep rig)."""
 
@@ -608,6 +623,7 @@ def run_realtime(
     *,
     bundle: str | os.PathLike | None = None,
     backend: str = "auto",
+    precision: str | None = None,
     duration_s: float = 5.0,
     theta0_rad: float = math.radians(1.0),
     camera_size_px: int = 64,
@@ -622,8 +638,9 @@ def run_realtime(
 ) -> BalancerRun:
     """The balancer as on the robot: the inference role in its own OS process, the control role here,
     both on the wall clock (one shared time axis). ``kill_inference_at_s`` (release-relative) sends
-    the inference process SIGKILL. The returned run's ``extra`` holds the kill time, the inference
-    process's exit code and the motor pin log's stop time after the estimate went stale."""
+    the inference process SIGKILL. The returned run's ``extra`` holds the kill time (release-relative)
+    and the clock's worst lateness; ``run.pin_events`` is the ordered motor pin log and
+    ``run.last_stamp_s`` the capture stamp of the last estimate the slot held (clock seconds)."""
     import multiprocessing
     import secrets
 
@@ -641,17 +658,14 @@ def run_realtime(
     plant = proc = reader = None
     slot_name = f"edge_angle_{os.getpid()}_{secrets.token_hex(3)}"
     try:
-        plant = _PlantSide(cfg, clock, theta0_rad=theta0_rad, params=None, faults=FaultSchedule(), imu_noise=1.0,
-                           gyro_bias_rads=0.0, capacity_s=duration_s + startup_timeout_s + 5.0)
-        pose.write_values((plant.robot.pitch_rad,))
-        if plant.devices.imu is not None:
-            plant.devices.imu.gyro_bias_rads = np.zeros(3)
+        pose.write_values((theta0_rad,))               # what the camera sees until the plant runs
         ctx = multiprocessing.get_context("spawn")
         ready = ctx.Event()
         camera = PoseSlotCamera(pose.name, camera_size_px, 1.0 / cfg.frame_period_s, scene_seed, camera_noise_std)
         proc = ctx.Process(target=inference_process_main, name="edge-inference",
                            args=(slot_name, str(model_path), cfg, camera),
-                           kwargs={"clock_factory": SharedClock(epoch), "backend": backend, "ready": ready}, daemon=True)
+                           kwargs={"clock_factory": SharedClock(epoch), "backend": backend, "precision": precision,
+                                   "ready": ready}, daemon=True)
         proc.start()
         deadline = time.monotonic() + startup_timeout_s
         while not ready.wait(0.05):
@@ -662,6 +676,10 @@ def run_realtime(
             if not proc.is_alive() or time.monotonic() > deadline:
                 raise InitialisationError(f"the inference process published nothing (exit code {proc.exitcode})")
             time.sleep(0.01)
+        # The plant and its devices join the clock only now, so no backlog of ticks piles up while the
+        # inference process starts (it imports OpenCV and the interpreter and loads the model).
+        plant = _PlantSide(cfg, clock, theta0_rad=theta0_rad, params=None, faults=FaultSchedule(), imu_noise=1.0,
+                           gyro_bias_rads=0.0, capacity_s=duration_s + 5.0)
         telemetry = Telemetry(cycles=int(duration_s / cfg.control_period_s) + 64, frames=int(duration_s / cfg.frame_period_s) + 64)
         control = ControlRole(reader, plant.devices, cfg, clock=clock, telemetry=telemetry)
         clock.add_ticker(_PLANT_PERIOD_S, lambda _t: pose.write_values((plant.robot.pitch_rad,)))
@@ -715,10 +733,12 @@ def run_realtime(
     finally:
         if reader is not None:
             reader.close()
-        if proc is not None:
+        if proc is not None and proc.pid is not None:
             if proc.is_alive():
                 proc.terminate()
             proc.join(10.0)
+            if proc.exitcode not in (0, None):
+                _reclaim_slot(slot_name)
         if plant is not None:
             plant.close()
         pose.close()
