@@ -357,7 +357,7 @@ def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Pa
             files["model_int8_edgetpu.tflite"] = compiled.read_bytes()
             files["edgetpu_compiler.log"] = (logdir / "edgetpu_compiler.log").read_bytes()
             edgetpu_entry = {"file": "model_int8_edgetpu.tflite", "role": "model", "format": "tflite", "precision": "int8",
-                             "delegate": "edgetpu", "tensor_map": int8_map,
+                             "target": "edgetpu", "tensor_map": int8_map,
                              "parity": {"measured": False, "reason": "needs an EdgeTPU device; the CPU cannot run the custom op"}}
             summary["compiled"] = True
         else:
@@ -406,7 +406,7 @@ def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Pa
         parity_by_file: dict[str, Any] = {}
         runners: dict[str, Any] = {}
         for art in artifacts:
-            if art.get("role") != "model" or art.get("delegate"):
+            if art.get("role") != "model" or art.get("target") == "edgetpu":
                 continue
             run = _runtime_model(provisional, art)
             runners[art["file"]] = run
@@ -509,20 +509,18 @@ def _parity_line(per_output: dict[str, Any]) -> str:
 
 
 def _runtime_model(bundle_path: Path, artifact: Mapping[str, Any]):
-    backend = artifact["format"]
-    try:
-        from edge.runtime import load  # the device runtime: the code path that will run on the Pi
-    except ImportError:
-        from export._interim_runtime import load
-    return load(bundle_path, backend=backend, precision=artifact["precision"], num_threads=1)
+    from edge.runtime import load  # the device runtime: the code path that will run on the Pi
+
+    return load(bundle_path, artifact=artifact["file"], num_threads=1)
 
 
 def _run_user(run, spec: ExportSpec, samples: SampleSet) -> list[np.ndarray]:
     rows = []
     for i in range(len(samples)):
         out = run(*[samples.inputs[t.name][i:i + 1] for t in spec.inputs])
-        rows.append(out if isinstance(out, tuple) else (out,))
-    return [np.concatenate([np.asarray(r[j], dtype=np.float32) for r in rows]) for j in range(len(spec.outputs))]
+        # The runtime returns its reused output buffers: copy before the next call overwrites them.
+        rows.append(tuple(np.array(o, dtype=np.float32) for o in (out if isinstance(out, tuple) else (out,))))
+    return [np.concatenate([r[j] for r in rows]) for j in range(len(spec.outputs))]
 
 
 def _probe_tolerance(precision: str, pred: np.ndarray, plan: TensorPlan, int8_tflite: bytes) -> float:
@@ -545,7 +543,7 @@ def _self_test(path: Path, bundle, spec: ExportSpec, artifacts: list[dict[str, A
     k = bundle.manifest.raw["probe"]["samples"]
     inputs = SampleSet({t.name: probe[f"inputs/{t.name}"] for t in spec.inputs}, None, "probe")
     for art in artifacts:
-        if art.get("role") != "model" or art.get("delegate"):
+        if art.get("role") != "model" or art.get("target") == "edgetpu":
             continue
         preds = _run_user(_runtime_model(path, art), spec, inputs)
         for plan, pred in zip(spec.outputs, preds):
