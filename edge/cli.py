@@ -11,6 +11,7 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "info": ("edge.runtime.info_cmd", "print a bundle's manifest as a table (or --json)"),
     "bench": ("edge.runtime.bench", "measure a bundle's latency against a rate budget"),
+    "export": ("export.cli", "export a trained torch module to a checked bundle (ONNX, INT8 ONNX, INT8 TFLite)"),
 }
 
 

@@ -1,7 +1,7 @@
 """Parity of an artifact against the torch module, in output units, and the gates it must pass.
 
-Regression outputs: per column (feature) max abs error and RMSE in the output's units, with the
-reference's spread (std over the evaluation set) for the relative gates. Classification outputs:
+Regression outputs: per column (feature) max abs error and RMSE in the output's units; the relative
+gates scale with the output's normalisation (else the reference's spread on the evaluation set). Classification outputs:
 argmax agreement with torch and macro-F1 — against the labels when the evaluation set has them
 (``f1_delta`` = artifact F1 − torch F1), otherwise against torch's own predictions (``f1_delta`` =
 F1 − 1).
@@ -21,17 +21,26 @@ import numpy as np
 from export.spec import Gates, TensorPlan
 
 
-def regression_metrics(pred: np.ndarray, ref: np.ndarray, columns: list[str]) -> dict[str, Any]:
+def regression_metrics(pred: np.ndarray, ref: np.ndarray, columns: list[str],
+                       output_scale: np.ndarray | None = None) -> dict[str, Any]:
+    """Per column: max abs error, RMSE (output units), the reference's std, and the scale the
+    relative gates use: the output's normalisation scale (the training targets' std, or max − min
+    for minmax) when the output has one — the meaningful spread of the quantity, independent of how
+    varied the evaluation set happens to be — else the reference's std on the evaluation set."""
     err = (pred.astype(np.float64) - ref.astype(np.float64)).reshape(len(pred), -1)
     ref2 = ref.astype(np.float64).reshape(len(ref), -1)
     width = err.shape[1]
     cols = columns if len(columns) == width else [str(i) for i in range(width)]
+    scale = None if output_scale is None else np.broadcast_to(np.asarray(output_scale, np.float64), (width,))
     per = {}
     for j, c in enumerate(cols):
+        ref_std = float(np.std(ref2[:, j]))
         per[c] = {
             "max_abs": float(np.max(np.abs(err[:, j]))),
             "rmse": float(np.sqrt(np.mean(err[:, j] ** 2))),
-            "reference_std": float(np.std(ref2[:, j])),
+            "reference_std": ref_std,
+            "gate_scale": float(scale[j]) if scale is not None else ref_std,
+            "gate_scale_basis": "output normalisation" if scale is not None else "reference std",
         }
     return {"kind": "regression", "samples": int(len(pred)), "columns": per}
 
@@ -93,7 +102,7 @@ def check_gates(artifact: str, precision: str, plan: TensorPlan, metrics: dict[s
         return failures
     units = None
     for column, m in metrics["columns"].items():
-        scale = max(m["reference_std"], 1e-12)
+        scale = max(m.get("gate_scale", m["reference_std"]), 1e-12)
         for metric, rel_gate, table in (
             ("rmse", gates.int8_rmse_rel if quantised else gates.fp32_rmse_rel, gates.rmse_abs),
             ("max_abs", gates.int8_max_abs_rel if quantised else gates.fp32_max_abs_rel, gates.max_abs),
@@ -102,7 +111,8 @@ def check_gates(artifact: str, precision: str, plan: TensorPlan, metrics: dict[s
             limit = absolute if absolute is not None else rel_gate * scale
             value = m[metric]
             if value > limit:
-                how = "absolute gate" if absolute is not None else f"gate {rel_gate:g} x reference std {scale:.4g}"
+                basis = m.get("gate_scale_basis", "reference std")
+                how = "absolute gate" if absolute is not None else f"gate {rel_gate:g} x {basis} scale {scale:.4g}"
                 failures.append({
                     "artifact": artifact, "output": plan.name, "column": column, "metric": metric,
                     "value": value, "gate": limit,

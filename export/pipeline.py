@@ -416,7 +416,8 @@ def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Pa
                 if spec.is_classification:
                     m = classification_metrics(pred, ref, evalset.labels)
                 else:
-                    m = regression_metrics(pred, ref, plan.column_names())
+                    scale = np.asarray(plan.normalisation.scale) if plan.normalisation is not None else None
+                    m = regression_metrics(pred, ref, plan.column_names(), scale)
                     units = _units(spec, plan.name)
                     if units:
                         m["units"] = units

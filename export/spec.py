@@ -211,8 +211,9 @@ def _parse_spec(data: Any) -> ExportSpec:
 class Gates:
     """Parity gates per artifact, measured on the evaluation set against the torch module.
 
-    Regression, relative to each output's spread on the evaluation set (std of the torch outputs,
-    in output units), unless an absolute gate in output units is given for that output column
+    Regression, relative to each output's scale (its normalisation std, or max − min for minmax;
+    without normalisation, the std of the torch outputs on the evaluation set), unless an absolute
+    gate in output units is given for that output column
     (``rmse_abs`` / ``max_abs`` keyed ``"<output>"`` or ``"<output>.<feature>"``).
     Classification: argmax agreement with torch and the macro-F1 drop.
     """

@@ -128,7 +128,7 @@ class _UnrolledLSTMLayer(nn.Module):
 
 
 def _split_steps(x: torch.Tensor, window: int) -> list[torch.Tensor]:
-    if x.dim() != 3 or x.shape[1] != window:
+    if not torch.jit.is_tracing() and (x.dim() != 3 or x.shape[1] != window):  # traced shapes are static
         raise ValueError(f"expected input (batch, {window}, features), got {tuple(x.shape)}")
     # One static slice per step, flattened to (batch, features): ONNX Slice + Flatten, which become
     # TFLite STRIDED_SLICE + RESHAPE on int8 tensors (both EdgeTPU ops). Indexing x[:, t, :] would
