@@ -427,8 +427,17 @@ def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Pa
             parity_by_file[art["file"]] = per_output
             rec.note(f"{art['file']}: {_parity_line(per_output)}")
         rec.info["failures"] = failures
+        coverage = _range_coverage(spec, calib, evalset)
+        parity_extra["evaluation_outside_calibration_range"] = coverage
         if failures:
-            raise ParityGateError(failures, gate_hint(failures, options.per_channel, options.activations, len(calib)))
+            hint = gate_hint(failures, options.per_channel, options.activations, len(calib))
+            clipped = {k: v for k, v in coverage.items() if v["samples"]}
+            if clipped:
+                hint = ("Quantised inputs clip to the calibration range, and " + "; ".join(
+                    f"{v['samples']} of {len(evalset)} evaluation samples of input {k!r} lie outside it "
+                    f"(features {v['features']})" for k, v in clipped.items())
+                    + ": calibrate on data that covers the whole operating range.\n" + hint)
+            raise ParityGateError(failures, hint)
 
     # ---- stage 6: probe, final bundle, read back, move into place -----------------------------
     with stage_log("bundle", logdir, records, say):
@@ -479,6 +488,24 @@ def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Pa
         os.replace(final_tmp, out)
     say(f"[bundle] wrote {out} ({out.stat().st_size} bytes)")
     return ExportResult(out, check.manifest.to_dict(), records)
+
+
+def _range_coverage(spec: ExportSpec, calib: SampleSet, evalset: SampleSet) -> dict[str, Any]:
+    """Per input: how many evaluation samples hold a value outside the calibration set's range (per
+    feature of the last axis). Quantised artifacts clip such values, so they explain large errors."""
+    out: dict[str, Any] = {}
+    for t in spec.inputs:
+        width = t.shape[-1]
+        c = calib.inputs[t.name].reshape(-1, width)
+        lo, hi = c.min(axis=0), c.max(axis=0)
+        e = evalset.inputs[t.name].reshape(len(evalset), -1, width)
+        outside = (e < lo) | (e > hi)
+        names = t.column_names()
+        out[t.name] = {
+            "samples": int(outside.any(axis=(1, 2)).sum()),
+            "features": [names[j] for j in np.flatnonzero(outside.any(axis=(0, 1)))][:12],
+        }
+    return out
 
 
 def _edgetpu_line(report: Mapping[str, Any]) -> str:

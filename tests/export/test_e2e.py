@@ -149,6 +149,7 @@ def test_corrupted_calibration_fails_the_gate_and_writes_nothing(mlp, tmp_path):
     assert "no bundle written" in message and "calibration data" in message and "int16" in message
     assert any(f["artifact"] == "model_int8.tflite" for f in info.value.failures)
     assert "model_int8.tflite: output state[" in message  # names the artifact, the output and its column
+    assert "lie outside it" in message  # the evaluation inputs fall outside the squeezed calibration range
     assert not out.exists()
     leftovers = sorted(p.name for p in tmp_path.iterdir())
     assert leftovers == ["m.edgebundle.export-logs"]  # logs kept, no half bundle, no temporary
