@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--int16-activations", action="store_true", help="16-bit activations, 8-bit weights (int16x8)")
     parser.add_argument("--min-calibration-samples", type=int, default=32)
     parser.add_argument("--min-eval-samples", type=int, default=16)
-    parser.add_argument("--max-calibration-samples", type=int, default=1000)
+    parser.add_argument("--max-calibration-samples", type=int, default=500)
     parser.add_argument("--probe-samples", type=int, default=8, help="samples stored in probe.npz for the self-test")
     parser.add_argument("--gate", action="append", default=[], metavar="KEY=VALUE",
                         help="parity gate, e.g. int8_rmse_rel=0.03, int8_min_agreement=0.98, rmse_abs.state.roll_rad=0.001, "
@@ -77,7 +77,7 @@ def _recorded_command(args: argparse.Namespace) -> str:
         ("--calibration", args.calibration, None), ("--eval", args.evaluation, None), ("--out", args.out, None),
         ("--opset", args.opset, 17), ("--eval-fraction", args.eval_fraction, 0.2),
         ("--min-calibration-samples", args.min_calibration_samples, 32), ("--min-eval-samples", args.min_eval_samples, 16),
-        ("--max-calibration-samples", args.max_calibration_samples, 1000), ("--probe-samples", args.probe_samples, 8),
+        ("--max-calibration-samples", args.max_calibration_samples, 500), ("--probe-samples", args.probe_samples, 8),
         ("--sign", args.sign, None),
     ):
         if value is not None and value != default:

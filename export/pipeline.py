@@ -76,7 +76,7 @@ class ExportOptions:
     activations: str = "int8"  # "int8" or "int16" (16-bit activations, 8-bit weights)
     min_calibration_samples: int = 32
     min_eval_samples: int = 16
-    max_calibration_samples: int = 1000
+    max_calibration_samples: int = 500  # evenly spaced over the calibration set; INT8 ONNX calibration time grows with it
     probe_samples: int = 8
     edgetpu: str = "auto"  # "auto": compile when edgetpu_compiler is on PATH; "off": report only
     gates: Gates = field(default_factory=Gates)
