@@ -21,13 +21,11 @@ from export.evaluators import tflite_interpreter
 
 _INT_TYPES_INT8 = {np.dtype(np.int8), np.dtype(np.int32)}
 _INT_TYPES_INT16 = _INT_TYPES_INT8 | {np.dtype(np.int16), np.dtype(np.int64)}
-_SHAPE_OPS = {"RESHAPE", "SQUEEZE", "EXPAND_DIMS", "STRIDED_SLICE", "GATHER", "SLICE", "TRANSPOSE", "PAD",
-              "CONCATENATION", "SPLIT", "SPLIT_V", "PACK", "UNPACK", "MEAN", "SUM"}
 
 
 def onnx_stats(model_bytes: bytes) -> dict[str, Any]:
     import onnx
-    from onnx import numpy_helper, shape_inference
+    from onnx import shape_inference
 
     model = shape_inference.infer_shapes(onnx.load_from_string(model_bytes))
     graph = model.graph

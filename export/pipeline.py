@@ -51,11 +51,11 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from edge.bundle import BUNDLE_SUFFIX, read_bundle, write_bundle
-from edge.errors import EdgeError, missing_extra
+from edge.errors import missing_extra
 
 from export import edgetpu
 from export.data import SampleSet, load_samples
-from export.errors import CalibrationError, ParityGateError, SpecError, StageError, TraceError
+from export.errors import CalibrationError, ParityGateError, SpecError, StageError
 from export.evaluators import OnnxRaw, TfliteRaw
 from export.graph_stats import onnx_stats, tflite_stats
 from export.parity import check_gates, classification_metrics, gate_hint, regression_metrics
@@ -445,13 +445,15 @@ def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Pa
         probe_set = evalset.take(slice(0, k))
         probe_arrays: dict[str, np.ndarray] = {f"inputs/{t.name}": probe_set.inputs[t.name] for t in spec.inputs}
         tolerance: dict[str, dict[str, float]] = {}
+        details = {d["name"]: d for d in TfliteRaw(tfl.int8).outputs}
+        steps = {b["name"]: float(details[b["tensor"]]["quantization"][0]) for b in int8_map["outputs"]}
         for file, run in runners.items():
             preds = _run_user(run, spec, probe_set)
             precision = next(a["precision"] for a in artifacts if a["file"] == file)
             tolerance[file] = {}
             for plan, pred in zip(spec.outputs, preds):
                 probe_arrays[f"outputs/{file}/{plan.name}"] = pred
-                tolerance[file][plan.name] = _probe_tolerance(precision, pred, plan, tfl.int8)
+                tolerance[file][plan.name] = _probe_tolerance(precision, pred, plan, steps.get(plan.name))
         for plan, ref in zip(spec.outputs, ref_user):
             probe_arrays[f"reference/{plan.name}"] = ref[:k]
         buf = io.BytesIO()
@@ -551,17 +553,15 @@ def _run_user(run, spec: ExportSpec, samples: SampleSet) -> list[np.ndarray]:
     return [np.concatenate([r[j] for r in rows]) for j in range(len(spec.outputs))]
 
 
-def _probe_tolerance(precision: str, pred: np.ndarray, plan: TensorPlan, int8_tflite: bytes) -> float:
+def _probe_tolerance(precision: str, pred: np.ndarray, plan: TensorPlan, step: float | None) -> float:
     """Allowed |difference| (output units) when the probe is replayed on another machine: FP32 kernels
-    differ in summation order; INT8 kernels may round one step differently (two output steps allowed)."""
-    spread = float(np.max(np.abs(pred))) if pred.size else 1.0
+    differ in summation order; integer kernels may round one step differently (two steps of the
+    quantised output tensor allowed, ``step`` being its scale in model units)."""
     if precision == "fp32":
+        spread = float(np.max(np.abs(pred))) if pred.size else 1.0
         return 1e-4 + 1e-4 * spread
-    interpreter_cls = TfliteRaw(int8_tflite)
-    detail = next((d for d in interpreter_cls.outputs), None)
-    step = float(detail["quantization"][0]) if detail is not None and detail["quantization"][0] else 1e-3
     norm_scale = max(plan.normalisation.scale) if plan.normalisation is not None else 1.0
-    return 2.0 * step * norm_scale + 1e-6
+    return 2.0 * (step or 1e-3) * norm_scale + 1e-6
 
 
 def _self_test(path: Path, bundle, spec: ExportSpec, artifacts: list[dict[str, Any]]) -> None:

@@ -244,8 +244,7 @@ def quantize_onnx(onnx_path: Path, out_path: Path, calib: Mapping[str, np.ndarra
 class TfliteResult:
     fp32: bytes
     int8: bytes
-    input_perm: dict[str, tuple[int, ...] | None]  # user-facing -> TFLite layout
-    output_perm: dict[str, tuple[int, ...] | None]
+    input_perm: dict[str, tuple[int, ...] | None]  # user-facing -> TFLite layout (outputs keep theirs)
     tflite_layout: dict[str, str]
 
 
@@ -303,7 +302,7 @@ def convert_tflite(onnx_path: Path, spec: ExportSpec, calib_user: Mapping[str, n
         onnx2tf_module.download_test_image_data = original
     if not (saved_dir / "saved_model.pb").exists():
         raise StageError("tflite", f"onnx2tf wrote no SavedModel into {saved_dir}")
-    keys_in, keys_out = _signature_keys(tf, saved_dir)
+    keys_in = _signature_input_keys(tf, saved_dir)
     input_key = {t.name: _match_key(t.name, keys_in, i) for i, t in enumerate(spec.inputs)}
 
     fp32 = _tf_converter(tf, saved_dir).convert()
@@ -325,10 +324,8 @@ def convert_tflite(onnx_path: Path, spec: ExportSpec, calib_user: Mapping[str, n
         converter.inference_input_type = converter.inference_output_type = tf.int8
     converter._experimental_disable_per_channel = not per_channel
     int8 = converter.convert()
-    del keys_out
     input_perm = {t.name: layout_perm(t.layout, layouts[t.name]) for t in spec.inputs}
-    output_perm = {t.name: None for t in spec.outputs}
-    return TfliteResult(fp32, int8, input_perm, output_perm, layouts)
+    return TfliteResult(fp32, int8, input_perm, layouts)
 
 
 def _tf_converter(tf, saved_dir: Path):
@@ -337,10 +334,9 @@ def _tf_converter(tf, saved_dir: Path):
     return converter
 
 
-def _signature_keys(tf, saved_dir: Path) -> tuple[list[str], list[str]]:
+def _signature_input_keys(tf, saved_dir: Path) -> list[str]:
     loaded = tf.saved_model.load(str(saved_dir))
-    sig = loaded.signatures["serving_default"]
-    return list(sig.structured_input_signature[1].keys()), list(sig.structured_outputs.keys())
+    return list(loaded.signatures["serving_default"].structured_input_signature[1].keys())
 
 
 def _match_key(name: str, keys: list[str], position: int) -> str:

@@ -22,7 +22,7 @@ from edge.bundle import read_bundle  # noqa: E402
 from edge.errors import UnavailableError  # noqa: E402
 from export import ExportOptions, export_bundle  # noqa: E402
 from export.errors import CalibrationError, ParityGateError, SpecError, StageError, TraceError  # noqa: E402
-from tests.export.conftest import export_task, torch_reference  # noqa: E402
+from tests.export.conftest import torch_reference  # noqa: E402
 
 MODEL_FILES = {"model.onnx", "model_int8.onnx", "model_fp32.tflite", "model_int8.tflite"}
 
@@ -222,3 +222,23 @@ def test_missing_converter_names_the_extra(mlp, tmp_path, monkeypatch):
     with pytest.raises(UnavailableError, match=r"edge-robotics\[export\]"):
         export_bundle(mlp.module, mlp.spec, mlp.x, tmp_path / "m.edgebundle", options=ExportOptions())
     assert not (tmp_path / "m.edgebundle").exists()
+
+
+def test_cli_json_reports_the_error_and_writes_nothing(mlp, tmp_path, capsys):
+    from edge.cli import main
+
+    (tmp_path / "spec.json").write_text(json.dumps(mlp.spec))
+    bad = mlp.x.copy()
+    bad[5, 1] = np.inf
+    np.save(tmp_path / "calib.npy", bad)
+    out = tmp_path / "m.edgebundle"
+    rc = main(["export", "export.models.mlp:tiny_mlp", "--spec", str(tmp_path / "spec.json"),
+               "--calibration", str(tmp_path / "calib.npy"), "--out", str(out), "--json"])
+    captured = capsys.readouterr()
+    assert rc == 1
+    error = json.loads(captured.out)
+    assert error["ok"] is False and error["type"] == "CalibrationError" and "NaN or inf" in error["error"]
+    assert not out.exists()
+    rc = main(["export", "export.models.mlp:tiny_mlp", "--spec", str(tmp_path / "spec.json"), "--calibration",
+               str(tmp_path / "calib.npy"), "--out", str(out), "--gate", "int8_rmse_rel"])
+    assert rc == 1 and "expected KEY=VALUE" in capsys.readouterr().err
