@@ -144,6 +144,9 @@ def torch_forward(module, spec: ExportSpec, feeds: Mapping[str, np.ndarray], bat
             if len(outs) != len(spec.outputs):
                 raise SpecError(f"the module returns {len(outs)} output(s) but the spec lists {len(spec.outputs)} "
                                 f"({[t.name for t in spec.outputs]}); make them match")
+            if not all(isinstance(o, torch.Tensor) for o in outs):
+                raise TraceError(f"the module returns {[type(o).__name__ for o in outs]}; forward() must return "
+                                 "a tensor (or a tuple of tensors), one per spec output")
             chunks.append([o.detach().cpu().numpy().astype(np.float32) for o in outs])
     return [np.concatenate([c[j] for c in chunks], axis=0) for j in range(len(spec.outputs))]
 

@@ -198,6 +198,14 @@ def test_output_count_mismatch_is_a_spec_error(mlp, tmp_path):
     with pytest.raises(SpecError, match="returns 2 output"):
         export_bundle(TwoHeads(), mlp.spec, mlp.x, tmp_path / "m.edgebundle")
 
+    class Scalar(torch.nn.Module):
+        def forward(self, features):
+            return float(features.sum())
+
+    with pytest.raises(TraceError, match="must return"):
+        export_bundle(Scalar(), mlp.spec, mlp.x, tmp_path / "m.edgebundle")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.edgebundle.export-logs"]  # no bundle, no temporary
+
 
 def test_converter_crash_names_the_stage_and_keeps_its_log(mlp, tmp_path, monkeypatch):
     import onnx2tf
