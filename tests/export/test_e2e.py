@@ -93,9 +93,13 @@ def test_mlp_exports_from_the_command_line(mlp, tmp_path, capsys):
     (tmp_path / "spec.json").write_text(json.dumps(mlp.spec))
     np.savez(tmp_path / "calib.npz", features=mlp.x)
     out = tmp_path / "models" / "mlp.edgebundle"
+    from edge.bundle import generate_signing_key
+
+    generate_signing_key(tmp_path / "key.pem", tmp_path / "key.pub")
     rc = main(["export", "export.models.mlp:tiny_mlp", "--factory-kwargs", '{"hidden": 16}',
                "--weights", str(tmp_path / "w.safetensors"), "--spec", str(tmp_path / "spec.json"),
-               "--calibration", str(tmp_path / "calib.npz"), "--out", str(out), "--json"])
+               "--calibration", str(tmp_path / "calib.npz"), "--out", str(out), "--json",
+               "--sign", str(tmp_path / "key.pem")])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     summary = json.loads(captured.out)
@@ -103,6 +107,7 @@ def test_mlp_exports_from_the_command_line(mlp, tmp_path, capsys):
     assert [s["name"] for s in summary["stages"]] == ["onnx", "onnx_int8", "tflite", "edgetpu", "parity", "bundle"]
     assert "[tflite] done" in captured.err  # progress per stage on stderr
     manifest = check_bundle(out, mlp, mlp.x[-64:])
+    assert read_bundle(out, trusted_keys=[tmp_path / "key.pub"]).signed_by  # --sign produced a verifiable bundle
     prov = manifest["provenance"]
     assert prov["command"].startswith("edge export export.models.mlp:tiny_mlp") and prov["weights"]["sha256"]
     assert manifest["parity"]["evaluation"]["samples"] == 64  # the tail held back from calibration
