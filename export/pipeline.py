@@ -221,12 +221,17 @@ def export_bundle(
     options: ExportOptions | None = None,
     progress: Progress | None = None,
     provenance: Mapping[str, Any] | None = None,
+    evaluate: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None,
 ) -> ExportResult:
     """Export ``model`` (a module, or ``package.module:factory``) to a bundle at ``out``.
 
     ``calibration``/``evaluation``: a .npy/.npz/.parquet path, an array or a dict of arrays, in
     physical units and the user-facing layout. Without ``evaluation``, the tail ``eval_fraction`` of
-    the calibration samples is held back for parity. Raises :class:`SpecError`,
+    the calibration samples is held back for parity. ``evaluate``, when given, is called once the
+    parity gates pass with ``{artifact file: model}`` (every CPU artifact loaded through
+    ``edge.runtime`` from the provisional bundle, as the device loads it); the JSON-able dict it
+    returns (e.g. task metrics on a held-out test set) is stored as ``manifest["training"]["evaluation"]``.
+    Raises :class:`SpecError`,
     :class:`CalibrationError`, :class:`TraceError`, :class:`StageError` or :class:`ParityGateError`;
     in every case nothing is written at ``out``.
     """
@@ -258,7 +263,8 @@ def export_bundle(
     logdir = tmp / "logs"
     records: list[StageRecord] = []
     try:
-        result = _run(module, spec, calib, evalset, out, tmp, logdir, records, options, say, model, weights, provenance)
+        result = _run(module, spec, calib, evalset, out, tmp, logdir, records, options, say, model, weights, provenance,
+                      evaluate)
         if options.keep_logs is not None:
             _copy_logs(logdir, Path(options.keep_logs))
         return result
@@ -280,7 +286,8 @@ def _copy_logs(logdir: Path, dest: Path) -> None:
 
 def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Path, tmp: Path, logdir: Path,
          records: list[StageRecord], options: ExportOptions, say: Progress, model_ref: Any, weights: Any,
-         provenance: Mapping[str, Any] | None) -> ExportResult:
+         provenance: Mapping[str, Any] | None,
+         evaluate: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None) -> ExportResult:
     qp = options.quant_precision
     cal_user, cal_module = _to_model_side(spec, calib)
     ev_user, ev_module = _to_model_side(spec, evalset)
@@ -438,6 +445,10 @@ def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Pa
                     f"(features {v['features']})" for k, v in clipped.items())
                     + ": calibrate on data that covers the whole operating range.\n" + hint)
             raise ParityGateError(failures, hint)
+        if evaluate is not None:
+            training = dict(base.get("training") or {})
+            training["evaluation"] = json.loads(json.dumps(dict(evaluate(runners))))  # JSON-able, detached copy
+            base["training"] = training
 
     # ---- stage 6: probe, final bundle, read back, move into place -----------------------------
     with stage_log("bundle", logdir, records, say):

@@ -74,12 +74,14 @@ class MobileNetV2Regressor(nn.Module):
     """MobileNetV2 backbone with a regression head of ``n_outputs`` values.
 
     ``width_mult`` scales every width; ``settings`` lets small variants drop stages;
-    ``last_channels`` is the width of the final 1x1 conv before pooling.
+    ``last_channels`` is the width of the final 1x1 conv before pooling; ``zero_init_residual``
+    zeroes the last BatchNorm scale of every residual block (Goyal et al. 2017), without which the
+    leaning-angle regression sat for tens of thousands of frames predicting a constant.
     """
 
     def __init__(self, n_outputs: int = 1, width_mult: float = 1.0, in_channels: int = 3,
                  settings: Sequence[tuple[int, int, int, int]] = MOBILENET_V2_SETTINGS,
-                 last_channels: int = 1280, dropout_p: float = 0.2) -> None:
+                 last_channels: int = 1280, dropout_p: float = 0.2, zero_init_residual: bool = False) -> None:
         super().__init__()
         c = _make_divisible(32 * width_mult)
         features: list[nn.Module] = [_conv_bn_relu6(in_channels, c, 3, 2)]
@@ -99,6 +101,10 @@ class MobileNetV2Regressor(nn.Module):
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
+        if zero_init_residual:  # each residual block starts as the identity: a deep net trains from scratch
+            for m in self.modules():
+                if isinstance(m, InvertedResidual) and m.use_residual:
+                    nn.init.zeros_(m.block[-1].weight)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         x = self.features(image)
@@ -106,14 +112,15 @@ class MobileNetV2Regressor(nn.Module):
         return self.head(self.dropout(x))
 
 
-def mobilenet_v2_angle(input_size: int = 64, width_mult: float = 0.35, last_channels: int = 1280) -> MobileNetV2Regressor:
+def mobilenet_v2_angle(input_size: int = 64, width_mult: float = 0.35, last_channels: int = 1280,
+                       zero_init_residual: bool = False) -> MobileNetV2Regressor:
     """Leaning-angle CNN for 64/96/128 px camera frames: one output, the angle (rad, normalised).
 
     ``input_size`` is informational (the network is fully convolutional); it must be a multiple of 32.
     """
     if input_size % 32:
         raise ValueError(f"input_size must be a multiple of 32 (the network downsamples by 32), got {input_size}")
-    return MobileNetV2Regressor(1, width_mult=width_mult, last_channels=last_channels)
+    return MobileNetV2Regressor(1, width_mult=width_mult, last_channels=last_channels, zero_init_residual=zero_init_residual)
 
 
 def tiny_cnn(width_mult: float = 0.25, last_channels: int = 64) -> MobileNetV2Regressor:

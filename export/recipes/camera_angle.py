@@ -1,0 +1,576 @@
+"""Recipe: the camera leaning-angle estimator (seed 004), trained from scratch on virtual-camera frames.
+
+The robot's camera looks sideways, so a lean θ rotates its view by θ. Training frames come from
+:func:`hil_sim.devices.camera.render` at the camera's native 128×128 px (the default of
+:class:`~hil_sim.devices.camera.VirtualCamera` and :func:`edge.drivers.camera.open_camera`), at known
+leans in ±30°, over thousands of procedurally generated rooms, each frame with its own camera
+conditions (:meth:`Augment.random`: exposure, gamma, blur, motion blur, noise, vignetting), a small
+translation and zoom. Each frame then goes through the device's own preprocessing,
+:class:`edge.drivers.camera.Preprocessor` ``((size, size))`` with its defaults (area resize, no crop,
+``pixel / 255``, NHWC float32), so training and the device see the same pixels.
+
+The bundle:
+
+- input ``image``: ``(1, size, size, 3)`` NHWC float32, RGB in 0..1 (exactly what
+  ``Preprocessor((size, size))`` returns for a 128×128 RGB frame); the normalisation to the network's
+  units, ``(x - 0.5) / 0.25``, is inside the bundle.
+- output ``lean_rad``: ``(1, 1)`` the lean θ in rad, the plant's sign (positive leaning forward;
+  :meth:`hil_sim.plants.wip_robot.WipRobot.pose` ``angle_rad`` is what the virtual camera renders).
+
+Scene seeds: training ``[0, n)``, validation from 1 000 000, test from 2 000 000; seeds from
+3 000 000 (:data:`GUARD_SCENE_BASE`) are never used here and are left to the tests that guard the
+shipped bundles. Test metrics (MAE, σ and bias of the error, overall and per |θ| band) are measured
+on the test scenes through ``edge.runtime`` for every artifact and stored in the manifest's
+``training.evaluation``; the recipe's configuration and command line in ``provenance``.
+
+Example::
+
+    python -m export.recipes.camera_angle --size 64 --out models/camera_angle_64.edgebundle
+    python -m export.recipes.camera_angle --report models/camera_angle_64.edgebundle   # the table
+    python -m export.recipes.camera_angle --evaluate models/camera_angle_64.edgebundle # re-measure
+
+Deterministic: every random draw comes from ``--seed`` (numpy generators and ``torch.manual_seed``),
+with ``--threads`` fixed; the same command on the same library versions gives the same weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import shlex
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+CAMERA_PX = 128  # the native frame side the device camera delivers (VirtualCamera / open_camera default)
+TRAIN_SCENE_BASE = 0
+VAL_SCENE_BASE = 1_000_000
+TEST_SCENE_BASE = 2_000_000
+GUARD_SCENE_BASE = 3_000_000  # never used by the recipe: held out for the tests of the shipped bundles
+INPUT_MEAN = 0.5  # network units = (pixel/255 - mean) / std, inside the bundle
+INPUT_STD = 0.25
+LEAN_STD_RAD = 0.3  # the output normalisation: about the std of a lean uniform in ±30° (0.302 rad)
+BANDS_DEG: tuple[tuple[float, float], ...] = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, 30.0))
+ARTIFACTS = ("model.onnx", "model_int8.onnx", "model_fp32.tflite", "model_int8.tflite")
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Everything that decides the trained bundle. Angles in degrees, sizes in px."""
+
+    size: int = 64  # model input side (px); the camera frame is CAMERA_PX and is resized by the Preprocessor
+    width_mult: float = 0.35
+    last_channels: int = 1280
+    train_frames: int = 40_000
+    frames_per_scene: int = 8  # training frames rendered from one room before moving to the next
+    val_frames: int = 1_000
+    test_frames: int = 3_000
+    eval_frames_per_scene: int = 4
+    calibration_frames: int = 1_000  # drawn from the training frames
+    parity_frames: int = 300  # of the validation frames: the pipeline's parity gate set
+    epochs: int = 12
+    batch_size: int = 64
+    lr: float = 3e-3
+    weight_decay: float = 1e-4
+    loss_beta: float = 1.0  # smooth-L1 beta in normalised lean units (1 = 17°: quadratic over most errors)
+    bn_frames: int = 2048  # BatchNorm statistics recomputed over this many training frames after each epoch
+    max_lean_deg: float = 30.0
+    small_lean_deg: float = 10.0  # where the balancer lives: oversampled in training
+    small_lean_fraction: float = 0.25  # of training frames drawn uniform in ±small_lean_deg (else ±max_lean_deg)
+    augment_strength: float = 1.0
+    max_offset_px: float = 6.0  # translation of the scene before the rotation, native px
+    min_zoom: float = 0.95
+    max_zoom: float = 1.2
+    hflip: bool = True  # mirror half of each batch and negate its lean (a mirrored room is as plausible)
+    seed: int = 0
+    threads: int = 1  # on the shared 2-core machine two threads ran slower than one (OpenMP contention)
+
+    def __post_init__(self) -> None:
+        if self.size % 32:
+            raise ValueError(f"size must be a multiple of 32 (the network downsamples by 32), got {self.size}")
+        if not 0 < self.size <= CAMERA_PX:
+            raise ValueError(f"size must be in (0, {CAMERA_PX}] (frames are resized down from the camera's {CAMERA_PX} px)")
+        if self.train_frames < self.calibration_frames or self.val_frames < self.parity_frames:
+            raise ValueError("train_frames must be >= calibration_frames and val_frames >= parity_frames")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# --------------------------------------------------------------------------------------------------
+# Data: render at the native size, preprocess as the device does
+# --------------------------------------------------------------------------------------------------
+
+
+def device_preprocessor(size: int):
+    """The preprocessing the device applies to a camera frame before this model: the bundle's input."""
+    from edge.drivers.camera import Preprocessor
+
+    return Preprocessor((size, size))
+
+
+def to_model_input(frames_u8: np.ndarray) -> np.ndarray:
+    """uint8 frames (N, H, W, 3) as stored -> the Preprocessor's float32 output, bit for bit (it
+    copies the resized uint8 pixels to float32 and multiplies by float32(1/255))."""
+    return frames_u8.astype(np.float32) * np.float32(1.0 / 255.0)
+
+
+@dataclass
+class FrameSet:
+    """Preprocessed frames stored as uint8 (``to_model_input`` restores the float input exactly),
+    the lean of each (rad) and the room it shows."""
+
+    frames: np.ndarray  # (N, size, size, 3) uint8
+    lean_rad: np.ndarray  # (N,) float32
+    scene_seed: np.ndarray  # (N,) int64
+
+    def __len__(self) -> int:
+        return len(self.lean_rad)
+
+    def take(self, index) -> "FrameSet":
+        return FrameSet(self.frames[index], self.lean_rad[index], self.scene_seed[index])
+
+
+def render_frames(n: int, size: int, scene_base: int, frames_per_scene: int, rng: np.random.Generator, *,
+                  max_lean_deg: float = 30.0, small_lean_deg: float = 10.0, small_lean_fraction: float = 0.0,
+                  augment_strength: float = 1.0, max_offset_px: float = 6.0, zoom: tuple[float, float] = (0.95, 1.2),
+                  progress: Progress | None = None) -> FrameSet:
+    """``n`` frames from rooms ``scene_base, scene_base + 1, ...`` (``frames_per_scene`` each), leans
+    uniform in ±``max_lean_deg`` (a ``small_lean_fraction`` of them uniform in ±``small_lean_deg``),
+    each rendered at :data:`CAMERA_PX` with its own random camera conditions, then preprocessed by
+    :func:`device_preprocessor`."""
+    from hil_sim.devices.camera import Augment, render
+
+    pre = device_preprocessor(size)
+    frames = np.empty((n, size, size, 3), np.uint8)
+    small = rng.random(n) < small_lean_fraction
+    lean_deg = np.where(small, rng.uniform(-small_lean_deg, small_lean_deg, n), rng.uniform(-max_lean_deg, max_lean_deg, n))
+    lean_rad = np.radians(lean_deg).astype(np.float32)
+    scenes = scene_base + np.arange(n) // frames_per_scene
+    t0 = time.perf_counter()
+    for i in range(n):
+        aug = Augment.random(rng, augment_strength)
+        offset = tuple(float(v) for v in rng.uniform(-max_offset_px, max_offset_px, 2))
+        image = render(float(lean_rad[i]), CAMERA_PX, scene_seed=int(scenes[i]), augment=aug, offset_px=offset,
+                       zoom=float(rng.uniform(*zoom)))
+        x = pre(image)[0]
+        frames[i] = np.rint(x * 255.0).astype(np.uint8)
+        if i == 0 and not np.array_equal(to_model_input(frames[:1])[0], x):  # the uint8 store must be lossless
+            raise AssertionError("stored frame does not reproduce the Preprocessor output exactly")
+        if progress and (i + 1) % 5000 == 0:
+            progress(f"[data] {i + 1}/{n} frames ({time.perf_counter() - t0:.0f} s)")
+    return FrameSet(frames, lean_rad, scenes.astype(np.int64))
+
+
+def _data_key(recipe: Recipe, what: str) -> str:
+    fields = {k: v for k, v in recipe.to_dict().items() if k not in ("epochs", "batch_size", "lr", "weight_decay", "hflip", "loss_beta", "bn_frames",
+                                                                       "threads", "width_mult", "last_channels",
+                                                                       "calibration_frames", "parity_frames")}
+    return hashlib.sha256(json.dumps({"what": what, "v": 1, **fields}, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def make_datasets(recipe: Recipe, cache_dir: str | Path | None = None, progress: Progress | None = None) -> dict[str, FrameSet]:
+    """Training, validation and test frames for ``recipe`` (rendered, or read from ``cache_dir``,
+    keyed by a hash of everything that decides them). Test and validation leans are uniform in ±30°."""
+    say = progress or (lambda _m: None)
+    r = recipe
+    plans = {
+        "train": dict(n=r.train_frames, scene_base=TRAIN_SCENE_BASE, frames_per_scene=r.frames_per_scene,
+                      small_lean_fraction=r.small_lean_fraction, stream=1),
+        "val": dict(n=r.val_frames, scene_base=VAL_SCENE_BASE, frames_per_scene=r.eval_frames_per_scene,
+                    small_lean_fraction=0.0, stream=2),
+        "test": dict(n=r.test_frames, scene_base=TEST_SCENE_BASE, frames_per_scene=r.eval_frames_per_scene,
+                     small_lean_fraction=0.0, stream=3),
+    }
+    out: dict[str, FrameSet] = {}
+    for name, plan in plans.items():
+        path = Path(cache_dir) / f"camera_angle_{r.size}px_{name}_{_data_key(r, name)}.npz" if cache_dir else None
+        if path is not None and path.exists():
+            with np.load(path, allow_pickle=False) as z:
+                out[name] = FrameSet(z["frames"], z["lean_rad"], z["scene_seed"])
+            say(f"[data] {name}: {len(out[name])} frames from {path}")
+            continue
+        t0 = time.perf_counter()
+        rng = np.random.default_rng([r.seed, plan.pop("stream")])
+        out[name] = render_frames(plan.pop("n"), r.size, rng=rng, max_lean_deg=r.max_lean_deg, small_lean_deg=r.small_lean_deg,
+                                  augment_strength=r.augment_strength, max_offset_px=r.max_offset_px,
+                                  zoom=(r.min_zoom, r.max_zoom), progress=say, **plan)
+        say(f"[data] {name}: rendered {len(out[name])} frames in {time.perf_counter() - t0:.0f} s")
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(tmp, frames=out[name].frames, lean_rad=out[name].lean_rad, scene_seed=out[name].scene_seed)
+            tmp.replace(path)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------------------
+
+
+def _stats(err_deg: np.ndarray) -> dict[str, float]:
+    if err_deg.size == 0:
+        return {"n": 0}
+    return {
+        "n": int(err_deg.size),
+        "mae_deg": float(np.mean(np.abs(err_deg))),
+        "sigma_deg": float(np.std(err_deg)),
+        "bias_deg": float(np.mean(err_deg)),
+        "p95_abs_deg": float(np.percentile(np.abs(err_deg), 95)),
+        "max_abs_deg": float(np.max(np.abs(err_deg))),
+    }
+
+
+def angle_metrics(pred_rad: np.ndarray, true_rad: np.ndarray) -> dict[str, Any]:
+    """MAE, σ (std of the signed error) and bias (mean error) in degrees, overall and per |θ| band."""
+    pred = np.degrees(np.asarray(pred_rad, np.float64).reshape(-1))
+    true = np.degrees(np.asarray(true_rad, np.float64).reshape(-1))
+    err = pred - true
+    out: dict[str, Any] = {"overall": _stats(err), "bands": {}}
+    for lo, hi in BANDS_DEG:
+        inside = (np.abs(true) >= lo) & ((np.abs(true) < hi) if hi < BANDS_DEG[-1][1] else (np.abs(true) <= hi))
+        out["bands"][f"{lo:g}-{hi:g}"] = _stats(err[inside])
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------
+
+
+def build_module(recipe: Recipe):
+    from export.models.cnn import mobilenet_v2_angle
+
+    return mobilenet_v2_angle(**factory_kwargs(recipe))
+
+
+def factory_kwargs(recipe: Recipe) -> dict[str, Any]:
+    return {"input_size": recipe.size, "width_mult": recipe.width_mult, "last_channels": recipe.last_channels,
+            "zero_init_residual": True}
+
+
+def _network_input(torch, frames_u8: np.ndarray):
+    """uint8 NHWC frames -> normalised NCHW float tensor, the module's input (as the bundle computes it)."""
+    x = torch.from_numpy(to_model_input(frames_u8))
+    x = (x - INPUT_MEAN) / INPUT_STD
+    return x.permute(0, 3, 1, 2).contiguous()
+
+
+def predict_torch(module, frames_u8: np.ndarray, batch: int = 256) -> np.ndarray:
+    """The trained module's lean (rad) for stored frames."""
+    import torch
+
+    module.eval()
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(frames_u8), batch):
+            x = _network_input(torch, frames_u8[s:s + batch]).contiguous(memory_format=torch.channels_last)
+            out.append(module(x).numpy()[:, 0] * LEAN_STD_RAD)
+    return np.concatenate(out).astype(np.float32)
+
+
+def recompute_batchnorm(module, frames_u8: np.ndarray, batch: int = 128) -> None:
+    """Replace every BatchNorm's running statistics by their average over ``frames_u8`` under the
+    current weights. The running averages lag weights that change fast; across the network's 50
+    BatchNorms the lag compounds, and in eval mode (and so in the export, which folds them) the
+    activations shrank to a constant output early in training."""
+    import torch
+    from torch import nn
+
+    norms = [m for m in module.modules() if isinstance(m, nn.BatchNorm2d)]
+    saved = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average over the batches below
+    module.train()
+    with torch.no_grad():
+        for s in range(0, len(frames_u8), batch):
+            module(_network_input(torch, frames_u8[s:s + batch]).contiguous(memory_format=torch.channels_last))
+    for m, momentum in zip(norms, saved):
+        m.momentum = momentum
+
+
+def train(recipe: Recipe, train_set: FrameSet, val_set: FrameSet, progress: Progress | None = None):
+    """Train the CNN from scratch: AdamW, one-cycle learning rate, smooth-L1 on the normalised lean,
+    mirrored half-batches, residual blocks starting as the identity; after each epoch the BatchNorm
+    statistics are recomputed (:func:`recompute_batchnorm`) and the weights of the epoch with the
+    lowest validation MAE are kept. Returns (module, history)."""
+    import torch
+    import torch.nn.functional as F
+
+    say = progress or (lambda _m: None)
+    torch.set_num_threads(recipe.threads)
+    torch.manual_seed(recipe.seed)
+    rng = np.random.default_rng([recipe.seed, 10])
+    # channels_last: PyTorch's CPU depthwise convolutions run about twice as fast in that memory
+    # format; the weights (and so the export) are the same.
+    module = build_module(recipe).to(memory_format=torch.channels_last)
+    steps_per_epoch = math.ceil(len(train_set) / recipe.batch_size)
+    opt = torch.optim.AdamW(module.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=recipe.lr, total_steps=recipe.epochs * steps_per_epoch,
+                                                pct_start=0.15, div_factor=20.0, final_div_factor=200.0)
+    y_all = torch.from_numpy(train_set.lean_rad / LEAN_STD_RAD)
+    history: dict[str, list] = {"epoch": [], "train_loss": [], "val_mae_deg": [], "seconds": []}
+    best = (math.inf, None, -1)
+    t_start = time.perf_counter()
+    for epoch in range(recipe.epochs):
+        t0 = time.perf_counter()
+        module.train()
+        order = rng.permutation(len(train_set))
+        total, count = 0.0, 0
+        for s in range(0, len(order), recipe.batch_size):
+            idx = np.sort(order[s:s + recipe.batch_size])
+            x = _network_input(torch, train_set.frames[idx])
+            y = y_all[idx].unsqueeze(1).clone()
+            if recipe.hflip:
+                flip = torch.from_numpy(rng.random(len(idx)) < 0.5)
+                x[flip] = torch.flip(x[flip], dims=[3])
+                y[flip] = -y[flip]
+            x = x.contiguous(memory_format=torch.channels_last)
+            loss = F.smooth_l1_loss(module(x), y, beta=recipe.loss_beta)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss.detach()) * len(idx)
+            count += len(idx)
+        bn_pick = rng.choice(len(train_set), min(recipe.bn_frames, len(train_set)), replace=False)
+        recompute_batchnorm(module, train_set.frames[np.sort(bn_pick)])
+        val_mae = float(np.degrees(np.mean(np.abs(predict_torch(module, val_set.frames) - val_set.lean_rad))))
+        history["epoch"].append(epoch + 1)
+        history["train_loss"].append(total / count)
+        history["val_mae_deg"].append(val_mae)
+        history["seconds"].append(round(time.perf_counter() - t0, 1))
+        if val_mae < best[0]:
+            best = (val_mae, {k: v.detach().clone() for k, v in module.state_dict().items()}, epoch + 1)
+        say(f"[train] epoch {epoch + 1}/{recipe.epochs}: loss {total / count:.4f}, val MAE {val_mae:.3f}° "
+            f"({time.perf_counter() - t0:.0f} s)")
+    module.load_state_dict(best[1])
+    module = module.to(memory_format=torch.contiguous_format).eval()
+    history["best_epoch"] = best[2]
+    history["best_val_mae_deg"] = best[0]
+    history["train_seconds"] = round(time.perf_counter() - t_start, 1)
+    return module, history
+
+
+# --------------------------------------------------------------------------------------------------
+# Export
+# --------------------------------------------------------------------------------------------------
+
+
+def spec_for(recipe: Recipe, training: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    s = recipe.size
+    spec: dict[str, Any] = {
+        "model": {"name": f"camera_angle_{s}", "version": "1.0.0", "task": "regression",
+                  "description": f"Leaning angle of the two-wheeled robot from one side-camera frame (MobileNetV2-style "
+                                 f"CNN, width {recipe.width_mult:g}, {s}x{s} px), trained from scratch on virtual-camera "
+                                 f"frames at known leans in ±{recipe.max_lean_deg:g}° (seed 004)."},
+        "rate_hz": 100,
+        "inputs": [{"name": "image", "shape": [1, s, s, 3], "layout": "NHWC", "feature_names": ["r", "g", "b"],
+                    "units": ["1"],
+                    "description": f"RGB camera frame ({CAMERA_PX}x{CAMERA_PX} native) through "
+                                   f"edge.drivers.camera.Preprocessor(({s}, {s})) with its defaults: area resize, "
+                                   "no crop, pixel/255 in 0..1, NHWC float32",
+                    "normalisation": {"kind": "standard", "mean": [INPUT_MEAN] * 3, "std": [INPUT_STD] * 3}}],
+        "outputs": [{"name": "lean_rad", "shape": [1, 1], "feature_names": ["lean_rad"], "units": ["rad"],
+                     "description": "lean θ from upright, rad, positive leaning forward (the plant's θ; the camera view "
+                                    "turns clockwise by θ)",
+                     "normalisation": {"kind": "standard", "mean": [0.0], "std": [LEAN_STD_RAD]}}],
+    }
+    if training is not None:
+        spec["training"] = dict(training)
+    return spec
+
+
+def recorded_command(args: Sequence[str]) -> str:
+    return shlex.join(["python", "-m", "export.recipes.camera_angle", *args])
+
+
+def evaluate_models(models: Mapping[str, Any], test: FrameSet, progress: Progress | None = None) -> dict[str, Any]:
+    """Per artifact: :func:`angle_metrics` of its lean on ``test``, each frame fed as the device feeds it."""
+    say = progress or (lambda _m: None)
+    x = to_model_input(test.frames)
+    out: dict[str, Any] = {}
+    for file, model in models.items():
+        t0 = time.perf_counter()
+        pred = np.array([float(np.asarray(model(x[i:i + 1])).reshape(-1)[0]) for i in range(len(x))], np.float32)
+        out[file] = angle_metrics(pred, test.lean_rad)
+        say(f"[eval] {file}: MAE {out[file]['overall']['mae_deg']:.3f}° over {len(x)} test frames "
+            f"({time.perf_counter() - t0:.0f} s)")
+    return out
+
+
+def build(recipe: Recipe, out: str | Path, *, cache_dir: str | Path | None = None, command: str | None = None,
+          progress: Progress | None = None, edgetpu: str = "auto"):
+    """Render, train, export to ``out`` and measure on the test scenes. Returns the ExportResult."""
+    from safetensors.torch import save_file
+
+    from export import ExportOptions, export_bundle
+
+    say = progress or (lambda _m: None)
+    t0 = time.perf_counter()
+    data = make_datasets(recipe, cache_dir, say)
+    data_seconds = time.perf_counter() - t0
+    module, history = train(recipe, data["train"], data["val"], say)
+    torch_test = angle_metrics(predict_torch(module, data["test"].frames), data["test"].lean_rad)
+    say(f"[train] torch FP32 test MAE {torch_test['overall']['mae_deg']:.3f}°")
+
+    pick = np.linspace(0, len(data["train"]) - 1, recipe.calibration_frames).round().astype(int)
+    calibration = to_model_input(data["train"].frames[pick])
+    parity = to_model_input(data["val"].frames[: recipe.parity_frames])
+    training = {
+        "recipe": recipe.to_dict(),
+        "data": {
+            "renderer": "hil_sim.devices.camera.render at the camera's native size, then the device Preprocessor",
+            "camera_px": CAMERA_PX,
+            "train": {"frames": len(data["train"]), "scene_seeds": [TRAIN_SCENE_BASE, int(data["train"].scene_seed.max()) + 1]},
+            "validation": {"frames": len(data["val"]), "scene_seeds": [VAL_SCENE_BASE, int(data["val"].scene_seed.max()) + 1]},
+            "test": {"frames": len(data["test"]), "scene_seeds": [TEST_SCENE_BASE, int(data["test"].scene_seed.max()) + 1],
+                     "lean": f"uniform in ±{recipe.max_lean_deg:g}°"},
+            "never_used_scene_seeds_from": GUARD_SCENE_BASE,
+            "render_seconds": round(data_seconds, 1),
+        },
+        "history": history,
+        "torch_fp32_test": torch_test,
+        "metrics_note": "errors in degrees on the test scenes: mae = mean |error|, sigma = std of the signed error, "
+                        "bias = mean signed error (prediction - truth); bands by |true lean|",
+    }
+    with tempfile.TemporaryDirectory(prefix="camera_angle_") as tmp:
+        weights = Path(tmp) / f"camera_angle_{recipe.size}.safetensors"
+        save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(weights))
+        result = export_bundle(
+            "export.models.cnn:mobilenet_v2_angle", spec_for(recipe, training), {"image": calibration}, out,
+            weights=weights, factory_kwargs=factory_kwargs(recipe), evaluation={"image": parity},
+            options=ExportOptions(edgetpu=edgetpu), progress=say,
+            provenance={"command": command or recorded_command(["--size", str(recipe.size), "--out", str(out)]),
+                        "recipe": "export.recipes.camera_angle"},
+            evaluate=lambda models: evaluate_models(models, data["test"], say),
+        )
+    return result
+
+
+# --------------------------------------------------------------------------------------------------
+# Reports
+# --------------------------------------------------------------------------------------------------
+
+
+def table_rows(manifest: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Rows (size, precision, band, n, mae, sigma, bias) from a bundle manifest's stored test metrics:
+    FP32 = the FP32 TFLite artifact, INT8 = the INT8 TFLite artifact (the device's)."""
+    ev = manifest["training"]["evaluation"]
+    size = manifest["inputs"][0]["shape"][1]
+    rows = []
+    for precision, file in (("FP32", "model_fp32.tflite"), ("INT8", "model_int8.tflite")):
+        m = ev[file]
+        for band, s in [("all", m["overall"])] + [(f"{k}°", v) for k, v in m["bands"].items()]:
+            rows.append({"size": size, "precision": precision, "band": band, **s})
+    return rows
+
+
+def format_table(manifests: Sequence[Mapping[str, Any]]) -> str:
+    """A markdown table of MAE / σ / bias per |θ| band, FP32 and INT8, for each bundle."""
+    bands = ["all"] + [f"{lo:g}-{hi:g}°" for lo, hi in BANDS_DEG]
+    head = "| model | precision | " + " | ".join(f"{b} MAE / σ / bias" for b in bands) + " |"
+    lines = [head, "|" + "---|" * (2 + len(bands))]
+    for manifest in manifests:
+        rows = table_rows(manifest)
+        for precision in ("FP32", "INT8"):
+            cells = []
+            for b in bands:
+                r = next(r for r in rows if r["precision"] == precision and r["band"] == b)
+                cells.append(f"{r['mae_deg']:.2f} / {r['sigma_deg']:.2f} / {r['bias_deg']:+.2f}")
+            lines.append(f"| {manifest['model']['name']} | {precision} | " + " | ".join(cells) + " |")
+    n = manifests[0]["training"]["evaluation"]["model_int8.tflite"]["overall"]["n"] if manifests else 0
+    lines.append("")
+    lines.append(f"Degrees, on {n} frames of held-out test rooms per model (leans uniform in ±30°); "
+                 "σ = std of the signed error, bias = mean (prediction − truth).")
+    return "\n".join(lines)
+
+
+def evaluate_bundle(path: str | Path, frames: int = 1000, scene_base: int = GUARD_SCENE_BASE, seed: int = 7,
+                    frames_per_scene: int = 4, progress: Progress | None = None) -> dict[str, Any]:
+    """Re-measure a bundle on freshly rendered rooms (from ``scene_base``; default: the guard seeds the
+    recipe never uses), every CPU artifact through ``edge.runtime.load``."""
+    import edge.runtime
+    from edge.bundle import read_bundle
+
+    manifest = read_bundle(path).manifest.raw
+    size = manifest["inputs"][0]["shape"][1]
+    test = render_frames(frames, size, scene_base, frames_per_scene, np.random.default_rng(seed))
+    models = {f: edge.runtime.load(path, artifact=f, num_threads=1) for f in ARTIFACTS}
+    return evaluate_models(models, test, progress)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(prog="python -m export.recipes.camera_angle", description=__doc__.split("\n\n")[0])
+    defaults = Recipe()
+    p.add_argument("--size", type=int, default=defaults.size, help="model input side, px (64 or 96)")
+    p.add_argument("--out", help="bundle to write (.edgebundle)")
+    for field in dataclasses.fields(Recipe):
+        if field.name == "size":
+            continue
+        flag = "--" + field.name.replace("_", "-")
+        if field.type in ("bool", bool):
+            p.add_argument(flag, type=lambda v: v.lower() in ("1", "true", "yes"), default=field.default, metavar="BOOL")
+        else:
+            p.add_argument(flag, type=type(field.default), default=field.default)
+    p.add_argument("--cache", help="directory to keep the rendered frames in (outside the repo), reused when the data "
+                                   "settings match")
+    p.add_argument("--no-edgetpu", action="store_true", help="do not run edgetpu_compiler even if it is on PATH")
+    p.add_argument("--report", nargs="+", metavar="BUNDLE", help="print the test-metric table stored in these bundles")
+    p.add_argument("--evaluate", nargs="+", metavar="BUNDLE", help="re-measure these bundles on fresh rooms (guard seeds)")
+    p.add_argument("--eval-frames", type=int, default=1000, help="frames for --evaluate")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+
+    def say(message: str) -> None:
+        if not args.quiet:
+            print(message, file=sys.stderr, flush=True)
+
+    if args.report:
+        from edge.bundle import read_bundle
+
+        print(format_table([read_bundle(b).manifest.raw for b in args.report]))
+        return 0
+    if args.evaluate:
+        results = {}
+        for b in args.evaluate:
+            results[b] = evaluate_bundle(b, args.eval_frames, progress=say)
+        print(json.dumps(results, indent=1))
+        return 0
+    if not args.out:
+        p.error("--out is required to build a bundle")
+    recipe = Recipe(**{f.name: getattr(args, f.name) for f in dataclasses.fields(Recipe)})
+    # Recorded command: the flags that differ from the defaults, so it rebuilds the same bundle
+    # (--cache, --quiet and --json do not change the bundle).
+    parts = ["--size", str(recipe.size), "--out", args.out]
+    for f in dataclasses.fields(Recipe):
+        if f.name != "size" and getattr(recipe, f.name) != f.default:
+            parts += ["--" + f.name.replace("_", "-"), str(getattr(recipe, f.name))]
+    if args.no_edgetpu:
+        parts.append("--no-edgetpu")
+    result = build(recipe, args.out, cache_dir=args.cache, command=recorded_command(parts), progress=say,
+                   edgetpu="off" if args.no_edgetpu else "auto")
+    say(format_table([result.manifest]))
+    if args.json:
+        summary = result.summary()
+        summary["evaluation"] = result.manifest["training"]["evaluation"]
+        print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
