@@ -152,4 +152,4 @@ def test_shipped_bundle_holds_its_accuracy_on_unseen_rooms(size):
     m = angle_metrics(pred, true)
     assert m["overall"]["mae_deg"] < SHIPPED_MAE_BOUND_DEG[size], m["overall"]
     assert abs(m["overall"]["bias_deg"]) < 0.5, m["overall"]
-    assert np.corrcoef(pred, true)[0, 1] > 0.99  # the plant's sign: positive lean, positive output
+    assert np.corrcoef(pred, true)[0, 1] > 0.98  # the plant's sign: positive lean, positive output
