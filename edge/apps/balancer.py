@@ -67,6 +67,7 @@ __all__ = [
     "BalancerDevices",
     "open_control_devices",
     "preprocessor_for",
+    "camera_size_for",
     "AngleEstimate",
     "InferenceRole",
     "BalanceController",
@@ -112,8 +113,8 @@ class BalanceGains:
     angle_ki_v_per_rad_s: float = 0.0
     angle_kd_v_s_per_rad: float = 3.5
     derivative_cutoff_hz: float = 6.0
-    speed_kp_rad_per_mps: float = 0.54
-    speed_ki_rad_per_m: float = 0.083
+    speed_kp_rad_per_mps: float = 0.8
+    speed_ki_rad_per_m: float = 0.3
     max_lean_setpoint_rad: float = math.radians(8.0)
     speed_cutoff_hz: float = 5.0
 
@@ -283,9 +284,11 @@ def open_control_devices(config: BalancerConfig, *, pin_factory: Any = None, bus
 def preprocessor_for(model: Any) -> Any:
     """A :class:`~edge.drivers.camera.Preprocessor` producing what ``model``'s image input takes.
 
-    The input must be one NHWC image ``(1, H, W, C)``, C = 3 (RGB) or 1 (gray). Pixels are handed over
-    in the bundle's physical units: 0..255 when the manifest normalises the input itself (its
-    normalisation then folds into the INT8 quantisation), 0..1 when it has none.
+    The input must be one NHWC image ``(1, H, W, C)``, C = 3 (RGB) or 1 (gray): the whole frame is
+    area-resized to W×H (no crop) and handed over in the input's physical units, pixel/255 in 0..1
+    (unit ``"1"``, the export recipe's contract) or 0..255 when the manifest's unit says so
+    (``"0..255"``, ``"px"``, ``"pixel"``, ``"uint8"``). Any normalisation the manifest states happens
+    inside the model call (folded into the INT8 quantisation).
     """
     from edge.drivers.camera import Preprocessor
 
@@ -295,10 +298,21 @@ def preprocessor_for(model: Any) -> Any:
     if len(shape) != 4 or layout != "NHWC" or shape[0] != 1 or shape[3] not in (1, 3):
         raise EdgeValueError(
             f"the balancer needs a model whose input is one NHWC image (1, H, W, 1 or 3); "
-            f"{getattr(model, 'path', 'the model')} takes {spec.name!r} of shape {list(shape)} layout {layout}"
+            f"{getattr(model, 'source', 'the model')} takes {spec.name!r} of shape {list(shape)} layout {layout}"
         )
-    std = 1.0 if spec.normalisation is not None else 255.0
-    return Preprocessor((shape[2], shape[1]), crop="center", gray=shape[3] == 1, layout="nhwc", mean=0.0, std=std)
+    unit = (spec.units[0] if spec.units else "1").strip().lower()
+    std = 1.0 if unit in ("0..255", "px", "pixel", "pixels", "uint8") else 255.0
+    return Preprocessor((shape[2], shape[1]), crop=None, gray=shape[3] == 1, layout="nhwc", mean=0.0, std=std)
+
+
+def camera_size_for(model: Any, default_px: int = 128) -> int:
+    """The camera frame size the model was trained on (the bundle's ``training.data.camera_px``,
+    recorded by the export recipe), else ``default_px``: capture at that size, then preprocess."""
+    raw = getattr(getattr(model, "manifest", None), "raw", None) or {}
+    try:
+        return int(raw["training"]["data"]["camera_px"])
+    except (KeyError, TypeError, ValueError):
+        return int(default_px)
 
 
 def _angle_output_scale(model: Any) -> float:

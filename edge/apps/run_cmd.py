@@ -82,7 +82,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sim.add_argument("--freeze", type=_span, action="append", default=[], metavar="T:DUR", help="freeze the camera at T s for DUR s")
     sim.add_argument("--kill-inference-at", type=float, default=None, metavar="T", help="stop the inference role at T s")
     sim.add_argument("--camera-noise", type=float, default=2.0, help="camera sensor noise std, 0..255 units (default 2)")
-    sim.add_argument("--scene", type=int, default=0, help="scene seed of the virtual room (default 0)")
+    sim.add_argument("--scene", type=int, default=3_000_000,
+                     help="scene seed of the virtual room (default 3000000: a room the shipped CNN never saw)")
     sim.add_argument("--plot", default="balancer_sim.png", metavar="PNG", help="where to write the plot (default balancer_sim.png; '' for none)")
     sim.add_argument("--json", default=None, metavar="PATH", help="write every figure of the report as JSON")
     sim.add_argument("--progress-every", type=float, default=2.0, metavar="S", help="a progress line every S simulated seconds (0: none)")

@@ -61,6 +61,7 @@ from edge.apps.balancer import (
     ControlRole,
     InferenceRole,
     Telemetry,
+    camera_size_for,
     default_bundle_path,
     format_latency_table,
     latency_budget,
@@ -76,6 +77,10 @@ from hil_sim.plants.wip_robot import WipRobot, WipRobotParams
 __all__ = ["Push", "BalancerRig", "BalancerRun", "run_realtime", "motor_stop_time"]
 
 _PLANT_PERIOD_S = 0.001
+
+#: The default room: the first scene seed the shipped CNN never saw in training, validation or test
+#: (the export recipe records ``never_used_scene_seeds_from`` = 3 000 000 in the bundle).
+UNSEEN_SCENE = 3_000_000
 
 
 @dataclass(frozen=True)
@@ -197,7 +202,7 @@ class BalancerRig:
         theta0_rad: float = math.radians(2.0),
         inference_latency_s: float | str = "frame",
         camera_size_px: int | None = None,
-        scene_seed: int = 0,
+        scene_seed: int = UNSEEN_SCENE,
         camera_noise_std: float = 2.0,
         camera_seed: int = 0,
         faults: FaultSchedule | None = None,
@@ -258,7 +263,7 @@ class BalancerRig:
 
         cfg = self.config
         self.model = model if model is not None else _load_model(bundle, backend, precision)
-        size = camera_size_px if camera_size_px is not None else int(self.model.inputs[0].shape[1])
+        size = camera_size_px if camera_size_px is not None else camera_size_for(self.model)
         vcam = VirtualCamera(self.plant.robot.pose, self.clock, size=size, fps=1.0 / cfg.frame_period_s,
                              scene_seed=scene_seed, noise_std=noise_std, seed=seed, faults=self.faults, name="camera")
         self.camera = Camera(vcam, period_s=cfg.frame_period_s, clock=self.clock)
@@ -477,7 +482,7 @@ class BalancerRun:
         est = m["estimator"]
         model = getattr(rig, "model", None)
         sel = getattr(model, "selection", None)
-        what = est + (f" ({sel.backend} {sel.precision or ''} {Path(model.path).name})" if sel is not None else "")
+        what = est + (f" ({sel.backend} {sel.precision or ''} {Path(model.source).name})" if sel is not None else "")
         speed = m["duration_s"] / m["wall_s"] if m["wall_s"] > 0 else math.nan
         lines = [
             f"balancer, {self.mode}, estimator {what}",
@@ -626,8 +631,8 @@ def run_realtime(
     precision: str | None = None,
     duration_s: float = 5.0,
     theta0_rad: float = math.radians(1.0),
-    camera_size_px: int = 64,
-    scene_seed: int = 0,
+    camera_size_px: int = 128,
+    scene_seed: int = UNSEEN_SCENE,
     camera_noise_std: float = 2.0,
     pushes: Sequence[Push] = (),
     kill_inference_at_s: float | None = None,
@@ -649,13 +654,13 @@ def run_realtime(
     cfg = config if config is not None else BalancerConfig()
     if cfg.estimator == "imu":
         raise EdgeValueError("the real-time two-process mode runs the camera pipeline; use estimator 'camera' or 'fusion'")
-    model_path = Path(bundle) if bundle is not None else default_bundle_path(camera_size_px)
+    model_path = Path(bundle) if bundle is not None else default_bundle_path(64)
     if not model_path.exists():
         raise InitialisationError(f"no camera-angle bundle at {model_path}; pass bundle=PATH")
     epoch = time.monotonic()
     clock = RealTimeClock(epoch_s=epoch, spin_s=0.0)
     pose = SlotWriter(POSE_FIELDS, clock=clock, label="pose")
-    plant = proc = reader = None
+    plant = proc = reader = run = None
     slot_name = f"edge_angle_{os.getpid()}_{secrets.token_hex(3)}"
     try:
         pose.write_values((theta0_rad,))               # what the camera sees until the plant runs
@@ -739,6 +744,8 @@ def run_realtime(
             proc.join(10.0)
             if proc.exitcode not in (0, None):
                 _reclaim_slot(slot_name)
+            if run is not None:
+                run.extra["inference_exit_code"] = proc.exitcode
         if plant is not None:
             plant.close()
         pose.close()

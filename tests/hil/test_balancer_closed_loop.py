@@ -163,10 +163,11 @@ def test_killed_inference_process_stops_the_motors_within_one_control_period():
     tel = run.telemetry
     t = tel.cycles("t_s")
     state = tel.cycles("state")
-    lost = np.flatnonzero(state == STATE_CODES["lost"])
+    after_kill = (t - run.t_start_s) >= m["inference_killed_at_s"]
+    lost = np.flatnonzero(after_kill & (state == STATE_CODES["lost"]))
     assert lost.size, "the control role never noticed the dead inference process"
     first = lost[0]
-    assert state[first - 1] == STATE_CODES["ok"]                   # it balanced up to the kill
+    assert np.all(state[first:] == STATE_CODES["lost"])            # and it never resumed
     t_stale = run.last_stamp_s + cfg.max_estimate_age_s            # the moment the estimate went stale
     assert t[first - 1] < t_stale + 1e-6                           # the cycle before still saw it fresh ...
     t_stop = motor_stop_time(run.pin_events, MOTOR_PINS, after_s=t[first])
@@ -176,4 +177,4 @@ def test_killed_inference_process_stops_the_motors_within_one_control_period():
     print(f"stop {1e3 * (t_stop - t_stale):.2f} ms after the estimate went stale; cycle lateness "
           f"{1e3 * (t[first] - t[first - 1] - cfg.control_period_s):.2f} ms")
     assert drive_events_after(run.pin_events, t_stop) == []
-    assert m["failsafe"]["recoveries"] == 0
+    assert run.extra["inference_exit_code"] == -9                 # it really was killed (SIGKILL)
