@@ -19,7 +19,9 @@ Failsafe (:class:`~edge.control.failsafe.Failsafe` plus a tilt latch): an estima
 ``max_estimate_age_s``, a non-finite one, or none yet → motors off in that same cycle, so within one
 control period of the age crossing the limit; fresh data resumes control with the PIDs reset. A
 tilt estimate beyond ``tilt_limit_rad`` means the robot fell: motors off and *latched*, whatever the
-estimate does next, until :meth:`ControlRole.rearm` (an explicit reset). "Off" is ``safe_stop``:
+estimate does next, until :meth:`ControlRole.rearm` (an explicit reset). So does an estimate lost for
+longer than ``max_blind_s``: unpowered for that long the robot cannot be assumed upright, and a camera
+CNN looking at the floor need not read beyond the tilt limit (it was trained on leans within ±30°). "Off" is ``safe_stop``:
 ``"brake"`` (default: ENA high, IN1 = IN2 = low, terminals shorted, so the wheels resist turning and a
 falling robot does not roll away) or ``"coast"`` (ENA low, open circuit). Closing always coasts.
 
@@ -45,6 +47,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import os
 import time
@@ -92,6 +95,7 @@ SLOT_FIELDS = ("angle_rad", "frame_seq", "capture_wait_s", "preprocess_s", "infe
 STATE_CODES = {"waiting": 0, "ok": 1, "lost": 2, "fallen": 3}
 
 _perf = time.perf_counter
+log = logging.getLogger("edge.apps.balancer")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -146,7 +150,8 @@ class BalancerConfig:
     frame_period_s: float = 0.01
     max_estimate_age_s: float = 0.035
     fusion_max_camera_age_s: float = 0.25
-    tilt_limit_rad: float = math.radians(30.0)
+    tilt_limit_rad: float = math.radians(20.0)
+    max_blind_s: float = 0.3
     safe_stop: str = "brake"
     supply_v: float = 11.1              # 3S LiPo, nominal
     bridge_drop_v: float = 1.4          # L298N saturation drop
@@ -170,7 +175,7 @@ class BalancerConfig:
         if self.safe_stop not in ("brake", "coast"):
             raise EdgeValueError(f"safe_stop must be 'brake' or 'coast', got {self.safe_stop!r}")
         for name in ("control_period_s", "frame_period_s", "max_estimate_age_s", "fusion_max_camera_age_s",
-                     "tilt_limit_rad", "supply_v", "wheel_radius_m", "complementary_tau_s"):
+                     "tilt_limit_rad", "max_blind_s", "supply_v", "wheel_radius_m", "complementary_tau_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise EdgeValueError(f"BalancerConfig.{name} must be a finite number > 0, got {value!r}")
@@ -559,6 +564,8 @@ class ControlRole:
         self.fallen = False
         self.fall_count = 0
         self.fallen_at_s = math.nan
+        self.fall_reason = ""
+        self._lost_since = math.nan
         self.angle_rad = math.nan
         self.rate_rads = 0.0
         self.speed_mps = 0.0
@@ -593,10 +600,19 @@ class ControlRole:
         self._prev_angle = None
         self.rate_rads = 0.0
 
+    def _latch_fall(self, now: float, reason: str) -> None:
+        self.fallen = True
+        self.fall_count += 1
+        self.fallen_at_s = now
+        self.fall_reason = reason
+        log.warning("balancer: fall latched (%s); motors off until rearm()", reason)
+        self.stop_motors()
+
     def rearm(self) -> None:
         """The explicit reset after a fall: control resumes with fresh PIDs once the estimate is good
         and within the tilt limit."""
         self.fallen = False
+        self._lost_since = math.nan
         self._on_recover()
 
     @property
@@ -621,10 +637,16 @@ class ControlRole:
         c1 = _perf()
 
         usable, age = self._estimate(sample, new_frame, now, dt)
-        if usable and not self.fallen and abs(self.angle_rad) > cfg.tilt_limit_rad:
-            self.fallen = True
-            self.fall_count += 1
-            self.fallen_at_s = now
+        if not self.fallen:
+            if usable:
+                self._lost_since = math.nan
+                if abs(self.angle_rad) > cfg.tilt_limit_rad:
+                    self._latch_fall(now, f"tilt {math.degrees(self.angle_rad):+.1f}° beyond ±{math.degrees(cfg.tilt_limit_rad):.0f}°")
+            elif self.failsafe.state == "lost":
+                if not math.isfinite(self._lost_since):
+                    self._lost_since = now
+                elif now - self._lost_since > cfg.max_blind_s:
+                    self._latch_fall(now, f"no usable estimate for {now - self._lost_since:.2f} s (> {cfg.max_blind_s} s)")
         volts = 0.0
         if usable and not self.fallen:
             speed = cfg.wheel_radius_m * (wheel_rads + self.rate_rads)

@@ -69,7 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", default=None, choices=("int8", "fp32"), help="model precision (default: INT8 where the backend has it)")
     p.add_argument("--fps", type=float, default=100.0, help="camera frame rate (default 100)")
     p.add_argument("--max-age-ms", type=float, default=None, help="failsafe: an estimate older than this stops the motors (default 35)")
-    p.add_argument("--tilt-limit-deg", type=float, default=30.0, help="failsafe: a lean beyond this is a fall (default 30)")
+    p.add_argument("--tilt-limit-deg", type=float, default=20.0, help="failsafe: a lean beyond this is a fall (default 20)")
     p.add_argument("--safe-stop", choices=("brake", "coast"), default="brake", help="what 'motors off' means (default brake)")
     sim = p.add_argument_group("simulation (--sim)")
     sim.add_argument("--realtime", action="store_true",

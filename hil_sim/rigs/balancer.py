@@ -234,6 +234,11 @@ class BalancerRig:
         self.camera = None
         self.writer = self.reader = None
         self.inference: InferenceRole | None = None
+        self._pending = None
+        self._pending_due_s = math.inf
+        self.inference_alive = False
+        self.inference_killed_at_s = math.nan
+        self.estimates: list[tuple[float, float, str, float]] = []   # capture_t_s, angle_rad, status, compute_s
         try:
             self.plant = _PlantSide(cfg, self.clock, theta0_rad=theta0_rad, params=robot_params, faults=self.faults,
                                     imu_noise=imu_noise, gyro_bias_rads=gyro_bias_rads, capacity_s=max_duration_s + 1.0)
@@ -251,11 +256,6 @@ class BalancerRig:
         except BaseException:
             self.close()
             raise
-        self._pending = None
-        self._pending_due_s = math.inf
-        self.inference_alive = self.inference is not None
-        self.inference_killed_at_s = math.nan
-        self.estimates: list[tuple[float, float, str, float]] = []   # capture_t_s, angle_rad, status, compute_s
 
     def _build_inference(self, bundle, model, backend, precision, camera_size_px, scene_seed, noise_std, seed) -> None:
         from edge.drivers.camera import Camera
@@ -270,6 +270,7 @@ class BalancerRig:
         self.writer = SlotWriter(SLOT_FIELDS, clock=self.clock, label="angle")
         self.reader = SlotReader(self.writer.name, clock=self.clock, fields=SLOT_FIELDS)
         self.inference = InferenceRole(self.camera, self.model, self.writer, clock=self.clock)
+        self.inference_alive = True
         self.clock.add_ticker(_PLANT_PERIOD_S, self._inference_tick)
 
     def _at(self, t_s: float, action: Callable[[float], Any]) -> None:
@@ -345,11 +346,12 @@ class BalancerRig:
         c = self.control
         true_deg = math.degrees(self.plant.robot.pitch_rad)
         est_deg = math.degrees(c.angle_rad) if math.isfinite(c.angle_rad) else math.nan
-        n = self.telemetry.n_cycles
-        exec_us = 1e6 * np.nanpercentile(self.telemetry.cycle[max(0, n - 100):n, 9:12].sum(axis=1), 99) if n else math.nan
+        tel = self.telemetry
+        recent = (tel.cycles("read_cpu_s") + tel.cycles("control_cpu_s") + tel.cycles("pwm_cpu_s"))[-100:]
+        exec_us = 1e6 * float(np.median(recent)) if recent.size else math.nan
         return (f"t {t_rel:6.1f} s  true {true_deg:+6.2f}°  est {est_deg:+6.2f}°  cmd {c.command:+.2f}  "
                 f"state {c.state:<7}  frames {self.inference.published if self.inference else 0:5d}  "
-                f"control p99 {exec_us:5.0f} µs  {t_rel / max(wall_s, 1e-9):4.1f}× real time")
+                f"control step {exec_us:4.0f} µs  {t_rel / max(wall_s, 1e-9):4.1f}× real time")
 
     def close(self) -> None:
         """Release every resource (motors coast, slot unlinked). Safe to call twice."""
@@ -454,6 +456,8 @@ class BalancerRun:
         plant = self.rig.plant
         x = plant.truth[: plant.n_truth, 2]
         fs = self.rig.control.failsafe
+        cpu = tel.cycles("read_cpu_s") + tel.cycles("control_cpu_s") + tel.cycles("pwm_cpu_s")
+        cpu = cpu[np.isfinite(cpu)]
         return {
             "mode": self.mode,
             "estimator": self.rig.config.estimator,
@@ -468,7 +472,9 @@ class BalancerRun:
             "control_error_mae_deg": float(np.degrees(err_used.mean())) if err_used.size else math.nan,
             "max_travel_m": float(np.nanmax(np.abs(x))) if np.isfinite(x).any() else math.nan,
             "loop": {"cycles": self.loop.cycles, "overruns": self.loop.overruns, "missed": self.loop.missed_cycles,
-                     "exec_p50_us": 1e6 * self.loop.exec_p50_s, "exec_p99_us": 1e6 * self.loop.exec_p99_s,
+                     "step_cpu_p50_us": 1e6 * float(np.percentile(cpu, 50)) if cpu.size else math.nan,
+                     "step_cpu_p99_us": 1e6 * float(np.percentile(cpu, 99)) if cpu.size else math.nan,
+                     "period_error_p99_us": 1e6 * self.loop.period_error_p99_s,
                      "stop_reason": self.loop.stop_reason},
             "failsafe": fs.counters(),
             "falls_detected": self.rig.control.fall_count,
@@ -498,9 +504,11 @@ class BalancerRun:
             "then (delay included)",
             f"  travel             max {m['max_travel_m']:.3f} m from the start",
             f"  control loop       {m['loop']['cycles']} cycles at {1 / rig.config.control_period_s:.0f} Hz, overruns "
-            f"{m['loop']['overruns']}, exec p50 {m['loop']['exec_p50_us']:.0f} µs p99 {m['loop']['exec_p99_us']:.0f} µs "
-            f"({'CPU time: the simulated clock stands still while a step runs' if self.mode == 'lockstep' else 'wall clock'})",
-            f"  failsafe           " + ", ".join(f"{k} {v}" for k, v in m["failsafe"].items()) + f"; falls detected {m['falls_detected']}",
+            f"{m['loop']['overruns']}; control step CPU p50 {m['loop']['step_cpu_p50_us']:.0f} µs p99 "
+            f"{m['loop']['step_cpu_p99_us']:.0f} µs"
+            + (f"; period error p99 {m['loop']['period_error_p99_us']:.0f} µs" if self.mode != "lockstep" else ""),
+            f"  failsafe           " + ", ".join(f"{k} {v}" for k, v in m["failsafe"].items()) + f"; falls detected {m['falls_detected']}"
+            + (f" ({rig.control.fall_reason})" if rig.control.fall_reason else ""),
         ]
         if est != "imu":
             note = "simulated: inference latency modelled" if self.mode == "lockstep" else "wall clock"

@@ -132,6 +132,18 @@ def test_tilt_beyond_the_limit_latches_until_an_explicit_rearm(bench):
     assert bench.control.fall_count == 1
 
 
+def test_an_estimate_lost_for_longer_than_max_blind_latches_like_a_fall(bench):
+    bench.publish(0.01)
+    bench.step()
+    blind = bench.config.max_blind_s
+    while bench.clock.now() < blind + 0.1:                  # no estimate: lost, then blind too long
+        bench.step()
+    assert bench.control.state == "fallen" and "no usable estimate" in bench.control.fall_reason
+    bench.publish(0.01)                                      # a fresh, upright-looking estimate: still off
+    bench.step()
+    assert bench.control.state == "fallen" and bench.modes() == ("brake", "brake")
+
+
 def test_coast_as_the_safe_stop():
     b = Bench(safe_stop="coast")
     try:
