@@ -80,6 +80,7 @@ __all__ = [
     "format_latency_table",
     "default_bundle_path",
     "inference_process_main",
+    "align_to_frames",
     "run_device",
 ]
 
@@ -498,7 +499,7 @@ class Telemetry:
     CYCLE_FIELDS = ("t_s", "angle_rad", "rate_rads", "speed_mps", "lean_setpoint_rad", "volts", "command",
                     "state", "age_s", "read_cpu_s", "control_cpu_s", "pwm_cpu_s")
     FRAME_FIELDS = ("seq", "capture_t_s", "angle_rad", "capture_wait_s", "preprocess_s", "inference_s",
-                    "handoff_s", "read_cpu_s", "control_cpu_s", "pwm_cpu_s", "frame_to_pwm_s")
+                    "handoff_s", "read_cpu_s", "control_cpu_s", "pwm_cpu_s", "frame_to_slot_s", "frame_to_pwm_s")
 
     def __init__(self, cycles: int = 100_000, frames: int | None = None):
         self.cycle = np.full((int(cycles), len(self.CYCLE_FIELDS)), np.nan)
@@ -668,7 +669,7 @@ class ControlRole:
         if new_frame:
             v = sample.values
             tel.add_frame((v[1], sample.stamp_s, v[0], v[2], v[3], v[4], now - v[5], c1 - c0, c2 - c1, c3 - c2,
-                           self.clock.now() - sample.stamp_s))
+                           v[5] - sample.stamp_s, self.clock.now() - sample.stamp_s))
 
     def _estimate(self, sample: Any, new_frame: bool, now: float, dt: float) -> tuple[bool, float]:
         """Update ``angle_rad`` / ``rate_rads`` from the chosen estimator; returns (usable, age_s)."""
@@ -727,6 +728,7 @@ LATENCY_STAGES = (
     ("camera capture (exposure → frame in hand)", "capture_wait_s", "clock"),
     ("preprocess (crop, resize, normalise)", "preprocess_s", "cpu"),
     ("inference (model call)", "inference_s", "cpu"),
+    ("frame → angle in the slot (the three above + write)", "frame_to_slot_s", "clock"),
     ("slot (write → control reads it)", "handoff_s", "clock"),
     ("control (slot read, encoders, estimator, cascade)", "control_s", "cpu"),
     ("PWM (driver sets the pins)", "pwm_cpu_s", "cpu"),
@@ -767,6 +769,21 @@ def format_latency_table(rows: list[dict[str, Any]], period_s: float, clock_note
 # --------------------------------------------------------------------------------------------------
 # Running on a device: two processes
 # --------------------------------------------------------------------------------------------------
+
+
+def align_to_frames(reader: Any, clock: Clock, frame_period_s: float, phase_s: float) -> float:
+    """Wait until ``phase_s`` after the next camera exposure (judged from the newest estimate's capture
+    stamp and the frame period), so a control loop started now reads each estimate ``phase_s`` after
+    its exposure: set it just above the p99 of exposure → slot and the estimate is never a frame older
+    than it needs to be. Returns the time waited until (clock seconds)."""
+    stamp = reader.read().stamp_s
+    now = clock.now()
+    if not math.isfinite(stamp):
+        return now
+    k = math.ceil((now - stamp - phase_s) / frame_period_s + 1e-9)
+    target = stamp + max(k, 0) * frame_period_s + phase_s
+    clock.sleep_until(target)
+    return target
 
 
 def inference_process_main(slot_name: str, model_path: str, config: BalancerConfig, camera_factory: Callable[..., Any],
@@ -824,7 +841,7 @@ class _CameraFactory:
 def run_device(config: BalancerConfig, *, bundle: str | os.PathLike | None = None, duration_s: float | None = None,
                camera_size_px: int = 128, backend: str = "auto", precision: str | None = None,
                progress: Callable[[str], None] | None = print,
-               realtime: Any = None) -> dict[str, Any]:
+               realtime: Any = None, control_phase_s: float | None = None) -> dict[str, Any]:
     """Run the balancer on the robot: the inference process on the real camera, the control loop here
     on the real pins (and I2C for ``imu``/``fusion``). Returns the loop statistics and counters."""
     import multiprocessing
@@ -855,6 +872,8 @@ def run_device(config: BalancerConfig, *, bundle: str | os.PathLike | None = Non
         control = ControlRole(reader, devices, config, clock=clock)
         loop = FixedRateLoop(config.control_period_s, control.step, clock=clock, safe_action=control.stop_motors,
                              realtime=realtime, name="balancer-control")
+        if reader is not None and control_phase_s is not None:
+            align_to_frames(reader, clock, config.frame_period_s, control_phase_s)
         stats = loop.run(duration_s=duration_s)
         if progress is not None:
             progress(str(stats))

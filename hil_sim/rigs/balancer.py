@@ -56,6 +56,7 @@ import numpy as np
 
 from edge.apps.balancer import (
     SLOT_FIELDS,
+    align_to_frames,
     STATE_CODES,
     BalancerConfig,
     ControlRole,
@@ -648,12 +649,15 @@ def run_realtime(
     on_progress: Callable[[str], Any] = print,
     startup_timeout_s: float = 90.0,
     stop_after_fall_s: float | None = 1.0,
+    control_phase_s: float | None = None,
 ) -> BalancerRun:
     """The balancer as on the robot: the inference role in its own OS process, the control role here,
     both on the wall clock (one shared time axis). ``kill_inference_at_s`` (release-relative) sends
     the inference process SIGKILL. The returned run's ``extra`` holds the kill time (release-relative)
     and the clock's worst lateness; ``run.pin_events`` is the ordered motor pin log and
-    ``run.last_stamp_s`` the capture stamp of the last estimate the slot held (clock seconds)."""
+    ``run.last_stamp_s`` the capture stamp of the last estimate the slot held (clock seconds).
+    ``control_phase_s``: start the control loop that long after a camera exposure
+    (:func:`edge.apps.balancer.align_to_frames`); None leaves the phase to chance, as a plain start does."""
     import multiprocessing
     import secrets
 
@@ -698,6 +702,8 @@ def run_realtime(
         clock.add_ticker(_PLANT_PERIOD_S, lambda _t: pose.write_values((plant.robot.pitch_rad,)))
         rig = _RealtimeRig(cfg, plant, control, telemetry, model_path, tuple(pushes))
         killed = {"t_s": math.nan}
+        if control_phase_s is not None:
+            align_to_frames(reader, clock, cfg.frame_period_s, control_phase_s)
         t_start = clock.now()
 
         def one_shot(t_rel: float, action: Callable[[], Any]) -> None:
