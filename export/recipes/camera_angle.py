@@ -412,11 +412,13 @@ def evaluate_models(models: Mapping[str, Any], test: FrameSet, progress: Progres
 
 
 def build(recipe: Recipe, out: str | Path, *, cache_dir: str | Path | None = None, command: str | None = None,
-          progress: Progress | None = None, edgetpu: str = "auto"):
-    """Render, train, export to ``out`` and measure on the test scenes. Returns the ExportResult."""
+          progress: Progress | None = None, edgetpu: str = "auto", gates: Mapping[str, Any] | None = None):
+    """Render, train, export to ``out`` and measure on the test scenes. Returns the ExportResult.
+    ``gates``: the export's parity gates (default :class:`export.Gates`: INT8 RMSE against torch
+    within 5 % of the output scale, 0.86°)."""
     from safetensors.torch import save_file
 
-    from export import ExportOptions, export_bundle
+    from export import ExportOptions, Gates, export_bundle
 
     say = progress or (lambda _m: None)
     t0 = time.perf_counter()
@@ -452,7 +454,7 @@ def build(recipe: Recipe, out: str | Path, *, cache_dir: str | Path | None = Non
         result = export_bundle(
             "export.models.cnn:mobilenet_v2_angle", spec_for(recipe, training), {"image": calibration}, out,
             weights=weights, factory_kwargs=factory_kwargs(recipe), evaluation={"image": parity},
-            options=ExportOptions(edgetpu=edgetpu), progress=say,
+            options=ExportOptions(edgetpu=edgetpu, gates=Gates.from_dict(gates)), progress=say,
             provenance={"command": command or recorded_command(["--size", str(recipe.size), "--out", str(out)]),
                         "recipe": "export.recipes.camera_angle"},
             evaluate=lambda models: evaluate_models(models, data["test"], say),

@@ -92,7 +92,7 @@ def test_recipe_end_to_end_tiny(tmp_path):
                calibration_frames=64, parity_frames=48, epochs=1, batch_size=32)
     out = tmp_path / "camera_angle_tiny.edgebundle"
     result = recipe_mod.build(r, out, cache_dir=tmp_path / "cache", command="python -m export.recipes.camera_angle (tiny test)",
-                              edgetpu="off")
+                              edgetpu="off", gates={"int8_rmse_rel": 0.5})  # one epoch: INT8 need not track torch yet
     assert result.path == out and out.exists()
     manifest = read_bundle(out).manifest.raw
     assert manifest["inputs"][0]["shape"] == [1, 64, 64, 3] and manifest["inputs"][0]["layout"] == "NHWC"
