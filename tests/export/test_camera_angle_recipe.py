@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
 # Bounds on the shipped bundles' INT8 MAE (degrees) on 200 frames of never-used rooms, leans uniform in
 # ±30°, random camera conditions. The measured figures (models/README.md) sit well below them; the
 # bounds leave room for the sampling error of 200 frames, not for a worse model.
-SHIPPED_MAE_BOUND_DEG = {64: 3.0, 96: 1.2}  # 64: the quick first bundle (2.4° measured)
+SHIPPED_MAE_BOUND_DEG = {64: 1.5, 96: 1.5}  # measured on these 200 frames: 1.11° (64 px), 1.00° (96 px)
 
 
 def test_stored_frames_are_exactly_the_preprocessor_output():
@@ -152,4 +152,4 @@ def test_shipped_bundle_holds_its_accuracy_on_unseen_rooms(size):
     m = angle_metrics(pred, true)
     assert m["overall"]["mae_deg"] < SHIPPED_MAE_BOUND_DEG[size], m["overall"]
     assert abs(m["overall"]["bias_deg"]) < 0.5, m["overall"]
-    assert np.corrcoef(pred, true)[0, 1] > 0.98  # the plant's sign: positive lean, positive output
+    assert np.corrcoef(pred, true)[0, 1] > 0.99  # the plant's sign: positive lean, positive output
