@@ -96,6 +96,7 @@ SLOT_FIELDS = ("angle_rad", "frame_seq", "capture_wait_s", "preprocess_s", "infe
 STATE_CODES = {"waiting": 0, "ok": 1, "lost": 2, "fallen": 3}
 
 _perf = time.perf_counter
+_ALIGN_SPIN_S = 0.002
 log = logging.getLogger("edge.apps.balancer")
 
 
@@ -118,8 +119,8 @@ class BalanceGains:
     angle_ki_v_per_rad_s: float = 0.0
     angle_kd_v_s_per_rad: float = 3.5
     derivative_cutoff_hz: float = 6.0
-    speed_kp_rad_per_mps: float = 0.8
-    speed_ki_rad_per_m: float = 0.3
+    speed_kp_rad_per_mps: float = 0.54
+    speed_ki_rad_per_m: float = 0.15
     max_lean_setpoint_rad: float = math.radians(8.0)
     speed_cutoff_hz: float = 5.0
 
@@ -782,7 +783,17 @@ def align_to_frames(reader: Any, clock: Clock, frame_period_s: float, phase_s: f
         return now
     k = math.ceil((now - stamp - phase_s) / frame_period_s + 1e-9)
     target = stamp + max(k, 0) * frame_period_s + phase_s
-    clock.sleep_until(target)
+    if target - now > _ALIGN_SPIN_S:
+        clock.sleep_until(target - _ALIGN_SPIN_S)
+    # the last stretch polled, so the loop starting right after has the phase to within microseconds
+    # (a plain sleep overshoots by up to a millisecond); a simulated clock does not move while polled
+    t = clock.now()
+    while t < target:
+        t_next = clock.now()
+        if t_next == t:
+            clock.sleep_until(target)
+            break
+        t = t_next
     return target
 
 

@@ -77,8 +77,8 @@ def test_recovers_from_a_5_degree_push(model):
 
 
 def test_holds_with_a_one_frame_delay_and_heavy_camera_noise(model):
-    # 3x the default sensor noise and a different room than the default scene
-    run, m, _ = run_rig(model, 8.0, camera_noise_std=6.0, scene_seed=3, inference_latency_s="frame")
+    # 3x the default sensor noise, in another room the CNN never saw
+    run, m, _ = run_rig(model, 8.0, camera_noise_std=6.0, scene_seed=3_000_007, inference_latency_s="frame")
     assert not m["fell"] and m["failsafe"]["lost_events"] == 0
     assert m["rms_tilt_deg"] < 3.0
 
@@ -167,7 +167,8 @@ def test_killed_inference_process_stops_the_motors_within_one_control_period():
     lost = np.flatnonzero(after_kill & (state == STATE_CODES["lost"]))
     assert lost.size, "the control role never noticed the dead inference process"
     first = lost[0]
-    assert np.all(state[first:] == STATE_CODES["lost"])            # and it never resumed
+    assert not np.any(state[first:] == STATE_CODES["ok"])          # it never resumed (lost, then latched
+    assert state[-1] == STATE_CODES["fallen"]                       # as a fall once blind for max_blind_s)
     t_stale = run.last_stamp_s + cfg.max_estimate_age_s            # the moment the estimate went stale
     assert t[first - 1] < t_stale + 1e-6                           # the cycle before still saw it fresh ...
     t_stop = motor_stop_time(run.pin_events, MOTOR_PINS, after_s=t[first])
