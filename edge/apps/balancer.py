@@ -115,9 +115,9 @@ class BalanceGains:
     the camera estimate one frame late (see the README's balancer section for how).
     """
 
-    angle_kp_v_per_rad: float = 30.0
+    angle_kp_v_per_rad: float = 25.0
     angle_ki_v_per_rad_s: float = 0.0
-    angle_kd_v_s_per_rad: float = 3.5
+    angle_kd_v_s_per_rad: float = 2.8
     derivative_cutoff_hz: float = 6.0
     speed_kp_rad_per_mps: float = 0.54
     speed_ki_rad_per_m: float = 0.15
@@ -161,7 +161,7 @@ class BalancerConfig:
     zero_band_v: float = 0.05           # |V| under this is a zero command (no chatter at ±break-away)
     wheel_radius_m: float = 0.0385
     encoder_ppr: int = 1050
-    complementary_tau_s: float = 0.5
+    complementary_tau_s: float = 2.0          # long: the accelerometer reads the catch accelerations as tilt
     kalman_q_angle: float = 1e-3
     kalman_q_bias: float = 3e-3
     kalman_r_camera_rad2: float = math.radians(2.0) ** 2

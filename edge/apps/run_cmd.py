@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +69,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fps", type=float, default=100.0, help="camera frame rate (default 100)")
     p.add_argument("--max-age-ms", type=float, default=None, help="failsafe: an estimate older than this stops the motors (default 35)")
     p.add_argument("--tilt-limit-deg", type=float, default=20.0, help="failsafe: a lean beyond this is a fall (default 20)")
+    p.add_argument("--phase-ms", type=float, default=None, metavar="MS",
+                   help="two-process runs: start the control loop MS after a camera exposure (phase-lock; default: any phase)")
     p.add_argument("--safe-stop", choices=("brake", "coast"), default="brake", help="what 'motors off' means (default brake)")
     sim = p.add_argument_group("simulation (--sim)")
     sim.add_argument("--realtime", action="store_true",
@@ -79,7 +80,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sim.add_argument("--theta0-deg", type=float, default=2.0, help="lean at release (default 2)")
     sim.add_argument("--push", type=_push, action="append", default=None, metavar="T:DEG",
                      help="push the robot by DEG degrees at T s (repeatable; default 15:5 for a 30 s run; 'none' for no push)")
-    sim.add_argument("--freeze", type=_span, action="append", default=[], metavar="T:DUR", help="freeze the camera at T s for DUR s")
+    sim.add_argument("--freeze", type=_span, action="append", default=[], metavar="T:DUR", help="freeze the camera at T s for DUR s (lockstep)")
     sim.add_argument("--kill-inference-at", type=float, default=None, metavar="T", help="stop the inference role at T s")
     sim.add_argument("--camera-noise", type=float, default=2.0, help="camera sensor noise std, 0..255 units (default 2)")
     sim.add_argument("--scene", type=int, default=3_000_000,
@@ -108,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
         from edge.apps.balancer import format_latency_table, run_device
 
         result = run_device(config, bundle=args.bundle, duration_s=args.duration, backend=args.backend,
-                            precision=args.precision)
+                            precision=args.precision, control_phase_s=_phase(args))
         print(f"failsafe {result['failsafe']}; falls {result['falls']}")
         if config.estimator != "imu":
             print(format_latency_table(result["latency"], config.control_period_s, clock_note="wall clock"))
@@ -127,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         run_ = run_realtime(config, bundle=args.bundle, backend=args.backend, precision=args.precision, duration_s=duration,
                             theta0_rad=math.radians(args.theta0_deg), pushes=pushes, camera_noise_std=args.camera_noise,
                             scene_seed=args.scene, kill_inference_at_s=args.kill_inference_at, progress_every_s=every,
-                            on_progress=lambda line: print(line, flush=True))
+                            on_progress=lambda line: print(line, flush=True), control_phase_s=_phase(args))
     else:
         faults = FaultSchedule([Fault("camera_freeze", t, d, target="camera") for t, d in args.freeze])
         with BalancerRig(config, bundle=args.bundle, backend=args.backend, precision=args.precision, theta0_rad=math.radians(args.theta0_deg),
@@ -137,6 +138,10 @@ def run(args: argparse.Namespace) -> int:
             run_ = rig.run(duration, progress_every_s=every, on_progress=lambda line: print(line, flush=True))
             return _finish(run_, args)
     return _finish(run_, args)
+
+
+def _phase(args: argparse.Namespace) -> float | None:
+    return None if args.phase_ms is None else args.phase_ms / 1000.0
 
 
 def _finish(run_: Any, args: argparse.Namespace) -> int:

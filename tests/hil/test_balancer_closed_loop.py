@@ -70,8 +70,9 @@ def test_recovers_from_a_5_degree_push(model):
     run, m, _ = run_rig(model, 8.0, theta0_rad=math.radians(1.0), pushes=[Push(3.0, angle_delta_rad=math.radians(5.0))])
     assert not m["fell"] and m["failsafe"]["lost_events"] == 0
     s = run.series()
-    after = (s["t_s"] > 3.0) & (s["t_s"] < 3.1)
-    assert np.max(np.abs(np.degrees(s["true_rad"][after]))) > 4.5     # the push did tilt it
+    before = np.degrees(s["true_rad"][s["t_s"] < 3.0][-1])
+    after = np.degrees(s["true_rad"][(s["t_s"] >= 3.0) & (s["t_s"] < 3.02)])
+    assert np.max(after) - before > 4.5                                # the push did tilt it by 5°
     settled = s["t_s"] > 5.0
     assert np.max(np.abs(np.degrees(s["true_rad"][settled]))) < 3.0   # and it is back up within 2 s
 
