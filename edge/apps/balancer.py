@@ -5,9 +5,9 @@ Two roles, each an object that is handed its devices (they never open hardware t
 * :class:`InferenceRole` — camera → :class:`~edge.drivers.camera.Preprocessor` → model → the lean
   angle, written into a shared-memory :class:`~edge.control.handoff.SlotWriter` stamped with the
   frame's *capture* time (so a reader's ``age_s`` is the age of the measurement, inference included).
-  A frame the camera marks frozen, black or corrupt is published as a NaN angle (the control role's
-  failsafe then trips on "non-finite" in its next cycle); no new frame means no write (it trips on
-  "stale").
+  A new frame the camera marks frozen (identical pixels), black or corrupt is published as a NaN
+  angle (the control role's failsafe then trips on "non-finite" in its next cycle); no new frame means
+  no write (it trips on "stale").
 * :class:`ControlRole` — the 100 Hz step of a :class:`~edge.control.loop.FixedRateLoop`: read the
   slot and the wheel encoders, estimate (``camera``: the slot's angle; ``imu``: a complementary filter
   on the MPU-6050; ``fusion``: a Kalman filter that integrates the gyro and fuses the delayed camera
@@ -15,15 +15,16 @@ Two roles, each an object that is handed its devices (they never open hardware t
   voltage, :class:`BalanceController`), turn volts into L298N commands with break-away compensation
   in the driver's deadband, and drive both wheels.
 
-Failsafe (:class:`~edge.control.failsafe.Failsafe` plus a tilt latch): an estimate older than
+Failsafe (:class:`~edge.control.failsafe.Failsafe` plus a fall latch): an estimate older than
 ``max_estimate_age_s``, a non-finite one, or none yet → motors off in that same cycle, so within one
 control period of the age crossing the limit; fresh data resumes control with the PIDs reset. A
-tilt estimate beyond ``tilt_limit_rad`` means the robot fell: motors off and *latched*, whatever the
-estimate does next, until :meth:`ControlRole.rearm` (an explicit reset). So does an estimate lost for
-longer than ``max_blind_s``: unpowered for that long the robot cannot be assumed upright, and a camera
-CNN looking at the floor need not read beyond the tilt limit (it was trained on leans within ±30°). "Off" is ``safe_stop``:
-``"brake"`` (default: ENA high, IN1 = IN2 = low, terminals shorted, so the wheels resist turning and a
-falling robot does not roll away) or ``"coast"`` (ENA low, open circuit). Closing always coasts.
+lean estimate beyond ``tilt_limit_rad`` (20°) means the robot fell: motors off and *latched*, whatever
+the estimate does next, until :meth:`ControlRole.rearm` (an explicit reset). So does an estimate lost
+for longer than ``max_blind_s`` (0.3 s): unpowered for that long the robot cannot be assumed upright,
+and a CNN looking at the floor need not read beyond the tilt limit (it was trained on leans within
+±30°). "Off" is ``safe_stop``: ``"brake"`` (default: ENA high, IN1 = IN2 = low, terminals shorted, so
+the wheels resist turning and a falling robot does not roll away) or ``"coast"`` (ENA low, open
+circuit). Closing always coasts.
 
 Default estimate age limit: 35 ms = the 10 ms control period + one 10 ms frame of inference latency
 + 15 ms of slack; a model slower than one frame needs it raised (``--max-age-ms``).
@@ -111,8 +112,9 @@ class BalanceGains:
 
     Angle loop: ``V = kp·(θ − θ_sp) + ki·∫(θ − θ_sp) + kd·θ̇`` (θ̇ from the filtered derivative of the
     angle estimate, cutoff ``derivative_cutoff_hz``). Speed loop: ``θ_sp = −(kp·v + ki·∫v)`` with v the
-    ground speed in m/s, limited to ±``max_lean_setpoint_rad``. Tuned on the HIL plant at 100 Hz with
-    the camera estimate one frame late (see the README's balancer section for how).
+    ground speed in m/s, limited to ±``max_lean_setpoint_rad``. Chosen on the HIL plant at 100 Hz with
+    the shipped 64 px CNN in six rooms it never saw, the estimate one and two frames late
+    (``benchmarks/balancer_rooms.py``; the README's balancer section has the figures).
     """
 
     angle_kp_v_per_rad: float = 25.0

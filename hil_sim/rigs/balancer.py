@@ -75,7 +75,7 @@ from hil_sim.clock import RealTimeClock, SimClock
 from hil_sim.faults import FaultSchedule
 from hil_sim.plants.wip_robot import WipRobot, WipRobotParams
 
-__all__ = ["Push", "BalancerRig", "BalancerRun", "run_realtime", "motor_stop_time"]
+__all__ = ["Push", "BalancerRig", "BalancerRun", "run_realtime", "motor_stop_time", "UNSEEN_SCENE", "PoseSlotCamera", "SharedClock"]
 
 _PLANT_PERIOD_S = 0.001
 
@@ -508,7 +508,7 @@ class BalancerRun:
             f"{m['loop']['overruns']}; control step CPU p50 {m['loop']['step_cpu_p50_us']:.0f} µs p99 "
             f"{m['loop']['step_cpu_p99_us']:.0f} µs"
             + (f"; period error p99 {m['loop']['period_error_p99_us']:.0f} µs" if self.mode != "lockstep" else ""),
-            f"  failsafe           " + ", ".join(f"{k} {v}" for k, v in m["failsafe"].items()) + f"; falls detected {m['falls_detected']}"
+            "  failsafe           " + ", ".join(f"{k} {v}" for k, v in m["failsafe"].items()) + f"; falls detected {m['falls_detected']}"
             + (f" ({rig.control.fall_reason})" if rig.control.fall_reason else ""),
         ]
         if est != "imu":
