@@ -11,6 +11,8 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "info": ("edge.runtime.info_cmd", "print a bundle's manifest as a table (or --json)"),
     "bench": ("edge.runtime.bench", "measure a bundle's latency against a rate budget"),
+    "flash": ("edge.deploy.flash", "install a bundle on a device (DIR or user@host) atomically; --rollback, --list, --init"),
+    "doctor": ("edge.doctor", "check this device: platform, backends, Coral, I2C/IMU, CAN, camera, GPIO, real-time"),
 }
 
 

@@ -118,10 +118,15 @@ def load(
         if suffix in (".onnx", ".tflite"):
             return _load_bare(p, backend, num_threads, delegate_loader, allow_cpu_fallback, t0)
         bundle = read_bundle(p, trusted_keys=trusted_keys)
-    plan = _plan(bundle, backend, precision, artifact)
-    if backend == "edgetpu" and allow_cpu_fallback:
-        cpu = _find(bundle, "tflite", "int8", False)
-        if cpu is not None:
+    cpu = _find(bundle, "tflite", "int8", False)
+    if backend == "edgetpu" and allow_cpu_fallback and artifact is None and _find(bundle, "tflite", None, True) is None and cpu is not None:
+        # A device configured for the Coral still runs a bundle that was exported without an EdgeTPU artifact.
+        plan = [("tflite", cpu, "CPU fallback allowed by the caller: the bundle has no EdgeTPU artifact "
+                                "(compile one with edgetpu_compiler at export)")]
+        log.warning("edge.runtime: %s has no EdgeTPU artifact; running %s on the CPU", bundle.path, cpu.file)
+    else:
+        plan = _plan(bundle, backend, precision, artifact)
+        if backend == "edgetpu" and allow_cpu_fallback and cpu is not None:
             plan.append(("tflite", cpu, "CPU fallback allowed by the caller"))
     skipped: list[str] = []
     last_error: EdgeError | None = None
@@ -137,7 +142,9 @@ def load(
                 raise
             skipped.append(f"{name} on {art.file}: {exc}")
             last_error = exc
-            log.warning("edge.runtime: %s unavailable, falling back: %s", name, exc)
+            nxt = plan[i + 1]
+            log.warning("edge.runtime: %s on %s is unavailable, falling back to %s on %s: %s", name, art.file,
+                        nxt[0], nxt[1].file, exc)
             continue
         why = reason + (f"; skipped {'; '.join(skipped)}" if skipped else "")
         selection = Selection(name, art.file, art.precision, why + f" [{native.description}]")

@@ -1,0 +1,587 @@
+"""Hot model reload: a newly flashed model takes over between control cycles, or the old one stays.
+
+A :class:`ModelReloader` watches a target directory (the ``current`` link that ``edge flash``
+switches) or a single bundle file. The control loop calls :meth:`ModelReloader.update` once per cycle,
+between its reads and its actuation, and uses the model it returns; ``update`` is a rate-limited
+``readlink`` plus a pointer swap and never waits for anything.
+
+When the watched version changes, a background thread (at a lowered CPU priority) prepares a
+candidate, off the control path:
+
+1. **verify** — read the bundle, check every hash, and the signature when the target's
+   ``edge-target.json`` requires one (plus any ``trusted_keys`` given here);
+2. **load** — with the same backend choices as the running model (``backend``, ``precision``,
+   ``allow_cpu_fallback``, ``delegate_loader``...);
+3. **interface** — its inputs and outputs must match what the app needs (:class:`ModelInterface`:
+   names, shapes, feature names, units, class labels; by default those of the first model);
+4. **warm-up** — a few inferences, so the first control cycle on the new model is not its slowest;
+5. **probe** — the parity self-test: the bundle's ``probe.npz`` inputs must reproduce the outputs the
+   same artifact gave at export, within the probe's tolerance (:func:`probe_check`).
+
+Only a candidate that passes all five becomes *ready*; the next ``update`` makes it the model and
+hands the old one back to the background thread to be closed. On any failure the running model stays,
+the version is not retried until it changes again, and :attr:`ModelReloader.last_rejection` (and the
+``edge.deploy`` log, and ``on_event``) say which step failed and why.
+
+Example (inside a 100 Hz control step)::
+
+    reloader = ModelReloader("/home/pi/edge-models")        # loads and checks `current` now
+    def step(tick):
+        model = reloader.update()                            # the newest passing model; never blocks
+        motor.value = controller(model(features()))
+    FixedRateLoop(0.01, step, safe_action=motor.stop).run()
+    reloader.close()
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from edge.bundle import Bundle, TensorSpec, read_bundle
+from edge.clock import Clock, MonotonicClock
+from edge.deploy.target import CURRENT_LINK, VERSIONS_DIR, BUNDLE_FILE, Target
+from edge.errors import EdgeError, EdgeValueError, OperationError
+
+log = logging.getLogger("edge.deploy")
+
+STEPS = ("verify", "load", "interface", "warmup", "probe")
+
+
+# --------------------------------------------------------------------------------------------------
+# What the app needs of a model
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TensorNeed:
+    """One input or output the app relies on. ``None`` fields are not checked."""
+
+    name: str
+    shape: tuple[int, ...]
+    feature_names: tuple[str, ...] | None = None
+    units: tuple[str, ...] | None = None
+    class_labels: tuple[str, ...] | None = None
+
+    @classmethod
+    def of(cls, spec: TensorSpec) -> "TensorNeed":
+        return cls(spec.name, tuple(spec.shape), spec.feature_names, spec.units, spec.class_labels)
+
+
+@dataclass(frozen=True)
+class ModelInterface:
+    """The inputs and outputs an app was written against (normalisation and precision may change).
+
+    Example::
+
+        need = ModelInterface.of(model)            # what the running model offers
+        problems = need.problems(candidate)        # [] when the candidate can replace it
+    """
+
+    inputs: tuple[TensorNeed, ...]
+    outputs: tuple[TensorNeed, ...]
+
+    @classmethod
+    def of(cls, model: Any) -> "ModelInterface":
+        return cls(tuple(TensorNeed.of(s) for s in model.inputs), tuple(TensorNeed.of(s) for s in model.outputs))
+
+    def problems(self, model: Any) -> list[str]:
+        found = []
+        for kind, needs, specs in (("input", self.inputs, model.inputs), ("output", self.outputs, model.outputs)):
+            names = [s.name for s in specs]
+            if names != [n.name for n in needs]:
+                found.append(f"{kind}s: the app needs {[n.name for n in needs]} in this order, the model has {names}")
+                continue
+            for need, spec in zip(needs, specs):
+                if tuple(spec.shape) != need.shape:
+                    found.append(f"{kind} {need.name!r}: shape {list(need.shape)} needed, the model has {list(spec.shape)}")
+                for attr in ("feature_names", "units", "class_labels"):
+                    want, have = getattr(need, attr), getattr(spec, attr)
+                    if want is not None and tuple(have or ()) != tuple(want):
+                        found.append(f"{kind} {need.name!r}: {attr} {list(want)} needed, the model has "
+                                     f"{list(have) if have else None}")
+        return found
+
+
+# --------------------------------------------------------------------------------------------------
+# The parity self-test
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ProbeResult:
+    """Outcome of replaying a bundle's probe: max |difference| per output against its tolerance."""
+
+    artifact: str  # whose expected outputs were compared
+    samples: int
+    max_abs_error: dict[str, float]
+    tolerance: dict[str, float]
+    note: str = ""
+
+    @property
+    def passed(self) -> bool:
+        return all(self.max_abs_error[k] <= self.tolerance[k] for k in self.max_abs_error)
+
+    def __str__(self) -> str:
+        parts = [f"{k}: max |diff| {self.max_abs_error[k]:.3g} (tolerance {self.tolerance[k]:.3g})" for k in self.max_abs_error]
+        return f"probe of {self.samples} samples vs {self.artifact}: " + "; ".join(parts) + (f" ({self.note})" if self.note else "")
+
+
+def _samples(array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray | None:
+    """Probe samples as (N, *shape): stored either that way or stacked on a batch axis of 1."""
+    array = np.asarray(array)
+    if array.shape[1:] == tuple(shape):
+        return array
+    if shape and shape[0] == 1 and array.shape[1:] == tuple(shape[1:]):
+        return array.reshape(-1, *shape)
+    return None
+
+
+def _default_tolerance(model: Any, index: int, expected: np.ndarray) -> float:
+    spread = float(np.max(np.abs(expected))) if expected.size else 1.0
+    if (model.selection.precision or "") != "int8":
+        return 1e-4 + 1e-4 * spread
+    # Two output quantisation steps (in output units), as kernels on another CPU may round differently.
+    path = model._out[index]  # the runtime's folded dequantise: out = q * c + d, so c is one step
+    return 2.0 * float(np.max(np.abs(path.c))) + 1e-6
+
+
+def probe_check(model: Any, probe: dict[str, np.ndarray] | None = None) -> ProbeResult:
+    """Replay the probe stored in ``model``'s bundle; raises :class:`EdgeValueError` when it cannot be run.
+
+    Expected outputs are ``outputs/<artifact>/<output>`` of the artifact the model runs; an EdgeTPU
+    artifact without its own is compared with the CPU INT8 artifact's. Tolerances come from the
+    manifest's ``probe.tolerance[<artifact>][<output>]``, else 1e-4 (+1e-4 relative) for float
+    artifacts and two output quantisation steps for INT8.
+    """
+    bundle = getattr(model, "bundle", None)
+    if probe is None:
+        probe = bundle.probe() if bundle is not None else None
+    if probe is None:
+        raise EdgeValueError("the bundle carries no probe (manifest.probe); rebuild it with `edge export`, which stores "
+                             "probe.npz, or accept unprobed models with require_probe=False")
+    artifact = model.selection.artifact
+    manifest = model.manifest
+    candidates = [artifact]
+    note = ""
+    if manifest is not None:
+        art = manifest.artifact(artifact)
+        if art.raw.get("target") == "edgetpu" or artifact.endswith("_edgetpu.tflite"):
+            candidates += [a.file for a in manifest.models if a.format == "tflite" and a.precision == art.precision
+                           and a.file != artifact]
+    compare = next((c for c in candidates if all(f"outputs/{c}/{o.name}" in probe for o in model.outputs)), None)
+    if compare is None:
+        raise EdgeValueError(f"the probe has no expected outputs for {artifact} (keys: {sorted(probe)[:8]}...); "
+                             "rebuild the bundle with `edge export`")
+    if compare != artifact:
+        note = f"the EdgeTPU artifact {artifact} has no expected outputs of its own"
+    inputs = []
+    count = None
+    for spec in model.inputs:
+        raw = probe.get(f"inputs/{spec.name}")
+        arr = _samples(raw, spec.shape) if raw is not None else None
+        if arr is None:
+            raise EdgeValueError(f"probe input {spec.name!r}: expected samples of shape (N, {', '.join(map(str, spec.shape))}), "
+                                 f"got {None if raw is None else list(np.shape(raw))}")
+        inputs.append(arr.astype(np.float32))
+        count = len(arr) if count is None else min(count, len(arr))
+    expected = []
+    for spec in model.outputs:
+        arr = _samples(probe[f"outputs/{compare}/{spec.name}"], spec.shape)
+        if arr is None:
+            raise EdgeValueError(f"probe output {compare}/{spec.name}: expected (N, {', '.join(map(str, spec.shape))}), "
+                                 f"got {list(np.shape(probe[f'outputs/{compare}/{spec.name}']))}")
+        expected.append(arr)
+        count = min(count, len(arr))
+    if not count:
+        raise EdgeValueError("the probe holds no samples")
+    table = ((manifest.raw.get("probe") or {}).get("tolerance") or {}).get(compare, {}) if manifest is not None else {}
+    errors = {spec.name: 0.0 for spec in model.outputs}
+    for i in range(count):
+        got = model(*[x[i] for x in inputs])
+        got = got if isinstance(got, tuple) else (got,)
+        for spec, g, exp in zip(model.outputs, got, expected):
+            err = float(np.max(np.abs(np.asarray(g, np.float64) - exp[i])))
+            errors[spec.name] = max(errors[spec.name], err if np.isfinite(err) else float("inf"))
+    tolerance = {}
+    for j, spec in enumerate(model.outputs):
+        given = table.get(spec.name) if isinstance(table, dict) else None
+        tolerance[spec.name] = float(given) if isinstance(given, (int, float)) else _default_tolerance(model, j, expected[j])
+    return ProbeResult(compare, count, errors, tolerance, note)
+
+
+# --------------------------------------------------------------------------------------------------
+# Preparing a candidate
+# --------------------------------------------------------------------------------------------------
+
+
+class CandidateRejected(EdgeValueError):
+    """A new model failed one of the steps; ``step`` names it, the message says why."""
+
+    def __init__(self, step: str, message: str):
+        super().__init__(f"{step}: {message}")
+        self.step = step
+        self.reason = message
+
+
+@dataclass
+class Candidate:
+    version: str
+    model: Any
+    timings_s: dict[str, float]
+    probe: ProbeResult | None
+
+
+@dataclass(frozen=True)
+class ReloadEvent:
+    """Something the reloader did. ``kind``: loading, ready, rejected, superseded, swapped, error."""
+
+    kind: str
+    version: str
+    message: str
+    at_s: float
+    step: str | None = None
+    timings_s: dict[str, float] = field(default_factory=dict)
+    thread: str = ""
+
+    def __str__(self) -> str:
+        return f"{self.kind} {self.version}: {self.message}"
+
+
+def _perf() -> float:
+    import time
+
+    return time.perf_counter()
+
+
+# --------------------------------------------------------------------------------------------------
+# The reloader
+# --------------------------------------------------------------------------------------------------
+
+
+class ModelReloader:
+    """Keeps the newest model that passes every check, swapping it in between control cycles.
+
+    ``watch``: a target directory (``edge flash --target DIR``) or a bundle file. ``model``: the model
+    already running (else the current one is loaded and checked now, blocking, at start-up).
+    ``required``: the :class:`ModelInterface` the app needs (default: the first model's).
+    ``backend``/``precision``/``num_threads``/``allow_cpu_fallback``/``delegate_loader``: as
+    :func:`edge.runtime.load`. ``trusted_keys``: signatures required here in addition to the target's
+    own policy. ``require_probe``: reject bundles without a probe (default True).
+    ``warmup_calls``: inferences before a candidate is ready. ``poll_interval_s``: how often
+    ``update`` looks at the watch (clock seconds). ``on_event``: called with each
+    :class:`ReloadEvent`, from the background thread. ``loader``: replaces ``edge.runtime.load``
+    (``loader(bundle) -> Model``). ``worker_nice``: niceness added to the background thread (Linux).
+
+    Threads: the control thread calls :meth:`update` (or :meth:`poll` and :meth:`swap_if_ready`);
+    one background thread, started here, does all loading, checking and closing. :meth:`close`
+    stops it within ``timeout`` and closes every model the reloader holds, the running one included.
+    """
+
+    def __init__(self, watch: str | os.PathLike, model: Any = None, *, required: ModelInterface | None = None,
+                 backend: str = "auto", precision: str | None = None, num_threads: int | None = None,
+                 allow_cpu_fallback: bool = False, delegate_loader: Callable[[], Any] | None = None,
+                 trusted_keys: Iterable[Any] | None = None, require_probe: bool = True, warmup_calls: int = 10,
+                 poll_interval_s: float = 0.25, clock: Clock | None = None,
+                 on_event: Callable[[ReloadEvent], Any] | None = None,
+                 loader: Callable[[Bundle], Any] | None = None, worker_nice: int = 10, history: int = 64):
+        self._thread: threading.Thread | None = None
+        self._model = None
+        self.watch = Path(watch).expanduser()
+        self.clock = clock if clock is not None else MonotonicClock()
+        self.poll_interval_s = float(poll_interval_s)
+        self.require_probe = bool(require_probe)
+        self.warmup_calls = int(warmup_calls)
+        self.on_event = on_event
+        self.worker_nice = int(worker_nice)
+        self._extra_keys = list(trusted_keys) if trusted_keys is not None else None
+        self._load_options = dict(backend=backend, precision=precision, num_threads=num_threads,
+                                  allow_cpu_fallback=allow_cpu_fallback, delegate_loader=delegate_loader)
+        self._loader = loader
+        self.events: collections.deque[ReloadEvent] = collections.deque(maxlen=history)
+        self.last_rejection: ReloadEvent | None = None
+        self.swaps = 0
+        self._is_target = self.watch.is_dir()
+        if not self._is_target and not self.watch.exists():
+            raise EdgeValueError(f"{self.watch}: expected a target directory (edge flash --target) or a bundle file; "
+                                 "it does not exist")
+        self._handoff = threading.Lock()  # held only for pointer swaps, never while loading
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._request: tuple[str, Path] | None = None
+        self._ready: Candidate | None = None
+        self._retired: list[Any] = []
+        self._swapped: list[tuple[str, float]] = []
+        self._next_poll_s = float("-inf")
+        key = self._read_key()
+        if key is None:
+            raise OperationError(f"{self.watch}: nothing is installed (no {CURRENT_LINK} link); flash a bundle first")
+        self._seen_key = key
+        self.version = self._version_of(key)
+        if model is None:
+            self.required = required
+            cand = self._prepare(self.version, self._bundle_path(key))  # start-up: allowed to block
+            model = cand.model
+            self._emit("ready", self.version, f"loaded at start-up: {model.selection}" +
+                       (f"; {cand.probe}" if cand.probe else ""), timings=cand.timings_s)
+        self._model = model
+        self.required = required if required is not None else ModelInterface.of(model)
+        self._thread = threading.Thread(target=self._worker, name="edge-model-reload", daemon=True)
+        self._thread.start()
+
+    # -- the control thread's side ----------------------------------------------------------------
+
+    @property
+    def model(self) -> Any:
+        """The model to use now (changes only in :meth:`swap_if_ready`)."""
+        return self._model
+
+    @property
+    def state(self) -> str:
+        """``"ready"`` (a checked candidate waits), ``"loading"`` or ``"idle"``."""
+        if self._ready is not None:
+            return "ready"
+        return "loading" if self._request is not None or self._busy else "idle"
+
+    _busy = False
+
+    def poll(self) -> bool:
+        """Look at the watch (at most every ``poll_interval_s``) and hand a change to the background
+        thread. Returns True when a change was seen now. Never blocks."""
+        now = self.clock.now()
+        if now < self._next_poll_s:
+            return False
+        self._next_poll_s = now + self.poll_interval_s
+        try:
+            key = self._read_key()
+        except OSError:
+            return False  # a half-made change (rename in flight, dir being replaced): look again next time
+        if key is None or key == self._seen_key:
+            return False
+        self._seen_key = key
+        self._request = (self._version_of(key), self._bundle_path(key))
+        self._wake.set()
+        return True
+
+    def swap_if_ready(self) -> Any | None:
+        """If a checked candidate is ready, make it the model and return it; else None. Never blocks:
+        when the background thread holds the handoff for its few instructions, the swap waits a cycle."""
+        if self._ready is None or not self._handoff.acquire(blocking=False):
+            return None
+        try:
+            cand, self._ready = self._ready, None
+            if cand is None:
+                return None
+            old, self._model = self._model, cand.model
+            self.version = cand.version
+            self._retired.append(old)
+            self._swapped.append((cand.version, self.clock.now()))
+            self.swaps += 1
+        finally:
+            self._handoff.release()
+        self._wake.set()  # the background thread closes the old model and reports the swap
+        return cand.model
+
+    def update(self) -> Any:
+        """:meth:`poll` then :meth:`swap_if_ready`; returns the model to use this cycle."""
+        self.poll()
+        self.swap_if_ready()
+        return self._model
+
+    # -- watching ---------------------------------------------------------------------------------
+
+    def _read_key(self) -> str | None:
+        if self._is_target:
+            try:
+                return os.readlink(self.watch / CURRENT_LINK)
+            except FileNotFoundError:
+                return None
+        st = os.stat(self.watch)
+        return f"{st.st_dev}:{st.st_ino}:{st.st_size}:{st.st_mtime_ns}"
+
+    def _version_of(self, key: str) -> str:
+        if self._is_target:
+            return os.path.basename(key.rstrip("/"))
+        return f"{self.watch.name}@{key.rsplit(':', 1)[-1]}"
+
+    def _bundle_path(self, key: str) -> Path:
+        if self._is_target:  # the version directory itself, so a later switch cannot change what is read
+            return self.watch / VERSIONS_DIR / self._version_of(key) / BUNDLE_FILE
+        return self.watch
+
+    # -- the background thread's side -------------------------------------------------------------
+
+    def _trusted_keys(self) -> list[Any] | None:
+        keys = None
+        if self._is_target:
+            config = Target(self.watch).config()
+            if config.require_signature:
+                keys = list(config.trusted_keys)
+        return keys
+
+    def _prepare(self, version: str, path: Path) -> Candidate:
+        """Steps 1-5 of the module docstring; raises :class:`CandidateRejected`."""
+        timings: dict[str, float] = {}
+        t = _perf()
+        try:
+            bundle = read_bundle(path, trusted_keys=self._trusted_keys())
+            if self._extra_keys is not None:
+                read_bundle(path, trusted_keys=self._extra_keys)
+        except (EdgeError, OSError) as exc:
+            raise CandidateRejected("verify", str(exc)) from exc
+        timings["verify"] = _perf() - t
+        t = _perf()
+        try:
+            if self._loader is not None:
+                model = self._loader(bundle)
+            else:
+                from edge.runtime import load
+
+                model = load(bundle, **self._load_options)
+        except (EdgeError, OSError) as exc:
+            raise CandidateRejected("load", str(exc)) from exc
+        timings["load"] = _perf() - t
+        try:
+            t = _perf()
+            if self.required is not None:
+                problems = self.required.problems(model)
+                if problems:
+                    raise CandidateRejected("interface", "; ".join(problems))
+            timings["interface"] = _perf() - t
+            t = _perf()
+            try:
+                from edge.runtime.bench import bench_inputs
+
+                inputs = bench_inputs(model, count=max(1, self.warmup_calls))
+                for x in inputs[: self.warmup_calls]:
+                    model(*x)
+            except EdgeError as exc:
+                raise CandidateRejected("warmup", str(exc)) from exc
+            timings["warmup"] = _perf() - t
+            t = _perf()
+            probe = None
+            try:
+                probe = probe_check(model)
+            except EdgeValueError as exc:
+                if self.require_probe or getattr(model, "bundle", None) is not None and model.bundle.manifest.probe_file:
+                    raise CandidateRejected("probe", str(exc)) from exc
+            if probe is not None and not probe.passed:
+                raise CandidateRejected("probe", f"parity self-test failed: {probe}")
+            timings["probe"] = _perf() - t
+        except BaseException:
+            model.close()
+            raise
+        return Candidate(version, model, timings, probe)
+
+    def _worker(self) -> None:
+        self._lower_priority()
+        while not self._stop.is_set():
+            self._wake.wait()
+            self._wake.clear()
+            if self._stop.is_set():
+                break
+            self._close_retired()
+            request, self._request = self._request, None
+            if request is None:
+                continue
+            version, path = request
+            self._busy = True
+            try:
+                self._emit("loading", version, f"preparing {path}")
+                try:
+                    cand = self._prepare(version, path)
+                except CandidateRejected as exc:
+                    self._emit("rejected", version, f"kept {self.version}: {exc.step} failed: {exc.reason}", step=exc.step)
+                    continue
+                except Exception as exc:  # never let the worker die; the running model stays
+                    log.exception("edge.deploy: preparing %s failed unexpectedly", version)
+                    self._emit("error", version, f"kept {self.version}: unexpected {type(exc).__name__}: {exc}")
+                    continue
+                if self._stop.is_set():
+                    cand.model.close()
+                    break
+                if self._request is not None:  # a newer version arrived meanwhile: it wins
+                    cand.model.close()
+                    self._emit("superseded", version, "a newer version was installed while this one was checked")
+                    self._wake.set()
+                    continue
+                with self._handoff:
+                    stale, self._ready = self._ready, cand
+                if stale is not None:
+                    stale.model.close()
+                self._emit("ready", version, f"{cand.model.selection}" + (f"; {cand.probe}" if cand.probe else ""),
+                           timings=cand.timings_s)
+            finally:
+                self._busy = False
+        self._close_retired()
+
+    def _close_retired(self) -> None:
+        with self._handoff:
+            retired, self._retired = self._retired, []
+            swapped, self._swapped = self._swapped, []
+        for version, at_s in swapped:
+            self._emit("swapped", version, "now the running model", at_s=at_s)
+        for m in retired:
+            try:
+                m.close()
+            except Exception:  # pragma: no cover - closing a backend should not fail
+                log.exception("edge.deploy: closing a retired model failed")
+
+    def _lower_priority(self) -> None:
+        if self.worker_nice and hasattr(os, "setpriority") and hasattr(threading, "get_native_id"):
+            try:  # on Linux a thread id names just this thread
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                               min(19, os.getpriority(os.PRIO_PROCESS, 0) + self.worker_nice))
+            except OSError:
+                pass
+
+    def _emit(self, kind: str, version: str, message: str, step: str | None = None,
+              timings: dict[str, float] | None = None, at_s: float | None = None) -> None:
+        event = ReloadEvent(kind, version, message, self.clock.now() if at_s is None else at_s, step,
+                            dict(timings or {}), threading.current_thread().name)
+        self.events.append(event)
+        if kind in ("rejected", "error"):
+            self.last_rejection = event
+            log.warning("edge.deploy: %s", event)
+        else:
+            log.info("edge.deploy: %s", event)
+        if self.on_event is not None:
+            try:
+                self.on_event(event)
+            except Exception:
+                log.exception("edge.deploy: on_event callback failed")
+
+    # -- lifecycle --------------------------------------------------------------------------------
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the background thread (joined within ``timeout`` s) and close every model held. Safe twice."""
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self._stop.set()
+            self._wake.set()
+            thread.join(timeout)
+        with self._handoff:
+            ready, self._ready = self._ready, None
+            retired, self._retired = self._retired, []
+            model, self._model = self._model, None
+        for m in [*(r for r in retired), *([ready.model] if ready else []), *([model] if model is not None else [])]:
+            try:
+                m.close()
+            except Exception:  # pragma: no cover
+                log.exception("edge.deploy: closing a model failed")
+
+    def __enter__(self) -> "ModelReloader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"<ModelReloader {self.watch} running {self.version} ({self.state}, {self.swaps} swaps)>"

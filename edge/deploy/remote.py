@@ -1,0 +1,298 @@
+"""Remote targets over OpenSSH: ``edge flash BUNDLE --target pi@robot.local:edge-models``.
+
+The flasher uses the system ``ssh`` (and ``rsync`` or ``scp`` for the copy when asked), so keys,
+``~/.ssh/config``, agents and jump hosts work exactly as they do for the user, and nothing prompts
+(``BatchMode=yes``: authorise a key first with ``ssh-copy-id``). On the robot it runs
+``edge/deploy/target.py`` itself, sent as the program text of ``python3 -c``: the robot needs only
+Python 3.7+ and sshd, and a remote install is the very same code as a local one.
+
+Transports (``transport=``):
+
+- ``"ssh"`` (default): the bundle is streamed through the ssh connection into the installer's stdin;
+  one connection, and the target stays locked for the whole copy.
+- ``"rsync"``: ``rsync --partial`` copies the bundle into ``DIR/.uploads/<sha256>.edgebundle`` first
+  (an interrupted copy resumes), then the installer hashes it again and switches.
+- ``"scp"``: as rsync, with scp.
+
+Target syntax: ``[user@]host[:dir]``, ``[user@][ipv6]:dir`` or ``ssh://[user@]host[:port][/dir]``
+(as git reads it: ``/dir`` absolute, ``/~/dir`` in the home); ``dir`` defaults to ``edge-models`` in
+the remote user's home. A string with a ``/`` before any
+``:`` (or no ``@`` and no ``:``) is a local directory.
+
+Example::
+
+    remote = SshTarget(parse_target("pi@robot.local:edge-models"), identity="~/.ssh/id_ed25519")
+    print(remote.status()["current"])
+    remote.install_bytes(data, sha256_hex, {"name": "roll", "version": "1.2.0"})
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+from edge.deploy import target as _target_module
+from edge.deploy.target import TargetConfig, checkpoint
+from edge.errors import EdgeValueError, IntegrityError, OperationError, UnavailableError
+
+DEFAULT_REMOTE_DIR = "edge-models"
+TRANSPORTS = ("ssh", "rsync", "scp")
+
+
+@dataclass(frozen=True)
+class SshSpec:
+    """Where a remote target is: ``user@host``, optional port, directory on the robot."""
+
+    host: str
+    user: str | None = None
+    port: int | None = None
+    directory: str = DEFAULT_REMOTE_DIR
+
+    @property
+    def destination(self) -> str:
+        return f"{self.user}@{self.host}" if self.user else self.host
+
+    @property
+    def copy_host(self) -> str:
+        """The host as scp/rsync want it before ``:path`` (IPv6 addresses in brackets)."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"{self.user}@{host}" if self.user else host
+
+    def __str__(self) -> str:
+        port = f" port {self.port}" if self.port else ""
+        return f"{self.destination}:{self.directory}{port}"
+
+
+def parse_target(text: str | os.PathLike) -> "SshSpec | Path":
+    """A local directory (a :class:`Path`) or a remote :class:`SshSpec`, by scp's rules (module docstring)."""
+    if isinstance(text, os.PathLike):
+        return Path(text)
+    text = str(text)
+    if not text:
+        raise EdgeValueError("--target: expected a directory or user@host[:dir], got an empty string")
+    if text.startswith("ssh://"):
+        rest = text[len("ssh://"):]
+        hostpart, slash, path = rest.partition("/")
+        user, _, hostport = hostpart.rpartition("@")
+        port = None
+        if hostport.startswith("["):
+            host, _, tail = hostport[1:].partition("]")
+            if tail.startswith(":"):
+                port = tail[1:]
+        else:
+            host, _, port = hostport.partition(":")
+        if not host:
+            raise EdgeValueError(f"--target {text!r}: expected ssh://[user@]host[:port][/dir]")
+        try:
+            port_n = int(port) if port else None
+        except ValueError:
+            raise EdgeValueError(f"--target {text!r}: port must be a number, got {port!r}") from None
+        # As git reads ssh:// URLs: /abs/dir is absolute, /~/dir is in the remote user's home.
+        directory = (path if path.startswith("~") else "/" + path) if slash and path else DEFAULT_REMOTE_DIR
+        return SshSpec(host, user or None, port_n, directory)
+    colon = text.find(":")
+    slash = text.find("/")
+    if colon > 0 and (slash == -1 or colon < slash) or text.startswith("["):
+        hostpart, directory = _split_host(text)
+        user, _, host = hostpart.rpartition("@")
+        if not host:
+            raise EdgeValueError(f"--target {text!r}: expected user@host[:dir]")
+        return SshSpec(host, user or None, None, directory or DEFAULT_REMOTE_DIR)
+    if "@" in text and slash == -1:
+        user, _, host = text.rpartition("@")
+        return SshSpec(host, user or None, None, DEFAULT_REMOTE_DIR)
+    return Path(text)
+
+
+def _split_host(text: str) -> tuple[str, str]:
+    at = text.rfind("@", 0, text.find("[") if "[" in text else len(text))
+    start = at + 1
+    if text[start:start + 1] == "[":
+        end = text.find("]", start)
+        if end < 0:
+            raise EdgeValueError(f"--target {text!r}: unclosed '[' around an IPv6 address")
+        host = text[start + 1:end]
+        rest = text[end + 1:]
+        return text[:start] + host, rest[1:] if rest.startswith(":") else ""
+    host, _, directory = text[start:].partition(":")
+    return text[:start] + host, directory
+
+
+def _agent_program() -> str:
+    """``python3 -c`` text that runs edge/deploy/target.py (compressed, base64: no quoting issues)."""
+    source = Path(_target_module.__file__).read_bytes()
+    blob = base64.b64encode(zlib.compress(source, 9)).decode()
+    return ("import base64,zlib;exec(compile(zlib.decompress(base64.b64decode('%s')),"
+            "'edge-target-agent','exec'))" % blob)
+
+
+class SshTarget:
+    """A target directory on another machine, reached with the system ssh.
+
+    ``identity``: a private key file (``ssh -i``, with ``IdentitiesOnly``). ``port`` overrides the
+    spec's. ``ssh_options``: extra ``-o`` options (``UserKnownHostsFile=...``). ``remote_python``:
+    the interpreter on the robot. ``connect_timeout_s``: how long to wait for the robot to answer.
+    Methods return the JSON dicts of :mod:`edge.deploy.target`'s agent and raise edge's errors.
+    """
+
+    def __init__(self, spec: SshSpec, *, identity: str | os.PathLike | None = None, port: int | None = None,
+                 ssh_options: Sequence[str] = (), remote_python: str = "python3", transport: str = "ssh",
+                 connect_timeout_s: float = 10.0, ssh: str = "ssh"):
+        if transport not in TRANSPORTS:
+            raise EdgeValueError(f"transport: expected one of {TRANSPORTS}, got {transport!r}")
+        self.spec = spec
+        self.identity = os.path.expanduser(os.fspath(identity)) if identity else None
+        self.port = port or spec.port
+        self.ssh_options = tuple(ssh_options)
+        self.remote_python = remote_python
+        self.transport = transport
+        self.connect_timeout_s = connect_timeout_s
+        self.ssh = ssh
+        self.label = str(SshSpec(spec.host, spec.user, self.port, spec.directory))
+        self._remote_dir: str | None = None
+        if shutil.which(ssh) is None:
+            raise UnavailableError(f"no {ssh!r} command on this machine; install OpenSSH's client (apt install openssh-client)")
+
+    # -- command lines ----------------------------------------------------------------------------
+
+    def _options(self, port_flag: str) -> list[str]:
+        opts = ["-o", "BatchMode=yes", "-o", f"ConnectTimeout={max(1, int(round(self.connect_timeout_s)))}",
+                "-o", "ServerAliveInterval=5", "-o", "ServerAliveCountMax=6"]
+        if self.port:
+            opts += [port_flag, str(self.port)]
+        if self.identity:
+            opts += ["-i", self.identity, "-o", "IdentitiesOnly=yes"]
+        for o in self.ssh_options:
+            opts += ["-o", o]
+        return opts
+
+    def ssh_argv(self, remote_command: str) -> list[str]:
+        return [self.ssh, *self._options("-p"), self.spec.destination, remote_command]
+
+    def _agent_argv(self, *args: str) -> list[str]:
+        command = " ".join([shlex.quote(self.remote_python), "-c", shlex.quote(_agent_program()),
+                            *(shlex.quote(a) for a in args)])
+        return self.ssh_argv(command)
+
+    # -- running the agent ------------------------------------------------------------------------
+
+    def _run_agent(self, args: Sequence[str], payload: bytes | None = None, what: str = "") -> dict[str, Any]:
+        argv = self._agent_argv(*args)
+        try:
+            proc = subprocess.Popen(argv, stdin=subprocess.PIPE if payload is not None else subprocess.DEVNULL,
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        except OSError as exc:
+            raise UnavailableError(f"could not start {self.ssh!r}: {exc}") from exc
+        rest = payload
+        if payload is not None:
+            half = len(payload) // 2
+            try:
+                proc.stdin.write(payload[:half])  # type: ignore[union-attr]
+                proc.stdin.flush()  # type: ignore[union-attr]
+                checkpoint("transfer")
+                rest = payload[half:]
+            except BrokenPipeError:
+                rest = None  # the robot stopped reading (it reports why on stdout)
+        try:
+            out, err = proc.communicate(rest)
+        except BrokenPipeError:
+            out, err = proc.communicate()
+        return self._parse(proc.returncode, out, err, what or args[0])
+
+    def _parse(self, code: int, out: bytes, err: bytes, what: str) -> dict[str, Any]:
+        text = out.decode(errors="replace").strip()
+        errs = err.decode(errors="replace").strip()
+        last = text.splitlines()[-1] if text else ""
+        result = None
+        if last.startswith("{"):
+            try:
+                result = json.loads(last)
+            except ValueError:
+                result = None
+        if isinstance(result, dict) and "error" in result:
+            kind = result["error"].get("type")
+            message = f"{self.label}: {result['error'].get('message')}"
+            raise {"IntegrityError": IntegrityError, "EdgeValueError": EdgeValueError}.get(kind, OperationError)(message)
+        if code == 0 and isinstance(result, dict):
+            return result
+        tail = errs.splitlines()[-3:] if errs else []
+        if code == 255:
+            raise OperationError(
+                f"could not reach {self.label} over ssh ({'; '.join(tail) or 'no message'}). Check the host name and "
+                "port, that sshd runs on the robot, and that your key is authorised there (ssh-copy-id); edge runs "
+                "ssh with BatchMode=yes, so it never asks for a password."
+            )
+        if code == 127 or any("not found" in line and self.remote_python in line for line in tail):
+            raise UnavailableError(
+                f"{self.label}: {self.remote_python!r} was not found on the robot; install Python 3 there "
+                "(sudo apt install python3) or pass --remote-python"
+            )
+        raise OperationError(f"{self.label}: {what} failed on the robot (exit {code}): {'; '.join(tail) or text[-300:]}")
+
+    # -- the target API ---------------------------------------------------------------------------
+
+    def status(self, prepare_upload: bool = False) -> dict[str, Any]:
+        args = ["status", self.spec.directory] + (["--prepare-upload"] if prepare_upload else [])
+        status = self._run_agent(args, what="reading the target's status")
+        self._remote_dir = status["directory"]
+        return status
+
+    def config(self) -> TargetConfig:
+        return TargetConfig.from_dict(self.status()["config"], f"{self.label}/edge-target.json")
+
+    def listing(self) -> dict[str, Any]:
+        return self._run_agent(["list", self.spec.directory], what="listing versions")
+
+    def write_config(self, config: TargetConfig) -> dict[str, Any]:
+        return self._run_agent(["init", self.spec.directory, "--config", json.dumps(config.to_dict())], what="writing edge-target.json")
+
+    def rollback(self) -> dict[str, Any]:
+        return self._run_agent(["rollback", self.spec.directory], what="rollback")
+
+    def install_bytes(self, data: bytes, sha256: str, meta: dict[str, Any], source_path: str | os.PathLike | None = None) -> dict[str, Any]:
+        """Install ``data`` (the verified bundle's bytes, hashing to ``sha256``) on the robot."""
+        meta_json = json.dumps(meta)
+        if self.transport == "ssh":
+            return self._run_agent(["install", self.spec.directory, "--size", str(len(data)), "--sha256", sha256,
+                                    "--meta", meta_json], payload=data, what="install")
+        upload = f"{sha256}.edgebundle"
+        self.status(prepare_upload=True)  # creates DIR/.uploads and learns DIR's absolute path
+        remote_path = f"{self._remote_dir}/.uploads/{upload}"
+        self._copy(data, source_path, remote_path)
+        return self._run_agent(["install", self.spec.directory, "--upload", upload, "--sha256", sha256,
+                                "--meta", meta_json], what="install")
+
+    def _copy(self, data: bytes, source_path: str | os.PathLike | None, remote_path: str) -> None:
+        import tempfile
+
+        tool = self.transport
+        if shutil.which(tool) is None:
+            raise UnavailableError(f"transport {tool!r}: no {tool} command on this machine (apt install {tool}), "
+                                   "or use --transport ssh")
+        with tempfile.TemporaryDirectory(prefix="edge-flash-") as tmp:
+            # Copy exactly the verified bytes, not the file again (it could have changed since).
+            local = Path(tmp) / "bundle.edgebundle"
+            local.write_bytes(data)
+            dest = f"{self.spec.copy_host}:{remote_path}"
+            if tool == "rsync":
+                ssh_cmd = " ".join(shlex.quote(a) for a in [self.ssh, *self._options("-p")])
+                argv = ["rsync", "--partial", "--protect-args", "-e", ssh_cmd, str(local), dest]
+            else:
+                argv = ["scp", "-q", *self._options("-P"), str(local), dest]
+            proc = subprocess.run(argv, stdin=subprocess.DEVNULL, capture_output=True)
+        if proc.returncode != 0:
+            tail = proc.stderr.decode(errors="replace").strip().splitlines()[-3:]
+            hint = ""
+            if tool == "rsync" and any("not found" in t or "No such file" in t for t in tail):
+                hint = " Is rsync installed on the robot (sudo apt install rsync)? Or use --transport ssh."
+            raise OperationError(f"{self.label}: copying the bundle with {tool} failed (exit {proc.returncode}): "
+                                 f"{'; '.join(tail)}.{hint} The installed version is unchanged.")
+        checkpoint("transfer")
