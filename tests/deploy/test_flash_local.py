@@ -156,6 +156,20 @@ def test_full_disk_while_copying_leaves_the_previous_model(tmp_path, bundles, ml
     assert _running(t, mlps) == "v2"
 
 
+def test_a_short_or_long_stream_is_refused(tmp_path, bundles, mlps):
+    import hashlib
+
+    t = Target(tmp_path / "dev")
+    flash(bundles["v1"], t.directory)
+    data = bundles["v2"].read_bytes()
+    sha = hashlib.sha256(data).hexdigest()
+    with pytest.raises(IntegrityError, match="received 100 bytes, expected .*cut short"):
+        t.install(io.BytesIO(data[:100]), len(data), sha, {})
+    with pytest.raises(IntegrityError, match="received more than"):
+        t.install(io.BytesIO(data + b"x"), len(data), sha, {})
+    assert _running(t, mlps) == "v1" and len(t.versions()) == 1
+
+
 def test_too_little_free_space_is_reported_before_writing(tmp_path, bundles, monkeypatch):
     t = Target(tmp_path / "dev")
     flash(bundles["v1"], t.directory)
