@@ -309,6 +309,7 @@ class ModelReloader:
         self.last_rejection: ReloadEvent | None = None
         self.swaps = 0
         self._is_target = self.watch.is_dir()
+        self._link = os.fspath(self.watch / CURRENT_LINK) if self._is_target else os.fspath(self.watch)
         if not self._is_target and not self.watch.exists():
             raise EdgeValueError(f"{self.watch}: expected a target directory (edge flash --target) or a bundle file; "
                                  "it does not exist")
@@ -398,12 +399,13 @@ class ModelReloader:
     # -- watching ---------------------------------------------------------------------------------
 
     def _read_key(self) -> str | None:
+        # One system call on a precomputed string: this runs on the control thread.
         if self._is_target:
             try:
-                return os.readlink(self.watch / CURRENT_LINK)
+                return os.readlink(self._link)
             except FileNotFoundError:
                 return None
-        st = os.stat(self.watch)
+        st = os.stat(self._link)
         return f"{st.st_dev}:{st.st_ino}:{st.st_size}:{st.st_mtime_ns}"
 
     def _version_of(self, key: str) -> str:
