@@ -90,9 +90,10 @@ def checkpoint(stage: str) -> None:
     if os.environ.get(PAUSE_ENV) != stage:
         return
     marker = os.environ.get(PAUSE_FILE_ENV)
-    if marker:
-        with open(marker, "w") as fh:
+    if marker:  # written whole, then renamed: whoever sees the file sees the stage
+        with open(marker + ".tmp", "w") as fh:
             fh.write(stage)
+        os.replace(marker + ".tmp", marker)
     sys.stderr.write("edge flash: paused at stage %r for a test (%s)\n" % (stage, PAUSE_ENV))
     sys.stderr.flush()
     while True:
