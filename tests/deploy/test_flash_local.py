@@ -263,3 +263,15 @@ def test_the_edge_flash_command(tmp_path, bundles, signed_bundles, keys, capsys)
     assert main(["flash", "--rollback", str(bundles["v1"]), "--target", str(d)]) == 1
     assert main(["flash", "--target", str(d)]) == 1
     assert "expected a bundle" in capsys.readouterr().err
+
+
+def test_target_strings():
+    from pathlib import Path
+
+    from edge.deploy.remote import parse_target
+
+    assert parse_target("pi@robot.local").directory == "edge-models"
+    spec = parse_target("ssh://pi@robot:2222/opt/models")
+    assert (spec.user, spec.host, spec.port, spec.directory) == ("pi", "robot", 2222, "/opt/models")
+    assert parse_target("pi@[fe80::1]:m").copy_host == "pi@[fe80::1]"
+    assert isinstance(parse_target("./models:old"), Path) and isinstance(parse_target("/srv/m"), Path)

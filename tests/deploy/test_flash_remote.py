@@ -20,7 +20,6 @@ import pytest
 import edge.runtime as rt
 from edge.cli import main
 from edge.deploy.flash import flash, open_target
-from edge.deploy.remote import parse_target
 from edge.deploy.target import PAUSE_ENV, PAUSE_FILE_ENV, Target, TargetConfig
 from edge.errors import IntegrityError, OperationError, SignatureError
 
@@ -172,11 +171,3 @@ def test_unreachable_robot_and_missing_python_are_explained(remote, bundles):
     with pytest.raises(UnavailableError, match="was not found on the robot"):
         flash(bundles["v1"], spec, **dict(options, remote_python="python3-that-does-not-exist"))
     assert not directory.exists()
-
-
-def test_target_strings():
-    assert parse_target("pi@robot.local").directory == "edge-models"
-    spec = parse_target("ssh://pi@robot:2222/opt/models")
-    assert (spec.user, spec.host, spec.port, spec.directory) == ("pi", "robot", 2222, "/opt/models")
-    assert parse_target("pi@[fe80::1]:m").copy_host == "pi@[fe80::1]"
-    assert isinstance(parse_target("./models:old"), Path) and isinstance(parse_target("/srv/m"), Path)
