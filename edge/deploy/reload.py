@@ -41,7 +41,7 @@ import os
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -277,7 +277,7 @@ class ModelReloader:
     own policy. ``require_probe``: reject bundles without a probe (default True).
     ``warmup_calls``: inferences before a candidate is ready. ``poll_interval_s``: how often
     ``update`` looks at the watch (clock seconds). ``on_event``: called with each
-    :class:`ReloadEvent`, from the background thread. ``loader``: replaces ``edge.runtime.load``
+    :class:`ReloadEvent`, from the background thread (the start-up load's, from the constructor). ``loader``: replaces ``edge.runtime.load``
     (``loader(bundle) -> Model``). ``worker_nice``: niceness added to the background thread (Linux).
 
     Threads: the control thread calls :meth:`update` (or :meth:`poll` and :meth:`swap_if_ready`);

@@ -559,7 +559,11 @@ class Target:
             # Nothing below `current` changed unless the rename over it happened, and then the new version
             # is complete: either way only debris remains, which goes now (or at the next run if killed).
             shutil.rmtree(stage_dir, ignore_errors=True)
-            if self.current_id() != vid:
+            try:
+                switched = self.current_id() == vid
+            except OSError:
+                switched = False
+            if not switched:
                 shutil.rmtree(final_dir, ignore_errors=True)
             tmp = self._p(".current-%s.tmp" % vid)
             if os.path.lexists(tmp):
@@ -631,6 +635,8 @@ class Target:
 
     def rollback(self) -> dict:
         """Switch ``current`` back to the version it replaced (checked byte for byte first)."""
+        if not os.path.isdir(self.directory):
+            raise OperationError("%s: no such target directory, so there is nothing to roll back" % self.directory)
         self._lock()
         try:
             self._sweep()

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import edge.runtime as rt
-from edge.bundle import read_bundle, write_bundle
+from edge.bundle import write_bundle
 from edge.deploy.reload import ModelReloader, probe_check
 from edge.errors import BundleError
 from edge.runtime.backends import load_edgetpu_delegate

@@ -9,7 +9,6 @@ import json
 import os
 import tarfile
 
-import numpy as np
 import pytest
 
 import edge.runtime as rt

@@ -8,7 +8,6 @@ called, that the loop kept cycling while a load was stuck); benchmarks/reload_sw
 
 from __future__ import annotations
 
-import os
 import sys
 import threading
 import time
