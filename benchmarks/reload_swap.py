@@ -106,7 +106,7 @@ class Flasher(threading.Thread):
 
 
 def run_config(kind: str, seconds: float, bundles: list[Path], work: Path, interval_s: float, backend: str,
-               realtime: RealtimeOptions | None) -> dict:
+               realtime: RealtimeOptions | None, reloader_options: dict | None = None) -> dict:
     import edge.runtime as rt
 
     watched = work / f"{kind}-target"
@@ -128,7 +128,7 @@ def run_config(kind: str, seconds: float, bundles: list[Path], work: Path, inter
     load_kwargs = dict(backend=backend)
 
     if kind == "reloader":
-        reloader = ModelReloader(watched, clock=clock, poll_interval_s=0.05, **load_kwargs)
+        reloader = ModelReloader(watched, clock=clock, poll_interval_s=0.05, **load_kwargs, **(reloader_options or {}))
     else:
         holder["model"] = rt.load(target.current_bundle_path(), **load_kwargs)
         holder["link"] = os.readlink(target.current_link)
@@ -171,6 +171,7 @@ def run_config(kind: str, seconds: float, bundles: list[Path], work: Path, inter
     flasher.stop.set()
     flasher.join()
     events = list(reloader.events) if reloader is not None else []
+    priority_note = reloader.worker_priority_note if reloader is not None else None
     if reloader is not None:
         reloader.close()
     else:
@@ -183,7 +184,7 @@ def run_config(kind: str, seconds: float, bundles: list[Path], work: Path, inter
         "flashes": len(flasher.done_at), "flash_failures": flasher.failures, "swaps": int(swaps.sum()),
         "exec_max_ms": float(exec_s.max() * 1e3), "exec_p999_ms": float(np.percentile(exec_s, 99.9) * 1e3),
         "exec_p99_ms": float(np.percentile(exec_s, 99) * 1e3), "exec_p50_ms": float(np.percentile(exec_s, 50) * 1e3),
-        "realtime": stats.realtime,
+        "realtime": stats.realtime, "worker_priority": priority_note,
         "late_max_ms": float(late_s.max() * 1e3), "late_p99_ms": float(np.percentile(late_s, 99) * 1e3),
         # a cycle is late by more than its slack when it ends after the next deadline (the loop's overrun)
         "late_cycles_over_5ms": int((late_s > 0.005).sum()),
@@ -217,6 +218,8 @@ def main() -> None:
     p.add_argument("--interval", type=float, default=1.0, help="seconds between flashes")
     p.add_argument("--backend", choices=("onnx", "tflite"), default="onnx")
     p.add_argument("--fifo", type=int, default=None, help="run the loop SCHED_FIFO at this priority (where permitted)")
+    p.add_argument("--worker-rt-priority", type=int, default=1,
+                   help="ModelReloader(worker_rt_priority=...); -1 for None (the background thread stays at normal priority)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     realtime = RealtimeOptions(fifo_priority=args.fifo) if args.fifo else None
@@ -228,7 +231,8 @@ def main() -> None:
             for kind in results:
                 rw = work / f"round{r}"
                 rw.mkdir(exist_ok=True)
-                results[kind].append(run_config(kind, args.seconds, bundles, rw, args.interval, args.backend, realtime))
+                options = {"worker_rt_priority": None if args.worker_rt_priority < 0 else args.worker_rt_priority}
+                results[kind].append(run_config(kind, args.seconds, bundles, rw, args.interval, args.backend, realtime, options))
                 last = results[kind][-1]
                 print(f"round {r + 1} {kind:9s}: {last['cycles']} cycles, {last['swaps']} swaps, overruns {last['overruns']}, "
                       f"worst {last['exec_max_ms']:.2f} ms", file=sys.stderr)
@@ -274,6 +278,7 @@ def main() -> None:
     if "swap_update_median_us" in rs:
         print(f"reloader: update() on a swap cycle {rs['swap_update_median_us']:.1f} us median, {rs['swap_update_max_us']:.1f} us max; "
               f"on other cycles {rs.get('plain_update_median_us', float('nan')):.1f} us median")
+    print(f"reloader: background thread {results['reloader'][-1]['worker_priority']}")
     if "loading_exec_max_ms" in rs:
         print(f"reloader: while a candidate was prepared ({rs['loading_cycles']} cycles): worst cycle {rs['loading_exec_max_ms']:.3f} ms, "
               f"worst start lateness {rs['loading_late_max_ms']:.3f} ms, {rs['loading_late_cycles_over_5ms']} started > 5 ms late")

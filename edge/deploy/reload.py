@@ -5,8 +5,7 @@ switches) or a single bundle file. The control loop calls :meth:`ModelReloader.u
 between its reads and its actuation, and uses the model it returns; ``update`` is a rate-limited
 ``readlink`` plus a pointer swap and never waits for anything.
 
-When the watched version changes, a background thread (at a lowered CPU priority) prepares a
-candidate, off the control path:
+When the watched version changes, a background thread prepares a candidate, off the control path:
 
 1. **verify** — read the bundle, check every hash, and the signature when the target's
    ``edge-target.json`` requires one (plus any ``trusted_keys`` given here);
@@ -22,6 +21,14 @@ Only a candidate that passes all five becomes *ready*; the next ``update`` makes
 hands the old one back to the background thread to be closed. On any failure the running model stays,
 the version is not retried until it changes again, and :attr:`ModelReloader.last_rejection` (and the
 ``edge.deploy`` log, and ``on_event``) say which step failed and why.
+
+Priority: the background thread holds Python's GIL while it works, and a real-time control thread
+that wakes up must get the GIL back from it. If the background thread ran at normal priority, any
+ordinary process on the machine could preempt it *while it holds the GIL*, and the control thread
+would wait (a priority inversion; measured at tens of ms on a loaded machine). So when the thread
+calling :meth:`ModelReloader.update` runs SCHED_FIFO or SCHED_RR, the background thread prepares each
+candidate at SCHED_FIFO priority ``worker_rt_priority`` (default 1, the lowest real-time level, below
+the control thread), and returns to normal priority afterwards.
 
 Example (inside a 100 Hz control step)::
 
@@ -278,7 +285,8 @@ class ModelReloader:
     ``warmup_calls``: inferences before a candidate is ready. ``poll_interval_s``: how often
     ``update`` looks at the watch (clock seconds). ``on_event``: called with each
     :class:`ReloadEvent`, from the background thread (the start-up load's, from the constructor). ``loader``: replaces ``edge.runtime.load``
-    (``loader(bundle) -> Model``). ``worker_nice``: niceness added to the background thread (Linux).
+    (``loader(bundle) -> Model``). ``worker_rt_priority``: the SCHED_FIFO priority the background
+    thread prepares at when the control thread is real-time (None: never; see the module docstring).
 
     Threads: the control thread calls :meth:`update` (or :meth:`poll` and :meth:`swap_if_ready`);
     one background thread, started here, does all loading, checking and closing. :meth:`close`
@@ -291,7 +299,8 @@ class ModelReloader:
                  trusted_keys: Iterable[Any] | None = None, require_probe: bool = True, warmup_calls: int = 10,
                  poll_interval_s: float = 0.25, clock: Clock | None = None,
                  on_event: Callable[[ReloadEvent], Any] | None = None,
-                 loader: Callable[[Bundle], Any] | None = None, worker_nice: int = 10, history: int = 64):
+                 loader: Callable[[Bundle], Any] | None = None, worker_rt_priority: int | None = 1,
+                 history: int = 64):
         self._thread: threading.Thread | None = None
         self._model = None
         self.watch = Path(watch).expanduser()
@@ -300,7 +309,9 @@ class ModelReloader:
         self.require_probe = bool(require_probe)
         self.warmup_calls = int(warmup_calls)
         self.on_event = on_event
-        self.worker_nice = int(worker_nice)
+        self.worker_rt_priority = worker_rt_priority
+        self._control_tid: int | None = None  # the native id of the thread that calls update()/poll()
+        self.worker_priority_note = "normal (the control thread has not polled yet)"
         self._extra_keys = list(trusted_keys) if trusted_keys is not None else None
         self._load_options = dict(backend=backend, precision=precision, num_threads=num_threads,
                                   allow_cpu_fallback=allow_cpu_fallback, delegate_loader=delegate_loader)
@@ -356,6 +367,8 @@ class ModelReloader:
     def poll(self) -> bool:
         """Look at the watch (at most every ``poll_interval_s``) and hand a change to the background
         thread. Returns True when a change was seen now. Never blocks."""
+        if self._control_tid is None:
+            self._control_tid = threading.get_native_id()
         now = self.clock.now()
         if now < self._next_poll_s:
             return False
@@ -483,46 +496,60 @@ class ModelReloader:
         return Candidate(version, model, timings, probe)
 
     def _worker(self) -> None:
-        self._lower_priority()
+        # A thread inherits its creator's policy: one started by a real-time control thread would
+        # compete with it at its own priority. Idle at normal priority; work just below it.
+        if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            try:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:  # pragma: no cover - lowering one's own priority is always allowed
+                pass
         while not self._stop.is_set():
             self._wake.wait()
             self._wake.clear()
             if self._stop.is_set():
                 break
-            self._close_retired()
-            request, self._request = self._request, None
-            if request is None:
-                continue
-            version, path = request
-            self._busy = True
+            restore = self._match_control_priority()  # for closing the old model too: it holds the GIL
             try:
-                self._emit("loading", version, f"preparing {path}")
-                try:
-                    cand = self._prepare(version, path)
-                except CandidateRejected as exc:
-                    self._emit("rejected", version, f"kept {self.version}: {exc.step} failed: {exc.reason}", step=exc.step)
-                    continue
-                except Exception as exc:  # never let the worker die; the running model stays
-                    log.exception("edge.deploy: preparing %s failed unexpectedly", version)
-                    self._emit("error", version, f"kept {self.version}: unexpected {type(exc).__name__}: {exc}")
-                    continue
-                if self._stop.is_set():
-                    cand.model.close()
-                    break
-                if self._request is not None:  # a newer version arrived meanwhile: it wins
-                    cand.model.close()
-                    self._emit("superseded", version, "a newer version was installed while this one was checked")
-                    self._wake.set()
-                    continue
-                with self._handoff:
-                    stale, self._ready = self._ready, cand
-                if stale is not None:
-                    stale.model.close()
-                self._emit("ready", version, f"{cand.model.selection}" + (f"; {cand.probe}" if cand.probe else ""),
-                           timings=cand.timings_s)
+                self._close_retired()
+                self._serve_request()
             finally:
-                self._busy = False
+                if restore is not None:
+                    restore()
         self._close_retired()
+
+    def _serve_request(self) -> None:
+        request, self._request = self._request, None
+        if request is None:
+            return
+        version, path = request
+        self._busy = True
+        try:
+            self._emit("loading", version, f"preparing {path}")
+            try:
+                cand = self._prepare(version, path)
+            except CandidateRejected as exc:
+                self._emit("rejected", version, f"kept {self.version}: {exc.step} failed: {exc.reason}", step=exc.step)
+                return
+            except Exception as exc:  # never let the worker die; the running model stays
+                log.exception("edge.deploy: preparing %s failed unexpectedly", version)
+                self._emit("error", version, f"kept {self.version}: unexpected {type(exc).__name__}: {exc}")
+                return
+            if self._stop.is_set():
+                cand.model.close()
+                return
+            if self._request is not None:  # a newer version arrived meanwhile: it wins
+                cand.model.close()
+                self._emit("superseded", version, "a newer version was installed while this one was checked")
+                self._wake.set()
+                return
+            with self._handoff:
+                stale, self._ready = self._ready, cand
+            if stale is not None:
+                stale.model.close()
+            self._emit("ready", version, f"{cand.model.selection}" + (f"; {cand.probe}" if cand.probe else ""),
+                       timings=cand.timings_s)
+        finally:
+            self._busy = False
 
     def _close_retired(self) -> None:
         with self._handoff:
@@ -536,13 +563,35 @@ class ModelReloader:
             except Exception:  # pragma: no cover - closing a backend should not fail
                 log.exception("edge.deploy: closing a retired model failed")
 
-    def _lower_priority(self) -> None:
-        if self.worker_nice and hasattr(os, "setpriority") and hasattr(threading, "get_native_id"):
-            try:  # on Linux a thread id names just this thread
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
-                               min(19, os.getpriority(os.PRIO_PROCESS, 0) + self.worker_nice))
-            except OSError:
+    def _match_control_priority(self) -> Callable[[], None] | None:
+        """If the control thread is real-time, run this thread at SCHED_FIFO just below it; returns the undo."""
+        tid = self._control_tid
+        if self.worker_rt_priority is None or tid is None or not hasattr(os, "sched_getscheduler"):
+            return None
+        try:
+            policy = os.sched_getscheduler(tid)
+            if policy not in (os.SCHED_FIFO, os.SCHED_RR):
+                self.worker_priority_note = "normal (the control thread is not real-time)"
+                return None
+            control = os.sched_getparam(tid).sched_priority
+            mine = min(int(self.worker_rt_priority), control - 1)
+            if mine < os.sched_get_priority_min(os.SCHED_FIFO):
+                self.worker_priority_note = f"normal (the control thread's SCHED_FIFO {control} leaves no level below it)"
+                return None
+            old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(mine))  # pid 0: this thread only (Linux)
+        except OSError as exc:
+            self.worker_priority_note = f"normal (SCHED_FIFO refused: {exc})"
+            return None
+        self.worker_priority_note = f"SCHED_FIFO {mine} while preparing (control thread: {control})"
+
+        def undo() -> None:
+            try:
+                os.sched_setscheduler(0, old_policy, old_param)
+            except OSError:  # pragma: no cover - lowering one's own priority is always allowed
                 pass
+
+        return undo
 
     def _emit(self, kind: str, version: str, message: str, step: str | None = None,
               timings: dict[str, float] | None = None, at_s: float | None = None) -> None:

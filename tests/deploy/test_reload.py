@@ -8,6 +8,7 @@ called, that the loop kept cycling while a load was stuck); benchmarks/reload_sw
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -321,3 +322,46 @@ def test_close_is_safe_twice_and_closes_every_model(installed):
     r.close()
     r.close()
     assert model.backend is None and r.model is None
+
+
+def test_the_background_thread_prepares_just_below_a_real_time_control_thread(installed, bundles):
+    """No priority inversion over the GIL: with a SCHED_FIFO control thread the preparation runs at SCHED_FIFO 1."""
+    import edge.runtime as rt
+
+    seen = {}
+
+    def loader(bundle):
+        if bundle.manifest.version == "2.0.0":
+            seen["policy"], seen["priority"] = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+        return rt.load(bundle, backend="onnx")
+
+    result = {}
+
+    def control_thread():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+        except PermissionError:
+            result["skip"] = True
+            return
+        try:
+            with ModelReloader(installed, clock=SimClock(), poll_interval_s=0.0, loader=loader) as r:
+                flash(bundles["v2"], installed)
+                r.update()
+                _wait(lambda: r.state == "ready", "v2")
+                r.update()
+                _wait(lambda: r.events[-1].kind == "swapped", "the swap report")
+                result["note"] = r.worker_priority_note
+                worker = r._thread.native_id
+                _wait(lambda: os.sched_getscheduler(worker) == os.SCHED_OTHER, "the background thread back at normal priority")
+                result["after"] = os.sched_getscheduler(worker)
+        finally:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+    t = threading.Thread(target=control_thread)
+    t.start()
+    t.join(WAIT_S)
+    if result.get("skip"):
+        pytest.skip("SCHED_FIFO is not permitted here")
+    assert seen == {"policy": os.SCHED_FIFO, "priority": 1}
+    assert result["note"] == "SCHED_FIFO 1 while preparing (control thread: 20)"
+    assert result["after"] == os.SCHED_OTHER  # back to normal once the work is done
