@@ -106,7 +106,7 @@ class Flasher(threading.Thread):
 
 
 def run_config(kind: str, seconds: float, bundles: list[Path], work: Path, interval_s: float, backend: str,
-               realtime: RealtimeOptions | None, reloader_options: dict | None = None) -> dict:
+               realtime: RealtimeOptions | None, reloader_options: dict | None = None, num_threads: int | None = None) -> dict:
     import edge.runtime as rt
 
     watched = work / f"{kind}-target"
@@ -125,7 +125,7 @@ def run_config(kind: str, seconds: float, bundles: list[Path], work: Path, inter
     reloader = None
     holder = {}
     target = Target(watched)
-    load_kwargs = dict(backend=backend)
+    load_kwargs = dict(backend=backend, num_threads=num_threads)
 
     if kind == "reloader":
         reloader = ModelReloader(watched, clock=clock, poll_interval_s=0.05, **load_kwargs, **(reloader_options or {}))
@@ -193,6 +193,11 @@ def run_config(kind: str, seconds: float, bundles: list[Path], work: Path, inter
         result["swap_cycle_exec_max_ms"] = float(exec_s[swaps].max() * 1e3)
         result["swap_update_median_us"] = float(np.median(update_s[swaps]) * 1e6)
         result["swap_update_max_us"] = float(update_s[swaps].max() * 1e6)
+    swap_idx = np.flatnonzero(swaps)
+    late_idx = np.flatnonzero(late_s > 0.005)
+    # For each cycle that started > 5 ms late: how many cycles after the last swap (None: before any swap).
+    result["late_cycles_after_swap"] = [int(i - swap_idx[swap_idx <= i][-1]) if (swap_idx <= i).any() else None
+                                        for i in late_idx]
     quiet = state == 0
     if quiet.any():
         result["plain_update_median_us"] = float(np.median(update_s[quiet]) * 1e6)
@@ -220,6 +225,7 @@ def main() -> None:
     p.add_argument("--fifo", type=int, default=None, help="run the loop SCHED_FIFO at this priority (where permitted)")
     p.add_argument("--worker-rt-priority", type=int, default=1,
                    help="ModelReloader(worker_rt_priority=...); -1 for None (the background thread stays at normal priority)")
+    p.add_argument("--threads", type=int, default=None, help="inference threads (default: the backend's)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     realtime = RealtimeOptions(fifo_priority=args.fifo) if args.fifo else None
@@ -232,7 +238,7 @@ def main() -> None:
                 rw = work / f"round{r}"
                 rw.mkdir(exist_ok=True)
                 options = {"worker_rt_priority": None if args.worker_rt_priority < 0 else args.worker_rt_priority}
-                results[kind].append(run_config(kind, args.seconds, bundles, rw, args.interval, args.backend, realtime, options))
+                results[kind].append(run_config(kind, args.seconds, bundles, rw, args.interval, args.backend, realtime, options, args.threads))
                 last = results[kind][-1]
                 print(f"round {r + 1} {kind:9s}: {last['cycles']} cycles, {last['swaps']} swaps, overruns {last['overruns']}, "
                       f"worst {last['exec_max_ms']:.2f} ms", file=sys.stderr)

@@ -262,6 +262,26 @@ class ReloadEvent:
         return f"{self.kind} {self.version}: {self.message}"
 
 
+def _thread_ids() -> set[int]:
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except OSError:  # not Linux
+        return set()
+
+
+def _demote_new_threads(before: set[int]) -> None:
+    """Threads a backend started (an inference thread pool) inherit the real-time priority this thread
+    may hold while preparing; they go back to normal, so the boost never outlives the preparation."""
+    if not before or not hasattr(os, "sched_getscheduler"):
+        return
+    for tid in _thread_ids() - before:
+        try:
+            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass  # it ended meanwhile
+
+
 def _perf() -> float:
     import time
 
@@ -453,6 +473,7 @@ class ModelReloader:
             raise CandidateRejected("verify", str(exc)) from exc
         timings["verify"] = _perf() - t
         t = _perf()
+        threads_before = _thread_ids()
         try:
             if self._loader is not None:
                 model = self._loader(bundle)
@@ -462,6 +483,8 @@ class ModelReloader:
                 model = load(bundle, **self._load_options)
         except (EdgeError, OSError) as exc:
             raise CandidateRejected("load", str(exc)) from exc
+        finally:
+            _demote_new_threads(threads_before)
         timings["load"] = _perf() - t
         try:
             t = _perf()

@@ -354,6 +354,10 @@ def test_the_background_thread_prepares_just_below_a_real_time_control_thread(in
                 worker = r._thread.native_id
                 _wait(lambda: os.sched_getscheduler(worker) == os.SCHED_OTHER, "the background thread back at normal priority")
                 result["after"] = os.sched_getscheduler(worker)
+                # ...and so is every thread the backend started while it prepared (onnxruntime's pool)
+                result["fifo_threads"] = [int(t) for t in os.listdir("/proc/self/task")
+                                          if os.sched_getscheduler(int(t)) == os.SCHED_FIFO]
+                result["me"] = threading.get_native_id()
         finally:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
@@ -365,3 +369,4 @@ def test_the_background_thread_prepares_just_below_a_real_time_control_thread(in
     assert seen == {"policy": os.SCHED_FIFO, "priority": 1}
     assert result["note"] == "SCHED_FIFO 1 while preparing (control thread: 20)"
     assert result["after"] == os.SCHED_OTHER  # back to normal once the work is done
+    assert result["fifo_threads"] == [result["me"]]
