@@ -105,6 +105,23 @@ class Flasher(threading.Thread):
             self.done_at.append(time.monotonic())
 
 
+def _cpu_times() -> list[int] | None:
+    try:
+        with open("/proc/stat") as fh:
+            return [int(v) for v in fh.readline().split()[1:]]
+    except OSError:
+        return None
+
+
+def _busy_and_steal(before: list[int] | None, after: list[int] | None) -> tuple[float, float]:
+    """Share of all CPU time that was busy (not idle/iowait) and stolen by the hypervisor, in %."""
+    if not before or not after:
+        return float("nan"), float("nan")
+    d = [a - b for a, b in zip(after, before)]
+    total = sum(d[:8]) or 1
+    return 100.0 * (total - d[3] - d[4]) / total, 100.0 * d[7] / total
+
+
 def run_config(kind: str, seconds: float, bundles: list[Path], work: Path, interval_s: float, backend: str,
                realtime: RealtimeOptions | None, reloader_options: dict | None = None, num_threads: int | None = None) -> dict:
     import edge.runtime as rt
@@ -167,7 +184,9 @@ def run_config(kind: str, seconds: float, bundles: list[Path], work: Path, inter
     flasher = Flasher(decoy if kind == "no reload" else watched, bundles, interval_s)
     loop = FixedRateLoop(PERIOD_S, clock=clock, realtime=realtime, name=f"bench-{kind}", history=n_max)
     flasher.start()
+    cpu0 = _cpu_times()
     stats = loop.run(step, duration_s=seconds, handle_signals=False)
+    busy_pct, steal_pct = _busy_and_steal(cpu0, _cpu_times())
     flasher.stop.set()
     flasher.join()
     events = list(reloader.events) if reloader is not None else []
@@ -185,6 +204,7 @@ def run_config(kind: str, seconds: float, bundles: list[Path], work: Path, inter
         "exec_max_ms": float(exec_s.max() * 1e3), "exec_p999_ms": float(np.percentile(exec_s, 99.9) * 1e3),
         "exec_p99_ms": float(np.percentile(exec_s, 99) * 1e3), "exec_p50_ms": float(np.percentile(exec_s, 50) * 1e3),
         "realtime": stats.realtime, "worker_priority": priority_note,
+        "machine_busy_pct": busy_pct, "steal_pct": steal_pct, "load_avg_1min": os.getloadavg()[0],
         "late_max_ms": float(late_s.max() * 1e3), "late_p99_ms": float(np.percentile(late_s, 99) * 1e3),
         # a cycle is late by more than its slack when it ends after the next deadline (the loop's overrun)
         "late_cycles_over_5ms": int((late_s > 0.005).sum()),
@@ -249,13 +269,14 @@ def main() -> None:
             ("cycle p99.9 [ms]", "exec_p999_ms", "{:.3f}"), ("worst cycle [ms]", "exec_max_ms", "{:.3f}"),
             ("worst swap cycle [ms]", "swap_cycle_exec_max_ms", "{:.3f}"),
             ("start lateness p99 [ms]", "late_p99_ms", "{:.3f}"), ("worst start lateness [ms]", "late_max_ms", "{:.3f}"),
-            ("cycles started > 5 ms late", "late_cycles_over_5ms", "{:d}")]
+            ("cycles started > 5 ms late", "late_cycles_over_5ms", "{:d}"),
+            ("machine CPU busy [%]", "machine_busy_pct", "{:.0f}"), ("CPU stolen by the host [%]", "steal_pct", "{:.1f}")]
     summary = {}
     for kind, runs in results.items():
         agg = {}
         for key in ("cycles", "swaps", "overruns", "late_cycles_over_5ms", "loading_late_cycles_over_5ms", "loading_cycles"):
             agg[key] = int(sum(r.get(key, 0) for r in runs))
-        for key in ("exec_p50_ms", "exec_p99_ms", "exec_p999_ms", "late_p99_ms"):
+        for key in ("exec_p50_ms", "exec_p99_ms", "exec_p999_ms", "late_p99_ms", "machine_busy_pct", "steal_pct"):
             agg[key] = float(np.median([r[key] for r in runs]))
         for key in ("exec_max_ms", "swap_cycle_exec_max_ms", "loading_exec_max_ms", "swap_update_max_us", "late_max_ms",
                     "loading_late_max_ms"):

@@ -307,6 +307,8 @@ class ModelReloader:
     :class:`ReloadEvent`, from the background thread (the start-up load's, from the constructor). ``loader``: replaces ``edge.runtime.load``
     (``loader(bundle) -> Model``). ``worker_rt_priority``: the SCHED_FIFO priority the background
     thread prepares at when the control thread is real-time (None: never; see the module docstring).
+    ``worker_poll_s``: how often the background thread looks for work; the control thread never
+    signals it (a signal takes a lock), it only sets attributes.
 
     Threads: the control thread calls :meth:`update` (or :meth:`poll` and :meth:`swap_if_ready`);
     one background thread, started here, does all loading, checking and closing. :meth:`close`
@@ -320,7 +322,7 @@ class ModelReloader:
                  poll_interval_s: float = 0.25, clock: Clock | None = None,
                  on_event: Callable[[ReloadEvent], Any] | None = None,
                  loader: Callable[[Bundle], Any] | None = None, worker_rt_priority: int | None = 1,
-                 history: int = 64):
+                 worker_poll_s: float = 0.02, history: int = 64):
         self._thread: threading.Thread | None = None
         self._model = None
         self.watch = Path(watch).expanduser()
@@ -330,6 +332,7 @@ class ModelReloader:
         self.warmup_calls = int(warmup_calls)
         self.on_event = on_event
         self.worker_rt_priority = worker_rt_priority
+        self.worker_poll_s = float(worker_poll_s)
         self._control_tid: int | None = None  # the native id of the thread that calls update()/poll()
         self.worker_priority_note = "normal (the control thread has not polled yet)"
         self._extra_keys = list(trusted_keys) if trusted_keys is not None else None
@@ -400,8 +403,7 @@ class ModelReloader:
         if key is None or key == self._seen_key:
             return False
         self._seen_key = key
-        self._request = (self._version_of(key), self._bundle_path(key))
-        self._wake.set()
+        self._request = (self._version_of(key), self._bundle_path(key))  # picked up within worker_poll_s
         return True
 
     def swap_if_ready(self) -> Any | None:
@@ -420,7 +422,8 @@ class ModelReloader:
             self.swaps += 1
         finally:
             self._handoff.release()
-        self._wake.set()  # the background thread closes the old model and reports the swap
+        # No wake-up call: an Event.set() takes a lock the background thread may hold. It finds the old
+        # model within worker_poll_s, closes it and reports the swap.
         return cand.model
 
     def update(self) -> Any:
@@ -527,10 +530,12 @@ class ModelReloader:
             except OSError:  # pragma: no cover - lowering one's own priority is always allowed
                 pass
         while not self._stop.is_set():
-            self._wake.wait()
+            self._wake.wait(self.worker_poll_s)
             self._wake.clear()
             if self._stop.is_set():
                 break
+            if not self._retired and not self._swapped and self._request is None:
+                continue
             restore = self._match_control_priority()  # for closing the old model too: it holds the GIL
             try:
                 self._close_retired()

@@ -83,7 +83,8 @@ class Recorder:
 
     def __call__(self, tick):
         self.thread_name = threading.current_thread().name
-        if self.at_cycle is not None and tick.index == self.at_cycle:
+        if self.at_cycle is not None and tick.index >= self.at_cycle:  # >=: a late loop skips indices
+            self.at_cycle = None
             self.action()
         model, swapped, calls = self._profiled_update()
         if swapped:
@@ -103,7 +104,7 @@ def _run(recorder: Recorder, clock, cycles: int = 200_000):
     return loop.run(recorder, cycles=cycles, handle_signals=False)
 
 
-HEAVY = {"read_bundle", "load", "_prepare", "probe_check", "bench_inputs", "close", "InferenceSession", "open", "read",
+HEAVY = {"read_bundle", "load", "_prepare", "probe_check", "bench_inputs", "close", "InferenceSession", "open", "read", "set",
          "sleep", "wait", "join", "acquire"}
 
 
@@ -124,7 +125,7 @@ def test_a_flashed_model_takes_over_between_cycles_of_a_100hz_loop(installed, bu
         # The swap cycle's update() only swapped pointers: no loading, closing, file access or waiting.
         calls = recorder.swap_calls[0]
         assert not HEAVY & set(calls), calls
-        assert len(calls) < 40, " ".join(calls)  # a readlink, a pointer swap and an Event.set: ~25 calls
+        assert len(calls) < 16, " ".join(calls)  # a readlink and a pointer swap under a non-blocking lock
         # Everything heavy ran on the reloader's thread, and the new model was warm before it took over.
         _wait(lambda: reloader.events[-1].kind == "swapped", "the reloader's thread to report the swap")
         kinds = [(e.kind, e.thread) for e in reloader.events]
@@ -264,16 +265,18 @@ def test_a_newer_version_supersedes_one_being_checked(installed, bundles, mlps):
     import edge.runtime as rt
 
     gate = threading.Event()
+    entered = threading.Event()
 
     def loader(bundle):
         if bundle.manifest.version == "2.0.0":
+            entered.set()
             gate.wait(WAIT_S)
         return rt.load(bundle, backend="onnx")
 
     with ModelReloader(installed, clock=SimClock(), poll_interval_s=0.0, loader=loader) as r:
         flash(bundles["v2"], installed)
         r.update()
-        _wait(lambda: r.state == "loading", "v2's load")
+        _wait(entered.is_set, "v2's load")
         flash(bundles["v3"], installed)
         r.update()
         gate.set()
