@@ -12,12 +12,16 @@ the other, for several interleaved rounds:
 
 ``edge flash`` runs as a separate process (as it does on a robot, behind sshd), alternating two
 bundles every ``--interval`` seconds. Per configuration: cycles, overruns (a cycle ending after the
-next deadline), the worst and p99.9 cycle time (the step, from the loop's own measurement), and for
-the reloader the swap latency (``update()`` on the cycles that swapped) next to an ordinary
-``update()``, and the worst cycle while a candidate was being prepared.
+next deadline: a missed deadline), cycle time (the step) p50/p99/p99.9/worst, start lateness (how late
+the loop thread woke for its deadline), and the machine's CPU use and the share stolen by the
+hypervisor during the run (on a shared VM the noise floor: read the other rows against it). For the
+reloader also the swap latency (``update()`` on the cycles that swapped) next to an ordinary
+``update()``, the worst cycle and lateness while a candidate was being prepared, the background
+steps' durations, and (in --json) for each cycle that started > 5 ms late how many cycles after a swap it came.
 
-    python benchmarks/reload_swap.py                      # ~40 s: 3 configurations x 2 rounds x 6 s
-    python benchmarks/reload_swap.py --seconds 10 --rounds 3 --fifo 50 --backend tflite
+    python benchmarks/reload_swap.py                       # ~60 s: 3 configurations x 2 rounds x 6 s
+    python benchmarks/reload_swap.py --fifo 50 --threads 1 --rounds 3   # the loop SCHED_FIFO, 1 inference thread
+    python benchmarks/reload_swap.py --fifo 50 --worker-rt-priority -1  # without the background thread's RT boost
 
 Absolute figures depend on the machine (this one is shared by several engineers: 2 cores); compare
 the configurations with each other, measured side by side in one run.
