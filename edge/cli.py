@@ -12,6 +12,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "info": ("edge.runtime.info_cmd", "print a bundle's manifest as a table (or --json)"),
     "bench": ("edge.runtime.bench", "measure a bundle's latency against a rate budget"),
     "export": ("export.cli", "export a trained torch module to a checked bundle (ONNX, INT8 ONNX, INT8 TFLite)"),
+    "van": ("edge.apps.van_estimator", "run the van's roll + sideslip estimator on CAN (--sim: against the HIL plant)"),
 }
 
 

@@ -17,6 +17,9 @@ Stages, each checked before the next (progress per stage; each stage's output ca
                    ``edge.runtime.load``* (the device's code path) on the evaluation set held back
                    from calibration; metrics in output units against torch; gates; a miss fails the
                    export with no bundle written.
+   ``evaluate``  — (when ``evaluate=`` is given) the task's own metrics, e.g. errors against ground
+                   truth per held-out scenario, measured on the same runtime models; they become
+                   the manifest's ``training.evaluation``.
 6. ``bundle``    — manifest (sizes, op counts, MACs, parity, provenance, probe), probe.npz, final
                    bundle written and read back in the temporary directory, then moved into place.
 
@@ -64,6 +67,7 @@ from export.stages import (StageRecord, convert_tflite, export_onnx, quantize_on
                            torch_forward)
 
 Progress = Callable[[str], None]
+Evaluate = Callable[[Mapping[str, Any]], Mapping[str, Any]]
 
 
 @dataclass
@@ -221,12 +225,17 @@ def export_bundle(
     options: ExportOptions | None = None,
     progress: Progress | None = None,
     provenance: Mapping[str, Any] | None = None,
+    evaluate: Evaluate | None = None,
 ) -> ExportResult:
     """Export ``model`` (a module, or ``package.module:factory``) to a bundle at ``out``.
 
     ``calibration``/``evaluation``: a .npy/.npz/.parquet path, an array or a dict of arrays, in
     physical units and the user-facing layout. Without ``evaluation``, the tail ``eval_fraction`` of
-    the calibration samples is held back for parity. Raises :class:`SpecError`,
+    the calibration samples is held back for parity. ``evaluate`` (optional) measures the task
+    itself: once the gates pass it is called with ``{artifact file: edge.runtime Model}`` (each
+    artifact loaded from the provisional bundle through the device runtime; a call returns reused
+    buffers, copy them) and returns a JSON-able dict stored as the manifest's ``training.evaluation``
+    (e.g. errors against ground truth per held-out scenario). Raises :class:`SpecError`,
     :class:`CalibrationError`, :class:`TraceError`, :class:`StageError` or :class:`ParityGateError`;
     in every case nothing is written at ``out``.
     """
@@ -258,7 +267,8 @@ def export_bundle(
     logdir = tmp / "logs"
     records: list[StageRecord] = []
     try:
-        result = _run(module, spec, calib, evalset, out, tmp, logdir, records, options, say, model, weights, provenance)
+        result = _run(module, spec, calib, evalset, out, tmp, logdir, records, options, say, model, weights, provenance,
+                      evaluate)
         if options.keep_logs is not None:
             _copy_logs(logdir, Path(options.keep_logs))
         return result
@@ -280,7 +290,7 @@ def _copy_logs(logdir: Path, dest: Path) -> None:
 
 def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Path, tmp: Path, logdir: Path,
          records: list[StageRecord], options: ExportOptions, say: Progress, model_ref: Any, weights: Any,
-         provenance: Mapping[str, Any] | None) -> ExportResult:
+         provenance: Mapping[str, Any] | None, evaluate: Evaluate | None = None) -> ExportResult:
     qp = options.quant_precision
     cal_user, cal_module = _to_model_side(spec, calib)
     ev_user, ev_module = _to_model_side(spec, evalset)
@@ -438,6 +448,19 @@ def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Pa
                     f"(features {v['features']})" for k, v in clipped.items())
                     + ": calibrate on data that covers the whole operating range.\n" + hint)
             raise ParityGateError(failures, hint)
+
+    # ---- stage 5b: the task's own metrics (ground truth), through the device runtime ----------
+    if evaluate is not None:
+        with stage_log("evaluate", logdir, records, say) as rec:
+            task_metrics = evaluate(dict(runners))
+            try:
+                task_metrics = json.loads(json.dumps(task_metrics))
+            except (TypeError, ValueError) as exc:
+                raise SpecError(f"evaluate() must return a JSON-able dict (numbers, strings, lists, dicts): {exc}") from exc
+            if not isinstance(task_metrics, dict):
+                raise SpecError(f"evaluate() must return a dict, got {type(task_metrics).__name__}")
+            base["training"] = {**dict(base.get("training") or {}), "evaluation": task_metrics}
+            rec.note(f"task metrics for {len(task_metrics)} entries stored in training.evaluation")
 
     # ---- stage 6: probe, final bundle, read back, move into place -----------------------------
     with stage_log("bundle", logdir, records, say):

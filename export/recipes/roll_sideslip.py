@@ -1,0 +1,487 @@
+"""Recipe: the van's roll + sideslip estimator (seed 000), from simulated manoeuvres to a shipped bundle.
+
+``python -m export.recipes.roll_sideslip --out models/roll_sideslip.edgebundle``
+
+1. **Data** — seed 000's Table 1 grid (double lane changes, J-turns, sine steering; μ 0.3–1.0; 20–120
+   km/h) on the :data:`~hil_sim.plants.vehicle.VAN` plant, sampled at 50 Hz, unstable runs dropped
+   (:mod:`hil_sim.scenarios.van`). Sensor noise (:data:`~hil_sim.scenarios.dataset.DEFAULT_SENSOR_NOISE`,
+   automotive-grade IMU / steering / speed noise) is added to the six inputs; the targets are the
+   plant's true roll and sideslip. 15 % of the runs (not of the samples: neighbouring samples of one
+   run are nearly the same sample) are held out for early model selection.
+2. **Model** — :func:`export.models.mlp.roll_sideslip_mlp` (6 → 30 → 60 → 90 → 180 → 90 → 2, ReLU),
+   standard per-feature normalisation of inputs and outputs, MSE on normalised outputs, Adam with a
+   one-cycle learning-rate schedule; the epoch with the lowest validation loss is kept.
+3. **Export** — :func:`export.export_bundle` (FP32 ONNX, INT8 ONNX, FP32 TFLite, full-INT8 TFLite,
+   parity gates through the device runtime). Calibration: random training samples plus the rows that
+   hold every feature's and target's extremes, so INT8 ranges cover the whole operating range.
+4. **Metrics** — on held-out manoeuvres the grid never contains (the seed's own sine-sweep validation
+   at 40 km/h μ 0.85, the Table-1 gap, and intermediate speed/amplitude/μ), simulated afresh with
+   their own noise draw: RMSE, max error and the seed's norm error E_t per output, in degrees, for
+   the torch module and every exported artifact (noisy inputs), plus torch and INT8 TFLite on
+   noise-free inputs. They land in the manifest's ``training.evaluation``.
+
+Every random draw is seeded (:class:`RecipeConfig`), torch runs single-threaded, so the same command
+gives the same weights; the seeds, the grid and the dataset's sha256 are in the manifest's provenance.
+
+Example::
+
+    result = build(RecipeConfig(), "models/roll_sideslip.edgebundle")
+    print(results_table(result.manifest))
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from edge.errors import EdgeValueError
+
+#: Model inputs, in order: the van mapping's feature names (``hil_sim/data/van.mapping.json``), so the
+#: device app feeds ``CanSource.features()`` straight in.
+FEATURES = ("ax_mps2", "ay_mps2", "roll_rate_rads", "yaw_rate_rads", "road_wheel_angle_rad", "vx_mps")
+FEATURE_UNITS = ("m/s^2", "m/s^2", "rad/s", "rad/s", "rad", "m/s")
+TARGETS = ("true_roll_rad", "true_sideslip_rad")
+OUTPUTS = ("roll_rad", "sideslip_rad")
+SHORT = ("roll", "sideslip")
+
+#: Seed 000's figures (TruckSim van; Tables 2 and 3), degrees. Table 2 pools its training and test
+#: split; Table 3's simulation column is the 40 km/h μ 0.85 sine sweep.
+SEED_FIGURES = {
+    "table2_train_test": {"roll": {"rmse_deg": 0.018, "max_abs_deg": 1.05, "norm_error": 8.11e-5},
+                          "sideslip": {"rmse_deg": 0.033, "max_abs_deg": 1.39, "norm_error": 3.83e-4}},
+    "table3_sine_sweep_40kmh_mu0.85": {"roll": {"rmse_deg": 0.018, "max_abs_deg": 0.11, "norm_error": 0.017},
+                                       "sideslip": {"rmse_deg": 0.024, "max_abs_deg": 0.094, "norm_error": 0.040}},
+    "real_van": {"roll": {"rmse_deg": 1.19, "max_abs_deg": 3.5, "norm_error": 1.14},
+                 "sideslip": {"rmse_deg": 1.40, "max_abs_deg": 6.36, "norm_error": 0.48}},
+}
+
+#: A grid small enough for a test to simulate in seconds (one DLC speed, one J-turn, no sine steer).
+TINY_TABLE: dict[str, Any] = {
+    "dlc": {1.0: (60,)}, "dlc_missing": {},
+    "jturn_speeds_kmh": (50,), "jturn_amplitudes_deg": (90,), "jturn_mu": (1.0,),
+    "sine_amplitudes_deg": (),
+}
+
+
+@dataclasses.dataclass
+class RecipeConfig:
+    """Everything that decides the bundle. Seeds: ``noise_seed`` (training noise), ``eval_noise_seed``
+    (evaluation noise, a different draw), ``split_seed`` (validation runs, calibration rows),
+    ``torch_seed`` (initial weights, batch order)."""
+
+    rate_hz: float = 50.0
+    table: dict[str, Any] | None = None          # None: seed 000's Table 1 (hil_sim.scenarios.van.TABLE1)
+    evaluation: tuple[str, ...] | None = None    # None: every held-out manoeuvre
+    noise: dict[str, float] | None = None        # None: DEFAULT_SENSOR_NOISE
+    noise_seed: int = 1
+    eval_noise_seed: int = 2
+    split_seed: int = 0
+    torch_seed: int = 0
+    val_fraction: float = 0.15
+    epochs: int = 60
+    batch_size: int = 512
+    lr: float = 2e-3
+    weight_decay: float = 0.0
+    threads: int = 1
+    calibration_samples: int = 1500
+    parity_samples: int = 1000
+    parity_from_validation: bool = True          # half the parity set from the validation runs
+    version: str = "1.0.0"
+
+    @classmethod
+    def tiny(cls) -> "RecipeConfig":
+        """For tests: a four-run grid, one held-out J-turn, a few epochs."""
+        return cls(table=dict(TINY_TABLE), evaluation=("jturn_left_75kmh_75deg_mu0.7",), epochs=4, batch_size=128,
+                   lr=3e-3, calibration_samples=200, parity_samples=64, version="0.0.1-tiny",
+                   parity_from_validation=False)  # a four-run grid: the held-out run lies outside the others' range
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form for the manifest's provenance (the grid written out even when it is Table 1)."""
+        from hil_sim.scenarios.van import TABLE1
+
+        out = dataclasses.asdict(self)
+        out["table"] = _jsonable({**TABLE1, **(self.table or {})})
+        out["table_is_seed_table1"] = self.table is None
+        return out
+
+
+def _jsonable(obj: Any) -> Any:
+    """Dict keys as strings (tuples joined with '/'), tuples as lists."""
+    if isinstance(obj, Mapping):
+        return {("/".join(map(str, k)) if isinstance(k, tuple) else str(k)): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+# --------------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Datasets:
+    """Physical-unit arrays: inputs (N, 6) in :data:`FEATURES` order, targets (N, 2) in rad."""
+
+    x_train: np.ndarray
+    y_train: np.ndarray
+    x_val: np.ndarray
+    y_val: np.ndarray
+    evaluation: dict[str, dict[str, np.ndarray]]   # name -> x (noisy), x_clean, y, t_s
+    info: dict[str, Any]
+
+
+def features_of(data: Mapping[str, np.ndarray]) -> np.ndarray:
+    return np.stack([np.asarray(data[f], dtype=np.float64) for f in FEATURES], axis=1)
+
+
+def targets_of(data: Mapping[str, np.ndarray]) -> np.ndarray:
+    return np.stack([np.asarray(data[t], dtype=np.float64) for t in TARGETS], axis=1)
+
+
+def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
+    """Simulate the training grid and the held-out manoeuvres (see the module docstring)."""
+    from hil_sim.plants.vehicle import VAN
+    from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset, training_manoeuvres
+
+    t0 = time.perf_counter()
+    clean = seed000_dataset(training_manoeuvres(VAN, cfg.table), cfg.rate_hz)
+    noisy = add_sensor_noise(clean, cfg.noise, seed=cfg.noise_seed)
+    x, y = features_of(noisy), targets_of(clean)
+    runs = np.unique(clean["run"])
+    rng = np.random.default_rng(cfg.split_seed)
+    n_val = max(1, int(round(cfg.val_fraction * len(runs))))
+    if n_val >= len(runs):
+        raise EdgeValueError(f"the grid has {len(runs)} stable runs; need more than {n_val} to hold {n_val} out for validation")
+    val_runs = np.sort(rng.choice(runs, n_val, replace=False))
+    val = np.isin(clean["run"], val_runs)
+    progress(f"[data] training grid: {len(runs)} stable runs, {len(x)} samples at {cfg.rate_hz:g} Hz "
+             f"({time.perf_counter() - t0:.0f} s)")
+    evaluation = {}
+    for i, (name, m) in enumerate(evaluation_manoeuvres(VAN, cfg.evaluation).items()):
+        t1 = time.perf_counter()
+        e = seed000_dataset([m], cfg.rate_hz, stable_only=False)
+        en = add_sensor_noise(e, cfg.noise, seed=cfg.eval_noise_seed + 1000 * i)
+        evaluation[name] = {"x": features_of(en), "x_clean": features_of(e), "y": targets_of(e), "t_s": e["t_s"],
+                            "stable": bool(e["run_stable"].all()),
+                            "conditions": {k[5:]: float(v[0]) for k, v in e.items() if k.startswith("cond_")}}
+        progress(f"[data] held out {name}: {len(e['t_s'])} samples ({time.perf_counter() - t1:.0f} s)")
+    manoeuvre_counts = {str(n): int(np.sum(clean["manoeuvre"] == n)) for n in np.unique(clean["manoeuvre"])}
+    digest = hashlib.sha256()
+    for a in (x, y):
+        digest.update(np.ascontiguousarray(a).tobytes())
+    info = {
+        "source": "hil_sim.scenarios.van.training_manoeuvres (seed 000 Table 1) on hil_sim.plants.vehicle.VAN",
+        "rate_hz": cfg.rate_hz,
+        "stable_runs": int(len(runs)),
+        "samples": int(len(x)),
+        "samples_by_manoeuvre": manoeuvre_counts,
+        "validation_runs": [int(r) for r in val_runs],
+        "train_samples": int((~val).sum()),
+        "validation_samples": int(val.sum()),
+        "noise_std": dict(cfg.noise) if cfg.noise is not None else "hil_sim.scenarios.dataset.DEFAULT_SENSOR_NOISE",
+        "features": list(FEATURES),
+        "targets": list(TARGETS),
+        "sha256_inputs_targets": digest.hexdigest(),
+        "simulation_seconds": round(time.perf_counter() - t0, 1),
+    }
+    return Datasets(x[~val], y[~val], x[val], y[val], evaluation, info)
+
+
+# --------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Trained:
+    module: Any
+    norm_x: dict[str, Any]
+    norm_y: dict[str, Any]
+    history: dict[str, list[float]]
+    best_epoch: int
+    seconds: float
+
+
+def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = lambda _m: None) -> Trained:
+    """Train the MLP on normalised data; keep the weights of the epoch with the lowest validation loss."""
+    import torch
+
+    from export.models.mlp import roll_sideslip_mlp
+    from export.train import apply_normalisation, fit_normalisation
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.torch_seed)
+    rng = np.random.default_rng(cfg.torch_seed)
+    norm_x, norm_y = fit_normalisation(data.x_train), fit_normalisation(data.y_train)
+    xt = torch.from_numpy(apply_normalisation(data.x_train, norm_x))
+    yt = torch.from_numpy(apply_normalisation(data.y_train, norm_y))
+    xv = torch.from_numpy(apply_normalisation(data.x_val, norm_x))
+    yv = torch.from_numpy(apply_normalisation(data.y_val, norm_y))
+    module = roll_sideslip_mlp()
+    opt = torch.optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    per_epoch = math.ceil(len(xt) / cfg.batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * per_epoch)
+    loss_fn = torch.nn.MSELoss()
+    history: dict[str, list[float]] = {"loss": [], "val_loss": []}
+    best = (math.inf, -1, None)
+    t0 = time.perf_counter()
+    for epoch in range(cfg.epochs):
+        module.train()
+        order = torch.from_numpy(rng.permutation(len(xt)))
+        total = 0.0
+        for start in range(0, len(order), cfg.batch_size):
+            idx = order[start:start + cfg.batch_size]
+            opt.zero_grad()
+            loss = loss_fn(module(xt[idx]), yt[idx])
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss.detach()) * len(idx)
+        module.eval()
+        with torch.no_grad():
+            val_loss = float(loss_fn(module(xv), yv))
+        history["loss"].append(round(total / len(xt), 7))
+        history["val_loss"].append(round(val_loss, 7))
+        if val_loss < best[0]:
+            best = (val_loss, epoch, {k: v.detach().clone() for k, v in module.state_dict().items()})
+        if epoch % 10 == 9 or epoch == cfg.epochs - 1:
+            progress(f"[train] epoch {epoch + 1}/{cfg.epochs}: loss {total / len(xt):.5f}, validation {val_loss:.5f} "
+                     f"({time.perf_counter() - t0:.0f} s)")
+    module.load_state_dict(best[2])
+    module.eval()
+    return Trained(module, norm_x, norm_y, history, best[1], time.perf_counter() - t0)
+
+
+def torch_predict(trained: Trained, x: np.ndarray) -> np.ndarray:
+    """The trained module in physical units (rad)."""
+    import torch
+
+    from export.train import apply_normalisation
+
+    with torch.no_grad():
+        y = trained.module(torch.from_numpy(apply_normalisation(x, trained.norm_x))).numpy().astype(np.float64)
+    return y * np.asarray(trained.norm_y["std"]) + np.asarray(trained.norm_y["mean"])
+
+
+# --------------------------------------------------------------------------------------------------
+# Metrics (degrees, as the seed reports them)
+# --------------------------------------------------------------------------------------------------
+
+
+def error_metrics(pred_rad: np.ndarray, true_rad: np.ndarray) -> dict[str, dict[str, float]]:
+    """Per output: RMSE, max |error| (degrees) and the seed's norm error E_t
+    (:func:`hil_sim.scenarios.van.angle_error_metrics`)."""
+    from hil_sim.scenarios.van import angle_error_metrics
+
+    return angle_error_metrics(pred_rad, true_rad, SHORT)
+
+
+def run_runtime_model(model: Any, x: np.ndarray) -> np.ndarray:
+    """An ``edge.runtime`` model over samples one call at a time (the device's way), copied out."""
+    out = np.empty((len(x), len(OUTPUTS)), np.float64)
+    for i in range(len(x)):
+        out[i] = model(x[i:i + 1].astype(np.float32))[0]
+    return out
+
+
+def make_evaluator(trained: Trained, data: Datasets) -> Callable[[Mapping[str, Any]], dict[str, Any]]:
+    """The pipeline's ``evaluate`` hook: errors against the plant's truth per held-out manoeuvre."""
+
+    def evaluate(models: Mapping[str, Any]) -> dict[str, Any]:
+        per = {}
+        for name, e in data.evaluation.items():
+            entry: dict[str, Any] = {"samples": int(len(e["y"])), "duration_s": float(e["t_s"][-1]),
+                                     "conditions": e["conditions"], "stable": e["stable"], "inputs": "with sensor noise",
+                                     "torch_fp32": error_metrics(torch_predict(trained, e["x"]), e["y"])}
+            for file, model in models.items():
+                entry[file] = error_metrics(run_runtime_model(model, e["x"]), e["y"])
+            entry["noise_free_inputs"] = {"torch_fp32": error_metrics(torch_predict(trained, e["x_clean"]), e["y"])}
+            for file in ("model_int8.tflite",):
+                if file in models:
+                    entry["noise_free_inputs"][file] = error_metrics(run_runtime_model(models[file], e["x_clean"]), e["y"])
+            per[name] = entry
+        return {
+            "units": "deg",
+            "metrics": "rmse_deg, max_abs_deg, norm_error E_t (seed 000 eq. 11) per output, against the plant's truth",
+            "manoeuvres": per,
+            "grid": {
+                "training_runs": {"samples": int(len(data.y_train)),
+                                  "torch_fp32": error_metrics(torch_predict(trained, data.x_train), data.y_train)},
+                "validation_runs": {"samples": int(len(data.y_val)),
+                                    "torch_fp32": error_metrics(torch_predict(trained, data.x_val), data.y_val)},
+            },
+            "seed_figures": SEED_FIGURES,
+        }
+
+    return evaluate
+
+
+# --------------------------------------------------------------------------------------------------
+# Export
+# --------------------------------------------------------------------------------------------------
+
+
+def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, Any]:
+    return {
+        "model": {"name": "roll_sideslip", "version": cfg.version, "task": "regression",
+                  "description": "van roll + sideslip estimator (seed 000): MLP 6-30-60-90-180-90-2, ReLU, 50 Hz"},
+        "rate_hz": cfg.rate_hz,
+        "inputs": [{"name": "features", "shape": [1, len(FEATURES)], "layout": "NC", "feature_names": list(FEATURES),
+                    "units": list(FEATURE_UNITS), "normalisation": trained.norm_x}],
+        "outputs": [{"name": "state", "shape": [1, len(OUTPUTS)], "feature_names": list(OUTPUTS), "units": ["rad", "rad"],
+                     "normalisation": trained.norm_y}],
+        "training": {
+            "recipe": "export.recipes.roll_sideslip",
+            "dataset": data.info,
+            "optimiser": {"name": "Adam", "lr_max": cfg.lr, "schedule": "one-cycle", "batch_size": cfg.batch_size,
+                          "epochs": cfg.epochs, "weight_decay": cfg.weight_decay, "loss": "MSE on normalised outputs",
+                          "selected_epoch": trained.best_epoch + 1},
+            "history": trained.history,
+            "seconds": round(trained.seconds, 1),
+        },
+    }
+
+
+def calibration_rows(cfg: RecipeConfig, data: Datasets) -> np.ndarray:
+    """Random training rows plus every feature's and target's extreme rows (INT8 clips outside the
+    calibration range, so the extremes must be in it)."""
+    rng = np.random.default_rng(cfg.split_seed + 1)
+    n = len(data.x_train)
+    pick = set(rng.choice(n, min(cfg.calibration_samples, n), replace=False).tolist())
+    for a in (data.x_train, data.y_train):
+        pick |= set(np.argmin(a, axis=0).tolist()) | set(np.argmax(a, axis=0).tolist())
+    return np.sort(np.fromiter(pick, dtype=int))
+
+
+def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
+          command: str | None = None, keep: str | Path | None = None):
+    """Data → training → export → metrics. Returns the :class:`export.ExportResult`. ``keep``: a
+    directory to keep the trained weights (safetensors) in."""
+    import torch  # noqa: F401  (fail early, before minutes of simulation, when the export extra is missing)
+    from safetensors.torch import save_file
+
+    from export import ExportOptions, export_bundle
+    from export.pipeline import _git_revision
+
+    t0 = time.perf_counter()
+    revision = _git_revision()  # now, before this run's own output makes the work tree look dirty
+    data = build_datasets(cfg, progress)
+    trained = train(cfg, data, progress)
+    rng = np.random.default_rng(cfg.split_seed + 2)
+    rows = calibration_rows(cfg, data)
+    calib = data.x_train[rows].astype(np.float32)
+    # Parity (artifact vs torch) needs samples the calibration did not see: the validation runs and
+    # the training rows outside the calibration set, drawn evenly from both.
+    rest = np.delete(data.x_train, rows, axis=0)
+    half = cfg.parity_samples // 2 if cfg.parity_from_validation else 0
+    parity = np.concatenate([
+        data.x_val[np.sort(rng.choice(len(data.x_val), min(half, len(data.x_val)), replace=False))],
+        rest[np.sort(rng.choice(len(rest), min(cfg.parity_samples - half, len(rest)), replace=False))],
+    ])
+    options = ExportOptions(max_calibration_samples=len(calib), min_calibration_samples=min(32, len(calib)),
+                            min_eval_samples=min(16, len(parity)))
+    provenance = {
+        "command": command or f"python -m export.recipes.roll_sideslip --out {out}",
+        "recipe": {"module": "export.recipes.roll_sideslip", "config": cfg.to_dict()},
+        "seeds": {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
+                  "torch": cfg.torch_seed},
+        "dataset_sha256": data.info["sha256_inputs_targets"],
+        "git_revision": revision,
+    }
+    with tempfile.TemporaryDirectory(prefix="roll_sideslip-") as tmp:
+        wdir = Path(keep) if keep is not None else Path(tmp)
+        wdir.mkdir(parents=True, exist_ok=True)
+        weights = wdir / "roll_sideslip.safetensors"
+        save_file({k: v.contiguous() for k, v in trained.module.state_dict().items()}, str(weights))
+        result = export_bundle(trained.module, spec_dict(cfg, trained, data), {"features": calib}, out,
+                               weights=weights, evaluation={"features": parity.astype(np.float32)}, options=options,
+                               progress=progress, provenance=provenance, evaluate=make_evaluator(trained, data))
+    progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
+    return result
+
+
+# --------------------------------------------------------------------------------------------------
+# Report
+# --------------------------------------------------------------------------------------------------
+
+
+def results_table(manifest: Mapping[str, Any]) -> str:
+    """Markdown: RMSE / max error (degrees) per held-out manoeuvre, FP32 and INT8, beside the seed's."""
+    ev = manifest["training"]["evaluation"]
+    rows = ["| evaluation set | samples | roll RMSE ° FP32 / INT8 | roll max ° FP32 / INT8 | "
+            "sideslip RMSE ° FP32 / INT8 | sideslip max ° FP32 / INT8 | E_t roll / sideslip (FP32) |",
+            "|---|---:|---|---|---|---|---|"]
+
+    def cell(a, b, key, out):
+        return f"{a[out][key]:.3f} / {b[out][key]:.3f}" if b is not None else f"{a[out][key]:.3f} / -"
+
+    for name, m in ev["manoeuvres"].items():
+        fp32, int8 = m["model.onnx"] if "model.onnx" in m else m["torch_fp32"], m.get("model_int8.tflite")
+        rows.append(f"| {name} | {m['samples']} | {cell(fp32, int8, 'rmse_deg', 'roll')} | {cell(fp32, int8, 'max_abs_deg', 'roll')} | "
+                    f"{cell(fp32, int8, 'rmse_deg', 'sideslip')} | {cell(fp32, int8, 'max_abs_deg', 'sideslip')} | "
+                    f"{fp32['roll']['norm_error']:.3f} / {fp32['sideslip']['norm_error']:.3f} |")
+        clean = m["noise_free_inputs"]
+        c32, c8 = clean["torch_fp32"], clean.get("model_int8.tflite")
+        rows.append(f"| ↳ same, noise-free inputs | {m['samples']} | {cell(c32, c8, 'rmse_deg', 'roll')} | "
+                    f"{cell(c32, c8, 'max_abs_deg', 'roll')} | {cell(c32, c8, 'rmse_deg', 'sideslip')} | "
+                    f"{cell(c32, c8, 'max_abs_deg', 'sideslip')} | {c32['roll']['norm_error']:.3f} / {c32['sideslip']['norm_error']:.3f} |")
+    for name, g in ev["grid"].items():
+        t = g["torch_fp32"]
+        rows.append(f"| grid {name.replace('_', ' ')} (FP32 only) | {g['samples']} | {t['roll']['rmse_deg']:.3f} | "
+                    f"{t['roll']['max_abs_deg']:.3f} | {t['sideslip']['rmse_deg']:.3f} | {t['sideslip']['max_abs_deg']:.3f} | "
+                    f"{t['roll']['norm_error']:.4f} / {t['sideslip']['norm_error']:.4f} |")
+    for name, s in SEED_FIGURES.items():
+        rows.append(f"| seed 000 {name.replace('_', ' ')} | | {s['roll']['rmse_deg']} | {s['roll']['max_abs_deg']} | "
+                    f"{s['sideslip']['rmse_deg']} | {s['sideslip']['max_abs_deg']} | "
+                    f"{s['roll']['norm_error']:.3g} / {s['sideslip']['norm_error']:.3g} |")
+    return "\n".join(rows)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m export.recipes.roll_sideslip", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="models/roll_sideslip.edgebundle", help="bundle to write")
+    parser.add_argument("--tiny", action="store_true", help="a four-run grid and a few epochs (tests, smoke runs)")
+    parser.add_argument("--epochs", type=int, help="override the number of epochs")
+    parser.add_argument("--threads", type=int, help="torch threads (default 1)")
+    parser.add_argument("--keep", metavar="DIR", help="keep the trained weights (safetensors) here")
+    parser.add_argument("--table", metavar="BUNDLE", help="print the results table of an existing bundle and exit")
+    parser.add_argument("--json", action="store_true", help="print the export summary as JSON on stdout")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    if args.table:
+        from edge.bundle import read_bundle
+
+        print(results_table(read_bundle(args.table).manifest.raw))
+        return 0
+    cfg = RecipeConfig.tiny() if args.tiny else RecipeConfig()
+    if args.epochs is not None:
+        cfg.epochs = args.epochs
+    if args.threads is not None:
+        cfg.threads = args.threads
+    say = (lambda _m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    parts = ["python", "-m", "export.recipes.roll_sideslip", "--out", str(args.out)]
+    parts += ["--tiny"] if args.tiny else []
+    parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
+    parts += ["--threads", str(args.threads)] if args.threads is not None else []
+    result = build(cfg, args.out, progress=say, command=shlex.join(parts), keep=args.keep)
+    if args.json:
+        print(json.dumps(result.summary(), indent=2))
+    else:
+        print(results_table(result.manifest))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

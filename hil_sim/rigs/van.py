@@ -1,0 +1,286 @@
+"""The van estimator in lockstep HIL: plant → virtual ECU → ``edge_sim`` CAN → the app → CAN + slot.
+
+:func:`run_van_sim` wires, on one :class:`~hil_sim.clock.SimClock`:
+
+- a :class:`~hil_sim.plants.vehicle.VehiclePlant` (the VAN) driven by a manoeuvre's driver (default:
+  seed 000's sine-sweep validation run, :func:`hil_sim.scenarios.van.evaluation_manoeuvres`);
+- a :class:`~hil_sim.devices.can_node.VirtualCanNode` (the van's ECU) that encodes the plant's sensor
+  signals, with Gaussian sensor noise (the training set's, seeded) into ``VAN_IMU`` and
+  ``VAN_CHASSIS`` with the project's DBC and sends them every 20 ms on ``can.Bus(interface="edge_sim")``,
+  with faults from a :class:`~hil_sim.faults.FaultSchedule` (frame loss, delay, bus-off);
+- the device app, :class:`edge.apps.van_estimator.VanEstimator`, on its own ``edge_sim`` bus object,
+  decoding through ``CanSource`` with the same DBC and the shipped van mapping, publishing
+  ``VAN_ESTIMATE`` back and writing its SlotWriter.
+
+Each 20 ms cycle it records the plant's truth, the app's decoded features and estimate, the
+``VAN_ESTIMATE`` frame as the ECU decodes it off the wire, and the slot as a
+:class:`~edge.control.handoff.SlotReader` reads it; RMSE against the truth over the valid cycles and
+an optional PNG (true vs estimated roll and sideslip, invalid cycles shaded) come out.
+
+Not modelled: transport latency (a frame carries the plant's state at its send instant, so the app's
+input is as fresh as the offline dataset's samples), CAN arbitration and bus load (see
+:mod:`hil_sim.devices.can_bus`), sensor dynamics beyond white noise.
+
+Example::
+
+    result = run_van_sim("models/roll_sideslip.edgebundle", plot="van.png")
+    result.metrics["roll"]["rmse_deg"], result.app_stats["invalid_cycles"]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from edge.errors import EdgeValueError
+from hil_sim.clock import SimClock
+from hil_sim.faults import Fault, FaultSchedule
+from hil_sim.plants.vehicle import VAN, VehiclePlant
+from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
+from hil_sim.scenarios.manoeuvres import Manoeuvre
+from hil_sim.scenarios.van import angle_error_metrics, evaluation_manoeuvres
+
+ECU_MESSAGES = ("VAN_IMU", "VAN_CHASSIS")
+ESTIMATE_MESSAGE = "VAN_ESTIMATE"
+_channels = itertools.count()
+
+
+@dataclass
+class VanSimResult:
+    """Per-cycle records (arrays of length N cycles) and the run's figures.
+
+    ``truth``/``estimate`` (N, 2) rad, roll and sideslip; ``valid`` (N,) the app's flag; ``features``
+    (N, 6) the app's decoded inputs in model order; ``wire`` (N, 3) the ``VAN_ESTIMATE`` frame of
+    the cycle as the ECU decodes it (roll, sideslip, EstimateValid; NaN when none arrived); ``slot``
+    (N, 3) what a SlotReader read (roll, sideslip, valid). ``metrics``: RMSE / max / E_t in degrees
+    over the valid cycles (:func:`~hil_sim.scenarios.van.angle_error_metrics`).
+    """
+
+    manoeuvre: str
+    backend: str
+    artifact: str
+    t_s: np.ndarray
+    truth: np.ndarray
+    estimate: np.ndarray
+    valid: np.ndarray
+    reasons: list[str]
+    features: np.ndarray
+    wire: np.ndarray
+    slot: np.ndarray
+    metrics: dict[str, Any]
+    loop: Any
+    app_stats: dict[str, Any]
+    can_stats: dict[str, Any]
+    plot_path: str | None = None
+    feature_names: tuple[str, ...] = field(default=())
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "manoeuvre": self.manoeuvre,
+            "backend": self.backend,
+            "artifact": self.artifact,
+            "cycles": int(len(self.t_s)),
+            "valid_cycles": int(self.valid.sum()),
+            "metrics_over_valid_cycles": self.metrics,
+            "estimator": self.app_stats,
+            "can": self.can_stats,
+            "loop": str(self.loop),
+            "plot": self.plot_path,
+        }
+
+
+def _noise_table(noise: Any) -> dict[str, float]:
+    if noise is None:
+        return {}
+    if isinstance(noise, str):
+        if noise != "default":
+            raise EdgeValueError(f"noise must be None, 'default' or a dict channel -> std, got {noise!r}")
+        return dict(DEFAULT_SENSOR_NOISE)
+    return {k: float(v) for k, v in dict(noise).items()}
+
+
+def run_van_sim(
+    bundle: Any = os.path.join("models", "roll_sideslip.edgebundle"),
+    manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85",
+    *,
+    duration_s: float | None = None,
+    noise: str | Mapping[str, float] | None = "default",
+    seed: int = 7,
+    faults: FaultSchedule | None = None,
+    backend: str = "auto",
+    plot: str | os.PathLike | None = None,
+    channel: str | None = None,
+) -> VanSimResult:
+    """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path or a
+    loaded ``edge.runtime`` model. ``manoeuvre``: a name from
+    :func:`~hil_sim.scenarios.van.evaluation_manoeuvres` or a Manoeuvre of batch 1. ``seed`` seeds the
+    sensor noise and the fault draws."""
+    import can
+
+    from edge.apps.van_estimator import open_van_estimator
+    from edge.control.handoff import SlotReader
+    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
+
+    if isinstance(manoeuvre, str):
+        m = evaluation_manoeuvres(VAN, [manoeuvre])[manoeuvre]
+    else:
+        m = manoeuvre
+    if m.batch != 1:
+        raise EdgeValueError(f"the HIL rig drives one vehicle; manoeuvre {m.name!r} has a batch of {m.batch}")
+    if isinstance(bundle, (str, os.PathLike)):
+        from edge.runtime import load
+
+        model = load(bundle, backend=backend, num_threads=1)
+    else:
+        model = bundle
+    noise_std = _noise_table(noise)
+    rng = np.random.default_rng(seed)
+    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    clock = SimClock()
+    plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(np.ravel(m.initial_speed_mps)[0]),
+                         driver=m.driver, control_period_s=0.01)
+    plant.attach(clock)
+
+    def sensors(t_s: float) -> dict[str, float]:
+        # A frame carries the plant's state at its send instant: step the plant there first (the
+        # plant's own ticker at the same instant then has nothing left to do).
+        plant.advance_to(t_s)
+        s = plant.signals(t_s)
+        for name in sorted(noise_std):
+            if name in s and noise_std[name] > 0:
+                s[name] += float(rng.normal(0.0, noise_std[name]))
+        return s
+
+    db = load_vehicle_db()
+    mapping = vehicle_mapping("van")
+    channel = channel or f"van-{os.getpid()}-{next(_channels)}"
+    node_bus = app_bus = node = app = reader = None
+    try:
+        node_bus = can.Bus(interface="edge_sim", channel=channel)
+        app_bus = can.Bus(interface="edge_sim", channel=channel)
+        node = VirtualCanNode(node_bus, db, sensors, clock, messages=ECU_MESSAGES, signal_map=mapping, faults=faults,
+                              name="van_ecu")
+        app = open_van_estimator(model, app_bus, mapping, db=db, clock=clock)
+        reader = SlotReader(app.writer.name, clock=clock)
+        rows: dict[str, list] = {k: [] for k in ("t", "truth", "est", "valid", "reason", "x", "wire", "slot")}
+
+        def step(tick) -> None:
+            est = app.step(tick)
+            truth = plant.signals(tick.start_s)
+            node.poll_received()
+            got = node.received.get(ESTIMATE_MESSAGE)
+            if got is not None and got[0] == clock.now():
+                sig = got[1]
+                wire = (sig["RollAngle"], sig["SideslipAngle"], sig["EstimateValid"])
+            else:
+                wire = (math.nan, math.nan, math.nan)
+            sample = reader.read()
+            rows["t"].append(est.t_s)
+            rows["truth"].append((truth["true_roll_rad"], truth["true_sideslip_rad"]))
+            rows["est"].append((est.roll_rad, est.sideslip_rad))
+            rows["valid"].append(est.valid)
+            rows["reason"].append(est.reason)
+            rows["x"].append(est.features)
+            rows["wire"].append(wire)
+            rows["slot"].append(sample.values)
+
+        loop_stats = app.run(duration_s=m.duration_s if duration_s is None else duration_s, step=step)
+        valid = np.array(rows["valid"], dtype=bool)
+        truth = np.array(rows["truth"], dtype=np.float64).reshape(-1, 2)
+        est = np.array(rows["est"], dtype=np.float64).reshape(-1, 2)
+        metrics = angle_error_metrics(est[valid], truth[valid])
+        metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
+        can_stats = {"source": dict(app.source.stats.__dict__), "ecu_sent": node.sent, "ecu_lost": node.lost,
+                     "bus_off": app.source.bus_off}
+        result = VanSimResult(
+            manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
+            backend=model.selection.backend, artifact=model.selection.artifact,
+            t_s=np.array(rows["t"]), truth=truth, estimate=est, valid=valid, reasons=rows["reason"],
+            features=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
+            wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 3),
+            slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 3),
+            metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=can_stats,
+            feature_names=app.feature_names,
+        )
+    finally:
+        for closer in (reader, app, node):
+            if closer is not None:
+                closer.close()
+        for bus in (app_bus, node_bus):
+            if bus is not None:
+                bus.shutdown()
+    if plot is not None:
+        result.plot_path = str(plot_van_sim(result, plot))
+    return result
+
+
+def plot_van_sim(result: VanSimResult, path: str | os.PathLike) -> str:
+    """True vs estimated roll and sideslip (degrees) over time; invalid cycles shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
+    t = result.t_s
+    for j, (ax, name) in enumerate(zip(axes, ("roll", "sideslip"))):
+        est = np.where(result.valid, np.degrees(result.estimate[:, j]), np.nan)
+        ax.plot(t, np.degrees(result.truth[:, j]), color="black", lw=1.4, label="plant (truth)")
+        ax.plot(t, est, color="tab:orange", lw=1.0, ls="--", label=f"estimate ({result.backend} {result.artifact})")
+        invalid = ~result.valid
+        if invalid.any():
+            ax.fill_between(t, 0, 1, where=invalid, transform=ax.get_xaxis_transform(), color="tab:red", alpha=0.15,
+                            step="mid", label="estimate invalid")
+        m = result.metrics[name]
+        rmse = "-" if m["rmse_deg"] is None else f"{m['rmse_deg']:.3f}°"
+        mx = "-" if m["max_abs_deg"] is None else f"{m['max_abs_deg']:.3f}°"
+        ax.set_ylabel(f"{name} angle [deg]")
+        ax.set_title(f"{name}: RMSE {rmse}, max error {mx} over valid cycles", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(f"van roll + sideslip estimator, lockstep HIL over edge_sim CAN: {result.manoeuvre}", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """``edge van --sim``: run the rig with the CLI's options and print the figures."""
+    faults = FaultSchedule(seed=7)
+    if args.frame_loss:
+        try:
+            parts = [float(p) for p in args.frame_loss.split(":")]
+            onset, duration = parts[0], parts[1]
+            probability = parts[2] if len(parts) > 2 else 1.0
+        except (ValueError, IndexError):
+            raise EdgeValueError(f"--frame-loss: expected ONSET:DURATION[:P] in seconds, got {args.frame_loss!r}") from None
+        faults.add(Fault("can_frame_loss", onset, duration, target="VAN_IMU", magnitude=probability))
+    result = run_van_sim(args.bundle, args.manoeuvre, duration_s=args.duration, faults=faults, backend=args.backend,
+                         plot=args.plot)
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        m = result.metrics
+        print(f"edge van --sim: {result.manoeuvre}, {summary['cycles']} cycles at 50 Hz, {summary['valid_cycles']} valid; "
+              f"{result.backend} {result.artifact}")
+        for name in ("roll", "sideslip"):
+            if m[name]["rmse_deg"] is not None:
+                print(f"  {name:8s} RMSE {m[name]['rmse_deg']:.4f} deg  max {m[name]['max_abs_deg']:.4f} deg  "
+                      f"E_t {m[name]['norm_error']:.4f}")
+        print(f"  estimator: {result.app_stats}")
+        print(f"  loop: {result.loop}")
+        if result.plot_path:
+            print(f"  plot: {result.plot_path}")
+    sys.stdout.flush()
+    return 0
