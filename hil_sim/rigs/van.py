@@ -118,11 +118,13 @@ def run_van_sim(
     backend: str = "auto",
     plot: str | os.PathLike | None = None,
     channel: str | None = None,
+    can_root: str | None = None,
 ) -> VanSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path or a
     loaded ``edge.runtime`` model. ``manoeuvre``: a name from
     :func:`~hil_sim.scenarios.van.evaluation_manoeuvres` or a Manoeuvre of batch 1. ``seed`` seeds the
-    sensor noise and the fault draws."""
+    sensor noise and the fault draws. ``channel``/``can_root``: the ``edge_sim`` medium (default: a
+    fresh channel under the default root)."""
     import can
 
     from edge.apps.van_estimator import open_van_estimator
@@ -164,8 +166,8 @@ def run_van_sim(
     channel = channel or f"van-{os.getpid()}-{next(_channels)}"
     node_bus = app_bus = node = app = reader = None
     try:
-        node_bus = can.Bus(interface="edge_sim", channel=channel)
-        app_bus = can.Bus(interface="edge_sim", channel=channel)
+        node_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
+        app_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
         node = VirtualCanNode(node_bus, db, sensors, clock, messages=ECU_MESSAGES, signal_map=mapping, faults=faults,
                               name="van_ecu")
         app = open_van_estimator(model, app_bus, mapping, db=db, clock=clock)

@@ -1,0 +1,192 @@
+"""The van estimator: the shipped bundle on a freshly simulated held-out manoeuvre, the app in
+lockstep HIL over edge_sim against the model run offline, and its failsafe under CAN faults."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+import pytest
+
+pytest.importorskip("can")
+pytest.importorskip("cantools")
+
+import edge.runtime  # noqa: E402
+from edge.apps.van_estimator import SLOT_FIELDS, VanEstimator, open_van_estimator  # noqa: E402
+from edge.errors import EdgeValueError  # noqa: E402
+from hil_sim.faults import Fault, FaultSchedule  # noqa: E402
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+BUNDLE = os.path.join(REPO, "models", "roll_sideslip.edgebundle")
+FEATURES = ["ax_mps2", "ay_mps2", "roll_rate_rads", "yaw_rate_rads", "road_wheel_angle_rad", "vx_mps"]
+HELD_OUT = "jturn_left_75kmh_75deg_mu0.7"  # 6 s: the shortest held-out manoeuvre
+DBC_STEP_RAD = 1e-4  # VAN_ESTIMATE's RollAngle / SideslipAngle resolution
+
+# Bounds on a fresh noise draw of the held-out J-turn, INT8 TFLite through edge.runtime. The shipped
+# bundle measured roll 0.07 deg / sideslip 0.2 deg here (models/README.md); the bounds leave room for
+# another noise draw, and a model that learnt nothing (the tiny recipe's: > 1 deg) fails them.
+ROLL_RMSE_BOUND_DEG = 0.15
+SIDESLIP_RMSE_BOUND_DEG = 0.40
+
+
+@pytest.fixture
+def can_root():
+    root = tempfile.mkdtemp(prefix="ev", dir="/tmp")  # Unix socket paths must stay short
+    yield root
+    shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def model():
+    pytest.importorskip("ai_edge_litert")
+    return edge.runtime.load(BUNDLE, backend="tflite", num_threads=1)
+
+
+class RecordingModel:
+    """The bundle's model, recording every input it is called with (to prove what reaches it)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.inputs, self.outputs = inner.inputs, inner.outputs
+        self.manifest, self.selection = inner.manifest, inner.selection
+        self.calls: list[np.ndarray] = []
+
+    def __call__(self, x):
+        self.calls.append(np.array(x, dtype=np.float64))
+        return self.inner(x)
+
+
+def test_app_module_imports_only_numpy_and_stdlib():
+    code = ("import sys, edge.apps.van_estimator\n"
+            "bad = [m for m in ('can', 'cantools', 'torch', 'tensorflow', 'onnxruntime', 'hil_sim', 'export') if m in sys.modules]\n"
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": REPO}, check=True)
+    assert out.stdout.strip() == ""
+
+
+def test_shipped_bundle_meets_bound_on_a_fresh_held_out_manoeuvre(model):
+    from hil_sim.plants.vehicle import VAN
+    from hil_sim.scenarios.van import add_sensor_noise, angle_error_metrics, evaluation_manoeuvres, seed000_dataset
+
+    manifest = model.manifest.raw
+    assert manifest["inputs"][0]["feature_names"] == FEATURES
+    assert manifest["rate_hz"] == 50
+    trained_on = manifest["training"]["evaluation"]["manoeuvres"]
+    assert HELD_OUT in trained_on  # a held-out run of the recipe, never in the training grid
+    clean = seed000_dataset(evaluation_manoeuvres(VAN, [HELD_OUT]).values(), 50.0, stable_only=False)
+    data = add_sensor_noise(clean, seed=98765)  # a noise draw the recipe never used
+    x = np.stack([data[f] for f in FEATURES], axis=1).astype(np.float32)
+    y = np.stack([data["true_roll_rad"], data["true_sideslip_rad"]], axis=1)
+    pred = np.array([np.array(model(x[i:i + 1]))[0] for i in range(len(x))])
+    m = angle_error_metrics(pred, y)
+    assert m["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG, m
+    assert m["sideslip"]["rmse_deg"] < SIDESLIP_RMSE_BOUND_DEG, m
+
+
+def test_lockstep_hil_estimates_match_the_model_run_offline_on_the_decoded_features(model, can_root):
+    from hil_sim.rigs.van import run_van_sim
+
+    r = run_van_sim(model, HELD_OUT, can_root=can_root, seed=3)
+    assert len(r.t_s) == 300 and r.valid[1:].all() and not r.valid[0]  # no frame before the first cycle
+    assert r.reasons[0].startswith("no frame yet")
+    # The same artifact loaded afresh, fed the features the app decoded off the bus.
+    offline = edge.runtime.load(BUNDLE, artifact=r.artifact, num_threads=1)
+    x = r.features[r.valid].astype(np.float32)
+    again = np.array([np.array(offline(x[i:i + 1]))[0] for i in range(len(x))])
+    np.testing.assert_allclose(r.estimate[r.valid], again, rtol=0, atol=1e-7)
+    # What went on the wire (decoded by the ECU) and into the slot is that estimate.
+    wire = r.wire[r.valid]
+    assert np.all(wire[:, 2] == 1)
+    assert np.max(np.abs(wire[:, :2] - r.estimate[r.valid])) <= DBC_STEP_RAD / 2 + 1e-9
+    np.testing.assert_allclose(r.slot[r.valid][:, :2], r.estimate[r.valid], atol=1e-7)
+    assert np.all(r.slot[r.valid][:, 2] == 1.0)
+    # Live accuracy against the plant's truth within the offline bound.
+    assert r.metrics["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG
+    assert r.metrics["sideslip"]["rmse_deg"] < SIDESLIP_RMSE_BOUND_DEG
+    assert r.app_stats["estimates"] == int(r.valid.sum()) and r.loop.overruns == 0
+
+
+def test_frame_loss_flags_the_estimate_invalid_holds_it_and_recovers(model, can_root):
+    from hil_sim.rigs.van import run_van_sim
+
+    recorder = RecordingModel(model)
+    faults = FaultSchedule([Fault("can_frame_loss", onset_s=2.0, duration_s=0.5, target="VAN_IMU", magnitude=1.0)])
+    r = run_van_sim(recorder, HELD_OUT, can_root=can_root, faults=faults, seed=3)
+    t = np.round(r.t_s, 6)
+    # Inputs are stale after 2.5 periods (50 ms): the IMU frame of 1.98 s is too old from 2.04 s on.
+    lost = (t >= 2.04) & (t < 2.5)
+    assert not r.valid[lost].any() and r.valid[(t > 0) & ~lost].all()
+    assert all(reason.startswith("stale input ax_mps2") for reason in np.array(r.reasons, dtype=object)[lost])
+    # The model never saw a stale or non-finite input: it ran exactly on the valid cycles.
+    assert len(recorder.calls) == int(r.valid.sum())
+    assert all(np.isfinite(c).all() for c in recorder.calls)
+    # On the wire: the last valid estimate held, flagged invalid; the slot carries NaN, valid 0.
+    before = np.flatnonzero(t == 2.02)[0]
+    held = r.wire[lost]
+    assert np.all(held[:, 2] == 0)
+    assert np.max(np.abs(held[:, :2] - r.estimate[before])) <= DBC_STEP_RAD / 2 + 1e-9
+    assert np.isnan(r.slot[lost][:, :2]).all() and np.all(r.slot[lost][:, 2] == 0.0)
+    # And back: the first frame after the fault makes the estimate valid again.
+    after = np.flatnonzero(t == 2.5)[0]
+    assert r.valid[after] and r.wire[after, 2] == 1 and np.isfinite(r.slot[after]).all()
+    s = r.app_stats
+    assert s["recoveries"] == 1 and s["invalid_events"] == 2  # the wait for the first frame, and the loss
+    assert s["reasons"]["stale input"] == int(lost.sum())
+    # Only the lost frames' signals went stale; the chassis message kept arriving.
+    assert r.can_stats["ecu_lost"] == 25
+
+
+def test_bus_off_holds_sends_flags_invalid_and_recovers(model, can_root):
+    from hil_sim.rigs.van import run_van_sim
+
+    faults = FaultSchedule([Fault("bus_off", onset_s=1.5, duration_s=0.4, target="van_ecu")])
+    r = run_van_sim(model, HELD_OUT, can_root=can_root, faults=faults, seed=3, duration_s=3.0)
+    t = np.round(r.t_s, 6)
+    during = (t >= 1.54) & (t < 1.9)
+    assert not r.valid[during].any() and r.valid[t >= 1.92].all()
+    assert np.isnan(r.wire[during][:, 0]).all()  # the controller is bus-off: nothing reaches the wire
+    assert r.app_stats["publish_failures"] > 0 and r.can_stats["source"]["bus_off_events"] == 1
+    assert r.can_stats["source"]["recoveries"] == 1 and not r.can_stats["bus_off"]
+
+
+def test_app_refuses_a_mapping_without_the_models_features(model):
+    import can
+
+    from edge.drivers.can_source import CanSource, SignalMapping
+    from hil_sim.devices.can_node import load_vehicle_db, vehicle_mapping
+
+    full = vehicle_mapping("van")
+    partial = SignalMapping(features={k: v for k, v in full.features.items() if k != "yaw_rate_rads"}, outputs=full.outputs)
+    bus = can.Bus(interface="virtual", channel="van-refuse")
+    try:
+        with pytest.raises(EdgeValueError, match="yaw_rate_rads"):
+            VanEstimator(model, CanSource(bus, load_vehicle_db(), partial))
+        no_valid = SignalMapping(features=full.features, outputs={k: v for k, v in full.outputs.items() if k != "estimate_valid"})
+        with pytest.raises(EdgeValueError, match="estimate_valid"):
+            VanEstimator(model, CanSource(bus, load_vehicle_db(), no_valid))
+        with open_van_estimator(model, bus, full, db=load_vehicle_db()) as app:
+            assert app.writer.fields == SLOT_FIELDS and app.rate_hz == 50.0
+            est = app.step()  # nothing on the bus yet
+            assert not est.valid and math.isnan(est.roll_rad) and est.reason.startswith("no frame yet")
+    finally:
+        bus.shutdown()
+
+
+def test_edge_van_sim_command(tmp_path, can_root, monkeypatch, capsys):
+    pytest.importorskip("matplotlib")
+    from edge.cli import main
+
+    monkeypatch.setenv("EDGE_SIM_CAN_DIR", can_root)
+    png = tmp_path / "van.png"
+    assert main(["van", BUNDLE, "--sim", "--manoeuvre", HELD_OUT, "--duration", "2", "--plot", str(png), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["cycles"] == 100 and summary["valid_cycles"] == 99
+    assert summary["metrics_over_valid_cycles"]["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG
+    assert png.stat().st_size > 10_000

@@ -1,0 +1,91 @@
+"""The roll + sideslip recipe: end to end on a tiny grid, its metrics recomputed here, its training
+deterministic, and the seed-000 scenario grid as the table gives it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from export.recipes.roll_sideslip import (FEATURES, Datasets, RecipeConfig, build, calibration_rows, results_table,
+                                          torch_predict, train)
+
+MODEL_FILES = ("model.onnx", "model_int8.onnx", "model_fp32.tflite", "model_int8.tflite")
+
+
+def test_table1_grid_is_the_seeds():
+    from hil_sim.scenarios.van import TABLE1, training_manoeuvres
+
+    dlc, jturn, sine = training_manoeuvres()
+    c = dlc.conditions
+    listed = c["in_table"] > 0.5
+    # Table 1: 6 + 11 + 11 left and right DLC speeds, minus the 40 km/h left DLC on μ 1.0 it omits.
+    assert int(listed.sum()) == 2 * (6 + 11 + 11) - 1
+    gap = (c["speed_kmh"] == 40) & (c["mu"] == 1.0) & (c["direction"] > 0)
+    assert not listed[gap].any()
+    assert not listed[(c["mu"] == 0.3) & (c["speed_kmh"] > 70)].any()
+    assert jturn.batch == len(TABLE1["jturn_speeds_kmh"]) * 5 * 3 * 2 and sine.batch == 8
+
+
+def small_datasets(n: int = 600, seed: int = 0) -> Datasets:
+    rng = np.random.default_rng(seed)
+    x = rng.normal([0, 0, 0, 0, 0, 15], [1, 2, 0.05, 0.1, 0.02, 5], size=(n, 6))
+    y = np.stack([0.012 * x[:, 1] + 0.05 * x[:, 2], 0.3 * x[:, 4] - 0.02 * x[:, 3]], axis=1)
+    return Datasets(x[:500], y[:500], x[500:], y[500:], {}, {})
+
+
+def test_training_is_deterministic_and_keeps_the_best_epoch():
+    cfg = RecipeConfig(epochs=3, batch_size=64, lr=3e-3)
+    data = small_datasets()
+    a, b = train(cfg, data), train(cfg, data)
+    for (ka, va), (kb, vb) in zip(a.module.state_dict().items(), b.module.state_dict().items()):
+        assert ka == kb and bool((va == vb).all()), ka
+    assert a.best_epoch == int(np.argmin(a.history["val_loss"]))
+    assert np.array_equal(torch_predict(a, data.x_val), torch_predict(b, data.x_val))
+
+
+def test_calibration_rows_hold_every_extreme():
+    data = small_datasets()
+    rows = calibration_rows(RecipeConfig(calibration_samples=50), data)
+    for a in (data.x_train, data.y_train):
+        assert set(np.argmin(a, axis=0)) <= set(rows) and set(np.argmax(a, axis=0)) <= set(rows)
+
+
+@pytest.mark.slow
+def test_tiny_recipe_end_to_end(tmp_path):
+    pytest.importorskip("onnx2tf")
+    pytest.importorskip("ai_edge_litert")
+    import edge.runtime
+    from edge.bundle import read_bundle
+    from hil_sim.plants.vehicle import VAN
+    from hil_sim.scenarios.van import add_sensor_noise, angle_error_metrics, evaluation_manoeuvres, seed000_dataset
+
+    cfg = RecipeConfig.tiny()
+    out = tmp_path / "rs.edgebundle"
+    result = build(cfg, out, command="test")
+    bundle = read_bundle(out)
+    raw = bundle.manifest.raw
+    assert {a["file"] for a in raw["artifacts"]} >= set(MODEL_FILES)
+    assert raw["inputs"][0]["feature_names"] == list(FEATURES) and raw["rate_hz"] == 50
+    prov = raw["provenance"]
+    assert prov["seeds"] == {"noise": 1, "evaluation_noise": 2, "split": 0, "torch": 0}
+    assert prov["recipe"]["config"]["epochs"] == cfg.epochs and len(prov["dataset_sha256"]) == 64
+    assert raw["provenance"]["weights"]["sha256"]
+    ev = raw["training"]["evaluation"]
+    (name,) = cfg.evaluation
+    entry = ev["manoeuvres"][name]
+    for key in ("torch_fp32", *MODEL_FILES):
+        for out_name in ("roll", "sideslip"):
+            assert np.isfinite(entry[key][out_name]["rmse_deg"]) and entry[key][out_name]["max_abs_deg"] >= entry[key][out_name]["rmse_deg"]
+    # Recompute the INT8 TFLite figure here: simulate the held-out run again (deterministic), add
+    # the recipe's evaluation noise draw, run the bundle through the runtime.
+    clean = seed000_dataset(evaluation_manoeuvres(VAN, [name]).values(), 50.0, stable_only=False)
+    noisy = add_sensor_noise(clean, seed=cfg.eval_noise_seed)
+    x = np.stack([noisy[f] for f in FEATURES], axis=1).astype(np.float32)
+    y = np.stack([clean["true_roll_rad"], clean["true_sideslip_rad"]], axis=1)
+    model = edge.runtime.load(out, artifact="model_int8.tflite", num_threads=1)
+    pred = np.array([np.array(model(x[i:i + 1]))[0] for i in range(len(x))])
+    again = angle_error_metrics(pred, y)
+    for out_name in ("roll", "sideslip"):
+        assert again[out_name]["rmse_deg"] == pytest.approx(entry["model_int8.tflite"][out_name]["rmse_deg"], rel=1e-6)
+    table = results_table(result.manifest)
+    assert name in table and "seed 000 table3" in table
