@@ -95,7 +95,7 @@ class RecipeConfig:
     weight_decay: float = 0.0
     threads: int = 1
     calibration_samples: int = 1500
-    # INT8 against the torch module, relative to each output's std (sideslip ≈ 1.3°, roll ≈ 2.4°).
+    # INT8 against the torch module, relative to each output's std (sideslip ≈ 1.3°, roll ≈ 1.8°).
     # The default gates (5 % RMS, 50 % peak) fail: per-tensor INT8 activations of this five-hidden-
     # layer MLP cost ≈ 0.1° RMS of sideslip, because the calibration keeps the operating range's
     # extremes (a roll estimator must not clip near rollover). These say what INT8 may add.

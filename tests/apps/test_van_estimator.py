@@ -29,7 +29,7 @@ HELD_OUT = "jturn_left_75kmh_75deg_mu0.7"  # 6 s: the shortest held-out manoeuvr
 DBC_STEP_RAD = 1e-4  # VAN_ESTIMATE's RollAngle / SideslipAngle resolution
 
 # Bounds on a fresh noise draw of the held-out J-turn, INT8 TFLite through edge.runtime. The shipped
-# bundle measured roll 0.07 deg / sideslip 0.2 deg here (models/README.md); the bounds leave room for
+# bundle measured roll 0.08 deg / sideslip 0.28 deg here (models/README.md); the bounds leave room for
 # another noise draw, and a model that learnt nothing (the tiny recipe's: > 1 deg) fails them.
 ROLL_RMSE_BOUND_DEG = 0.15
 SIDESLIP_RMSE_BOUND_DEG = 0.40
