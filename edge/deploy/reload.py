@@ -46,6 +46,7 @@ import collections
 import logging
 import os
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -282,10 +283,7 @@ def _demote_new_threads(before: set[int]) -> None:
             pass  # it ended meanwhile
 
 
-def _perf() -> float:
-    import time
-
-    return time.perf_counter()
+_perf = time.perf_counter  # step durations of the background work (wall time, for the events)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -304,8 +302,8 @@ class ModelReloader:
     own policy. ``require_probe``: reject bundles without a probe (default True).
     ``warmup_calls``: inferences before a candidate is ready. ``poll_interval_s``: how often
     ``update`` looks at the watch (clock seconds). ``on_event``: called with each
-    :class:`ReloadEvent`, from the background thread (the start-up load's, from the constructor). ``loader``: replaces ``edge.runtime.load``
-    (``loader(bundle) -> Model``). ``worker_rt_priority``: the SCHED_FIFO priority the background
+    :class:`ReloadEvent`, from the background thread (the start-up load's, from the constructor).
+    ``loader``: replaces ``edge.runtime.load`` (``loader(bundle) -> Model``). ``worker_rt_priority``: the SCHED_FIFO priority the background
     thread prepares at when the control thread is real-time (None: never; see the module docstring).
     ``worker_poll_s``: how often the background thread looks for work; the control thread never
     signals it (a signal takes a lock), it only sets attributes.
