@@ -592,7 +592,10 @@ class ModelReloader:
     def _match_control_priority(self) -> Callable[[], None] | None:
         """If the control thread is real-time, run this thread at SCHED_FIFO just below it; returns the undo."""
         tid = self._control_tid
-        if self.worker_rt_priority is None or tid is None or not hasattr(os, "sched_getscheduler"):
+        if self.worker_rt_priority is None:
+            self.worker_priority_note = "normal (worker_rt_priority=None)"
+            return None
+        if tid is None or not hasattr(os, "sched_getscheduler"):
             return None
         try:
             policy = os.sched_getscheduler(tid)
