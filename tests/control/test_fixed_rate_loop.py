@@ -77,9 +77,13 @@ def test_stop_from_another_thread_runs_the_safe_action_once():
     calls = []
     loop = FixedRateLoop(0.002, clock=MonotonicClock(), safe_action=lambda: calls.append("brake"))
     seen = threading.Event()
+    steps = []
 
     def step(tick):
-        if tick.index >= 5:
+        # Count steps, not tick.index: under load the wall-clock loop skips deadlines, which the index
+        # counts. When the sixth step runs, five have completed and are in the live statistics.
+        steps.append(tick.index)
+        if len(steps) >= 6:
             seen.set()
 
     loop.start(step)
