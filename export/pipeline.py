@@ -17,6 +17,9 @@ Stages, each checked before the next (progress per stage; each stage's output ca
                    ``edge.runtime.load``* (the device's code path) on the evaluation set held back
                    from calibration; metrics in output units against torch; gates; a miss fails the
                    export with no bundle written.
+   ``evaluate``  — (when ``evaluate=`` is given) the task's own metrics, e.g. errors against ground
+                   truth per held-out scenario, measured on the same runtime models; they become
+                   the manifest's ``training.evaluation``.
 6. ``bundle``    — manifest (sizes, op counts, MACs, parity, provenance, probe), probe.npz, final
                    bundle written and read back in the temporary directory, then moved into place.
 
@@ -51,11 +54,11 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from edge.bundle import BUNDLE_SUFFIX, read_bundle, write_bundle
-from edge.errors import EdgeError, missing_extra
+from edge.errors import missing_extra
 
 from export import edgetpu
 from export.data import SampleSet, load_samples
-from export.errors import CalibrationError, ParityGateError, SpecError, StageError, TraceError
+from export.errors import CalibrationError, ParityGateError, SpecError, StageError
 from export.evaluators import OnnxRaw, TfliteRaw
 from export.graph_stats import onnx_stats, tflite_stats
 from export.parity import check_gates, classification_metrics, gate_hint, regression_metrics
@@ -64,6 +67,7 @@ from export.stages import (StageRecord, convert_tflite, export_onnx, quantize_on
                            torch_forward)
 
 Progress = Callable[[str], None]
+Evaluate = Callable[[Mapping[str, Any]], Mapping[str, Any]]
 
 
 @dataclass
@@ -76,7 +80,7 @@ class ExportOptions:
     activations: str = "int8"  # "int8" or "int16" (16-bit activations, 8-bit weights)
     min_calibration_samples: int = 32
     min_eval_samples: int = 16
-    max_calibration_samples: int = 1000
+    max_calibration_samples: int = 500  # evenly spaced over the calibration set; INT8 ONNX calibration time grows with it
     probe_samples: int = 8
     edgetpu: str = "auto"  # "auto": compile when edgetpu_compiler is on PATH; "off": report only
     gates: Gates = field(default_factory=Gates)
@@ -221,17 +225,17 @@ def export_bundle(
     options: ExportOptions | None = None,
     progress: Progress | None = None,
     provenance: Mapping[str, Any] | None = None,
-    evaluate: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None,
+    evaluate: Evaluate | None = None,
 ) -> ExportResult:
     """Export ``model`` (a module, or ``package.module:factory``) to a bundle at ``out``.
 
     ``calibration``/``evaluation``: a .npy/.npz/.parquet path, an array or a dict of arrays, in
     physical units and the user-facing layout. Without ``evaluation``, the tail ``eval_fraction`` of
-    the calibration samples is held back for parity. ``evaluate``, when given, is called once the
-    parity gates pass with ``{artifact file: model}`` (every CPU artifact loaded through
-    ``edge.runtime`` from the provisional bundle, as the device loads it); the JSON-able dict it
-    returns (e.g. task metrics on a held-out test set) is stored as ``manifest["training"]["evaluation"]``.
-    Raises :class:`SpecError`,
+    the calibration samples is held back for parity. ``evaluate`` (optional) measures the task
+    itself: once the gates pass it is called with ``{artifact file: edge.runtime Model}`` (each
+    artifact loaded from the provisional bundle through the device runtime; a call returns reused
+    buffers, copy them) and returns a JSON-able dict stored as the manifest's ``training.evaluation``
+    (e.g. errors against ground truth per held-out scenario). Raises :class:`SpecError`,
     :class:`CalibrationError`, :class:`TraceError`, :class:`StageError` or :class:`ParityGateError`;
     in every case nothing is written at ``out``.
     """
@@ -286,8 +290,7 @@ def _copy_logs(logdir: Path, dest: Path) -> None:
 
 def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Path, tmp: Path, logdir: Path,
          records: list[StageRecord], options: ExportOptions, say: Progress, model_ref: Any, weights: Any,
-         provenance: Mapping[str, Any] | None,
-         evaluate: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None) -> ExportResult:
+         provenance: Mapping[str, Any] | None, evaluate: Evaluate | None = None) -> ExportResult:
     qp = options.quant_precision
     cal_user, cal_module = _to_model_side(spec, calib)
     ev_user, ev_module = _to_model_side(spec, evalset)
@@ -445,10 +448,19 @@ def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Pa
                     f"(features {v['features']})" for k, v in clipped.items())
                     + ": calibrate on data that covers the whole operating range.\n" + hint)
             raise ParityGateError(failures, hint)
-        if evaluate is not None:
-            training = dict(base.get("training") or {})
-            training["evaluation"] = json.loads(json.dumps(dict(evaluate(runners))))  # JSON-able, detached copy
-            base["training"] = training
+
+    # ---- stage 5b: the task's own metrics (ground truth), through the device runtime ----------
+    if evaluate is not None:
+        with stage_log("evaluate", logdir, records, say) as rec:
+            task_metrics = evaluate(dict(runners))
+            try:
+                task_metrics = json.loads(json.dumps(task_metrics))
+            except (TypeError, ValueError) as exc:
+                raise SpecError(f"evaluate() must return a JSON-able dict (numbers, strings, lists, dicts): {exc}") from exc
+            if not isinstance(task_metrics, dict):
+                raise SpecError(f"evaluate() must return a dict, got {type(task_metrics).__name__}")
+            base["training"] = {**dict(base.get("training") or {}), "evaluation": task_metrics}
+            rec.note(f"task metrics for {len(task_metrics)} entries stored in training.evaluation")
 
     # ---- stage 6: probe, final bundle, read back, move into place -----------------------------
     with stage_log("bundle", logdir, records, say):
@@ -456,13 +468,15 @@ def _run(module, spec: ExportSpec, calib: SampleSet, evalset: SampleSet, out: Pa
         probe_set = evalset.take(slice(0, k))
         probe_arrays: dict[str, np.ndarray] = {f"inputs/{t.name}": probe_set.inputs[t.name] for t in spec.inputs}
         tolerance: dict[str, dict[str, float]] = {}
+        details = {d["name"]: d for d in TfliteRaw(tfl.int8).outputs}
+        steps = {b["name"]: float(details[b["tensor"]]["quantization"][0]) for b in int8_map["outputs"]}
         for file, run in runners.items():
             preds = _run_user(run, spec, probe_set)
             precision = next(a["precision"] for a in artifacts if a["file"] == file)
             tolerance[file] = {}
             for plan, pred in zip(spec.outputs, preds):
                 probe_arrays[f"outputs/{file}/{plan.name}"] = pred
-                tolerance[file][plan.name] = _probe_tolerance(precision, pred, plan, tfl.int8)
+                tolerance[file][plan.name] = _probe_tolerance(precision, pred, plan, steps.get(plan.name))
         for plan, ref in zip(spec.outputs, ref_user):
             probe_arrays[f"reference/{plan.name}"] = ref[:k]
         buf = io.BytesIO()
@@ -562,17 +576,15 @@ def _run_user(run, spec: ExportSpec, samples: SampleSet) -> list[np.ndarray]:
     return [np.concatenate([r[j] for r in rows]) for j in range(len(spec.outputs))]
 
 
-def _probe_tolerance(precision: str, pred: np.ndarray, plan: TensorPlan, int8_tflite: bytes) -> float:
+def _probe_tolerance(precision: str, pred: np.ndarray, plan: TensorPlan, step: float | None) -> float:
     """Allowed |difference| (output units) when the probe is replayed on another machine: FP32 kernels
-    differ in summation order; INT8 kernels may round one step differently (two output steps allowed)."""
-    spread = float(np.max(np.abs(pred))) if pred.size else 1.0
+    differ in summation order; integer kernels may round one step differently (two steps of the
+    quantised output tensor allowed, ``step`` being its scale in model units)."""
     if precision == "fp32":
+        spread = float(np.max(np.abs(pred))) if pred.size else 1.0
         return 1e-4 + 1e-4 * spread
-    interpreter_cls = TfliteRaw(int8_tflite)
-    detail = next((d for d in interpreter_cls.outputs), None)
-    step = float(detail["quantization"][0]) if detail is not None and detail["quantization"][0] else 1e-3
     norm_scale = max(plan.normalisation.scale) if plan.normalisation is not None else 1.0
-    return 2.0 * step * norm_scale + 1e-6
+    return 2.0 * (step or 1e-3) * norm_scale + 1e-6
 
 
 def _self_test(path: Path, bundle, spec: ExportSpec, artifacts: list[dict[str, Any]]) -> None:

@@ -144,6 +144,9 @@ def torch_forward(module, spec: ExportSpec, feeds: Mapping[str, np.ndarray], bat
             if len(outs) != len(spec.outputs):
                 raise SpecError(f"the module returns {len(outs)} output(s) but the spec lists {len(spec.outputs)} "
                                 f"({[t.name for t in spec.outputs]}); make them match")
+            if not all(isinstance(o, torch.Tensor) for o in outs):
+                raise TraceError(f"the module returns {[type(o).__name__ for o in outs]}; forward() must return "
+                                 "a tensor (or a tuple of tensors), one per spec output")
             chunks.append([o.detach().cpu().numpy().astype(np.float32) for o in outs])
     return [np.concatenate([c[j] for c in chunks], axis=0) for j in range(len(spec.outputs))]
 
@@ -244,8 +247,7 @@ def quantize_onnx(onnx_path: Path, out_path: Path, calib: Mapping[str, np.ndarra
 class TfliteResult:
     fp32: bytes
     int8: bytes
-    input_perm: dict[str, tuple[int, ...] | None]  # user-facing -> TFLite layout
-    output_perm: dict[str, tuple[int, ...] | None]
+    input_perm: dict[str, tuple[int, ...] | None]  # user-facing -> TFLite layout (outputs keep theirs)
     tflite_layout: dict[str, str]
 
 
@@ -303,7 +305,7 @@ def convert_tflite(onnx_path: Path, spec: ExportSpec, calib_user: Mapping[str, n
         onnx2tf_module.download_test_image_data = original
     if not (saved_dir / "saved_model.pb").exists():
         raise StageError("tflite", f"onnx2tf wrote no SavedModel into {saved_dir}")
-    keys_in, keys_out = _signature_keys(tf, saved_dir)
+    keys_in = _signature_input_keys(tf, saved_dir)
     input_key = {t.name: _match_key(t.name, keys_in, i) for i, t in enumerate(spec.inputs)}
 
     fp32 = _tf_converter(tf, saved_dir).convert()
@@ -325,10 +327,8 @@ def convert_tflite(onnx_path: Path, spec: ExportSpec, calib_user: Mapping[str, n
         converter.inference_input_type = converter.inference_output_type = tf.int8
     converter._experimental_disable_per_channel = not per_channel
     int8 = converter.convert()
-    del keys_out
     input_perm = {t.name: layout_perm(t.layout, layouts[t.name]) for t in spec.inputs}
-    output_perm = {t.name: None for t in spec.outputs}
-    return TfliteResult(fp32, int8, input_perm, output_perm, layouts)
+    return TfliteResult(fp32, int8, input_perm, layouts)
 
 
 def _tf_converter(tf, saved_dir: Path):
@@ -337,10 +337,9 @@ def _tf_converter(tf, saved_dir: Path):
     return converter
 
 
-def _signature_keys(tf, saved_dir: Path) -> tuple[list[str], list[str]]:
+def _signature_input_keys(tf, saved_dir: Path) -> list[str]:
     loaded = tf.saved_model.load(str(saved_dir))
-    sig = loaded.signatures["serving_default"]
-    return list(sig.structured_input_signature[1].keys()), list(sig.structured_outputs.keys())
+    return list(loaded.signatures["serving_default"].structured_input_signature[1].keys())
 
 
 def _match_key(name: str, keys: list[str], position: int) -> str:

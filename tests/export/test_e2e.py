@@ -22,7 +22,7 @@ from edge.bundle import read_bundle  # noqa: E402
 from edge.errors import UnavailableError  # noqa: E402
 from export import ExportOptions, export_bundle  # noqa: E402
 from export.errors import CalibrationError, ParityGateError, SpecError, StageError, TraceError  # noqa: E402
-from tests.export.conftest import export_task, torch_reference  # noqa: E402
+from tests.export.conftest import torch_reference  # noqa: E402
 
 MODEL_FILES = {"model.onnx", "model_int8.onnx", "model_fp32.tflite", "model_int8.tflite"}
 
@@ -93,9 +93,13 @@ def test_mlp_exports_from_the_command_line(mlp, tmp_path, capsys):
     (tmp_path / "spec.json").write_text(json.dumps(mlp.spec))
     np.savez(tmp_path / "calib.npz", features=mlp.x)
     out = tmp_path / "models" / "mlp.edgebundle"
+    from edge.bundle import generate_signing_key
+
+    generate_signing_key(tmp_path / "key.pem", tmp_path / "key.pub")
     rc = main(["export", "export.models.mlp:tiny_mlp", "--factory-kwargs", '{"hidden": 16}',
                "--weights", str(tmp_path / "w.safetensors"), "--spec", str(tmp_path / "spec.json"),
-               "--calibration", str(tmp_path / "calib.npz"), "--out", str(out), "--json"])
+               "--calibration", str(tmp_path / "calib.npz"), "--out", str(out), "--json",
+               "--sign", str(tmp_path / "key.pem")])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     summary = json.loads(captured.out)
@@ -103,6 +107,7 @@ def test_mlp_exports_from_the_command_line(mlp, tmp_path, capsys):
     assert [s["name"] for s in summary["stages"]] == ["onnx", "onnx_int8", "tflite", "edgetpu", "parity", "bundle"]
     assert "[tflite] done" in captured.err  # progress per stage on stderr
     manifest = check_bundle(out, mlp, mlp.x[-64:])
+    assert read_bundle(out, trusted_keys=[tmp_path / "key.pub"]).signed_by  # --sign produced a verifiable bundle
     prov = manifest["provenance"]
     assert prov["command"].startswith("edge export export.models.mlp:tiny_mlp") and prov["weights"]["sha256"]
     assert manifest["parity"]["evaluation"]["samples"] == 64  # the tail held back from calibration
@@ -198,6 +203,14 @@ def test_output_count_mismatch_is_a_spec_error(mlp, tmp_path):
     with pytest.raises(SpecError, match="returns 2 output"):
         export_bundle(TwoHeads(), mlp.spec, mlp.x, tmp_path / "m.edgebundle")
 
+    class Scalar(torch.nn.Module):
+        def forward(self, features):
+            return float(features.sum())
+
+    with pytest.raises(TraceError, match="must return"):
+        export_bundle(Scalar(), mlp.spec, mlp.x, tmp_path / "m.edgebundle")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.edgebundle.export-logs"]  # no bundle, no temporary
+
 
 def test_converter_crash_names_the_stage_and_keeps_its_log(mlp, tmp_path, monkeypatch):
     import onnx2tf
@@ -222,3 +235,23 @@ def test_missing_converter_names_the_extra(mlp, tmp_path, monkeypatch):
     with pytest.raises(UnavailableError, match=r"edge-robotics\[export\]"):
         export_bundle(mlp.module, mlp.spec, mlp.x, tmp_path / "m.edgebundle", options=ExportOptions())
     assert not (tmp_path / "m.edgebundle").exists()
+
+
+def test_cli_json_reports_the_error_and_writes_nothing(mlp, tmp_path, capsys):
+    from edge.cli import main
+
+    (tmp_path / "spec.json").write_text(json.dumps(mlp.spec))
+    bad = mlp.x.copy()
+    bad[5, 1] = np.inf
+    np.save(tmp_path / "calib.npy", bad)
+    out = tmp_path / "m.edgebundle"
+    rc = main(["export", "export.models.mlp:tiny_mlp", "--spec", str(tmp_path / "spec.json"),
+               "--calibration", str(tmp_path / "calib.npy"), "--out", str(out), "--json"])
+    captured = capsys.readouterr()
+    assert rc == 1
+    error = json.loads(captured.out)
+    assert error["ok"] is False and error["type"] == "CalibrationError" and "NaN or inf" in error["error"]
+    assert not out.exists()
+    rc = main(["export", "export.models.mlp:tiny_mlp", "--spec", str(tmp_path / "spec.json"), "--calibration",
+               str(tmp_path / "calib.npy"), "--out", str(out), "--gate", "int8_rmse_rel"])
+    assert rc == 1 and "expected KEY=VALUE" in capsys.readouterr().err
