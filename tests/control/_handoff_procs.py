@@ -40,7 +40,7 @@ def stress_reader(name: str, n_updates: int, result_queue, start_event) -> None:
     torn = reads = distinct = 0
     last_seq = 0
     non_monotonic = 0
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 300  # only a guard against a hang: the writer bounds the run (8 s unloaded)
     while last_seq < n_updates and time.monotonic() < deadline:
         s = r.read()
         reads += 1

@@ -280,8 +280,8 @@ def test_torn_read_stress_one_million_updates_across_processes():
             p.start()
         time.sleep(0.5)  # let the readers attach
         start.set()
-        _, written, write_s = names.get(timeout=120)
-        reports = [results.get(timeout=120) for _ in readers]
+        _, written, write_s = names.get(timeout=300)
+        reports = [results.get(timeout=300) for _ in readers]
     finally:
         release.set()
         for p in readers + [writer]:
