@@ -15,6 +15,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "van": ("edge.apps.van_estimator", "run the van's roll + sideslip estimator on CAN (--sim: against the HIL plant)"),
     "flash": ("edge.deploy.flash", "install a bundle on a device (DIR or user@host) atomically; --rollback, --list, --init"),
     "doctor": ("edge.doctor", "check this device: platform, backends, Coral, I2C/IMU, CAN, camera, GPIO, real-time"),
+    "run": ("edge.apps.run_cmd", "run an app: balancer (--sim: on the HIL simulator)"),
 }
 
 

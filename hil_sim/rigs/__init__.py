@@ -1,5 +1,10 @@
-"""HIL rigs: an app from ``edge.apps`` wired to a plant through virtual devices, in lockstep.
+"""Rigs: a plant, its virtual devices and an app from ``edge.apps``, wired together for a closed-loop run.
 
+A rig is the HIL's half of ``edge run APP --sim``: it builds the plant and the virtual devices, hands
+them to the app's roles exactly as a device would hand them real ones, runs the loop (lockstep on a
+:class:`hil_sim.clock.SimClock`, or in real time across processes) and reports against the plant's truth.
+
+- :mod:`hil_sim.rigs.balancer` — the camera-balanced two-wheeled robot (``edge run balancer --sim``).
 - :mod:`hil_sim.rigs.van` — the van estimator (``edge van --sim``): VehiclePlant driven by a
   manoeuvre, a virtual ECU on ``edge_sim`` CAN, the app decoding the same DBC.
 """
