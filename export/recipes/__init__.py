@@ -1,10 +1,12 @@
-"""Recipes: the recorded, deterministic commands that rebuild the shipped bundles in ``models/``.
+"""Recipes: recorded, seeded commands that build the project's shipped bundles from data to bundle.
 
+Each recipe is a module run with ``python -m export.recipes.<name> --out models/<name>.edgebundle``.
 A recipe makes its data, trains a model from :mod:`export.models` and exports it through
 :func:`export.export_bundle` (the one pipeline); it records its own command line, configuration and
 held-out metrics in the bundle's manifest (``provenance`` and ``training``).
 
+- :mod:`export.recipes.roll_sideslip` — the van roll + sideslip MLP (seed 000).
 - :mod:`export.recipes.camera_angle` — the camera leaning-angle CNN (seed 004), 64 and 96 px::
 
-      python -m export.recipes.camera_angle --size 64 --out models/camera_angle_64.edgebundle
+      python -m export.recipes.camera_angle --size 64 --out models/camera_angle_64.edgebundle --train-frames 30000 --epochs 8
 """
