@@ -8,7 +8,7 @@ seeds from 3 000 000, which the export recipe never renders). Reported per confi
 which it never fell, and over the rooms the mean / worst RMS tilt (true lean, the whole run, push
 included), the CNN's per-frame MAE against the truth at capture, and the worst travel.
 
-    python benchmarks/balancer_rooms.py                  # ~4 min
+    python benchmarks/balancer_rooms.py                  # ~5 min
     python benchmarks/balancer_rooms.py --rooms 3 --duration 20 --json rooms.json
 """
 
@@ -24,6 +24,7 @@ import numpy as np
 CONFIGS = (
     ("camera, 1 frame late (10 ms)", {"estimator": "camera"}, "frame"),
     ("camera, 2 frames late (20 ms)", {"estimator": "camera", "max_estimate_age_s": 0.045}, 0.020),
+    ("camera at 60 fps, 1 frame (16.7 ms)", {"estimator": "camera", "frame_period_s": 1 / 60, "max_estimate_age_s": 0.048}, "frame"),
     ("fusion (gyro + camera), 1 frame", {"estimator": "fusion"}, "frame"),
     ("imu (complementary filter)", {"estimator": "imu"}, "frame"),
 )
