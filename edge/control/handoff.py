@@ -174,6 +174,17 @@ class _Segment:
             os.close(self._fd)
             self._fd = -1
 
+    def release(self, unlink: bool) -> None:
+        """A writer's close: unmap, then unlink, or (``unlink=False``) mark the writer gone and leave
+        the segment, last value included, for a successor."""
+        if not unlink and self.buf is not None:
+            _SEQ.pack_into(self.buf, _WRITER_PID_AT, 0)  # no live writer: a successor may take the name
+        self.close()
+        if unlink:
+            self.unlink()
+        else:
+            self.untrack()
+
     def untrack(self) -> None:
         """Leave the segment behind on purpose: stop the resource tracker from unlinking it at exit."""
         if self.owner and self._shm is not None:
@@ -523,13 +534,7 @@ class SlotWriter:
         once this process is gone). Safe to call twice."""
         seg, self._seg = self._seg, None
         if seg is not None:
-            if not unlink and seg.buf is not None:
-                _SEQ.pack_into(seg.buf, _WRITER_PID_AT, 0)  # no live writer: a successor may take the name
-            seg.close()
-            if unlink:
-                seg.unlink()
-            else:
-                seg.untrack()
+            seg.release(unlink)
 
     def __enter__(self) -> "SlotWriter":
         return self
@@ -780,13 +785,7 @@ class FrameRingWriter:
         """Unmap and (by default) unlink the ring (see :meth:`SlotWriter.close`). Safe to call twice."""
         seg, self._seg = self._seg, None
         if seg is not None:
-            if not unlink and seg.buf is not None:
-                _SEQ.pack_into(seg.buf, _WRITER_PID_AT, 0)  # no live writer: a successor may take the name
-            seg.close()
-            if unlink:
-                seg.unlink()
-            else:
-                seg.untrack()
+            seg.release(unlink)
 
     def __enter__(self) -> "FrameRingWriter":
         return self
