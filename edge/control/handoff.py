@@ -15,23 +15,35 @@ Example::
 Protocol and the guarantees it relies on
 ----------------------------------------
 Each cell is ``[seq u64][crc u32][pad u32][stamp f64][payload]`` at a 64-byte-aligned offset.
-The writer stores ``seq`` odd (write in progress), then stamp, payload and a CRC-32 over
-``(final even seq, stamp, payload)``, then ``seq`` even. A reader copies ``seq``, copies the body,
-copies ``seq`` again, and accepts the copy only if both sequence reads are equal and even *and* the
-CRC of what it copied matches; otherwise it retries, at most ``max_retries`` times, and then returns
-its last accepted sample (whose age keeps growing). It never waits on the writer.
+The writer stores ``seq`` odd (write in progress), then stamp and payload (and, on a weakly ordered
+CPU, a CRC-32 over ``(final even seq, stamp, payload)``), then ``seq`` even. A reader copies ``seq``,
+copies the body, copies ``seq`` again, and accepts the copy only if both sequence reads are equal and
+even (*and*, when the segment carries CRCs, the CRC of what it copied matches); otherwise it retries,
+at most ``max_retries`` times, and then returns its last accepted sample (whose age keeps growing).
+It never waits on the writer.
 
 CPython has no atomics or memory fences, so the guarantee is built on two independent checks:
 
-* **Sequence (exact on x86-64 / TSO).** Every Python-level store or copy is a separate C call, so the
+* **Sequence (exact on x86 / TSO).** Every Python-level store or copy is a separate C call, so the
   C compiler cannot move stores across them, and on a total-store-order CPU other cores see stores in
   program order and loads are not reordered with older loads. Then ``seq`` equal and even before and
-  after the copy proves no write overlapped it: the classic seqlock argument.
+  after the copy proves no write overlapped it: the classic seqlock argument. A payload copy may be a
+  ``rep movs`` whose own stores are unordered, but the Intel SDM (vol. 3A, 8.2.4 "Out-of-order stores
+  for string operations") guarantees string operations are not reordered with other stores, and the
+  sequence number is always a separate 8-byte store.
 * **CRC-32 over (seq, stamp, payload) (weakly ordered CPUs: ARM on a Pi).** ARM may make stores visible
   and satisfy loads out of program order, so equal sequence numbers alone prove nothing there. A copy
   mixing two writes (or a sequence number with the wrong write's data) passes only if the CRC collides:
   probability 2**-32 for a read that has already overlapped a write *and* fooled the sequence check.
   The sequence number is inside the CRC, so a fresh ``seq`` next to an old payload is caught too.
+
+Every store of a sequence number is one slice assignment of 8 packed bytes (one aligned 8-byte copy),
+never ``struct.pack_into``: that zero-fills its target before it stores the value (CPython's
+``s_pack_internal`` starts with a ``memset``), so a reader could see the number pass through 0.
+
+The CRC is written and checked only where it is needed: ``checksum=None`` (the default) turns it on
+everywhere except on x86, where it would only add a third of the write's cost (the handoff's latency)
+for nothing. The writer records its choice in the segment header, and readers follow it.
 
 Lifecycle: the writer owns the segment (``create``); Python's resource tracker unlinks it if the writer
 process dies without unlinking, and :func:`sweep_stale_segments` removes edge segments whose writer pid
@@ -73,11 +85,14 @@ __all__ = [
 
 NAME_PREFIX = "edge_"
 _MAGIC = b"EDGESHM1"
-_VERSION = 1
+_VERSION = 2  # 2: the flags word (checksummed or not)
 _KIND_SLOT = 1
 _KIND_RING = 2
-# magic, version, kind, writer_pid, payload_bytes, n_cells, meta_len, cell_stride, incarnation token
-_HEADER = struct.Struct("<8sIIQIIIIQ")
+_FLAG_CRC = 1  # cells carry a CRC-32 that readers check
+# CPUs with total store order, where the sequence check alone is exact (see the module docstring)
+_TSO_MACHINES = frozenset({"x86_64", "amd64", "i386", "i486", "i586", "i686", "x86"})
+# magic, version, kind, writer_pid, payload_bytes, n_cells, meta_len, cell_stride, incarnation token, flags
+_HEADER = struct.Struct("<8sIIQIIIIQI")
 _HEADER_BYTES = 64
 _WRITER_PID_AT = 16
 _META_MAX = 4096 - _HEADER_BYTES
@@ -93,6 +108,15 @@ _FIELD_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 def _align64(n: int) -> int:
     return (n + 63) // 64 * 64
+
+
+def _checksum_wanted(checksum: bool | None) -> bool:
+    """The writer's CRC choice: explicit, or (None) on unless this CPU is total-store-ordered."""
+    if checksum is None:
+        import platform
+
+        return platform.machine().lower() not in _TSO_MACHINES
+    return bool(checksum)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -243,10 +267,10 @@ def _new_name(label: str) -> str:
     return f"{NAME_PREFIX}{label}_{os.getpid()}_{secrets.token_hex(4)}"
 
 
-def _read_header(buf: memoryview, name: str) -> tuple[int, int, int, int, int, dict, int]:
+def _read_header(buf: memoryview, name: str) -> tuple[int, int, int, int, int, dict, int, int]:
     if len(buf) < _HEADER_BYTES:
         raise InitialisationError(f"shared memory {name!r} is {len(buf)} bytes, too small for an edge slot")
-    magic, version, kind, pid, payload, n_cells, meta_len, stride, token = _HEADER.unpack_from(buf, 0)
+    magic, version, kind, pid, payload, n_cells, meta_len, stride, token, flags = _HEADER.unpack_from(buf, 0)
     if magic != _MAGIC:
         raise InitialisationError(
             f"shared memory {name!r} is not an edge handoff segment (magic {magic!r}, expected {_MAGIC!r}); "
@@ -258,10 +282,10 @@ def _read_header(buf: memoryview, name: str) -> tuple[int, int, int, int, int, d
             "run the same edge version in writer and reader"
         )
     meta = json.loads(bytes(buf[_HEADER_BYTES:_HEADER_BYTES + meta_len]).decode("utf-8"))
-    return kind, pid, payload, n_cells, stride, meta, token
+    return kind, pid, payload, n_cells, stride, meta, token, flags
 
 
-def _create_segment(name: str | None, label: str, kind: int, payload: int, n_cells: int, meta: dict) -> _Segment:
+def _create_segment(name: str | None, label: str, kind: int, payload: int, n_cells: int, meta: dict, flags: int) -> _Segment:
     meta_bytes = json.dumps(meta, separators=(",", ":")).encode("utf-8")
     if len(meta_bytes) > _META_MAX:
         raise EdgeValueError(f"slot description is {len(meta_bytes)} bytes, at most {_META_MAX}; use fewer/shorter fields")
@@ -284,7 +308,7 @@ def _create_segment(name: str | None, label: str, kind: int, payload: int, n_cel
     buf[_HEADER_BYTES:_HEADER_BYTES + len(meta_bytes)] = meta_bytes
     # Magic last: a reader attaching during creation sees "not an edge segment yet", never a half header.
     token = secrets.randbits(64)  # tells a re-created segment of the same name from the old one
-    _HEADER.pack_into(buf, 0, b"\0" * 8, _VERSION, kind, os.getpid(), payload, n_cells, len(meta_bytes), stride, token)
+    _HEADER.pack_into(buf, 0, b"\0" * 8, _VERSION, kind, os.getpid(), payload, n_cells, len(meta_bytes), stride, token, flags)
     buf[0:8] = _MAGIC
     return seg
 
@@ -407,7 +431,7 @@ class ReaderStats:
         return "ReaderStats(" + ", ".join(f"{k}={v}" for k, v in self.as_dict().items()) + ")"
 
 
-def _read_cell(buf: memoryview, off: int, body_len: int, max_retries: int, stats: ReaderStats) -> tuple[bytes, bytes] | None:
+def _read_cell(buf: memoryview, off: int, body_len: int, max_retries: int, stats: ReaderStats, checksum: bool = True) -> tuple[bytes, bytes] | None:
     """Seqlock read of one cell (the protocol in the module docstring): returns (seq bytes, crc+pad+stamp+payload copy) or None if no
     consistent copy was had within ``max_retries`` attempts. Never waits. ``body_len``: bytes after
     the sequence number (crc, pad, stamp, payload)."""
@@ -424,7 +448,7 @@ def _read_cell(buf: memoryview, off: int, body_len: int, max_retries: int, stats
             continue
         if seq1 == b"\0" * 8:
             return seq1, body  # never written; nothing to check
-        if zlib.crc32(memoryview(body)[8:], zlib.crc32(seq1)) != _CRC.unpack_from(body, 0)[0]:
+        if checksum and zlib.crc32(memoryview(body)[8:], zlib.crc32(seq1)) != _CRC.unpack_from(body, 0)[0]:
             stats.crc_rejects += 1
             continue
         return seq1, body
@@ -458,7 +482,9 @@ class SlotWriter:
     owns the segment: :meth:`close` unmaps it and unlinks it (``unlink=False`` to leave it for a
     successor writer). ``stamp_s`` defaults to ``clock.now()`` (``time.monotonic()`` domain on a
     device, so other processes can age it); pass the capture time of the data it was computed from
-    to make ``age_s`` the age of the measurement, not of the inference result.
+    to make ``age_s`` the age of the measurement, not of the inference result. ``checksum``: write a
+    CRC-32 with every value (None: only on CPUs that are not total-store-ordered, see the module
+    docstring; True forces it, e.g. to test the ARM path on x86).
 
     Example::
 
@@ -466,15 +492,17 @@ class SlotWriter:
             w.write(angle_rad=0.05)
     """
 
-    def __init__(self, fields: Sequence[str], name: str | None = None, *, clock: Clock | None = None, label: str = "slot"):
+    def __init__(self, fields: Sequence[str], name: str | None = None, *, clock: Clock | None = None, label: str = "slot",
+                 checksum: bool | None = None):
         self._seg: _Segment | None = None
         self.fields = _check_fields(fields)
         self._index = {f: i for i, f in enumerate(self.fields)}
         self._clock = clock if clock is not None else MonotonicClock()
         self._body = struct.Struct(f"<d{len(self.fields)}d")
         self._seq = 0
+        self.checksum = _checksum_wanted(checksum)
         meta = {"fields": list(self.fields)}
-        self._seg = _create_segment(name, label, _KIND_SLOT, 8 * len(self.fields), 1, meta)
+        self._seg = _create_segment(name, label, _KIND_SLOT, 8 * len(self.fields), 1, meta, _FLAG_CRC if self.checksum else 0)
         self.name = self._seg.name
         self._off = _align64(_HEADER_BYTES + len(json.dumps(meta, separators=(",", ":")).encode()))
         self._seq_slice = slice(self._off, self._off + 8)
@@ -511,15 +539,21 @@ class SlotWriter:
         if seg is None or seg.buf is None:
             raise OperationError(f"slot writer {getattr(self, 'name', '?')!r} is closed; create a new SlotWriter")
         buf = seg.buf
+        # Packed to bytes before the first store: a bad value raises with shared memory untouched.
         body = self._body.pack(self._clock.now() if stamp_s is None else stamp_s, *values)
         seq = self._seq + 1
-        seq_bytes = _SEQ.pack(seq << 1)
-        crc = _crc32(body, _crc32(seq_bytes))
-        off = self._off
-        _SEQ.pack_into(buf, off, (seq << 1) - 1)  # odd: write in progress
-        buf[self._body_slice] = body
-        _CRC.pack_into(buf, off + 8, crc)
-        buf[self._seq_slice] = seq_bytes  # even: published
+        odd, even = _SEQ.pack((seq << 1) - 1), _SEQ.pack(seq << 1)
+        seq_sl = self._seq_slice
+        if self.checksum:
+            crc = _crc32(body, _crc32(even))
+            buf[seq_sl] = odd  # odd: write in progress
+            buf[self._body_slice] = body
+            _CRC.pack_into(buf, self._off + 8, crc)  # zero-fills first: harmless, inside the odd window
+            buf[seq_sl] = even  # even: published
+        else:  # x86: the three stores alone (each cold C call costs microseconds right after a sleep)
+            buf[seq_sl] = odd
+            buf[self._body_slice] = body
+            buf[seq_sl] = even
         self._seq = seq
         return seq
 
@@ -580,7 +614,7 @@ class SlotReader:
                 f"no shared-memory slot named {name!r}; start the writer first and pass the name it reports"
             ) from None
         try:
-            kind, self.writer_pid, payload, _n, _stride, meta, self._token = _read_header(seg.buf, name)
+            kind, self.writer_pid, payload, _n, _stride, meta, self._token, flags = _read_header(seg.buf, name)
             if kind != _KIND_SLOT:
                 raise InitialisationError(f"shared memory {name!r} is a frame ring, not a value slot; use FrameRingReader")
             self.fields = tuple(meta["fields"])
@@ -590,50 +624,57 @@ class SlotReader:
             seg.close()
             raise
         self._seg = seg
+        self.checksum = bool(flags & _FLAG_CRC)  # the writer's choice (see the module docstring)
         self._index = {f: i for i, f in enumerate(self.fields)}
         self._body = struct.Struct(f"<d{len(self.fields)}d")
         self._body_len = 8 + self._body.size  # crc + pad + stamp + payload
         self._off = _align64(_HEADER_BYTES + len(json.dumps(meta, separators=(",", ":")).encode()))
-        self._seq_slice = slice(self._off, self._off + 8)
         self._body_slice = slice(self._off + 8, self._off + 8 + self._body_len)
         nan = (math.nan,) * len(self.fields)
-        self._last_raw = _NEVER_WRITTEN
+        self._last_raw = 0  # the raw (even) sequence number of the value accepted last; 0: none yet
         self._last_seq = 0
         self._last_stamp = -math.inf
         self._last_values: tuple = nan
 
     def read(self) -> Sample:
         """The newest consistent value and its age. Before the first write: ``seq == 0``, values NaN,
-        ``age_s == inf``. Never waits: at most ``max_retries + 1`` copies of a few dozen bytes."""
+        ``age_s == inf``. Never waits: at most ``max_retries + 1`` copies of a few dozen bytes, and
+        only one 8-byte load when nothing was written since the last read (a polling loop's usual case)."""
         seg = self._seg
         if seg is None or seg.buf is None:
             raise OperationError(f"slot reader {self.name!r} is closed; attach a new SlotReader")
         buf = seg.buf
-        seq_sl, body_sl = self._seq_slice, self._body_slice
+        off = self._off
+        unpack_seq = _SEQ.unpack_from
         stats = self.stats
-        for _ in range(self.max_retries + 1):  # the seqlock read, inlined (see _read_cell)
-            seq1 = buf[seq_sl].tobytes()
-            if seq1[0] & 1:
-                stats.retries += 1
-                continue
-            body = buf[body_sl].tobytes()
-            if buf[seq_sl].tobytes() != seq1:
-                stats.retries += 1
-                continue
+        if unpack_seq(buf, off)[0] == self._last_raw:
+            # Same even sequence number as the value accepted last: one writer, strictly increasing
+            # numbers, so the slot still holds exactly that value. Nothing to copy or check.
             stats.reads += 1
-            if seq1 == _NEVER_WRITTEN:
-                break
-            if _crc32(memoryview(body)[8:], _crc32(seq1)) != _CRC.unpack_from(body, 0)[0]:
-                stats.reads -= 1
-                stats.crc_rejects += 1
-                continue
-            if seq1 != self._last_raw:  # unchanged since the last read: nothing to unpack
-                stamp, *vals = self._body.unpack_from(body, 8)
-                self._last_seq, self._last_stamp, self._last_values = _SEQ.unpack(seq1)[0] >> 1, stamp, tuple(vals)
-                self._last_raw = seq1
-            break
         else:
-            stats.fallbacks += 1
+            body_sl = self._body_slice
+            for _ in range(self.max_retries + 1):  # the seqlock read, inlined (see _read_cell)
+                seq1 = unpack_seq(buf, off)[0]
+                if seq1 & 1:  # odd: a write is in progress
+                    stats.retries += 1
+                    continue
+                body = buf[body_sl].tobytes()
+                if unpack_seq(buf, off)[0] != seq1:
+                    stats.retries += 1
+                    continue
+                if seq1 == 0:  # never written (only possible after reconnect() to a fresh segment)
+                    stats.reads += 1
+                    break
+                if self.checksum and _crc32(memoryview(body)[8:], _crc32(_SEQ.pack(seq1))) != _CRC.unpack_from(body, 0)[0]:
+                    stats.crc_rejects += 1
+                    continue
+                stats.reads += 1
+                stamp, *vals = self._body.unpack_from(body, 8)
+                self._last_seq, self._last_stamp, self._last_values = seq1 >> 1, stamp, tuple(vals)
+                self._last_raw = seq1
+                break
+            else:
+                stats.fallbacks += 1
         return Sample(self._last_seq, self._last_stamp, self._clock.now() - self._last_stamp, self._last_values, self._index)
 
     def read_new(self, after_seq: int) -> Sample | None:
@@ -666,7 +707,7 @@ class SlotReader:
         except (FileNotFoundError, ValueError):
             return False
         try:
-            kind, pid, _payload, _n, _stride, meta, token = _read_header(seg.buf, self.name)
+            kind, pid, _payload, _n, _stride, meta, token, flags = _read_header(seg.buf, self.name)
             if token == self._token:
                 seg.close()
                 return False
@@ -680,7 +721,8 @@ class SlotReader:
         old, self._seg = self._seg, seg
         old.close()
         self.writer_pid, self._token = pid, token
-        self._last_raw = _NEVER_WRITTEN  # the new writer counts from 1 again
+        self.checksum = bool(flags & _FLAG_CRC)
+        self._last_raw = 0  # the new writer counts from 1 again
         return True
 
     def close(self) -> None:
@@ -735,7 +777,8 @@ class FrameRingWriter:
         ring.write(frame, stamp_s=capture_time_s)
     """
 
-    def __init__(self, shape: Sequence[int], dtype=np.uint8, cells: int = 3, name: str | None = None, *, clock: Clock | None = None, label: str = "frames"):
+    def __init__(self, shape: Sequence[int], dtype=np.uint8, cells: int = 3, name: str | None = None, *, clock: Clock | None = None, label: str = "frames",
+                 checksum: bool | None = None):
         self._seg: _Segment | None = None
         self.shape = tuple(int(s) for s in shape)
         self.dtype = np.dtype(dtype)
@@ -747,7 +790,8 @@ class FrameRingWriter:
         self._clock = clock if clock is not None else MonotonicClock()
         self._nbytes = int(np.prod(self.shape)) * self.dtype.itemsize
         meta = {"shape": list(self.shape), "dtype": self.dtype.str}
-        self._seg = _create_segment(name, label, _KIND_RING, self._nbytes, self.cells, meta)
+        self.checksum = _checksum_wanted(checksum)  # as for SlotWriter
+        self._seg = _create_segment(name, label, _KIND_RING, self._nbytes, self.cells, meta, _FLAG_CRC if self.checksum else 0)
         self.name = self._seg.name
         self._cells_at = _align64(_HEADER_BYTES + len(json.dumps(meta, separators=(",", ":")).encode()))
         self._stride = _align64(_CELL_HEAD + self._nbytes)
@@ -772,11 +816,11 @@ class FrameRingWriter:
         seq_bytes = _SEQ.pack(2 * seq)
         stamp_bytes = _STAMP.pack(stamp)
         payload = memoryview(arr).cast("B")
-        _SEQ.pack_into(buf, off, 2 * seq - 1)
-        crc = zlib.crc32(payload, zlib.crc32(stamp_bytes, zlib.crc32(seq_bytes)))
+        buf[off:off + 8] = _SEQ.pack(2 * seq - 1)  # a slice store, never pack_into (module docstring)
         buf[off + 16:off + 24] = stamp_bytes
         buf[off + 24:off + 24 + self._nbytes] = payload
-        _CRC.pack_into(buf, off + 8, crc)
+        if self.checksum:
+            _CRC.pack_into(buf, off + 8, zlib.crc32(payload, zlib.crc32(stamp_bytes, zlib.crc32(seq_bytes))))
         buf[off:off + 8] = seq_bytes
         self._seq = seq
         return seq
@@ -813,13 +857,14 @@ class FrameRingReader:
         except FileNotFoundError:
             raise InitialisationError(f"no frame ring named {name!r}; start the camera process first") from None
         try:
-            kind, self.writer_pid, nbytes, n_cells, stride, meta, _token = _read_header(seg.buf, name)
+            kind, self.writer_pid, nbytes, n_cells, stride, meta, _token, flags = _read_header(seg.buf, name)
             if kind != _KIND_RING:
                 raise InitialisationError(f"shared memory {name!r} is a value slot, not a frame ring; use SlotReader")
         except BaseException:
             seg.close()
             raise
         self._seg = seg
+        self.checksum = bool(flags & _FLAG_CRC)
         self.shape = tuple(meta["shape"])
         self.dtype = np.dtype(meta["dtype"])
         self.cells = n_cells
@@ -844,7 +889,7 @@ class FrameRingReader:
             if raw >> 1 > best_seq:
                 best_seq, best_off = raw >> 1, off
         if best_off >= 0 and best_seq > self._last.seq:
-            got = _read_cell(buf, best_off, 16 + self._nbytes, self.max_retries, self.stats)
+            got = _read_cell(buf, best_off, 16 + self._nbytes, self.max_retries, self.stats, self.checksum)
             if got is not None:
                 seq_bytes, body = got
                 stamp = _STAMP.unpack_from(body, 8)[0]

@@ -17,10 +17,10 @@ def stress_payload(i: int) -> tuple[float, ...]:
     return a, b, c, d, a + 2.0 * b + 3.0 * c + 5.0 * d
 
 
-def stress_writer(name_queue, n_updates: int, start_event, release_event) -> None:
+def stress_writer(name_queue, n_updates: int, start_event, release_event, checksum: bool | None = None) -> None:
     from edge.control.handoff import SlotWriter
 
-    w = SlotWriter(STRESS_FIELDS, label="stress")
+    w = SlotWriter(STRESS_FIELDS, label="stress", checksum=checksum)
     name_queue.put(w.name)
     start_event.wait(60)
     write = w.write_values
@@ -35,16 +35,25 @@ def stress_writer(name_queue, n_updates: int, start_event, release_event) -> Non
 def stress_reader(name: str, n_updates: int, result_queue, start_event) -> None:
     from edge.control.handoff import SlotReader
 
+    from edge.control.handoff import _SEQ
+
     r = SlotReader(name, fields=STRESS_FIELDS)
+    peek_seq = _SEQ.unpack_from
+    buf, off = r._seg.buf, r._off
     start_event.wait(60)
     torn = reads = distinct = 0
     last_seq = 0
     non_monotonic = 0
+    last_raw = raw_regressions = 0  # the raw sequence word as stored: it must never go backwards
     deadline = time.monotonic() + 300  # only a guard against a hang: the writer bounds the run (8 s unloaded)
     while last_seq < n_updates and time.monotonic() < deadline:
+        raw = peek_seq(buf, off)[0]
+        if raw < last_raw:  # e.g. a store that passes through 0 (struct.pack_into zero-fills first)
+            raw_regressions += 1
+        last_raw = raw
         s = r.read()
         reads += 1
-        if s.seq == 0:
+        if s.seq == 0 and last_seq == 0:
             continue
         a, b, c, d, check = s.values
         i = int(a)
@@ -57,7 +66,7 @@ def stress_reader(name: str, n_updates: int, result_queue, start_event) -> None:
             distinct += 1
         last_seq = s.seq
     result_queue.put({"reads": reads, "torn": torn, "distinct": distinct, "last_seq": last_seq,
-                      "non_monotonic": non_monotonic, **{f"stats_{k}": v for k, v in r.stats.as_dict().items()}})
+                      "non_monotonic": non_monotonic, "raw_regressions": raw_regressions, **{f"stats_{k}": v for k, v in r.stats.as_dict().items()}})
     r.close()
 
 

@@ -156,7 +156,8 @@ def test_writer_dead_mid_write_gives_previous_value_with_growing_age():
 
 
 def test_crc_rejects_a_corrupt_payload_even_with_matching_sequence():
-    with SlotWriter(("a", "b")) as w, SlotReader(w.name, max_retries=3) as r:
+    with SlotWriter(("a", "b"), checksum=True) as w, SlotReader(w.name, max_retries=3) as r:
+        assert r.checksum  # the reader follows the writer's header flag
         w.write_values((1.0, 2.0))
         assert r.read().values == (1.0, 2.0)
         w.write_values((3.0, 4.0))
@@ -263,14 +264,16 @@ def test_killed_writer_trips_the_failsafe_and_a_restarted_writer_recovers_it():
 
 
 @pytest.mark.slow
-def test_torn_read_stress_one_million_updates_across_processes():
-    """Writer and two readers in separate processes; every payload carries its own checksum field."""
+@pytest.mark.parametrize("checksum", [False, True], ids=["sequence-only", "with-crc"])
+def test_torn_read_stress_one_million_updates_across_processes(checksum):
+    """Writer and two readers in separate processes; every payload carries its own checksum field.
+    Both protocols: the sequence check alone (the default on x86) and with the CRC (ARM's default)."""
     n_updates = 1_000_000
     n_readers = 2
     ctx = mp.get_context("spawn")
     names, results = ctx.Queue(), ctx.Queue()
     start, release = ctx.Event(), ctx.Event()
-    writer = ctx.Process(target=procs.stress_writer, args=(names, n_updates, start, release))
+    writer = ctx.Process(target=procs.stress_writer, args=(names, n_updates, start, release, checksum))
     writer.start()
     readers = []
     try:
@@ -292,10 +295,33 @@ def test_torn_read_stress_one_million_updates_across_processes():
     for rep in reports:
         assert rep["torn"] == 0, rep
         assert rep["non_monotonic"] == 0, rep
+        assert rep["raw_regressions"] == 0, rep  # every sequence store is a single 8-byte store
         assert rep["last_seq"] == n_updates, rep  # every reader saw the final value
         assert rep["distinct"] > 1000, rep  # and really ran concurrently with the writer
         assert rep["stats_crc_rejects"] == 0, rep  # x86: the sequence check alone already excludes tearing
     print(f"\n{n_updates} updates in {write_s:.2f} s; readers: {reports}")
+
+
+def test_checksum_default_follows_the_cpus_memory_order(monkeypatch):
+    import platform
+
+    for machine, expected in (("x86_64", False), ("AMD64", False), ("aarch64", True), ("armv7l", True), ("riscv64", True)):
+        monkeypatch.setattr(platform, "machine", lambda m=machine: m)
+        with SlotWriter(("a",)) as w, SlotReader(w.name) as r, FrameRingWriter((2, 2)) as ring, FrameRingReader(ring.name) as rr:
+            assert (w.checksum, r.checksum, ring.checksum, rr.checksum) == (expected,) * 4, machine
+            w.write_values((1.5,))
+            ring.write(np.full((2, 2), 7, np.uint8))
+            assert r.read()["a"] == 1.5 and rr.latest().data.sum() == 28
+
+
+def test_without_checksum_the_sequence_check_still_rejects_a_write_in_progress():
+    with SlotWriter(("a",), checksum=False) as w, SlotReader(w.name, max_retries=2) as r:
+        w.write_values((1.0,))
+        assert r.read()["a"] == 1.0
+        buf = w._seg.buf
+        buf[w._off] |= 1  # the writer stopped between its first and last store
+        buf[w._off + 24:w._off + 32] = bytes(8)
+        assert r.read()["a"] == 1.0 and r.stats.retries == 3 and r.stats.fallbacks == 1
 
 
 # -- frame ring ----------------------------------------------------------------------------------
