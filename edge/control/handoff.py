@@ -98,6 +98,7 @@ _WRITER_PID_AT = 16
 _META_MAX = 4096 - _HEADER_BYTES
 _CELL_HEAD = 24  # seq u64, crc u32, pad u32, stamp f64
 _SEQ = struct.Struct("<Q")
+_peek_seq = _SEQ.unpack_from  # a load only (unlike pack_into, which zero-fills before it stores)
 _NEVER_WRITTEN = bytes(8)
 _CRC = struct.Struct("<I")
 _STAMP = struct.Struct("<d")
@@ -503,9 +504,13 @@ class SlotWriter:
         self.checksum = _checksum_wanted(checksum)
         meta = {"fields": list(self.fields)}
         self._seg = _create_segment(name, label, _KIND_SLOT, 8 * len(self.fields), 1, meta, _FLAG_CRC if self.checksum else 0)
+        self._buf: memoryview | None = self._seg.buf  # None once closed; the hot path's one check
+        self._now = self._clock.now
+        self._pack_body = self._body.pack
         self.name = self._seg.name
         self._off = _align64(_HEADER_BYTES + len(json.dumps(meta, separators=(",", ":")).encode()))
         self._seq_slice = slice(self._off, self._off + 8)
+        self._next_seq_bytes = (_SEQ.pack(1), _SEQ.pack(2))  # (odd, even) words of the next write
         self._body_slice = slice(self._off + 16, self._off + 16 + self._body.size)
 
     @property
@@ -535,14 +540,15 @@ class SlotWriter:
     def write_values(self, values: Sequence[float], stamp_s: float | None = None) -> int:
         """Fast path: ``values`` already in field order and of the right length (``struct`` checks
         count and type before anything reaches shared memory). Inlined: it is the writer's hot path."""
-        seg = self._seg
-        if seg is None or seg.buf is None:
+        # Every attribute touched here is a cache miss right after the process slept or computed,
+        # each worth a microsecond on a VM: the path reads as few of them as it can.
+        buf = self._buf
+        if buf is None:
             raise OperationError(f"slot writer {getattr(self, 'name', '?')!r} is closed; create a new SlotWriter")
-        buf = seg.buf
         # Packed to bytes before the first store: a bad value raises with shared memory untouched.
-        body = self._body.pack(self._clock.now() if stamp_s is None else stamp_s, *values)
+        body = self._pack_body(self._now() if stamp_s is None else stamp_s, *values)
         seq = self._seq + 1
-        odd, even = _SEQ.pack((seq << 1) - 1), _SEQ.pack(seq << 1)
+        odd, even = self._next_seq_bytes
         seq_sl = self._seq_slice
         if self.checksum:
             crc = _crc32(body, _crc32(even))
@@ -555,6 +561,8 @@ class SlotWriter:
             buf[self._body_slice] = body
             buf[seq_sl] = even
         self._seq = seq
+        # The next write's sequence words, packed now: off the path from stamp to published value.
+        self._next_seq_bytes = (_SEQ.pack((seq << 1) + 1), _SEQ.pack((seq << 1) + 2))
         return seq
 
     def _buffer(self) -> memoryview:
@@ -566,7 +574,7 @@ class SlotWriter:
         """Unmap and (by default) unlink the segment. ``unlink=False`` leaves it, last value included,
         for a successor writer (nothing then removes it at exit: :func:`sweep_stale_segments` does,
         once this process is gone). Safe to call twice."""
-        seg, self._seg = self._seg, None
+        seg, self._seg, self._buf = self._seg, None, None
         if seg is not None:
             seg.release(unlink)
 
@@ -624,6 +632,8 @@ class SlotReader:
             seg.close()
             raise
         self._seg = seg
+        self._buf: memoryview | None = seg.buf  # None once closed
+        self._now = self._clock.now
         self.checksum = bool(flags & _FLAG_CRC)  # the writer's choice (see the module docstring)
         self._index = {f: i for i, f in enumerate(self.fields)}
         self._body = struct.Struct(f"<d{len(self.fields)}d")
@@ -640,50 +650,50 @@ class SlotReader:
         """The newest consistent value and its age. Before the first write: ``seq == 0``, values NaN,
         ``age_s == inf``. Never waits: at most ``max_retries + 1`` copies of a few dozen bytes, and
         only one 8-byte load when nothing was written since the last read (a polling loop's usual case)."""
-        seg = self._seg
-        if seg is None or seg.buf is None:
+        buf = self._buf
+        if buf is None:
             raise OperationError(f"slot reader {self.name!r} is closed; attach a new SlotReader")
-        buf = seg.buf
         off = self._off
-        unpack_seq = _SEQ.unpack_from
         stats = self.stats
-        if unpack_seq(buf, off)[0] == self._last_raw:
+        seq1 = _peek_seq(buf, off)[0]
+        if seq1 == self._last_raw:
             # Same even sequence number as the value accepted last: one writer, strictly increasing
             # numbers, so the slot still holds exactly that value. Nothing to copy or check.
             stats.reads += 1
-        else:
-            body_sl = self._body_slice
-            for _ in range(self.max_retries + 1):  # the seqlock read, inlined (see _read_cell)
-                seq1 = unpack_seq(buf, off)[0]
+        else:  # the seqlock read (see _read_cell), inlined: this is the control loop's hot path
+            attempts_left = self.max_retries
+            while True:
                 if seq1 & 1:  # odd: a write is in progress
                     stats.retries += 1
-                    continue
-                body = buf[body_sl].tobytes()
-                if unpack_seq(buf, off)[0] != seq1:
-                    stats.retries += 1
-                    continue
-                if seq1 == 0:  # never written (only possible after reconnect() to a fresh segment)
-                    stats.reads += 1
+                else:
+                    cell = buf[self._body_slice].tobytes()
+                    if _peek_seq(buf, off)[0] != seq1:
+                        stats.retries += 1
+                    elif seq1 == 0:  # never written (a fresh segment after reconnect())
+                        stats.reads += 1
+                        break
+                    elif self.checksum and _crc32(memoryview(cell)[8:], _crc32(_SEQ.pack(seq1))) != _CRC.unpack_from(cell, 0)[0]:
+                        stats.crc_rejects += 1
+                    else:
+                        stats.reads += 1
+                        unpacked = self._body.unpack_from(cell, 8)
+                        self._last_raw, self._last_seq, self._last_stamp, self._last_values = seq1, seq1 >> 1, unpacked[0], unpacked[1:]
+                        break
+                if attempts_left == 0:
+                    stats.fallbacks += 1
                     break
-                if self.checksum and _crc32(memoryview(body)[8:], _crc32(_SEQ.pack(seq1))) != _CRC.unpack_from(body, 0)[0]:
-                    stats.crc_rejects += 1
-                    continue
-                stats.reads += 1
-                stamp, *vals = self._body.unpack_from(body, 8)
-                self._last_seq, self._last_stamp, self._last_values = seq1 >> 1, stamp, tuple(vals)
-                self._last_raw = seq1
-                break
-            else:
-                stats.fallbacks += 1
-        return Sample(self._last_seq, self._last_stamp, self._clock.now() - self._last_stamp, self._last_values, self._index)
+                attempts_left -= 1
+                seq1 = _peek_seq(buf, off)[0]
+        stamp = self._last_stamp
+        return Sample(self._last_seq, stamp, self._now() - stamp, self._last_values, self._index)
 
     def read_new(self, after_seq: int) -> Sample | None:
         """The newest value if its ``seq`` is above ``after_seq``, else None. Checks the sequence
         number first (one 8-byte copy), so polling for new data is cheap."""
-        seg = self._seg
-        if seg is None or seg.buf is None:
+        buf = self._buf
+        if buf is None:
             raise OperationError(f"slot reader {self.name!r} is closed; attach a new SlotReader")
-        raw = _SEQ.unpack_from(seg.buf, self._off)[0]
+        raw = _peek_seq(buf, self._off)[0]
         if raw >> 1 <= after_seq:  # nothing newer published (an odd value is still being written)
             return None
         s = self.read()
@@ -718,7 +728,7 @@ class SlotReader:
         except InitialisationError:
             seg.close()
             raise
-        old, self._seg = self._seg, seg
+        old, self._seg, self._buf = self._seg, seg, seg.buf
         old.close()
         self.writer_pid, self._token = pid, token
         self.checksum = bool(flags & _FLAG_CRC)
@@ -727,7 +737,7 @@ class SlotReader:
 
     def close(self) -> None:
         """Unmap (never unlinks: the writer owns the segment). Safe to call twice."""
-        seg, self._seg = self._seg, None
+        seg, self._seg, self._buf = self._seg, None, None
         if seg is not None:
             seg.close()
 
