@@ -257,7 +257,13 @@ def main(argv=None) -> int:
                 print(f"  {kind:<6} vs {labels[slot_kind]:<24} p50 {v['p50'] / s['p50']:6.1f}x   p99 {v['p99'] / s['p99']:6.1f}x{thr}")
         s = res["slot_read"]
         p50x, p99x = res["queue"]["p50"] / s["p50"], res["queue"]["p99"] / s["p99"]
-        verdicts.append(f"writer {mode!r}: p50 {p50x:.1f}x, p99 {p99x:.1f}x -> {'met' if p50x >= 20 and p99x >= 20 else 'NOT met'}")
+        if res["queue"]["p50"] > 0.010:
+            # A SCHED_FIFO writer that never sleeps keeps Queue's feeder thread (same policy, same CPU)
+            # from running until it blocks: a real hazard of Queue in a real-time process, not a latency.
+            verdicts.append(f"writer {mode!r}: Queue starved (p50 {res['queue']['p50'] * 1e3:.0f} ms: its feeder thread "
+                            "cannot run beside a busy SCHED_FIFO writer on one CPU); no latency comparison")
+        else:
+            verdicts.append(f"writer {mode!r}: p50 {p50x:.1f}x, p99 {p99x:.1f}x -> {'met' if p50x >= 20 and p99x >= 20 else 'NOT met'}")
     print("\ntarget (>= 20x lower p50 and p99 than Queue, polling read()):\n  " + "\n  ".join(verdicts))
     return 0
 
