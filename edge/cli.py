@@ -12,10 +12,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "info": ("edge.runtime.info_cmd", "print a bundle's manifest as a table (or --json)"),
     "bench": ("edge.runtime.bench", "measure a bundle's latency against a rate budget"),
     "export": ("export.cli", "export a trained torch module to a checked bundle (ONNX, INT8 ONNX, INT8 TFLite)"),
-    "van": ("edge.apps.van_estimator", "run the van's roll + sideslip estimator on CAN (--sim: against the HIL plant)"),
     "flash": ("edge.deploy.flash", "install a bundle on a device (DIR or user@host) atomically; --rollback, --list, --init"),
     "doctor": ("edge.doctor", "check this device: platform, backends, Coral, I2C/IMU, CAN, camera, GPIO, real-time"),
-    "run": ("edge.apps.run_cmd", "run an app: balancer (--sim: on the HIL simulator)"),
+    "run": ("edge.apps.run_cmd", "run an app: balancer, van (--sim: on the HIL simulator)"),
 }
 
 

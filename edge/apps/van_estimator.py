@@ -25,7 +25,7 @@ frame and NaN slot value, so nothing downstream keeps using an estimate from a d
 
 Wiring (Pi + MCP2515 HAT on the van's chassis CAN): see :mod:`edge.drivers.can_source`; the van's
 ECU sends ``VAN_IMU`` (0x120) and ``VAN_CHASSIS`` (0x121) every 20 ms, the estimator answers with
-``VAN_ESTIMATE`` (0x320) every 20 ms. ``edge van --sim`` runs the same code against the HIL
+``VAN_ESTIMATE`` (0x320) every 20 ms. ``edge run van --sim`` runs the same code against the HIL
 (``hil_sim.rigs.van``).
 
 Example::
@@ -369,7 +369,7 @@ def open_van_estimator(
 
 
 # --------------------------------------------------------------------------------------------------
-# ``edge van``
+# ``edge run van``
 # --------------------------------------------------------------------------------------------------
 
 
@@ -396,14 +396,14 @@ def run(args: argparse.Namespace) -> int:
 
         return run_from_args(args)
     if not args.mapping:
-        raise EdgeValueError("edge van: --mapping is required on a device (the JSON that maps your DBC's signals to the model's features)")
+        raise EdgeValueError("edge run van: --mapping is required on a device (the JSON that maps your DBC's signals to the model's features)")
     from edge.drivers.can_source import load_database, open_can_bus
 
     bus = open_can_bus(args.interface, args.channel)
     try:
         db = load_database(args.dbc) if args.dbc else None
         with open_van_estimator(args.bundle, bus, args.mapping, db=db, backend=args.backend, slot_name=args.slot) as app:
-            print(f"edge van: {app.model.selection.backend} {app.model.selection.artifact} at {app.rate_hz:g} Hz; "
+            print(f"edge run van: {app.model.selection.backend} {app.model.selection.artifact} at {app.rate_hz:g} Hz; "
                   f"estimate slot {app.writer.name!r}", file=sys.stderr, flush=True)
             loop_stats = app.run(duration_s=args.duration)
             result = {"loop": str(loop_stats), "estimator": app.stats.as_dict()}
@@ -414,6 +414,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="edge van", description="the van's roll + sideslip estimator")
+    parser = argparse.ArgumentParser(prog="edge run van", description="the van's roll + sideslip estimator")
     add_arguments(parser)
     return run(parser.parse_args(argv))

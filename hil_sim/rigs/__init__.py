@@ -5,6 +5,6 @@ them to the app's roles exactly as a device would hand them real ones, runs the 
 :class:`hil_sim.clock.SimClock`, or in real time across processes) and reports against the plant's truth.
 
 - :mod:`hil_sim.rigs.balancer` — the camera-balanced two-wheeled robot (``edge run balancer --sim``).
-- :mod:`hil_sim.rigs.van` — the van estimator (``edge van --sim``): VehiclePlant driven by a
+- :mod:`hil_sim.rigs.van` — the van estimator (``edge run van --sim``): VehiclePlant driven by a
   manoeuvre, a virtual ECU on ``edge_sim`` CAN, the app decoding the same DBC.
 """

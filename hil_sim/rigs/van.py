@@ -257,7 +257,7 @@ def plot_van_sim(result: VanSimResult, path: str | os.PathLike) -> str:
 
 
 def run_from_args(args: argparse.Namespace) -> int:
-    """``edge van --sim``: run the rig with the CLI's options and print the figures."""
+    """``edge run van --sim``: run the rig with the CLI's options and print the figures."""
     faults = FaultSchedule(seed=7)
     if args.frame_loss:
         try:
@@ -274,7 +274,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2))
     else:
         m = result.metrics
-        print(f"edge van --sim: {result.manoeuvre}, {summary['cycles']} cycles at 50 Hz, {summary['valid_cycles']} valid; "
+        print(f"edge run van --sim: {result.manoeuvre}, {summary['cycles']} cycles at 50 Hz, {summary['valid_cycles']} valid; "
               f"{result.backend} {result.artifact}")
         for name in ("roll", "sideslip"):
             if m[name]["rmse_deg"] is not None:

@@ -185,7 +185,7 @@ def test_edge_van_sim_command(tmp_path, can_root, monkeypatch, capsys):
 
     monkeypatch.setenv("EDGE_SIM_CAN_DIR", can_root)
     png = tmp_path / "van.png"
-    assert main(["van", BUNDLE, "--sim", "--manoeuvre", HELD_OUT, "--duration", "2", "--plot", str(png), "--json"]) == 0
+    assert main(["run", "van", BUNDLE, "--sim", "--manoeuvre", HELD_OUT, "--duration", "2", "--plot", str(png), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["cycles"] == 100 and summary["valid_cycles"] == 99
     assert summary["metrics_over_valid_cycles"]["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG

@@ -1,0 +1,166 @@
+"""``edge run balancer``: the camera-balanced robot, on the device or (``--sim``) on the HIL simulator.
+
+``edge run balancer --sim`` is the project's main job on a fresh machine: the camera-balanced robot in
+lockstep HIL with the shipped CNN bundle, live progress, a report (time balanced, RMS tilt, estimator
+MAE against the truth, the latency budget) and a PNG of true vs estimated angle and motor command.
+Without ``--sim`` the same app runs on the robot with the real camera, pins and I2C.
+
+Like every app's command module, it reaches ``hil_sim`` lazily and only for ``--sim``.
+
+Example::
+
+    edge run balancer --sim                         # 30 s, camera estimator, a 5° push at 15 s
+    edge run balancer --sim --estimator fusion --duration 60 --plot fusion.png
+    edge run balancer --sim --realtime --duration 10 # two OS processes on the wall clock
+    edge run balancer --duration 20                  # on the robot
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+def _push(text: str) -> tuple[float, float] | None:
+    if text.lower() in ("none", "off", ""):
+        return None
+    try:
+        t, deg = text.split(":")
+        return float(t), float(deg)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected TIME_S:DEGREES like 15:5, got {text!r}") from None
+
+
+def _span(text: str) -> tuple[float, float]:
+    try:
+        t, d = text.split(":")
+        return float(t), float(d)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected ONSET_S:DURATION_S like 12:0.5, got {text!r}") from None
+
+
+def _latency(text: str) -> float | str:
+    if text in ("frame", "measured"):
+        return text
+    try:
+        ms = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'frame', 'measured' or milliseconds, got {text!r}") from None
+    if not ms >= 0:
+        raise argparse.ArgumentTypeError(f"latency must be >= 0 ms, got {ms}")
+    return ms / 1000.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sim", action="store_true", help="run on the HIL simulator (virtual robot, camera, pins) instead of hardware")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="seconds to run (default 30 with --sim, until Ctrl-C on a device)")
+    p.add_argument("--estimator", choices=("camera", "imu", "fusion"), default="camera",
+                   help="camera: the CNN alone (default); imu: complementary filter on the MPU-6050; fusion: gyro + camera Kalman filter")
+    p.add_argument("--bundle", default=None, metavar="PATH", help="camera-angle bundle (default models/camera_angle_64.edgebundle)")
+    p.add_argument("--backend", default="auto", choices=("auto", "tflite", "onnx", "edgetpu"), help="inference backend (default auto)")
+    p.add_argument("--precision", default=None, choices=("int8", "fp32"), help="model precision (default: INT8 where the backend has it)")
+    p.add_argument("--fps", type=float, default=100.0, help="camera frame rate (default 100)")
+    p.add_argument("--max-age-ms", type=float, default=None, help="failsafe: an estimate older than this stops the motors (default 35)")
+    p.add_argument("--tilt-limit-deg", type=float, default=20.0, help="failsafe: a lean beyond this is a fall (default 20)")
+    p.add_argument("--phase-ms", type=float, default=None, metavar="MS",
+                   help="two-process runs: start the control loop MS after a camera exposure (phase-lock; default: any phase)")
+    p.add_argument("--safe-stop", choices=("brake", "coast"), default="brake", help="what 'motors off' means (default brake)")
+    sim = p.add_argument_group("simulation (--sim)")
+    sim.add_argument("--realtime", action="store_true",
+                     help="two OS processes (inference, control) on the wall clock instead of lockstep")
+    sim.add_argument("--latency", type=_latency, default="frame", metavar="frame|measured|MS",
+                     help="lockstep inference latency: one frame period (default), the measured CPU time, or milliseconds")
+    sim.add_argument("--theta0-deg", type=float, default=2.0, help="lean at release (default 2)")
+    sim.add_argument("--push", type=_push, action="append", default=None, metavar="T:DEG",
+                     help="push the robot by DEG degrees at T s (repeatable; default 15:5 for a 30 s run; 'none' for no push)")
+    sim.add_argument("--freeze", type=_span, action="append", default=[], metavar="T:DUR", help="freeze the camera at T s for DUR s (lockstep)")
+    sim.add_argument("--kill-inference-at", type=float, default=None, metavar="T", help="stop the inference role at T s")
+    sim.add_argument("--camera-noise", type=float, default=2.0, help="camera sensor noise std, 0..255 units (default 2)")
+    sim.add_argument("--scene", type=int, default=3_000_000,
+                     help="scene seed of the virtual room (default 3000000: a room the shipped CNN never saw)")
+    sim.add_argument("--plot", default="balancer_sim.png", metavar="PNG", help="where to write the plot (default balancer_sim.png; '' for none)")
+    sim.add_argument("--json", default=None, metavar="PATH", help="write every figure of the report as JSON")
+    sim.add_argument("--progress-every", type=float, default=2.0, metavar="S", help="a progress line every S simulated seconds (0: none)")
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from edge.apps.balancer import BalancerConfig
+
+    period = 1.0 / args.fps
+    kwargs: dict[str, Any] = {"estimator": args.estimator, "frame_period_s": period,
+                              "tilt_limit_rad": math.radians(args.tilt_limit_deg), "safe_stop": args.safe_stop}
+    if args.max_age_ms is not None:
+        kwargs["max_estimate_age_s"] = args.max_age_ms / 1000.0
+    elif period > 0.01:
+        kwargs["max_estimate_age_s"] = 2 * period + 0.015   # the default rule: one frame + latency + slack
+    return BalancerConfig(**kwargs)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = _config(args)
+    if not args.sim:
+        from edge.apps.balancer import format_latency_table, run_device
+
+        result = run_device(config, bundle=args.bundle, duration_s=args.duration, backend=args.backend,
+                            precision=args.precision, control_phase_s=_phase(args))
+        print(f"failsafe {result['failsafe']}; falls {result['falls']}")
+        if config.estimator != "imu":
+            print(format_latency_table(result["latency"], config.control_period_s, clock_note="wall clock"))
+        return 0
+
+    from hil_sim.faults import Fault, FaultSchedule
+    from hil_sim.rigs.balancer import BalancerRig, Push, run_realtime
+
+    duration = args.duration if args.duration is not None else 30.0
+    pushes_arg = args.push if args.push is not None else ([(15.0, 5.0)] if duration >= 20.0 else [])
+    pushes = [Push(t, angle_delta_rad=math.radians(deg)) for t, deg in (p for p in pushes_arg if p is not None) if t < duration]
+    every = args.progress_every if args.progress_every > 0 else None
+    print(f"edge run balancer --sim: {duration:g} s, estimator {config.estimator}, "
+          f"{'real time, two processes' if args.realtime else 'lockstep (simulated clock)'}", flush=True)
+    if args.realtime:
+        run_ = run_realtime(config, bundle=args.bundle, backend=args.backend, precision=args.precision, duration_s=duration,
+                            theta0_rad=math.radians(args.theta0_deg), pushes=pushes, camera_noise_std=args.camera_noise,
+                            scene_seed=args.scene, kill_inference_at_s=args.kill_inference_at, progress_every_s=every,
+                            on_progress=lambda line: print(line, flush=True), control_phase_s=_phase(args))
+    else:
+        faults = FaultSchedule([Fault("camera_freeze", t, d, target="camera") for t, d in args.freeze])
+        with BalancerRig(config, bundle=args.bundle, backend=args.backend, precision=args.precision, theta0_rad=math.radians(args.theta0_deg),
+                         inference_latency_s=args.latency, camera_noise_std=args.camera_noise, scene_seed=args.scene,
+                         faults=faults, pushes=pushes, kill_inference_at_s=args.kill_inference_at,
+                         max_duration_s=max(duration, 1.0)) as rig:
+            run_ = rig.run(duration, progress_every_s=every, on_progress=lambda line: print(line, flush=True))
+            return _finish(run_, args)
+    return _finish(run_, args)
+
+
+def _phase(args: argparse.Namespace) -> float | None:
+    return None if args.phase_ms is None else args.phase_ms / 1000.0
+
+
+def _finish(run_: Any, args: argparse.Namespace) -> int:
+    print()
+    print(run_.format_report())
+    if args.plot:
+        print(f"\nplot: {run_.plot(args.plot)}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(_clean(run_.metrics()), indent=2))
+        print(f"figures: {args.json}")
+    return 0 if not run_.metrics()["fell"] else 3
+
+
+def _clean(value: Any) -> Any:
+    """JSON-safe: NaN/inf become null, numpy scalars floats, anything else its string."""
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, (bool, int, str)) or value is None:
+        return value
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return number if math.isfinite(number) else None
