@@ -23,6 +23,11 @@ and its clock; :meth:`VanEstimator.run` drives :meth:`VanEstimator.step` from a
 The loop's safe action (it runs on every exit: stop, signal, exception) publishes one last invalid
 frame and NaN slot value, so nothing downstream keeps using an estimate from a dead estimator.
 
+**Hot reload.** Given a flash target directory (``edge flash --target DIR``) instead of a bundle, the
+app watches ``DIR/current`` with a :class:`~edge.deploy.reload.ModelReloader`: a newly flashed model
+is verified, loaded, interface-checked, warmed up and probe-tested on a background thread and takes
+over at the start of a cycle; one that fails any check is refused and the running model stays.
+
 Wiring (Pi + MCP2515 HAT on the van's chassis CAN): see :mod:`edge.drivers.can_source`; the van's
 ECU sends ``VAN_IMU`` (0x120) and ``VAN_CHASSIS`` (0x121) every 20 ms, the estimator answers with
 ``VAN_ESTIMATE`` (0x320) every 20 ms. ``edge run van --sim`` runs the same code against the HIL
@@ -93,6 +98,7 @@ class EstimatorStats:
     published: int = 0
     publish_failures: int = 0
     model_errors: int = 0
+    model_swaps: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -108,6 +114,9 @@ class VanEstimator:
     optional :class:`~edge.control.handoff.SlotWriter` with :data:`SLOT_FIELDS` (the app does not own
     it unless ``own_writer``). ``clock`` must be the source's clock. ``rate_hz`` defaults to the
     bundle's rate. ``speed_range_mps``: the envelope of valid estimates, on the ``vx_mps`` feature.
+    ``reloader``: a :class:`~edge.deploy.reload.ModelReloader` whose model is ``model``; each cycle
+    starts with its ``update()`` (never blocks), so a newly flashed model takes over between cycles.
+    The app closes it on :meth:`close` when ``own_reloader``.
     """
 
     def __init__(
@@ -122,10 +131,15 @@ class VanEstimator:
         speed_range_mps: tuple[float, float] = (5.0, 35.0),
         speed_feature: str = "vx_mps",
         own_writer: bool = False,
+        reloader: Any = None,
+        own_reloader: bool = False,
     ):
         self._source = None
         self._writer = None
+        self._reloader = None
         self.model = model
+        if reloader is not None and reloader.model is not model:
+            raise EdgeValueError("VanEstimator: the reloader's current model must be the model passed in")
         self.clock = clock if clock is not None else getattr(source, "clock", None) or MonotonicClock()
         if getattr(source, "clock", self.clock) is not self.clock:
             raise EdgeValueError("VanEstimator: the clock must be the CanSource's clock (one time axis ages the inputs)")
@@ -181,6 +195,8 @@ class VanEstimator:
         self.last: Estimate | None = None
         self._source = source
         self._writer = writer
+        self._reloader = reloader
+        self._own_reloader = own_reloader
 
     # ---- lifecycle ---------------------------------------------------------------------------
     @property
@@ -191,14 +207,24 @@ class VanEstimator:
     def writer(self) -> Any:
         return self._writer
 
+    @property
+    def reloader(self) -> Any:
+        return self._reloader
+
     def close(self) -> None:
-        """Close the source (the caller owns its bus) and, if owned, the writer. Safe to call twice."""
+        """Close the source (the caller owns its bus) and, if owned, the writer and the reloader (which
+        closes every model it holds). Safe to call twice."""
         source, self._source = self._source, None
         writer, self._writer = self._writer, None
-        if source is not None:
-            source.close()
-        if writer is not None and self._own_writer:
-            writer.close()
+        reloader, self._reloader = self._reloader, None
+        try:
+            if source is not None:
+                source.close()
+        finally:
+            if writer is not None and self._own_writer:
+                writer.close()
+            if reloader is not None and self._own_reloader:
+                reloader.close()
 
     def __enter__(self) -> "VanEstimator":
         return self
@@ -213,6 +239,12 @@ class VanEstimator:
         if source is None:
             raise EdgeValueError("VanEstimator is closed; create a new one")
         self.stats.cycles += 1
+        if self._reloader is not None:
+            model = self._reloader.update()  # a pointer swap when a checked candidate is ready, else nothing
+            if model is not self.model:
+                self.model = model
+                self.stats.model_swaps += 1
+                log.info("van estimator: now running %s", self._reloader.version)
         source.poll()
         now = self.clock.now()
         raw, stale_all = source.features(self._raw)
@@ -327,13 +359,16 @@ def open_van_estimator(
     slot_name: str | None = None,
     with_slot: bool = True,
     stale_periods: float = 2.5,
+    reload_options: dict[str, Any] | None = None,
     **kwargs: Any,
 ) -> VanEstimator:
-    """Build the app from a bundle path (or a loaded model), a ``can.BusABC`` and a mapping (path or
+    """Build the app from a bundle path, a flash target directory (hot reload, see the module
+    docstring) or a loaded model, a ``can.BusABC`` and a mapping (path or
     :class:`~edge.drivers.can_source.SignalMapping`; ``db`` defaults to the DBC the mapping names).
     Inputs go stale after ``stale_periods`` model periods. With ``with_slot`` a SlotWriter (named
-    ``slot_name`` or a fresh name, ``app.writer.name``) is created and owned by the app."""
-    from edge.drivers.can_source import CanSource, SignalMapping, load_database, load_mapping
+    ``slot_name`` or a fresh name, ``app.writer.name``) is created and owned by the app.
+    ``reload_options`` go to the :class:`~edge.deploy.reload.ModelReloader` of a target directory."""
+    from edge.drivers.can_source import SignalMapping, load_database, load_mapping
 
     clock = clock if clock is not None else MonotonicClock()
     if isinstance(mapping, (str, os.PathLike)):
@@ -344,12 +379,30 @@ def open_van_estimator(
         if not mapping.dbc:
             raise EdgeValueError("the mapping names no 'dbc' file; pass db= (a cantools database) or add \"dbc\" to the mapping")
         db = load_database(mapping.dbc)
-    if isinstance(bundle, (str, os.PathLike)):
+    reloader = None
+    if isinstance(bundle, (str, os.PathLike)) and os.path.isdir(bundle):
+        from edge.deploy.reload import ModelReloader
+
+        reloader = ModelReloader(bundle, backend=backend, num_threads=1, clock=clock, **(reload_options or {}))
+        model = reloader.model
+    elif isinstance(bundle, (str, os.PathLike)):
         from edge.runtime import load
 
         model = load(bundle, backend=backend, num_threads=1)
     else:
         model = bundle
+    try:
+        return _open(model, bus, mapping, db, clock, slot_name, with_slot, stale_periods, reloader, kwargs)
+    except BaseException:
+        if reloader is not None:
+            reloader.close()
+        raise
+
+
+def _open(model: Any, bus: Any, mapping: Any, db: Any, clock: Clock, slot_name: str | None, with_slot: bool,
+          stale_periods: float, reloader: Any, kwargs: dict[str, Any]) -> VanEstimator:
+    from edge.drivers.can_source import CanSource
+
     rate = kwargs.get("rate_hz") or (model.manifest.rate_hz if getattr(model, "manifest", None) is not None else None)
     if not rate:
         raise EdgeValueError("the bundle has no rate_hz; pass rate_hz=")
@@ -360,7 +413,8 @@ def open_van_estimator(
             from edge.control.handoff import SlotWriter
 
             writer = SlotWriter(SLOT_FIELDS, name=slot_name, clock=clock, label="van_estimate")
-        return VanEstimator(model, source, writer=writer, clock=clock, own_writer=True, **kwargs)
+        return VanEstimator(model, source, writer=writer, clock=clock, own_writer=True, reloader=reloader,
+                            own_reloader=reloader is not None, **kwargs)
     except BaseException:
         source.close()
         if writer is not None:
@@ -374,7 +428,9 @@ def open_van_estimator(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("bundle", nargs="?", default=DEFAULT_BUNDLE, help=f"the estimator bundle (default {DEFAULT_BUNDLE})")
+    parser.add_argument("bundle", nargs="?", default=DEFAULT_BUNDLE,
+                        help=f"the estimator bundle (default {DEFAULT_BUNDLE}), or a flash target directory: "
+                             "then a newly flashed model takes over between cycles (hot reload)")
     parser.add_argument("--sim", action="store_true", help="run against the HIL (hil_sim.rigs.van): plant, virtual ECU, edge_sim CAN")
     parser.add_argument("--mapping", help="CAN mapping JSON (features, outputs, dbc); --sim uses the shipped van mapping")
     parser.add_argument("--dbc", help="DBC file (default: the one the mapping names)")
@@ -404,7 +460,9 @@ def run(args: argparse.Namespace) -> int:
         db = load_database(args.dbc) if args.dbc else None
         with open_van_estimator(args.bundle, bus, args.mapping, db=db, backend=args.backend, slot_name=args.slot) as app:
             print(f"edge run van: {app.model.selection.backend} {app.model.selection.artifact} at {app.rate_hz:g} Hz; "
-                  f"estimate slot {app.writer.name!r}", file=sys.stderr, flush=True)
+                  f"estimate slot {app.writer.name!r}"
+                  + (f"; hot reload from {args.bundle} (running {app.reloader.version})" if app.reloader is not None else ""),
+                  file=sys.stderr, flush=True)
             loop_stats = app.run(duration_s=args.duration)
             result = {"loop": str(loop_stats), "estimator": app.stats.as_dict()}
     finally:

@@ -36,7 +36,7 @@ import math
 import os
 import sys
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -81,6 +81,8 @@ class VanSimResult:
     can_stats: dict[str, Any]
     plot_path: str | None = None
     feature_names: tuple[str, ...] = field(default=())
+    versions: list[str] = field(default_factory=list)  # per cycle, the installed version running (hot reload)
+    reload_events: list[str] = field(default_factory=list)  # the reloader's events, oldest first
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -119,12 +121,17 @@ def run_van_sim(
     plot: str | os.PathLike | None = None,
     channel: str | None = None,
     can_root: str | None = None,
+    at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
+    reload_options: Mapping[str, Any] | None = None,
 ) -> VanSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path or a
     loaded ``edge.runtime`` model. ``manoeuvre``: a name from
     :func:`~hil_sim.scenarios.van.evaluation_manoeuvres` or a Manoeuvre of batch 1. ``seed`` seeds the
     sensor noise and the fault draws. ``channel``/``can_root``: the ``edge_sim`` medium (default: a
-    fresh channel under the default root)."""
+    fresh channel under the default root). ``bundle`` may be a flash target directory: the app then
+    hot-reloads what is flashed there during the run (``reload_options`` for its ModelReloader), and
+    ``at`` schedules actions such as a flash: ``(t_s, callable)`` pairs, each called once with the
+    app when the simulated time reaches ``t_s`` (the simulated clock stands still while it runs)."""
     import can
 
     from edge.apps.van_estimator import open_van_estimator
@@ -137,12 +144,13 @@ def run_van_sim(
         m = manoeuvre
     if m.batch != 1:
         raise EdgeValueError(f"the HIL rig drives one vehicle; manoeuvre {m.name!r} has a batch of {m.batch}")
-    if isinstance(bundle, (str, os.PathLike)):
+    if isinstance(bundle, (str, os.PathLike)) and not os.path.isdir(bundle):
         from edge.runtime import load
 
         model = load(bundle, backend=backend, num_threads=1)
     else:
-        model = bundle
+        model = bundle  # a loaded model, or a target directory the app reloads from
+    pending = sorted(at, key=lambda item: item[0])
     noise_std = _noise_table(noise)
     rng = np.random.default_rng(seed)
     faults = faults if faults is not None else FaultSchedule(seed=seed)
@@ -170,12 +178,16 @@ def run_van_sim(
         app_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
         node = VirtualCanNode(node_bus, db, sensors, clock, messages=ECU_MESSAGES, signal_map=mapping, faults=faults,
                               name="van_ecu")
-        app = open_van_estimator(model, app_bus, mapping, db=db, clock=clock)
+        app = open_van_estimator(model, app_bus, mapping, db=db, clock=clock, backend=backend,
+                                 reload_options=dict(reload_options or {}))
         reader = SlotReader(app.writer.name, clock=clock)
-        rows: dict[str, list] = {k: [] for k in ("t", "truth", "est", "valid", "reason", "x", "wire", "slot")}
+        rows: dict[str, list] = {k: [] for k in ("t", "truth", "est", "valid", "reason", "x", "wire", "slot", "version")}
 
         def step(tick) -> None:
+            while pending and pending[0][0] <= tick.start_s:
+                pending.pop(0)[1](app)
             est = app.step(tick)
+            rows["version"].append(app.reloader.version if app.reloader is not None else "")
             truth = plant.signals(tick.start_s)
             node.poll_received()
             got = node.received.get(ESTIMATE_MESSAGE)
@@ -204,13 +216,14 @@ def run_van_sim(
                      "bus_off": app.source.bus_off}
         result = VanSimResult(
             manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
-            backend=model.selection.backend, artifact=model.selection.artifact,
+            backend=app.model.selection.backend, artifact=app.model.selection.artifact,
             t_s=np.array(rows["t"]), truth=truth, estimate=est, valid=valid, reasons=rows["reason"],
             features=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
             wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 3),
             slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 3),
             metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=can_stats,
-            feature_names=app.feature_names,
+            feature_names=app.feature_names, versions=rows["version"],
+            reload_events=[str(e) for e in app.reloader.events] if app.reloader is not None else [],
         )
     finally:
         for closer in (reader, app, node):

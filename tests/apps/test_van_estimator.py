@@ -190,3 +190,60 @@ def test_edge_van_sim_command(tmp_path, can_root, monkeypatch, capsys):
     assert summary["cycles"] == 100 and summary["valid_cycles"] == 99
     assert summary["metrics_over_valid_cycles"]["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG
     assert png.stat().st_size > 10_000
+
+
+def _reversioned(bundle: str, out, version: str):
+    """The shipped bundle with another model version in its manifest: same model, a new install."""
+    import io
+    import tarfile
+
+    from edge.bundle import write_bundle
+
+    with tarfile.open(bundle) as tar:
+        files = {m.name: tar.extractfile(m).read() for m in tar.getmembers() if m.isfile()}
+    manifest = json.loads(files.pop("manifest.json"))
+    files.pop("manifest.sig", None)
+    manifest["model"]["version"] = version
+    return write_bundle(out, manifest, files)
+
+
+def _settled(app, timeout_s: float = 60.0) -> None:
+    """Wait (wall clock; the simulated clock stands still) until the reloader's thread is idle or ready."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while app.reloader.state == "loading":
+        assert time.monotonic() < deadline, "the reloader did not finish preparing"
+        time.sleep(0.01)
+
+
+@pytest.mark.slow
+def test_a_model_flashed_mid_run_takes_over_between_cycles_and_a_wrong_one_is_refused(tmp_path, can_root):
+    """`edge run van DIR` on a flash target: v2 flashed at 2 s takes over without one invalid cycle;
+    the camera CNN flashed at 4 s (another interface) is refused and v2 keeps running."""
+    pytest.importorskip("ai_edge_litert")
+    from edge.deploy.flash import flash
+    from hil_sim.rigs.van import run_van_sim
+
+    target = tmp_path / "van-ecu"
+    flash(BUNDLE, target)
+    v2 = _reversioned(BUNDLE, tmp_path / "roll_sideslip_v2.edgebundle", "9.9.9")
+    wrong = os.path.join(REPO, "models", "camera_angle_64.edgebundle")
+    result = run_van_sim(str(target), HELD_OUT, backend="tflite", can_root=can_root,
+                         reload_options={"poll_interval_s": 0.05, "warmup_calls": 3},
+                         at=[(2.0, lambda app: flash(v2, target)), (2.5, _settled),
+                             (4.0, lambda app: flash(wrong, target)), (4.5, _settled)])
+    versions = result.versions
+    first, = {v for v in versions[:50]}
+    assert "9.9.9" not in first
+    swapped = [i for i in range(1, len(versions)) if versions[i] != versions[i - 1]]
+    assert len(swapped) == 1 and "9.9.9" in versions[swapped[0]], sorted(set(versions))
+    assert 2.0 <= result.t_s[swapped[0]] <= 2.6
+    assert versions[-1] == versions[swapped[0]]  # the wrong model never ran
+    assert result.app_stats["model_swaps"] == 1
+    rejected = [e for e in result.reload_events if "rejected" in e]
+    assert len(rejected) == 1 and "camera_angle" in rejected[0] and "interface" in rejected[0], result.reload_events
+    # The swap cost no estimate: after the first valid cycle every cycle is valid, before and after.
+    first_valid = int(np.argmax(result.valid))
+    assert result.valid[first_valid:].all(), [r for r in result.reasons if r]
+    assert result.metrics["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG
