@@ -157,3 +157,31 @@ def build_mlp_bundle(directory: Path, mlp: Mlp | None = None, tflite: bool = Tru
         files["model_int8.tflite"] = mlp_tflite(mlp, int8=True)
     path = write_bundle(Path(directory) / "mlp.edgebundle", mlp_manifest(mlp, files), files, signing_key=signing_key)
     return path, mlp
+
+
+def reversioned_bundle(bundle, out, version: str):
+    """A copy of ``bundle`` with another model version in its manifest: the same model, but a new
+    install for ``edge flash`` (which skips a bundle identical to the current one)."""
+    import json
+    import tarfile
+
+    from edge.bundle import write_bundle
+
+    with tarfile.open(bundle) as tar:
+        files = {m.name: tar.extractfile(m).read() for m in tar.getmembers() if m.isfile()}
+    manifest = json.loads(files.pop("manifest.json"))
+    files.pop("manifest.sig", None)
+    manifest["model"]["version"] = version
+    return write_bundle(out, manifest, files)
+
+
+def wait_until_settled(reloader, timeout_s: float = 60.0) -> None:
+    """Wait (wall clock) until a ModelReloader's thread has finished preparing: in a lockstep HIL run
+    the simulated clock stands still meanwhile, so the swap (or refusal) lands at a known cycle."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while reloader.state == "loading":
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the reloader did not finish preparing within {timeout_s} s")
+        time.sleep(0.01)

@@ -378,6 +378,8 @@ class InferenceRole:
     first element is the angle in ``output_scale`` units); ``writer`` a
     :class:`~edge.control.handoff.SlotWriter` with :data:`SLOT_FIELDS`. :meth:`poll` processes a new
     frame if there is one; :meth:`publish` writes a result; :meth:`run` loops both on ``clock``.
+    ``reloader``: a :class:`~edge.deploy.reload.ModelReloader` whose model is ``model``; each new frame
+    first asks its ``update()`` (never blocks), so a newly flashed model takes over between frames.
 
     Example::
 
@@ -386,9 +388,14 @@ class InferenceRole:
     """
 
     def __init__(self, camera: Any, model: Callable[[np.ndarray], Any], writer: Any, *,
-                 preprocessor: Any = None, clock: Clock | None = None, output_scale: float | None = None):
+                 preprocessor: Any = None, clock: Clock | None = None, output_scale: float | None = None,
+                 reloader: Any = None):
+        if reloader is not None and reloader.model is not model:
+            raise EdgeValueError("InferenceRole: the reloader's current model must be the model passed in")
         self.camera = camera
         self.model = model
+        self.reloader = reloader
+        self.model_swaps = 0
         self.writer = writer
         self.clock = clock if clock is not None else getattr(camera, "clock", None) or MonotonicClock()
         self.preprocessor = preprocessor if preprocessor is not None else preprocessor_for(model)
@@ -410,6 +417,13 @@ class InferenceRole:
         if not frame.valid:
             self.invalid_frames += 1
             return AngleEstimate(math.nan, frame.seq, frame.t_s, frame.status, in_hand_s - frame.t_s, 0.0, 0.0)
+        if self.reloader is not None:
+            # Same inputs and outputs are guaranteed by the reloader's interface check, so the
+            # preprocessor and output scale stay valid across a swap.
+            model = self.reloader.update()
+            if model is not self.model:
+                self.model = model
+                self.model_swaps += 1
         t0 = _perf()
         x = self.preprocessor(frame.image)
         t1 = _perf()
@@ -805,7 +819,8 @@ def inference_process_main(slot_name: str, model_path: str, config: BalancerConf
     """Entry point of the inference process: build the camera with ``camera_factory(clock)`` (a
     picklable callable handed in by the caller: the Pi camera on a device, a virtual one in HIL), load
     the model, create the slot ``slot_name`` and run until SIGTERM. ``ready`` (an Event) is set once
-    the slot exists. The process owns the slot: it unlinks it on exit."""
+    the slot exists. The process owns the slot: it unlinks it on exit. ``model_path`` may be a flash
+    target directory: the model flashed there later takes over between frames (hot reload)."""
     import signal
 
     import edge.runtime
@@ -813,20 +828,29 @@ def inference_process_main(slot_name: str, model_path: str, config: BalancerConf
     from edge.drivers.camera import Camera
 
     clock = clock_factory() if clock_factory is not None else MonotonicClock()
-    model = edge.runtime.load(model_path, backend=backend, precision=precision, num_threads=1)
-    source = camera_factory(clock)
-    camera = Camera(source, period_s=config.frame_period_s, clock=clock, threaded=_blocking_source(source))
-    writer = SlotWriter(SLOT_FIELDS, name=slot_name, clock=clock, label="angle")
-    role = InferenceRole(camera, model, writer, clock=clock)
-    signal.signal(signal.SIGTERM, lambda *_: role.stop())
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us with SIGTERM
+    reloader = None
+    if os.path.isdir(model_path):
+        from edge.deploy.reload import ModelReloader
+
+        reloader = ModelReloader(model_path, backend=backend, precision=precision, num_threads=1, clock=clock)
+        model = reloader.model
+    else:
+        model = edge.runtime.load(model_path, backend=backend, precision=precision, num_threads=1)
+    camera = writer = None
     try:
+        source = camera_factory(clock)
+        camera = Camera(source, period_s=config.frame_period_s, clock=clock, threaded=_blocking_source(source))
+        writer = SlotWriter(SLOT_FIELDS, name=slot_name, clock=clock, label="angle")
+        role = InferenceRole(camera, model, writer, clock=clock, reloader=reloader)
+        signal.signal(signal.SIGTERM, lambda *_: role.stop())
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us with SIGTERM
         if ready is not None:
             ready.set()
         role.run()
     finally:
-        camera.close()
-        writer.close()
+        for closer in (camera, writer, reloader):
+            if closer is not None:
+                closer.close()
 
 
 def _blocking_source(source: Any) -> bool:

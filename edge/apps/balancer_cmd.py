@@ -59,7 +59,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds to run (default 30 with --sim, until Ctrl-C on a device)")
     p.add_argument("--estimator", choices=("camera", "imu", "fusion"), default="camera",
                    help="camera: the CNN alone (default); imu: complementary filter on the MPU-6050; fusion: gyro + camera Kalman filter")
-    p.add_argument("--bundle", default=None, metavar="PATH", help="camera-angle bundle (default models/camera_angle_64.edgebundle)")
+    p.add_argument("--bundle", default=None, metavar="PATH", help="camera-angle bundle (default models/camera_angle_64.edgebundle), or a flash target "
+                        "directory: a model flashed there later takes over between frames (hot reload)")
     p.add_argument("--backend", default="auto", choices=("auto", "tflite", "onnx", "edgetpu"), help="inference backend (default auto)")
     p.add_argument("--precision", default=None, choices=("int8", "fp32"), help="model precision (default: INT8 where the backend has it)")
     p.add_argument("--fps", type=float, default=100.0, help="camera frame rate (default 100)")

@@ -232,6 +232,7 @@ class BalancerRig:
         self._segments: list[Any] = []
         self.plant: _PlantSide | None = None
         self.model = None
+        self.reloader = None  # a ModelReloader when ``bundle`` is a flash target directory
         self.camera = None
         self.writer = self.reader = None
         self.inference: InferenceRole | None = None
@@ -251,9 +252,9 @@ class BalancerRig:
             if self.plant.devices.imu is not None:
                 self.plant.devices.imu.calibrate_gyro(n_samples=100)   # held still: the bias comes out
             for push in self.pushes:
-                self._at(push.t_s, lambda _t, p=push: self.plant.robot.push(impulse_ns=p.impulse_ns, angle_delta_rad=p.angle_delta_rad))
+                self.at(push.t_s, lambda _t, p=push: self.plant.robot.push(impulse_ns=p.impulse_ns, angle_delta_rad=p.angle_delta_rad))
             if kill_inference_at_s is not None:
-                self._at(kill_inference_at_s, lambda _t: self._kill_inference())
+                self.at(kill_inference_at_s, lambda _t: self._kill_inference())
         except BaseException:
             self.close()
             raise
@@ -263,6 +264,12 @@ class BalancerRig:
         from hil_sim.devices.camera import VirtualCamera
 
         cfg = self.config
+        if model is None and bundle is not None and os.path.isdir(bundle):
+            # A flash target: the device's hot-reload path, on the simulated clock.
+            from edge.deploy.reload import ModelReloader
+
+            self.reloader = ModelReloader(bundle, backend=backend, precision=precision, num_threads=1, clock=self.clock)
+            model = self.reloader.model
         self.model = model if model is not None else _load_model(bundle, backend, precision)
         size = camera_size_px if camera_size_px is not None else camera_size_for(self.model)
         vcam = VirtualCamera(self.plant.robot.pose, self.clock, size=size, fps=1.0 / cfg.frame_period_s,
@@ -270,12 +277,13 @@ class BalancerRig:
         self.camera = Camera(vcam, period_s=cfg.frame_period_s, clock=self.clock)
         self.writer = SlotWriter(SLOT_FIELDS, clock=self.clock, label="angle")
         self.reader = SlotReader(self.writer.name, clock=self.clock, fields=SLOT_FIELDS)
-        self.inference = InferenceRole(self.camera, self.model, self.writer, clock=self.clock)
+        self.inference = InferenceRole(self.camera, self.model, self.writer, clock=self.clock, reloader=self.reloader)
         self.inference_alive = True
         self.clock.add_ticker(_PLANT_PERIOD_S, self._inference_tick)
 
-    def _at(self, t_s: float, action: Callable[[float], Any]) -> None:
-        """A one-shot event at simulated time ``t_s`` (a ticker removed after it fires)."""
+    def at(self, t_s: float, action: Callable[[float], Any]) -> None:
+        """A one-shot event at simulated time ``t_s`` (a ticker removed after it fires): ``action(t_s)``
+        runs with the simulated clock standing still (e.g. a flash, a fault, a push)."""
         handle: list[int] = []
 
         def fire(t: float) -> None:
@@ -356,13 +364,14 @@ class BalancerRig:
 
     def close(self) -> None:
         """Release every resource (motors coast, slot unlinked). Safe to call twice."""
-        for obj in (getattr(self, "camera", None), getattr(self, "reader", None), getattr(self, "writer", None)):
+        for obj in (getattr(self, "camera", None), getattr(self, "reader", None), getattr(self, "writer", None),
+                    getattr(self, "reloader", None)):
             if obj is not None:
                 try:
                     obj.close()
                 except Exception:
                     pass
-        self.camera = self.reader = self.writer = None
+        self.camera = self.reader = self.writer = self.reloader = None
         if getattr(self, "plant", None) is not None:
             self.plant.close()
 

@@ -21,6 +21,7 @@ import edge.runtime  # noqa: E402
 from edge.apps.van_estimator import SLOT_FIELDS, VanEstimator, open_van_estimator  # noqa: E402
 from edge.errors import EdgeValueError  # noqa: E402
 from hil_sim.faults import Fault, FaultSchedule  # noqa: E402
+from tests.model_factory import reversioned_bundle, wait_until_settled  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 BUNDLE = os.path.join(REPO, "models", "roll_sideslip.edgebundle")
@@ -192,31 +193,6 @@ def test_edge_van_sim_command(tmp_path, can_root, monkeypatch, capsys):
     assert png.stat().st_size > 10_000
 
 
-def _reversioned(bundle: str, out, version: str):
-    """The shipped bundle with another model version in its manifest: same model, a new install."""
-    import io
-    import tarfile
-
-    from edge.bundle import write_bundle
-
-    with tarfile.open(bundle) as tar:
-        files = {m.name: tar.extractfile(m).read() for m in tar.getmembers() if m.isfile()}
-    manifest = json.loads(files.pop("manifest.json"))
-    files.pop("manifest.sig", None)
-    manifest["model"]["version"] = version
-    return write_bundle(out, manifest, files)
-
-
-def _settled(app, timeout_s: float = 60.0) -> None:
-    """Wait (wall clock; the simulated clock stands still) until the reloader's thread is idle or ready."""
-    import time
-
-    deadline = time.monotonic() + timeout_s
-    while app.reloader.state == "loading":
-        assert time.monotonic() < deadline, "the reloader did not finish preparing"
-        time.sleep(0.01)
-
-
 @pytest.mark.slow
 def test_a_model_flashed_mid_run_takes_over_between_cycles_and_a_wrong_one_is_refused(tmp_path, can_root):
     """`edge run van DIR` on a flash target: v2 flashed at 2 s takes over without one invalid cycle;
@@ -227,12 +203,12 @@ def test_a_model_flashed_mid_run_takes_over_between_cycles_and_a_wrong_one_is_re
 
     target = tmp_path / "van-ecu"
     flash(BUNDLE, target)
-    v2 = _reversioned(BUNDLE, tmp_path / "roll_sideslip_v2.edgebundle", "9.9.9")
+    v2 = reversioned_bundle(BUNDLE, tmp_path / "roll_sideslip_v2.edgebundle", "9.9.9")
     wrong = os.path.join(REPO, "models", "camera_angle_64.edgebundle")
     result = run_van_sim(str(target), HELD_OUT, backend="tflite", can_root=can_root,
                          reload_options={"poll_interval_s": 0.05, "warmup_calls": 3},
-                         at=[(2.0, lambda app: flash(v2, target)), (2.5, _settled),
-                             (4.0, lambda app: flash(wrong, target)), (4.5, _settled)])
+                         at=[(2.0, lambda app: flash(v2, target)), (2.5, lambda app: wait_until_settled(app.reloader)),
+                             (4.0, lambda app: flash(wrong, target)), (4.5, lambda app: wait_until_settled(app.reloader))])
     versions = result.versions
     first, = {v for v in versions[:50]}
     assert "9.9.9" not in first

@@ -180,3 +180,29 @@ def test_killed_inference_process_stops_the_motors_within_one_control_period():
           f"{1e3 * (t[first] - t[first - 1] - cfg.control_period_s):.2f} ms")
     assert drive_events_after(run.pin_events, t_stop) == []
     assert run.extra["inference_exit_code"] == -9                 # it really was killed (SIGKILL)
+
+
+@pytest.mark.slow
+def test_a_model_flashed_mid_run_takes_over_between_frames_and_a_wrong_one_is_refused(tmp_path):
+    """`edge run balancer --bundle DIR` on a flash target: v2 flashed at 2 s takes over between two
+    frames and the robot keeps balancing; the 96 px CNN flashed at 4 s (another input shape) is refused."""
+    from edge.deploy.flash import flash
+    from tests.model_factory import reversioned_bundle, wait_until_settled
+
+    target = tmp_path / "robot"
+    flash(BUNDLE, target)
+    v2 = reversioned_bundle(BUNDLE, tmp_path / "camera_angle_64_v2.edgebundle", "9.9.9")
+    with BalancerRig(BalancerConfig(), bundle=target, theta0_rad=math.radians(1.0)) as rig:
+        first = rig.reloader.version
+        rig.at(2.0, lambda _t: flash(v2, target))
+        rig.at(2.5, lambda _t: wait_until_settled(rig.reloader))
+        rig.at(4.0, lambda _t: flash(REPO / "models" / "camera_angle_96.edgebundle", target))
+        rig.at(4.5, lambda _t: wait_until_settled(rig.reloader))
+        run = rig.run(6.0)
+        m = run.metrics()
+        assert "9.9.9" not in first and "9.9.9" in rig.reloader.version
+        assert rig.inference.model_swaps == 1 and rig.reloader.swaps == 1
+        rejection = rig.reloader.last_rejection
+        assert rejection is not None and "camera_angle_96" in rejection.version and rejection.step == "interface"
+    assert not m["fell"] and m["failsafe"]["lost_events"] == 0
+    assert m["estimator_mae_deg"] < 2.0
