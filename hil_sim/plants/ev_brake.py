@@ -127,18 +127,19 @@ class EvParams:
 class EvOnDyno:
     """The EV, ``batch`` runs at once. Semi-implicit Euler for speed and charge, exact hydraulics."""
 
-    def __init__(self, params: EvParams | None = None, batch: int = 1, soc0: float = 0.8):
+    def __init__(self, params: EvParams | None = None, batch: int = 1, soc0: float | np.ndarray = 0.8):
         if batch < 1:
             raise EdgeValueError(f"batch must be >= 1, got {batch}")
-        if not 0.0 <= soc0 <= 1.0:
-            raise EdgeValueError(f"soc0 must be in [0, 1], got {soc0}")
+        soc0 = np.asarray(soc0, dtype=float)
+        if soc0.shape not in ((), (batch,)) or not np.all((soc0 >= 0.0) & (soc0 <= 1.0)):
+            raise EdgeValueError(f"soc0 must be in [0, 1], a scalar or one per run ({batch}), got {soc0}")
         self.params = params if params is not None else EvParams()
         self.batch = int(batch)
         self.t_s = 0.0
         self.speed_mps = np.zeros(batch)
         self.pressure_pa = np.zeros(batch)
         self.master_pa = np.zeros(batch)
-        self.soc = np.full(batch, float(soc0))
+        self.soc = np.broadcast_to(soc0, (batch,)).astype(float)
         self.accelerator = np.zeros(batch)
         self.brake = np.zeros(batch)
         self._update_outputs()

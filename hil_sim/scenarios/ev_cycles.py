@@ -71,16 +71,22 @@ def run_ev_cycles(
     noise: str | Mapping[str, float] | None = None,
     params: EvParams | None = None,
     dt_s: float = 0.005,
+    soc0: float | tuple[float, float] | np.ndarray = 0.8,
 ) -> dict[str, np.ndarray]:
     """Simulate ``runs`` random cycles and sample at ``rate_hz`` (100 Hz like the seed's CAN log).
 
     The plant and the driver step every ``dt_s`` (5 ms: the hydraulics are integrated exactly, the
-    pedal lag is 60 ms and the car's speed changes slowly)."""
+    pedal lag is 60 ms and the car's speed changes slowly). ``soc0``: the battery's initial state of
+    charge (0..1): one value, one per run (an array), or a (low, high) range each run draws its own
+    from (seeded by ``seed``), so the battery voltage and SoC a model sees span more than one level."""
     per_sample = int(round(1.0 / (rate_hz * dt_s)))
     if per_sample < 1 or abs(per_sample * dt_s * rate_hz - 1.0) > 1e-9:
         raise EdgeValueError(f"rate_hz ({rate_hz}) must divide 1/dt_s ({1 / dt_s:g} Hz)")
     target, accel = random_speed_profiles(runs, duration_s, dt_s, seed)
-    ev = EvOnDyno(params, batch=runs)
+    if isinstance(soc0, (tuple, list)) and len(soc0) == 2:
+        lo, hi = soc0
+        soc0 = np.random.default_rng(seed + 2).uniform(lo, hi, runs)
+    ev = EvOnDyno(params, batch=runs, soc0=soc0)
     p = ev.params
     integral = np.zeros(runs)
     kp, ki = 0.8, 0.3                         # m/s² per m/s, per m
