@@ -8,6 +8,7 @@ Example::
 
     edge run balancer --sim                  # the main job: the camera-balanced robot on the HIL
     edge run van --sim --plot van.png        # the van's roll + sideslip estimator against the plant
+    edge run ev-brake --sim                  # the EV's brake-pressure estimator on a held-out drive cycle
     edge run balancer --help                 # one app's options
 """
 
@@ -20,6 +21,7 @@ import importlib
 APPS: dict[str, tuple[str, str]] = {
     "balancer": ("edge.apps.balancer_cmd", "the camera-balanced two-wheeled robot (S5): CNN angle -> cascade PID -> L298N"),
     "van": ("edge.apps.van_estimator", "the van's roll + sideslip estimator (S1) on CAN at 50 Hz"),
+    "ev-brake": ("edge.apps.brake_estimator", "the EV's sensorless brake-pressure estimator (S3) on CAN at 100 Hz"),
 }
 
 

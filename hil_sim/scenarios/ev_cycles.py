@@ -63,6 +63,49 @@ def random_speed_profiles(runs: int, duration_s: float, dt_s: float, seed: int =
     return speed, accel
 
 
+class CycleDriver:
+    """The driver model of the cycles: a PI loop on speed with the profile's acceleration (and the
+    road load) as feed-forward; positive demand becomes accelerator pedal, negative brake pedal;
+    stopped on a zero target it holds the brake at 25 %. ``target_mps``/``accel_mps2``: (runs, steps)
+    on the ``dt_s`` grid (:func:`random_speed_profiles`); past the last step the last one holds.
+
+    Example::
+
+        driver = CycleDriver(*random_speed_profiles(1, 60.0, 0.005, seed=3), 0.005, ev.params)
+        driver.apply(ev, k); ev.step(0.005)
+    """
+
+    KP_PER_S = 0.8      # m/s² per m/s of speed error
+    KI_PER_S2 = 0.3     # m/s² per m of integrated error
+
+    def __init__(self, target_mps: np.ndarray, accel_mps2: np.ndarray, dt_s: float, params: EvParams):
+        self.target_mps = np.atleast_2d(np.asarray(target_mps, dtype=float))
+        self.accel_mps2 = np.atleast_2d(np.asarray(accel_mps2, dtype=float))
+        self.dt_s = float(dt_s)
+        self.params = params
+        self._integral = np.zeros(self.target_mps.shape[0])
+        p = params
+        self._decel_per_brake = p.brakes.max_master_pressure_pa * p.brakes.torque_per_pa / p.tyre_radius_m / p.mass_kg
+        self._accel_per_pedal = p.motor_max_torque_nm * p.gear_ratio * p.transmission_efficiency / p.tyre_radius_m / p.mass_kg
+
+    @property
+    def steps(self) -> int:
+        return self.target_mps.shape[1]
+
+    def apply(self, ev: EvOnDyno, k: int) -> None:
+        """Set the pedals of ``ev`` for step ``k`` of the profile (call once per step, in order)."""
+        k = min(int(k), self.steps - 1)
+        p, dt = self.params, self.dt_s
+        target = self.target_mps[:, k]
+        error = target - ev.speed_mps
+        self._integral = np.clip(self._integral + error * dt, -2.0, 2.0)
+        demand = self.accel_mps2[:, k] + self.KP_PER_S * error + self.KI_PER_S2 * self._integral \
+            + p.road_load_n(ev.speed_mps) / p.mass_kg
+        stopped = (target == 0.0) & (ev.speed_mps < 0.3)
+        ev.set_pedals(accelerator=np.clip(demand / self._accel_per_pedal, 0.0, 1.0) * ~stopped,
+                      brake=np.where(stopped, 0.25, np.clip(-demand / self._decel_per_brake * 1.5, 0.0, 1.0)))
+
+
 def run_ev_cycles(
     runs: int = 8,
     duration_s: float = 300.0,
@@ -87,11 +130,7 @@ def run_ev_cycles(
         lo, hi = soc0
         soc0 = np.random.default_rng(seed + 2).uniform(lo, hi, runs)
     ev = EvOnDyno(params, batch=runs, soc0=soc0)
-    p = ev.params
-    integral = np.zeros(runs)
-    kp, ki = 0.8, 0.3                         # m/s² per m/s, per m
-    decel_per_brake = p.brakes.max_master_pressure_pa * p.brakes.torque_per_pa / p.tyre_radius_m / p.mass_kg
-    accel_per_pedal = p.motor_max_torque_nm * p.gear_ratio * p.transmission_efficiency / p.tyre_radius_m / p.mass_kg
+    driver = CycleDriver(target, accel, dt_s, ev.params)
     samples = []
     steps = target.shape[1]
     for k in range(steps):
@@ -99,12 +138,7 @@ def run_ev_cycles(
             samples.append(ev.signals())
         if k == steps - 1:
             break
-        error = target[:, k] - ev.speed_mps
-        integral = np.clip(integral + error * dt_s, -2.0, 2.0)
-        demand = accel[:, k] + kp * error + ki * integral + p.road_load_n(ev.speed_mps) / p.mass_kg
-        stopped = (target[:, k] == 0.0) & (ev.speed_mps < 0.3)
-        ev.set_pedals(accelerator=np.clip(demand / accel_per_pedal, 0.0, 1.0) * ~stopped,
-                      brake=np.where(stopped, 0.25, np.clip(-demand / decel_per_brake * 1.5, 0.0, 1.0)))
+        driver.apply(ev, k)
         ev.step(dt_s)
     names = list(samples[0])
     count = len(samples)

@@ -1,0 +1,331 @@
+"""The EV brake-pressure estimator in lockstep HIL: EV on the dyno → virtual ECU → ``edge_sim`` CAN → the app → CAN + slot.
+
+:func:`run_ev_brake_sim` wires, on one :class:`~hil_sim.clock.SimClock`:
+
+- an :class:`EvDynoPlant`: :class:`~hil_sim.plants.ev_brake.EvOnDyno` (batch 1) stepped every 5 ms
+  by the cycles' driver (:class:`~hil_sim.scenarios.ev_cycles.CycleDriver`) along one random urban
+  cycle (:func:`~hil_sim.scenarios.ev_cycles.random_speed_profiles`); by default the recipe's first
+  held-out cycle (seed 1011, its initial state of charge), which training never saw;
+- a :class:`~hil_sim.devices.can_node.VirtualCanNode` (the EV's ECU) that encodes the powertrain
+  signals with Gaussian sensor noise (the training set's, seeded) into ``EV_DRIVE`` and
+  ``EV_BATTERY`` every 10 ms on ``can.Bus(interface="edge_sim")``, with faults from a
+  :class:`~hil_sim.faults.FaultSchedule` (frame loss, delay, bus-off);
+- the device app, :class:`edge.apps.brake_estimator.BrakeEstimator`, on its own ``edge_sim`` bus
+  object, decoding through ``CanSource`` with the same DBC and the shipped ``ev_dyno`` mapping,
+  publishing ``EV_BRAKE_ESTIMATE`` back and writing its SlotWriter.
+
+Each 10 ms cycle it records the plant's true wheel-cylinder pressure, the app's decoded signals and
+estimate, the ``EV_BRAKE_ESTIMATE`` frame as the ECU decodes it off the wire and the slot as a
+:class:`~edge.control.handoff.SlotReader` reads it; RMSE and R² over the valid cycles and an
+optional PNG come out.
+
+Not modelled: transport latency (a frame carries the plant's state at its send instant), CAN
+arbitration and bus load, sensor dynamics beyond white noise.
+
+Example::
+
+    result = run_ev_brake_sim("models/brake_pressure.edgebundle", duration_s=60.0, plot="ev_brake.png")
+    result.metrics["rmse_mpa"], result.app_stats["invalid_cycles"]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from edge.errors import EdgeValueError
+from hil_sim.clock import SimClock
+from hil_sim.faults import Fault, FaultSchedule
+from hil_sim.plants.ev_brake import EvOnDyno, EvParams
+from hil_sim.scenarios.ev_cycles import DEFAULT_EV_NOISE, CycleDriver, random_speed_profiles
+
+ECU_MESSAGES = ("EV_DRIVE", "EV_BATTERY")
+ESTIMATE_MESSAGE = "EV_BRAKE_ESTIMATE"
+#: The recipe's held-out cycles (export.recipes.brake_pressure.RecipeConfig.eval_seed / soc_eval).
+HELD_OUT_SEED = 1011
+HELD_OUT_SOC = (0.3, 0.95)
+_channels = itertools.count()
+
+
+class EvDynoPlant:
+    """One EV on the dyno following one random cycle; steps every ``dt_s`` on a SimClock.
+
+    :meth:`signals` answers in the ``ev_dyno`` mapping's names and units (speed in m/s, as on the
+    wire) plus the truth ``true_brake_pressure_mpa``. The initial state of charge is drawn as
+    :func:`~hil_sim.scenarios.ev_cycles.run_ev_cycles` draws it for a (low, high) range, so the
+    recipe's held-out run 0 and this plant with the same seed drive the same cycle.
+
+    Example::
+
+        plant = EvDynoPlant(seed=1011, duration_s=60.0); plant.attach(clock)
+        clock.sleep(1.0); plant.signals()["vehicle_speed_mps"]
+    """
+
+    def __init__(self, seed: int = HELD_OUT_SEED, duration_s: float = 120.0, *, soc0: float | tuple[float, float] = HELD_OUT_SOC,
+                 params: EvParams | None = None, dt_s: float = 0.005):
+        self.dt_s = float(dt_s)
+        target, accel = random_speed_profiles(1, duration_s, self.dt_s, seed)
+        if isinstance(soc0, tuple):
+            soc0 = float(np.random.default_rng(seed + 2).uniform(*soc0, 1)[0])
+        self.soc0 = float(soc0)
+        self.ev = EvOnDyno(params, batch=1, soc0=self.soc0)
+        self.driver = CycleDriver(target, accel, self.dt_s, self.ev.params)
+        self._k = 0
+
+    def attach(self, clock: Any) -> int:
+        return clock.add_ticker(self.dt_s, self.advance_to)
+
+    def advance_to(self, t_s: float) -> None:
+        """Step the plant (driver, then integration) until its time reaches ``t_s``."""
+        while self._k * self.dt_s < float(t_s) - 1e-9:
+            self.driver.apply(self.ev, self._k)
+            self.ev.step(self.dt_s)
+            self._k += 1
+
+    def signals(self, t_s: float | None = None) -> dict[str, float]:
+        if t_s is not None:
+            self.advance_to(t_s)
+        s = self.ev.signals()
+        return {
+            "vehicle_speed_mps": float(s["vehicle_speed_kmh"][0]) / 3.6,
+            "motor_speed_rpm": float(s["motor_speed_rpm"][0]),
+            "motor_torque_nm": float(s["motor_torque_nm"][0]),
+            "battery_voltage_v": float(s["battery_voltage_v"][0]),
+            "battery_current_a": float(s["battery_current_a"][0]),
+            "soc_pct": float(s["soc_pct"][0]),
+            "true_brake_pressure_mpa": float(s["true_brake_pressure_mpa"][0]),
+            "true_brake_pedal": float(s["true_brake_pedal"][0]),
+        }
+
+
+#: Sensor noise in the mapping's names (the training set's DEFAULT_EV_NOISE; speed converted to m/s).
+RIG_NOISE = {("vehicle_speed_mps" if k == "vehicle_speed_kmh" else k): (v / 3.6 if k == "vehicle_speed_kmh" else v)
+             for k, v in DEFAULT_EV_NOISE.items()}
+
+
+@dataclass
+class EvBrakeSimResult:
+    """Per-cycle records (length N cycles) and the run's figures. ``truth``/``estimate`` (N,) MPa;
+    ``valid`` (N,); ``signals`` (N, 6) the app's decoded raw inputs; ``wire`` (N, 2) the
+    ``EV_BRAKE_ESTIMATE`` frame of the cycle as the ECU decodes it (pressure, EstimateValid; NaN when
+    none arrived); ``slot`` (N, 2) what a SlotReader read. ``metrics``: RMSE / R² / max over the
+    valid cycles."""
+
+    seed: int
+    backend: str
+    artifact: str
+    t_s: np.ndarray
+    truth: np.ndarray
+    estimate: np.ndarray
+    valid: np.ndarray
+    reasons: list[str]
+    signals: np.ndarray
+    wire: np.ndarray
+    slot: np.ndarray
+    metrics: dict[str, Any]
+    loop: Any
+    app_stats: dict[str, Any]
+    can_stats: dict[str, Any]
+    plot_path: str | None = None
+    signal_names: tuple[str, ...] = field(default=())
+
+    def summary(self) -> dict[str, Any]:
+        return {"cycle_seed": self.seed, "backend": self.backend, "artifact": self.artifact, "cycles": int(len(self.t_s)),
+                "valid_cycles": int(self.valid.sum()), "metrics_over_valid_cycles": self.metrics,
+                "estimator": self.app_stats, "can": self.can_stats, "loop": str(self.loop), "plot": self.plot_path}
+
+
+def pressure_metrics(estimate: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
+    """RMSE, max |error| (MPa) and R² over the given samples (None when there are none)."""
+    if len(truth) == 0:
+        return {"rmse_mpa": None, "max_abs_mpa": None, "r2": None, "samples": 0}
+    err = np.asarray(estimate, np.float64) - np.asarray(truth, np.float64)
+    ss_tot = float(np.sum((truth - np.mean(truth)) ** 2))
+    return {"rmse_mpa": float(np.sqrt(np.mean(err**2))), "max_abs_mpa": float(np.max(np.abs(err))),
+            "r2": float(1 - np.sum(err**2) / ss_tot) if ss_tot > 0 else None, "samples": int(len(truth))}
+
+
+def run_ev_brake_sim(
+    bundle: Any = os.path.join("models", "brake_pressure.edgebundle"),
+    *,
+    cycle_seed: int = HELD_OUT_SEED,
+    duration_s: float = 120.0,
+    noise: str | Mapping[str, float] | None = "default",
+    seed: int = 7,
+    faults: FaultSchedule | None = None,
+    backend: str = "auto",
+    plot: str | os.PathLike | None = None,
+    channel: str | None = None,
+    can_root: str | None = None,
+    step_hook: Any = None,
+) -> EvBrakeSimResult:
+    """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path or a
+    loaded ``edge.runtime`` model. ``seed`` seeds the sensor noise and the fault draws.
+    ``step_hook(app, plant, t_s)``: called before each app cycle (tests inject faults with it)."""
+    import can
+
+    from edge.apps.brake_estimator import open_brake_estimator
+    from edge.control.handoff import SlotReader
+    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
+
+    if isinstance(bundle, (str, os.PathLike)):
+        from edge.runtime import load
+
+        model = load(bundle, backend=backend, num_threads=1)
+    else:
+        model = bundle
+    if noise is None:
+        noise_std: dict[str, float] = {}
+    elif noise == "default":
+        noise_std = dict(RIG_NOISE)
+    elif isinstance(noise, str):
+        raise EdgeValueError(f"noise must be None, 'default' or a dict signal -> std, got {noise!r}")
+    else:
+        noise_std = {k: float(v) for k, v in dict(noise).items()}
+    rng = np.random.default_rng(seed)
+    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    clock = SimClock()
+    plant = EvDynoPlant(cycle_seed, duration_s)
+    plant.attach(clock)
+
+    def sensors(t_s: float) -> dict[str, float]:
+        s = plant.signals(t_s)
+        for name in sorted(noise_std):
+            if name in s and noise_std[name] > 0:
+                s[name] += float(rng.normal(0.0, noise_std[name]))
+        return s
+
+    db = load_vehicle_db()
+    mapping = vehicle_mapping("ev_dyno")
+    channel = channel or f"evb-{os.getpid()}-{next(_channels)}"
+    node_bus = app_bus = node = app = reader = None
+    try:
+        node_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
+        app_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
+        node = VirtualCanNode(node_bus, db, sensors, clock, messages=ECU_MESSAGES, signal_map=mapping, faults=faults,
+                              name="ev_ecu")
+        app = open_brake_estimator(model, app_bus, mapping, db=db, clock=clock)
+        reader = SlotReader(app.writer.name, clock=clock)
+        rows: dict[str, list] = {k: [] for k in ("t", "truth", "est", "valid", "reason", "x", "wire", "slot")}
+
+        def step(tick) -> None:
+            if step_hook is not None:
+                step_hook(app, plant, tick.start_s)
+            est = app.step(tick)
+            truth = plant.signals(tick.start_s)["true_brake_pressure_mpa"]
+            node.poll_received()
+            got = node.received.get(ESTIMATE_MESSAGE)
+            if got is not None and got[0] == clock.now():
+                wire = (got[1]["BrakePressure"], got[1]["EstimateValid"])
+            else:
+                wire = (math.nan, math.nan)
+            rows["t"].append(est.t_s)
+            rows["truth"].append(truth)
+            rows["est"].append(est.pressure_mpa)
+            rows["valid"].append(est.valid)
+            rows["reason"].append(est.reason)
+            rows["x"].append(est.signals)
+            rows["wire"].append(wire)
+            rows["slot"].append(reader.read().values)
+
+        loop_stats = app.run(duration_s=duration_s, step=step)
+        valid = np.array(rows["valid"], dtype=bool)
+        truth = np.array(rows["truth"], dtype=np.float64)
+        est = np.array(rows["est"], dtype=np.float64)
+        metrics = pressure_metrics(est[valid], truth[valid])
+        metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
+        can_stats = {"source": dict(app.source.stats.__dict__), "ecu_sent": node.sent, "ecu_lost": node.lost,
+                     "bus_off": app.source.bus_off}
+        result = EvBrakeSimResult(
+            seed=cycle_seed, backend=model.selection.backend, artifact=model.selection.artifact,
+            t_s=np.array(rows["t"]), truth=truth, estimate=est, valid=valid, reasons=rows["reason"],
+            signals=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
+            wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 2),
+            slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 2),
+            metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=can_stats,
+            signal_names=app.signal_names,
+        )
+    finally:
+        for closer in (reader, app, node):
+            if closer is not None:
+                closer.close()
+        for bus in (app_bus, node_bus):
+            if bus is not None:
+                bus.shutdown()
+    if plot is not None:
+        result.plot_path = plot_ev_brake_sim(result, plot)
+    return result
+
+
+def plot_ev_brake_sim(result: EvBrakeSimResult, path: str | os.PathLike) -> str:
+    """True vs estimated wheel-cylinder pressure and vehicle speed over time; invalid cycles shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax_v) = plt.subplots(2, 1, figsize=(11, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    t = result.t_s
+    ax.plot(t, result.truth, color="black", lw=1.3, label="plant wheel-cylinder pressure (truth)")
+    ax.plot(t, np.where(result.valid, result.estimate, np.nan), color="tab:orange", lw=1.0, ls="--",
+            label=f"estimate ({result.backend} {result.artifact})")
+    for a in (ax, ax_v):
+        if (~result.valid).any():
+            a.fill_between(t, 0, 1, where=~result.valid, transform=a.get_xaxis_transform(), color="tab:red", alpha=0.15,
+                           step="mid", label="estimate invalid" if a is ax else None)
+    m = result.metrics
+    title = "no valid cycles" if m["rmse_mpa"] is None else \
+        f"RMSE {m['rmse_mpa']:.4f} MPa, R² {m['r2']:.4f}, max error {m['max_abs_mpa']:.3f} MPa over valid cycles"
+    ax.set_title(title, fontsize=10)
+    ax.set_ylabel("brake pressure [MPa]")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    speed = result.signals[:, list(result.signal_names).index("vehicle_speed_mps")] * 3.6
+    ax_v.plot(t, speed, color="tab:blue", lw=1.0)
+    ax_v.set_ylabel("speed (CAN) [km/h]")
+    ax_v.set_xlabel("time [s]")
+    ax_v.grid(alpha=0.3)
+    fig.suptitle(f"EV brake-pressure estimator, lockstep HIL over edge_sim CAN: cycle seed {result.seed}", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """``edge run ev-brake --sim``: run the rig with the CLI's options and print the figures."""
+    faults = FaultSchedule(seed=7)
+    if args.frame_loss:
+        try:
+            parts = [float(p) for p in args.frame_loss.split(":")]
+            onset, duration = parts[0], parts[1]
+            probability = parts[2] if len(parts) > 2 else 1.0
+        except (ValueError, IndexError):
+            raise EdgeValueError(f"--frame-loss: expected ONSET:DURATION[:P] in seconds, got {args.frame_loss!r}") from None
+        faults.add(Fault("can_frame_loss", onset, duration, target="EV_DRIVE", magnitude=probability))
+    result = run_ev_brake_sim(args.bundle, cycle_seed=HELD_OUT_SEED if args.cycle_seed is None else args.cycle_seed,
+                              duration_s=120.0 if args.duration is None else args.duration, faults=faults,
+                              backend=args.backend, plot=args.plot)
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        m = result.metrics
+        print(f"edge run ev-brake --sim: cycle seed {result.seed}, {summary['cycles']} cycles at 100 Hz, "
+              f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+        if m["rmse_mpa"] is not None:
+            print(f"  brake pressure RMSE {m['rmse_mpa']:.4f} MPa  R² {m['r2']:.4f}  max {m['max_abs_mpa']:.3f} MPa")
+        print(f"  estimator: {result.app_stats}")
+        print(f"  loop: {result.loop}")
+        if result.plot_path:
+            print(f"  plot: {result.plot_path}")
+    sys.stdout.flush()
+    return 0
