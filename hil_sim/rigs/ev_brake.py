@@ -166,9 +166,11 @@ def run_ev_brake_sim(
     channel: str | None = None,
     can_root: str | None = None,
     step_hook: Any = None,
+    soc0: float | tuple[float, float] = HELD_OUT_SOC,
 ) -> EvBrakeSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path or a
-    loaded ``edge.runtime`` model. ``seed`` seeds the sensor noise and the fault draws.
+    loaded ``edge.runtime`` model. ``seed`` seeds the sensor noise and the fault draws. ``soc0``: the
+    battery's initial charge (0..1) or the range it is drawn from as the recipe's held-out cycles.
     ``step_hook(app, plant, t_s)``: called before each app cycle (tests inject faults with it)."""
     import can
 
@@ -193,7 +195,7 @@ def run_ev_brake_sim(
     rng = np.random.default_rng(seed)
     faults = faults if faults is not None else FaultSchedule(seed=seed)
     clock = SimClock()
-    plant = EvDynoPlant(cycle_seed, duration_s)
+    plant = EvDynoPlant(cycle_seed, duration_s, soc0=soc0)
     plant.attach(clock)
 
     def sensors(t_s: float) -> dict[str, float]:
