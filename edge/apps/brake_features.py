@@ -115,7 +115,8 @@ class RunningWindowStats:
             mean, m2 = self.mean[k], self._m2[k]
             if self.count < w:            # still filling: Welford's growing update
                 np.subtract(x, mean, out=d)
-                mean += d / (self.count + 1)
+                np.divide(d, self.count + 1, out=s)
+                mean += s
                 np.subtract(x, mean, out=s)
                 s *= d
                 m2 += s
@@ -123,7 +124,8 @@ class RunningWindowStats:
                 old = self._buffer[(self._pos - w) % cap]
                 old_mean[...] = mean
                 np.subtract(x, old, out=d)
-                mean += d / w
+                np.divide(d, w, out=s)
+                mean += s
                 # M2' = M2 + (x − old)·(x − mean' + old − mean)
                 np.subtract(x, mean, out=s)
                 s += old
