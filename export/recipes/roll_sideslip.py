@@ -35,7 +35,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import math
 import shlex
 import sys
 import tempfile
@@ -225,49 +224,22 @@ def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = l
     import torch
 
     from export.models.mlp import roll_sideslip_mlp
-    from export.train import apply_normalisation, fit_normalisation
+    from export.train import apply_normalisation, fit, fit_normalisation
 
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.torch_seed)
-    rng = np.random.default_rng(cfg.torch_seed)
     norm_x, norm_y = fit_normalisation(data.x_train), fit_normalisation(data.y_train)
-    xt = torch.from_numpy(apply_normalisation(data.x_train, norm_x))
-    yt = torch.from_numpy(apply_normalisation(data.y_train, norm_y))
-    xv = torch.from_numpy(apply_normalisation(data.x_val, norm_x))
-    yv = torch.from_numpy(apply_normalisation(data.y_val, norm_y))
+    xt = apply_normalisation(data.x_train, norm_x)
+    yt = apply_normalisation(data.y_train, norm_y)
+    xv = apply_normalisation(data.x_val, norm_x)
+    yv = apply_normalisation(data.y_val, norm_y)
     module = roll_sideslip_mlp()
-    opt = torch.optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    per_epoch = math.ceil(len(xt) / cfg.batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * per_epoch)
-    loss_fn = torch.nn.MSELoss()
-    history: dict[str, list[float]] = {"loss": [], "val_loss": []}
-    best = (math.inf, -1, None)
-    t0 = time.perf_counter()
-    for epoch in range(cfg.epochs):
-        module.train()
-        order = torch.from_numpy(rng.permutation(len(xt)))
-        total = 0.0
-        for start in range(0, len(order), cfg.batch_size):
-            idx = order[start:start + cfg.batch_size]
-            opt.zero_grad()
-            loss = loss_fn(module(xt[idx]), yt[idx])
-            loss.backward()
-            opt.step()
-            sched.step()
-            total += float(loss.detach()) * len(idx)
-        module.eval()
-        with torch.no_grad():
-            val_loss = float(loss_fn(module(xv), yv))
-        history["loss"].append(round(total / len(xt), 7))
-        history["val_loss"].append(round(val_loss, 7))
-        if val_loss < best[0]:
-            best = (val_loss, epoch, {k: v.detach().clone() for k, v in module.state_dict().items()})
-        if epoch % 10 == 9 or epoch == cfg.epochs - 1:
-            progress(f"[train] epoch {epoch + 1}/{cfg.epochs}: loss {total / len(xt):.5f}, validation {val_loss:.5f} "
-                     f"({time.perf_counter() - t0:.0f} s)")
-    module.load_state_dict(best[2])
-    module.eval()
-    return Trained(module, norm_x, norm_y, history, best[1], time.perf_counter() - t0)
+    # torch was seeded above, before the module's initialisation: keep that stream (seed_torch=False)
+    history = fit(module, xt, yt, x_val=xv, y_val=yv, epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, weight_decay=cfg.weight_decay, 
+                  seed=cfg.torch_seed, seed_torch=False, one_cycle=True, keep_best=True, progress=progress,
+                  progress_every=10)
+    rounded = {"loss": [round(v, 7) for v in history.loss], "val_loss": [round(v, 7) for v in history.val_loss]}
+    return Trained(module, norm_x, norm_y, rounded, history.best_epoch, history.seconds)
 
 
 def torch_predict(trained: Trained, x: np.ndarray) -> np.ndarray:

@@ -1,0 +1,431 @@
+"""What every CAN estimator app shares: CAN in, a model at a fixed rate, CAN and a slot out.
+
+The van's roll + sideslip estimator (:mod:`edge.apps.van_estimator`) and the EV's brake-pressure
+estimator (:mod:`edge.apps.brake_estimator`) are the same machine with different inputs, so the
+machine lives here once. :class:`CanEstimator` runs one cycle as
+
+1. ``update()`` of the :class:`~edge.deploy.reload.ModelReloader`, if there is one: a newly flashed
+   model takes over here, between cycles (a pointer swap; the loading happened off this thread);
+2. drain the bus into the :class:`~edge.drivers.can_source.CanSource` latest-value table and read the
+   app's signals (``signal_names``, matched by name against the mapping's features) with their
+   stale flags;
+3. **inputs unusable** — a signal not received within the source's ``stale_after_s``, a NaN, CAN
+   bus-off, or what the app adds (:meth:`CanEstimator._check_inputs`: the van's speed envelope, the
+   EV's trained signal range): the model is **not run**, the app is told (:meth:`_on_gap`);
+4. otherwise the app builds the model input (:meth:`_model_input`; it may still say "warming up"),
+   the model runs, and its outputs (``output_names`` of the model's single output) must be finite;
+5. a valid cycle publishes the outputs on CAN with ``estimate_valid = 1`` and writes the slot
+   (outputs, ``valid`` = 1) stamped with the oldest input's receive time, so a reader ages the
+   measurement, not the computation; an invalid one holds the last valid outputs on CAN with
+   ``estimate_valid = 0`` (a receiver must ignore them) and writes NaN with ``valid`` = 0 into the
+   slot, so a :class:`~edge.control.failsafe.Failsafe` on the reader trips in the same cycle.
+   Estimates resume after ``recover_after`` consecutive good cycles.
+
+The loop's safe action (every exit: stop, signal, exception) publishes one last invalid frame and NaN
+slot value. :func:`open_can_estimator` builds an app from a bundle path, a flash target directory
+(hot reload) or a loaded model; :func:`add_can_arguments` / :func:`run_on_can` are its command line.
+
+Example (a subclass: see the two apps)::
+
+    app = open_can_estimator(VanEstimator, "models/roll_sideslip.edgebundle", bus, "van.mapping.json")
+    app.run(duration_s=60)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from edge.clock import Clock, MonotonicClock
+from edge.errors import EdgeError, EdgeValueError
+
+log = logging.getLogger("edge.apps")
+
+#: The CAN mapping output every estimator publishes next to its values (the DBC's own validity flag).
+VALID_OUTPUT = "estimate_valid"
+
+
+@dataclass
+class EstimatorStats:
+    """Counters since construction: ``cycles``, ``estimates`` (model runs), ``invalid_cycles``,
+    ``invalid_events`` (valid → invalid transitions, the first wait included), ``recoveries``
+    (invalid → valid after having been valid), ``published`` / ``publish_failures`` (CAN sends),
+    ``model_errors``, ``model_swaps`` (hot reloads taken over) and the invalid cycles by reason."""
+
+    cycles: int = 0
+    estimates: int = 0
+    invalid_cycles: int = 0
+    invalid_events: int = 0
+    recoveries: int = 0
+    published: int = 0
+    publish_failures: int = 0
+    model_errors: int = 0
+    model_swaps: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.__dict__.items()}
+
+
+class CanEstimator:
+    """The cycle of the module docstring. A subclass sets ``app_name``, ``output_names`` (the model's
+    outputs it publishes, also the CAN mapping's outputs and the slot's fields before ``valid``) and
+    implements :meth:`_model_input` and :meth:`_estimate`; it may add :meth:`_check_inputs` and
+    :meth:`_on_gap`.
+
+    ``model``: an ``edge.runtime`` model with one input and one output whose ``feature_names``
+    include ``output_names``. ``source``: a ``CanSource`` whose mapping provides ``signal_names`` as
+    features and ``output_names`` + ``estimate_valid`` as outputs. ``writer``: an optional
+    :class:`~edge.control.handoff.SlotWriter` with :attr:`slot_fields` (owned if ``own_writer``).
+    ``clock`` must be the source's clock. ``rate_hz`` defaults to the bundle's rate.
+    ``reloader``: a :class:`~edge.deploy.reload.ModelReloader` whose model is ``model`` (owned if
+    ``own_reloader``); it guarantees a swapped-in model has the same inputs and outputs.
+    """
+
+    app_name = "estimator"
+    output_names: tuple[str, ...] = ()
+
+    def __init__(self, model: Any, source: Any, signal_names: Sequence[str], *, writer: Any = None,
+                 clock: Clock | None = None, rate_hz: float | None = None, recover_after: int = 1,
+                 own_writer: bool = False, reloader: Any = None, own_reloader: bool = False):
+        self._source = self._writer = self._reloader = None
+        name = type(self).__name__
+        self.model = model
+        if reloader is not None and reloader.model is not model:
+            raise EdgeValueError(f"{name}: the reloader's current model must be the model passed in")
+        self.clock = clock if clock is not None else getattr(source, "clock", None) or MonotonicClock()
+        if getattr(source, "clock", self.clock) is not self.clock:
+            raise EdgeValueError(f"{name}: the clock must be the CanSource's clock (one time axis ages the inputs)")
+        manifest = getattr(model, "manifest", None)
+        rate = rate_hz if rate_hz is not None else (manifest.rate_hz if manifest is not None and manifest.rate_hz else None)
+        if not rate or not (rate > 0 and math.isfinite(rate)):
+            raise EdgeValueError(f"{name} needs a rate: the bundle has none ({rate!r}); pass rate_hz")
+        self.rate_hz = float(rate)
+        self.period_s = 1.0 / self.rate_hz
+        if recover_after < 1:
+            raise EdgeValueError(f"recover_after must be >= 1 cycle, got {recover_after}")
+        self.recover_after = int(recover_after)
+
+        inputs, outputs = model.inputs, model.outputs
+        if len(inputs) != 1 or len(outputs) != 1:
+            raise EdgeValueError(f"{name} expects a model with one input and one output, got {len(inputs)} and {len(outputs)}")
+        wanted, have = list(signal_names), list(source.feature_names)
+        missing = [f for f in wanted if f not in have]
+        if not wanted or missing:
+            raise EdgeValueError(
+                f"the model's input features need the signals {wanted}; the CAN mapping's features {have} lack {missing}. "
+                "Name each signal in the mapping file's 'features'."
+            )
+        self._order = np.array([have.index(f) for f in wanted], dtype=int)
+        self.signal_names = tuple(wanted)
+        out_names = list(outputs[0].feature_names or ())
+        missing_out = [n for n in self.output_names if n not in out_names]
+        if missing_out:
+            raise EdgeValueError(f"the model's outputs {out_names} must include {list(self.output_names)}")
+        self._out_index = [out_names.index(n) for n in self.output_names]
+        missing_can = [n for n in (*self.output_names, VALID_OUTPUT) if n not in source.mapping.outputs]
+        if missing_can:
+            raise EdgeValueError(f"the CAN mapping's outputs lack {missing_can}; it has {list(source.mapping.outputs)}")
+        if writer is not None and tuple(writer.fields) != self.slot_fields:
+            raise EdgeValueError(f"the estimate slot must have fields {list(self.slot_fields)}, got {list(writer.fields)}")
+
+        self._raw = np.empty(len(have), dtype=np.float32)
+        self._held: tuple[float, ...] = (math.nan,) * len(self.output_names)
+        self._invalid_slot_values = (math.nan,) * len(self.output_names) + (0.0,)
+        self._good_run = 0
+        self._valid = False
+        self._was_ever_valid = False
+        self._own_writer = own_writer
+        self._own_reloader = own_reloader
+        self.stats = EstimatorStats()
+        self.last: Any = None
+        self._source, self._writer, self._reloader = source, writer, reloader
+
+    @property
+    def slot_fields(self) -> tuple[str, ...]:
+        """The estimate slot's fields: the outputs, then ``valid`` (1.0 or 0.0)."""
+        return (*self.output_names, "valid")
+
+    # ---- what a subclass provides --------------------------------------------------------------
+    def _check_inputs(self, signals: np.ndarray, source: Any) -> tuple[str, str]:
+        """An app's own reason the inputs are unusable (kind, message), ("", "") when none."""
+        return "", ""
+
+    def _model_input(self, signals: np.ndarray) -> tuple[str, str, Any]:
+        """(kind, message, model input) from this cycle's good signals; a non-empty kind (e.g.
+        "warming up") means there is no estimate this cycle."""
+        raise NotImplementedError
+
+    def _on_gap(self) -> None:
+        """Called on every cycle whose inputs are unusable (e.g. to restart running windows)."""
+
+    def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,
+                  stale: np.ndarray, input_age_s: float) -> Any:
+        """The app's record of one cycle (``values``: the outputs, or the held ones when invalid)."""
+        raise NotImplementedError
+
+    # ---- lifecycle ---------------------------------------------------------------------------
+    @property
+    def source(self) -> Any:
+        return self._source
+
+    @property
+    def writer(self) -> Any:
+        return self._writer
+
+    @property
+    def reloader(self) -> Any:
+        return self._reloader
+
+    def close(self) -> None:
+        """Close the source (the caller owns its bus) and, if owned, the writer and the reloader (which
+        closes every model it holds). Safe to call twice."""
+        source, self._source = self._source, None
+        writer, self._writer = self._writer, None
+        reloader, self._reloader = self._reloader, None
+        try:
+            if source is not None:
+                source.close()
+        finally:
+            if writer is not None and self._own_writer:
+                writer.close()
+            if reloader is not None and self._own_reloader:
+                reloader.close()
+
+    def __enter__(self) -> "CanEstimator":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- one cycle ---------------------------------------------------------------------------
+    def step(self, tick: Any = None) -> Any:
+        """One cycle (see the module docstring). ``tick`` (a loop Tick) is not needed."""
+        source = self._source
+        if source is None:
+            raise EdgeValueError(f"{type(self).__name__} is closed; create a new one")
+        self.stats.cycles += 1
+        if self._reloader is not None:
+            model = self._reloader.update()  # a pointer swap when a checked candidate is ready, else nothing
+            if model is not self.model:
+                self.model = model
+                self.stats.model_swaps += 1
+                log.info("%s: now running %s", self.app_name, self._reloader.version)
+        source.poll()
+        now = self.clock.now()
+        raw, stale_all = source.features(self._raw)
+        signals = raw[self._order]
+        stale = stale_all[self._order]
+        oldest_age = now - min(source.value(name).t_s for name in self.signal_names)
+
+        kind, reason = self._input_problem(signals, stale, source)
+        values: tuple[float, ...] = ()
+        if kind:
+            self._on_gap()
+        else:
+            kind, reason, x = self._model_input(signals)
+        if not kind:
+            try:
+                y = self.model(x)
+            except EdgeError as exc:  # a backend failure: this cycle has no estimate
+                self.stats.model_errors += 1
+                kind, reason = "model error", f"model error: {exc}"
+            else:
+                values = tuple(float(y[0, i]) for i in self._out_index)
+                if not all(map(math.isfinite, values)):
+                    kind, reason = "model error", "model output not finite"
+                else:
+                    self.stats.estimates += 1
+        if not kind:
+            self._good_run += 1
+            if not self._valid and self._good_run < self.recover_after:
+                kind, reason = "recovering", f"recovering ({self._good_run}/{self.recover_after} good cycles)"
+        else:
+            self._good_run = 0
+
+        if kind:
+            return self._invalid(now, kind, reason, signals, stale, oldest_age)
+        if not self._valid:
+            if self._was_ever_valid:
+                self.stats.recoveries += 1
+                log.info("%s: inputs good again, estimates valid (recovery %d)", self.app_name, self.stats.recoveries)
+            self._valid = self._was_ever_valid = True
+        self._held = values
+        self._publish(values, True)
+        if self._writer is not None:
+            self._writer.write_values((*values, 1.0), stamp_s=now - oldest_age)
+        self.last = self._estimate(now, values, True, "", signals, stale, oldest_age)
+        return self.last
+
+    def _input_problem(self, signals: np.ndarray, stale: np.ndarray, source: Any) -> tuple[str, str]:
+        """(kind, message) of what makes this cycle's inputs unusable, ("", "") when they are fine."""
+        if stale.any():
+            names = [n for n, s in zip(self.signal_names, stale) if s]
+            never = [n for n, v in zip(self.signal_names, signals) if not math.isfinite(float(v))]
+            if never and len(never) == len(names):
+                return "no frame yet", "no frame yet for " + ", ".join(never)
+            return "stale input", "stale input " + ", ".join(names)
+        if not np.isfinite(signals).all():
+            return "non-finite input", "non-finite input " + ", ".join(
+                n for n, v in zip(self.signal_names, signals) if not math.isfinite(float(v)))
+        if getattr(source, "bus_off", False):
+            return "bus-off", "CAN bus-off: " + str(getattr(source, "last_error", ""))
+        return self._check_inputs(signals, source)
+
+    def _invalid(self, now: float, kind: str, reason: str, signals: np.ndarray, stale: np.ndarray, oldest_age: float) -> Any:
+        stats = self.stats
+        stats.invalid_cycles += 1
+        stats.reasons[kind] = stats.reasons.get(kind, 0) + 1
+        if self._valid or stats.invalid_events == 0:
+            stats.invalid_events += 1
+            if self._valid:
+                log.warning("%s: estimates invalid: %s (last valid values held on CAN, flagged invalid)", self.app_name, reason)
+        self._valid = False
+        self.publish_invalid()
+        self.last = self._estimate(now, self._held, False, reason, signals, stale, oldest_age)
+        return self.last
+
+    def publish_invalid(self) -> None:
+        """Put the held estimate on CAN flagged invalid and NaN into the slot (also the loop's safe action)."""
+        if self._source is None:
+            return
+        self._publish(tuple(0.0 if math.isnan(v) else v for v in self._held), False)
+        if self._writer is not None:
+            self._writer.write_values(self._invalid_slot_values)
+
+    def _publish(self, values: tuple[float, ...], valid: bool) -> None:
+        message = dict(zip(self.output_names, values))
+        message[VALID_OUTPUT] = 1.0 if valid else 0.0
+        if self._source.publish(message):
+            self.stats.published += 1
+        else:
+            self.stats.publish_failures += 1
+
+    # ---- running -----------------------------------------------------------------------------
+    def run(self, *, duration_s: float | None = None, cycles: int | None = None, realtime: Any = None, step: Any = None):
+        """Run at the model's rate in a :class:`~edge.control.loop.FixedRateLoop` on this app's clock
+        until ``duration_s``/``cycles`` or a stop (Ctrl-C); returns the loop's stats. ``step``
+        replaces :meth:`step` (a HIL rig wraps it to record the plant's truth alongside)."""
+        from edge.control.loop import FixedRateLoop
+
+        loop = FixedRateLoop(self.period_s, step or self.step, clock=self.clock, safe_action=self.publish_invalid,
+                             realtime=realtime, name=self.app_name.replace(" ", "-"))
+        return loop.run(duration_s=duration_s, cycles=cycles)
+
+
+def open_can_estimator(
+    app_class: type,
+    bundle: Any,
+    bus: Any,
+    mapping: Any,
+    *,
+    db: Any = None,
+    clock: Clock | None = None,
+    backend: str = "auto",
+    slot_name: str | None = None,
+    with_slot: bool = True,
+    stale_periods: float = 2.5,
+    slot_label: str = "estimate",
+    reload_options: dict[str, Any] | None = None,
+    **kwargs: Any,
+) -> Any:
+    """Build ``app_class`` (a :class:`CanEstimator`) from a bundle path, a flash target directory (hot
+    reload: a :class:`~edge.deploy.reload.ModelReloader` with ``reload_options`` watches it) or a
+    loaded model, a ``can.BusABC`` and a mapping (path or
+    :class:`~edge.drivers.can_source.SignalMapping`; ``db`` defaults to the DBC the mapping names).
+    Inputs go stale after ``stale_periods`` model periods. With ``with_slot`` a SlotWriter (named
+    ``slot_name`` or a fresh name, ``app.writer.name``) is created and owned by the app.
+    ``kwargs`` go to the app's constructor."""
+    from edge.drivers.can_source import CanSource, SignalMapping, load_database, load_mapping
+
+    clock = clock if clock is not None else MonotonicClock()
+    if isinstance(mapping, (str, os.PathLike)):
+        mapping = load_mapping(str(mapping))
+    if not isinstance(mapping, SignalMapping):
+        raise EdgeValueError(f"mapping: expected a path or a SignalMapping, got {type(mapping).__name__}")
+    if db is None:
+        if not mapping.dbc:
+            raise EdgeValueError("the mapping names no 'dbc' file; pass db= (a cantools database) or add \"dbc\" to the mapping")
+        db = load_database(mapping.dbc)
+    reloader = None
+    if isinstance(bundle, (str, os.PathLike)) and os.path.isdir(bundle):
+        from edge.deploy.reload import ModelReloader
+
+        reloader = ModelReloader(bundle, backend=backend, num_threads=1, clock=clock, **(reload_options or {}))
+        model = reloader.model
+    elif isinstance(bundle, (str, os.PathLike)):
+        from edge.runtime import load
+
+        model = load(bundle, backend=backend, num_threads=1)
+    else:
+        model = bundle
+    source = writer = None
+    try:
+        rate = kwargs.get("rate_hz") or (model.manifest.rate_hz if getattr(model, "manifest", None) is not None else None)
+        if not rate:
+            raise EdgeValueError("the bundle has no rate_hz; pass rate_hz=")
+        source = CanSource(bus, db, mapping, clock=clock, stale_after_s=stale_periods / float(rate))
+        if with_slot:
+            from edge.control.handoff import SlotWriter
+
+            writer = SlotWriter((*app_class.output_names, "valid"), name=slot_name, clock=clock, label=slot_label)
+        return app_class(model, source, writer=writer, clock=clock, own_writer=True, reloader=reloader,
+                         own_reloader=reloader is not None, **kwargs)
+    except BaseException:
+        for closer in (source, writer, reloader):
+            if closer is not None:
+                closer.close()
+        raise
+
+
+# --------------------------------------------------------------------------------------------------
+# The command line of a CAN estimator (``edge run van``, ``edge run ev-brake``)
+# --------------------------------------------------------------------------------------------------
+
+
+def add_can_arguments(parser: argparse.ArgumentParser, *, default_bundle: str, rig: str, mapping_name: str) -> None:
+    """The options every CAN estimator command has; an app adds its ``--sim`` options after these."""
+    parser.add_argument("bundle", nargs="?", default=default_bundle,
+                        help=f"the estimator bundle (default {default_bundle}), or a flash target directory: "
+                             "then a newly flashed model takes over between cycles (hot reload)")
+    parser.add_argument("--sim", action="store_true", help=f"run against the HIL ({rig}): plant, virtual ECU, edge_sim CAN")
+    parser.add_argument("--mapping", help=f"CAN mapping JSON (features, outputs, dbc); --sim uses the shipped {mapping_name} mapping")
+    parser.add_argument("--dbc", help="DBC file (default: the one the mapping names)")
+    parser.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
+    parser.add_argument("--channel", default="can0", help="CAN channel (default can0)")
+    parser.add_argument("--backend", default="auto", help="auto | onnx | tflite (default auto: INT8 TFLite when available)")
+    parser.add_argument("--duration", type=float, default=None, help="seconds to run (default: until Ctrl-C; --sim: the scenario)")
+    parser.add_argument("--slot", default=None, help="shared-memory slot name for the estimate (default: a fresh name, printed)")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def run_on_can(args: argparse.Namespace, opener: Callable[..., Any], command: str) -> int:
+    """The device side of a CAN estimator command: open the bus, run the app built by
+    ``opener(bundle, bus, mapping, db=, backend=, slot_name=)`` until the duration or Ctrl-C, print
+    its figures."""
+    if not args.mapping:
+        raise EdgeValueError(f"{command}: --mapping is required on a device (the JSON that maps your DBC's signals to the model's features)")
+    from edge.drivers.can_source import load_database, open_can_bus
+
+    bus = open_can_bus(args.interface, args.channel)
+    try:
+        db = load_database(args.dbc) if args.dbc else None
+        with opener(args.bundle, bus, args.mapping, db=db, backend=args.backend, slot_name=args.slot) as app:
+            print(f"{command}: {app.model.selection.backend} {app.model.selection.artifact} at {app.rate_hz:g} Hz; "
+                  f"estimate slot {app.writer.name!r}"
+                  + (f"; hot reload from {args.bundle} (running {app.reloader.version})" if app.reloader is not None else ""),
+                  file=sys.stderr, flush=True)
+            loop_stats = app.run(duration_s=args.duration)
+            result = {"loop": str(loop_stats), "estimator": app.stats.as_dict()}
+    finally:
+        bus.shutdown()
+    print(json.dumps(result, indent=2) if args.json else f"{result['loop']}\n{result['estimator']}")
+    return 0
