@@ -113,7 +113,10 @@ class RunningWindowStats:
         cap, d, s, old_mean = self.capacity, self._delta, self._scratch, self._old_mean
         for k, w in enumerate(self.windows):
             mean, m2 = self.mean[k], self._m2[k]
-            if self.count < w:            # still filling: Welford's growing update
+            if w == 1:                    # exact by definition (the update below would leave rounding in m2)
+                mean[...] = x
+                m2.fill(0.0)
+            elif self.count < w:          # still filling: Welford's growing update
                 np.subtract(x, mean, out=d)
                 np.divide(d, self.count + 1, out=s)
                 mean += s
