@@ -1,0 +1,318 @@
+"""The cascaded hybrid estimator's physical models (seed 003), stepped causally at the sensor rate.
+
+Deliberately simpler than the plant they estimate (the HIL's nonlinear double-track with Pacejka
+tyres, roll and load transfer, and the quarter car with tyre lift-off): they are the "physical
+model" stage whose output an LSTM then corrects. numpy and stdlib only; the dataset builder of
+``export.recipes.hybrid_estimator`` runs this same code over recorded runs, so the network is
+trained on exactly what the device computes.
+
+- :class:`SingleTrackModel` — sideslip β (rad) and yaw rate r (rad/s) of the linear single-track
+  (bicycle) model, from the road-wheel angle δ and the speed v_x::
+
+      m·v·(β̇ + r) = F_yf + F_yr            F_yf = C_f·(δ − β − a·r/v)
+      I_z·ṙ       = a·F_yf − b·F_yr        F_yr = C_r·(−β + b·r/v)
+
+  RK4, one step per sample, inputs held over the step. Below ``min_speed_mps`` the model is held
+  at its kinematic state (β = δ·b/L, r = v·δ/L): the linear tyre model means nothing at walking pace.
+- :class:`YawMomentModel` — the yaw rate by integrating the yaw-moment balance alone (seed 003's
+  "equilibrium of momentum", medium accuracy): with the lateral force balance closed by the
+  *measured* lateral acceleration, F_yr = m·a_y − F_yf, so ``I_z·ṙ = L·F_yf − b·m·a_y``. F_yf comes
+  from the single-track model's slip angle; a_y is the IMU's, divided by ``ay_sensor_gain``
+  (1 + g·roll gradient: the sprung-mass IMU also reads g·sin φ in a steady turn). The integrated r
+  is never fed back, so the integration error sums up, as in the seed.
+- :class:`QuarterCarLoadModel` — the front-left tyre load (N) from a linear quarter car excited by
+  the road height under the tyre (seed 003's low-accuracy model): no tyre damping, no lift-off,
+  semi-implicit Euler with one step per sample (its phase error at the ≈ 13 Hz wheel-hop mode at
+  100 Hz is part of the model's low accuracy).
+
+Units: SI throughout (kg, m, s, N, rad). Re-initialisation: :meth:`VehiclePhysics.reset` puts the
+single-track model into its steady state for the current δ and v and the yaw integrator at
+a_y/v (a steady turn's yaw rate), which is how the device app restarts after an input outage.
+
+Example::
+
+    physics = VehiclePhysics(VehicleConstants(**manifest_physics["vehicle"]), dt_s=0.01)
+    physics.reset(steer_rad=0.0, vx_mps=20.0, ay_mps2=0.0)
+    beta_rad, yaw_rate_rads = physics.step(steer_rad=0.01, vx_mps=20.0, ay_mps2=0.8)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping
+
+import numpy as np
+
+from edge.errors import EdgeValueError
+
+GRAVITY_MPS2 = 9.80665
+
+
+def _check_positive(obj: Any, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise EdgeValueError(f"{type(obj).__name__}.{name} must be a finite number > 0, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class VehicleConstants:
+    """What the single-track and yaw-moment models know of the vehicle: mass kg, yaw inertia kg·m²,
+    CG to front/rear axle m, axle cornering stiffness N/rad (both tyres of the axle), the lateral
+    IMU's gain in a steady turn (1 + g·roll gradient, dimensionless) and the speed below which the
+    linear tyre model is not used (m/s)."""
+
+    mass_kg: float
+    yaw_inertia_kgm2: float
+    cg_to_front_m: float
+    cg_to_rear_m: float
+    cornering_front_n_per_rad: float
+    cornering_rear_n_per_rad: float
+    ay_sensor_gain: float = 1.0
+    min_speed_mps: float = 3.0
+
+    def __post_init__(self) -> None:
+        _check_positive(self, *(f.name for f in dataclasses.fields(self)))
+
+    @property
+    def wheelbase_m(self) -> float:
+        return self.cg_to_front_m + self.cg_to_rear_m
+
+    @property
+    def understeer_gradient_rad_per_mps2(self) -> float:
+        """K = (m/L)·(b/C_f − a/C_r): δ = L/R + K·a_y in a steady turn."""
+        return self.mass_kg / self.wheelbase_m * (self.cg_to_rear_m / self.cornering_front_n_per_rad
+                                                  - self.cg_to_front_m / self.cornering_rear_n_per_rad)
+
+    def steady_state(self, steer_rad: float, vx_mps: float) -> tuple[float, float]:
+        """(β rad, r rad/s) of the linear single-track model in a steady turn at δ, v::
+
+            r = v·δ / (L + K·v²)        β = δ·(b − a·m·v²/(C_r·L)) / (L + K·v²)
+        """
+        v = float(vx_mps)
+        L, a, b = self.wheelbase_m, self.cg_to_front_m, self.cg_to_rear_m
+        denom = L + self.understeer_gradient_rad_per_mps2 * v * v
+        if denom <= 0:  # beyond the critical speed of an oversteering vehicle: no steady state
+            raise EdgeValueError(f"no steady turn at {v:.1f} m/s: the vehicle is past its critical speed")
+        return (steer_rad * (b - a * self.mass_kg * v * v / (self.cornering_rear_n_per_rad * L)) / denom,
+                v * steer_rad / denom)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "VehicleConstants":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise EdgeValueError(f"VehicleConstants: unknown keys {unknown}; expected some of {sorted(known)}")
+        return cls(**{k: float(v) for k, v in data.items()})
+
+    def to_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class QuarterCarConstants:
+    """The quarter car the tyre-load model assumes: sprung and unsprung mass kg, spring N/m, damper
+    N·s/m, tyre vertical stiffness N/m (no tyre damping)."""
+
+    sprung_mass_kg: float
+    unsprung_mass_kg: float
+    spring_n_per_m: float
+    damper_n_s_per_m: float
+    tyre_n_per_m: float
+
+    def __post_init__(self) -> None:
+        _check_positive(self, *(f.name for f in dataclasses.fields(self)))
+
+    @property
+    def static_load_n(self) -> float:
+        return (self.sprung_mass_kg + self.unsprung_mass_kg) * GRAVITY_MPS2
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "QuarterCarConstants":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise EdgeValueError(f"QuarterCarConstants: unknown keys {unknown}; expected some of {sorted(known)}")
+        return cls(**{k: float(v) for k, v in data.items()})
+
+    def to_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+def _check_dt(dt_s: float) -> float:
+    dt = float(dt_s)
+    if not (math.isfinite(dt) and dt > 0):
+        raise EdgeValueError(f"dt_s must be a finite step > 0 s, got {dt_s!r}")
+    return dt
+
+
+class SingleTrackModel:
+    """Linear single-track model: β (rad), r (rad/s); see the module docstring. Scalar, one vehicle."""
+
+    def __init__(self, constants: VehicleConstants, dt_s: float):
+        self.c = constants
+        self.dt_s = _check_dt(dt_s)
+        self.beta_rad = 0.0
+        self.yaw_rate_rads = 0.0
+
+    def reset(self, steer_rad: float = 0.0, vx_mps: float = 0.0) -> None:
+        """Start in the steady state for δ, v (the kinematic state below ``min_speed_mps``)."""
+        if vx_mps < self.c.min_speed_mps:
+            self.beta_rad, self.yaw_rate_rads = self._kinematic(steer_rad, vx_mps)
+        else:
+            self.beta_rad, self.yaw_rate_rads = self.c.steady_state(steer_rad, vx_mps)
+
+    def _kinematic(self, steer_rad: float, vx_mps: float) -> tuple[float, float]:
+        c = self.c
+        return steer_rad * c.cg_to_rear_m / c.wheelbase_m, vx_mps * steer_rad / c.wheelbase_m
+
+    def _derivative(self, beta: float, r: float, steer: float, v: float) -> tuple[float, float]:
+        c = self.c
+        a, b = c.cg_to_front_m, c.cg_to_rear_m
+        fyf = c.cornering_front_n_per_rad * (steer - beta - a * r / v)
+        fyr = c.cornering_rear_n_per_rad * (-beta + b * r / v)
+        return (fyf + fyr) / (c.mass_kg * v) - r, (a * fyf - b * fyr) / c.yaw_inertia_kgm2
+
+    def front_force_n(self, steer_rad: float, vx_mps: float) -> float:
+        """The front axle's lateral force (N) of the current state: C_f·α_f."""
+        c = self.c
+        v = max(float(vx_mps), c.min_speed_mps)
+        return c.cornering_front_n_per_rad * (steer_rad - self.beta_rad - c.cg_to_front_m * self.yaw_rate_rads / v)
+
+    def step(self, steer_rad: float, vx_mps: float) -> tuple[float, float]:
+        """Advance one ``dt_s`` with δ (rad) and v_x (m/s) held; returns (β, r)."""
+        if vx_mps < self.c.min_speed_mps:
+            self.beta_rad, self.yaw_rate_rads = self._kinematic(steer_rad, vx_mps)
+            return self.beta_rad, self.yaw_rate_rads
+        h, b0, r0 = self.dt_s, self.beta_rad, self.yaw_rate_rads
+        k1 = self._derivative(b0, r0, steer_rad, vx_mps)
+        k2 = self._derivative(b0 + 0.5 * h * k1[0], r0 + 0.5 * h * k1[1], steer_rad, vx_mps)
+        k3 = self._derivative(b0 + 0.5 * h * k2[0], r0 + 0.5 * h * k2[1], steer_rad, vx_mps)
+        k4 = self._derivative(b0 + h * k3[0], r0 + h * k3[1], steer_rad, vx_mps)
+        self.beta_rad = b0 + h / 6.0 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        self.yaw_rate_rads = r0 + h / 6.0 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        return self.beta_rad, self.yaw_rate_rads
+
+
+class YawMomentModel:
+    """Yaw rate (rad/s) from the integrated yaw-moment balance ``I_z·ṙ = L·F_yf − b·m·a_y/gain``
+    (forward Euler, never corrected by a measured yaw rate); see the module docstring."""
+
+    def __init__(self, constants: VehicleConstants, dt_s: float):
+        self.c = constants
+        self.dt_s = _check_dt(dt_s)
+        self.yaw_rate_rads = 0.0
+
+    def reset(self, yaw_rate_rads: float = 0.0) -> None:
+        self.yaw_rate_rads = float(yaw_rate_rads)
+
+    def yaw_acceleration_radps2(self, front_force_n: float, ay_mps2: float) -> float:
+        c = self.c
+        return (c.wheelbase_m * front_force_n - c.cg_to_rear_m * c.mass_kg * ay_mps2 / c.ay_sensor_gain) / c.yaw_inertia_kgm2
+
+    def step(self, front_force_n: float, ay_mps2: float, vx_mps: float, steer_rad: float) -> float:
+        """Integrate one step; below ``min_speed_mps`` follow the kinematic r = v·δ/L instead."""
+        c = self.c
+        if vx_mps < c.min_speed_mps:
+            self.yaw_rate_rads = vx_mps * steer_rad / c.wheelbase_m
+        else:
+            self.yaw_rate_rads += self.dt_s * self.yaw_acceleration_radps2(front_force_n, ay_mps2)
+        return self.yaw_rate_rads
+
+
+class VehiclePhysics:
+    """The vehicle's physical stage: :class:`SingleTrackModel` (sideslip) and :class:`YawMomentModel`
+    (yaw rate), stepped together from δ (rad), v_x (m/s) and the IMU's a_y (m/s²)."""
+
+    def __init__(self, constants: VehicleConstants, dt_s: float):
+        self.constants = constants
+        self.single_track = SingleTrackModel(constants, dt_s)
+        self.yaw_moment = YawMomentModel(constants, dt_s)
+
+    def reset(self, steer_rad: float = 0.0, vx_mps: float = 0.0, ay_mps2: float = 0.0) -> None:
+        """Steady state for the current inputs: the single-track model's (β, r) for δ and v, the yaw
+        integrator at a_y/(gain·v) (a steady turn; kinematic below ``min_speed_mps``)."""
+        self.single_track.reset(steer_rad, vx_mps)
+        c = self.constants
+        if vx_mps < c.min_speed_mps:
+            self.yaw_moment.reset(vx_mps * steer_rad / c.wheelbase_m)
+        else:
+            self.yaw_moment.reset(ay_mps2 / c.ay_sensor_gain / vx_mps)
+
+    def step(self, steer_rad: float, vx_mps: float, ay_mps2: float) -> tuple[float, float]:
+        """One sample: returns (sideslip β_PM rad, yaw rate r_PM rad/s). The yaw-moment balance uses
+        the front force of the single-track state *before* this step (a causal, explicit step)."""
+        front = self.single_track.front_force_n(steer_rad, vx_mps)
+        r = self.yaw_moment.step(front, ay_mps2, vx_mps, steer_rad)
+        beta, _ = self.single_track.step(steer_rad, vx_mps)
+        return beta, r
+
+
+class QuarterCarLoadModel:
+    """Front-left tyre load (N) from a linear quarter car on the road height z_r (m) under the tyre;
+    states from static equilibrium, up positive. See the module docstring."""
+
+    def __init__(self, constants: QuarterCarConstants, dt_s: float):
+        self.c = constants
+        self.dt_s = _check_dt(dt_s)
+        self.reset()
+
+    def reset(self, road_height_m: float = 0.0) -> None:
+        """At rest on a road at ``road_height_m`` (static equilibrium shifted by the road)."""
+        z = float(road_height_m)
+        self._z_s = self._z_u = z
+        self._v_s = self._v_u = 0.0
+        self._road = z
+
+    def load_n(self) -> float:
+        return self.c.static_load_n + self.c.tyre_n_per_m * (self._road - self._z_u)
+
+    def step(self, road_height_m: float) -> float:
+        """Advance one ``dt_s`` with the road at ``road_height_m``; returns the tyre load F_z (N)."""
+        c, h = self.c, self.dt_s
+        self._road = float(road_height_m)
+        suspension = c.spring_n_per_m * (self._z_s - self._z_u) + c.damper_n_s_per_m * (self._v_s - self._v_u)
+        tyre = c.tyre_n_per_m * (self._road - self._z_u)
+        # semi-implicit Euler: velocities first, positions from the new velocities (stable at 100 Hz)
+        self._v_s += h * (-suspension / c.sprung_mass_kg)
+        self._v_u += h * ((suspension + tyre) / c.unsprung_mass_kg)
+        self._z_s += h * self._v_s
+        self._z_u += h * self._v_u
+        return self.load_n()
+
+
+# -- batch helpers for the dataset builder (same code, looped per run) -------------------------------
+
+def _runs(run: np.ndarray) -> list[np.ndarray]:
+    run = np.asarray(run)
+    starts = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
+    ends = np.r_[starts[1:], len(run)]
+    return [np.arange(s, e) for s, e in zip(starts, ends)]
+
+
+def vehicle_physics_over_runs(constants: VehicleConstants, dt_s: float, run: np.ndarray, steer_rad: np.ndarray,
+                              vx_mps: np.ndarray, ay_mps2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(β_PM, r_PM) for rows grouped by ``run`` (contiguous), each run started from rest in its own
+    first sample's steady state, stepped sample by sample exactly as the device does."""
+    beta = np.empty(len(run))
+    yaw = np.empty(len(run))
+    for rows in _runs(run):
+        physics = VehiclePhysics(constants, dt_s)
+        i0 = rows[0]
+        physics.reset(float(steer_rad[i0]), float(vx_mps[i0]), float(ay_mps2[i0]))
+        for i in rows:
+            beta[i], yaw[i] = physics.step(float(steer_rad[i]), float(vx_mps[i]), float(ay_mps2[i]))
+    return beta, yaw
+
+
+def quarter_car_over_runs(constants: QuarterCarConstants, dt_s: float, run: np.ndarray,
+                          road_height_m: np.ndarray) -> np.ndarray:
+    """Tyre load F_z,PM (N) for rows grouped by ``run``, each run from rest on its first road height."""
+    out = np.empty(len(run))
+    for rows in _runs(run):
+        model = QuarterCarLoadModel(constants, dt_s)
+        model.reset(float(road_height_m[rows[0]]))
+        for i in rows:
+            out[i] = model.step(float(road_height_m[i]))
+    return out

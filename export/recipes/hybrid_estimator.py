@@ -1,0 +1,580 @@
+"""Recipe: seed 003's cascaded hybrid estimator (physical model → LSTM), simulated data to bundles.
+
+``python -m export.recipes.hybrid_estimator --out models/hybrid_estimator.edgebundle``
+(the vehicle task: sideslip + yaw rate) and
+``python -m export.recipes.hybrid_estimator --task tyre_load --out models/hybrid_tyre_load.edgebundle``.
+
+1. **Data** — the vehicle task drives the :data:`~hil_sim.plants.vehicle.VAN` plant through seed
+   003's Table 3 grid at 100 Hz: slaloms with 18 m (20–60 km/h) and 36 m (20–100 km/h) cone spacing
+   and a short "ADAC-like" double lane change (20–100 km/h; the seed used the ADAC course, whose
+   dimensions it does not give: we shorten the ISO sections, see :data:`ADAC_LIKE_LENGTHS_M`),
+   unstable runs dropped. The tyre-load task runs the quarter car
+   (:mod:`hil_sim.scenarios.bumps`) over the seed's grid (5–11 km/h × 0–8 cm, three equal bumps).
+   Sensor noise is added to the measured signals; the **physical models of**
+   :mod:`edge.apps.hybrid_physics` — the device's own code — then run causally over the noisy
+   signals of each run, and their outputs join the sensor signals as the LSTM's inputs. Targets are
+   the plants' truth. 30 % of the *runs* are held out for model selection (seed: 70:30).
+2. **Model** — :func:`export.models.recurrent.hybrid_lstm`: two LSTM layers with dropout, FC → ReLU
+   → FC, over a window of :attr:`RecipeConfig.window` samples; it outputs the estimate itself (not a
+   residual), as in the seed. Window and width are far below the seed's optimised 137–184 steps
+   and 83–124 units: the unrolled export form has one set of gate matmuls per step and layer, and
+   onnx2tf's conversion time grows with that op count (a 50-step, 2×96 LSTM took ≈ 6 min to
+   export); 20 steps (0.2 s) × 2×32 units converts in about a minute, and at 100 Hz 0.2 s spans the
+   van's yaw and roll transients (time constants ≈ 0.1–0.3 s) and several wheel-hop periods.
+3. **Export** — :func:`export.export_bundle` with the unrolled export form (FP32 ONNX, INT8 ONNX,
+   FP32 and full-INT8 TFLite, parity gates through the device runtime). The physical constants the
+   device models need are stored in the manifest under ``training.physics``.
+4. **Metrics** — held-out runs never in the grid (vehicle: seed 003's test, the ISO 3888-1 double
+   lane change at 90 km/h, and a 36 m slalom at 70 km/h; tyre load: the seed's test track, 6 km/h
+   over 1 / 7 / 5 cm bumps), simulated afresh with their own noise draw: RMSE of the physical model
+   alone and of the hybrid (torch and every artifact), on the same samples (those with a full
+   window), with and without sensor noise. Units: rad, rad/s and kN (the seed states none).
+
+Example::
+
+    result = build(RecipeConfig(), "models/hybrid_estimator.edgebundle")
+    print(results_table(result.manifest))
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from edge.apps.hybrid_physics import (
+    QuarterCarConstants,
+    VehicleConstants,
+    quarter_car_over_runs,
+    vehicle_physics_over_runs,
+)
+from edge.errors import EdgeValueError
+
+RATE_HZ = 100.0
+
+#: Vehicle task. Inputs per step: the physical models' outputs, then the sensor signals (CAN mapping
+#: names). The gyro's yaw rate is *not* an input: the yaw-rate estimate is a virtual sensor.
+VEHICLE_SENSORS = ("ax_mps2", "ay_mps2", "roll_rate_rads", "road_wheel_angle_rad", "vx_mps")
+VEHICLE_FEATURES = ("sideslip_pm_rad", "yaw_rate_pm_rads", *VEHICLE_SENSORS)
+VEHICLE_UNITS = ("rad", "rad/s", "m/s^2", "m/s^2", "rad/s", "rad", "m/s")
+VEHICLE_OUTPUTS = ("sideslip_rad", "yaw_rate_rads")
+VEHICLE_TARGETS = ("true_sideslip_rad", "true_yaw_rate_rads")
+
+#: Tyre-load task (front-left corner of the quarter car).
+TYRE_SENSORS = ("body_accel_mps2", "suspension_deflection_m", "suspension_velocity_mps", "road_height_m", "speed_mps")
+TYRE_FEATURES = ("tyre_load_pm_n", *TYRE_SENSORS)
+TYRE_UNITS = ("N", "m/s^2", "m", "m/s", "m", "m/s")
+TYRE_OUTPUTS = ("tyre_load_n",)
+TYRE_TARGETS = ("true_tyre_load_n",)
+
+#: Noise on the quarter car's measured signals (our assumptions: an automotive accelerometer, a
+#: ride-height sensor, its derivative, a road-preview height, wheel-speed-derived speed).
+TYRE_NOISE = {"body_accel_mps2": 0.05, "suspension_deflection_m": 0.0005, "suspension_velocity_mps": 0.005,
+              "road_height_m": 0.0005, "speed_mps": 0.03}
+
+#: Seed 003's Table 11 (the seed gives no units; presumably rad, rad/s and a normalised or kN load).
+SEED_FIGURES = {"sideslip": {"physics": 0.0004, "hybrid": 0.0023},
+                "yaw_rate": {"physics": 0.0657, "hybrid": 0.0041, "physics_note": "after a static-offset correction"},
+                "tyre_load": {"physics": 0.0389, "hybrid": 0.0174}}
+
+#: Section lengths (entry, change, side lane, change back, exit) of the training double lane change:
+#: shorter and sharper than ISO 3888-1's (15, 30, 25, 25, 30 m), like the ADAC course.
+ADAC_LIKE_LENGTHS_M = (12.0, 13.5, 11.0, 12.5, 12.0)
+
+
+@dataclasses.dataclass
+class RecipeConfig:
+    """Everything that decides a bundle. ``task`` is ``"vehicle"`` or ``"tyre_load"``."""
+
+    task: str = "vehicle"
+    window: int = 20
+    hidden: int = 32
+    fc: int = 16
+    dropout_p: float = 0.2
+    epochs: int = 30
+    batch_size: int = 128
+    lr: float = 3e-3
+    weight_decay: float = 1e-6       # the seed's L2 regularisation (≈ 1.3–1.8e-6)
+    grad_clip: float = 2.0           # the seed's gradient threshold (≈ 1.7–4.4)
+    train_stride: int = 1            # use every n-th window for training
+    val_fraction: float = 0.3
+    noise_seed: int = 1
+    eval_noise_seed: int = 2
+    split_seed: int = 0
+    torch_seed: int = 0
+    threads: int = 1
+    calibration_samples: int = 600
+    parity_samples: int = 300
+    int8_rmse_rel: float = 0.15
+    int8_max_abs_rel: float = 1.0
+    grid: dict[str, Any] | None = None   # None: the seed's grid; see DEFAULT_VEHICLE_GRID / tiny()
+    version: str = "1.0.0"
+
+    @classmethod
+    def tiny(cls, task: str = "vehicle") -> "RecipeConfig":
+        """For tests: two or three runs, a short window, a few epochs."""
+        grid = ({"slalom18_kmh": (40,), "slalom36_kmh": (60,), "dlc_kmh": ()} if task == "vehicle"
+                else {"speeds_kmh": (7.0, 11.0), "heights_m": (0.04, 0.08)})
+        return cls(task=task, window=8, hidden=8, fc=8, epochs=2, calibration_samples=64, parity_samples=32,
+                   grid=grid, train_stride=4, version="0.0.1-tiny")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+DEFAULT_VEHICLE_GRID = {"slalom18_kmh": (20, 40, 60), "slalom36_kmh": (20, 40, 60, 80, 100),
+                        "dlc_kmh": (20, 40, 60, 80, 100)}
+
+
+def task_layout(task: str) -> dict[str, Any]:
+    if task == "vehicle":
+        return {"features": VEHICLE_FEATURES, "units": VEHICLE_UNITS, "outputs": VEHICLE_OUTPUTS,
+                "targets": VEHICLE_TARGETS, "output_units": ("rad", "rad/s"), "physics_columns": (0, 1),
+                "short": ("sideslip", "yaw_rate"), "report_scale": (1.0, 1.0), "report_units": ("rad", "rad/s")}
+    if task == "tyre_load":
+        return {"features": TYRE_FEATURES, "units": TYRE_UNITS, "outputs": TYRE_OUTPUTS, "targets": TYRE_TARGETS,
+                "output_units": ("N",), "physics_columns": (0,), "short": ("tyre_load",), "report_scale": (1e-3,),
+                "report_units": ("kN",)}
+    raise EdgeValueError(f"task must be 'vehicle' or 'tyre_load', got {task!r}")
+
+
+def vehicle_constants(params: Any = None) -> VehicleConstants:
+    """What the device's single-track / yaw-moment models are told about a hil_sim vehicle: its
+    masses and geometry, its axles' linear cornering stiffness at static load (μ = 1) and the
+    lateral IMU's steady-turn gain 1 + g·(roll gradient)."""
+    from hil_sim.plants.vehicle import GRAVITY_MPS2, VAN
+
+    p = params if params is not None else VAN
+    cf, cr = p.cornering_stiffness_n_per_rad()
+    return VehicleConstants(mass_kg=p.mass_kg, yaw_inertia_kgm2=p.yaw_inertia_kgm2, cg_to_front_m=p.cg_to_front_m,
+                            cg_to_rear_m=p.cg_to_rear_m, cornering_front_n_per_rad=float(cf),
+                            cornering_rear_n_per_rad=float(cr),
+                            ay_sensor_gain=1.0 + GRAVITY_MPS2 * p.roll_gradient_rad_per_mps2())
+
+
+def quarter_car_constants(params: Any = None) -> QuarterCarConstants:
+    from hil_sim.plants.quarter_car import QuarterCarParams
+
+    p = params if params is not None else QuarterCarParams()
+    return QuarterCarConstants(p.sprung_mass_kg, p.unsprung_mass_kg, p.spring_n_per_m, p.damper_n_s_per_m, p.tyre_n_per_m)
+
+
+# --------------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------------
+
+
+def vehicle_manoeuvres(grid: Mapping[str, Any] | None = None) -> list[Any]:
+    from hil_sim.plants.vehicle import VAN
+    from hil_sim.scenarios.manoeuvres import double_lane_change, slalom
+
+    g = {**DEFAULT_VEHICLE_GRID, **(grid or {})}
+    out = []
+    if g["slalom18_kmh"]:
+        out.append(slalom(VAN, speeds_kmh=g["slalom18_kmh"], cone_spacing_m=18.0))
+    if g["slalom36_kmh"]:
+        out.append(slalom(VAN, speeds_kmh=g["slalom36_kmh"], cone_spacing_m=36.0))
+    if g["dlc_kmh"]:
+        out.append(double_lane_change(VAN, speeds_kmh=g["dlc_kmh"], mu=(1.0,), direction=("left",),
+                                      lengths_m=ADAC_LIKE_LENGTHS_M))
+    return out
+
+
+def vehicle_test_manoeuvres() -> dict[str, Any]:
+    """Held out: seed 003's test (ISO 3888-1 DLC at 90 km/h) and a 36 m slalom at 70 km/h."""
+    from hil_sim.plants.vehicle import VAN
+    from hil_sim.scenarios.manoeuvres import double_lane_change, slalom
+
+    return {"iso_dlc_90kmh": double_lane_change(VAN, speeds_kmh=(90,), mu=(1.0,), direction=("left",)),
+            "slalom36_70kmh": slalom(VAN, speeds_kmh=(70,), cone_spacing_m=36.0)}
+
+
+def vehicle_table(manoeuvres: Sequence[Any], noise_seed: int, stable_only: bool = True,
+                  noise: bool = True) -> dict[str, np.ndarray]:
+    """Simulate at 100 Hz (sensor noise on the inputs), run the device's physical models over each
+    run, return the columns the model needs plus ``run``/``t_s``."""
+    from hil_sim.scenarios.dataset import concatenate, run_manoeuvre
+
+    parts = [run_manoeuvre(m, RATE_HZ, noise="default" if noise else None, seed=noise_seed + 100 * i)
+             for i, m in enumerate(manoeuvres)]
+    data = concatenate(parts)
+    if stable_only:
+        keep = data["run_stable"].astype(bool)
+        data = {k: v[keep] for k, v in data.items()}
+    beta, yaw = vehicle_physics_over_runs(vehicle_constants(), 1 / RATE_HZ, data["run"], data["road_wheel_angle_rad"],
+                                          data["vx_mps"], data["ay_mps2"])
+    data["sideslip_pm_rad"], data["yaw_rate_pm_rads"] = beta, yaw
+    return data
+
+
+def tyre_table(speeds_kmh: Sequence[float], heights_m: Sequence[Sequence[float]], noise_seed: int,
+               noise: bool = True) -> dict[str, np.ndarray]:
+    from hil_sim.scenarios.bumps import run_bump_track
+
+    data = run_bump_track(speeds_kmh, heights_m, rate_hz=RATE_HZ)
+    data["speed_mps"] = data["cond_speed_kmh"] / 3.6
+    rng = np.random.default_rng(noise_seed)
+    if noise:
+        for name, std in TYRE_NOISE.items():
+            data[name] = data[name] + rng.normal(0.0, std, size=data[name].shape)
+    data["tyre_load_pm_n"] = quarter_car_over_runs(quarter_car_constants(), 1 / RATE_HZ, data["run"], data["road_height_m"])
+    return data
+
+
+def windows(data: Mapping[str, np.ndarray], features: Sequence[str], targets: Sequence[str], window: int,
+            stride: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x (N, window, F), y (N, T), row index of each window's last sample): every window of
+    ``window`` consecutive samples inside one run, ending at rows ``window − 1``, ``window − 1 + stride``…"""
+    x_all = np.stack([np.asarray(data[f], dtype=np.float64) for f in features], axis=1)
+    y_all = np.stack([np.asarray(data[t], dtype=np.float64) for t in targets], axis=1)
+    run = np.asarray(data["run"])
+    starts = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
+    ends = np.r_[starts[1:], len(run)]
+    last = np.concatenate([np.arange(s + window - 1, e, stride) for s, e in zip(starts, ends) if e - s >= window])
+    idx = last[:, None] - np.arange(window - 1, -1, -1)[None, :]
+    return x_all[idx], y_all[last], last
+
+
+@dataclasses.dataclass
+class Datasets:
+    x_train: np.ndarray
+    y_train: np.ndarray
+    x_val: np.ndarray
+    y_val: np.ndarray
+    evaluation: dict[str, dict[str, np.ndarray]]   # name -> x, y, x_clean, y_clean (windows)
+    info: dict[str, Any]
+
+
+def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
+    layout = task_layout(cfg.task)
+    t0 = time.perf_counter()
+    if cfg.task == "vehicle":
+        data = vehicle_table(vehicle_manoeuvres(cfg.grid), cfg.noise_seed)
+        evals = {}
+        for i, (name, m) in enumerate(vehicle_test_manoeuvres().items()):
+            evals[name] = (vehicle_table([m], cfg.eval_noise_seed + 1000 * i, stable_only=False),
+                           vehicle_table([m], 0, stable_only=False, noise=False))
+        source = "seed 003 Table 3 on hil_sim.plants.vehicle.VAN (slaloms 18/36 m, ADAC-like DLC), 100 Hz"
+    else:
+        from hil_sim.scenarios.bumps import seed_003_training_grid
+
+        if cfg.grid is None:
+            speeds, heights = seed_003_training_grid()
+        else:
+            speeds, heights = [], []
+            for v in cfg.grid["speeds_kmh"]:
+                for h in cfg.grid["heights_m"]:
+                    speeds.append(float(v))
+                    heights.append((h, h, h))
+        data = tyre_table(speeds, heights, cfg.noise_seed)
+        test = ([6.0], [(0.01, 0.07, 0.05)])
+        evals = {"bumps_6kmh_1_7_5cm": (tyre_table(*test, cfg.eval_noise_seed), tyre_table(*test, 0, noise=False))}
+        source = "seed 003 speed-bump grid on hil_sim.plants.quarter_car (5-11 km/h x 0-8 cm), 100 Hz"
+    runs = np.unique(data["run"])
+    rng = np.random.default_rng(cfg.split_seed)
+    n_val = max(1, int(round(cfg.val_fraction * len(runs))))
+    if n_val >= len(runs):
+        raise EdgeValueError(f"{len(runs)} runs cannot hold {n_val} out for validation; the grid is too small")
+    val_runs = np.sort(rng.choice(runs, n_val, replace=False))
+    x, y, last = windows(data, layout["features"], layout["targets"], cfg.window)
+    val = np.isin(data["run"][last], val_runs)
+    train_rows = np.flatnonzero(~val)[::cfg.train_stride]
+    evaluation = {}
+    for name, (noisy, clean) in evals.items():
+        xe, ye, le = windows(noisy, layout["features"], layout["targets"], cfg.window)
+        xc, yc, _ = windows(clean, layout["features"], layout["targets"], cfg.window)
+        evaluation[name] = {"x": xe, "y": ye, "x_clean": xc, "y_clean": yc, "t_s": noisy["t_s"][le]}
+        progress(f"[data] held out {name}: {len(ye)} windows")
+    digest = hashlib.sha256()
+    for a in (x, y):
+        digest.update(np.ascontiguousarray(a).tobytes())
+    info = {"source": source, "rate_hz": RATE_HZ, "runs": int(len(runs)), "samples": int(len(data["run"])),
+            "windows": int(len(x)), "window": cfg.window, "validation_runs": [int(r) for r in val_runs],
+            "train_windows": int(len(train_rows)), "validation_windows": int(val.sum()),
+            "features": list(layout["features"]), "targets": list(layout["targets"]),
+            "noise_std": "hil_sim.scenarios.dataset.DEFAULT_SENSOR_NOISE" if cfg.task == "vehicle" else TYRE_NOISE,
+            "sha256_inputs_targets": digest.hexdigest(), "simulation_seconds": round(time.perf_counter() - t0, 1)}
+    progress(f"[data] {len(runs)} runs, {len(x)} windows of {cfg.window} ({time.perf_counter() - t0:.0f} s)")
+    return Datasets(x[train_rows], y[train_rows], x[val], y[val], evaluation, info)
+
+
+# --------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Trained:
+    module: Any
+    norm_x: dict[str, Any]
+    norm_y: dict[str, Any]
+    history: dict[str, list[float]]
+    best_epoch: int
+    seconds: float
+
+
+def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = lambda _m: None) -> Trained:
+    """Adam on normalised windows, MSE, gradient clipping, cosine LR; the best validation epoch is kept."""
+    import torch
+
+    from export.models.recurrent import hybrid_lstm
+    from export.train import apply_normalisation, fit_normalisation
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.torch_seed)
+    rng = np.random.default_rng(cfg.torch_seed)
+    norm_x, norm_y = fit_normalisation(data.x_train), fit_normalisation(data.y_train)
+    xt = torch.from_numpy(apply_normalisation(data.x_train, norm_x))
+    yt = torch.from_numpy(apply_normalisation(data.y_train, norm_y))
+    xv = torch.from_numpy(apply_normalisation(data.x_val, norm_x))
+    yv = torch.from_numpy(apply_normalisation(data.y_val, norm_y))
+    module = hybrid_lstm(n_features=xt.shape[2], window=cfg.window, hidden=cfg.hidden, fc=cfg.fc,
+                         n_outputs=yt.shape[1], dropout_p=cfg.dropout_p)
+    opt = torch.optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, cfg.epochs))
+    loss_fn = torch.nn.MSELoss()
+    history: dict[str, list[float]] = {"loss": [], "val_loss": []}
+    best = (math.inf, -1, None)
+    t0 = time.perf_counter()
+    for epoch in range(cfg.epochs):
+        module.train()
+        order = torch.from_numpy(rng.permutation(len(xt)))
+        total = 0.0
+        for start in range(0, len(order), cfg.batch_size):
+            idx = order[start:start + cfg.batch_size]
+            opt.zero_grad()
+            loss = loss_fn(module(xt[idx]), yt[idx])
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        sched.step()
+        module.eval()
+        with torch.no_grad():
+            val_loss = float(loss_fn(module(xv), yv))
+        history["loss"].append(round(total / len(xt), 7))
+        history["val_loss"].append(round(val_loss, 7))
+        if val_loss < best[0]:
+            best = (val_loss, epoch, {k: v.detach().clone() for k, v in module.state_dict().items()})
+        if epoch % 5 == 4 or epoch == cfg.epochs - 1:
+            progress(f"[train] epoch {epoch + 1}/{cfg.epochs}: loss {total / len(xt):.5f}, validation {val_loss:.5f} "
+                     f"({time.perf_counter() - t0:.0f} s)")
+    module.load_state_dict(best[2])
+    module.eval()
+    return Trained(module, norm_x, norm_y, history, best[1], time.perf_counter() - t0)
+
+
+def torch_predict(trained: Trained, x: np.ndarray) -> np.ndarray:
+    import torch
+
+    from export.train import apply_normalisation
+
+    with torch.no_grad():
+        y = trained.module(torch.from_numpy(apply_normalisation(x, trained.norm_x))).numpy().astype(np.float64)
+    return y * np.asarray(trained.norm_y["std"]) + np.asarray(trained.norm_y["mean"])
+
+
+def run_runtime_model(model: Any, x: np.ndarray) -> np.ndarray:
+    """An ``edge.runtime`` model over windows one call at a time (the device's way)."""
+    out = np.empty((len(x), np.asarray(model(x[:1].astype(np.float32))).shape[-1]), np.float64)
+    for i in range(len(x)):
+        out[i] = np.asarray(model(x[i:i + 1].astype(np.float32)))[0]
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------------------
+
+
+def rmse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2)))
+
+
+def compare(task: str, x: np.ndarray, y: np.ndarray, hybrid: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """Per output: RMSE of the physical model (its value at each window's last step) and of each
+    hybrid prediction, in the report units; the yaw rate also offset-corrected, as the seed did."""
+    layout = task_layout(task)
+    out: dict[str, Any] = {}
+    for j, (short, col) in enumerate(zip(layout["short"], layout["physics_columns"])):
+        scale = layout["report_scale"][j]
+        physics = x[:, -1, col]
+        entry: dict[str, Any] = {"units": layout["report_units"][j], "physics": rmse(physics, y[:, j]) * scale}
+        if short == "yaw_rate":
+            err = physics - y[:, j]
+            entry["physics_offset_corrected"] = rmse(err - err.mean(), 0.0) * scale
+        for name, pred in hybrid.items():
+            entry[name] = rmse(pred[:, j], y[:, j]) * scale
+        entry["truth_std"] = float(np.std(y[:, j]) * scale)
+        out[short] = entry
+    return out
+
+
+def make_evaluator(cfg: RecipeConfig, trained: Trained, data: Datasets) -> Callable[[Mapping[str, Any]], dict[str, Any]]:
+    def evaluate(models: Mapping[str, Any]) -> dict[str, Any]:
+        per = {}
+        for name, e in data.evaluation.items():
+            preds = {"torch_fp32": torch_predict(trained, e["x"])}
+            for file, model in models.items():
+                preds[file] = run_runtime_model(model, e["x"])
+            clean = {"torch_fp32": torch_predict(trained, e["x_clean"])}
+            if "model_int8.tflite" in models:
+                clean["model_int8.tflite"] = run_runtime_model(models["model_int8.tflite"], e["x_clean"])
+            per[name] = {"windows": int(len(e["y"])), "with_sensor_noise": compare(cfg.task, e["x"], e["y"], preds),
+                         "noise_free": compare(cfg.task, e["x_clean"], e["y_clean"], clean)}
+        return {
+            "metrics": "RMSE against the plant's truth on held-out runs, physical model alone vs cascaded hybrid, "
+                       "same samples (each window's last step)",
+            "runs": per,
+            "validation_runs": compare(cfg.task, data.x_val, data.y_val, {"torch_fp32": torch_predict(trained, data.x_val)}),
+            "seed_figures": SEED_FIGURES,
+        }
+
+    return evaluate
+
+
+# --------------------------------------------------------------------------------------------------
+# Export
+# --------------------------------------------------------------------------------------------------
+
+
+def physics_record(task: str) -> dict[str, Any]:
+    if task == "vehicle":
+        return {"vehicle": vehicle_constants().to_dict(), "dt_s": 1 / RATE_HZ,
+                "models": "edge.apps.hybrid_physics.VehiclePhysics (single-track sideslip, yaw-moment balance)"}
+    return {"quarter_car": quarter_car_constants().to_dict(), "dt_s": 1 / RATE_HZ,
+            "models": "edge.apps.hybrid_physics.QuarterCarLoadModel"}
+
+
+def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, Any]:
+    layout = task_layout(cfg.task)
+    name = "hybrid_estimator" if cfg.task == "vehicle" else "hybrid_tyre_load"
+    what = "sideslip + yaw rate of the van" if cfg.task == "vehicle" else "front-left tyre load of a quarter car"
+    return {
+        "model": {"name": name, "version": cfg.version, "task": "regression",
+                  "description": f"cascaded hybrid estimator (seed 003), {what}: physical model -> LSTM "
+                                 f"2x{cfg.hidden} + dropout + FC {cfg.fc} + ReLU + FC, {cfg.window} steps at 100 Hz"},
+        "rate_hz": RATE_HZ,
+        "inputs": [{"name": "window", "shape": [1, cfg.window, len(layout["features"])], "layout": "NTC",
+                    "feature_names": list(layout["features"]), "units": list(layout["units"]),
+                    "normalisation": trained.norm_x}],
+        "outputs": [{"name": "estimate", "shape": [1, len(layout["outputs"])], "feature_names": list(layout["outputs"]),
+                     "units": list(layout["output_units"]), "normalisation": trained.norm_y}],
+        "training": {
+            "recipe": "export.recipes.hybrid_estimator",
+            "physics": physics_record(cfg.task),
+            "dataset": data.info,
+            "optimiser": {"name": "Adam", "lr": cfg.lr, "schedule": "cosine", "batch_size": cfg.batch_size,
+                          "epochs": cfg.epochs, "weight_decay": cfg.weight_decay, "grad_clip": cfg.grad_clip,
+                          "loss": "MSE on normalised outputs", "selected_epoch": trained.best_epoch + 1},
+            "history": trained.history,
+            "seconds": round(trained.seconds, 1),
+        },
+    }
+
+
+def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
+          command: str | None = None):
+    """Data → training → export → metrics; returns the :class:`export.ExportResult`."""
+    import torch  # noqa: F401  (fail early when the export extra is missing)
+    from safetensors.torch import save_file
+
+    from export import ExportOptions, Gates, export_bundle
+    from export.pipeline import _git_revision
+
+    t0 = time.perf_counter()
+    revision = _git_revision()
+    data = build_datasets(cfg, progress)
+    trained = train(cfg, data, progress)
+    rng = np.random.default_rng(cfg.split_seed + 1)
+    n = len(data.x_train)
+    pick = set(rng.choice(n, min(cfg.calibration_samples, n), replace=False).tolist())
+    flat_last = data.x_train[:, -1, :]
+    for a in (flat_last, data.y_train):  # INT8 clips outside the calibration range: keep the extremes in it
+        pick |= set(np.argmin(a, axis=0).tolist()) | set(np.argmax(a, axis=0).tolist())
+    calib = data.x_train[np.sort(np.fromiter(pick, dtype=int))].astype(np.float32)
+    parity = data.x_val[np.sort(rng.choice(len(data.x_val), min(cfg.parity_samples, len(data.x_val)), replace=False))]
+    options = ExportOptions(max_calibration_samples=len(calib), min_calibration_samples=min(32, len(calib)),
+                            min_eval_samples=min(16, len(parity)),
+                            gates=Gates(int8_rmse_rel=cfg.int8_rmse_rel, int8_max_abs_rel=cfg.int8_max_abs_rel))
+    provenance = {
+        "command": command or f"python -m export.recipes.hybrid_estimator --task {cfg.task} --out {out}",
+        "recipe": {"module": "export.recipes.hybrid_estimator", "config": cfg.to_dict()},
+        "seeds": {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
+                  "torch": cfg.torch_seed},
+        "dataset_sha256": data.info["sha256_inputs_targets"],
+        "git_revision": revision,
+    }
+    with tempfile.TemporaryDirectory(prefix="hybrid-") as tmp:
+        weights = Path(tmp) / "hybrid.safetensors"
+        save_file({k: v.contiguous() for k, v in trained.module.state_dict().items()}, str(weights))
+        result = export_bundle(trained.module, spec_dict(cfg, trained, data), {"window": calib}, out, weights=weights,
+                               evaluation={"window": parity.astype(np.float32)}, options=options, progress=progress,
+                               provenance=provenance, evaluate=make_evaluator(cfg, trained, data))
+    progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
+    return result
+
+
+def results_table(manifest: Mapping[str, Any]) -> str:
+    """Markdown: physics-only vs hybrid RMSE per held-out run and output, FP32 and INT8, and the seed's."""
+    ev = manifest["training"]["evaluation"]
+    rows = ["| held-out run | inputs | quantity | physics | hybrid FP32 (ONNX) | hybrid INT8 (TFLite) | truth std |",
+            "|---|---|---|---:|---:|---:|---:|"]
+    for name, r in ev["runs"].items():
+        for inputs, key in (("noisy", "with_sensor_noise"), ("noise-free", "noise_free")):
+            for q, m in r[key].items():
+                fp32 = m.get("model.onnx", m.get("torch_fp32"))
+                int8 = m.get("model_int8.tflite")
+                phys = f"{m['physics']:.4f}"
+                if "physics_offset_corrected" in m:
+                    phys += f" ({m['physics_offset_corrected']:.4f} offset-corr.)"
+                rows.append(f"| {name} | {inputs} | {q} [{m['units']}] | {phys} | {fp32:.4f} | "
+                            f"{'-' if int8 is None else f'{int8:.4f}'} | {m['truth_std']:.4f} |")
+    for q, s in SEED_FIGURES.items():
+        if any(q in r["with_sensor_noise"] for r in ev["runs"].values()):
+            rows.append(f"| seed 003 Table 11 | CarMaker | {q} | {s['physics']} | {s['hybrid']} | | |")
+    return "\n".join(rows)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m export.recipes.hybrid_estimator", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="vehicle", choices=("vehicle", "tyre_load"))
+    parser.add_argument("--out", default=None, help="bundle to write (default models/hybrid_estimator.edgebundle "
+                                                    "or models/hybrid_tyre_load.edgebundle)")
+    parser.add_argument("--tiny", action="store_true", help="a tiny grid and model (tests, smoke runs)")
+    parser.add_argument("--epochs", type=int)
+    parser.add_argument("--table", metavar="BUNDLE", help="print the results table of an existing bundle and exit")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    if args.table:
+        from edge.bundle import read_bundle
+
+        print(results_table(read_bundle(args.table).manifest.raw))
+        return 0
+    out = args.out or ("models/hybrid_estimator.edgebundle" if args.task == "vehicle" else "models/hybrid_tyre_load.edgebundle")
+    cfg = RecipeConfig.tiny(args.task) if args.tiny else RecipeConfig(task=args.task)
+    if args.task == "tyre_load" and not args.tiny:
+        cfg.epochs, cfg.train_stride = 15, 2
+    if args.epochs is not None:
+        cfg.epochs = args.epochs
+    say = (lambda _m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    parts = ["python", "-m", "export.recipes.hybrid_estimator", "--task", args.task, "--out", str(out)]
+    parts += ["--tiny"] if args.tiny else []
+    parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
+    result = build(cfg, out, progress=say, command=shlex.join(parts))
+    print(results_table(result.manifest))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
