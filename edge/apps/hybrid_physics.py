@@ -21,9 +21,14 @@ trained on exactly what the device computes.
   (1 + g·roll gradient: the sprung-mass IMU also reads g·sin φ in a steady turn). The integrated r
   is never fed back, so the integration error sums up, as in the seed.
 - :class:`QuarterCarLoadModel` — the front-left tyre load (N) from a linear quarter car excited by
-  the road height under the tyre (seed 003's low-accuracy model): no tyre damping, no lift-off,
-  semi-implicit Euler with one step per sample (its phase error at the ≈ 13 Hz wheel-hop mode at
-  100 Hz is part of the model's low accuracy).
+  the *measured* road height under the tyre (seed 003's low-accuracy model): no tyre damping, no
+  lift-off, RK4 in 4 sub-steps per sample with the road interpolated linearly between the last two
+  samples. Its load F_z = F_static + k_t·(z_r − z_u) passes the road-height sensor's noise straight
+  through, multiplied by the tyre stiffness (0.5 mm → 125 N at 250 kN/m), and it cannot lift off.
+  (Against the HIL's quarter car, which has the same linear structure, it is exact on noise-free
+  input until the wheel lifts, which no bump of seed 003's grid does: in this simulation the truth
+  is a quarter car too, unlike seed 003's full vehicle whose rear wheel the quarter car could not
+  see. Here its error is the road-height sensor's noise.)
 
 Units: SI throughout (kg, m, s, N, rad). Re-initialisation: :meth:`VehiclePhysics.reset` puts the
 single-track model into its steady state for the current δ and v and the yaw integrator at
@@ -253,9 +258,12 @@ class QuarterCarLoadModel:
     """Front-left tyre load (N) from a linear quarter car on the road height z_r (m) under the tyre;
     states from static equilibrium, up positive. See the module docstring."""
 
-    def __init__(self, constants: QuarterCarConstants, dt_s: float):
+    def __init__(self, constants: QuarterCarConstants, dt_s: float, substeps: int = 4):
         self.c = constants
         self.dt_s = _check_dt(dt_s)
+        if int(substeps) < 1:
+            raise EdgeValueError(f"substeps must be >= 1, got {substeps!r}")
+        self.substeps = int(substeps)  # RK4 sub-steps per sample: 2.5 ms resolves the ≈ 13 Hz wheel hop
         self.reset()
 
     def reset(self, road_height_m: float = 0.0) -> None:
@@ -268,17 +276,31 @@ class QuarterCarLoadModel:
     def load_n(self) -> float:
         return self.c.static_load_n + self.c.tyre_n_per_m * (self._road - self._z_u)
 
+    def _derivative(self, y: tuple[float, float, float, float], road: float) -> tuple[float, float, float, float]:
+        c = self.c
+        z_s, z_u, v_s, v_u = y
+        suspension = c.spring_n_per_m * (z_s - z_u) + c.damper_n_s_per_m * (v_s - v_u)
+        tyre = c.tyre_n_per_m * (road - z_u)
+        return v_s, v_u, -suspension / c.sprung_mass_kg, (suspension + tyre) / c.unsprung_mass_kg
+
     def step(self, road_height_m: float) -> float:
-        """Advance one ``dt_s`` with the road at ``road_height_m``; returns the tyre load F_z (N)."""
-        c, h = self.c, self.dt_s
-        self._road = float(road_height_m)
-        suspension = c.spring_n_per_m * (self._z_s - self._z_u) + c.damper_n_s_per_m * (self._v_s - self._v_u)
-        tyre = c.tyre_n_per_m * (self._road - self._z_u)
-        # semi-implicit Euler: velocities first, positions from the new velocities (stable at 100 Hz)
-        self._v_s += h * (-suspension / c.sprung_mass_kg)
-        self._v_u += h * ((suspension + tyre) / c.unsprung_mass_kg)
-        self._z_s += h * self._v_s
-        self._z_u += h * self._v_u
+        """Advance one ``dt_s`` with the road going linearly from the last sample to ``road_height_m``
+        (causal: both ends are known now); returns the tyre load F_z (N)."""
+        start, target = self._road, float(road_height_m)
+        n = self.substeps
+        h = self.dt_s / n
+        y = (self._z_s, self._z_u, self._v_s, self._v_u)
+        for i in range(n):
+            r0 = start + (target - start) * (i / n)
+            r1 = start + (target - start) * ((i + 1) / n)
+            rm = 0.5 * (r0 + r1)
+            k1 = self._derivative(y, r0)
+            k2 = self._derivative(tuple(a + 0.5 * h * b for a, b in zip(y, k1)), rm)
+            k3 = self._derivative(tuple(a + 0.5 * h * b for a, b in zip(y, k2)), rm)
+            k4 = self._derivative(tuple(a + h * b for a, b in zip(y, k3)), r1)
+            y = tuple(a + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+        self._z_s, self._z_u, self._v_s, self._v_u = y
+        self._road = target
         return self.load_n()
 
 

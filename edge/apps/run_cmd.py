@@ -20,6 +20,7 @@ import importlib
 APPS: dict[str, tuple[str, str]] = {
     "balancer": ("edge.apps.balancer_cmd", "the camera-balanced two-wheeled robot (S5): CNN angle -> cascade PID -> L298N"),
     "van": ("edge.apps.van_estimator", "the van's roll + sideslip estimator (S1) on CAN at 50 Hz"),
+    "hybrid": ("edge.apps.hybrid_estimator", "the cascaded hybrid sideslip + yaw-rate estimator (S4): physics -> LSTM on CAN at 100 Hz"),
 }
 
 

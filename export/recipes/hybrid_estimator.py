@@ -6,9 +6,8 @@
 
 1. **Data** — the vehicle task drives the :data:`~hil_sim.plants.vehicle.VAN` plant through seed
    003's Table 3 grid at 100 Hz: slaloms with 18 m (20–60 km/h) and 36 m (20–100 km/h) cone spacing
-   and a short "ADAC-like" double lane change (20–100 km/h; the seed used the ADAC course, whose
-   dimensions it does not give: we shorten the ISO sections, see :data:`ADAC_LIKE_LENGTHS_M`),
-   unstable runs dropped. The tyre-load task runs the quarter car
+   and an ADAC-like double lane change (20–100 km/h; :mod:`hil_sim.scenarios.hybrid`), unstable
+   runs dropped. The tyre-load task runs the quarter car
    (:mod:`hil_sim.scenarios.bumps`) over the seed's grid (5–11 km/h × 0–8 cm, three equal bumps).
    Sensor noise is added to the measured signals; the **physical models of**
    :mod:`edge.apps.hybrid_physics` — the device's own code — then run causally over the noisy
@@ -87,11 +86,6 @@ SEED_FIGURES = {"sideslip": {"physics": 0.0004, "hybrid": 0.0023},
                 "yaw_rate": {"physics": 0.0657, "hybrid": 0.0041, "physics_note": "after a static-offset correction"},
                 "tyre_load": {"physics": 0.0389, "hybrid": 0.0174}}
 
-#: Section lengths (entry, change, side lane, change back, exit) of the training double lane change:
-#: shorter and sharper than ISO 3888-1's (15, 30, 25, 25, 30 m), like the ADAC course.
-ADAC_LIKE_LENGTHS_M = (12.0, 13.5, 11.0, 12.5, 12.0)
-
-
 @dataclasses.dataclass
 class RecipeConfig:
     """Everything that decides a bundle. ``task`` is ``"vehicle"`` or ``"tyre_load"``."""
@@ -117,7 +111,7 @@ class RecipeConfig:
     parity_samples: int = 300
     int8_rmse_rel: float = 0.15
     int8_max_abs_rel: float = 1.0
-    grid: dict[str, Any] | None = None   # None: the seed's grid; see DEFAULT_VEHICLE_GRID / tiny()
+    grid: dict[str, Any] | None = None   # None: the seed's grid (hil_sim.scenarios.hybrid.TABLE3, bumps)
     version: str = "1.0.0"
 
     @classmethod
@@ -130,10 +124,6 @@ class RecipeConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
-
-
-DEFAULT_VEHICLE_GRID = {"slalom18_kmh": (20, 40, 60), "slalom36_kmh": (20, 40, 60, 80, 100),
-                        "dlc_kmh": (20, 40, 60, 80, 100)}
 
 
 def task_layout(task: str) -> dict[str, Any]:
@@ -172,31 +162,6 @@ def quarter_car_constants(params: Any = None) -> QuarterCarConstants:
 # --------------------------------------------------------------------------------------------------
 # Data
 # --------------------------------------------------------------------------------------------------
-
-
-def vehicle_manoeuvres(grid: Mapping[str, Any] | None = None) -> list[Any]:
-    from hil_sim.plants.vehicle import VAN
-    from hil_sim.scenarios.manoeuvres import double_lane_change, slalom
-
-    g = {**DEFAULT_VEHICLE_GRID, **(grid or {})}
-    out = []
-    if g["slalom18_kmh"]:
-        out.append(slalom(VAN, speeds_kmh=g["slalom18_kmh"], cone_spacing_m=18.0))
-    if g["slalom36_kmh"]:
-        out.append(slalom(VAN, speeds_kmh=g["slalom36_kmh"], cone_spacing_m=36.0))
-    if g["dlc_kmh"]:
-        out.append(double_lane_change(VAN, speeds_kmh=g["dlc_kmh"], mu=(1.0,), direction=("left",),
-                                      lengths_m=ADAC_LIKE_LENGTHS_M))
-    return out
-
-
-def vehicle_test_manoeuvres() -> dict[str, Any]:
-    """Held out: seed 003's test (ISO 3888-1 DLC at 90 km/h) and a 36 m slalom at 70 km/h."""
-    from hil_sim.plants.vehicle import VAN
-    from hil_sim.scenarios.manoeuvres import double_lane_change, slalom
-
-    return {"iso_dlc_90kmh": double_lane_change(VAN, speeds_kmh=(90,), mu=(1.0,), direction=("left",)),
-            "slalom36_70kmh": slalom(VAN, speeds_kmh=(70,), cone_spacing_m=36.0)}
 
 
 def vehicle_table(manoeuvres: Sequence[Any], noise_seed: int, stable_only: bool = True,
@@ -259,9 +224,11 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     layout = task_layout(cfg.task)
     t0 = time.perf_counter()
     if cfg.task == "vehicle":
-        data = vehicle_table(vehicle_manoeuvres(cfg.grid), cfg.noise_seed)
+        from hil_sim.scenarios.hybrid import test_manoeuvres, training_manoeuvres
+
+        data = vehicle_table(training_manoeuvres(cfg.grid), cfg.noise_seed)
         evals = {}
-        for i, (name, m) in enumerate(vehicle_test_manoeuvres().items()):
+        for i, (name, m) in enumerate(test_manoeuvres().items()):
             evals[name] = (vehicle_table([m], cfg.eval_noise_seed + 1000 * i, stable_only=False),
                            vehicle_table([m], 0, stable_only=False, noise=False))
         source = "seed 003 Table 3 on hil_sim.plants.vehicle.VAN (slaloms 18/36 m, ADAC-like DLC), 100 Hz"

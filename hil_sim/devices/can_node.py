@@ -44,6 +44,7 @@ MAPPINGS = {
     "van": os.path.join(DATA_DIR, "van.mapping.json"),
     "formula_student": os.path.join(DATA_DIR, "formula_student.mapping.json"),
     "ev_dyno": os.path.join(DATA_DIR, "ev_dyno.mapping.json"),
+    "hybrid": os.path.join(DATA_DIR, "hybrid.mapping.json"),
 }
 
 

@@ -1,0 +1,276 @@
+"""The hybrid estimator in lockstep HIL: plant → virtual ECU → ``edge_sim`` CAN → the app → CAN + slot.
+
+:func:`run_hybrid_sim` wires, on one :class:`~hil_sim.clock.SimClock`:
+
+- a :class:`~hil_sim.plants.vehicle.VehiclePlant` (the VAN) driven by a held-out manoeuvre of
+  :func:`hil_sim.scenarios.hybrid.test_manoeuvres` (default: seed 003's test, the ISO 3888-1 double
+  lane change at 90 km/h);
+- a :class:`~hil_sim.devices.can_node.VirtualCanNode` (the van's ECU) that encodes the plant's
+  sensor signals, with the training set's Gaussian sensor noise (seeded), into ``HYBRID_IMU`` and
+  ``HYBRID_CHASSIS`` every 10 ms on ``can.Bus(interface="edge_sim")``, with faults from a
+  :class:`~hil_sim.faults.FaultSchedule`;
+- the device app, :class:`edge.apps.hybrid_estimator.HybridEstimator`, on its own ``edge_sim`` bus
+  object with the shipped hybrid mapping, publishing ``HYBRID_ESTIMATE`` back and writing its slot.
+
+Each 10 ms cycle it records the plant's truth (sideslip, yaw rate), the app's physics and hybrid
+estimates and decoded sensors, the ``HYBRID_ESTIMATE`` frame as the ECU decodes it, and the slot as a
+:class:`~edge.control.handoff.SlotReader` reads it. RMSE of the physical models and of the hybrid
+against the truth over the valid cycles, and an optional PNG, come out.
+
+Not modelled: as :mod:`hil_sim.rigs.van` (no transport latency, arbitration or bus load; white
+sensor noise only).
+
+Example::
+
+    result = run_hybrid_sim("models/hybrid_estimator.edgebundle", plot="hybrid.png")
+    result.metrics["yaw_rate"]["hybrid_rmse"], result.app_stats["invalid_cycles"]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from edge.errors import EdgeValueError
+from hil_sim.clock import SimClock
+from hil_sim.faults import Fault, FaultSchedule
+from hil_sim.plants.vehicle import VehiclePlant
+from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
+from hil_sim.scenarios.hybrid import test_manoeuvres
+from hil_sim.scenarios.manoeuvres import Manoeuvre
+
+ECU_MESSAGES = ("HYBRID_IMU", "HYBRID_CHASSIS")
+ESTIMATE_MESSAGE = "HYBRID_ESTIMATE"
+QUANTITIES = ("sideslip", "yaw_rate")
+_channels = itertools.count()
+
+
+@dataclass
+class HybridSimResult:
+    """Per-cycle records (N cycles): ``truth``, ``estimate`` (hybrid; the held value when invalid),
+    ``physics`` (N, 2) sideslip rad / yaw rate rad/s; ``valid`` (N,); ``sensors`` (N, F) the decoded
+    CAN features; ``wire`` (N, 3) the ``HYBRID_ESTIMATE`` frame the ECU decoded that cycle (NaN when
+    none); ``slot`` (N, 5) what a SlotReader read. ``metrics``: per quantity, RMSE of the physics and
+    of the hybrid over the valid cycles."""
+
+    manoeuvre: str
+    backend: str
+    artifact: str
+    t_s: np.ndarray
+    truth: np.ndarray
+    estimate: np.ndarray
+    physics: np.ndarray
+    valid: np.ndarray
+    reasons: list[str]
+    sensors: np.ndarray
+    wire: np.ndarray
+    slot: np.ndarray
+    metrics: dict[str, Any]
+    loop: Any
+    app_stats: dict[str, Any]
+    can_stats: dict[str, Any]
+    physics_resets: int = 0
+    plot_path: str | None = None
+
+    def summary(self) -> dict[str, Any]:
+        return {"manoeuvre": self.manoeuvre, "backend": self.backend, "artifact": self.artifact,
+                "cycles": int(len(self.t_s)), "valid_cycles": int(self.valid.sum()),
+                "metrics_over_valid_cycles": self.metrics, "estimator": self.app_stats,
+                "physics_resets": self.physics_resets, "can": self.can_stats, "loop": str(self.loop),
+                "plot": self.plot_path}
+
+
+def _rmse(a: np.ndarray, b: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean((a - b) ** 2))) if len(a) else None
+
+
+def run_hybrid_sim(
+    bundle: Any = os.path.join("models", "hybrid_estimator.edgebundle"),
+    manoeuvre: str | Manoeuvre = "iso_dlc_90kmh",
+    *,
+    duration_s: float | None = None,
+    noise: Mapping[str, float] | None | str = "default",
+    seed: int = 7,
+    faults: FaultSchedule | None = None,
+    backend: str = "auto",
+    plot: str | os.PathLike | None = None,
+    channel: str | None = None,
+    can_root: str | None = None,
+) -> HybridSimResult:
+    """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path or a
+    loaded model. ``manoeuvre``: a name of :func:`~hil_sim.scenarios.hybrid.test_manoeuvres` or a
+    Manoeuvre of batch 1. ``seed`` seeds the sensor noise and the fault draws."""
+    import can
+
+    from edge.apps.hybrid_estimator import open_hybrid_estimator
+    from edge.control.handoff import SlotReader
+    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
+
+    if isinstance(manoeuvre, str):
+        table = test_manoeuvres()
+        if manoeuvre not in table:
+            raise EdgeValueError(f"unknown manoeuvre {manoeuvre!r}; the held-out ones are {sorted(table)}")
+        m = table[manoeuvre]
+    else:
+        m = manoeuvre
+    if m.batch != 1:
+        raise EdgeValueError(f"the HIL rig drives one vehicle; manoeuvre {m.name!r} has a batch of {m.batch}")
+    if isinstance(bundle, (str, os.PathLike)):
+        from edge.runtime import load
+
+        model = load(bundle, backend=backend, num_threads=1)
+    else:
+        model = bundle
+    noise_std = dict(DEFAULT_SENSOR_NOISE) if noise == "default" else {k: float(v) for k, v in dict(noise or {}).items()}
+    rng = np.random.default_rng(seed)
+    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    clock = SimClock()
+    plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(np.ravel(m.initial_speed_mps)[0]),
+                         driver=m.driver, control_period_s=0.01)
+    plant.attach(clock)
+
+    def sensors(t_s: float) -> dict[str, float]:
+        plant.advance_to(t_s)  # a frame carries the plant's state at its send instant
+        s = plant.signals(t_s)
+        for name in sorted(noise_std):
+            if name in s and noise_std[name] > 0:
+                s[name] += float(rng.normal(0.0, noise_std[name]))
+        return s
+
+    db = load_vehicle_db()
+    mapping = vehicle_mapping("hybrid")
+    channel = channel or f"hybrid-{os.getpid()}-{next(_channels)}"
+    node_bus = app_bus = node = app = reader = None
+    try:
+        node_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
+        app_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
+        node = VirtualCanNode(node_bus, db, sensors, clock, messages=ECU_MESSAGES, signal_map=mapping, faults=faults,
+                              name="van_ecu")
+        app = open_hybrid_estimator(model, app_bus, mapping, db=db, clock=clock)
+        reader = SlotReader(app.writer.name, clock=clock)
+        rows: dict[str, list] = {k: [] for k in ("t", "truth", "est", "pm", "valid", "reason", "x", "wire", "slot")}
+
+        def step(tick) -> None:
+            est = app.step(tick)
+            truth = plant.signals(tick.start_s)
+            node.poll_received()
+            got = node.received.get(ESTIMATE_MESSAGE)
+            if got is not None and got[0] == clock.now():
+                sig = got[1]
+                wire = (sig["SideslipAngle"], sig["YawRate"], sig["EstimateValid"])
+            else:
+                wire = (math.nan, math.nan, math.nan)
+            rows["t"].append(est.t_s)
+            rows["truth"].append((truth["true_sideslip_rad"], truth["true_yaw_rate_rads"]))
+            rows["est"].append((est.sideslip_rad, est.yaw_rate_rads))
+            rows["pm"].append((est.sideslip_pm_rad, est.yaw_rate_pm_rads))
+            rows["valid"].append(est.valid)
+            rows["reason"].append(est.reason)
+            rows["x"].append(est.sensors)
+            rows["wire"].append(wire)
+            rows["slot"].append(reader.read().values)
+
+        loop_stats = app.run(duration_s=m.duration_s if duration_s is None else duration_s, step=step)
+        valid = np.array(rows["valid"], dtype=bool)
+        truth = np.array(rows["truth"], dtype=np.float64).reshape(-1, 2)
+        est = np.array(rows["est"], dtype=np.float64).reshape(-1, 2)
+        pm = np.array(rows["pm"], dtype=np.float64).reshape(-1, 2)
+        metrics: dict[str, Any] = {}
+        for j, q in enumerate(QUANTITIES):
+            metrics[q] = {"physics_rmse": _rmse(pm[valid, j], truth[valid, j]),
+                          "hybrid_rmse": _rmse(est[valid, j], truth[valid, j]),
+                          "units": "rad" if q == "sideslip" else "rad/s"}
+        metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
+        can_stats = {"source": dict(app.source.stats.__dict__), "ecu_sent": node.sent, "ecu_lost": node.lost,
+                     "bus_off": app.source.bus_off}
+        result = HybridSimResult(
+            manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
+            backend=model.selection.backend, artifact=model.selection.artifact,
+            t_s=np.array(rows["t"]), truth=truth, estimate=est, physics=pm, valid=valid, reasons=rows["reason"],
+            sensors=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
+            wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 3),
+            slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 5),
+            metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=can_stats,
+            physics_resets=app.physics_resets,
+        )
+    finally:
+        for closer in (reader, app, node):
+            if closer is not None:
+                closer.close()
+        for bus in (app_bus, node_bus):
+            if bus is not None:
+                bus.shutdown()
+    if plot is not None:
+        result.plot_path = str(plot_hybrid_sim(result, plot))
+    return result
+
+
+def plot_hybrid_sim(result: HybridSimResult, path: str | os.PathLike) -> str:
+    """Truth, physics and hybrid sideslip (deg) and yaw rate (deg/s) over time; invalid cycles shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6.5), sharex=True)
+    t = result.t_s
+    for j, (ax, q, unit) in enumerate(zip(axes, QUANTITIES, ("deg", "deg/s"))):
+        ax.plot(t, np.degrees(result.truth[:, j]), color="tab:red", lw=1.4, label="plant (truth)")
+        ax.plot(t, np.degrees(result.physics[:, j]), color="tab:blue", lw=1.0, label="physical model")
+        ax.plot(t, np.where(result.valid, np.degrees(result.estimate[:, j]), np.nan), color="tab:green", lw=1.0,
+                ls="--", label=f"hybrid ({result.backend} {result.artifact})")
+        if (~result.valid).any():
+            ax.fill_between(t, 0, 1, where=~result.valid, transform=ax.get_xaxis_transform(), color="grey", alpha=0.15,
+                            step="mid", label="estimate invalid")
+        m = result.metrics[q]
+        fmt = lambda v: "-" if v is None else f"{v:.4f}"
+        ax.set_ylabel(f"{q.replace('_', ' ')} [{unit}]")
+        ax.set_title(f"{q.replace('_', ' ')}: RMSE physics {fmt(m['physics_rmse'])}, hybrid {fmt(m['hybrid_rmse'])} "
+                     f"{m['units']} over valid cycles", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(f"cascaded hybrid estimator, lockstep HIL over edge_sim CAN: {result.manoeuvre}", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """``edge run hybrid --sim``: run the rig with the CLI's options and print the figures."""
+    faults = FaultSchedule(seed=7)
+    if args.frame_loss:
+        try:
+            parts = [float(p) for p in args.frame_loss.split(":")]
+            onset, duration = parts[0], parts[1]
+            probability = parts[2] if len(parts) > 2 else 1.0
+        except (ValueError, IndexError):
+            raise EdgeValueError(f"--frame-loss: expected ONSET:DURATION[:P] in seconds, got {args.frame_loss!r}") from None
+        faults.add(Fault("can_frame_loss", onset, duration, target="HYBRID_IMU", magnitude=probability))
+    result = run_hybrid_sim(args.bundle, args.manoeuvre, duration_s=args.duration, faults=faults, backend=args.backend,
+                            plot=args.plot)
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"edge run hybrid --sim: {result.manoeuvre}, {summary['cycles']} cycles at 100 Hz, "
+              f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+        for q in QUANTITIES:
+            m = result.metrics[q]
+            if m["hybrid_rmse"] is not None:
+                print(f"  {q:9s} RMSE physics {m['physics_rmse']:.4f}  hybrid {m['hybrid_rmse']:.4f} {m['units']}")
+        print(f"  estimator: {result.app_stats}  physics resets: {result.physics_resets}")
+        print(f"  loop: {result.loop}")
+        if result.plot_path:
+            print(f"  plot: {result.plot_path}")
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,367 @@
+"""The cascaded hybrid estimator (S4): its physical models against analytic cases, the shipped bundle in
+lockstep HIL over edge_sim against the model run offline, and its failsafe under CAN faults and NaN."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+
+import numpy as np
+import pytest
+
+from edge.apps.hybrid_physics import (
+    GRAVITY_MPS2,
+    QuarterCarConstants,
+    QuarterCarLoadModel,
+    SingleTrackModel,
+    VehicleConstants,
+    VehiclePhysics,
+    YawMomentModel,
+    quarter_car_over_runs,
+    vehicle_physics_over_runs,
+)
+from edge.errors import EdgeValueError
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+BUNDLE = os.path.join(REPO, "models", "hybrid_estimator.edgebundle")
+DT = 0.01
+CAR = VehicleConstants(mass_kg=1500.0, yaw_inertia_kgm2=2500.0, cg_to_front_m=1.2, cg_to_rear_m=1.5,
+                       cornering_front_n_per_rad=80_000.0, cornering_rear_n_per_rad=90_000.0, ay_sensor_gain=1.08)
+CORNER = QuarterCarConstants(sprung_mass_kg=400.0, unsprung_mass_kg=40.0, spring_n_per_m=25_000.0,
+                             damper_n_s_per_m=2_000.0, tyre_n_per_m=250_000.0)
+
+
+# -- physical models: analytic cases ---------------------------------------------------------------
+
+@pytest.mark.parametrize("speed_mps", [8.0, 20.0, 30.0])
+def test_single_track_settles_at_the_steady_state_cornering_gain(speed_mps):
+    c = CAR
+    steer = 0.02
+    model = SingleTrackModel(c, DT)
+    model.reset(0.0, speed_mps)
+    for _ in range(500):  # 5 s: the yaw mode's time constant is ≈ 0.1 s
+        beta, r = model.step(steer, speed_mps)
+    L, a, b = c.wheelbase_m, c.cg_to_front_m, c.cg_to_rear_m
+    K = c.mass_kg / L * (b / c.cornering_front_n_per_rad - a / c.cornering_rear_n_per_rad)
+    gain = speed_mps / (L + K * speed_mps ** 2)      # yaw-rate gain r/δ of the textbook bicycle model
+    beta_gain = (b - a * c.mass_kg * speed_mps ** 2 / (c.cornering_rear_n_per_rad * L)) / (L + K * speed_mps ** 2)
+    assert r == pytest.approx(gain * steer, rel=1e-6)
+    assert beta == pytest.approx(beta_gain * steer, rel=1e-6, abs=1e-9)
+    # understeer (K > 0): less yaw than the kinematic v·δ/L
+    assert K > 0 and r < speed_mps * steer / L
+
+
+def test_single_track_below_min_speed_is_kinematic_and_reset_is_steady():
+    model = SingleTrackModel(CAR, DT)
+    beta, r = model.step(0.1, 2.0)
+    assert beta == pytest.approx(0.1 * CAR.cg_to_rear_m / CAR.wheelbase_m)
+    assert r == pytest.approx(2.0 * 0.1 / CAR.wheelbase_m)
+    model.reset(0.02, 20.0)
+    before = (model.beta_rad, model.yaw_rate_rads)
+    after = model.step(0.02, 20.0)
+    np.testing.assert_allclose(after, before, rtol=1e-9)  # the reset state is a fixed point
+
+
+def test_yaw_moment_balance_holds_a_steady_turn_and_integrates_a_moment():
+    c = CAR
+    steer, v = 0.02, 20.0
+    physics = VehiclePhysics(c, DT)
+    beta_ss, r_ss = c.steady_state(steer, v)
+    ay_measured = v * r_ss * c.ay_sensor_gain        # steady turn: a_y = v·r, and the IMU reads it with its gain
+    physics.reset(steer, v, ay_measured)
+    assert physics.yaw_moment.yaw_rate_rads == pytest.approx(r_ss)
+    for _ in range(300):
+        beta, r = physics.step(steer, v, ay_measured)
+    # L·F_yf = b·m·a_y in a steady turn: no moment, the integrator stays put
+    assert r == pytest.approx(r_ss, rel=1e-9) and beta == pytest.approx(beta_ss, rel=1e-9)
+    # an unbalanced moment integrates linearly (open loop, never fed back): ṙ = −b·m·Δa_y/(gain·I_z)
+    yaw = YawMomentModel(c, DT)
+    front = c.cg_to_rear_m * c.mass_kg * 1.0 / c.wheelbase_m   # balances a_y = gain·1 m/s²
+    for _ in range(100):
+        yaw.step(front, c.ay_sensor_gain * 1.0 + 0.5, v, steer)
+    expected = -1.0 * c.cg_to_rear_m * c.mass_kg * 0.5 / (c.ay_sensor_gain * c.yaw_inertia_kgm2)
+    assert yaw.yaw_rate_rads == pytest.approx(expected, rel=1e-9)
+
+
+def test_quarter_car_static_load_and_step_response():
+    model = QuarterCarLoadModel(CORNER, DT)
+    static = (400.0 + 40.0) * GRAVITY_MPS2
+    assert CORNER.static_load_n == pytest.approx(static)
+    assert model.step(0.0) == pytest.approx(static)           # at rest on a flat road
+    loads = [model.step(0.01) for _ in range(800)]           # a 1 cm step, then 8 s on it
+    assert static < loads[0] < static + CORNER.tyre_n_per_m * 0.01  # compressed; the wheel already rose in the step
+    assert abs(loads[-1] - static) < 1.0                      # settled: the load is the weight again
+    assert max(loads) > static and min(loads) < static        # and it oscillated on the way
+
+
+def test_quarter_car_model_is_the_plant_without_noise_and_passes_road_noise_times_tyre_stiffness():
+    from hil_sim.scenarios.bumps import run_bump_track
+
+    data = run_bump_track([7.0, 11.0], [(0.02, 0.02, 0.02), (0.08, 0.08, 0.08)], track_length_m=22.0)
+    est = quarter_car_over_runs(CORNER, DT, data["run"], data["road_height_m"])
+    truth = data["true_tyre_load_n"]
+    small = data["run"] == 0
+    # the same linear structure; the seed grid's worst bump (8 cm at 11 km/h) never lifts the wheel
+    assert np.max(np.abs(est - truth)) < 1.0 and truth.min() > 0.0
+    # sensor noise on the road height goes straight into F_z = F_static + k_t·(z_r − z_u)
+    rng = np.random.default_rng(5)
+    noise_m = 0.0005
+    noisy = quarter_car_over_runs(CORNER, DT, data["run"], data["road_height_m"] + rng.normal(0, noise_m, len(truth)))
+    ratio = np.std(noisy[small] - est[small]) / (CORNER.tyre_n_per_m * noise_m)
+    assert 0.8 < ratio < 1.2, ratio
+
+
+def test_constants_reject_bad_values_and_unknown_keys():
+    with pytest.raises(EdgeValueError, match="mass_kg"):
+        VehicleConstants(0.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    with pytest.raises(EdgeValueError, match="unknown keys"):
+        VehicleConstants.from_dict({**CAR.to_dict(), "wheelbase": 3.0})
+    with pytest.raises(EdgeValueError, match="dt_s"):
+        SingleTrackModel(CAR, 0.0)
+
+
+def test_physics_modules_import_only_numpy_and_stdlib():
+    code = ("import sys, edge.apps.hybrid_physics, edge.apps.hybrid_estimator\n"
+            "bad = [m for m in ('can', 'cantools', 'torch', 'tensorflow', 'onnxruntime', 'hil_sim', 'export') if m in sys.modules]\n"
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": REPO}, check=True)
+    assert out.stdout.strip() == ""
+
+
+# -- the app in lockstep HIL -------------------------------------------------------------------------
+
+can = pytest.importorskip("can")
+pytest.importorskip("cantools")
+
+from edge.apps.hybrid_estimator import SLOT_FIELDS, HybridEstimator, open_hybrid_estimator  # noqa: E402
+
+DBC_STEP = 1e-4  # HYBRID_ESTIMATE's SideslipAngle / YawRate resolution
+
+
+@pytest.fixture
+def can_root():
+    root = tempfile.mkdtemp(prefix="hy", dir="/tmp")  # Unix socket paths must stay short
+    yield root
+    shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def model():
+    pytest.importorskip("ai_edge_litert")
+    import edge.runtime
+
+    return edge.runtime.load(BUNDLE, backend="tflite", num_threads=1)
+
+
+class RecordingModel:
+    def __init__(self, inner):
+        self.inner = inner
+        self.inputs, self.outputs = inner.inputs, inner.outputs
+        self.manifest, self.selection = inner.manifest, inner.selection
+        self.calls: list[np.ndarray] = []
+
+    def __call__(self, x):
+        self.calls.append(np.array(x, dtype=np.float64))
+        return self.inner(x)
+
+
+def test_shipped_bundle_records_physics_beating_and_physics_constants(model):
+    raw = model.manifest.raw
+    assert raw["rate_hz"] == 100
+    assert raw["inputs"][0]["feature_names"][:2] == ["sideslip_pm_rad", "yaw_rate_pm_rads"]
+    assert "yaw_rate_rads" not in raw["inputs"][0]["feature_names"]  # the gyro is not an input
+    VehicleConstants.from_dict(raw["training"]["physics"]["vehicle"])
+    iso = raw["training"]["evaluation"]["runs"]["iso_dlc_90kmh"]["with_sensor_noise"]
+    assert iso["yaw_rate"]["model.onnx"] < 0.25 * iso["yaw_rate"]["physics"]
+
+
+def test_lockstep_hil_matches_the_model_and_the_physics_run_offline(model, can_root):
+    from hil_sim.rigs.hybrid import run_hybrid_sim
+
+    recorder = RecordingModel(model)
+    r = run_hybrid_sim(recorder, "iso_dlc_90kmh", can_root=can_root, seed=3, duration_s=4.0)
+    window = recorder.inputs[0].shape[1]
+    assert len(r.t_s) == 400
+    # first cycle: no frame; then the window fills for window - 1 cycles; valid from then on
+    assert r.reasons[0].startswith("no frame yet") and not r.valid[:window].any() and r.valid[window:].all()
+    assert r.physics_resets == 1 and len(recorder.calls) == int(r.valid.sum())
+    # the physics the app ran equals the dataset builder's over the decoded sensors (one code path)
+    names = list(model.manifest.raw["training"]["physics"]["vehicle"])
+    assert names  # constants came from the bundle
+    from hil_sim.devices.can_node import vehicle_mapping
+
+    feats = list(vehicle_mapping("hybrid").features)
+    s = r.sensors[1:]
+    beta, yaw = vehicle_physics_over_runs(
+        VehicleConstants.from_dict(model.manifest.raw["training"]["physics"]["vehicle"]), DT, np.zeros(len(s)),
+        s[:, feats.index("road_wheel_angle_rad")], s[:, feats.index("vx_mps")], s[:, feats.index("ay_mps2")])
+    np.testing.assert_allclose(r.physics[1:, 0], beta, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(r.physics[1:, 1], yaw, rtol=0, atol=1e-12)
+    # the model saw exactly the window of [physics, sensors] rows, the last row being this cycle's
+    last = recorder.calls[-1][0]
+    np.testing.assert_allclose(last[-1, :2], r.physics[-1], atol=1e-6)
+    np.testing.assert_allclose(last[:, 0], r.physics[-window:, 0], atol=1e-6)
+    # wire and slot carry that estimate
+    wire = r.wire[r.valid]
+    assert np.all(wire[:, 2] == 1) and np.max(np.abs(wire[:, :2] - r.estimate[r.valid])) <= DBC_STEP / 2 + 1e-9
+    np.testing.assert_allclose(r.slot[r.valid][:, :2], r.estimate[r.valid], atol=1e-7)
+    # live: the hybrid's yaw rate beats the integrated yaw-moment balance by a wide margin
+    m = r.metrics
+    assert m["yaw_rate"]["hybrid_rmse"] < 0.5 * m["yaw_rate"]["physics_rmse"], m
+    assert m["sideslip"]["hybrid_rmse"] < 0.004, m
+    assert r.loop.overruns == 0
+
+
+def test_frame_loss_invalidates_reinitialises_physics_and_refills_the_window(model, can_root):
+    from hil_sim.faults import Fault, FaultSchedule
+    from hil_sim.rigs.hybrid import run_hybrid_sim
+
+    recorder = RecordingModel(model)
+    window = model.inputs[0].shape[1]
+    faults = FaultSchedule([Fault("can_frame_loss", onset_s=2.0, duration_s=0.3, target="HYBRID_IMU", magnitude=1.0)])
+    r = run_hybrid_sim(recorder, "iso_dlc_90kmh", can_root=can_root, faults=faults, seed=3, duration_s=3.5)
+    t = np.round(r.t_s, 6)
+    # the IMU frame of 1.99 s is older than 2.5 periods (25 ms) from 2.02 s on; frames return at 2.30 s
+    stale = (t >= 2.02) & (t < 2.3)
+    assert all(reason.startswith("stale input ax_mps2") for reason in np.array(r.reasons, dtype=object)[stale])
+    assert np.isnan(r.physics[stale]).all()  # the physical models did not run on stale inputs either
+    refill = (t >= 2.3) & (t < 2.3 + (window - 1) * DT - 1e-9)
+    assert all(reason.startswith("window filling") for reason in np.array(r.reasons, dtype=object)[refill])
+    assert not r.valid[stale | refill].any() and r.valid[t >= 2.3 + (window - 1) * DT - 1e-9].all()
+    assert r.physics_resets == 2
+    # the model never saw a stale row: it ran exactly on the valid cycles, each window all finite
+    assert len(recorder.calls) == int(r.valid.sum()) and all(np.isfinite(c).all() for c in recorder.calls)
+    # the first window after the outage holds only rows from after it
+    first_after = int(np.flatnonzero(r.valid & (t >= 2.3))[0])
+    call_index = int(r.valid[:first_after + 1].sum()) - 1
+    np.testing.assert_allclose(recorder.calls[call_index][0][:, 0], r.physics[first_after - window + 1:first_after + 1, 0],
+                               atol=1e-6)
+    # wire: held estimate flagged invalid; slot NaN and valid 0
+    before = int(np.flatnonzero(t == 2.01)[0])
+    held = r.wire[stale]
+    assert np.all(held[:, 2] == 0) and np.max(np.abs(held[:, :2] - r.estimate[before])) <= DBC_STEP / 2 + 1e-9
+    assert np.isnan(r.slot[stale][:, :4]).all() and np.all(r.slot[stale][:, 4] == 0.0)
+    assert r.app_stats["recoveries"] == 1
+
+
+class NaNInjectingSource:
+    """A real CanSource whose decoded ``ay_mps2`` reads NaN while ``inject`` is set (a CAN frame
+    cannot carry NaN for this integer-scaled signal, but a decoder or a driver upstream can)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.inject = False
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def features(self, out=None):
+        out, stale = self.inner.features(out)
+        if self.inject:
+            out[list(self.inner.feature_names).index("ay_mps2")] = np.nan
+        return out, stale
+
+
+def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model):
+    from edge.drivers.can_source import CanSource
+    from hil_sim.clock import SimClock
+    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
+    from hil_sim.rigs.hybrid import ECU_MESSAGES
+
+    db, mapping = load_vehicle_db(), vehicle_mapping("hybrid")
+    clock = SimClock()
+    signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "roll_rate_rads": 0.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
+    node_bus = can.Bus(interface="virtual", channel="hybrid-nan")
+    app_bus = can.Bus(interface="virtual", channel="hybrid-nan")
+    node = VirtualCanNode(node_bus, db, lambda t: dict(signals), clock, messages=ECU_MESSAGES, signal_map=mapping,
+                          name="van_ecu")
+    source = NaNInjectingSource(CanSource(app_bus, db, mapping, clock=clock, stale_after_s=0.025))
+    recorder = RecordingModel(model)
+    window = model.inputs[0].shape[1]
+    try:
+        app = HybridEstimator(recorder, source, clock=clock)
+        results = []
+        for k in range(80):
+            source.inject = 30 <= k < 40
+            clock.advance_to(k * DT)
+            results.append(app.step())
+        valid = np.array([e.valid for e in results])
+        nan_cycles = [e for e in results[30:40]]
+        assert all(e.reason.startswith("non-finite input ay_mps2") for e in nan_cycles)
+        assert all(math.isnan(e.sideslip_pm_rad) for e in nan_cycles)       # physics did not step on NaN
+        assert not valid[30:40 + window - 1].any() and valid[40 + window - 1:].all()
+        assert app.physics_resets == 2
+        assert len(recorder.calls) == int(valid.sum()) and all(np.isfinite(c).all() for c in recorder.calls)
+        # re-initialised in the steady state of the current inputs: a steady turn's a_y / v
+        restart = results[40]
+        gain = app.physics.constants.ay_sensor_gain
+        assert abs(restart.yaw_rate_pm_rads - 2.0 / gain / 20.0) < 0.01
+    finally:
+        node.close()
+        app.close()
+        node_bus.shutdown()
+        app_bus.shutdown()
+
+
+def test_bus_off_flags_invalid_and_recovers(model, can_root):
+    from hil_sim.faults import Fault, FaultSchedule
+    from hil_sim.rigs.hybrid import run_hybrid_sim
+
+    faults = FaultSchedule([Fault("bus_off", onset_s=1.0, duration_s=0.3, target="van_ecu")])
+    r = run_hybrid_sim(model, "iso_dlc_90kmh", can_root=can_root, faults=faults, seed=3, duration_s=2.0)
+    t = np.round(r.t_s, 6)
+    during = (t >= 1.05) & (t < 1.3)
+    assert not r.valid[during].any() and r.valid[-1]
+    assert r.can_stats["source"]["bus_off_events"] == 1 and not r.can_stats["bus_off"]
+
+
+def test_app_refuses_a_mapping_without_the_physics_inputs(model):
+    from edge.drivers.can_source import CanSource, SignalMapping
+    from hil_sim.devices.can_node import load_vehicle_db, vehicle_mapping
+
+    full = vehicle_mapping("hybrid")
+    partial = SignalMapping(features={k: v for k, v in full.features.items() if k != "road_wheel_angle_rad"},
+                            outputs=full.outputs)
+    bus = can.Bus(interface="virtual", channel="hybrid-refuse")
+    try:
+        with pytest.raises(EdgeValueError, match="road_wheel_angle_rad"):
+            HybridEstimator(model, CanSource(bus, load_vehicle_db(), partial))
+        with open_hybrid_estimator(model, bus, full, db=load_vehicle_db()) as app:
+            assert app.writer.fields == SLOT_FIELDS and app.rate_hz == 100.0
+            est = app.step()
+            assert not est.valid and math.isnan(est.sideslip_rad) and est.reason.startswith("no frame yet")
+    finally:
+        bus.shutdown()
+
+
+def test_edge_run_hybrid_sim_command(tmp_path, can_root, monkeypatch, capsys):
+    pytest.importorskip("matplotlib")
+    from edge.cli import main
+
+    monkeypatch.setenv("EDGE_SIM_CAN_DIR", can_root)
+    png = tmp_path / "hybrid.png"
+    assert main(["run", "hybrid", BUNDLE, "--sim", "--duration", "1.5", "--plot", str(png), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["cycles"] == 150 and summary["valid_cycles"] == 150 - 20
+    m = summary["metrics_over_valid_cycles"]
+    assert m["yaw_rate"]["hybrid_rmse"] < m["yaw_rate"]["physics_rmse"]
+    assert png.stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_tiny_recipe_builds_a_bundle_the_app_runs(tmp_path, can_root):
+    from export.recipes.hybrid_estimator import RecipeConfig, build
+    from hil_sim.rigs.hybrid import run_hybrid_sim
+
+    out = tmp_path / "tiny.edgebundle"
+    result = build(RecipeConfig.tiny(), out)
+    ev = result.manifest["training"]["evaluation"]["runs"]["iso_dlc_90kmh"]["with_sensor_noise"]
+    assert set(ev) == {"sideslip", "yaw_rate"} and ev["yaw_rate"]["physics"] > 0
+    r = run_hybrid_sim(str(out), can_root=can_root, duration_s=1.0, backend="onnx")
+    assert r.valid[-1] and r.valid.sum() == 100 - 8
