@@ -54,8 +54,9 @@ def figures(paths: list[Path]) -> None:
                     seed = SEED_FIGURES[q]
                     phys = f"{m['physics']:.4f}" + (f" ({m['physics_offset_corrected']:.4f} offset-corr.)"
                                                      if "physics_offset_corrected" in m else "")
+                    ratio = f"{fp32 / m['physics']:.2f}" if m["physics"] > 1e-3 * fp32 else "physics exact"
                     print(f"| {path.name} | {run} | {inputs} | {q} [{m['units']}] | {phys} | {fp32:.4f} | "
-                          f"{'-' if int8 is None else f'{int8:.4f}'} | {fp32 / m['physics']:.2f} | "
+                          f"{'-' if int8 is None else f'{int8:.4f}'} | {ratio} | "
                           f"{seed['physics']} -> {seed['hybrid']} ({seed['hybrid'] / seed['physics']:.2f}) |")
     print()
 
