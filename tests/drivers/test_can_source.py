@@ -74,6 +74,7 @@ SENT = {
     "van": ["VAN_IMU", "VAN_CHASSIS"],
     "formula_student": ["FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN"],
     "ev_dyno": ["EV_DRIVE", "EV_BATTERY", "DYNO_BRAKE_MEAS"],
+    "hybrid": ["HYBRID_IMU", "HYBRID_CHASSIS"],
 }
 
 
