@@ -108,6 +108,7 @@ class RecipeConfig:
     torch_seed: int = 0
     threads: int = 1
     calibration_samples: int = 600
+    calibration_extremes: bool = True  # add each feature's / target's extreme rows to the calibration set
     parity_samples: int = 300
     int8_rmse_rel: float = 0.15
     int8_max_abs_rel: float = 1.0
@@ -467,7 +468,8 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
     n = len(data.x_train)
     pick = set(rng.choice(n, min(cfg.calibration_samples, n), replace=False).tolist())
     flat_last = data.x_train[:, -1, :]
-    for a in (flat_last, data.y_train):  # INT8 clips outside the calibration range: keep the extremes in it
+    for a in (flat_last, data.y_train) if cfg.calibration_extremes else ():
+        # INT8 clips outside the calibration range: keep the extremes in it
         pick |= set(np.argmin(a, axis=0).tolist()) | set(np.argmax(a, axis=0).tolist())
     calib = data.x_train[np.sort(np.fromiter(pick, dtype=int))].astype(np.float32)
     parity = data.x_val[np.sort(rng.choice(len(data.x_val), min(cfg.parity_samples, len(data.x_val)), replace=False))]
