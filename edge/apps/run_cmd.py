@@ -22,6 +22,7 @@ APPS: dict[str, tuple[str, str]] = {
     "balancer": ("edge.apps.balancer_cmd", "the camera-balanced two-wheeled robot (S5): CNN angle -> cascade PID -> L298N"),
     "van": ("edge.apps.van_estimator", "the van's roll + sideslip estimator (S1) on CAN at 50 Hz"),
     "ev-brake": ("edge.apps.brake_estimator", "the EV's sensorless brake-pressure estimator (S3) on CAN at 100 Hz"),
+    "hybrid": ("edge.apps.hybrid_estimator", "the cascaded hybrid sideslip + yaw-rate estimator (S4): physics -> LSTM on CAN at 100 Hz"),
 }
 
 
