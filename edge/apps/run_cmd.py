@@ -20,6 +20,7 @@ import importlib
 APPS: dict[str, tuple[str, str]] = {
     "balancer": ("edge.apps.balancer_cmd", "the camera-balanced two-wheeled robot (S5): CNN angle -> cascade PID -> L298N"),
     "van": ("edge.apps.van_estimator", "the van's roll + sideslip estimator (S1) on CAN at 50 Hz"),
+    "traction": ("edge.apps.traction_detector", "the Formula-Student traction-loss detector (S2): GRU on CAN at 20 Hz"),
 }
 
 

@@ -1,0 +1,581 @@
+"""Recipe: the Formula-Student traction-loss detector (seed 001), from simulated events to shipped bundles.
+
+``python -m export.recipes.traction_loss --out-dir models``
+
+1. **Data** — :mod:`hil_sim.scenarios.traction`: the five events (standstill launch, braking lock-up,
+   power oversteer, lift-off oversteer, understeer) over :data:`~hil_sim.scenarios.traction.TRAINING_GRID`
+   on the FORMULA_STUDENT plant at 20 Hz with sensor noise, labelled by slip hysteresis; the 29
+   features by :mod:`edge.apps.traction_features` (the device's code); 20-step windows, stride 1,
+   label of the last step. A fifth of the runs per scenario (run-wise, never window-wise) is the
+   validation set. The training set's GRIP windows are undersampled to ``grip_ratio`` × the event
+   windows (seed 001: 1.0); validation and held-out keep their natural distribution.
+2. **Models** (:func:`export.models.recurrent.traction_gru`, one GRU layer of ``hidden`` units, last
+   hidden state → linear head; class-weighted cross-entropy, Adam; the epoch with the best
+   validation macro F1 is kept):
+
+   - *single stage*: GRIP + the five events (6 classes) → ``traction_gru.edgebundle``;
+   - *two stage*: stage 1 GRIP / EVENT (``traction_stage1.edgebundle``), stage 2 which event, trained
+     on event windows only (``traction_stage2.edgebundle``). The stage-1 threshold on P(EVENT) is
+     tuned on the validation set with seed 001 §3.3's score ``detection − 2 × GRIP FP rate`` and
+     stored in stage 1's manifest (``training.two_stage.threshold``). A bundle holds one model
+     (its artifacts are precisions of that model), so the two stages are two bundles.
+3. **Export** — :func:`export.export_bundle` per model: the GRU's unrolled export form → FP32 ONNX,
+   INT8 ONNX, FP32 and full-INT8 TFLite, parity gates through the device runtime.
+4. **Metrics** on the held-out scenarios (:data:`~hil_sim.scenarios.traction.HELD_OUT_GRID`, conditions
+   absent from training, their own noise draw), for torch and every artifact through
+   ``edge.runtime``: accuracy, macro F1, per-class F1, confusion matrix, false negatives (event windows
+   called GRIP), GRIP false-positive rate, time-to-detect (:func:`~hil_sim.scenarios.traction.time_to_detect`);
+   stage 2's bundle carries the two-stage pipeline's figures and its false-negative change against
+   the single-stage model of the same precision.
+
+Seeded throughout; torch single-threaded.
+
+Example::
+
+    results = build(RecipeConfig(), "models")
+    print(results_table(results))
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from edge.apps.traction_features import FEATURE_UNITS, FEATURES
+from edge.errors import EdgeValueError
+
+#: Seed 001's figures for the GRU, controls omitted (§4.1, §4.2).
+SEED_FIGURES = {"accuracy": 0.9544, "macro_f1": 0.904, "mean_ttd_s": -0.264, "two_stage_fn_reduction": 0.20}
+
+BUNDLES = {"single": "traction_gru.edgebundle", "stage1": "traction_stage1.edgebundle",
+           "stage2": "traction_stage2.edgebundle"}
+STAGE1_CLASSES = ("GRIP", "EVENT")
+INPUT_NAME = "sequence"
+OUTPUT_NAME = "logits"
+
+
+@dataclasses.dataclass
+class RecipeConfig:
+    """Everything that decides the bundles."""
+
+    grid: dict[str, dict[str, Any]] | None = None        # None: TRAINING_GRID
+    held_out: dict[str, dict[str, Any]] | None = None    # None: HELD_OUT_GRID
+    noise_seed: int = 1
+    eval_noise_seed: int = 2
+    split_seed: int = 0
+    torch_seed: int = 0
+    val_fraction: float = 0.2
+    grip_ratio: float = 1.0
+    hidden: int = 64
+    epochs: int = 20
+    batch_size: int = 128
+    lr: float = 3e-3
+    threads: int = 1
+    calibration_samples: int = 1000
+    parity_samples: int = 1500
+    thresholds: tuple[float, ...] = tuple(np.round(np.arange(0.05, 0.96, 0.05), 2))
+    version: str = "1.0.0"
+
+    @classmethod
+    def tiny(cls) -> "RecipeConfig":
+        from hil_sim.scenarios.traction import TINY_GRID
+
+        return cls(grid=dict(TINY_GRID), held_out=dict(TINY_GRID), hidden=8, epochs=2, val_fraction=0.5,
+                   calibration_samples=64, parity_samples=64, version="0.0.1-tiny")
+
+    def to_dict(self) -> dict[str, Any]:
+        from hil_sim.scenarios.traction import HELD_OUT_GRID, TRAINING_GRID
+
+        out = dataclasses.asdict(self)
+        out["grid"] = _jsonable(self.grid or TRAINING_GRID)
+        out["held_out"] = _jsonable(self.held_out or HELD_OUT_GRID)
+        out["thresholds"] = [float(t) for t in self.thresholds]
+        return out
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+# --------------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Datasets:
+    """Windows (N, 20, 29) float32 in physical units and class ids; held-out kept per run for TTD."""
+
+    x_train: np.ndarray
+    y_train: np.ndarray
+    x_val: np.ndarray
+    y_val: np.ndarray
+    x_test: np.ndarray
+    y_test: np.ndarray
+    test_run: np.ndarray          # run index of each held-out window
+    info: dict[str, Any]
+
+
+def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
+    from hil_sim.scenarios.traction import HELD_OUT_GRID, TRAINING_GRID, class_counts, simulate_runs, windows
+
+    t0 = time.perf_counter()
+    runs = simulate_runs(cfg.grid or TRAINING_GRID, noise_seed=cfg.noise_seed)
+    held = simulate_runs(cfg.held_out or HELD_OUT_GRID, noise_seed=cfg.eval_noise_seed)
+    rng = np.random.default_rng(cfg.split_seed)
+    val_ids: list[int] = []
+    for scenario in sorted({r.scenario for r in runs}):     # stratified by scenario, run-wise
+        ids = [i for i, r in enumerate(runs) if r.scenario == scenario]
+        n_val = int(round(cfg.val_fraction * len(ids)))
+        if len(ids) > 1:
+            n_val = min(max(1, n_val), len(ids) - 1)
+            val_ids += rng.choice(ids, n_val, replace=False).tolist()
+    val_set = set(val_ids)
+    train_runs = [r for i, r in enumerate(runs) if i not in val_set]
+    val_runs = [r for i, r in enumerate(runs) if i in val_set] or train_runs
+    x_tr, y_tr, _ = windows(train_runs)
+    x_val, y_val, _ = windows(val_runs)
+    x_te, y_te, run_te = windows(held)
+    natural = class_counts(y_tr)
+    # undersample GRIP windows of the training set to grip_ratio × event windows (seed 001 §2.5)
+    grip = np.flatnonzero(y_tr == 0)
+    events = np.flatnonzero(y_tr != 0)
+    keep_grip = min(len(grip), int(round(cfg.grip_ratio * len(events)))) if len(events) else len(grip)
+    keep = np.sort(np.concatenate([rng.choice(grip, keep_grip, replace=False), events]))
+    x_tr, y_tr = x_tr[keep], y_tr[keep]
+    digest = hashlib.sha256()
+    for a in (x_tr, y_tr, x_te, y_te):
+        digest.update(np.ascontiguousarray(a).tobytes())
+    info = {
+        "source": "hil_sim.scenarios.traction (seed 001 events) on hil_sim.plants.vehicle.FORMULA_STUDENT, 20 Hz, "
+                  "DEFAULT_SENSOR_NOISE; features edge.apps.traction_features",
+        "runs": {"train": len(train_runs), "validation": len(val_runs), "held_out": len(held)},
+        "windows": {"train": int(len(y_tr)), "validation": int(len(y_val)), "held_out": int(len(y_te))},
+        "train_classes_before_undersampling": natural,
+        "train_classes": class_counts(y_tr),
+        "validation_classes": class_counts(y_val),
+        "held_out_classes": class_counts(y_te),
+        "held_out_runs": [{"scenario": r.scenario, **r.conditions} for r in held],
+        "grip_ratio": cfg.grip_ratio,
+        "sha256": digest.hexdigest(),
+        "simulation_seconds": round(time.perf_counter() - t0, 1),
+    }
+    progress(f"[data] {len(runs)} training-grid runs ({len(val_runs)} validation), {len(held)} held out; "
+             f"windows train {len(y_tr)} / val {len(y_val)} / held-out {len(y_te)} ({time.perf_counter() - t0:.0f} s)")
+    return Datasets(x_tr, y_tr, x_val, y_val, x_te, y_te, run_te, info)
+
+
+# --------------------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------------------
+
+
+def confusion(pred: np.ndarray, labels: np.ndarray, n_classes: int) -> np.ndarray:
+    m = np.zeros((n_classes, n_classes), np.int64)
+    np.add.at(m, (labels, pred), 1)
+    return m
+
+
+def classification_report(pred: np.ndarray, labels: np.ndarray, class_names: Sequence[str],
+                          runs: np.ndarray | None = None) -> dict[str, Any]:
+    """Accuracy, macro F1 (over classes present in labels or predictions), per-class F1, confusion
+    (rows = truth), false negatives (event windows predicted GRIP), GRIP FP rate and — with ``runs`` —
+    time-to-detect per event."""
+    from hil_sim.scenarios.traction import time_to_detect
+
+    n = len(class_names)
+    cm = confusion(pred, labels, n)
+    f1 = {}
+    for k, name in enumerate(class_names):
+        tp, fp, fn = cm[k, k], cm[:, k].sum() - cm[k, k], cm[k, :].sum() - cm[k, k]
+        if tp + fp + fn:
+            f1[name] = float(2 * tp / (2 * tp + fp + fn))
+    out = {
+        "windows": int(len(labels)),
+        "accuracy": float(np.mean(pred == labels)),
+        "macro_f1": float(np.mean(list(f1.values()))) if f1 else 1.0,
+        "f1": f1,
+        "confusion": cm.tolist(),
+    }
+    if class_names[0] == "GRIP":
+        event = labels != 0
+        out["false_negatives"] = int(np.sum(event & (pred == 0)))
+        out["grip_fp_rate"] = float(np.mean(pred[~event] != 0)) if (~event).any() else 0.0
+        out["event_detection_rate"] = float(np.mean(pred[event] != 0)) if event.any() else 1.0
+    if runs is not None:
+        ttd: list[float] = []
+        missed = 0
+        for r in np.unique(runs):
+            sel = runs == r
+            t, m = time_to_detect(pred[sel], labels[sel])
+            ttd += t
+            missed += m
+        out["time_to_detect"] = {"events": len(ttd) + missed, "detected": len(ttd), "missed": missed,
+                                 "mean_s": float(np.mean(ttd)) if ttd else None,
+                                 "median_s": float(np.median(ttd)) if ttd else None}
+    return out
+
+
+def tune_threshold(p_event: np.ndarray, is_event: np.ndarray, thresholds: Sequence[float]) -> tuple[float, list[dict]]:
+    """Seed 001 §3.3: the threshold maximising ``detection − 2 × GRIP FP rate`` on validation."""
+    sweep = []
+    for t in thresholds:
+        called = p_event >= t
+        detection = float(np.mean(called[is_event])) if is_event.any() else 1.0
+        fp = float(np.mean(called[~is_event])) if (~is_event).any() else 0.0
+        sweep.append({"threshold": float(t), "event_detection": detection, "grip_fp_rate": fp,
+                      "score": detection - 2 * fp})
+    best = max(sweep, key=lambda s: (s["score"], -abs(s["threshold"] - 0.5)))
+    return best["threshold"], sweep
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    z = logits - logits.max(axis=-1, keepdims=True)
+    e = np.exp(z)
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def two_stage_predict(stage1_logits: np.ndarray, stage2_logits: np.ndarray, threshold: float) -> np.ndarray:
+    """GRIP (0) when P(EVENT) < threshold, else 1 + stage 2's argmax (the full class ids)."""
+    p_event = softmax(stage1_logits)[:, 1]
+    return np.where(p_event >= threshold, 1 + np.argmax(stage2_logits, axis=1), 0)
+
+
+# --------------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Trained:
+    name: str
+    module: Any
+    norm: dict[str, Any]
+    classes: tuple[str, ...]
+    history: dict[str, list[float]]
+    best_epoch: int
+    seconds: float
+    class_weights: list[float]
+
+
+def train_classifier(name: str, cfg: RecipeConfig, x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
+                     classes: Sequence[str], norm: dict[str, Any], progress: Callable[[str], None]) -> Trained:
+    """Class-weighted cross-entropy (weights ∝ 1/frequency, mean 1), Adam; keeps the best-val-F1 epoch."""
+    import torch
+
+    from export.models.recurrent import traction_gru
+    from export.train import apply_normalisation
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.torch_seed)
+    rng = np.random.default_rng(cfg.torch_seed)
+    n = len(classes)
+    counts = np.bincount(y, minlength=n).astype(np.float64)
+    weights = np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / n, 0.0)
+    weights = weights / weights[counts > 0].mean()
+    xt = torch.from_numpy(apply_normalisation(x, norm))
+    yt = torch.from_numpy(y.astype(np.int64))
+    xv = torch.from_numpy(apply_normalisation(x_val, norm))
+    module = traction_gru(n_features=len(FEATURES), window=x.shape[1], hidden=cfg.hidden, n_classes=n)
+    opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
+    per_epoch = math.ceil(len(xt) / cfg.batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(1, cfg.epochs * per_epoch))
+    loss_fn = torch.nn.CrossEntropyLoss(weight=torch.tensor(weights, dtype=torch.float32))
+    history: dict[str, list[float]] = {"loss": [], "val_macro_f1": []}
+    best = (-1.0, -1, None)
+    t0 = time.perf_counter()
+    for epoch in range(cfg.epochs):
+        module.train()
+        order = torch.from_numpy(rng.permutation(len(xt)))
+        total = 0.0
+        for start in range(0, len(order), cfg.batch_size):
+            idx = order[start:start + cfg.batch_size]
+            opt.zero_grad()
+            loss = loss_fn(module(xt[idx]), yt[idx])
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(module.parameters(), 5.0)
+            opt.step()
+            sched.step()
+            total += float(loss.detach()) * len(idx)
+        module.eval()
+        with torch.no_grad():
+            pred = module(xv).argmax(1).numpy()
+        f1 = classification_report(pred, y_val, classes)["macro_f1"]
+        history["loss"].append(round(total / len(xt), 5))
+        history["val_macro_f1"].append(round(f1, 5))
+        if f1 > best[0]:
+            best = (f1, epoch, {k: v.detach().clone() for k, v in module.state_dict().items()})
+        progress(f"[train {name}] epoch {epoch + 1}/{cfg.epochs}: loss {total / len(xt):.4f}, "
+                 f"validation macro F1 {f1:.3f} ({time.perf_counter() - t0:.0f} s)")
+    module.load_state_dict(best[2])
+    module.eval()
+    return Trained(name, module, norm, tuple(classes), history, best[1], time.perf_counter() - t0,
+                   [float(w) for w in weights])
+
+
+def torch_logits(trained: Trained, x: np.ndarray) -> np.ndarray:
+    import torch
+
+    from export.train import apply_normalisation
+
+    with torch.no_grad():
+        return trained.module(torch.from_numpy(apply_normalisation(x, trained.norm))).numpy().astype(np.float64)
+
+
+def runtime_logits(model: Any, x: np.ndarray) -> np.ndarray:
+    """An ``edge.runtime`` model over windows one call at a time (the device's way), copied out."""
+    out = None
+    for i in range(len(x)):
+        y = np.asarray(model(x[i:i + 1]), dtype=np.float64).reshape(-1)
+        if out is None:
+            out = np.empty((len(x), y.size), np.float64)
+        out[i] = y
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# Export
+# --------------------------------------------------------------------------------------------------
+
+
+def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets, description: str,
+              extra_training: Mapping[str, Any]) -> dict[str, Any]:
+    window = data.x_train.shape[1]
+    return {
+        "model": {"name": trained.name, "version": cfg.version, "task": "classification", "description": description},
+        "rate_hz": 20.0,
+        "inputs": [{"name": INPUT_NAME, "shape": [1, window, len(FEATURES)], "layout": "NTC",
+                    "feature_names": list(FEATURES), "units": list(FEATURE_UNITS), "normalisation": trained.norm}],
+        "outputs": [{"name": OUTPUT_NAME, "shape": [1, len(trained.classes)], "class_labels": list(trained.classes)}],
+        "training": {
+            "recipe": "export.recipes.traction_loss",
+            "dataset": data.info,
+            "model": {"family": "export.models.recurrent.traction_gru", "hidden": cfg.hidden, "layers": 1,
+                      "window": window, "features": len(FEATURES)},
+            "optimiser": {"name": "Adam", "lr_max": cfg.lr, "schedule": "one-cycle", "batch_size": cfg.batch_size,
+                          "epochs": cfg.epochs, "loss": "class-weighted cross-entropy",
+                          "class_weights": trained.class_weights, "selected_epoch": trained.best_epoch + 1,
+                          "selection": "best validation macro F1"},
+            "history": trained.history,
+            "seconds": round(trained.seconds, 1),
+            **extra_training,
+        },
+    }
+
+
+def _calibration_and_parity(cfg: RecipeConfig, x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
+                            seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Calibration: random training windows. Not the extremes: the INT8 input is quantised per
+    tensor over all 29 normalised features, and the heavy tails (yaw gain, axle ratio, roll rate
+    reach 40–60 σ) would stretch the one scale so far that ordinary values get a few levels; a
+    classifier loses nothing when a 60 σ value saturates at the calibrated range instead.
+    Parity: validation windows (never calibrated on), with their labels."""
+    rng = np.random.default_rng(seed)
+    calib = x[np.sort(rng.choice(len(x), min(cfg.calibration_samples, len(x)), replace=False))]
+    sel = np.sort(rng.choice(len(x_val), min(cfg.parity_samples, len(x_val)), replace=False))
+    return calib, {INPUT_NAME: x_val[sel], "labels": y_val[sel]}
+
+
+def _export(cfg: RecipeConfig, trained: Trained, data: Datasets, out: Path, spec: dict[str, Any], calib, parity,
+            evaluate, provenance: dict[str, Any], progress) -> Any:
+    from safetensors.torch import save_file
+
+    from export import ExportOptions, Gates, export_bundle
+
+    options = ExportOptions(max_calibration_samples=len(calib), min_calibration_samples=min(32, len(calib)),
+                            min_eval_samples=min(16, len(parity["labels"])), gates=Gates(int8_min_agreement=0.93))
+    with tempfile.TemporaryDirectory(prefix=f"{trained.name}-") as tmp:
+        weights = Path(tmp) / f"{trained.name}.safetensors"
+        save_file({k: v.contiguous() for k, v in trained.module.state_dict().items()}, str(weights))
+        return export_bundle(trained.module, spec, {INPUT_NAME: calib}, out, weights=weights, evaluation=parity,
+                             options=options, progress=progress, provenance=provenance, evaluate=evaluate)
+
+
+@dataclasses.dataclass
+class BuildResult:
+    bundles: dict[str, Path]
+    manifests: dict[str, dict[str, Any]]
+
+
+def build(cfg: RecipeConfig, out_dir: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
+          command: str | None = None) -> BuildResult:
+    """Data → three models → three bundles in ``out_dir`` (see the module docstring)."""
+    import torch  # noqa: F401  (fail before the simulation when the export extra is missing)
+
+    from edge.runtime import load
+    from export.pipeline import _git_revision
+    from export.train import fit_normalisation
+    from hil_sim.scenarios.traction import CLASSES, EVENT_CLASSES
+
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    revision = _git_revision()
+    data = build_datasets(cfg, progress)
+    norm = fit_normalisation(data.x_train)
+    provenance = {"command": command or f"python -m export.recipes.traction_loss --out-dir {out_dir}",
+                  "recipe": {"module": "export.recipes.traction_loss", "config": cfg.to_dict()},
+                  "seeds": {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
+                            "torch": cfg.torch_seed},
+                  "dataset_sha256": data.info["sha256"], "git_revision": revision}
+    paths = {k: out_dir / v for k, v in BUNDLES.items()}
+    manifests: dict[str, dict[str, Any]] = {}
+    single_preds: dict[str, np.ndarray] = {}
+
+    # ---- single stage ------------------------------------------------------------------------
+    single = train_classifier("traction_gru", cfg, data.x_train, data.y_train, data.x_val, data.y_val, CLASSES, norm,
+                              progress)
+
+    def evaluate_single(models: Mapping[str, Any]) -> dict[str, Any]:
+        single_preds["torch_fp32"] = torch_logits(single, data.x_test).argmax(1)
+        for file, model in models.items():
+            single_preds[file] = runtime_logits(model, data.x_test).argmax(1)
+        return {"set": "held-out scenarios (HELD_OUT_GRID), natural class distribution",
+                "classes": list(CLASSES),
+                "models": {k: classification_report(p, data.y_test, CLASSES, data.test_run) for k, p in single_preds.items()},
+                "seed_figures": SEED_FIGURES}
+
+    calib, parity = _calibration_and_parity(cfg, data.x_train, data.y_train, data.x_val, data.y_val, cfg.split_seed + 1)
+    spec = spec_dict(cfg, single, data, "traction-loss detector (seed 001): GRU over 20 x 29 features at 20 Hz, "
+                     "GRIP + 5 event types", {})
+    manifests["single"] = _export(cfg, single, data, paths["single"], spec, calib, parity, evaluate_single,
+                                  provenance, progress).manifest
+
+    # ---- stage 1: event or not -----------------------------------------------------------------
+    y1_train, y1_val = (data.y_train != 0).astype(np.int64), (data.y_val != 0).astype(np.int64)
+    stage1 = train_classifier("traction_stage1", cfg, data.x_train, y1_train, data.x_val, y1_val, STAGE1_CLASSES, norm,
+                              progress)
+    p_val = softmax(torch_logits(stage1, data.x_val))[:, 1]
+    threshold, sweep = tune_threshold(p_val, y1_val.astype(bool), cfg.thresholds)
+    progress(f"[two-stage] threshold {threshold:.2f} (validation score detection − 2·FP)")
+    y1_test = (data.y_test != 0).astype(np.int64)
+
+    def evaluate_stage1(models: Mapping[str, Any]) -> dict[str, Any]:
+        per = {"torch_fp32": softmax(torch_logits(stage1, data.x_test))[:, 1]}
+        for file, model in models.items():
+            per[file] = softmax(runtime_logits(model, data.x_test))[:, 1]
+        return {"set": "held-out scenarios", "threshold": threshold,
+                "models": {k: classification_report((p >= threshold).astype(np.int64), y1_test, STAGE1_CLASSES)
+                           for k, p in per.items()}}
+
+    calib1, parity1 = _calibration_and_parity(cfg, data.x_train, y1_train, data.x_val, y1_val, cfg.split_seed + 2)
+    spec1 = spec_dict(cfg, stage1, data, "traction-loss detector, two-stage GRU, stage 1: GRIP or EVENT",
+                      {"two_stage": {"role": "stage1", "threshold": threshold, "threshold_on": "softmax P(EVENT)",
+                                     "stage2_bundle": BUNDLES["stage2"], "validation_sweep": sweep}})
+    manifests["stage1"] = _export(cfg, stage1, data, paths["stage1"], spec1, calib1, parity1, evaluate_stage1,
+                                  provenance, progress).manifest
+
+    # ---- stage 2: which event (trained on event windows only) -----------------------------------
+    ev_tr, ev_val = data.y_train != 0, data.y_val != 0
+    stage2 = train_classifier("traction_stage2", cfg, data.x_train[ev_tr], data.y_train[ev_tr] - 1,
+                              data.x_val[ev_val], data.y_val[ev_val] - 1, EVENT_CLASSES, norm, progress)
+
+    def evaluate_stage2(models: Mapping[str, Any]) -> dict[str, Any]:
+        ev_te = data.y_test != 0
+        per: dict[str, Any] = {}
+        s1 = {"torch_fp32": torch_logits(stage1, data.x_test)}
+        s2 = {"torch_fp32": torch_logits(stage2, data.x_test)}
+        for file, model in models.items():
+            s2[file] = runtime_logits(model, data.x_test)
+            with load(paths["stage1"], artifact=file) as m1:
+                s1[file] = runtime_logits(m1, data.x_test)
+        for k in s2:
+            pred = two_stage_predict(s1[k], s2[k], threshold)
+            report = classification_report(pred, data.y_test, CLASSES, data.test_run)
+            base = single_preds.get(k)
+            if base is not None:
+                fn1 = int(np.sum((data.y_test != 0) & (base == 0)))
+                report["single_stage_false_negatives"] = fn1
+                report["false_negative_change"] = (report["false_negatives"] - fn1) / fn1 if fn1 else None
+            report["stage2_alone_on_event_windows"] = classification_report(
+                np.argmax(s2[k][ev_te], axis=1), data.y_test[ev_te] - 1, EVENT_CLASSES)
+            per[k] = report
+        return {"set": "held-out scenarios; two-stage pipeline = stage1 bundle (same artifact file) + this bundle",
+                "threshold": threshold, "classes": list(CLASSES), "models": per, "seed_figures": SEED_FIGURES}
+
+    calib2, parity2 = _calibration_and_parity(cfg, data.x_train[ev_tr], data.y_train[ev_tr] - 1, data.x_val[ev_val],
+                                              data.y_val[ev_val] - 1, cfg.split_seed + 3)
+    spec2 = spec_dict(cfg, stage2, data, "traction-loss detector, two-stage GRU, stage 2: which event",
+                      {"two_stage": {"role": "stage2", "stage1_bundle": BUNDLES["stage1"], "threshold": threshold}})
+    manifests["stage2"] = _export(cfg, stage2, data, paths["stage2"], spec2, calib2, parity2, evaluate_stage2,
+                                  provenance, progress).manifest
+    progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
+    return BuildResult(paths, manifests)
+
+
+# --------------------------------------------------------------------------------------------------
+# Report
+# --------------------------------------------------------------------------------------------------
+
+
+def results_table(manifests: Mapping[str, Mapping[str, Any]]) -> str:
+    """Markdown: held-out accuracy, macro F1, mean TTD, false negatives per model and artifact."""
+    rows = ["| model | artifact | accuracy | macro F1 | mean TTD s | events detected | false negatives | FN change vs single |",
+            "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for key, title in (("single", "single-stage GRU"), ("stage2", "two-stage GRU")):
+        if key not in manifests:
+            continue
+        ev = manifests[key]["training"]["evaluation"]["models"]
+        for art in ("torch_fp32", "model.onnx", "model_int8.onnx", "model_fp32.tflite", "model_int8.tflite"):
+            if art not in ev:
+                continue
+            m = ev[art]
+            ttd = m["time_to_detect"]
+            change = m.get("false_negative_change")
+            mean_ttd = "-" if ttd["mean_s"] is None else f"{ttd['mean_s']:+.3f}"
+            rows.append(f"| {title} | {art} | {m['accuracy']:.4f} | {m['macro_f1']:.3f} | "
+                        f"{mean_ttd} | {ttd['detected']}/{ttd['events']} | {m['false_negatives']} | "
+                        f"{'' if change is None else f'{change:+.1%}'} |")
+    s = SEED_FIGURES
+    rows.append(f"| seed 001 GRU (controls omitted) | | {s['accuracy']:.4f} | {s['macro_f1']:.3f} | {s['mean_ttd_s']:+.3f} | "
+                f"| | > −20 % (two-stage) |")
+    return "\n".join(rows)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m export.recipes.traction_loss", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out-dir", default="models", help="directory for the three bundles")
+    parser.add_argument("--tiny", action="store_true", help="one run per scenario, a tiny GRU (tests, smoke runs)")
+    parser.add_argument("--epochs", type=int, help="override the number of epochs")
+    parser.add_argument("--table", metavar="DIR", help="print the results table of existing bundles in DIR and exit")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    if args.table:
+        from edge.bundle import read_bundle
+
+        found = {k: read_bundle(Path(args.table) / v).manifest.raw for k, v in BUNDLES.items()
+                 if (Path(args.table) / v).exists()}
+        if not found:
+            raise EdgeValueError(f"no traction bundles ({', '.join(BUNDLES.values())}) in {args.table}")
+        print(results_table(found))
+        return 0
+    cfg = RecipeConfig.tiny() if args.tiny else RecipeConfig()
+    if args.epochs is not None:
+        cfg.epochs = args.epochs
+    say = (lambda _m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    parts = ["python", "-m", "export.recipes.traction_loss", "--out-dir", str(args.out_dir)]
+    parts += ["--tiny"] if args.tiny else []
+    parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
+    result = build(cfg, args.out_dir, progress=say, command=shlex.join(parts))
+    print(results_table(result.manifests))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,317 @@
+"""The traction-loss detector in lockstep HIL: FS plant → virtual ECU → ``edge_sim`` CAN → the app → CAN + slot.
+
+:func:`run_traction_sim` wires, on one :class:`~hil_sim.clock.SimClock`:
+
+- a :class:`~hil_sim.plants.vehicle.VehiclePlant` (FORMULA_STUDENT) driven through one of seed 001's
+  events (:data:`SIM_SCENARIOS`: conditions of the recipe's held-out grid, never trained on);
+- a :class:`~hil_sim.devices.can_node.VirtualCanNode` (the car's ECU) encoding the plant's sensor
+  signals with seeded Gaussian noise (the training set's :data:`~hil_sim.scenarios.dataset.DEFAULT_SENSOR_NOISE`)
+  into ``FS_WHEEL_SPEEDS``, ``FS_IMU_ACCEL``, ``FS_IMU_GYRO`` (10 ms) and ``FS_POWERTRAIN`` (20 ms),
+  with faults from a :class:`~hil_sim.faults.FaultSchedule`;
+- the device app :class:`edge.apps.traction_detector.TractionDetector` on its own ``edge_sim`` bus,
+  decoding with the same DBC and the shipped ``formula_student`` mapping, answering ``FS_TRACTION_STATE``.
+
+Each 50 ms cycle it records the plant's truth label (seed 001's slip hysteresis run live on the
+plant's true slips, :class:`~hil_sim.scenarios.labels.SlipHysteresisLabeller`), the app's raw inputs,
+state, probabilities and per-window class, the ``FS_TRACTION_STATE`` frame as the ECU decodes it and
+the slot as a :class:`~edge.control.handoff.SlotReader` reads it; figures over the valid cycles and
+an optional PNG come out.
+
+Not modelled: transport latency, arbitration and bus load (see :mod:`hil_sim.devices.can_bus`),
+sensor dynamics beyond white noise, the CAN signals' quantisation beyond the DBC's scaling.
+
+Example::
+
+    result = run_traction_sim("models/traction_stage1.edgebundle", "lockup", plot="lockup.png")
+    result.metrics["state_accuracy"], result.metrics["time_to_detect_s"]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from edge.apps.traction_features import CLASSES
+from edge.errors import EdgeValueError
+from hil_sim.clock import SimClock
+from hil_sim.faults import Fault, FaultSchedule
+from hil_sim.plants.vehicle import WHEELS, VehiclePlant
+from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
+from hil_sim.scenarios.labels import SlipHysteresisLabeller
+from hil_sim.scenarios.manoeuvres import TRACTION_SCENARIOS, Manoeuvre
+from hil_sim.scenarios.traction import CLASS_OF_SCENARIO, time_to_detect
+
+ECU_MESSAGES = ("FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN")
+STATE_MESSAGE = "FS_TRACTION_STATE"
+WIRE_SIGNALS = ("State", "StateValid", "ProbGrip", "ProbStandstill", "ProbLockup", "ProbPowerover", "ProbLiftoff",
+                "ProbUndersteer", "AliveCounter")
+#: One run per event, at held-out conditions (:data:`hil_sim.scenarios.traction.HELD_OUT_GRID`).
+SIM_SCENARIOS: dict[str, dict[str, Any]] = {
+    "standstill": {"throttle": [0.75], "mu": [0.6]},
+    "lockup": {"speeds_kmh": [78], "brake": [0.9], "mu": [0.6]},
+    "powerover": {"mu": [0.6], "throttle": [0.9]},
+    "liftoff": {"mu": [0.6], "corner_fraction": [0.93]},
+    "understeer": {"mu": [0.6], "overspeed": [1.7]},
+}
+_channels = itertools.count()
+
+
+@dataclass
+class TractionSimResult:
+    """Per-cycle records (length N cycles) and the run's figures.
+
+    ``truth`` (N,) class ids from the plant's slips; ``state`` (N,) the app's state codes (0 UNKNOWN,
+    1 + class id otherwise); ``valid`` (N,); ``probabilities`` (N, 6) (NaN when invalid); ``raw_class``
+    (N,) the model's per-window decision (-1 when not run); ``raw`` (N, 12) the app's decoded raw
+    channels; ``wire`` (N, 9) the FS_TRACTION_STATE frame of the cycle as the ECU decodes it
+    (:data:`WIRE_SIGNALS`; NaN when none arrived); ``slot`` (N, 8) what a SlotReader read.
+    """
+
+    scenario: str
+    conditions: dict[str, float]
+    backend: str
+    artifact: str
+    two_stage: bool
+    t_s: np.ndarray
+    truth: np.ndarray
+    max_slip_mps: np.ndarray
+    state: np.ndarray
+    valid: np.ndarray
+    probabilities: np.ndarray
+    raw_class: np.ndarray
+    reasons: list[str]
+    raw: np.ndarray
+    wire: np.ndarray
+    slot: np.ndarray
+    metrics: dict[str, Any]
+    loop: Any
+    app_stats: dict[str, Any]
+    can_stats: dict[str, Any]
+    plot_path: str | None = None
+
+    def summary(self) -> dict[str, Any]:
+        return {"scenario": self.scenario, "conditions": self.conditions, "backend": self.backend,
+                "artifact": self.artifact, "two_stage": self.two_stage, "cycles": int(len(self.t_s)),
+                "valid_cycles": int(self.valid.sum()), "metrics": self.metrics, "detector": self.app_stats,
+                "can": self.can_stats, "loop": str(self.loop), "plot": self.plot_path}
+
+
+def sim_manoeuvre(scenario: str) -> Manoeuvre:
+    """The one-run manoeuvre of :data:`SIM_SCENARIOS` ``scenario``."""
+    if scenario not in SIM_SCENARIOS:
+        raise EdgeValueError(f"scenario must be one of {', '.join(SIM_SCENARIOS)}, got {scenario!r}")
+    return TRACTION_SCENARIOS[scenario](**SIM_SCENARIOS[scenario])
+
+
+def live_metrics(truth: np.ndarray, state: np.ndarray, valid: np.ndarray, rate_hz: float) -> dict[str, Any]:
+    """State against the truth label over the valid cycles: accuracy, GRIP false alarms, TTD."""
+    cls = np.where(valid, state - 1, -1)
+    v = valid
+    events = truth != 0
+    ttd, missed = time_to_detect(cls, truth, rate_hz)
+    return {
+        "valid_fraction": float(v.mean()) if len(v) else 0.0,
+        "state_accuracy": float(np.mean(cls[v] == truth[v])) if v.any() else None,
+        "event_cycles": int(np.sum(events & v)),
+        "event_cycles_detected": int(np.sum(events & v & (cls == truth))),
+        "grip_false_alarm_cycles": int(np.sum(~events & v & (cls > 0))),
+        "events": len(ttd) + missed, "events_detected": len(ttd),
+        "time_to_detect_s": ttd[0] if len(ttd) == 1 else (float(np.mean(ttd)) if ttd else None),
+    }
+
+
+def run_traction_sim(
+    bundle: Any = os.path.join("models", "traction_stage1.edgebundle"),
+    scenario: str | Manoeuvre = "powerover",
+    *,
+    stage2: Any = None,
+    duration_s: float | None = None,
+    noise: str | Mapping[str, float] | None = "default",
+    seed: int = 7,
+    faults: FaultSchedule | None = None,
+    backend: str = "auto",
+    threshold: float | None = None,
+    plot: str | os.PathLike | None = None,
+    channel: str | None = None,
+    can_root: str | None = None,
+) -> TractionSimResult:
+    """Run the app against the plant in lockstep (see the module docstring). ``bundle``/``stage2``:
+    paths or loaded ``edge.runtime`` models (a stage-1 path brings its stage 2). ``scenario``: a name
+    of :data:`SIM_SCENARIOS` or a traction Manoeuvre of batch 1. ``seed`` seeds noise and faults."""
+    import can
+
+    from edge.apps.traction_detector import load_traction_models, open_traction_detector
+    from edge.control.handoff import SlotReader
+    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
+
+    m = sim_manoeuvre(scenario) if isinstance(scenario, str) else scenario
+    if m.batch != 1 or m.traction_event is None:
+        raise EdgeValueError(f"the rig drives one car through one traction event; {m.name!r} has batch {m.batch} "
+                             f"and event {m.traction_event}")
+    owns = isinstance(bundle, (str, os.PathLike)) or isinstance(stage2, (str, os.PathLike))
+    model, stage2_model = load_traction_models(bundle, stage2=stage2, backend=backend)
+    noise_std = dict(DEFAULT_SENSOR_NOISE) if noise == "default" else dict(noise or {})
+    rng = np.random.default_rng(seed)
+    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    clock = SimClock()
+    plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(np.ravel(m.initial_speed_mps)[0]),
+                         driver=m.driver, control_period_s=0.01)
+    plant.attach(clock)
+    event = m.traction_event
+    labeller = SlipHysteresisLabeller(event.threshold_mps, event.exit_multiplier, event.label, event.history)
+    event_class = CLASSES.index(event.label)
+
+    def sensors(t_s: float) -> dict[str, float]:
+        plant.advance_to(t_s)     # a frame carries the plant's state at its send instant
+        s = plant.signals(t_s)
+        for name in sorted(noise_std):
+            if name in s and noise_std[name] > 0:
+                s[name] += float(rng.normal(0.0, noise_std[name]))
+        return s
+
+    db = load_vehicle_db()
+    mapping = vehicle_mapping("formula_student")
+    channel = channel or f"fs-{os.getpid()}-{next(_channels)}"
+    node_bus = app_bus = node = app = reader = None
+    try:
+        node_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
+        app_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
+        node = VirtualCanNode(node_bus, db, sensors, clock, messages=ECU_MESSAGES, signal_map=mapping, faults=faults,
+                              name="fs_ecu")
+        app = open_traction_detector(model, app_bus, mapping, stage2=stage2_model, db=db, clock=clock, threshold=threshold)
+        reader = SlotReader(app.writer.name, clock=clock)
+        rows: dict[str, list] = {k: [] for k in ("t", "truth", "slip", "state", "valid", "p", "cls", "reason", "raw",
+                                                 "wire", "slot")}
+
+        def step(tick) -> None:
+            det = app.step(tick)
+            truth = plant.signals(tick.start_s)
+            slip = max(abs(truth[f"true_slip_{w}_mps"]) for w in WHEELS)
+            label = labeller.update(slip)
+            node.poll_received()
+            got = node.received.get(STATE_MESSAGE)
+            if got is not None and got[0] == clock.now():
+                wire = tuple(float(getattr(got[1][s], "value", got[1][s])) for s in WIRE_SIGNALS)
+            else:
+                wire = (math.nan,) * len(WIRE_SIGNALS)
+            rows["t"].append(det.t_s)
+            rows["truth"].append(event_class if label == event.label else 0)
+            rows["slip"].append(slip)
+            rows["state"].append(det.state)
+            rows["valid"].append(det.valid)
+            rows["p"].append(det.probabilities)
+            rows["cls"].append(det.raw_class)
+            rows["reason"].append(det.reason)
+            rows["raw"].append(det.raw)
+            rows["wire"].append(wire)
+            rows["slot"].append(reader.read().values)
+
+        loop_stats = app.run(duration_s=m.duration_s if duration_s is None else duration_s, step=step)
+        valid = np.array(rows["valid"], dtype=bool)
+        truth = np.array(rows["truth"], dtype=np.int64)
+        state = np.array(rows["state"], dtype=np.int64)
+        metrics = live_metrics(truth, state, valid, app.rate_hz)
+        can_stats = {"source": dict(app.source.stats.__dict__), "ecu_sent": node.sent, "ecu_lost": node.lost,
+                     "bus_off": app.source.bus_off}
+        result = TractionSimResult(
+            scenario=m.name, conditions={k: float(np.ravel(v)[0]) for k, v in m.conditions.items()},
+            backend=model.selection.backend, artifact=model.selection.artifact, two_stage=app.two_stage,
+            t_s=np.array(rows["t"]), truth=truth, max_slip_mps=np.array(rows["slip"]), state=state, valid=valid,
+            probabilities=np.array(rows["p"], dtype=np.float64).reshape(len(valid), -1),
+            raw_class=np.array(rows["cls"], dtype=np.int64), reasons=rows["reason"],
+            raw=np.array(rows["raw"], dtype=np.float64).reshape(len(valid), -1),
+            wire=np.array(rows["wire"], dtype=np.float64).reshape(len(valid), -1),
+            slot=np.array(rows["slot"], dtype=np.float64).reshape(len(valid), -1),
+            metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=can_stats)
+    finally:
+        for closer in (reader, app, node):
+            if closer is not None:
+                closer.close()
+        for bus in (app_bus, node_bus):
+            if bus is not None:
+                bus.shutdown()
+        if owns:
+            for mdl in (model, stage2_model):
+                if mdl is not None:
+                    mdl.close()
+    if plot is not None:
+        result.plot_path = plot_traction_sim(result, plot)
+    return result
+
+
+def plot_traction_sim(result: TractionSimResult, path: str | os.PathLike) -> str:
+    """Max wheel slip, truth vs detected state, and the class probabilities over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
+    t = result.t_s
+    axes[0].plot(t, result.max_slip_mps, color="black", lw=1.2)
+    axes[0].set_ylabel("max |slip| [m/s]")
+    axes[1].step(t, result.truth + 1, where="post", color="black", lw=1.4, label="truth (slip hysteresis)")
+    axes[1].step(t, result.state, where="post", color="tab:orange", lw=1.1, ls="--", label="detector state")
+    axes[1].set_yticks(range(len(CLASSES) + 1))
+    axes[1].set_yticklabels(("UNKNOWN",) + CLASSES, fontsize=7)
+    axes[1].legend(loc="upper right", fontsize=8)
+    for k, name in enumerate(CLASSES):
+        axes[2].plot(t, result.probabilities[:, k], lw=1.0, label=name)
+    axes[2].set_ylabel("probability")
+    axes[2].set_xlabel("time [s]")
+    axes[2].legend(loc="upper right", fontsize=7, ncol=3)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        if (~result.valid).any():
+            ax.fill_between(t, 0, 1, where=~result.valid, transform=ax.get_xaxis_transform(), color="tab:red",
+                            alpha=0.12, step="post")
+    m = result.metrics
+    ttd = "-" if m["time_to_detect_s"] is None else f"{m['time_to_detect_s']:+.2f} s"
+    acc = "-" if m["state_accuracy"] is None else f"{m['state_accuracy']:.3f}"
+    fig.suptitle(f"traction detector ({'two-stage' if result.two_stage else 'single-stage'} {result.backend}), "
+                 f"lockstep HIL: {result.scenario}; state accuracy {acc}, TTD {ttd}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """``edge run traction --sim``: run the rig with the CLI's options and print the figures."""
+    faults = FaultSchedule(seed=7)
+    if args.frame_loss:
+        try:
+            parts = [float(p) for p in args.frame_loss.split(":")]
+            onset, duration = parts[0], parts[1]
+            probability = parts[2] if len(parts) > 2 else 1.0
+        except (ValueError, IndexError):
+            raise EdgeValueError(f"--frame-loss: expected ONSET:DURATION[:P] in seconds, got {args.frame_loss!r}") from None
+        faults.add(Fault("can_frame_loss", onset, duration, target="FS_WHEEL_SPEEDS", magnitude=probability))
+    result = run_traction_sim(args.bundle, args.scenario, stage2=args.stage2, duration_s=args.duration, faults=faults,
+                              backend=args.backend, threshold=args.threshold, plot=args.plot)
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        m = result.metrics
+        acc = "-" if m["state_accuracy"] is None else f"{m['state_accuracy']:.3f}"
+        ttd = "-" if m["time_to_detect_s"] is None else f"{m['time_to_detect_s']:+.2f} s"
+        print(f"edge run traction --sim: {result.scenario} {result.conditions}, {summary['cycles']} cycles at 20 Hz, "
+              f"{summary['valid_cycles']} valid; {'two-stage' if result.two_stage else 'single-stage'} "
+              f"{result.backend} {result.artifact}")
+        print(f"  state accuracy {acc}, events detected {m['events_detected']}/{m['events']}, time to detect {ttd}, "
+              f"GRIP false-alarm cycles {m['grip_false_alarm_cycles']}")
+        print(f"  detector: {result.app_stats}")
+        print(f"  loop: {result.loop}")
+        if result.plot_path:
+            print(f"  plot: {result.plot_path}")
+    sys.stdout.flush()
+    return 0
