@@ -276,8 +276,9 @@ class TractionDetector:
 
         # Preallocated per-cycle state. The ring holds every feature row twice (at k and k + 20), so
         # the window ending at any slot is one contiguous (1, 20, 29) view; the 20 views are made once.
-        self._all_raw = np.empty(len(have), dtype=np.float32)
+        self._all_raw = np.empty(len(have), dtype=np.float64)
         self._raw = np.empty(len(RAW_CHANNELS), dtype=np.float64)
+        self._stale = np.empty(len(RAW_CHANNELS), dtype=bool)
         self._ring = np.zeros((2 * WINDOW, N_FEATURES), dtype=np.float32)
         self._views = [self._ring[k + 1:k + 1 + WINDOW][None] for k in range(WINDOW)]
         self._head = WINDOW - 1     # slot of the newest row
@@ -337,8 +338,9 @@ class TractionDetector:
         now = self.clock.now()
         all_raw, stale_all = source.features(self._all_raw)
         raw = self._raw
-        raw[:] = all_raw[self._order]
-        kind, reason = self._sample_problem(raw, stale_all[self._order], source)
+        np.take(all_raw, self._order, out=raw)
+        np.take(stale_all, self._order, out=self._stale)
+        kind, reason = self._sample_problem(raw, self._stale, source)
         if kind:
             if self._fill or self.stats.window_resets == 0:
                 self.stats.window_resets += 1

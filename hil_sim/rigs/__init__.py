@@ -7,4 +7,6 @@ them to the app's roles exactly as a device would hand them real ones, runs the 
 - :mod:`hil_sim.rigs.balancer` — the camera-balanced two-wheeled robot (``edge run balancer --sim``).
 - :mod:`hil_sim.rigs.van` — the van estimator (``edge run van --sim``): VehiclePlant driven by a
   manoeuvre, a virtual ECU on ``edge_sim`` CAN, the app decoding the same DBC.
+- :mod:`hil_sim.rigs.traction` — the traction-loss detector (``edge run traction --sim``): the FS car
+  through one held-out event, live slip-hysteresis truth, the app answering ``FS_TRACTION_STATE``.
 """

@@ -1,0 +1,56 @@
+"""The traction-loss recipe: its metrics and threshold tuning on hand-made cases, and the tiny build end
+to end (three bundles, the two-stage threshold carried by stage 1, evaluation in the manifests)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from export.recipes.traction_loss import classification_report, softmax, tune_threshold, two_stage_predict
+from hil_sim.scenarios.traction import CLASSES
+
+
+def test_classification_report_counts_false_negatives_fp_rate_and_ttd():
+    labels = np.array([0, 0, 0, 2, 2, 2, 0, 0])
+    pred = np.array([0, 2, 2, 2, 0, 2, 0, 4])
+    r = classification_report(pred, labels, CLASSES, runs=np.zeros(8, int))
+    assert r["accuracy"] == pytest.approx(4 / 8)
+    assert r["false_negatives"] == 1 and r["grip_fp_rate"] == pytest.approx(3 / 5)
+    assert r["confusion"][2][0] == 1 and r["confusion"][0][2] == 2
+    assert r["time_to_detect"] == {"events": 1, "detected": 1, "missed": 0, "mean_s": pytest.approx(-0.1),
+                                   "median_s": pytest.approx(-0.1)}
+    # macro F1 over the classes that occur: GRIP, LOCKUP and the falsely predicted LIFTOFF
+    assert set(r["f1"]) == {"GRIP", "LOCKUP", "LIFTOFF"} and r["f1"]["LIFTOFF"] == 0.0
+
+
+def test_threshold_tuning_uses_the_seeds_score_and_two_stage_combines_the_stages():
+    p = np.array([0.1, 0.3, 0.55, 0.6, 0.9, 0.95])
+    is_event = np.array([False, False, False, True, True, True])
+    t, sweep = tune_threshold(p, is_event, [0.2, 0.5, 0.58, 0.7])
+    assert t == 0.58 and max(s["score"] for s in sweep) == pytest.approx(1.0)
+    s1 = np.log(np.array([[0.8, 0.2], [0.3, 0.7]]))
+    s2 = np.array([[5.0, 0, 0, 0, 0], [0, 0, 0, 4.0, 0]])
+    assert two_stage_predict(s1, s2, 0.5).tolist() == [0, 4]
+    assert two_stage_predict(s1, s2, 0.1).tolist() == [1, 4]
+    np.testing.assert_allclose(softmax(s1), [[0.8, 0.2], [0.3, 0.7]])
+
+
+@pytest.mark.slow
+def test_tiny_recipe_builds_three_bundles_with_the_threshold_and_evaluation(tmp_path):
+    pytest.importorskip("onnx2tf")
+    from edge.bundle import read_bundle
+    from export.recipes.traction_loss import BUNDLES, RecipeConfig, build, results_table
+
+    result = build(RecipeConfig.tiny(), tmp_path)
+    manifests = {k: read_bundle(p).manifest.raw for k, p in result.bundles.items()}
+    assert set(manifests) == set(BUNDLES)
+    assert manifests["single"]["outputs"][0]["class_labels"] == list(CLASSES)
+    assert manifests["stage1"]["outputs"][0]["class_labels"] == ["GRIP", "EVENT"]
+    assert manifests["stage2"]["outputs"][0]["class_labels"] == list(CLASSES[1:])
+    two = manifests["stage1"]["training"]["two_stage"]
+    assert 0 < two["threshold"] < 1 and two["stage2_bundle"] == BUNDLES["stage2"]
+    ev = manifests["stage2"]["training"]["evaluation"]["models"]
+    assert {"torch_fp32", "model.onnx", "model_int8.tflite"} <= set(ev)
+    assert "false_negative_change" in ev["model_int8.tflite"] and "single_stage_false_negatives" in ev["model.onnx"]
+    assert manifests["single"]["inputs"][0]["shape"] == [1, 20, 29]
+    assert "two-stage GRU" in results_table(manifests)
