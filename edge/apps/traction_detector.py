@@ -216,7 +216,7 @@ class TractionDetector:
         clock: Clock | None = None,
         rate_hz: float | None = None,
         own_writer: bool = False,
-        own_models: bool = False,
+        own_models: Sequence[Any] = (),
     ):
         self._source = None
         self._writer = None
@@ -292,7 +292,7 @@ class TractionDetector:
         self._counter = 0
         self._was_valid = False
         self._own_writer = own_writer
-        self._own_models = own_models
+        self._own_models = tuple(own_models)
         self.stats = DetectorStats()
         self.last: Detection | None = None
         self._source = source
@@ -308,18 +308,17 @@ class TractionDetector:
         return self._writer
 
     def close(self) -> None:
-        """Close the source (the caller owns its bus) and, if owned, the writer and models. Safe twice."""
+        """Close the source (the caller owns its bus) and, if owned, the writer and the models in
+        ``own_models``. Safe to call twice."""
         source, self._source = self._source, None
         writer, self._writer = self._writer, None
         if source is not None:
             source.close()
         if writer is not None and self._own_writer:
             writer.close()
-        if self._own_models:
-            for m in (self.model, self.stage2):
-                if m is not None:
-                    m.close()
-            self._own_models = False
+        models, self._own_models = self._own_models, ()
+        for m in models:
+            m.close()
 
     def __enter__(self) -> "TractionDetector":
         return self
@@ -465,13 +464,17 @@ def _softmax_into(logits: np.ndarray, out: np.ndarray) -> None:
     out /= out.sum()
 
 
-def load_traction_models(bundle: Any, *, stage2: Any = None, backend: str = "auto") -> tuple[Any, Any]:
-    """(model, stage2 or None) from a bundle path or a loaded model. A stage-1 bundle names its
-    stage 2 (``training.two_stage.stage2_bundle``); it is loaded from beside it unless ``stage2``
-    (a path or a loaded model) is given."""
+def load_traction_models(bundle: Any, *, stage2: Any = None, backend: str = "auto") -> tuple[Any, Any, tuple]:
+    """(model, stage2 or None, the models this call loaded — the caller closes those) from a bundle
+    path or a loaded model. A stage-1 bundle names its stage 2 (``training.two_stage.stage2_bundle``);
+    it is loaded from beside it unless ``stage2`` (a path or a loaded model) is given."""
     from edge.runtime import load
 
-    model = load(bundle, backend=backend, num_threads=1) if isinstance(bundle, (str, os.PathLike)) else bundle
+    loaded: list[Any] = []
+    model = bundle
+    if isinstance(bundle, (str, os.PathLike)):
+        model = load(bundle, backend=backend, num_threads=1)
+        loaded.append(model)
     try:
         if stage2 is None and _class_labels(model) == ("GRIP", "EVENT"):
             raw = getattr(model.manifest, "raw", {}) or {}
@@ -481,11 +484,12 @@ def load_traction_models(bundle: Any, *, stage2: Any = None, backend: str = "aut
             stage2 = os.path.join(os.path.dirname(os.path.abspath(bundle)), name)
         if isinstance(stage2, (str, os.PathLike)):
             stage2 = load(stage2, backend=backend, num_threads=1)
+            loaded.append(stage2)
     except BaseException:
-        if isinstance(bundle, (str, os.PathLike)):
-            model.close()
+        for m in loaded:
+            m.close()
         raise
-    return model, stage2
+    return model, stage2, tuple(loaded)
 
 
 def open_traction_detector(
@@ -517,9 +521,7 @@ def open_traction_detector(
         if not mapping.dbc:
             raise EdgeValueError("the mapping names no 'dbc' file; pass db= (a cantools database) or add \"dbc\" to the mapping")
         db = load_database(mapping.dbc)
-    owns = isinstance(bundle, (str, os.PathLike))
-    model, stage2_model = load_traction_models(bundle, stage2=stage2, backend=backend)
-    owns_models = owns or isinstance(stage2, (str, os.PathLike))
+    model, stage2_model, loaded = load_traction_models(bundle, stage2=stage2, backend=backend)
     source = writer = None
     try:
         rate = kwargs.get("rate_hz") or (model.manifest.rate_hz if getattr(model, "manifest", None) is not None else None)
@@ -531,16 +533,14 @@ def open_traction_detector(
 
             writer = SlotWriter(SLOT_FIELDS, name=slot_name, clock=clock, label="traction_state")
         return TractionDetector(model, source, stage2=stage2_model, writer=writer, clock=clock, own_writer=True,
-                                own_models=owns_models, **kwargs)
+                                own_models=loaded, **kwargs)
     except BaseException:
         if source is not None:
             source.close()
         if writer is not None:
             writer.close()
-        if owns_models:
-            for m in (model, stage2_model):
-                if m is not None:
-                    m.close()
+        for m in loaded:
+            m.close()
         raise
 
 

@@ -156,8 +156,7 @@ def run_traction_sim(
     if m.batch != 1 or m.traction_event is None:
         raise EdgeValueError(f"the rig drives one car through one traction event; {m.name!r} has batch {m.batch} "
                              f"and event {m.traction_event}")
-    owns = isinstance(bundle, (str, os.PathLike)) or isinstance(stage2, (str, os.PathLike))
-    model, stage2_model = load_traction_models(bundle, stage2=stage2, backend=backend)
+    model, stage2_model, loaded = load_traction_models(bundle, stage2=stage2, backend=backend)
     noise_std = dict(DEFAULT_SENSOR_NOISE) if noise == "default" else dict(noise or {})
     rng = np.random.default_rng(seed)
     faults = faults if faults is not None else FaultSchedule(seed=seed)
@@ -238,10 +237,8 @@ def run_traction_sim(
         for bus in (app_bus, node_bus):
             if bus is not None:
                 bus.shutdown()
-        if owns:
-            for mdl in (model, stage2_model):
-                if mdl is not None:
-                    mdl.close()
+        for mdl in loaded:
+            mdl.close()
     if plot is not None:
         result.plot_path = plot_traction_sim(result, plot)
     return result

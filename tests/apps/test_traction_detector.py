@@ -302,6 +302,9 @@ def test_app_refuses_wrong_models_and_mappings(models):
             det = app.step()   # nothing on the bus yet
             assert not det.valid and det.state_name == "UNKNOWN" and det.reason.startswith("no frame yet")
             assert np.isnan(det.probabilities).all()
+        # the caller's models stay open after the app closes (it closes only what it loaded)
+        for m in models.values():
+            assert np.isfinite(np.asarray(m(np.zeros((1, 20, 29), np.float32)))).all()
     finally:
         bus.shutdown()
 
