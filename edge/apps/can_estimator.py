@@ -76,10 +76,14 @@ class EstimatorStats:
 
 
 class CanEstimator:
-    """The cycle of the module docstring. A subclass sets ``app_name``, ``output_names`` (the model's
-    outputs it publishes, also the CAN mapping's outputs and the slot's fields before ``valid``) and
-    implements :meth:`_model_input` and :meth:`_estimate`; it may add :meth:`_check_inputs` and
-    :meth:`_on_gap`.
+    """The cycle of the module docstring. A subclass sets ``app_name``, ``output_names`` (the values it
+    publishes: by default the model's outputs of those names, also the CAN mapping's outputs and the
+    slot's fields before ``valid``) and implements :meth:`_model_input` and :meth:`_estimate`; it may
+    add :meth:`_check_inputs` and :meth:`_on_gap`. An app whose published values are not the model's
+    named outputs, or that keeps more than one model, overrides :meth:`_bind_outputs` and
+    :meth:`_infer`; one with values of its own in the slot sets ``extra_slot_fields`` and
+    :meth:`_slot_extras`; :meth:`_on_valid_cycle`, :meth:`_invalid_outputs`, :meth:`_can_message` and
+    :meth:`_on_model_swap` are the other points an app may take over.
 
     ``model``: an ``edge.runtime`` model with one input and one output whose ``feature_names``
     include ``output_names``. ``source``: a ``CanSource`` whose mapping provides ``signal_names`` as
@@ -92,6 +96,20 @@ class CanEstimator:
 
     app_name = "estimator"
     output_names: tuple[str, ...] = ()
+    #: Slot fields between the outputs and ``valid``: values the app computes beside the estimate
+    #: (this cycle's come from :meth:`_slot_extras`).
+    extra_slot_fields: tuple[str, ...] = ()
+    #: The estimate slot's fields: by default the outputs, the extras, then ``valid`` (1.0 or 0.0).
+    slot_fields: tuple[str, ...] = ("valid",)
+    #: The CAN mapping output that carries the validity flag.
+    valid_output = VALID_OUTPUT
+    #: The dtype the signals are decoded into (the model's features are computed from these values).
+    signal_dtype: Any = np.float32
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "slot_fields" not in cls.__dict__:  # an app may name its slot's fields itself
+            cls.slot_fields = (*cls.output_names, *cls.extra_slot_fields, "valid")
 
     def __init__(self, model: Any, source: Any, signal_names: Sequence[str], *, writer: Any = None,
                  clock: Clock | None = None, rate_hz: float | None = None, recover_after: int = 1,
@@ -126,20 +144,17 @@ class CanEstimator:
             )
         self._order = np.array([have.index(f) for f in wanted], dtype=int)
         self.signal_names = tuple(wanted)
-        out_names = list(outputs[0].feature_names or ())
-        missing_out = [n for n in self.output_names if n not in out_names]
-        if missing_out:
-            raise EdgeValueError(f"the model's outputs {out_names} must include {list(self.output_names)}")
-        self._out_index = [out_names.index(n) for n in self.output_names]
-        missing_can = [n for n in (*self.output_names, VALID_OUTPUT) if n not in source.mapping.outputs]
+        self._bind_outputs(model)
+        missing_can = [n for n in self.can_outputs if n not in source.mapping.outputs]
         if missing_can:
             raise EdgeValueError(f"the CAN mapping's outputs lack {missing_can}; it has {list(source.mapping.outputs)}")
         if writer is not None and tuple(writer.fields) != self.slot_fields:
             raise EdgeValueError(f"the estimate slot must have fields {list(self.slot_fields)}, got {list(writer.fields)}")
 
-        self._raw = np.empty(len(have), dtype=np.float32)
+        self._raw = np.empty(len(have), dtype=self.signal_dtype)
         self._held: tuple[float, ...] = (math.nan,) * len(self.output_names)
-        self._invalid_slot_values = (math.nan,) * len(self.output_names) + (0.0,)
+        self._nan_outputs = (math.nan,) * len(self.output_names)
+        self._nan_extras = (math.nan,) * len(self.extra_slot_fields)
         self._good_run = 0
         self._valid = False
         self._was_ever_valid = False
@@ -150,11 +165,24 @@ class CanEstimator:
         self._source, self._writer, self._reloader = source, writer, reloader
 
     @property
-    def slot_fields(self) -> tuple[str, ...]:
-        """The estimate slot's fields: the outputs, then ``valid`` (1.0 or 0.0)."""
-        return (*self.output_names, "valid")
+    def can_outputs(self) -> tuple[str, ...]:
+        """The CAN mapping outputs this app publishes (the outputs and the validity flag)."""
+        return (*self.output_names, self.valid_output)
 
     # ---- what a subclass provides --------------------------------------------------------------
+    def _bind_outputs(self, model: Any) -> None:
+        """Check the model's outputs and remember where the published values are in them (at construction)."""
+        out_names = list(model.outputs[0].feature_names or ())
+        missing_out = [n for n in self.output_names if n not in out_names]
+        if missing_out:
+            raise EdgeValueError(f"the model's outputs {out_names} must include {list(self.output_names)}")
+        self._out_index = [out_names.index(n) for n in self.output_names]
+
+    def _infer(self, x: Any) -> tuple[float, ...]:
+        """Run the model(s) on the model input; the values to publish (checked finite by the caller)."""
+        y = self.model(x)
+        return tuple(float(y[0, i]) for i in self._out_index)
+
     def _check_inputs(self, signals: np.ndarray, source: Any) -> tuple[str, str]:
         """An app's own reason the inputs are unusable (kind, message), ("", "") when none."""
         return "", ""
@@ -166,6 +194,29 @@ class CanEstimator:
 
     def _on_gap(self) -> None:
         """Called on every cycle whose inputs are unusable (e.g. to restart running windows)."""
+
+    def _on_valid_cycle(self, values: tuple[float, ...], resumed: bool) -> tuple[float, ...]:
+        """The values a valid cycle publishes, from the model's; ``resumed`` on the first valid cycle
+        after invalid ones (or ever). Default: the model's values as they are."""
+        return values
+
+    def _invalid_outputs(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(values on CAN, values in the slot's output fields) while the estimate is invalid: the last
+        valid values held (0 before the first) flagged invalid on CAN, NaN in the slot."""
+        return tuple(0.0 if math.isnan(v) else v for v in self._held), self._nan_outputs
+
+    def _slot_extras(self) -> tuple[float, ...]:
+        """This cycle's values of ``extra_slot_fields`` (written valid or not)."""
+        return self._nan_extras
+
+    def _can_message(self, values: tuple[float, ...], valid: bool) -> dict[str, float]:
+        """The CAN mapping outputs of one publish."""
+        message = dict(zip(self.output_names, values))
+        message[self.valid_output] = 1.0 if valid else 0.0
+        return message
+
+    def _on_model_swap(self) -> None:
+        """Called when a hot-reloaded model has just taken over (``self.model`` is the new one)."""
 
     def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,
                   stale: np.ndarray, input_age_s: float) -> Any:
@@ -219,6 +270,7 @@ class CanEstimator:
                 self.model = model
                 self.stats.model_swaps += 1
                 log.info("%s: now running %s", self.app_name, self._reloader.version)
+                self._on_model_swap()
         source.poll()
         now = self.clock.now()
         raw, stale_all = source.features(self._raw)
@@ -234,13 +286,13 @@ class CanEstimator:
             kind, reason, x = self._model_input(signals)
         if not kind:
             try:
-                y = self.model(x)
+                values = self._infer(x)
             except EdgeError as exc:  # a backend failure: this cycle has no estimate
                 self.stats.model_errors += 1
                 kind, reason = "model error", f"model error: {exc}"
             else:
-                values = tuple(float(y[0, i]) for i in self._out_index)
                 if not all(map(math.isfinite, values)):
+                    self.stats.model_errors += 1
                     kind, reason = "model error", "model output not finite"
                 else:
                     self.stats.estimates += 1
@@ -253,15 +305,16 @@ class CanEstimator:
 
         if kind:
             return self._invalid(now, kind, reason, signals, stale, oldest_age)
-        if not self._valid:
+        resumed = not self._valid
+        if resumed:
             if self._was_ever_valid:
                 self.stats.recoveries += 1
                 log.info("%s: inputs good again, estimates valid (recovery %d)", self.app_name, self.stats.recoveries)
             self._valid = self._was_ever_valid = True
-        self._held = values
+        values = self._held = self._on_valid_cycle(values, resumed)
         self._publish(values, True)
         if self._writer is not None:
-            self._writer.write_values((*values, 1.0), stamp_s=now - oldest_age)
+            self._writer.write_values((*values, *self._slot_extras(), 1.0), stamp_s=now - oldest_age)
         self.last = self._estimate(now, values, True, "", signals, stale, oldest_age)
         return self.last
 
@@ -289,25 +342,31 @@ class CanEstimator:
             if self._valid:
                 log.warning("%s: estimates invalid: %s (last valid values held on CAN, flagged invalid)", self.app_name, reason)
         self._valid = False
-        self.publish_invalid()
+        self._publish_invalid(self._slot_extras())
         self.last = self._estimate(now, self._held, False, reason, signals, stale, oldest_age)
         return self.last
 
     def publish_invalid(self) -> None:
         """Put the held estimate on CAN flagged invalid and NaN into the slot (also the loop's safe action)."""
+        self._publish_invalid(self._nan_extras)
+
+    def _publish_invalid(self, extras: tuple[float, ...]) -> None:
         if self._source is None:
             return
-        self._publish(tuple(0.0 if math.isnan(v) else v for v in self._held), False)
+        on_can, in_slot = self._invalid_outputs()
+        self._publish(on_can, False)
         if self._writer is not None:
-            self._writer.write_values(self._invalid_slot_values)
+            self._writer.write_values((*in_slot, *extras, 0.0))
 
     def _publish(self, values: tuple[float, ...], valid: bool) -> None:
-        message = dict(zip(self.output_names, values))
-        message[VALID_OUTPUT] = 1.0 if valid else 0.0
-        if self._source.publish(message):
+        if self._source.publish(self._can_message(values, valid)):
             self.stats.published += 1
         else:
             self.stats.publish_failures += 1
+
+    def summary(self) -> dict[str, Any]:
+        """The app's figures for the command line's result (its counters, as a dict)."""
+        return {"estimator": self.stats.as_dict()}
 
     # ---- running -----------------------------------------------------------------------------
     def run(self, *, duration_s: float | None = None, cycles: int | None = None, realtime: Any = None, step: Any = None):
@@ -376,7 +435,7 @@ def open_can_estimator(
         if with_slot:
             from edge.control.handoff import SlotWriter
 
-            writer = SlotWriter((*app_class.output_names, "valid"), name=slot_name, clock=clock, label=slot_label)
+            writer = SlotWriter(app_class.slot_fields, name=slot_name, clock=clock, label=slot_label)
         return app_class(model, source, writer=writer, clock=clock, own_writer=True, reloader=reloader,
                          own_reloader=reloader is not None, **kwargs)
     except BaseException:
@@ -424,8 +483,8 @@ def run_on_can(args: argparse.Namespace, opener: Callable[..., Any], command: st
                   + (f"; hot reload from {args.bundle} (running {app.reloader.version})" if app.reloader is not None else ""),
                   file=sys.stderr, flush=True)
             loop_stats = app.run(duration_s=args.duration)
-            result = {"loop": str(loop_stats), "estimator": app.stats.as_dict()}
+            result = {"loop": str(loop_stats), **app.summary()}
     finally:
         bus.shutdown()
-    print(json.dumps(result, indent=2) if args.json else f"{result['loop']}\n{result['estimator']}")
+    print(json.dumps(result, indent=2) if args.json else "\n".join(str(v) for v in result.values()))
     return 0

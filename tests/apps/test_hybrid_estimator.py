@@ -365,3 +365,86 @@ def test_tiny_recipe_builds_a_bundle_the_app_runs(tmp_path, can_root):
     assert set(ev) == {"sideslip", "yaw_rate"} and ev["yaw_rate"]["physics"] > 0
     r = run_hybrid_sim(str(out), can_root=can_root, duration_s=1.0, backend="onnx")
     assert r.valid[-1] and r.valid.sum() == 100 - 8
+
+
+def _rebuilt_bundle(bundle, out, version: str, mass_kg: float | None = None):
+    """A copy of ``bundle`` with another model version (and, given ``mass_kg``, another vehicle mass in
+    its physics constants): the same LSTM, a new install for ``edge flash``."""
+    import tarfile
+
+    from edge.bundle import write_bundle
+
+    with tarfile.open(bundle) as tar:
+        files = {m.name: tar.extractfile(m).read() for m in tar.getmembers() if m.isfile()}
+    manifest = json.loads(files.pop("manifest.json"))
+    files.pop("manifest.sig", None)
+    manifest["model"]["version"] = version
+    if mass_kg is not None:
+        manifest["training"]["physics"]["vehicle"]["mass_kg"] = mass_kg
+    return write_bundle(out, manifest, files)
+
+
+@pytest.mark.slow
+def test_hot_reload_from_a_flash_target_swaps_between_cycles_and_restarts_physics_for_new_constants(tmp_path):
+    """`edge run hybrid DIR`: v2 (same vehicle) takes over without an invalid cycle; v3 (another
+    vehicle mass) takes over too, and the physics restart with its constants while the window refills."""
+    pytest.importorskip("ai_edge_litert")
+    from edge.deploy.flash import flash
+    from hil_sim.clock import SimClock
+    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
+    from hil_sim.rigs.hybrid import ECU_MESSAGES
+    from tests.model_factory import wait_until_settled
+
+    target = tmp_path / "van-ecu"
+    flash(BUNDLE, target)
+    v2 = _rebuilt_bundle(BUNDLE, tmp_path / "hybrid_v2.edgebundle", "9.9.8")
+    mass = json.loads(_manifest_text(BUNDLE))["training"]["physics"]["vehicle"]["mass_kg"]
+    v3 = _rebuilt_bundle(BUNDLE, tmp_path / "hybrid_v3.edgebundle", "9.9.9", mass_kg=1.2 * mass)
+    db, mapping = load_vehicle_db(), vehicle_mapping("hybrid")
+    clock = SimClock()
+    signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "roll_rate_rads": 0.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
+    node_bus = can.Bus(interface="virtual", channel="hybrid-reload")
+    app_bus = can.Bus(interface="virtual", channel="hybrid-reload")
+    node = VirtualCanNode(node_bus, db, lambda t: dict(signals), clock, messages=ECU_MESSAGES, signal_map=mapping,
+                          name="van_ecu")
+    app = None
+    try:
+        app = open_hybrid_estimator(str(target), app_bus, mapping, db=db, clock=clock, backend="tflite",
+                                    reload_options={"poll_interval_s": 0.05, "warmup_calls": 3})
+        assert app.reloader is not None and app.physics.constants.mass_kg == mass
+        results, versions = [], []
+        for k in range(160):
+            if k == 40:
+                flash(v2, target)
+            if k == 100:
+                flash(v3, target)
+            clock.advance_to(k * DT)
+            results.append(app.step())
+            versions.append(app.reloader.version)
+            if app.reloader.state == "loading":
+                wait_until_settled(app.reloader)  # the simulated clock stands still: the swap lands next cycle
+        valid = np.array([e.valid for e in results])
+        window = app.window
+        swaps = [k for k in range(1, len(versions)) if versions[k] != versions[k - 1]]
+        assert len(swaps) == 2 and "9.9.8" in versions[swaps[0]] and "9.9.9" in versions[swaps[1]], sorted(set(versions))
+        assert 40 <= swaps[0] < 50 and 100 <= swaps[1] < 110
+        assert app.stats.model_swaps == 2
+        first_valid = int(np.argmax(valid))
+        assert valid[first_valid:swaps[1]].all()          # same vehicle: the swap cost no estimate
+        # another vehicle: the physics restarted at the swap cycle and the window refilled
+        assert app.physics_resets == 2 and app.physics.constants.mass_kg == pytest.approx(1.2 * mass)
+        assert results[swaps[1]].reason == f"window filling (1/{window} rows)"
+        assert not valid[swaps[1]:swaps[1] + window - 1].any() and valid[swaps[1] + window - 1:].all()
+    finally:
+        node.close()
+        if app is not None:
+            app.close()
+        node_bus.shutdown()
+        app_bus.shutdown()
+
+
+def _manifest_text(bundle) -> str:
+    import tarfile
+
+    with tarfile.open(bundle) as tar:
+        return tar.extractfile("manifest.json").read().decode()
