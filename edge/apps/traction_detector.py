@@ -20,7 +20,11 @@ the car's bus with ``formula_student.mapping.json``), its model(s) and its clock
    machine starts afresh once the window is full again.
 
 Out every cycle: ``FS_TRACTION_STATE`` {State, StateValid, ProbGrip … ProbUndersteer, AliveCounter}
-and the slot (:data:`SLOT_FIELDS`). The loop's safe action (every exit) publishes ``UNKNOWN``, invalid.
+and the slot (:data:`SLOT_FIELDS`, stamped with the oldest input's receive time). The loop's safe
+action (every exit) publishes ``UNKNOWN``, invalid. The cycle is every CAN estimator's
+(:mod:`edge.apps.can_estimator`); given a flash target directory instead of a bundle, a newly flashed
+stage 1 (or single-stage model) takes over between cycles (hot reload); stage 2 stays the one loaded
+at start-up.
 
 The state machine is the seed's "temporal hysteresis" (seed 001 §3.5): an event starts after
 ``enter_cycles`` consecutive windows whose P(event) ≥ ``enter_threshold`` (the two-stage model's
@@ -43,19 +47,17 @@ Example::
 from __future__ import annotations
 
 import argparse
-import json
+import functools
 import logging
-import math
 import os
-import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
 
+from edge.apps.can_estimator import CanEstimator, EstimatorStats, add_can_arguments, open_can_estimator, run_on_can
 from edge.apps.traction_features import CLASSES, EVENT_CLASSES, N_FEATURES, RAW_CHANNELS, TractionFeatures
-from edge.clock import Clock, MonotonicClock
-from edge.errors import EdgeError, EdgeValueError
+from edge.errors import EdgeValueError
 
 log = logging.getLogger("edge.apps.traction")
 
@@ -155,23 +157,20 @@ class Detection:
 
 
 @dataclass
-class DetectorStats:
-    """Counters since construction: ``cycles``, ``inferences`` (model runs), ``invalid_cycles``,
-    ``window_resets`` (bad samples that emptied the ring), ``events_started`` (state machine GRIP →
-    event), ``published`` / ``publish_failures``, ``model_errors`` and invalid cycles by reason."""
+class DetectorStats(EstimatorStats):
+    """The estimator counters (:class:`~edge.apps.can_estimator.EstimatorStats`; ``inferences`` is
+    ``estimates``: model runs) plus ``window_resets`` (bad samples that emptied the ring) and
+    ``events_started`` (state machine GRIP → event)."""
 
-    cycles: int = 0
-    inferences: int = 0
-    invalid_cycles: int = 0
     window_resets: int = 0
     events_started: int = 0
-    published: int = 0
-    publish_failures: int = 0
-    model_errors: int = 0
-    reasons: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def inferences(self) -> int:
+        return self.estimates
 
     def as_dict(self) -> dict[str, Any]:
-        return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.__dict__.items()}
+        return {**super().as_dict(), "inferences": self.inferences}
 
 
 def _class_labels(model: Any) -> tuple[str, ...]:
@@ -189,7 +188,7 @@ def two_stage_threshold(model: Any) -> float | None:
     return float(value) if value is not None else None
 
 
-class TractionDetector:
+class TractionDetector(CanEstimator):
     """Traction state from CAN at the model's rate; see the module docstring for the cycle.
 
     ``model``: an ``edge.runtime`` model over a (1, 20, 29) window of
@@ -198,87 +197,30 @@ class TractionDetector:
     stage 1's P(EVENT) threshold (default: the bundle's tuned one); it is also the state machine's
     entry threshold unless ``enter_threshold`` is given. ``source``: a CanSource whose mapping has the
     raw channels as features and the FS_TRACTION_STATE outputs. ``writer``: an optional SlotWriter
-    with :data:`SLOT_FIELDS`. ``clock`` must be the source's clock.
+    with :data:`SLOT_FIELDS`. ``own_models``: models the detector closes with itself (e.g. a stage 2
+    it was opened with). The other options (``clock``, ``rate_hz``, ``reloader`` of stage 1,
+    ``own_writer``…) are :class:`~edge.apps.can_estimator.CanEstimator`'s.
     """
 
-    def __init__(
-        self,
-        model: Any,
-        source: Any,
-        *,
-        stage2: Any = None,
-        threshold: float | None = None,
-        enter_threshold: float | None = None,
-        exit_threshold: float | None = None,
-        enter_cycles: int = 2,
-        exit_cycles: int = 3,
-        writer: Any = None,
-        clock: Clock | None = None,
-        rate_hz: float | None = None,
-        own_writer: bool = False,
-        own_models: Sequence[Any] = (),
-    ):
-        self._source = None
-        self._writer = None
-        self.model = model
-        self.stage2 = stage2
-        self.clock = clock if clock is not None else getattr(source, "clock", None) or MonotonicClock()
-        if getattr(source, "clock", self.clock) is not self.clock:
-            raise EdgeValueError("TractionDetector: the clock must be the CanSource's clock (one time axis ages the inputs)")
-        manifest = getattr(model, "manifest", None)
-        rate = rate_hz if rate_hz is not None else (manifest.rate_hz if manifest is not None and manifest.rate_hz else None)
-        if not rate or not (rate > 0 and math.isfinite(rate)):
-            raise EdgeValueError(f"TractionDetector needs a rate: the bundle has none ({rate!r}); pass rate_hz")
-        self.rate_hz = float(rate)
-        self.period_s = 1.0 / self.rate_hz
+    app_name = "traction detector"
+    output_names = (STATE_OUTPUT,) + PROB_OUTPUTS
+    slot_fields = SLOT_FIELDS
+    valid_output = VALID_OUTPUT
+    signal_dtype = np.float64   # the features are the training set's code over float64 samples
 
-        # the model(s): shapes and classes
-        spec = model.inputs[0]
-        if tuple(spec.shape) != (1, WINDOW, N_FEATURES):
-            raise EdgeValueError(f"the traction model's input must be (1, {WINDOW}, {N_FEATURES}), got {list(spec.shape)}")
-        labels = _class_labels(model)
-        if stage2 is None:
-            if labels != CLASSES:
-                hint = " (a stage-1 bundle: pass its stage 2)" if labels == ("GRIP", "EVENT") else ""
-                raise EdgeValueError(f"a single-stage traction model must have classes {list(CLASSES)}, got {list(labels)}{hint}")
-            self.two_stage = False
-            self.threshold = None
-        else:
-            if labels != ("GRIP", "EVENT"):
-                raise EdgeValueError(f"stage 1 must have classes ['GRIP', 'EVENT'], got {list(labels)}")
-            if _class_labels(stage2) != EVENT_CLASSES:
-                raise EdgeValueError(f"stage 2 must have classes {list(EVENT_CLASSES)}, got {list(_class_labels(stage2))}")
-            if tuple(stage2.inputs[0].shape) != (1, WINDOW, N_FEATURES):
-                raise EdgeValueError(f"stage 2's input must be (1, {WINDOW}, {N_FEATURES}), got {list(stage2.inputs[0].shape)}")
-            t = threshold if threshold is not None else two_stage_threshold(model)
-            if t is None:
-                raise EdgeValueError("the stage-1 bundle carries no tuned threshold (training.two_stage.threshold); pass threshold=")
-            if not 0.0 < t < 1.0:
-                raise EdgeValueError(f"threshold must be in (0, 1), got {t}")
-            self.two_stage = True
-            self.threshold = float(t)
+    def __init__(self, model: Any, source: Any, *, stage2: Any = None, threshold: float | None = None,
+                 enter_threshold: float | None = None, exit_threshold: float | None = None, enter_cycles: int = 2,
+                 exit_cycles: int = 3, own_models: Sequence[Any] = (), **options: Any):
+        self._own_models: tuple[Any, ...] = ()
+        self.stage2 = stage2
+        self._threshold_option = threshold
+        super().__init__(model, source, list(RAW_CHANNELS), **options)
+        self._enter_option = enter_threshold
         enter = enter_threshold if enter_threshold is not None else (self.threshold or 0.5)
         self.state_machine = TractionStateMachine(enter, exit_threshold, enter_cycles, exit_cycles)
 
-        # the CAN side
-        have = list(source.feature_names)
-        missing = [c for c in RAW_CHANNELS if c not in have]
-        if missing:
-            raise EdgeValueError(f"the CAN mapping's features {have} lack the detector's raw channels {missing}; "
-                                 "name each in the mapping file's 'features'")
-        self._order = np.array([have.index(c) for c in RAW_CHANNELS], dtype=int)
-        outs = (STATE_OUTPUT, VALID_OUTPUT, COUNTER_OUTPUT) + PROB_OUTPUTS
-        missing_out = [n for n in outs if n not in source.mapping.outputs]
-        if missing_out:
-            raise EdgeValueError(f"the CAN mapping's outputs lack {missing_out}; it has {list(source.mapping.outputs)}")
-        if writer is not None and tuple(writer.fields) != SLOT_FIELDS:
-            raise EdgeValueError(f"the traction slot must have fields {list(SLOT_FIELDS)}, got {list(writer.fields)}")
-
         # Preallocated per-cycle state. The ring holds every feature row twice (at k and k + 20), so
         # the window ending at any slot is one contiguous (1, 20, 29) view; the 20 views are made once.
-        self._all_raw = np.empty(len(have), dtype=np.float64)
-        self._raw = np.empty(len(RAW_CHANNELS), dtype=np.float64)
-        self._stale = np.empty(len(RAW_CHANNELS), dtype=bool)
         self._ring = np.zeros((2 * WINDOW, N_FEATURES), dtype=np.float32)
         self._views = [self._ring[k + 1:k + 1 + WINDOW][None] for k in range(WINDOW)]
         self._head = WINDOW - 1     # slot of the newest row
@@ -287,175 +229,127 @@ class TractionDetector:
         self._probs = np.empty(len(CLASSES), dtype=np.float64)
         self._p_stage1 = np.empty(2, dtype=np.float64)
         self._nan_probs = np.full(len(CLASSES), np.nan)
-        self._slot_values = np.zeros(len(SLOT_FIELDS), dtype=np.float64)
-        self._out: dict[str, float] = {n: 0.0 for n in outs}
+        self._raw_class = -1
         self._counter = 0
-        self._was_valid = False
-        self._own_writer = own_writer
-        self._own_models = tuple(own_models)
         self.stats = DetectorStats()
-        self.last: Detection | None = None
-        self._source = source
-        self._writer = writer
-
-    # ---- lifecycle ---------------------------------------------------------------------------
-    @property
-    def source(self) -> Any:
-        return self._source
+        self._own_models = tuple(own_models)
 
     @property
-    def writer(self) -> Any:
-        return self._writer
+    def can_outputs(self) -> tuple[str, ...]:
+        return (STATE_OUTPUT, VALID_OUTPUT, COUNTER_OUTPUT) + PROB_OUTPUTS
 
     def close(self) -> None:
-        """Close the source (the caller owns its bus) and, if owned, the writer and the models in
+        """Close the source (the caller owns its bus), the owned writer and reloader and the models in
         ``own_models``. Safe to call twice."""
-        source, self._source = self._source, None
-        writer, self._writer = self._writer, None
-        if source is not None:
-            source.close()
-        if writer is not None and self._own_writer:
-            writer.close()
-        models, self._own_models = self._own_models, ()
-        for m in models:
-            m.close()
+        try:
+            super().close()
+        finally:
+            models, self._own_models = self._own_models, ()
+            for m in models:
+                m.close()
 
-    def __enter__(self) -> "TractionDetector":
-        return self
+    # ---- the model(s) ------------------------------------------------------------------------
+    def _bind_outputs(self, model: Any) -> None:
+        spec = model.inputs[0]
+        if tuple(spec.shape) != (1, WINDOW, N_FEATURES):
+            raise EdgeValueError(f"the traction model's input must be (1, {WINDOW}, {N_FEATURES}), got {list(spec.shape)}")
+        labels = _class_labels(model)
+        stage2 = self.stage2
+        if stage2 is None:
+            if labels != CLASSES:
+                hint = " (a stage-1 bundle: pass its stage 2)" if labels == ("GRIP", "EVENT") else ""
+                raise EdgeValueError(f"a single-stage traction model must have classes {list(CLASSES)}, got {list(labels)}{hint}")
+            self.two_stage = False
+            self.threshold = None
+            return
+        if labels != ("GRIP", "EVENT"):
+            raise EdgeValueError(f"stage 1 must have classes ['GRIP', 'EVENT'], got {list(labels)}")
+        if _class_labels(stage2) != EVENT_CLASSES:
+            raise EdgeValueError(f"stage 2 must have classes {list(EVENT_CLASSES)}, got {list(_class_labels(stage2))}")
+        if tuple(stage2.inputs[0].shape) != (1, WINDOW, N_FEATURES):
+            raise EdgeValueError(f"stage 2's input must be (1, {WINDOW}, {N_FEATURES}), got {list(stage2.inputs[0].shape)}")
+        t = self._threshold_option if self._threshold_option is not None else two_stage_threshold(model)
+        if t is None:
+            raise EdgeValueError("the stage-1 bundle carries no tuned threshold (training.two_stage.threshold); pass threshold=")
+        if not 0.0 < t < 1.0:
+            raise EdgeValueError(f"threshold must be in (0, 1), got {t}")
+        self.two_stage = True
+        self.threshold = float(t)
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def _on_model_swap(self) -> None:
+        """A newly flashed stage 1 may carry another tuned threshold: take it (and, unless the entry
+        threshold was given, the state machine's entry and exit thresholds derived from it)."""
+        before = self.threshold
+        self._bind_outputs(self.model)
+        if self.threshold != before and self._enter_option is None:
+            sm = self.state_machine
+            ratio = sm.exit_threshold / sm.enter_threshold
+            sm.enter_threshold, sm.exit_threshold = self.threshold, ratio * self.threshold
 
-    # ---- one cycle ---------------------------------------------------------------------------
-    def step(self, tick: Any = None) -> Detection:
-        """One detector cycle (see the module docstring). ``tick`` (a loop Tick) is not needed."""
-        source = self._source
-        if source is None:
-            raise EdgeValueError("TractionDetector is closed; create a new one")
-        self.stats.cycles += 1
-        source.poll()
-        now = self.clock.now()
-        all_raw, stale_all = source.features(self._all_raw)
-        raw = self._raw
-        np.take(all_raw, self._order, out=raw)
-        np.take(stale_all, self._order, out=self._stale)
-        kind, reason = self._sample_problem(raw, self._stale, source)
-        if kind:
-            if self._fill or self.stats.window_resets == 0:
-                self.stats.window_resets += 1
-            self._fill = 0
-            self._features.reset()
-            return self._invalid(now, kind, reason)
-        row = self._features.update(raw)
+    def _infer(self, window: np.ndarray) -> tuple[float, ...]:
+        """P over CLASSES from the window (into ``self._probs``); the model's own class decision
+        goes to ``self._raw_class``."""
+        p = self._probs
+        if not self.two_stage:
+            _softmax_into(self.model(window).reshape(-1), p)
+            self._raw_class = int(np.argmax(p))
+        else:
+            p1 = self._p_stage1
+            _softmax_into(self.model(window).reshape(-1), p1)
+            _softmax_into(self.stage2(window).reshape(-1), p[1:])     # stage 2's softmax lands in p[1:]
+            p_event = float(p1[1])
+            p[1:] *= p_event
+            p[0] = 1.0 - p_event
+            self._raw_class = 1 + int(np.argmax(p[1:])) if p_event >= self.threshold else 0
+        return tuple(float(v) for v in p)
+
+    # ---- the cycle's app parts ---------------------------------------------------------------
+    def _on_gap(self) -> None:
+        if self._fill or self.stats.window_resets == 0:
+            self.stats.window_resets += 1
+        self._fill = 0
+        self._features.reset()  # their rate-of-change terms would otherwise span the gap
+
+    def _model_input(self, signals: np.ndarray) -> tuple[str, str, Any]:
+        row = self._features.update(signals)
         self._head = (self._head + 1) % WINDOW
         self._ring[self._head] = row
         self._ring[self._head + WINDOW] = row
         self._fill = min(self._fill + 1, WINDOW)
         if self._fill < WINDOW:
-            return self._invalid(now, "filling window", f"window filling ({self._fill}/{WINDOW} samples)")
-        window = self._views[self._head]
-        try:
-            raw_class = self._infer(window)
-        except EdgeError as exc:     # a backend failure: this cycle claims nothing
-            self.stats.model_errors += 1
-            return self._invalid(now, "model error", f"model error: {exc}")
-        if not np.isfinite(self._probs).all():
-            self.stats.model_errors += 1
-            return self._invalid(now, "model error", "model output not finite")
-        self.stats.inferences += 1
-        if not self._was_valid:
+            return "filling window", f"window filling ({self._fill}/{WINDOW} samples)", None
+        return "", "", self._views[self._head]
+
+    def _on_valid_cycle(self, values: tuple[float, ...], resumed: bool) -> tuple[float, ...]:
+        """Step the debounced state machine (afresh after invalid cycles); publish (state, P...)."""
+        if resumed:
             self.state_machine.reset()
-            self._was_valid = True
         before = self.state_machine.state
         state = self.state_machine.update(self._probs)
         if before == GRIP and state != GRIP:
             self.stats.events_started += 1
             log.info("traction: %s (P(event) %.2f)", STATES[state], 1.0 - self._probs[0])
-        self._publish(state, True, self._probs)
-        if self._writer is not None:
-            v = self._slot_values
-            v[0] = state
-            v[1:1 + len(CLASSES)] = self._probs
-            v[-1] = 1.0
-            self._writer.write_values(v, stamp_s=now)
-        self.last = Detection(now, state, True, self._probs.copy(), raw_class, self._fill, "", self._raw.copy())
-        return self.last
+        return (float(state), *values)
 
-    def _infer(self, window: np.ndarray) -> int:
-        """Fill ``self._probs`` (over CLASSES) from the window; return the model's own class decision."""
-        p = self._probs
-        if not self.two_stage:
-            _softmax_into(self.model(window).reshape(-1), p)
-            return int(np.argmax(p))
-        p1 = self._p_stage1
-        _softmax_into(self.model(window).reshape(-1), p1)
-        _softmax_into(self.stage2(window).reshape(-1), p[1:])     # stage 2's softmax lands in p[1:]
-        p_event = float(p1[1])
-        p[1:] *= p_event
-        p[0] = 1.0 - p_event
-        return 1 + int(np.argmax(p[1:])) if p_event >= self.threshold else 0
+    def _invalid_outputs(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """No detection is claimed: UNKNOWN with probabilities 0 on CAN, NaN probabilities in the slot."""
+        return (float(UNKNOWN),) + (0.0,) * len(CLASSES), (float(UNKNOWN),) + (np.nan,) * len(CLASSES)
 
-    def _sample_problem(self, raw: np.ndarray, stale: np.ndarray, source: Any) -> tuple[str, str]:
-        if stale.any():
-            names = [n for n, s in zip(RAW_CHANNELS, stale) if s]
-            never = [n for n, v in zip(RAW_CHANNELS, raw) if not math.isfinite(float(v))]
-            if never and len(never) == len(names):
-                return "no frame yet", "no frame yet for " + ", ".join(never)
-            return "stale input", "stale input " + ", ".join(names)
-        if not np.isfinite(raw).all():
-            return "non-finite input", "non-finite input " + ", ".join(
-                n for n, v in zip(RAW_CHANNELS, raw) if not math.isfinite(float(v)))
-        if getattr(source, "bus_off", False):
-            return "bus-off", "CAN bus-off: " + str(getattr(source, "last_error", ""))
-        return "", ""
-
-    def _invalid(self, now: float, kind: str, reason: str) -> Detection:
-        stats = self.stats
-        stats.invalid_cycles += 1
-        stats.reasons[kind] = stats.reasons.get(kind, 0) + 1
-        if self._was_valid:
-            log.warning("traction: detection invalid: %s (state UNKNOWN, flagged invalid)", reason)
-        self._was_valid = False
-        self.publish_invalid()
-        self.last = Detection(now, UNKNOWN, False, self._nan_probs.copy(), -1, self._fill, reason, self._raw.copy())
-        return self.last
-
-    def publish_invalid(self) -> None:
-        """State UNKNOWN, invalid, probabilities 0 on CAN; NaN probabilities in the slot (also the
-        loop's safe action)."""
-        if self._source is None:
-            return
-        self._publish(UNKNOWN, False, None)
-        if self._writer is not None:
-            v = self._slot_values
-            v[:] = np.nan
-            v[0] = UNKNOWN
-            v[-1] = 0.0
-            self._writer.write_values(v)
-
-    def _publish(self, state: int, valid: bool, probs: np.ndarray | None) -> None:
-        out = self._out
-        out[STATE_OUTPUT] = float(state)
-        out[VALID_OUTPUT] = 1.0 if valid else 0.0
-        for k, name in enumerate(PROB_OUTPUTS):
-            out[name] = float(probs[k]) if probs is not None else 0.0
-        out[COUNTER_OUTPUT] = float(self._counter)
+    def _can_message(self, values: tuple[float, ...], valid: bool) -> dict[str, float]:
+        message = super()._can_message(values, valid)
+        message[COUNTER_OUTPUT] = float(self._counter)
         self._counter = (self._counter + 1) % 16
-        if self._source.publish(out):
-            self.stats.published += 1
-        else:
-            self.stats.publish_failures += 1
+        return message
 
-    # ---- running -----------------------------------------------------------------------------
-    def run(self, *, duration_s: float | None = None, cycles: int | None = None, realtime: Any = None, step: Any = None):
-        """Run at the model's rate in a :class:`~edge.control.loop.FixedRateLoop` on this app's clock
-        until ``duration_s``/``cycles`` or a stop (Ctrl-C); returns the loop's stats. ``step``
-        replaces :meth:`step` (a HIL rig wraps it to record the plant's truth alongside)."""
-        from edge.control.loop import FixedRateLoop
+    def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,
+                  stale: np.ndarray, input_age_s: float) -> Detection:
+        if valid:
+            return Detection(now, self.state_machine.state, True, self._probs.copy(), self._raw_class, self._fill, "",
+                             signals.copy())
+        return Detection(now, UNKNOWN, False, self._nan_probs.copy(), -1, self._fill, reason, signals.copy())
 
-        loop = FixedRateLoop(self.period_s, step or self.step, clock=self.clock, safe_action=self.publish_invalid,
-                             realtime=realtime, name="traction-detector")
-        return loop.run(duration_s=duration_s, cycles=cycles)
+    def summary(self) -> dict[str, Any]:
+        return {"detector": self.stats.as_dict()}
 
 
 def _softmax_into(logits: np.ndarray, out: np.ndarray) -> None:
@@ -492,53 +386,28 @@ def load_traction_models(bundle: Any, *, stage2: Any = None, backend: str = "aut
     return model, stage2, tuple(loaded)
 
 
-def open_traction_detector(
-    bundle: Any,
-    bus: Any,
-    mapping: Any,
-    *,
-    stage2: Any = None,
-    db: Any = None,
-    clock: Clock | None = None,
-    backend: str = "auto",
-    slot_name: str | None = None,
-    with_slot: bool = True,
-    stale_periods: float = 2.5,
-    **kwargs: Any,
-) -> TractionDetector:
-    """Build the app from a bundle (path or loaded model; a stage-1 bundle brings its stage 2), a
-    ``can.BusABC`` and a mapping (path or SignalMapping; ``db`` defaults to the DBC it names).
-    Inputs go stale after ``stale_periods`` model periods (one lost frame is bridged, two are not).
-    With ``with_slot`` a SlotWriter (``app.writer.name``) is created and owned by the app."""
-    from edge.drivers.can_source import CanSource, SignalMapping, load_database, load_mapping
+def open_traction_detector(bundle: Any, bus: Any, mapping: Any, *, stage2: Any = None, backend: str = "auto",
+                           slot_label: str = "traction_state", **options: Any) -> TractionDetector:
+    """Build the app from a bundle (path or loaded model; a stage-1 bundle brings its stage 2) or a
+    flash target directory (hot reload of stage 1 or the single-stage model; a two-stage detector
+    then needs ``stage2``, a bundle path or a loaded model), a ``can.BusABC`` and a mapping; see
+    :func:`~edge.apps.can_estimator.open_can_estimator` for the options (``db``, ``clock``,
+    ``slot_name``, ``with_slot``, ``stale_periods`` = 2.5 model periods: one lost frame is bridged,
+    two are not, ``reload_options``) and :class:`TractionDetector` for the app's own. The models
+    this call loads are closed with the app; a caller's stay open."""
+    if isinstance(bundle, (str, os.PathLike)) and os.path.isdir(bundle):
+        model, loaded = bundle, ()      # open_can_estimator watches the directory for stage 1
+        if isinstance(stage2, (str, os.PathLike)):
+            from edge.runtime import load
 
-    clock = clock if clock is not None else MonotonicClock()
-    if isinstance(mapping, (str, os.PathLike)):
-        mapping = load_mapping(str(mapping))
-    if not isinstance(mapping, SignalMapping):
-        raise EdgeValueError(f"mapping: expected a path or a SignalMapping, got {type(mapping).__name__}")
-    if db is None:
-        if not mapping.dbc:
-            raise EdgeValueError("the mapping names no 'dbc' file; pass db= (a cantools database) or add \"dbc\" to the mapping")
-        db = load_database(mapping.dbc)
-    model, stage2_model, loaded = load_traction_models(bundle, stage2=stage2, backend=backend)
-    source = writer = None
+            stage2 = load(stage2, backend=backend, num_threads=1)
+            loaded = (stage2,)
+    else:
+        model, stage2, loaded = load_traction_models(bundle, stage2=stage2, backend=backend)
     try:
-        rate = kwargs.get("rate_hz") or (model.manifest.rate_hz if getattr(model, "manifest", None) is not None else None)
-        if not rate:
-            raise EdgeValueError("the bundle has no rate_hz; pass rate_hz=")
-        source = CanSource(bus, db, mapping, clock=clock, stale_after_s=stale_periods / float(rate))
-        if with_slot:
-            from edge.control.handoff import SlotWriter
-
-            writer = SlotWriter(SLOT_FIELDS, name=slot_name, clock=clock, label="traction_state")
-        return TractionDetector(model, source, stage2=stage2_model, writer=writer, clock=clock, own_writer=True,
-                                own_models=loaded, **kwargs)
+        return open_can_estimator(TractionDetector, model, bus, mapping, backend=backend, slot_label=slot_label,
+                                  stage2=stage2, own_models=loaded, **options)
     except BaseException:
-        if source is not None:
-            source.close()
-        if writer is not None:
-            writer.close()
         for m in loaded:
             m.close()
         raise
@@ -550,24 +419,15 @@ def open_traction_detector(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("bundle", nargs="?", default=DEFAULT_BUNDLE,
-                        help=f"the detector bundle: single-stage (traction_gru) or stage 1 (default {DEFAULT_BUNDLE}, "
-                             "which brings its stage 2)")
-    parser.add_argument("--stage2", default=None, help="stage-2 bundle (default: the one the stage-1 bundle names, beside it)")
-    parser.add_argument("--sim", action="store_true", help="run against the HIL (hil_sim.rigs.traction): FS plant, virtual ECU, edge_sim CAN")
-    parser.add_argument("--mapping", help="CAN mapping JSON (features, outputs, dbc); --sim uses the shipped formula_student mapping")
-    parser.add_argument("--dbc", help="DBC file (default: the one the mapping names)")
-    parser.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
-    parser.add_argument("--channel", default="can0", help="CAN channel (default can0)")
-    parser.add_argument("--backend", default="auto", help="auto | onnx | tflite (default auto: INT8 TFLite when available)")
+    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.traction: FS plant",
+                      mapping_name="formula_student")
+    parser.add_argument("--stage2", default=None, help="stage-2 bundle (default: the one the stage-1 bundle names, beside it; "
+                                                       "required with a flash target directory of a stage 1)")
     parser.add_argument("--threshold", type=float, default=None, help="stage-1 P(EVENT) threshold (default: the bundle's tuned one)")
-    parser.add_argument("--duration", type=float, default=None, help="seconds to run (default: until Ctrl-C; --sim: the scenario)")
-    parser.add_argument("--slot", default=None, help="shared-memory slot name for the state (default: a fresh name, printed)")
     parser.add_argument("--scenario", default="powerover", help="--sim: standstill | lockup | powerover | liftoff | understeer")
     parser.add_argument("--frame-loss", default=None, metavar="ONSET:DURATION[:P]",
                         help="--sim: drop FS_WHEEL_SPEEDS frames from ONSET s for DURATION s with probability P (default 1)")
     parser.add_argument("--plot", default=None, help="--sim: write the slip, the state and the probabilities to this PNG")
-    parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -575,25 +435,8 @@ def run(args: argparse.Namespace) -> int:
         from hil_sim.rigs.traction import run_from_args  # the HIL wiring lives in hil_sim, imported only for --sim
 
         return run_from_args(args)
-    if not args.mapping:
-        raise EdgeValueError("edge run traction: --mapping is required on a device (the JSON that maps your DBC's signals "
-                             "to the detector's raw channels and outputs)")
-    from edge.drivers.can_source import load_database, open_can_bus
-
-    bus = open_can_bus(args.interface, args.channel)
-    try:
-        db = load_database(args.dbc) if args.dbc else None
-        with open_traction_detector(args.bundle, bus, args.mapping, stage2=args.stage2, db=db, backend=args.backend,
-                                    slot_name=args.slot, threshold=args.threshold) as app:
-            print(f"edge run traction: {'two-stage' if app.two_stage else 'single-stage'} "
-                  f"{app.model.selection.backend} {app.model.selection.artifact} at {app.rate_hz:g} Hz; "
-                  f"state slot {app.writer.name!r}", file=sys.stderr, flush=True)
-            loop_stats = app.run(duration_s=args.duration)
-            result = {"loop": str(loop_stats), "detector": app.stats.as_dict()}
-    finally:
-        bus.shutdown()
-    print(json.dumps(result, indent=2) if args.json else f"{result['loop']}\n{result['detector']}")
-    return 0
+    opener = functools.partial(open_traction_detector, stage2=args.stage2, threshold=args.threshold)
+    return run_on_can(args, opener, "edge run traction")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -322,3 +322,81 @@ def test_edge_run_traction_sim_command(tmp_path, can_root, monkeypatch, capsys):
     assert summary["two_stage"] and summary["cycles"] == 50 and summary["valid_cycles"] == 30
     assert summary["metrics"]["events_detected"] == 1
     assert png.stat().st_size > 10_000
+
+
+def _restamped_stage1(bundle, out, version: str, threshold: float):
+    """A copy of the stage-1 bundle with another model version and tuned threshold (same weights)."""
+    import json
+    import tarfile
+
+    from edge.bundle import write_bundle
+
+    with tarfile.open(bundle) as tar:
+        files = {m.name: tar.extractfile(m).read() for m in tar.getmembers() if m.isfile()}
+    manifest = json.loads(files.pop("manifest.json"))
+    files.pop("manifest.sig", None)
+    manifest["model"]["version"] = version
+    manifest["training"]["two_stage"]["threshold"] = threshold
+    return write_bundle(out, manifest, files)
+
+
+WINDOW_CYCLES = 20   # the first frame arrives in cycle 1; the 20-sample window is full at cycle 20
+
+
+@pytest.mark.slow
+def test_hot_reload_of_stage_1_from_a_flash_target_takes_over_between_cycles_with_its_threshold(models, can_root, tmp_path):
+    """`edge run traction DIR --stage2 B`: a stage 1 flashed mid-run takes over without an invalid
+    cycle, and its tuned threshold becomes the detector's and the state machine's entry threshold."""
+    import can
+
+    from edge.deploy.flash import flash
+    from hil_sim.clock import SimClock
+    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
+    from hil_sim.plants.vehicle import VehiclePlant
+    from hil_sim.rigs.traction import ECU_MESSAGES, sim_manoeuvre
+    from tests.model_factory import wait_until_settled
+
+    target = tmp_path / "fs-ecu"
+    flash(STAGE1, target)
+    old = models["stage1"].manifest.raw["training"]["two_stage"]["threshold"]
+    new = round(0.8 * old, 4)
+    v2 = _restamped_stage1(STAGE1, tmp_path / "traction_stage1_v2.edgebundle", "9.9.9", new)
+    m = sim_manoeuvre("powerover")
+    clock = SimClock()
+    plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(m.initial_speed_mps[0]), driver=m.driver)
+    plant.attach(clock)
+    db, mapping = load_vehicle_db(), vehicle_mapping("formula_student")
+    node_bus = can.Bus(interface="edge_sim", channel="reload", root=can_root)
+    app_bus = can.Bus(interface="edge_sim", channel="reload", root=can_root)
+    node = VirtualCanNode(node_bus, db, lambda t: (plant.advance_to(t), plant.signals(t))[1], clock,
+                          messages=ECU_MESSAGES, signal_map=mapping)
+    app = None
+    try:
+        with pytest.raises(EdgeValueError, match="stage 2"):  # a stage 1 alone cannot detect
+            open_traction_detector(str(target), app_bus, mapping, db=db, clock=clock, backend="tflite")
+        app = open_traction_detector(str(target), app_bus, mapping, stage2=STAGE2, db=db, clock=clock, backend="tflite",
+                                     reload_options={"poll_interval_s": 0.05, "warmup_calls": 3})
+        assert app.two_stage and app.threshold == old and app.state_machine.enter_threshold == old
+        results, versions = [], []
+        for k in range(60):
+            if k == 30:
+                flash(v2, target)
+            results.append(app.step())
+            versions.append(app.reloader.version)
+            if app.reloader.state == "loading":
+                wait_until_settled(app.reloader)
+            clock.sleep(0.05)
+        swaps = [k for k in range(1, len(versions)) if versions[k] != versions[k - 1]]
+        assert len(swaps) == 1 and "9.9.9" in versions[swaps[0]] and 30 <= swaps[0] < 35, sorted(set(versions))
+        assert app.stats.model_swaps == 1 and app.stats.as_dict()["model_swaps"] == 1
+        assert app.threshold == new and app.state_machine.enter_threshold == new
+        valid = np.array([d.valid for d in results])
+        assert valid[WINDOW_CYCLES:].all() and not valid[:WINDOW_CYCLES].any()   # the swap cost no detection
+    finally:
+        if app is not None:
+            app.close()
+            app.close()
+        node.close()
+        node_bus.shutdown()
+        app_bus.shutdown()
+
