@@ -52,7 +52,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from edge.apps.brake_features import TrainedRange, WindowFeatures
-from edge.apps.can_estimator import VALID_OUTPUT, CanEstimator, add_can_arguments, open_can_estimator, run_on_can  # noqa: F401
+from edge.apps.can_estimator import (VALID_OUTPUT, CanEstimator, add_can_arguments, open_can_estimator,  # noqa: F401
+                                     run_can_command)
 from edge.errors import EdgeValueError
 
 OUTPUT_NAME = "brake_pressure_mpa"
@@ -161,20 +162,14 @@ def open_brake_estimator(bundle: Any, bus: Any, mapping: Any, *, stale_periods: 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.ev_brake: EV on the dyno", mapping_name="ev_dyno")
+    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.ev_brake: EV on the dyno", mapping_name="ev_dyno",
+                      lost_message="EV_DRIVE", plot="true vs estimated pressure")
     parser.add_argument("--cycle-seed", type=int, default=None,
                         help="--sim: seed of the random drive cycle (default: the recipe's first held-out cycle)")
-    parser.add_argument("--frame-loss", default=None, metavar="ONSET:DURATION[:P]",
-                        help="--sim: drop EV_DRIVE frames from ONSET s for DURATION s with probability P (default 1)")
-    parser.add_argument("--plot", default=None, help="--sim: write true vs estimated pressure to this PNG")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.sim:
-        from hil_sim.rigs.ev_brake import run_from_args  # the HIL wiring lives in hil_sim, imported only for --sim
-
-        return run_from_args(args)
-    return run_on_can(args, open_brake_estimator, "edge run ev-brake")
+    return run_can_command(args, rig_module="hil_sim.rigs.ev_brake", opener=open_brake_estimator, command="edge run ev-brake")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

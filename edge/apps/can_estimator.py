@@ -1,7 +1,9 @@
 """What every CAN estimator app shares: CAN in, a model at a fixed rate, CAN and a slot out.
 
-The van's roll + sideslip estimator (:mod:`edge.apps.van_estimator`) and the EV's brake-pressure
-estimator (:mod:`edge.apps.brake_estimator`) are the same machine with different inputs, so the
+The van's roll + sideslip estimator (:mod:`edge.apps.van_estimator`), the EV's brake-pressure
+estimator (:mod:`edge.apps.brake_estimator`), the cascaded hybrid estimator
+(:mod:`edge.apps.hybrid_estimator`) and the traction-loss detector
+(:mod:`edge.apps.traction_detector`) are the same machine with different inputs and outputs, so the
 machine lives here once. :class:`CanEstimator` runs one cycle as
 
 1. ``update()`` of the :class:`~edge.deploy.reload.ModelReloader`, if there is one: a newly flashed
@@ -13,19 +15,22 @@ machine lives here once. :class:`CanEstimator` runs one cycle as
    bus-off, or what the app adds (:meth:`CanEstimator._check_inputs`: the van's speed envelope, the
    EV's trained signal range): the model is **not run**, the app is told (:meth:`_on_gap`);
 4. otherwise the app builds the model input (:meth:`_model_input`; it may still say "warming up"),
-   the model runs, and its outputs (``output_names`` of the model's single output) must be finite;
-5. a valid cycle publishes the outputs on CAN with ``estimate_valid = 1`` and writes the slot
-   (outputs, ``valid`` = 1) stamped with the oldest input's receive time, so a reader ages the
-   measurement, not the computation; an invalid one holds the last valid outputs on CAN with
-   ``estimate_valid = 0`` (a receiver must ignore them) and writes NaN with ``valid`` = 0 into the
-   slot, so a :class:`~edge.control.failsafe.Failsafe` on the reader trips in the same cycle.
-   Estimates resume after ``recover_after`` consecutive good cycles.
+   the model(s) run (:meth:`_infer`: by default ``output_names`` of the model's single output), and
+   the values must be finite;
+5. a valid cycle publishes the outputs (:meth:`_on_valid_cycle` may derive them, e.g. a debounced
+   state) on CAN with ``estimate_valid = 1`` and writes the slot (outputs, the app's
+   ``extra_slot_fields``, ``valid`` = 1) stamped with the oldest input's receive time, so a reader
+   ages the measurement, not the computation; an invalid one holds the last valid outputs on CAN
+   with ``estimate_valid = 0`` (a receiver must ignore them; :meth:`_invalid_outputs` may say
+   otherwise, e.g. "UNKNOWN") and writes NaN with ``valid`` = 0 into the slot, so a
+   :class:`~edge.control.failsafe.Failsafe` on the reader trips in the same cycle. Estimates resume
+   after ``recover_after`` consecutive good cycles.
 
 The loop's safe action (every exit: stop, signal, exception) publishes one last invalid frame and NaN
 slot value. :func:`open_can_estimator` builds an app from a bundle path, a flash target directory
-(hot reload) or a loaded model; :func:`add_can_arguments` / :func:`run_on_can` are its command line.
+(hot reload) or a loaded model; :func:`add_can_arguments` / :func:`run_can_command` are its command line.
 
-Example (a subclass: see the two apps)::
+Example (a subclass: see the four apps)::
 
     app = open_can_estimator(VanEstimator, "models/roll_sideslip.edgebundle", bus, "van.mapping.json")
     app.run(duration_s=60)
@@ -34,6 +39,7 @@ Example (a subclass: see the two apps)::
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
 import math
@@ -179,7 +185,8 @@ class CanEstimator:
         self._out_index = [out_names.index(n) for n in self.output_names]
 
     def _infer(self, x: Any) -> tuple[float, ...]:
-        """Run the model(s) on the model input; the values to publish (checked finite by the caller)."""
+        """Run the model(s) on the model input; their values (checked finite by the caller, then
+        :meth:`_on_valid_cycle` makes them the published ones)."""
         y = self.model(x)
         return tuple(float(y[0, i]) for i in self._out_index)
 
@@ -446,12 +453,15 @@ def open_can_estimator(
 
 
 # --------------------------------------------------------------------------------------------------
-# The command line of a CAN estimator (``edge run van``, ``edge run ev-brake``)
+# The command line of a CAN estimator (``edge run van | ev-brake | hybrid | traction``)
 # --------------------------------------------------------------------------------------------------
 
 
-def add_can_arguments(parser: argparse.ArgumentParser, *, default_bundle: str, rig: str, mapping_name: str) -> None:
-    """The options every CAN estimator command has; an app adds its ``--sim`` options after these."""
+def add_can_arguments(parser: argparse.ArgumentParser, *, default_bundle: str, rig: str, mapping_name: str,
+                      lost_message: str, plot: str) -> None:
+    """The options every CAN estimator command has, the ``--sim`` ones every rig takes included
+    (``--frame-loss`` of the ECU's ``lost_message``, ``--plot`` of ``plot``); an app adds its own
+    ``--sim`` options (the manoeuvre or scenario) after these."""
     parser.add_argument("bundle", nargs="?", default=default_bundle,
                         help=f"the estimator bundle (default {default_bundle}), or a flash target directory: "
                              "then a newly flashed model takes over between cycles (hot reload)")
@@ -464,6 +474,17 @@ def add_can_arguments(parser: argparse.ArgumentParser, *, default_bundle: str, r
     parser.add_argument("--duration", type=float, default=None, help="seconds to run (default: until Ctrl-C; --sim: the scenario)")
     parser.add_argument("--slot", default=None, help="shared-memory slot name for the estimate (default: a fresh name, printed)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
+    parser.add_argument("--frame-loss", default=None, metavar="ONSET:DURATION[:P]",
+                        help=f"--sim: drop {lost_message} frames from ONSET s for DURATION s with probability P (default 1)")
+    parser.add_argument("--plot", default=None, help=f"--sim: write {plot} to this PNG")
+
+
+def run_can_command(args: argparse.Namespace, *, rig_module: str, opener: Callable[..., Any], command: str) -> int:
+    """``run(args)`` of a CAN estimator command: with ``--sim`` the rig module's ``run_from_args``
+    (the HIL wiring lives in ``hil_sim``, imported only then), else :func:`run_on_can`."""
+    if args.sim:
+        return importlib.import_module(rig_module).run_from_args(args)
+    return run_on_can(args, opener, command)
 
 
 def run_on_can(args: argparse.Namespace, opener: Callable[..., Any], command: str) -> int:

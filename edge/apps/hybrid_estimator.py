@@ -51,7 +51,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from edge.apps.can_estimator import VALID_OUTPUT, CanEstimator, add_can_arguments, open_can_estimator, run_on_can  # noqa: F401
+from edge.apps.can_estimator import (VALID_OUTPUT, CanEstimator, add_can_arguments, open_can_estimator,  # noqa: F401
+                                     run_can_command)
 from edge.apps.hybrid_physics import VehicleConstants, VehiclePhysics
 from edge.errors import EdgeValueError
 
@@ -216,19 +217,13 @@ def open_hybrid_estimator(bundle: Any, bus: Any, mapping: Any, *, slot_label: st
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.hybrid", mapping_name="hybrid")
+    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.hybrid", mapping_name="hybrid",
+                      lost_message="HYBRID_IMU", plot="true vs physics vs hybrid sideslip and yaw rate")
     parser.add_argument("--manoeuvre", default="iso_dlc_90kmh", help="--sim: the held-out manoeuvre to drive")
-    parser.add_argument("--frame-loss", default=None, metavar="ONSET:DURATION[:P]",
-                        help="--sim: drop HYBRID_IMU frames from ONSET s for DURATION s with probability P (default 1)")
-    parser.add_argument("--plot", default=None, help="--sim: write true vs physics vs hybrid sideslip and yaw rate to this PNG")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.sim:
-        from hil_sim.rigs.hybrid import run_from_args  # the HIL wiring lives in hil_sim, imported only for --sim
-
-        return run_from_args(args)
-    return run_on_can(args, open_hybrid_estimator, "edge run hybrid")
+    return run_can_command(args, rig_module="hil_sim.rigs.hybrid", opener=open_hybrid_estimator, command="edge run hybrid")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -55,7 +55,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from edge.apps.can_estimator import CanEstimator, EstimatorStats, add_can_arguments, open_can_estimator, run_on_can
+from edge.apps.can_estimator import CanEstimator, EstimatorStats, add_can_arguments, open_can_estimator, run_can_command
 from edge.apps.traction_features import CLASSES, EVENT_CLASSES, N_FEATURES, RAW_CHANNELS, TractionFeatures
 from edge.errors import EdgeValueError
 
@@ -420,23 +420,17 @@ def open_traction_detector(bundle: Any, bus: Any, mapping: Any, *, stage2: Any =
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.traction: FS plant",
-                      mapping_name="formula_student")
+                      mapping_name="formula_student", lost_message="FS_WHEEL_SPEEDS",
+                      plot="the slip, the state and the probabilities")
     parser.add_argument("--stage2", default=None, help="stage-2 bundle (default: the one the stage-1 bundle names, beside it; "
                                                        "required with a flash target directory of a stage 1)")
     parser.add_argument("--threshold", type=float, default=None, help="stage-1 P(EVENT) threshold (default: the bundle's tuned one)")
     parser.add_argument("--scenario", default="powerover", help="--sim: standstill | lockup | powerover | liftoff | understeer")
-    parser.add_argument("--frame-loss", default=None, metavar="ONSET:DURATION[:P]",
-                        help="--sim: drop FS_WHEEL_SPEEDS frames from ONSET s for DURATION s with probability P (default 1)")
-    parser.add_argument("--plot", default=None, help="--sim: write the slip, the state and the probabilities to this PNG")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.sim:
-        from hil_sim.rigs.traction import run_from_args  # the HIL wiring lives in hil_sim, imported only for --sim
-
-        return run_from_args(args)
     opener = functools.partial(open_traction_detector, stage2=args.stage2, threshold=args.threshold)
-    return run_on_can(args, opener, "edge run traction")
+    return run_can_command(args, rig_module="hil_sim.rigs.traction", opener=opener, command="edge run traction")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -57,7 +57,7 @@ from edge.apps.can_estimator import (  # noqa: F401  (EstimatorStats, VALID_OUTP
     EstimatorStats,
     add_can_arguments,
     open_can_estimator,
-    run_on_can,
+    run_can_command,
 )
 from edge.errors import EdgeValueError
 
@@ -147,19 +147,13 @@ def open_van_estimator(bundle: Any, bus: Any, mapping: Any, *, slot_label: str =
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.van", mapping_name="van")
+    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.van", mapping_name="van",
+                      lost_message="VAN_IMU", plot="true vs estimated roll and sideslip")
     parser.add_argument("--manoeuvre", default="sine_sweep_40kmh_mu0.85", help="--sim: the held-out manoeuvre to drive")
-    parser.add_argument("--frame-loss", default=None, metavar="ONSET:DURATION[:P]",
-                        help="--sim: drop VAN_IMU frames from ONSET s for DURATION s with probability P (default 1)")
-    parser.add_argument("--plot", default=None, help="--sim: write true vs estimated roll and sideslip to this PNG")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.sim:
-        from hil_sim.rigs.van import run_from_args  # the HIL wiring lives in hil_sim, imported only for --sim
-
-        return run_from_args(args)
-    return run_on_can(args, open_van_estimator, "edge run van")
+    return run_can_command(args, rig_module="hil_sim.rigs.van", opener=open_van_estimator, command="edge run van")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
