@@ -31,28 +31,24 @@ Example::
 from __future__ import annotations
 
 import argparse
-import itertools
-import json
-import math
 import os
-import sys
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
-from hil_sim.faults import Fault, FaultSchedule
+from hil_sim.faults import FaultSchedule
 from hil_sim.plants.ev_brake import EvOnDyno, EvParams
+from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
 from hil_sim.scenarios.ev_cycles import DEFAULT_EV_NOISE, CycleDriver, random_speed_profiles
 
 ECU_MESSAGES = ("EV_DRIVE", "EV_BATTERY")
 ESTIMATE_MESSAGE = "EV_BRAKE_ESTIMATE"
+WIRE_SIGNALS = ("BrakePressure", "EstimateValid")
 #: The recipe's held-out cycles (export.recipes.brake_pressure.RecipeConfig.eval_seed / soc_eval).
 HELD_OUT_SEED = 1011
 HELD_OUT_SOC = (0.3, 0.95)
-_channels = itertools.count()
 
 
 class EvDynoPlant:
@@ -136,6 +132,8 @@ class EvBrakeSimResult:
     can_stats: dict[str, Any]
     plot_path: str | None = None
     signal_names: tuple[str, ...] = field(default=())
+    versions: list[str] = field(default_factory=list)  # per cycle, the installed version running (hot reload)
+    reload_events: list[str] = field(default_factory=list)  # the reloader's events, oldest first
 
     def summary(self) -> dict[str, Any]:
         return {"cycle_seed": self.seed, "backend": self.backend, "artifact": self.artifact, "cycles": int(len(self.t_s)),
@@ -167,101 +165,55 @@ def run_ev_brake_sim(
     can_root: str | None = None,
     step_hook: Any = None,
     soc0: float | tuple[float, float] = HELD_OUT_SOC,
+    at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
+    reload_options: Mapping[str, Any] | None = None,
 ) -> EvBrakeSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path or a
     loaded ``edge.runtime`` model. ``seed`` seeds the sensor noise and the fault draws. ``soc0``: the
     battery's initial charge (0..1) or the range it is drawn from as the recipe's held-out cycles.
-    ``step_hook(app, plant, t_s)``: called before each app cycle (tests inject faults with it)."""
-    import can
-
+    ``step_hook(app, plant, t_s)``: called before each app cycle (tests inject faults with it).
+    ``bundle`` may be a flash target directory and ``at`` schedule actions such as a flash, as in
+    :func:`hil_sim.rigs.van.run_van_sim` (``reload_options`` for the app's ModelReloader)."""
     from edge.apps.brake_estimator import open_brake_estimator
-    from edge.control.handoff import SlotReader
-    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
 
-    if isinstance(bundle, (str, os.PathLike)):
-        from edge.runtime import load
-
-        model = load(bundle, backend=backend, num_threads=1)
-    else:
-        model = bundle
-    if noise is None:
-        noise_std: dict[str, float] = {}
-    elif noise == "default":
-        noise_std = dict(RIG_NOISE)
-    elif isinstance(noise, str):
-        raise EdgeValueError(f"noise must be None, 'default' or a dict signal -> std, got {noise!r}")
-    else:
-        noise_std = {k: float(v) for k, v in dict(noise).items()}
-    rng = np.random.default_rng(seed)
-    faults = faults if faults is not None else FaultSchedule(seed=seed)
     clock = SimClock()
     plant = EvDynoPlant(cycle_seed, duration_s, soc0=soc0)
     plant.attach(clock)
-
-    def sensors(t_s: float) -> dict[str, float]:
-        s = plant.signals(t_s)
-        for name in sorted(noise_std):
-            if name in s and noise_std[name] > 0:
-                s[name] += float(rng.normal(0.0, noise_std[name]))
-        return s
-
-    db = load_vehicle_db()
-    mapping = vehicle_mapping("ev_dyno")
-    channel = channel or f"evb-{os.getpid()}-{next(_channels)}"
-    node_bus = app_bus = node = app = reader = None
+    sensors = noisy_sensors(plant.signals, noise_table(noise, RIG_NOISE), np.random.default_rng(seed))
+    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    model, loaded = load_rig_model(bundle, backend, allow_target_dir=True)
     try:
-        node_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
-        app_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
-        node = VirtualCanNode(node_bus, db, sensors, clock, messages=ECU_MESSAGES, signal_map=mapping, faults=faults,
-                              name="ev_ecu")
-        app = open_brake_estimator(model, app_bus, mapping, db=db, clock=clock)
-        reader = SlotReader(app.writer.name, clock=clock)
-        rows: dict[str, list] = {k: [] for k in ("t", "truth", "est", "valid", "reason", "x", "wire", "slot")}
+        with CanRig(clock, sensors, messages=ECU_MESSAGES, mapping="ev_dyno", node_name="ev_ecu", channel_prefix="evb",
+                    faults=faults, channel=channel, can_root=can_root) as rig:
+            app = rig.attach(open_brake_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=clock, backend=backend,
+                                                  reload_options=dict(reload_options or {})))
 
-        def step(tick) -> None:
-            if step_hook is not None:
-                step_hook(app, plant, tick.start_s)
-            est = app.step(tick)
-            truth = plant.signals(tick.start_s)["true_brake_pressure_mpa"]
-            node.poll_received()
-            got = node.received.get(ESTIMATE_MESSAGE)
-            if got is not None and got[0] == clock.now():
-                wire = (got[1]["BrakePressure"], got[1]["EstimateValid"])
-            else:
-                wire = (math.nan, math.nan)
-            rows["t"].append(est.t_s)
-            rows["truth"].append(truth)
-            rows["est"].append(est.pressure_mpa)
-            rows["valid"].append(est.valid)
-            rows["reason"].append(est.reason)
-            rows["x"].append(est.signals)
-            rows["wire"].append(wire)
-            rows["slot"].append(reader.read().values)
+            def record(est, tick) -> dict[str, Any]:
+                return {"version": app.reloader.version if app.reloader is not None else "", "t": est.t_s,
+                        "truth": plant.signals(tick.start_s)["true_brake_pressure_mpa"], "est": est.pressure_mpa,
+                        "valid": est.valid, "reason": est.reason, "x": est.signals}
 
-        loop_stats = app.run(duration_s=duration_s, step=step)
-        valid = np.array(rows["valid"], dtype=bool)
-        truth = np.array(rows["truth"], dtype=np.float64)
-        est = np.array(rows["est"], dtype=np.float64)
-        metrics = pressure_metrics(est[valid], truth[valid])
-        metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
-        can_stats = {"source": dict(app.source.stats.__dict__), "ecu_sent": node.sent, "ecu_lost": node.lost,
-                     "bus_off": app.source.bus_off}
-        result = EvBrakeSimResult(
-            seed=cycle_seed, backend=model.selection.backend, artifact=model.selection.artifact,
-            t_s=np.array(rows["t"]), truth=truth, estimate=est, valid=valid, reasons=rows["reason"],
-            signals=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
-            wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 2),
-            slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 2),
-            metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=can_stats,
-            signal_names=app.signal_names,
-        )
+            before_step = None if step_hook is None else (lambda app_, t_s: step_hook(app_, plant, t_s))
+            loop_stats, rows = rig.run(duration_s, record, ESTIMATE_MESSAGE, WIRE_SIGNALS, at=at,
+                                       before_step=before_step)
+            valid = np.array(rows["valid"], dtype=bool)
+            truth = np.array(rows["truth"], dtype=np.float64)
+            est = np.array(rows["est"], dtype=np.float64)
+            metrics = pressure_metrics(est[valid], truth[valid])
+            metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
+            result = EvBrakeSimResult(
+                seed=cycle_seed, backend=app.model.selection.backend, artifact=app.model.selection.artifact,
+                t_s=np.array(rows["t"]), truth=truth, estimate=est, valid=valid, reasons=rows["reason"],
+                signals=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
+                wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 2),
+                slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 2),
+                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
+                signal_names=app.signal_names, versions=rows["version"],
+                reload_events=[str(e) for e in app.reloader.events] if app.reloader is not None else [],
+            )
     finally:
-        for closer in (reader, app, node):
-            if closer is not None:
-                closer.close()
-        for bus in (app_bus, node_bus):
-            if bus is not None:
-                bus.shutdown()
+        if loaded is not None:
+            loaded.close()
     if plot is not None:
         result.plot_path = plot_ev_brake_sim(result, plot)
     return result
@@ -304,30 +256,16 @@ def plot_ev_brake_sim(result: EvBrakeSimResult, path: str | os.PathLike) -> str:
 
 def run_from_args(args: argparse.Namespace) -> int:
     """``edge run ev-brake --sim``: run the rig with the CLI's options and print the figures."""
-    faults = FaultSchedule(seed=7)
-    if args.frame_loss:
-        try:
-            parts = [float(p) for p in args.frame_loss.split(":")]
-            onset, duration = parts[0], parts[1]
-            probability = parts[2] if len(parts) > 2 else 1.0
-        except (ValueError, IndexError):
-            raise EdgeValueError(f"--frame-loss: expected ONSET:DURATION[:P] in seconds, got {args.frame_loss!r}") from None
-        faults.add(Fault("can_frame_loss", onset, duration, target="EV_DRIVE", magnitude=probability))
+    faults = frame_loss_faults(args.frame_loss, target="EV_DRIVE")
     result = run_ev_brake_sim(args.bundle, cycle_seed=HELD_OUT_SEED if args.cycle_seed is None else args.cycle_seed,
                               duration_s=120.0 if args.duration is None else args.duration, faults=faults,
                               backend=args.backend, plot=args.plot)
-    summary = result.summary()
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        m = result.metrics
-        print(f"edge run ev-brake --sim: cycle seed {result.seed}, {summary['cycles']} cycles at 100 Hz, "
-              f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+    def lines():
+        m, summary = result.metrics, result.summary()
+        yield (f"edge run ev-brake --sim: cycle seed {result.seed}, {summary['cycles']} cycles at 100 Hz, "
+               f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
         if m["rmse_mpa"] is not None:
-            print(f"  brake pressure RMSE {m['rmse_mpa']:.4f} MPa  R² {m['r2']:.4f}  max {m['max_abs_mpa']:.3f} MPa")
-        print(f"  estimator: {result.app_stats}")
-        print(f"  loop: {result.loop}")
-        if result.plot_path:
-            print(f"  plot: {result.plot_path}")
-    sys.stdout.flush()
-    return 0
+            yield f"  brake pressure RMSE {m['rmse_mpa']:.4f} MPa  R² {m['r2']:.4f}  max {m['max_abs_mpa']:.3f} MPa"
+        yield f"  estimator: {result.app_stats}"
+
+    return print_report(result, args.json, lines)

@@ -29,28 +29,25 @@ Example::
 from __future__ import annotations
 
 import argparse
-import itertools
-import json
-import math
 import os
-import sys
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
-from hil_sim.faults import Fault, FaultSchedule
+from hil_sim.faults import FaultSchedule
 from hil_sim.plants.vehicle import VehiclePlant
+from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.hybrid import test_manoeuvres
 from hil_sim.scenarios.manoeuvres import Manoeuvre
 
 ECU_MESSAGES = ("HYBRID_IMU", "HYBRID_CHASSIS")
 ESTIMATE_MESSAGE = "HYBRID_ESTIMATE"
+WIRE_SIGNALS = ("SideslipAngle", "YawRate", "EstimateValid")
 QUANTITIES = ("sideslip", "yaw_rate")
-_channels = itertools.count()
 
 
 @dataclass
@@ -104,15 +101,14 @@ def run_hybrid_sim(
     plot: str | os.PathLike | None = None,
     channel: str | None = None,
     can_root: str | None = None,
+    at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
 ) -> HybridSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path or a
     loaded model. ``manoeuvre``: a name of :func:`~hil_sim.scenarios.hybrid.test_manoeuvres` or a
-    Manoeuvre of batch 1. ``seed`` seeds the sensor noise and the fault draws."""
-    import can
-
+    Manoeuvre of batch 1. ``seed`` seeds the sensor noise and the fault draws. ``at``: ``(t_s,
+    callable)`` pairs, each called once with the app when the simulated time reaches ``t_s`` (as
+    :func:`hil_sim.rigs.van.run_van_sim`)."""
     from edge.apps.hybrid_estimator import open_hybrid_estimator
-    from edge.control.handoff import SlotReader
-    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
 
     if isinstance(manoeuvre, str):
         table = test_manoeuvres()
@@ -123,91 +119,55 @@ def run_hybrid_sim(
         m = manoeuvre
     if m.batch != 1:
         raise EdgeValueError(f"the HIL rig drives one vehicle; manoeuvre {m.name!r} has a batch of {m.batch}")
-    if isinstance(bundle, (str, os.PathLike)):
-        from edge.runtime import load
-
-        model = load(bundle, backend=backend, num_threads=1)
-    else:
-        model = bundle
-    noise_std = dict(DEFAULT_SENSOR_NOISE) if noise == "default" else {k: float(v) for k, v in dict(noise or {}).items()}
-    rng = np.random.default_rng(seed)
-    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    noise_std = noise_table(noise, DEFAULT_SENSOR_NOISE)
     clock = SimClock()
     plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(np.ravel(m.initial_speed_mps)[0]),
                          driver=m.driver, control_period_s=0.01)
     plant.attach(clock)
 
-    def sensors(t_s: float) -> dict[str, float]:
+    def signals_at(t_s: float) -> dict[str, float]:
         plant.advance_to(t_s)  # a frame carries the plant's state at its send instant
-        s = plant.signals(t_s)
-        for name in sorted(noise_std):
-            if name in s and noise_std[name] > 0:
-                s[name] += float(rng.normal(0.0, noise_std[name]))
-        return s
+        return plant.signals(t_s)
 
-    db = load_vehicle_db()
-    mapping = vehicle_mapping("hybrid")
-    channel = channel or f"hybrid-{os.getpid()}-{next(_channels)}"
-    node_bus = app_bus = node = app = reader = None
+    sensors = noisy_sensors(signals_at, noise_std, np.random.default_rng(seed))
+    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    model, loaded = load_rig_model(bundle, backend)
     try:
-        node_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
-        app_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
-        node = VirtualCanNode(node_bus, db, sensors, clock, messages=ECU_MESSAGES, signal_map=mapping, faults=faults,
-                              name="van_ecu")
-        app = open_hybrid_estimator(model, app_bus, mapping, db=db, clock=clock)
-        reader = SlotReader(app.writer.name, clock=clock)
-        rows: dict[str, list] = {k: [] for k in ("t", "truth", "est", "pm", "valid", "reason", "x", "wire", "slot")}
+        with CanRig(clock, sensors, messages=ECU_MESSAGES, mapping="hybrid", node_name="van_ecu",
+                    channel_prefix="hybrid", faults=faults, channel=channel, can_root=can_root) as rig:
+            app = rig.attach(open_hybrid_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=clock))
 
-        def step(tick) -> None:
-            est = app.step(tick)
-            truth = plant.signals(tick.start_s)
-            node.poll_received()
-            got = node.received.get(ESTIMATE_MESSAGE)
-            if got is not None and got[0] == clock.now():
-                sig = got[1]
-                wire = (sig["SideslipAngle"], sig["YawRate"], sig["EstimateValid"])
-            else:
-                wire = (math.nan, math.nan, math.nan)
-            rows["t"].append(est.t_s)
-            rows["truth"].append((truth["true_sideslip_rad"], truth["true_yaw_rate_rads"]))
-            rows["est"].append((est.sideslip_rad, est.yaw_rate_rads))
-            rows["pm"].append((est.sideslip_pm_rad, est.yaw_rate_pm_rads))
-            rows["valid"].append(est.valid)
-            rows["reason"].append(est.reason)
-            rows["x"].append(est.sensors)
-            rows["wire"].append(wire)
-            rows["slot"].append(reader.read().values)
+            def record(est, tick) -> dict[str, Any]:
+                truth = plant.signals(tick.start_s)
+                return {"t": est.t_s, "truth": (truth["true_sideslip_rad"], truth["true_yaw_rate_rads"]),
+                        "est": (est.sideslip_rad, est.yaw_rate_rads), "pm": (est.sideslip_pm_rad, est.yaw_rate_pm_rads),
+                        "valid": est.valid, "reason": est.reason, "x": est.sensors}
 
-        loop_stats = app.run(duration_s=m.duration_s if duration_s is None else duration_s, step=step)
-        valid = np.array(rows["valid"], dtype=bool)
-        truth = np.array(rows["truth"], dtype=np.float64).reshape(-1, 2)
-        est = np.array(rows["est"], dtype=np.float64).reshape(-1, 2)
-        pm = np.array(rows["pm"], dtype=np.float64).reshape(-1, 2)
-        metrics: dict[str, Any] = {}
-        for j, q in enumerate(QUANTITIES):
-            metrics[q] = {"physics_rmse": _rmse(pm[valid, j], truth[valid, j]),
-                          "hybrid_rmse": _rmse(est[valid, j], truth[valid, j]),
-                          "units": "rad" if q == "sideslip" else "rad/s"}
-        metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
-        can_stats = {"source": dict(app.source.stats.__dict__), "ecu_sent": node.sent, "ecu_lost": node.lost,
-                     "bus_off": app.source.bus_off}
-        result = HybridSimResult(
-            manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
-            backend=model.selection.backend, artifact=model.selection.artifact,
-            t_s=np.array(rows["t"]), truth=truth, estimate=est, physics=pm, valid=valid, reasons=rows["reason"],
-            sensors=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
-            wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 3),
-            slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 5),
-            metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=can_stats,
-            physics_resets=app.physics_resets,
-        )
+            loop_stats, rows = rig.run(m.duration_s if duration_s is None else duration_s, record, ESTIMATE_MESSAGE,
+                                       WIRE_SIGNALS, at=at)
+            valid = np.array(rows["valid"], dtype=bool)
+            truth = np.array(rows["truth"], dtype=np.float64).reshape(-1, 2)
+            est = np.array(rows["est"], dtype=np.float64).reshape(-1, 2)
+            pm = np.array(rows["pm"], dtype=np.float64).reshape(-1, 2)
+            metrics: dict[str, Any] = {}
+            for j, q in enumerate(QUANTITIES):
+                metrics[q] = {"physics_rmse": _rmse(pm[valid, j], truth[valid, j]),
+                              "hybrid_rmse": _rmse(est[valid, j], truth[valid, j]),
+                              "units": "rad" if q == "sideslip" else "rad/s"}
+            metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
+            result = HybridSimResult(
+                manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
+                backend=model.selection.backend, artifact=model.selection.artifact,
+                t_s=np.array(rows["t"]), truth=truth, estimate=est, physics=pm, valid=valid, reasons=rows["reason"],
+                sensors=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
+                wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 3),
+                slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 5),
+                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
+                physics_resets=app.physics_resets,
+            )
     finally:
-        for closer in (reader, app, node):
-            if closer is not None:
-                closer.close()
-        for bus in (app_bus, node_bus):
-            if bus is not None:
-                bus.shutdown()
+        if loaded is not None:
+            loaded.close()
     if plot is not None:
         result.plot_path = str(plot_hybrid_sim(result, plot))
     return result
@@ -247,30 +207,17 @@ def plot_hybrid_sim(result: HybridSimResult, path: str | os.PathLike) -> str:
 
 def run_from_args(args: argparse.Namespace) -> int:
     """``edge run hybrid --sim``: run the rig with the CLI's options and print the figures."""
-    faults = FaultSchedule(seed=7)
-    if args.frame_loss:
-        try:
-            parts = [float(p) for p in args.frame_loss.split(":")]
-            onset, duration = parts[0], parts[1]
-            probability = parts[2] if len(parts) > 2 else 1.0
-        except (ValueError, IndexError):
-            raise EdgeValueError(f"--frame-loss: expected ONSET:DURATION[:P] in seconds, got {args.frame_loss!r}") from None
-        faults.add(Fault("can_frame_loss", onset, duration, target="HYBRID_IMU", magnitude=probability))
+    faults = frame_loss_faults(args.frame_loss, target="HYBRID_IMU")
     result = run_hybrid_sim(args.bundle, args.manoeuvre, duration_s=args.duration, faults=faults, backend=args.backend,
                             plot=args.plot)
-    summary = result.summary()
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        print(f"edge run hybrid --sim: {result.manoeuvre}, {summary['cycles']} cycles at 100 Hz, "
-              f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+    def lines():
+        summary = result.summary()
+        yield (f"edge run hybrid --sim: {result.manoeuvre}, {summary['cycles']} cycles at 100 Hz, "
+               f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
         for q in QUANTITIES:
             m = result.metrics[q]
             if m["hybrid_rmse"] is not None:
-                print(f"  {q:9s} RMSE physics {m['physics_rmse']:.4f}  hybrid {m['hybrid_rmse']:.4f} {m['units']}")
-        print(f"  estimator: {result.app_stats}  physics resets: {result.physics_resets}")
-        print(f"  loop: {result.loop}")
-        if result.plot_path:
-            print(f"  plot: {result.plot_path}")
-    sys.stdout.flush()
-    return 0
+                yield f"  {q:9s} RMSE physics {m['physics_rmse']:.4f}  hybrid {m['hybrid_rmse']:.4f} {m['units']}"
+        yield f"  estimator: {result.app_stats}  physics resets: {result.physics_resets}"
+
+    return print_report(result, args.json, lines)

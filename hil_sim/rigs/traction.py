@@ -29,21 +29,18 @@ Example::
 from __future__ import annotations
 
 import argparse
-import itertools
-import json
-import math
 import os
-import sys
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from edge.apps.traction_features import CLASSES
 from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
-from hil_sim.faults import Fault, FaultSchedule
+from hil_sim.faults import FaultSchedule
 from hil_sim.plants.vehicle import WHEELS, VehiclePlant
+from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, noise_table, noisy_sensors, print_report
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.labels import SlipHysteresisLabeller
 from hil_sim.scenarios.manoeuvres import TRACTION_SCENARIOS, Manoeuvre
@@ -61,7 +58,6 @@ SIM_SCENARIOS: dict[str, dict[str, Any]] = {
     "liftoff": {"mu": [0.6], "corner_fraction": [0.93]},
     "understeer": {"mu": [0.6], "overspeed": [1.7]},
 }
-_channels = itertools.count()
 
 
 @dataclass
@@ -142,24 +138,20 @@ def run_traction_sim(
     plot: str | os.PathLike | None = None,
     channel: str | None = None,
     can_root: str | None = None,
+    at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
 ) -> TractionSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``/``stage2``:
     paths or loaded ``edge.runtime`` models (a stage-1 path brings its stage 2). ``scenario``: a name
-    of :data:`SIM_SCENARIOS` or a traction Manoeuvre of batch 1. ``seed`` seeds noise and faults."""
-    import can
-
+    of :data:`SIM_SCENARIOS` or a traction Manoeuvre of batch 1. ``seed`` seeds noise and faults.
+    ``at``: ``(t_s, callable)`` pairs, each called once with the app when the simulated time reaches
+    ``t_s`` (as :func:`hil_sim.rigs.van.run_van_sim`)."""
     from edge.apps.traction_detector import load_traction_models, open_traction_detector
-    from edge.control.handoff import SlotReader
-    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
 
     m = sim_manoeuvre(scenario) if isinstance(scenario, str) else scenario
     if m.batch != 1 or m.traction_event is None:
         raise EdgeValueError(f"the rig drives one car through one traction event; {m.name!r} has batch {m.batch} "
                              f"and event {m.traction_event}")
-    model, stage2_model, loaded = load_traction_models(bundle, stage2=stage2, backend=backend)
-    noise_std = dict(DEFAULT_SENSOR_NOISE) if noise == "default" else dict(noise or {})
-    rng = np.random.default_rng(seed)
-    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    noise_std = noise_table(noise, DEFAULT_SENSOR_NOISE)
     clock = SimClock()
     plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(np.ravel(m.initial_speed_mps)[0]),
                          driver=m.driver, control_period_s=0.01)
@@ -168,75 +160,44 @@ def run_traction_sim(
     labeller = SlipHysteresisLabeller(event.threshold_mps, event.exit_multiplier, event.label, event.history)
     event_class = CLASSES.index(event.label)
 
-    def sensors(t_s: float) -> dict[str, float]:
+    def signals_at(t_s: float) -> dict[str, float]:
         plant.advance_to(t_s)     # a frame carries the plant's state at its send instant
-        s = plant.signals(t_s)
-        for name in sorted(noise_std):
-            if name in s and noise_std[name] > 0:
-                s[name] += float(rng.normal(0.0, noise_std[name]))
-        return s
+        return plant.signals(t_s)
 
-    db = load_vehicle_db()
-    mapping = vehicle_mapping("formula_student")
-    channel = channel or f"fs-{os.getpid()}-{next(_channels)}"
-    node_bus = app_bus = node = app = reader = None
+    sensors = noisy_sensors(signals_at, noise_std, np.random.default_rng(seed))
+    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    model, stage2_model, loaded = load_traction_models(bundle, stage2=stage2, backend=backend)
     try:
-        node_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
-        app_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
-        node = VirtualCanNode(node_bus, db, sensors, clock, messages=ECU_MESSAGES, signal_map=mapping, faults=faults,
-                              name="fs_ecu")
-        app = open_traction_detector(model, app_bus, mapping, stage2=stage2_model, db=db, clock=clock, threshold=threshold)
-        reader = SlotReader(app.writer.name, clock=clock)
-        rows: dict[str, list] = {k: [] for k in ("t", "truth", "slip", "state", "valid", "p", "cls", "reason", "raw",
-                                                 "wire", "slot")}
+        with CanRig(clock, sensors, messages=ECU_MESSAGES, mapping="formula_student", node_name="fs_ecu",
+                    channel_prefix="fs", faults=faults, channel=channel, can_root=can_root) as rig:
+            app = rig.attach(open_traction_detector(model, rig.app_bus, rig.mapping, stage2=stage2_model, db=rig.db,
+                                                    clock=clock, threshold=threshold))
 
-        def step(tick) -> None:
-            det = app.step(tick)
-            truth = plant.signals(tick.start_s)
-            slip = max(abs(truth[f"true_slip_{w}_mps"]) for w in WHEELS)
-            label = labeller.update(slip)
-            node.poll_received()
-            got = node.received.get(STATE_MESSAGE)
-            if got is not None and got[0] == clock.now():
-                wire = tuple(float(getattr(got[1][s], "value", got[1][s])) for s in WIRE_SIGNALS)
-            else:
-                wire = (math.nan,) * len(WIRE_SIGNALS)
-            rows["t"].append(det.t_s)
-            rows["truth"].append(event_class if label == event.label else 0)
-            rows["slip"].append(slip)
-            rows["state"].append(det.state)
-            rows["valid"].append(det.valid)
-            rows["p"].append(det.probabilities)
-            rows["cls"].append(det.raw_class)
-            rows["reason"].append(det.reason)
-            rows["raw"].append(det.raw)
-            rows["wire"].append(wire)
-            rows["slot"].append(reader.read().values)
+            def record(det, tick) -> dict[str, Any]:
+                truth = plant.signals(tick.start_s)
+                slip = max(abs(truth[f"true_slip_{w}_mps"]) for w in WHEELS)
+                label = labeller.update(slip)
+                return {"t": det.t_s, "truth": event_class if label == event.label else 0, "slip": slip,
+                        "state": det.state, "valid": det.valid, "p": det.probabilities, "cls": det.raw_class,
+                        "reason": det.reason, "raw": det.raw}
 
-        loop_stats = app.run(duration_s=m.duration_s if duration_s is None else duration_s, step=step)
-        valid = np.array(rows["valid"], dtype=bool)
-        truth = np.array(rows["truth"], dtype=np.int64)
-        state = np.array(rows["state"], dtype=np.int64)
-        metrics = live_metrics(truth, state, valid, app.rate_hz)
-        can_stats = {"source": dict(app.source.stats.__dict__), "ecu_sent": node.sent, "ecu_lost": node.lost,
-                     "bus_off": app.source.bus_off}
-        result = TractionSimResult(
-            scenario=m.name, conditions={k: float(np.ravel(v)[0]) for k, v in m.conditions.items()},
-            backend=model.selection.backend, artifact=model.selection.artifact, two_stage=app.two_stage,
-            t_s=np.array(rows["t"]), truth=truth, max_slip_mps=np.array(rows["slip"]), state=state, valid=valid,
-            probabilities=np.array(rows["p"], dtype=np.float64).reshape(len(valid), -1),
-            raw_class=np.array(rows["cls"], dtype=np.int64), reasons=rows["reason"],
-            raw=np.array(rows["raw"], dtype=np.float64).reshape(len(valid), -1),
-            wire=np.array(rows["wire"], dtype=np.float64).reshape(len(valid), -1),
-            slot=np.array(rows["slot"], dtype=np.float64).reshape(len(valid), -1),
-            metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=can_stats)
+            loop_stats, rows = rig.run(m.duration_s if duration_s is None else duration_s, record, STATE_MESSAGE,
+                                       WIRE_SIGNALS, at=at)
+            valid = np.array(rows["valid"], dtype=bool)
+            truth = np.array(rows["truth"], dtype=np.int64)
+            state = np.array(rows["state"], dtype=np.int64)
+            metrics = live_metrics(truth, state, valid, app.rate_hz)
+            result = TractionSimResult(
+                scenario=m.name, conditions={k: float(np.ravel(v)[0]) for k, v in m.conditions.items()},
+                backend=model.selection.backend, artifact=model.selection.artifact, two_stage=app.two_stage,
+                t_s=np.array(rows["t"]), truth=truth, max_slip_mps=np.array(rows["slip"]), state=state, valid=valid,
+                probabilities=np.array(rows["p"], dtype=np.float64).reshape(len(valid), -1),
+                raw_class=np.array(rows["cls"], dtype=np.int64), reasons=rows["reason"],
+                raw=np.array(rows["raw"], dtype=np.float64).reshape(len(valid), -1),
+                wire=np.array(rows["wire"], dtype=np.float64).reshape(len(valid), -1),
+                slot=np.array(rows["slot"], dtype=np.float64).reshape(len(valid), -1),
+                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats())
     finally:
-        for closer in (reader, app, node):
-            if closer is not None:
-                closer.close()
-        for bus in (app_bus, node_bus):
-            if bus is not None:
-                bus.shutdown()
         for mdl in loaded:
             mdl.close()
     if plot is not None:
@@ -283,32 +244,18 @@ def plot_traction_sim(result: TractionSimResult, path: str | os.PathLike) -> str
 
 def run_from_args(args: argparse.Namespace) -> int:
     """``edge run traction --sim``: run the rig with the CLI's options and print the figures."""
-    faults = FaultSchedule(seed=7)
-    if args.frame_loss:
-        try:
-            parts = [float(p) for p in args.frame_loss.split(":")]
-            onset, duration = parts[0], parts[1]
-            probability = parts[2] if len(parts) > 2 else 1.0
-        except (ValueError, IndexError):
-            raise EdgeValueError(f"--frame-loss: expected ONSET:DURATION[:P] in seconds, got {args.frame_loss!r}") from None
-        faults.add(Fault("can_frame_loss", onset, duration, target="FS_WHEEL_SPEEDS", magnitude=probability))
+    faults = frame_loss_faults(args.frame_loss, target="FS_WHEEL_SPEEDS")
     result = run_traction_sim(args.bundle, args.scenario, stage2=args.stage2, duration_s=args.duration, faults=faults,
                               backend=args.backend, threshold=args.threshold, plot=args.plot)
-    summary = result.summary()
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        m = result.metrics
+    def lines():
+        m, summary = result.metrics, result.summary()
         acc = "-" if m["state_accuracy"] is None else f"{m['state_accuracy']:.3f}"
         ttd = "-" if m["time_to_detect_s"] is None else f"{m['time_to_detect_s']:+.2f} s"
-        print(f"edge run traction --sim: {result.scenario} {result.conditions}, {summary['cycles']} cycles at 20 Hz, "
-              f"{summary['valid_cycles']} valid; {'two-stage' if result.two_stage else 'single-stage'} "
-              f"{result.backend} {result.artifact}")
-        print(f"  state accuracy {acc}, events detected {m['events_detected']}/{m['events']}, time to detect {ttd}, "
-              f"GRIP false-alarm cycles {m['grip_false_alarm_cycles']}")
-        print(f"  detector: {result.app_stats}")
-        print(f"  loop: {result.loop}")
-        if result.plot_path:
-            print(f"  plot: {result.plot_path}")
-    sys.stdout.flush()
-    return 0
+        yield (f"edge run traction --sim: {result.scenario} {result.conditions}, {summary['cycles']} cycles at 20 Hz, "
+               f"{summary['valid_cycles']} valid; {'two-stage' if result.two_stage else 'single-stage'} "
+               f"{result.backend} {result.artifact}")
+        yield (f"  state accuracy {acc}, events detected {m['events_detected']}/{m['events']}, time to detect {ttd}, "
+               f"GRIP false-alarm cycles {m['grip_false_alarm_cycles']}")
+        yield f"  detector: {result.app_stats}"
+
+    return print_report(result, args.json, lines)

@@ -30,11 +30,7 @@ Example::
 from __future__ import annotations
 
 import argparse
-import itertools
-import json
-import math
 import os
-import sys
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
@@ -42,7 +38,8 @@ import numpy as np
 
 from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
-from hil_sim.faults import Fault, FaultSchedule
+from hil_sim.faults import FaultSchedule
+from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
 from hil_sim.plants.vehicle import VAN, VehiclePlant
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.manoeuvres import Manoeuvre
@@ -50,7 +47,7 @@ from hil_sim.scenarios.van import angle_error_metrics, evaluation_manoeuvres
 
 ECU_MESSAGES = ("VAN_IMU", "VAN_CHASSIS")
 ESTIMATE_MESSAGE = "VAN_ESTIMATE"
-_channels = itertools.count()
+WIRE_SIGNALS = ("RollAngle", "SideslipAngle", "EstimateValid")
 
 
 @dataclass
@@ -99,16 +96,6 @@ class VanSimResult:
         }
 
 
-def _noise_table(noise: Any) -> dict[str, float]:
-    if noise is None:
-        return {}
-    if isinstance(noise, str):
-        if noise != "default":
-            raise EdgeValueError(f"noise must be None, 'default' or a dict channel -> std, got {noise!r}")
-        return dict(DEFAULT_SENSOR_NOISE)
-    return {k: float(v) for k, v in dict(noise).items()}
-
-
 def run_van_sim(
     bundle: Any = os.path.join("models", "roll_sideslip.edgebundle"),
     manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85",
@@ -132,11 +119,7 @@ def run_van_sim(
     hot-reloads what is flashed there during the run (``reload_options`` for its ModelReloader), and
     ``at`` schedules actions such as a flash: ``(t_s, callable)`` pairs, each called once with the
     app when the simulated time reaches ``t_s`` (the simulated clock stands still while it runs)."""
-    import can
-
     from edge.apps.van_estimator import open_van_estimator
-    from edge.control.handoff import SlotReader
-    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
 
     if isinstance(manoeuvre, str):
         m = evaluation_manoeuvres(VAN, [manoeuvre])[manoeuvre]
@@ -144,94 +127,54 @@ def run_van_sim(
         m = manoeuvre
     if m.batch != 1:
         raise EdgeValueError(f"the HIL rig drives one vehicle; manoeuvre {m.name!r} has a batch of {m.batch}")
-    if isinstance(bundle, (str, os.PathLike)) and not os.path.isdir(bundle):
-        from edge.runtime import load
-
-        model = load(bundle, backend=backend, num_threads=1)
-    else:
-        model = bundle  # a loaded model, or a target directory the app reloads from
-    pending = sorted(at, key=lambda item: item[0])
-    noise_std = _noise_table(noise)
-    rng = np.random.default_rng(seed)
-    faults = faults if faults is not None else FaultSchedule(seed=seed)
     clock = SimClock()
     plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(np.ravel(m.initial_speed_mps)[0]),
                          driver=m.driver, control_period_s=0.01)
     plant.attach(clock)
 
-    def sensors(t_s: float) -> dict[str, float]:
+    def signals_at(t_s: float) -> dict[str, float]:
         # A frame carries the plant's state at its send instant: step the plant there first (the
         # plant's own ticker at the same instant then has nothing left to do).
         plant.advance_to(t_s)
-        s = plant.signals(t_s)
-        for name in sorted(noise_std):
-            if name in s and noise_std[name] > 0:
-                s[name] += float(rng.normal(0.0, noise_std[name]))
-        return s
+        return plant.signals(t_s)
 
-    db = load_vehicle_db()
-    mapping = vehicle_mapping("van")
-    channel = channel or f"van-{os.getpid()}-{next(_channels)}"
-    node_bus = app_bus = node = app = reader = None
+    sensors = noisy_sensors(signals_at, noise_table(noise, DEFAULT_SENSOR_NOISE), np.random.default_rng(seed))
+    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    model, loaded = load_rig_model(bundle, backend, allow_target_dir=True)
     try:
-        node_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
-        app_bus = can.Bus(interface="edge_sim", channel=channel, root=can_root)
-        node = VirtualCanNode(node_bus, db, sensors, clock, messages=ECU_MESSAGES, signal_map=mapping, faults=faults,
-                              name="van_ecu")
-        app = open_van_estimator(model, app_bus, mapping, db=db, clock=clock, backend=backend,
-                                 reload_options=dict(reload_options or {}))
-        reader = SlotReader(app.writer.name, clock=clock)
-        rows: dict[str, list] = {k: [] for k in ("t", "truth", "est", "valid", "reason", "x", "wire", "slot", "version")}
+        with CanRig(clock, sensors, messages=ECU_MESSAGES, mapping="van", node_name="van_ecu", channel_prefix="van",
+                    faults=faults, channel=channel, can_root=can_root) as rig:
+            app = rig.attach(open_van_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=clock, backend=backend,
+                                                reload_options=dict(reload_options or {})))
 
-        def step(tick) -> None:
-            while pending and pending[0][0] <= tick.start_s:
-                pending.pop(0)[1](app)
-            est = app.step(tick)
-            rows["version"].append(app.reloader.version if app.reloader is not None else "")
-            truth = plant.signals(tick.start_s)
-            node.poll_received()
-            got = node.received.get(ESTIMATE_MESSAGE)
-            if got is not None and got[0] == clock.now():
-                sig = got[1]
-                wire = (sig["RollAngle"], sig["SideslipAngle"], sig["EstimateValid"])
-            else:
-                wire = (math.nan, math.nan, math.nan)
-            sample = reader.read()
-            rows["t"].append(est.t_s)
-            rows["truth"].append((truth["true_roll_rad"], truth["true_sideslip_rad"]))
-            rows["est"].append((est.roll_rad, est.sideslip_rad))
-            rows["valid"].append(est.valid)
-            rows["reason"].append(est.reason)
-            rows["x"].append(est.features)
-            rows["wire"].append(wire)
-            rows["slot"].append(sample.values)
+            def record(est, tick) -> dict[str, Any]:
+                truth = plant.signals(tick.start_s)
+                return {"version": app.reloader.version if app.reloader is not None else "", "t": est.t_s,
+                        "truth": (truth["true_roll_rad"], truth["true_sideslip_rad"]),
+                        "est": (est.roll_rad, est.sideslip_rad), "valid": est.valid, "reason": est.reason,
+                        "x": est.features}
 
-        loop_stats = app.run(duration_s=m.duration_s if duration_s is None else duration_s, step=step)
-        valid = np.array(rows["valid"], dtype=bool)
-        truth = np.array(rows["truth"], dtype=np.float64).reshape(-1, 2)
-        est = np.array(rows["est"], dtype=np.float64).reshape(-1, 2)
-        metrics = angle_error_metrics(est[valid], truth[valid])
-        metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
-        can_stats = {"source": dict(app.source.stats.__dict__), "ecu_sent": node.sent, "ecu_lost": node.lost,
-                     "bus_off": app.source.bus_off}
-        result = VanSimResult(
-            manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
-            backend=app.model.selection.backend, artifact=app.model.selection.artifact,
-            t_s=np.array(rows["t"]), truth=truth, estimate=est, valid=valid, reasons=rows["reason"],
-            features=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
-            wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 3),
-            slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 3),
-            metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=can_stats,
-            feature_names=app.feature_names, versions=rows["version"],
-            reload_events=[str(e) for e in app.reloader.events] if app.reloader is not None else [],
-        )
+            loop_stats, rows = rig.run(m.duration_s if duration_s is None else duration_s, record, ESTIMATE_MESSAGE,
+                                       WIRE_SIGNALS, at=at)
+            valid = np.array(rows["valid"], dtype=bool)
+            truth = np.array(rows["truth"], dtype=np.float64).reshape(-1, 2)
+            est = np.array(rows["est"], dtype=np.float64).reshape(-1, 2)
+            metrics = angle_error_metrics(est[valid], truth[valid])
+            metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
+            result = VanSimResult(
+                manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
+                backend=app.model.selection.backend, artifact=app.model.selection.artifact,
+                t_s=np.array(rows["t"]), truth=truth, estimate=est, valid=valid, reasons=rows["reason"],
+                features=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
+                wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 3),
+                slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 3),
+                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
+                feature_names=app.feature_names, versions=rows["version"],
+                reload_events=[str(e) for e in app.reloader.events] if app.reloader is not None else [],
+            )
     finally:
-        for closer in (reader, app, node):
-            if closer is not None:
-                closer.close()
-        for bus in (app_bus, node_bus):
-            if bus is not None:
-                bus.shutdown()
+        if loaded is not None:
+            loaded.close()
     if plot is not None:
         result.plot_path = str(plot_van_sim(result, plot))
     return result
@@ -271,31 +214,18 @@ def plot_van_sim(result: VanSimResult, path: str | os.PathLike) -> str:
 
 def run_from_args(args: argparse.Namespace) -> int:
     """``edge run van --sim``: run the rig with the CLI's options and print the figures."""
-    faults = FaultSchedule(seed=7)
-    if args.frame_loss:
-        try:
-            parts = [float(p) for p in args.frame_loss.split(":")]
-            onset, duration = parts[0], parts[1]
-            probability = parts[2] if len(parts) > 2 else 1.0
-        except (ValueError, IndexError):
-            raise EdgeValueError(f"--frame-loss: expected ONSET:DURATION[:P] in seconds, got {args.frame_loss!r}") from None
-        faults.add(Fault("can_frame_loss", onset, duration, target="VAN_IMU", magnitude=probability))
+    faults = frame_loss_faults(args.frame_loss, target="VAN_IMU")
     result = run_van_sim(args.bundle, args.manoeuvre, duration_s=args.duration, faults=faults, backend=args.backend,
                          plot=args.plot)
-    summary = result.summary()
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        m = result.metrics
-        print(f"edge run van --sim: {result.manoeuvre}, {summary['cycles']} cycles at 50 Hz, {summary['valid_cycles']} valid; "
-              f"{result.backend} {result.artifact}")
+
+    def lines():
+        m, summary = result.metrics, result.summary()
+        yield (f"edge run van --sim: {result.manoeuvre}, {summary['cycles']} cycles at 50 Hz, "
+               f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
         for name in ("roll", "sideslip"):
             if m[name]["rmse_deg"] is not None:
-                print(f"  {name:8s} RMSE {m[name]['rmse_deg']:.4f} deg  max {m[name]['max_abs_deg']:.4f} deg  "
-                      f"E_t {m[name]['norm_error']:.4f}")
-        print(f"  estimator: {result.app_stats}")
-        print(f"  loop: {result.loop}")
-        if result.plot_path:
-            print(f"  plot: {result.plot_path}")
-    sys.stdout.flush()
-    return 0
+                yield (f"  {name:8s} RMSE {m[name]['rmse_deg']:.4f} deg  max {m[name]['max_abs_deg']:.4f} deg  "
+                       f"E_t {m[name]['norm_error']:.4f}")
+        yield f"  estimator: {result.app_stats}"
+
+    return print_report(result, args.json, lines)
