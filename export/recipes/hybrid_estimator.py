@@ -41,7 +41,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import math
 import shlex
 import sys
 import tempfile
@@ -292,54 +291,28 @@ class Trained:
 
 
 def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = lambda _m: None) -> Trained:
-    """Adam on normalised windows, MSE, gradient clipping, cosine LR; the best validation epoch is kept."""
+    """Adam on normalised windows, MSE, gradient clipping, cosine LR (:func:`export.train.fit`); the
+    best validation epoch is kept."""
     import torch
 
     from export.models.recurrent import hybrid_lstm
-    from export.train import apply_normalisation, fit_normalisation
+    from export.train import apply_normalisation, fit, fit_normalisation
 
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.torch_seed)
-    rng = np.random.default_rng(cfg.torch_seed)
     norm_x, norm_y = fit_normalisation(data.x_train), fit_normalisation(data.y_train)
-    xt = torch.from_numpy(apply_normalisation(data.x_train, norm_x))
-    yt = torch.from_numpy(apply_normalisation(data.y_train, norm_y))
-    xv = torch.from_numpy(apply_normalisation(data.x_val, norm_x))
-    yv = torch.from_numpy(apply_normalisation(data.y_val, norm_y))
+    xt = apply_normalisation(data.x_train, norm_x)
+    yt = apply_normalisation(data.y_train, norm_y)
+    xv = apply_normalisation(data.x_val, norm_x)
+    yv = apply_normalisation(data.y_val, norm_y)
     module = hybrid_lstm(n_features=xt.shape[2], window=cfg.window, hidden=cfg.hidden, fc=cfg.fc,
                          n_outputs=yt.shape[1], dropout_p=cfg.dropout_p)
-    opt = torch.optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, cfg.epochs))
-    loss_fn = torch.nn.MSELoss()
-    history: dict[str, list[float]] = {"loss": [], "val_loss": []}
-    best = (math.inf, -1, None)
-    t0 = time.perf_counter()
-    for epoch in range(cfg.epochs):
-        module.train()
-        order = torch.from_numpy(rng.permutation(len(xt)))
-        total = 0.0
-        for start in range(0, len(order), cfg.batch_size):
-            idx = order[start:start + cfg.batch_size]
-            opt.zero_grad()
-            loss = loss_fn(module(xt[idx]), yt[idx])
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
-            opt.step()
-            total += float(loss.detach()) * len(idx)
-        sched.step()
-        module.eval()
-        with torch.no_grad():
-            val_loss = float(loss_fn(module(xv), yv))
-        history["loss"].append(round(total / len(xt), 7))
-        history["val_loss"].append(round(val_loss, 7))
-        if val_loss < best[0]:
-            best = (val_loss, epoch, {k: v.detach().clone() for k, v in module.state_dict().items()})
-        if epoch % 5 == 4 or epoch == cfg.epochs - 1:
-            progress(f"[train] epoch {epoch + 1}/{cfg.epochs}: loss {total / len(xt):.5f}, validation {val_loss:.5f} "
-                     f"({time.perf_counter() - t0:.0f} s)")
-    module.load_state_dict(best[2])
-    module.eval()
-    return Trained(module, norm_x, norm_y, history, best[1], time.perf_counter() - t0)
+    # torch was seeded above, before the module's initialisation: keep that stream (seed_torch=False)
+    fitted = fit(module, xt, yt, x_val=xv, y_val=yv, loss="mse", epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size,
+                 weight_decay=cfg.weight_decay, seed=cfg.torch_seed, seed_torch=False, cosine=True,
+                 clip_grad_norm=cfg.grad_clip, keep_best=True, progress=progress, progress_every=5)
+    history = {"loss": [round(v, 7) for v in fitted.loss], "val_loss": [round(v, 7) for v in fitted.val_loss]}
+    return Trained(module, norm_x, norm_y, history, fitted.best_epoch, fitted.seconds)
 
 
 def torch_predict(trained: Trained, x: np.ndarray) -> np.ndarray:

@@ -42,7 +42,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import math
 import shlex
 import sys
 import tempfile
@@ -277,56 +276,32 @@ class Trained:
 
 def train_classifier(name: str, cfg: RecipeConfig, x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
                      classes: Sequence[str], norm: dict[str, Any], progress: Callable[[str], None]) -> Trained:
-    """Class-weighted cross-entropy (weights ∝ 1/frequency, mean 1), Adam; keeps the best-val-F1 epoch."""
+    """Class-weighted cross-entropy (weights ∝ 1/frequency, mean 1), Adam with a one-cycle LR and
+    gradient clipping (:func:`export.train.fit`); keeps the best-val-F1 epoch."""
     import torch
 
     from export.models.recurrent import traction_gru
-    from export.train import apply_normalisation
+    from export.train import apply_normalisation, fit
 
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.torch_seed)
-    rng = np.random.default_rng(cfg.torch_seed)
     n = len(classes)
     counts = np.bincount(y, minlength=n).astype(np.float64)
     weights = np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / n, 0.0)
     weights = weights / weights[counts > 0].mean()
-    xt = torch.from_numpy(apply_normalisation(x, norm))
-    yt = torch.from_numpy(y.astype(np.int64))
     xv = torch.from_numpy(apply_normalisation(x_val, norm))
     module = traction_gru(n_features=len(FEATURES), window=x.shape[1], hidden=cfg.hidden, n_classes=n)
-    opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
-    per_epoch = math.ceil(len(xt) / cfg.batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(1, cfg.epochs * per_epoch))
-    loss_fn = torch.nn.CrossEntropyLoss(weight=torch.tensor(weights, dtype=torch.float32))
-    history: dict[str, list[float]] = {"loss": [], "val_macro_f1": []}
-    best = (-1.0, -1, None)
-    t0 = time.perf_counter()
-    for epoch in range(cfg.epochs):
-        module.train()
-        order = torch.from_numpy(rng.permutation(len(xt)))
-        total = 0.0
-        for start in range(0, len(order), cfg.batch_size):
-            idx = order[start:start + cfg.batch_size]
-            opt.zero_grad()
-            loss = loss_fn(module(xt[idx]), yt[idx])
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(module.parameters(), 5.0)
-            opt.step()
-            sched.step()
-            total += float(loss.detach()) * len(idx)
-        module.eval()
-        with torch.no_grad():
-            pred = module(xv).argmax(1).numpy()
-        f1 = classification_report(pred, y_val, classes)["macro_f1"]
-        history["loss"].append(round(total / len(xt), 5))
-        history["val_macro_f1"].append(round(f1, 5))
-        if f1 > best[0]:
-            best = (f1, epoch, {k: v.detach().clone() for k, v in module.state_dict().items()})
-        progress(f"[train {name}] epoch {epoch + 1}/{cfg.epochs}: loss {total / len(xt):.4f}, "
-                 f"validation macro F1 {f1:.3f} ({time.perf_counter() - t0:.0f} s)")
-    module.load_state_dict(best[2])
-    module.eval()
-    return Trained(name, module, norm, tuple(classes), history, best[1], time.perf_counter() - t0,
+
+    def macro_f1(m) -> float:
+        return classification_report(m(xv).argmax(1).numpy(), y_val, classes)["macro_f1"]
+
+    # torch was seeded above, before the module's initialisation: keep that stream (seed_torch=False)
+    fitted = fit(module, apply_normalisation(x, norm), y, loss="cross_entropy", epochs=cfg.epochs, lr=cfg.lr,
+                 batch_size=cfg.batch_size, seed=cfg.torch_seed, seed_torch=False, one_cycle=True,
+                 class_weights=weights, clip_grad_norm=5.0, val_score=macro_f1, keep_best=True, progress=progress,
+                 progress_every=1, label=name)
+    history = {"loss": [round(v, 5) for v in fitted.loss], "val_macro_f1": [round(v, 5) for v in fitted.val_score]}
+    return Trained(name, module, norm, tuple(classes), history, fitted.best_epoch, fitted.seconds,
                    [float(w) for w in weights])
 
 
