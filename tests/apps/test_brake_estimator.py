@@ -7,10 +7,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import subprocess
-import sys
-import tempfile
 
 import numpy as np
 import pytest
@@ -37,40 +33,8 @@ RMSE_BOUND_MPA = 0.09
 R2_BOUND = 0.985
 
 
-@pytest.fixture
-def can_root():
-    root = tempfile.mkdtemp(prefix="evb", dir="/tmp")  # Unix socket paths must stay short
-    yield root
-    shutil.rmtree(root, ignore_errors=True)
-
-
-@pytest.fixture(scope="module")
-def model():
-    pytest.importorskip("ai_edge_litert")
-    return edge.runtime.load(BUNDLE, backend="tflite", num_threads=1)
-
-
-class RecordingModel:
-    """The bundle's model, recording every input it is called with (to prove what reaches it)."""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.inputs, self.outputs = inner.inputs, inner.outputs
-        self.manifest, self.selection = inner.manifest, inner.selection
-        self.calls: list[np.ndarray] = []
-
-    def __call__(self, x):
-        self.calls.append(np.array(x, dtype=np.float64))
-        return self.inner(x)
-
-
-def test_app_modules_import_only_numpy_and_stdlib():
-    code = ("import sys, edge.apps.brake_estimator, edge.apps.brake_features\n"
-            "bad = [m for m in ('can', 'cantools', 'torch', 'tensorflow', 'onnxruntime', 'hil_sim', 'export') if m in sys.modules]\n"
-            "print(','.join(bad))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": REPO}, check=True)
-    assert out.stdout.strip() == ""
+def test_app_modules_import_only_numpy_and_stdlib(heavy_imports):
+    assert heavy_imports("edge.apps.brake_estimator", "edge.apps.brake_features") == []
 
 
 def test_shipped_bundle_meets_bound_on_a_fresh_noise_draw_of_a_held_out_cycle(model):
@@ -120,10 +84,10 @@ def test_lockstep_hil_estimates_match_the_model_on_features_recomputed_from_the_
     assert r.app_stats["estimates"] == int(r.valid.sum()) and r.loop.overruns == 0
 
 
-def test_frame_loss_resets_the_windows_never_runs_the_model_on_stale_input_and_recovers(model, can_root):
+def test_frame_loss_resets_the_windows_never_runs_the_model_on_stale_input_and_recovers(model, can_root, recording):
     from hil_sim.rigs.ev_brake import run_ev_brake_sim
 
-    recorder = RecordingModel(model)
+    recorder = recording(model)
     faults = FaultSchedule([Fault("can_frame_loss", onset_s=14.0, duration_s=0.3, target="EV_DRIVE", magnitude=1.0)])
     r = run_ev_brake_sim(recorder, duration_s=16.0, can_root=can_root, faults=faults, seed=3)
     t = np.round(r.t_s, 6)
@@ -150,10 +114,10 @@ def test_frame_loss_resets_the_windows_never_runs_the_model_on_stale_input_and_r
     assert r.can_stats["ecu_lost"] == 30
 
 
-def test_a_nan_signal_is_never_fed_to_the_model_and_the_estimate_is_flagged(model, can_root):
+def test_a_nan_signal_is_never_fed_to_the_model_and_the_estimate_is_flagged(model, can_root, recording):
     from hil_sim.rigs.ev_brake import run_ev_brake_sim
 
-    recorder = RecordingModel(model)
+    recorder = recording(model)
 
     def nan_current(app, plant, t_s):
         # The CanSource's table holds a NaN current on 5.00–5.05 s (a decoder returning NaN).
@@ -180,10 +144,10 @@ def test_a_nan_signal_is_never_fed_to_the_model_and_the_estimate_is_flagged(mode
     assert np.isnan(r.slot[nan][:, 0]).all() and np.all(r.wire[nan][:, 1] == 0)
 
 
-def test_a_battery_outside_the_trained_range_gives_no_estimate(model, can_root):
+def test_a_battery_outside_the_trained_range_gives_no_estimate(model, can_root, recording):
     from hil_sim.rigs.ev_brake import run_ev_brake_sim
 
-    recorder = RecordingModel(model)
+    recorder = recording(model)
     r = run_ev_brake_sim(recorder, duration_s=2.0, can_root=can_root, seed=3, soc0=0.02)  # trained on ≥ 19 % SoC
     assert not r.valid.any() and recorder.calls == []
     assert r.reasons[0].startswith("no frame yet")

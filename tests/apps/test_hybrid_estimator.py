@@ -6,10 +6,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import subprocess
-import sys
-import tempfile
 
 import numpy as np
 import pytest
@@ -125,13 +121,8 @@ def test_constants_reject_bad_values_and_unknown_keys():
         SingleTrackModel(CAR, 0.0)
 
 
-def test_physics_modules_import_only_numpy_and_stdlib():
-    code = ("import sys, edge.apps.hybrid_physics, edge.apps.hybrid_estimator\n"
-            "bad = [m for m in ('can', 'cantools', 'torch', 'tensorflow', 'onnxruntime', 'hil_sim', 'export') if m in sys.modules]\n"
-            "print(','.join(bad))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": REPO}, check=True)
-    assert out.stdout.strip() == ""
+def test_physics_modules_import_only_numpy_and_stdlib(heavy_imports):
+    assert heavy_imports("edge.apps.hybrid_physics", "edge.apps.hybrid_estimator") == []
 
 
 # -- the app in lockstep HIL -------------------------------------------------------------------------
@@ -144,33 +135,6 @@ from edge.apps.hybrid_estimator import SLOT_FIELDS, HybridEstimator, open_hybrid
 DBC_STEP = 1e-4  # HYBRID_ESTIMATE's SideslipAngle / YawRate resolution
 
 
-@pytest.fixture
-def can_root():
-    root = tempfile.mkdtemp(prefix="hy", dir="/tmp")  # Unix socket paths must stay short
-    yield root
-    shutil.rmtree(root, ignore_errors=True)
-
-
-@pytest.fixture(scope="module")
-def model():
-    pytest.importorskip("ai_edge_litert")
-    import edge.runtime
-
-    return edge.runtime.load(BUNDLE, backend="tflite", num_threads=1)
-
-
-class RecordingModel:
-    def __init__(self, inner):
-        self.inner = inner
-        self.inputs, self.outputs = inner.inputs, inner.outputs
-        self.manifest, self.selection = inner.manifest, inner.selection
-        self.calls: list[np.ndarray] = []
-
-    def __call__(self, x):
-        self.calls.append(np.array(x, dtype=np.float64))
-        return self.inner(x)
-
-
 def test_shipped_bundle_records_physics_beating_and_physics_constants(model):
     raw = model.manifest.raw
     assert raw["rate_hz"] == 100
@@ -181,10 +145,10 @@ def test_shipped_bundle_records_physics_beating_and_physics_constants(model):
     assert iso["yaw_rate"]["model.onnx"] < 0.25 * iso["yaw_rate"]["physics"]
 
 
-def test_lockstep_hil_matches_the_model_and_the_physics_run_offline(model, can_root):
+def test_lockstep_hil_matches_the_model_and_the_physics_run_offline(model, can_root, recording):
     from hil_sim.rigs.hybrid import run_hybrid_sim
 
-    recorder = RecordingModel(model)
+    recorder = recording(model)
     r = run_hybrid_sim(recorder, "iso_dlc_90kmh", can_root=can_root, seed=3, duration_s=4.0)
     window = recorder.inputs[0].shape[1]
     assert len(r.t_s) == 400
@@ -218,11 +182,11 @@ def test_lockstep_hil_matches_the_model_and_the_physics_run_offline(model, can_r
     assert r.loop.overruns == 0
 
 
-def test_frame_loss_invalidates_reinitialises_physics_and_refills_the_window(model, can_root):
+def test_frame_loss_invalidates_reinitialises_physics_and_refills_the_window(model, can_root, recording):
     from hil_sim.faults import Fault, FaultSchedule
     from hil_sim.rigs.hybrid import run_hybrid_sim
 
-    recorder = RecordingModel(model)
+    recorder = recording(model)
     window = model.inputs[0].shape[1]
     faults = FaultSchedule([Fault("can_frame_loss", onset_s=2.0, duration_s=0.3, target="HYBRID_IMU", magnitude=1.0)])
     r = run_hybrid_sim(recorder, "iso_dlc_90kmh", can_root=can_root, faults=faults, seed=3, duration_s=3.5)
@@ -268,7 +232,7 @@ class NaNInjectingSource:
         return out, stale
 
 
-def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model):
+def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model, recording):
     from edge.drivers.can_source import CanSource
     from hil_sim.clock import SimClock
     from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
@@ -282,7 +246,7 @@ def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model):
     node = VirtualCanNode(node_bus, db, lambda t: dict(signals), clock, messages=ECU_MESSAGES, signal_map=mapping,
                           name="van_ecu")
     source = NaNInjectingSource(CanSource(app_bus, db, mapping, clock=clock, stale_after_s=0.025))
-    recorder = RecordingModel(model)
+    recorder = recording(model)
     window = model.inputs[0].shape[1]
     try:
         app = HybridEstimator(recorder, source, clock=clock)

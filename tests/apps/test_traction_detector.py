@@ -7,10 +7,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import subprocess
-import sys
-import tempfile
 
 import numpy as np
 import pytest
@@ -38,13 +34,6 @@ ACCURACY_BOUND = 0.92
 MACRO_F1_BOUND = 0.75
 
 
-@pytest.fixture
-def can_root():
-    root = tempfile.mkdtemp(prefix="fs", dir="/tmp")  # Unix socket paths must stay short
-    yield root
-    shutil.rmtree(root, ignore_errors=True)
-
-
 @pytest.fixture(scope="module")
 def models():
     pytest.importorskip("ai_edge_litert")
@@ -53,20 +42,6 @@ def models():
     yield loaded
     for m in loaded.values():
         m.close()
-
-
-class RecordingModel:
-    """A model, recording every window it is called with (to prove what reaches it)."""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.inputs, self.outputs = inner.inputs, inner.outputs
-        self.manifest, self.selection = inner.manifest, inner.selection
-        self.calls: list[np.ndarray] = []
-
-    def __call__(self, x):
-        self.calls.append(np.array(x, dtype=np.float64))
-        return self.inner(x)
 
 
 def p(grip, event=None, strength=None):
@@ -105,13 +80,8 @@ def test_state_machine_switches_event_type_only_on_consistent_evidence():
         TractionStateMachine(enter_threshold=0.4, exit_threshold=0.6)
 
 
-def test_detector_modules_import_only_numpy_and_stdlib():
-    code = ("import sys, edge.apps.traction_detector\n"
-            "bad = [m for m in ('can', 'cantools', 'torch', 'tensorflow', 'onnxruntime', 'hil_sim', 'export') if m in sys.modules]\n"
-            "print(','.join(bad))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": REPO}, check=True)
-    assert out.stdout.strip() == ""
+def test_detector_modules_import_only_numpy_and_stdlib(heavy_imports):
+    assert heavy_imports("edge.apps.traction_detector") == []
 
 
 # ---- the shipped bundles offline ------------------------------------------------------------------
@@ -176,10 +146,10 @@ def test_lockstep_hil_two_stage_matches_the_models_offline_and_detects_the_locku
 
 
 @pytest.mark.slow
-def test_lost_frames_make_the_window_invalid_state_unknown_and_refill_before_detecting(models, can_root):
+def test_lost_frames_make_the_window_invalid_state_unknown_and_refill_before_detecting(models, can_root, recording):
     from hil_sim.rigs.traction import run_traction_sim
 
-    recorder = RecordingModel(models["single"])
+    recorder = recording(models["single"])
     faults = FaultSchedule([Fault("can_frame_loss", onset_s=2.0, duration_s=0.5, target="FS_WHEEL_SPEEDS", magnitude=1.0)])
     r = run_traction_sim(recorder, "lockup", can_root=can_root, faults=faults, seed=3)
     t = np.round(r.t_s, 6)
@@ -221,7 +191,7 @@ class NanInjectingSource:
 
 
 @pytest.mark.slow
-def test_nan_input_resets_the_window_and_no_detection_is_claimed(models, can_root):
+def test_nan_input_resets_the_window_and_no_detection_is_claimed(models, can_root, recording):
     import can
 
     from edge.drivers.can_source import CanSource
@@ -237,7 +207,7 @@ def test_nan_input_resets_the_window_and_no_detection_is_claimed(models, can_roo
     db, mapping = load_vehicle_db(), vehicle_mapping("formula_student")
     node_bus = can.Bus(interface="edge_sim", channel="nan", root=can_root)
     app_bus = can.Bus(interface="edge_sim", channel="nan", root=can_root)
-    recorder = RecordingModel(models["single"])
+    recorder = recording(models["single"])
     node = VirtualCanNode(node_bus, db, lambda t: (plant.advance_to(t), plant.signals(t))[1], clock,
                           messages=ECU_MESSAGES, signal_map=mapping)
     source = NanInjectingSource(CanSource(app_bus, db, mapping, clock=clock, stale_after_s=0.125), "yaw_rate_rads", {30})

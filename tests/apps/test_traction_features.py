@@ -4,8 +4,6 @@ independently (vectorised numpy), causality, resets, and the dataset builder usi
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -88,13 +86,8 @@ def test_reset_starts_a_new_run_and_update_reuses_one_buffer():
         feats.update(raw[0, :11])
 
 
-def test_edge_feature_module_imports_only_numpy_and_stdlib():
-    code = ("import sys, edge.apps.traction_features\n"
-            "bad = [m for m in ('can', 'cantools', 'torch', 'tensorflow', 'onnxruntime', 'hil_sim', 'export') if m in sys.modules]\n"
-            "print(','.join(bad))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": REPO}, check=True)
-    assert out.stdout.strip() == ""
+def test_edge_feature_module_imports_only_numpy_and_stdlib(heavy_imports):
+    assert heavy_imports("edge.apps.traction_features") == []
 
 
 def test_dataset_builder_computes_features_with_the_device_code_and_labels_by_slip():

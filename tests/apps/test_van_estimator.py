@@ -6,10 +6,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import subprocess
-import sys
-import tempfile
 
 import numpy as np
 import pytest
@@ -36,40 +32,8 @@ ROLL_RMSE_BOUND_DEG = 0.15
 SIDESLIP_RMSE_BOUND_DEG = 0.40
 
 
-@pytest.fixture
-def can_root():
-    root = tempfile.mkdtemp(prefix="ev", dir="/tmp")  # Unix socket paths must stay short
-    yield root
-    shutil.rmtree(root, ignore_errors=True)
-
-
-@pytest.fixture(scope="module")
-def model():
-    pytest.importorskip("ai_edge_litert")
-    return edge.runtime.load(BUNDLE, backend="tflite", num_threads=1)
-
-
-class RecordingModel:
-    """The bundle's model, recording every input it is called with (to prove what reaches it)."""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.inputs, self.outputs = inner.inputs, inner.outputs
-        self.manifest, self.selection = inner.manifest, inner.selection
-        self.calls: list[np.ndarray] = []
-
-    def __call__(self, x):
-        self.calls.append(np.array(x, dtype=np.float64))
-        return self.inner(x)
-
-
-def test_app_module_imports_only_numpy_and_stdlib():
-    code = ("import sys, edge.apps.van_estimator\n"
-            "bad = [m for m in ('can', 'cantools', 'torch', 'tensorflow', 'onnxruntime', 'hil_sim', 'export') if m in sys.modules]\n"
-            "print(','.join(bad))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": REPO}, check=True)
-    assert out.stdout.strip() == ""
+def test_app_module_imports_only_numpy_and_stdlib(heavy_imports):
+    assert heavy_imports("edge.apps.van_estimator") == []
 
 
 def test_shipped_bundle_meets_bound_on_a_fresh_held_out_manoeuvre(model):
@@ -114,10 +78,10 @@ def test_lockstep_hil_estimates_match_the_model_run_offline_on_the_decoded_featu
     assert r.app_stats["estimates"] == int(r.valid.sum()) and r.loop.overruns == 0
 
 
-def test_frame_loss_flags_the_estimate_invalid_holds_it_and_recovers(model, can_root):
+def test_frame_loss_flags_the_estimate_invalid_holds_it_and_recovers(model, can_root, recording):
     from hil_sim.rigs.van import run_van_sim
 
-    recorder = RecordingModel(model)
+    recorder = recording(model)
     faults = FaultSchedule([Fault("can_frame_loss", onset_s=2.0, duration_s=0.5, target="VAN_IMU", magnitude=1.0)])
     r = run_van_sim(recorder, HELD_OUT, can_root=can_root, faults=faults, seed=3)
     t = np.round(r.t_s, 6)

@@ -1,0 +1,73 @@
+"""Fixtures the app tests share: a short ``edge_sim`` CAN root, the module's shipped bundle loaded
+through INT8 TFLite, a model wrapper that records what reaches the model, and the check that an app
+module imports only numpy and the standard library."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from typing import Callable
+
+import numpy as np
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+#: What an ``edge.apps`` module must not import at module level (device core: numpy + stdlib).
+HEAVY_MODULES = ("can", "cantools", "torch", "tensorflow", "onnxruntime", "hil_sim", "export")
+
+
+@pytest.fixture
+def can_root():
+    """A fresh directory for the ``edge_sim`` CAN medium, removed afterwards."""
+    root = tempfile.mkdtemp(prefix="can", dir="/tmp")  # Unix socket paths must stay short
+    yield root
+    shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def model(request):
+    """The test module's ``BUNDLE`` loaded with the INT8 TFLite backend (one thread)."""
+    pytest.importorskip("ai_edge_litert")
+    import edge.runtime
+
+    loaded = edge.runtime.load(request.module.BUNDLE, backend="tflite", num_threads=1)
+    yield loaded
+    loaded.close()
+
+
+class RecordingModel:
+    """A model, recording every input it is called with (to prove what reaches it)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.inputs, self.outputs = inner.inputs, inner.outputs
+        self.manifest, self.selection = inner.manifest, inner.selection
+        self.calls: list[np.ndarray] = []
+
+    def __call__(self, x):
+        self.calls.append(np.array(x, dtype=np.float64))
+        return self.inner(x)
+
+
+@pytest.fixture
+def recording() -> type[RecordingModel]:
+    """``recording(model)`` wraps a model in a :class:`RecordingModel`."""
+    return RecordingModel
+
+
+@pytest.fixture
+def heavy_imports() -> Callable[..., list[str]]:
+    """``heavy_imports("edge.apps.x", ...)``: the :data:`HEAVY_MODULES` that importing those modules
+    in a fresh interpreter loads (the app modules must load none)."""
+
+    def check(*modules: str) -> list[str]:
+        code = (f"import sys, {', '.join(modules)}\n"
+                f"print(','.join(m for m in {HEAVY_MODULES!r} if m in sys.modules))")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             env={**os.environ, "PYTHONPATH": REPO}, check=True)
+        return [m for m in out.stdout.strip().split(",") if m]
+
+    return check
