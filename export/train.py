@@ -40,6 +40,20 @@ def apply_normalisation(x: np.ndarray, norm: dict[str, Any] | None) -> np.ndarra
 
 
 @dataclass
+class Trained:
+    """A trained regression module with the normalisations of its inputs (``norm_x``) and targets
+    (``norm_y``) in the manifest's form, the recipe's per-epoch ``history``, the epoch whose weights
+    it holds (``best_epoch``, 0-based) and the training time in seconds."""
+
+    module: Any
+    norm_x: dict[str, Any]
+    norm_y: dict[str, Any]
+    history: dict[str, list[float]]
+    best_epoch: int
+    seconds: float
+
+
+@dataclass
 class History:
     """Per-epoch mean training loss, validation loss and validation score (with ``val_score``);
     ``best_epoch`` (0-based) is the epoch whose weights the module holds when ``keep_best``;

@@ -34,13 +34,9 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
-import json
 import math
-import shlex
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -49,6 +45,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from edge.apps.brake_features import WindowFeatures, window_feature_name
+from export.train import Trained
 
 #: The raw CAN signals (the ev_dyno mapping's feature names, ``hil_sim/data/ev_dyno.mapping.json``).
 SIGNALS = ("vehicle_speed_mps", "motor_speed_rpm", "motor_torque_nm", "battery_voltage_v", "battery_current_a", "soc_pct")
@@ -214,16 +211,6 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
 # --------------------------------------------------------------------------------------------------
 # Training
 # --------------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass
-class Trained:
-    module: Any
-    norm_x: dict[str, Any]
-    norm_y: dict[str, Any]
-    history: dict[str, list[float]]
-    best_epoch: int
-    seconds: float
 
 
 def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = lambda _m: None) -> Trained:
@@ -418,37 +405,11 @@ def results_table(manifest: Mapping[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m export.recipes.brake_pressure", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", default="models/brake_pressure.edgebundle", help="bundle to write")
-    parser.add_argument("--tiny", action="store_true", help="four short cycles and two epochs (tests, smoke runs)")
-    parser.add_argument("--epochs", type=int, help="override the number of epochs")
-    parser.add_argument("--threads", type=int, help="torch threads (default 1)")
-    parser.add_argument("--keep", metavar="DIR", help="keep the trained weights (safetensors) here")
-    parser.add_argument("--table", metavar="BUNDLE", help="print the results table of an existing bundle and exit")
-    parser.add_argument("--json", action="store_true", help="print the export summary as JSON on stdout")
-    parser.add_argument("--quiet", action="store_true")
-    args = parser.parse_args(argv)
-    if args.table:
-        from edge.bundle import read_bundle
+    from export.recipes.cli import single_bundle_main
 
-        print(results_table(read_bundle(args.table).manifest.raw))
-        return 0
-    cfg = RecipeConfig.tiny() if args.tiny else RecipeConfig()
-    if args.epochs is not None:
-        cfg.epochs = args.epochs
-    if args.threads is not None:
-        cfg.threads = args.threads
-    say = (lambda _m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
-    parts = ["python", "-m", "export.recipes.brake_pressure", "--out", str(args.out)]
-    parts += ["--tiny"] if args.tiny else []
-    parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
-    parts += ["--threads", str(args.threads)] if args.threads is not None else []
-    result = build(cfg, args.out, progress=say, command=shlex.join(parts), keep=args.keep)
-    if args.json:
-        print(json.dumps(result.summary(), indent=2))
-    else:
-        print(results_table(result.manifest))
-    return 0
+    return single_bundle_main(argv, module="export.recipes.brake_pressure", doc=__doc__, default_out="models/brake_pressure.edgebundle",
+                              tiny_help="four short cycles and two epochs (tests, smoke runs)", config_class=RecipeConfig, build=build,
+                              results_table=results_table)
 
 
 if __name__ == "__main__":

@@ -40,9 +40,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
-import json
 import shlex
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -57,6 +55,7 @@ from edge.apps.hybrid_physics import (
     vehicle_physics_over_runs,
 )
 from edge.errors import EdgeValueError
+from export.train import Trained
 
 RATE_HZ = 100.0
 
@@ -280,16 +279,6 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
 # --------------------------------------------------------------------------------------------------
 
 
-@dataclasses.dataclass
-class Trained:
-    module: Any
-    norm_x: dict[str, Any]
-    norm_y: dict[str, Any]
-    history: dict[str, list[float]]
-    best_epoch: int
-    seconds: float
-
-
 def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = lambda _m: None) -> Trained:
     """Adam on normalised windows, MSE, gradient clipping, cosine LR (:func:`export.train.fit`); the
     best validation epoch is kept."""
@@ -489,6 +478,8 @@ def results_table(manifest: Mapping[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from export.recipes.cli import progress_printer
+
     parser = argparse.ArgumentParser(prog="python -m export.recipes.hybrid_estimator", description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="vehicle", choices=("vehicle", "tyre_load"))
     parser.add_argument("--out", default=None, help="bundle to write (default models/hybrid_estimator.edgebundle "
@@ -509,7 +500,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg.epochs, cfg.train_stride = 15, 2
     if args.epochs is not None:
         cfg.epochs = args.epochs
-    say = (lambda _m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    say = progress_printer(args.quiet)
     parts = ["python", "-m", "export.recipes.hybrid_estimator", "--task", args.task, "--out", str(out)]
     parts += ["--tiny"] if args.tiny else []
     parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []

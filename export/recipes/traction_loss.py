@@ -41,9 +41,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
-import json
 import shlex
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -524,6 +522,8 @@ def results_table(manifests: Mapping[str, Mapping[str, Any]]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from export.recipes.cli import progress_printer
+
     parser = argparse.ArgumentParser(prog="python -m export.recipes.traction_loss", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out-dir", default="models", help="directory for the three bundles")
     parser.add_argument("--tiny", action="store_true", help="one run per scenario, a tiny GRU (tests, smoke runs)")
@@ -543,7 +543,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = RecipeConfig.tiny() if args.tiny else RecipeConfig()
     if args.epochs is not None:
         cfg.epochs = args.epochs
-    say = (lambda _m: None) if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    say = progress_printer(args.quiet)
     parts = ["python", "-m", "export.recipes.traction_loss", "--out-dir", str(args.out_dir)]
     parts += ["--tiny"] if args.tiny else []
     parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []

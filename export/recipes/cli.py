@@ -1,0 +1,64 @@
+"""The command line the single-bundle recipes share (``python -m export.recipes.<name>``).
+
+:func:`single_bundle_main` parses ``--out``, ``--tiny``, ``--epochs``, ``--threads``, ``--keep DIR``
+(the trained weights as safetensors), ``--table BUNDLE``, ``--json`` and ``--quiet``, builds the
+recipe's bundle and records the command line it was run with in the manifest's provenance.
+:func:`progress_printer` is the recipes' progress sink (stderr, flushed; nothing with ``quiet``).
+
+Example (a recipe module's ``main``)::
+
+    def main(argv=None):
+        return single_bundle_main(argv, module=__name__, doc=__doc__, default_out="models/x.edgebundle",
+                                  tiny_help="a tiny grid", config_class=RecipeConfig, build=build,
+                                  results_table=results_table)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from typing import Any, Callable, Sequence
+
+
+def progress_printer(quiet: bool) -> Callable[[str], None]:
+    """Print progress lines to stderr (flushed), or drop them when ``quiet``."""
+    return (lambda _m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+
+
+def single_bundle_main(argv: Sequence[str] | None, *, module: str, doc: str, default_out: str, tiny_help: str,
+                       config_class: Any, build: Callable[..., Any], results_table: Callable[[Any], str]) -> int:
+    """Run a recipe that builds one bundle: ``config_class()`` (``.tiny()`` with ``--tiny``) given to
+    ``build(cfg, out, progress=, command=, keep=)``; prints ``results_table(manifest)`` or the export
+    summary as JSON. Returns the exit code 0."""
+    parser = argparse.ArgumentParser(prog=f"python -m {module}", description=doc.split("\n\n")[0])
+    parser.add_argument("--out", default=default_out, help="bundle to write")
+    parser.add_argument("--tiny", action="store_true", help=tiny_help)
+    parser.add_argument("--epochs", type=int, help="override the number of epochs")
+    parser.add_argument("--threads", type=int, help="torch threads (default 1)")
+    parser.add_argument("--keep", metavar="DIR", help="keep the trained weights (safetensors) here")
+    parser.add_argument("--table", metavar="BUNDLE", help="print the results table of an existing bundle and exit")
+    parser.add_argument("--json", action="store_true", help="print the export summary as JSON on stdout")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    if args.table:
+        from edge.bundle import read_bundle
+
+        print(results_table(read_bundle(args.table).manifest.raw))
+        return 0
+    cfg = config_class.tiny() if args.tiny else config_class()
+    if args.epochs is not None:
+        cfg.epochs = args.epochs
+    if args.threads is not None:
+        cfg.threads = args.threads
+    parts = ["python", "-m", module, "--out", str(args.out)]
+    parts += ["--tiny"] if args.tiny else []
+    parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
+    parts += ["--threads", str(args.threads)] if args.threads is not None else []
+    result = build(cfg, args.out, progress=progress_printer(args.quiet), command=shlex.join(parts), keep=args.keep)
+    if args.json:
+        print(json.dumps(result.summary(), indent=2))
+    else:
+        print(results_table(result.manifest))
+    return 0
