@@ -205,10 +205,10 @@ def test_periodic_send_keeps_the_dbc_cadence_and_publish_maps_outputs(buses, db)
 
 
 def test_mapping_errors_name_what_exists(tmp_path, db):
-    with pytest.raises(EdgeValueError, match="VAN_IMU"):
-        CanSource(can.Bus(interface="virtual", channel="m1"), db, SignalMapping({"x": "NOPE.Sig"}))
-    with pytest.raises(EdgeValueError, match="AccelX"):
-        CanSource(can.Bus(interface="virtual", channel="m2"), db, SignalMapping({"x": "VAN_IMU.Nope"}))
+    with can.Bus(interface="virtual", channel="m1") as bus, pytest.raises(EdgeValueError, match="VAN_IMU"):
+        CanSource(bus, db, SignalMapping({"x": "NOPE.Sig"}))
+    with can.Bus(interface="virtual", channel="m2") as bus, pytest.raises(EdgeValueError, match="AccelX"):
+        CanSource(bus, db, SignalMapping({"x": "VAN_IMU.Nope"}))
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"features": {"x": "no_dot"}}))
     with pytest.raises(EdgeValueError, match="MESSAGE.Signal"):
@@ -223,11 +223,12 @@ def test_python_can_virtual_interface_works_too(db):
     """The driver needs only a can.BusABC: python-can's own in-process virtual bus also serves."""
     clock = SimClock()
     mapping = vehicle_mapping("van")
-    node = VirtualCanNode(can.Bus(interface="virtual", channel="vv"), db, plant_signals(mapping), clock, messages=SENT["van"], signal_map=mapping)
-    src = CanSource(can.Bus(interface="virtual", channel="vv"), db, mapping, clock=clock)
-    clock.sleep(0.1)
-    src.poll()
-    assert src.fresh() and node.sent == 10
+    with can.Bus(interface="virtual", channel="vv") as node_bus, can.Bus(interface="virtual", channel="vv") as app_bus:
+        node = VirtualCanNode(node_bus, db, plant_signals(mapping), clock, messages=SENT["van"], signal_map=mapping)
+        src = CanSource(app_bus, db, mapping, clock=clock)
+        clock.sleep(0.1)
+        src.poll()
+        assert src.fresh() and node.sent == 10
 
 
 CHILD = textwrap.dedent(

@@ -85,12 +85,13 @@ def test_can_node_asks_the_plant_at_tick_times():
     plant = SwingPlant(clock)
     db = load_vehicle_db()
     mapping = vehicle_mapping("van")
-    node = VirtualCanNode(can.Bus(interface="virtual", channel="sp"), db, plant.can_signals, clock, messages=["VAN_IMU", "VAN_CHASSIS"], signal_map=mapping)
-    src = CanSource(can.Bus(interface="virtual", channel="sp"), db, mapping, clock=clock)
-    clock.sleep(0.5)
-    src.poll()
-    assert src.value("ax_mps2").value == pytest.approx(0.3 * math.sin(2.0 * 0.5), abs=1e-3)
-    assert node.sent == 50
+    with can.Bus(interface="virtual", channel="sp") as node_bus, can.Bus(interface="virtual", channel="sp") as app_bus:
+        node = VirtualCanNode(node_bus, db, plant.can_signals, clock, messages=["VAN_IMU", "VAN_CHASSIS"], signal_map=mapping)
+        src = CanSource(app_bus, db, mapping, clock=clock)
+        clock.sleep(0.5)
+        src.poll()
+        assert src.value("ax_mps2").value == pytest.approx(0.3 * math.sin(2.0 * 0.5), abs=1e-3)
+        assert node.sent == 50
 
 
 def test_can_node_takes_a_batched_plant_without_time_argument():
@@ -99,9 +100,10 @@ def test_can_node_takes_a_batched_plant_without_time_argument():
     mapping = vehicle_mapping("van")
     runs = {"ax_mps2": np.array([0.1, 0.2, 0.3]), "ay_mps2": np.array([0.0, -1.0, 0.0]), "roll_rate_rads": np.zeros(3),
             "yaw_rate_rads": np.zeros(3), "road_wheel_angle_rad": np.zeros(3), "vx_mps": np.array([5.0, 6.0, 7.0])}
-    node = VirtualCanNode(can.Bus(interface="virtual", channel="bp"), db, lambda: runs, clock, messages=["VAN_IMU", "VAN_CHASSIS"], signal_map=mapping, batch_index=1)
-    src = CanSource(can.Bus(interface="virtual", channel="bp"), db, mapping, clock=clock)
-    clock.sleep(0.05)
-    src.poll()
-    assert src.value("ay_mps2").value == pytest.approx(-1.0) and src.value("vx_mps").value == pytest.approx(6.0)
-    assert node.sent == 4
+    with can.Bus(interface="virtual", channel="bp") as node_bus, can.Bus(interface="virtual", channel="bp") as app_bus:
+        node = VirtualCanNode(node_bus, db, lambda: runs, clock, messages=["VAN_IMU", "VAN_CHASSIS"], signal_map=mapping, batch_index=1)
+        src = CanSource(app_bus, db, mapping, clock=clock)
+        clock.sleep(0.05)
+        src.poll()
+        assert src.value("ay_mps2").value == pytest.approx(-1.0) and src.value("vx_mps").value == pytest.approx(6.0)
+        assert node.sent == 4
