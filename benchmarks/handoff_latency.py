@@ -38,6 +38,7 @@ import argparse
 import multiprocessing as mp
 import os
 import random
+import struct
 import time
 
 import numpy as np
@@ -74,8 +75,6 @@ def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int
     rng = random.Random(seed)
     wait_until = _pacer(writer_mode)
     if kind in ("slot", "inline"):
-        import struct
-
         from edge.control.handoff import SlotWriter
 
         w = SlotWriter(("value",), label="bench", checksum=None if kind == "slot" else False)
@@ -134,7 +133,7 @@ def run_slot(n: int, paced: bool, ctx, poll: str = "read_new") -> dict:
     reads = 0
     read, read_new = r.read, r.read_new
     buf, off, cell_sl, value = r._seg.buf, r._off, r._body_slice, r._body
-    peek = __import__("struct").Struct("<Q").unpack_from
+    peek = struct.Struct("<Q").unpack_from
     go.set()
     t0 = time.perf_counter()
     deadline = time.monotonic() + 120

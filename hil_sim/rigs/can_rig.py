@@ -168,9 +168,10 @@ class CanRig:
             before_step: Callable[[Any, float], Any] | None = None) -> tuple[Any, dict[str, list]]:
         """Run the app's loop for ``duration_s`` simulated seconds. Each cycle: the ``at`` actions due
         (``(t_s, callable)`` pairs, each called once with the app when the simulated time reaches
-        ``t_s``), ``before_step(app, t_s)``, the app's step, then ``record(output, tick)``'s fields
-        and the cycle's ``wire`` (see :meth:`wire`) and ``slot`` are appended to the rows. Returns
-        (the loop's stats, rows: field name → list over the cycles)."""
+        ``t_s``), ``before_step(app, t_s)``, the app's step, then ``record(output, tick)``'s fields,
+        the cycle's ``wire`` (see :meth:`wire`), ``slot`` and ``version`` (the installed version the
+        app ran, "" without hot reload) are appended to the rows. Returns (the loop's stats, rows:
+        field name → list over the cycles)."""
         app, reader = self.app, self.reader
         pending = sorted(at, key=lambda item: item[0])
         rows: dict[str, list] = collections.defaultdict(list)
@@ -184,10 +185,17 @@ class CanRig:
             fields = dict(record(out, tick))
             fields["wire"] = self.wire(wire_message, wire_signals)
             fields["slot"] = reader.read().values
+            reloader = getattr(app, "reloader", None)
+            fields["version"] = reloader.version if reloader is not None else ""
             for key, value in fields.items():
                 rows[key].append(value)
 
         return app.run(duration_s=duration_s, step=step), rows
+
+    def reload_events(self) -> list[str]:
+        """The app's model reloader's events, oldest first (none without hot reload)."""
+        reloader = getattr(self.app, "reloader", None)
+        return [str(e) for e in reloader.events] if reloader is not None else []
 
     def can_stats(self) -> dict[str, Any]:
         """The app's CanSource counters and the ECU's sent / lost frames."""

@@ -189,7 +189,7 @@ def run_ev_brake_sim(
                                                   reload_options=dict(reload_options or {})))
 
             def record(est, tick) -> dict[str, Any]:
-                return {"version": app.reloader.version if app.reloader is not None else "", "t": est.t_s,
+                return {"t": est.t_s,
                         "truth": plant.signals(tick.start_s)["true_brake_pressure_mpa"], "est": est.pressure_mpa,
                         "valid": est.valid, "reason": est.reason, "x": est.signals}
 
@@ -209,7 +209,7 @@ def run_ev_brake_sim(
                 slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 2),
                 metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
                 signal_names=app.signal_names, versions=rows["version"],
-                reload_events=[str(e) for e in app.reloader.events] if app.reloader is not None else [],
+                reload_events=rig.reload_events(),
             )
     finally:
         if loaded is not None:

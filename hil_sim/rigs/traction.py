@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -44,7 +44,7 @@ from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, noise_table, noisy_s
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.labels import SlipHysteresisLabeller
 from hil_sim.scenarios.manoeuvres import TRACTION_SCENARIOS, Manoeuvre
-from hil_sim.scenarios.traction import CLASS_OF_SCENARIO, time_to_detect
+from hil_sim.scenarios.traction import time_to_detect
 
 ECU_MESSAGES = ("FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN")
 STATE_MESSAGE = "FS_TRACTION_STATE"

@@ -149,7 +149,7 @@ def run_van_sim(
 
             def record(est, tick) -> dict[str, Any]:
                 truth = plant.signals(tick.start_s)
-                return {"version": app.reloader.version if app.reloader is not None else "", "t": est.t_s,
+                return {"t": est.t_s,
                         "truth": (truth["true_roll_rad"], truth["true_sideslip_rad"]),
                         "est": (est.roll_rad, est.sideslip_rad), "valid": est.valid, "reason": est.reason,
                         "x": est.features}
@@ -170,7 +170,7 @@ def run_van_sim(
                 slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 3),
                 metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
                 feature_names=app.feature_names, versions=rows["version"],
-                reload_events=[str(e) for e in app.reloader.events] if app.reloader is not None else [],
+                reload_events=rig.reload_events(),
             )
     finally:
         if loaded is not None:
