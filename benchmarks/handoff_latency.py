@@ -5,8 +5,9 @@ the machine shares) and publishes; the reader process notes ``time.monotonic()``
 that value. The slot reader polls, with ``read()`` (the control loop's call) or ``read_new()`` (a
 sequence peek first; it polls the cache line harder, which slows the writer's stores, so it is not
 faster here); Queue and Pipe readers block in ``get()``/``recv()``, their natural use. The writer
-waits 0.5-1.5 ms (random) between writes, so each write is measured alone, not queued behind the
-previous one, in one of two ways (``--writer``, both by default):
+waits 0.5-1.5 ms (random; ``--interval-ms LO HI`` to change it, e.g. ``8 12`` for the 100 Hz an
+inference process publishes at) between writes, so each write is measured alone, not queued behind
+the previous one, in one of two ways (``--writer``, both by default):
 
 * ``sleep``: ``MonotonicClock.sleep_until`` (sleep, then spin the last 0.3 ms). On a virtual machine
   a process that slept runs its next few microseconds of code several times slower (caches cold
@@ -14,6 +15,12 @@ previous one, in one of two ways (``--writer``, both by default):
   in the write.
 * ``busy``: computes (small float32 matrix products, releasing the GIL as numpy does) until the
   deadline, as an inference process is busy right up to the moment its result is ready.
+
+On this project's CI VM (2 vCPUs of a shared KVM host) a process spinning on the other vCPU slows
+the writer's own code whether or not it touches the slot: one cold ``write_values`` after 10 ms of
+compute took 2.6 us (p50) with the other vCPU idle, 6.3 us beside a spinning process that never
+reads the slot, 7.0 us beside the polling reader. The polling reader the measurement needs therefore
+costs the slot's writer a factor of ~2.5 here; a Pi's cores do not share execution resources.
 
 Queue's feeder thread gets the GIL right after ``put`` in both (sleeping, or numpy releasing it).
 Writer and reader are pinned to different CPUs when there are two (``--no-pin`` to turn it off).
@@ -30,6 +37,7 @@ second while a reader polls it concurrently.
     python benchmarks/handoff_latency.py --samples 5000 --throughput 200000
     python benchmarks/handoff_latency.py --fifo 20   # all processes SCHED_FIFO, where permitted
     python benchmarks/handoff_latency.py --writer busy
+    python benchmarks/handoff_latency.py --writer busy --interval-ms 8 12 --samples 800   # at 100 Hz
 """
 
 from __future__ import annotations
@@ -70,9 +78,10 @@ def _pacer(writer_mode: str):
 
 
 def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int | None, fifo: int | None,
-            writer_mode: str = "sleep") -> None:
+            writer_mode: str = "sleep", interval_s: tuple[float, float] = (0.0005, 0.0015)) -> None:
     _pin(cpu, fifo)
     rng = random.Random(seed)
+    lo_s, hi_s = interval_s
     wait_until = _pacer(writer_mode)
     if kind in ("slot", "inline"):
         from edge.control.handoff import SlotWriter
@@ -85,7 +94,7 @@ def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int
         t0 = time.perf_counter()
         for i in range(1, n + 1):
             if paced:
-                wait_until(time.monotonic() + rng.uniform(0.0005, 0.0015))
+                wait_until(time.monotonic() + rng.uniform(lo_s, hi_s))
             if kind == "slot":
                 w.write_values((float(i),), stamp_s=time.monotonic())
             else:  # the same three stores with no method call or checks: this design's floor in CPython
@@ -104,7 +113,7 @@ def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int
     t0 = time.perf_counter()
     for i in range(1, n + 1):
         if paced:
-            wait_until(time.monotonic() + rng.uniform(0.0005, 0.0015))
+            wait_until(time.monotonic() + rng.uniform(lo_s, hi_s))
         send((i, time.monotonic()))
     if kind == "queue":
         chan.put(("elapsed", time.perf_counter() - t0))
@@ -116,6 +125,7 @@ def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int
 WRITER_CPU: int | None = None
 FIFO: int | None = None
 WRITER_MODE = "sleep"
+INTERVAL_S = (0.0005, 0.0015)
 
 
 def run_slot(n: int, paced: bool, ctx, poll: str = "read_new") -> dict:
@@ -123,7 +133,7 @@ def run_slot(n: int, paced: bool, ctx, poll: str = "read_new") -> dict:
 
     q, ready, go = ctx.Queue(), ctx.Event(), ctx.Event()
     kind = "inline" if poll == "inline" else "slot"
-    p = ctx.Process(target=_writer, args=(kind, q, ready, go, n, paced, 1, WRITER_CPU, FIFO, WRITER_MODE))
+    p = ctx.Process(target=_writer, args=(kind, q, ready, go, n, paced, 1, WRITER_CPU, FIFO, WRITER_MODE, INTERVAL_S))
     p.start()
     name = q.get(timeout=60)
     ready.wait(60)
@@ -179,7 +189,7 @@ def run_msg(kind: str, n: int, paced: bool, ctx) -> dict:
         recv_end, send_end = ctx.Pipe(duplex=False)
         recv = recv_end.recv
         wchan = send_end
-    p = ctx.Process(target=_writer, args=(kind, wchan, ready, go, n, paced, 1, WRITER_CPU, FIFO, WRITER_MODE))
+    p = ctx.Process(target=_writer, args=(kind, wchan, ready, go, n, paced, 1, WRITER_CPU, FIFO, WRITER_MODE, INTERVAL_S))
     p.start()
     ready.wait(60)
     lat = []
@@ -205,8 +215,14 @@ def main(argv=None) -> int:
                     help="run writer and reader of every transport under SCHED_FIFO (as the control process would)")
     ap.add_argument("--writer", choices=("sleep", "busy", "both"), default="both",
                     help="what the writer does between writes: sleep, or compute as an inference process does")
+    ap.add_argument("--interval-ms", type=float, nargs=2, default=(0.5, 1.5), metavar=("LO", "HI"),
+                    help="the paced writer's wait before each write, drawn uniformly from LO..HI ms")
     args = ap.parse_args(argv)
-    global WRITER_CPU, FIFO, WRITER_MODE
+    global WRITER_CPU, FIFO, WRITER_MODE, INTERVAL_S
+    lo_ms, hi_ms = args.interval_ms
+    if not 0 < lo_ms <= hi_ms:
+        ap.error(f"--interval-ms needs 0 < LO <= HI, got {lo_ms} {hi_ms}")
+    INTERVAL_S = (lo_ms / 1e3, hi_ms / 1e3)
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     if args.fifo is not None:
         from edge.control.realtime import RealtimeOptions, apply_realtime
@@ -239,7 +255,8 @@ def main(argv=None) -> int:
             thr = fn(args.throughput, False) if kind not in ("slot", "slot_inline") else {"rate": float("nan")}
             res[kind] = {"p50": np.percentile(lat["lat"], 50), "p99": np.percentile(lat["lat"], 99),
                          "max": lat["lat"].max(), "rate": thr["rate"], "n": lat["lat"].size}
-        print(f"\nhandoff between two processes, writer {mode!r} between writes: {args.samples} paced writes (latency), "
+        print(f"\nhandoff between two processes, writer {mode!r} for {lo_ms:g}-{hi_ms:g} ms between writes: "
+              f"{args.samples} paced writes (latency), "
               f"{args.throughput} unpaced (throughput)"
               + (f"; writer on CPU {WRITER_CPU}, reader on CPU {cpus[1]}" if WRITER_CPU is not None else "; not pinned")
               + (f"; SCHED_FIFO {FIFO}" if FIFO is not None else "; normal priority"))
