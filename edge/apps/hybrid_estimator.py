@@ -24,6 +24,10 @@ of ``models/hybrid_estimator.edgebundle``) and its clock; :meth:`HybridEstimator
    resume ``window`` cycles (0.2 s) after the inputs do. No window ever mixes rows from before and
    after an outage.
 
+The cascade (physics step, window, LSTM, speed envelope, re-initialisation after a gap) is
+:class:`CascadedEstimator`, written once; :class:`HybridEstimator` is its vehicle instance and
+:class:`edge.apps.tyre_load_estimator.TyreLoadEstimator` its tyre-load instance (the quarter car).
+
 The loop's safe action (on every exit) publishes one last invalid frame and NaN slot values. The
 cycle is every CAN estimator's (:mod:`edge.apps.can_estimator`); given a flash target directory
 instead of a bundle, a newly flashed model takes over between cycles (hot reload; when its manifest
@@ -88,95 +92,122 @@ class HybridEstimate:
     window_fill: int
 
 
-def physics_constants(model: Any) -> VehicleConstants:
-    """The vehicle constants stored in the bundle's manifest (``training.physics.vehicle``)."""
+def manifest_physics(model: Any, key: str, what: str) -> dict[str, Any]:
+    """``training.physics[key]`` of the bundle's manifest: the physical models' constants."""
     manifest = getattr(model, "manifest", None)
     raw = getattr(manifest, "raw", None) or {}
     physics = (raw.get("training") or {}).get("physics") or {}
-    if "vehicle" not in physics:
-        raise EdgeValueError("the bundle's manifest has no training.physics.vehicle (the physical models' constants); "
-                             "build it with export.recipes.hybrid_estimator or pass physics=VehicleConstants(...)")
-    return VehicleConstants.from_dict(physics["vehicle"])
+    if key not in physics:
+        raise EdgeValueError(f"the bundle's manifest has no training.physics.{key} ({what}); build it with "
+                             "export.recipes.hybrid_estimator or pass physics=... to the app")
+    return physics[key]
 
 
-class HybridEstimator(CanEstimator):
-    """Sideslip + yaw rate from CAN at the model's rate; see the module docstring for the cycle.
+def physics_constants(model: Any) -> VehicleConstants:
+    """The vehicle constants stored in the bundle's manifest (``training.physics.vehicle``)."""
+    return VehicleConstants.from_dict(manifest_physics(model, "vehicle", "the vehicle models' constants"))
 
-    ``model``: an ``edge.runtime`` model with one (1, window, F) input whose feature names are
-    :data:`PHYSICS_FEATURES` and features of the source's mapping, and one output with
-    :data:`OUTPUT_NAMES`. ``source``: a ``CanSource`` whose mapping has ``outputs`` for those and
-    ``estimate_valid``; every feature of its mapping is an input (stale, NaN: no estimate).
-    ``physics``: the :class:`~edge.apps.hybrid_physics.VehicleConstants` (default: the bundle's).
-    ``writer``: an optional SlotWriter with :data:`SLOT_FIELDS`. ``speed_range_mps``: the envelope
-    of valid estimates (the training grid spans 20–100 km/h). The other options (``clock``,
-    ``rate_hz``, ``recover_after``, ``reloader``, ``own_writer``…) are
+
+class CascadedEstimator(CanEstimator):
+    """Seed 003's cascade on the device: a physical model stepped on this cycle's CAN signals, its
+    outputs and the signals appended as one row to a rolling window, the LSTM run on the window.
+
+    A subclass names ``physics_features`` (the physical model's outputs: model input features and
+    the slot's extra fields), ``physics_inputs`` (the mapping features it steps on) and
+    ``speed_feature``, and implements :meth:`_physics_from_constants`, :meth:`_constants_from_model`,
+    :meth:`_reset_physics` and :meth:`_step_physics`. ``physics``: the constants (default: the
+    bundle's manifest). ``speed_range_mps``: the envelope of valid estimates (default the
+    subclass's trained range). The other options are
     :class:`~edge.apps.can_estimator.CanEstimator`'s.
     """
 
-    app_name = "hybrid estimator"
-    output_names = OUTPUT_NAMES
-    extra_slot_fields = PHYSICS_FEATURES
+    physics_features: tuple[str, ...] = ()
+    physics_inputs: tuple[str, ...] = ()
+    speed_feature = ""
+    default_speed_range_mps: tuple[float, float] = (0.0, math.inf)
 
-    def __init__(self, model: Any, source: Any, *, physics: VehicleConstants | None = None,
-                 speed_range_mps: tuple[float, float] = (5.0, 30.0), **options: Any):
+    def __init__(self, model: Any, source: Any, *, physics: Any = None,
+                 speed_range_mps: tuple[float, float] | None = None, **options: Any):
         have = list(source.feature_names)
-        for needed in (STEER, SPEED, LATERAL):
+        for needed in (*self.physics_inputs, self.speed_feature):
             if needed not in have:
                 raise EdgeValueError(f"the physical models need {needed!r} from the CAN mapping's features {have}")
         super().__init__(model, source, have, **options)
-        lo, hi = speed_range_mps
+        lo, hi = speed_range_mps if speed_range_mps is not None else self.default_speed_range_mps
         if not lo < hi:
             raise EdgeValueError(f"speed_range_mps must be (low, high) with low < high, got {speed_range_mps}")
         self.speed_range_mps = (float(lo), float(hi))
         self._physics_from_bundle = physics is None
-        self.physics = VehiclePhysics(physics if physics is not None else physics_constants(model), self.period_s)
+        self.physics = self._physics_from_constants(physics if physics is not None else self._constants_from_model(model))
 
         shape = tuple(model.inputs[0].shape)
         wanted = list(model.inputs[0].feature_names or ())
         if len(shape) != 3 or shape[0] != 1 or shape[2] != len(wanted):
-            raise EdgeValueError(f"HybridEstimator expects a (1, window, features) input with feature names, got shape "
-                                 f"{shape} and {len(wanted)} names")
+            raise EdgeValueError(f"{type(self).__name__} expects a (1, window, features) input with feature names, got "
+                                 f"shape {shape} and {len(wanted)} names")
         self.window = int(shape[1])
-        missing = [f for f in wanted if f not in have and f not in PHYSICS_FEATURES]
-        if missing or not all(f in wanted for f in PHYSICS_FEATURES):
+        pf = self.physics_features
+        missing = [f for f in wanted if f not in have and f not in pf]
+        if missing or not all(f in wanted for f in pf):
             raise EdgeValueError(
-                f"the model's input features {wanted} must be {list(PHYSICS_FEATURES)} and features of the CAN mapping "
+                f"the model's input features {wanted} must be {list(pf)} and features of the CAN mapping "
                 f"{have}; missing from the mapping: {missing}. Name each sensor feature in the mapping file's 'features'.")
         self.feature_names = self.signal_names
         self.model_features = tuple(wanted)
         # the row = [physics..., sensors...] gathered by one index array: physics first, then the mapping's
-        self._row_index = np.array([PHYSICS_FEATURES.index(f) if f in PHYSICS_FEATURES else
-                                    len(PHYSICS_FEATURES) + have.index(f) for f in wanted], dtype=int)
-        self._steer, self._speed, self._lat = have.index(STEER), have.index(SPEED), have.index(LATERAL)
-        self._full_row = np.empty(len(PHYSICS_FEATURES) + len(have), dtype=np.float64)
+        self._row_index = np.array([pf.index(f) if f in pf else len(pf) + have.index(f) for f in wanted], dtype=int)
+        self._inputs = [have.index(f) for f in self.physics_inputs]
+        self._speed = have.index(self.speed_feature)
+        self._full_row = np.empty(len(pf) + len(have), dtype=np.float64)
         self._x = np.zeros((1, self.window, len(wanted)), dtype=np.float32)
         self._fill = 0
         self._needs_reset = True
-        self._pm: tuple[float, float] = (math.nan, math.nan)  # this cycle's physics outputs (NaN: not run)
+        self._nan_physics = (math.nan,) * len(pf)
+        self._pm: tuple[float, ...] = self._nan_physics  # this cycle's physics outputs (NaN: not run)
         self.physics_resets = 0
 
+    # ---- what a subclass provides --------------------------------------------------------------
+    def _constants_from_model(self, model: Any) -> Any:
+        """The physical models' constants from the bundle's manifest."""
+        raise NotImplementedError
+
+    def _physics_from_constants(self, constants: Any) -> Any:
+        """A fresh physical model (with ``.constants``) stepped every ``self.period_s``."""
+        raise NotImplementedError
+
+    def _reset_physics(self, *inputs: float) -> None:
+        """Re-initialise the physical model for this cycle's ``physics_inputs`` (after a gap)."""
+        raise NotImplementedError
+
+    def _step_physics(self, *inputs: float) -> tuple[float, ...]:
+        """One cycle of the physical model: its ``physics_features`` values."""
+        raise NotImplementedError
+
+    # ---- the cycle ------------------------------------------------------------------------------
     def _on_gap(self) -> None:
         # the models do not run; the next good cycle re-initialises them and refills the window
         self._needs_reset = True
         self._fill = 0
-        self._pm = (math.nan, math.nan)
+        self._pm = self._nan_physics
 
     def _model_input(self, signals: np.ndarray) -> tuple[str, str, Any]:
-        steer, speed, lat = float(signals[self._steer]), float(signals[self._speed]), float(signals[self._lat])
+        inputs = [float(signals[i]) for i in self._inputs]
         if self._needs_reset:
-            self.physics.reset(steer, speed, lat)
+            self._reset_physics(*inputs)
             self.physics_resets += 1
             self._needs_reset = False
-        beta_pm, r_pm = self._pm = self.physics.step(steer, speed, lat)
+        self._pm = pm = self._step_physics(*inputs)
         row = self._full_row
-        row[0], row[1] = beta_pm, r_pm
-        row[len(PHYSICS_FEATURES):] = signals
+        n = len(pm)
+        row[:n] = pm
+        row[n:] = signals
         window = self._x[0]
         window[:-1] = window[1:]      # numpy copies overlapping slices correctly
         window[-1] = row[self._row_index]
         self._fill = min(self._fill + 1, self.window)
         if self._fill < self.window:
             return "window filling", f"window filling ({self._fill}/{self.window} rows)", None
+        speed = float(signals[self._speed])
         lo, hi = self.speed_range_mps  # checked after the physics stepped: the window keeps rolling outside it
         if not lo <= speed <= hi:
             return "speed out of range", f"speed {speed:.2f} m/s outside the trained range {lo:g}..{hi:g} m/s", None
@@ -188,13 +219,48 @@ class HybridEstimator(CanEstimator):
     def _on_model_swap(self) -> None:
         if not self._physics_from_bundle:
             return
-        constants = physics_constants(self.model)
+        constants = self._constants_from_model(self.model)
         if constants != self.physics.constants:  # another vehicle: restart the physics with its constants
-            self.physics = VehiclePhysics(constants, self.period_s)
+            self.physics = self._physics_from_constants(constants)
             self._on_gap()
 
     def summary(self) -> dict[str, Any]:
         return {**super().summary(), "physics_resets": self.physics_resets}
+
+
+class HybridEstimator(CascadedEstimator):
+    """Sideslip + yaw rate from CAN at the model's rate; see the module docstring for the cycle.
+
+    ``model``: an ``edge.runtime`` model with one (1, window, F) input whose feature names are
+    :data:`PHYSICS_FEATURES` and features of the source's mapping, and one output with
+    :data:`OUTPUT_NAMES`. ``source``: a ``CanSource`` whose mapping has ``outputs`` for those and
+    ``estimate_valid``; every feature of its mapping is an input (stale, NaN: no estimate).
+    ``physics``: the :class:`~edge.apps.hybrid_physics.VehicleConstants` (default: the bundle's).
+    ``writer``: an optional SlotWriter with :data:`SLOT_FIELDS`. ``speed_range_mps``: the envelope
+    of valid estimates (default 5–30 m/s: the training grid spans 20–100 km/h). The other options
+    (``clock``, ``rate_hz``, ``recover_after``, ``reloader``, ``own_writer``…) are
+    :class:`~edge.apps.can_estimator.CanEstimator`'s.
+    """
+
+    app_name = "hybrid estimator"
+    output_names = OUTPUT_NAMES
+    extra_slot_fields = PHYSICS_FEATURES
+    physics_features = PHYSICS_FEATURES
+    physics_inputs = (STEER, SPEED, LATERAL)
+    speed_feature = SPEED
+    default_speed_range_mps = (5.0, 30.0)
+
+    def _constants_from_model(self, model: Any) -> VehicleConstants:
+        return physics_constants(model)
+
+    def _physics_from_constants(self, constants: VehicleConstants) -> VehiclePhysics:
+        return VehiclePhysics(constants, self.period_s)
+
+    def _reset_physics(self, steer: float, speed: float, lat: float) -> None:
+        self.physics.reset(steer, speed, lat)
+
+    def _step_physics(self, steer: float, speed: float, lat: float) -> tuple[float, float]:
+        return self.physics.step(steer, speed, lat)
 
     def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,
                   stale: np.ndarray, input_age_s: float) -> HybridEstimate:

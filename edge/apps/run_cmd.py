@@ -23,6 +23,7 @@ APPS: dict[str, tuple[str, str]] = {
     "van": ("edge.apps.van_estimator", "the van's roll + sideslip estimator (S1) on CAN at 50 Hz"),
     "ev-brake": ("edge.apps.brake_estimator", "the EV's sensorless brake-pressure estimator (S3) on CAN at 100 Hz"),
     "hybrid": ("edge.apps.hybrid_estimator", "the cascaded hybrid sideslip + yaw-rate estimator (S4): physics -> LSTM on CAN at 100 Hz"),
+    "tyre-load": ("edge.apps.tyre_load_estimator", "the cascaded hybrid front-left tyre-load estimator (S4): quarter car -> LSTM on CAN at 100 Hz"),
     "traction": ("edge.apps.traction_detector", "the Formula-Student traction-loss detector (S2): GRU on CAN at 20 Hz"),
 }
 

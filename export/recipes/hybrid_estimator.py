@@ -56,6 +56,7 @@ from edge.apps.hybrid_physics import (
 )
 from edge.errors import EdgeValueError
 from export.train import Trained
+from hil_sim.scenarios.bumps import DEFAULT_BUMP_NOISE
 
 RATE_HZ = 100.0
 
@@ -74,10 +75,8 @@ TYRE_UNITS = ("N", "m/s^2", "m", "m/s", "m", "m/s")
 TYRE_OUTPUTS = ("tyre_load_n",)
 TYRE_TARGETS = ("true_tyre_load_n",)
 
-#: Noise on the quarter car's measured signals (our assumptions: an automotive accelerometer, a
-#: ride-height sensor, its derivative, a road-preview height, wheel-speed-derived speed).
-TYRE_NOISE = {"body_accel_mps2": 0.05, "suspension_deflection_m": 0.0005, "suspension_velocity_mps": 0.005,
-              "road_height_m": 0.0005, "speed_mps": 0.03}
+#: Noise on the quarter car's measured signals: the HIL's (hil_sim.scenarios.bumps.DEFAULT_BUMP_NOISE).
+TYRE_NOISE = DEFAULT_BUMP_NOISE
 
 #: Seed 003's Table 11 (the seed gives no units; presumably rad, rad/s and a normalised or kN load).
 SEED_FIGURES = {"sideslip": {"physics": 0.0004, "hybrid": 0.0023},

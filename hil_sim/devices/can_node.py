@@ -45,16 +45,19 @@ MAPPINGS = {
     "formula_student": os.path.join(DATA_DIR, "formula_student.mapping.json"),
     "ev_dyno": os.path.join(DATA_DIR, "ev_dyno.mapping.json"),
     "hybrid": os.path.join(DATA_DIR, "hybrid.mapping.json"),
+    "tyre_load": os.path.join(DATA_DIR, "tyre_load.mapping.json"),
 }
 
 
 def load_vehicle_db() -> Any:
-    """The DBC of the project's simulated vehicles (van, Formula-Student car, EV on a dyno)."""
+    """The DBC of the project's simulated vehicles (van, Formula-Student car, EV on a dyno, a car's
+    front-left corner)."""
     return load_database(VEHICLES_DBC)
 
 
 def vehicle_mapping(vehicle: str) -> SignalMapping:
-    """The shipped feature mapping for ``"van"``, ``"formula_student"`` or ``"ev_dyno"``."""
+    """The shipped feature mapping of one of :data:`MAPPINGS` (``"van"``, ``"formula_student"``,
+    ``"ev_dyno"``, ``"hybrid"``, ``"tyre_load"``)."""
     if vehicle not in MAPPINGS:
         raise EdgeValueError(f"vehicle must be one of {', '.join(MAPPINGS)}, got {vehicle!r}")
     return load_mapping(MAPPINGS[vehicle])

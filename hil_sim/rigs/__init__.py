@@ -11,6 +11,8 @@ them to the app's roles exactly as a device would hand them real ones, runs the 
   through one held-out event, live slip-hysteresis truth, the app answering ``FS_TRACTION_STATE``.
 - :mod:`hil_sim.rigs.ev_brake` — the EV brake-pressure estimator (``edge run ev-brake --sim``).
 - :mod:`hil_sim.rigs.hybrid` — the cascaded hybrid estimator (``edge run hybrid --sim``).
-- :mod:`hil_sim.rigs.can_rig` — what the four CAN rigs share: the ``edge_sim`` medium, the virtual
+- :mod:`hil_sim.rigs.tyre_load` — the hybrid tyre-load estimator (``edge run tyre-load --sim``): the
+  quarter car over a bump track, a corner ECU on ``edge_sim`` CAN.
+- :mod:`hil_sim.rigs.can_rig` — what the five CAN rigs share: the ``edge_sim`` medium, the virtual
   ECU and the app closed in order, the per-cycle recording, sensor noise, ``--frame-loss`` parsing.
 """

@@ -1,7 +1,8 @@
 """What the CAN rigs share: a virtual ECU and an app on one ``edge_sim`` medium, run in lockstep.
 
-The van, traction, EV brake and hybrid rigs (:mod:`hil_sim.rigs.van`, :mod:`~hil_sim.rigs.traction`,
-:mod:`~hil_sim.rigs.ev_brake`, :mod:`~hil_sim.rigs.hybrid`) each wire a plant to a
+The van, traction, EV brake, hybrid and tyre-load rigs (:mod:`hil_sim.rigs.van`,
+:mod:`~hil_sim.rigs.traction`, :mod:`~hil_sim.rigs.ev_brake`, :mod:`~hil_sim.rigs.hybrid`,
+:mod:`~hil_sim.rigs.tyre_load`) each wire a plant to a
 :class:`~hil_sim.devices.can_node.VirtualCanNode` (the vehicle's ECU) and a device app from
 ``edge.apps`` on two bus objects of one ``can.Bus(interface="edge_sim")`` channel. This module holds
 that wiring once:

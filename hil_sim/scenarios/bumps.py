@@ -20,6 +20,12 @@ from hil_sim.plants.quarter_car import QuarterCar, QuarterCarParams
 
 KMH = 1 / 3.6
 
+#: Noise on the quarter car's measured signals (our assumptions: an automotive accelerometer on the
+#: body, a ride-height sensor and its derivative, a road-preview height, wheel-speed-derived speed);
+#: standard deviations in the signals' units. The tyre-load recipe trains with it, the HIL rig's ECU adds it.
+DEFAULT_BUMP_NOISE: dict[str, float] = {"body_accel_mps2": 0.05, "suspension_deflection_m": 0.0005,
+                                        "suspension_velocity_mps": 0.005, "road_height_m": 0.0005, "speed_mps": 0.03}
+
 
 def bump_profile(x_m: np.ndarray, heights_m: Sequence[float], first_at_m: float = 5.0,
                  spacing_m: float = 8.0, length_m: float = 0.5) -> np.ndarray:

@@ -64,6 +64,8 @@ def plant_signals(mapping: SignalMapping, rng_seed: int = 0):
             centre, amp = (20.0, 5.0) if ("speed" in name or "vx" in name or "voltage" in name or "rpm" in name or "soc" in name) else (0.0, 0.5)
             if name in ("throttle", "brake"):
                 centre, amp = 0.5, 0.3  # pedal fractions
+            if name.endswith("_m"):
+                centre, amp = 0.0, 0.1  # lengths (suspension deflection, road height): their DBC range is ±0.33 m
             out[name] = centre + amp * math.sin(2 * math.pi * 0.5 * t + ph)
         return out
 
@@ -75,6 +77,7 @@ SENT = {
     "formula_student": ["FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN"],
     "ev_dyno": ["EV_DRIVE", "EV_BATTERY", "DYNO_BRAKE_MEAS"],
     "hybrid": ["HYBRID_IMU", "HYBRID_CHASSIS"],
+    "tyre_load": ["CORNER_FL_SUSPENSION", "CORNER_FL_WHEEL"],
 }
 
 

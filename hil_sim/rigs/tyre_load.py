@@ -1,0 +1,264 @@
+"""The tyre-load estimator in lockstep HIL: quarter car on a bump track → virtual ECU → ``edge_sim`` CAN → the app → CAN + slot.
+
+:func:`run_tyre_load_sim` wires, on one :class:`~hil_sim.clock.SimClock`:
+
+- a :class:`BumpTrackPlant`: :class:`~hil_sim.plants.quarter_car.QuarterCar` (batch 1) driven at a
+  constant speed over three half-cosine bumps (:func:`~hil_sim.scenarios.bumps.bump_profile`); by
+  default seed 003's test track, 6 km/h over bumps of 1, 7 and 5 cm, which training never saw (the
+  training grid has three equal bumps per run);
+- a :class:`~hil_sim.devices.can_node.VirtualCanNode` (the corner's ECU) that encodes the corner's
+  signals with the training set's Gaussian sensor noise (seeded) into ``CORNER_FL_SUSPENSION`` and
+  ``CORNER_FL_WHEEL`` every 10 ms on ``can.Bus(interface="edge_sim")``, with faults from a
+  :class:`~hil_sim.faults.FaultSchedule`;
+- the device app, :class:`edge.apps.tyre_load_estimator.TyreLoadEstimator`, on its own ``edge_sim``
+  bus object with the shipped ``tyre_load`` mapping, publishing ``TYRE_LOAD_ESTIMATE`` back and
+  writing its slot.
+
+Each 10 ms cycle it records the plant's true tyre load, the app's quarter-car and hybrid loads and
+decoded sensors, the ``TYRE_LOAD_ESTIMATE`` frame as the ECU decodes it and the slot as a
+:class:`~edge.control.handoff.SlotReader` reads it. RMSE (kN) of the quarter car and of the hybrid
+against the truth over the valid cycles, and an optional PNG, come out.
+
+Not modelled: as :mod:`hil_sim.rigs.van` (no transport latency, arbitration or bus load; white
+sensor noise only), and the quarter car's own limits (:mod:`hil_sim.plants.quarter_car`: no pitch,
+so no rear wheel; no tyre enveloping).
+
+Example::
+
+    result = run_tyre_load_sim("models/hybrid_tyre_load.edgebundle", plot="tyre_load.png")
+    result.metrics["hybrid_rmse_kn"], result.app_stats["invalid_cycles"]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from edge.errors import EdgeValueError
+from hil_sim.clock import SimClock
+from hil_sim.faults import FaultSchedule
+from hil_sim.plants.quarter_car import QuarterCar, QuarterCarParams
+from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
+from hil_sim.scenarios.bumps import DEFAULT_BUMP_NOISE, KMH, bump_profile
+
+ECU_MESSAGES = ("CORNER_FL_SUSPENSION", "CORNER_FL_WHEEL")
+ESTIMATE_MESSAGE = "TYRE_LOAD_ESTIMATE"
+WIRE_SIGNALS = ("TyreLoad", "EstimateValid")
+#: Seed 003's test track: 6 km/h over bumps of 1, 7 and 5 cm.
+TEST_SPEED_KMH = 6.0
+TEST_BUMPS_M = (0.01, 0.07, 0.05)
+#: Seed 003's tyre-load RMSE, physics → hybrid (its units: presumably kN).
+SEED_FIGURES = {"physics": 0.0389, "hybrid": 0.0174}
+
+
+class BumpTrackPlant:
+    """The quarter car at a constant ``speed_kmh`` over bumps of ``bumps_m``, advanced on demand.
+
+    :meth:`advance_to` steps the corner from its last time to ``t_s`` with the road under the tyre
+    going linearly to its height at ``t_s`` (as :func:`~hil_sim.scenarios.bumps.run_bump_track`
+    steps the training runs, one sample period at a time). :meth:`signals` answers in the
+    ``tyre_load`` mapping's names and units plus the truth ``true_tyre_load_n``.
+    """
+
+    def __init__(self, speed_kmh: float = TEST_SPEED_KMH, bumps_m: Sequence[float] = TEST_BUMPS_M,
+                 params: QuarterCarParams | None = None):
+        if not (math.isfinite(speed_kmh) and speed_kmh > 0):
+            raise EdgeValueError(f"speed_kmh must be > 0, got {speed_kmh}")
+        if not bumps_m or not all(math.isfinite(h) and 0 <= h <= 0.3 for h in bumps_m):
+            raise EdgeValueError(f"bumps_m must be heights in 0..0.3 m, got {list(bumps_m)}")
+        self.speed_mps = float(speed_kmh) * KMH
+        self.bumps_m = tuple(float(h) for h in bumps_m)
+        self.car = QuarterCar(params, batch=1)
+        self.t_s = 0.0
+
+    def road_height_m(self, t_s: float) -> float:
+        return float(bump_profile(np.array([self.speed_mps * t_s]), self.bumps_m)[0])
+
+    def track_duration_s(self, first_at_m: float = 5.0, spacing_m: float = 8.0, after_m: float = 6.0) -> float:
+        """Seconds from the start until ``after_m`` past the last bump (the profile's default layout)."""
+        return (first_at_m + spacing_m * (len(self.bumps_m) - 1) + after_m) / self.speed_mps
+
+    def advance_to(self, t_s: float) -> None:
+        dt = float(t_s) - self.t_s
+        if dt > 1e-12:
+            self.car.step(dt, self.road_height_m(t_s))
+            self.t_s = float(t_s)
+
+    def signals(self, t_s: float) -> dict[str, float]:
+        self.advance_to(t_s)
+        s = {k: float(v[0]) for k, v in self.car.signals().items()}
+        s["speed_mps"] = self.speed_mps
+        return s
+
+
+@dataclass
+class TyreLoadSimResult:
+    """Per-cycle records (N cycles): ``truth``, ``estimate`` (hybrid; the held value when invalid) and
+    ``physics`` (N,) in N; ``valid`` (N,); ``sensors`` (N, F) the decoded CAN features; ``wire`` (N, 2)
+    the ``TYRE_LOAD_ESTIMATE`` frame the ECU decoded that cycle (NaN when none); ``slot`` (N, 3) what a
+    SlotReader read. ``metrics``: RMSE of the quarter car and of the hybrid over the valid cycles, kN."""
+
+    speed_kmh: float
+    bumps_m: tuple[float, ...]
+    backend: str
+    artifact: str
+    t_s: np.ndarray
+    truth: np.ndarray
+    estimate: np.ndarray
+    physics: np.ndarray
+    valid: np.ndarray
+    reasons: list[str]
+    sensors: np.ndarray
+    wire: np.ndarray
+    slot: np.ndarray
+    metrics: dict[str, Any]
+    loop: Any
+    app_stats: dict[str, Any]
+    can_stats: dict[str, Any]
+    physics_resets: int = 0
+    plot_path: str | None = None
+
+    def summary(self) -> dict[str, Any]:
+        return {"speed_kmh": self.speed_kmh, "bumps_m": list(self.bumps_m), "backend": self.backend,
+                "artifact": self.artifact, "cycles": int(len(self.t_s)), "valid_cycles": int(self.valid.sum()),
+                "metrics_over_valid_cycles": self.metrics, "estimator": self.app_stats,
+                "physics_resets": self.physics_resets, "can": self.can_stats, "loop": str(self.loop),
+                "plot": self.plot_path}
+
+
+def _rmse_kn(a: np.ndarray, b: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean((a - b) ** 2))) / 1e3 if len(a) else None
+
+
+def run_tyre_load_sim(
+    bundle: Any = os.path.join("models", "hybrid_tyre_load.edgebundle"),
+    speed_kmh: float = TEST_SPEED_KMH,
+    bumps_m: Sequence[float] = TEST_BUMPS_M,
+    *,
+    duration_s: float | None = None,
+    noise: Mapping[str, float] | None | str = "default",
+    seed: int = 7,
+    faults: FaultSchedule | None = None,
+    backend: str = "auto",
+    plot: str | os.PathLike | None = None,
+    channel: str | None = None,
+    can_root: str | None = None,
+    at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
+) -> TyreLoadSimResult:
+    """Run the app against the corner in lockstep (see the module docstring). ``bundle``: a path, a
+    loaded model or a flash target directory (hot reload). ``duration_s``: default until 6 m past the
+    last bump. ``seed`` seeds the sensor noise and the fault draws. ``at``: ``(t_s, callable)``
+    pairs, each called once with the app when the simulated time reaches ``t_s``."""
+    from edge.apps.tyre_load_estimator import open_tyre_load_estimator
+
+    plant = BumpTrackPlant(speed_kmh, bumps_m)
+    noise_std = noise_table(noise, DEFAULT_BUMP_NOISE)
+    clock = SimClock()
+    sensors = noisy_sensors(plant.signals, noise_std, np.random.default_rng(seed))
+    faults = faults if faults is not None else FaultSchedule(seed=seed)
+    model, loaded = load_rig_model(bundle, backend, allow_target_dir=True)
+    try:
+        with CanRig(clock, sensors, messages=ECU_MESSAGES, mapping="tyre_load", node_name="corner_ecu",
+                    channel_prefix="tyre", faults=faults, channel=channel, can_root=can_root) as rig:
+            app = rig.attach(open_tyre_load_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=clock,
+                                                      backend=backend))
+
+            def record(est, tick) -> dict[str, Any]:
+                plant.advance_to(tick.start_s)
+                truth = float(plant.car.signals()["true_tyre_load_n"][0])
+                return {"t": est.t_s, "truth": truth, "est": est.tyre_load_n, "pm": est.tyre_load_pm_n,
+                        "valid": est.valid, "reason": est.reason, "x": est.sensors}
+
+            duration = plant.track_duration_s() if duration_s is None else duration_s
+            loop_stats, rows = rig.run(duration, record, ESTIMATE_MESSAGE, WIRE_SIGNALS, at=at)
+            valid = np.array(rows["valid"], dtype=bool)
+            truth, est, pm = (np.array(rows[k], dtype=np.float64) for k in ("truth", "est", "pm"))
+            metrics = {"physics_rmse_kn": _rmse_kn(pm[valid], truth[valid]),
+                       "hybrid_rmse_kn": _rmse_kn(est[valid], truth[valid]),
+                       "truth_std_kn": float(np.std(truth[valid])) / 1e3 if valid.any() else None,
+                       "valid_fraction": float(valid.mean()) if len(valid) else 0.0,
+                       "seed_rmse": SEED_FIGURES}
+            result = TyreLoadSimResult(
+                speed_kmh=float(speed_kmh), bumps_m=tuple(float(h) for h in bumps_m),
+                backend=app.model.selection.backend, artifact=app.model.selection.artifact,
+                t_s=np.array(rows["t"]), truth=truth, estimate=est, physics=pm, valid=valid, reasons=rows["reason"],
+                sensors=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
+                wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, len(WIRE_SIGNALS)),
+                slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 3),
+                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
+                physics_resets=app.physics_resets,
+            )
+    finally:
+        if loaded is not None:
+            loaded.close()
+    if plot is not None:
+        result.plot_path = str(plot_tyre_load_sim(result, plot))
+    return result
+
+
+def plot_tyre_load_sim(result: TyreLoadSimResult, path: str | os.PathLike) -> str:
+    """Truth, quarter-car and hybrid tyre load (kN) over time; invalid cycles shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 1, figsize=(10, 4.5))
+    t = result.t_s
+    ax.plot(t, result.truth / 1e3, color="tab:red", lw=1.4, label="plant (truth)")
+    ax.plot(t, result.physics / 1e3, color="tab:blue", lw=0.8, alpha=0.8, label="quarter-car model")
+    ax.plot(t, np.where(result.valid, result.estimate / 1e3, np.nan), color="tab:green", lw=1.0, ls="--",
+            label=f"hybrid ({result.backend} {result.artifact})")
+    if (~result.valid).any():
+        ax.fill_between(t, 0, 1, where=~result.valid, transform=ax.get_xaxis_transform(), color="grey", alpha=0.15,
+                        step="mid", label="estimate invalid")
+    m = result.metrics
+    fmt = lambda v: "-" if v is None else f"{v:.4f}"
+    ax.set_title(f"tyre load: RMSE quarter car {fmt(m['physics_rmse_kn'])}, hybrid {fmt(m['hybrid_rmse_kn'])} kN "
+                 f"over valid cycles", fontsize=10)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("front-left tyre load [kN]")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    bumps = ", ".join(f"{h * 100:g}" for h in result.bumps_m)
+    fig.suptitle(f"cascaded hybrid tyre-load estimator, lockstep HIL over edge_sim CAN: {result.speed_kmh:g} km/h over "
+                 f"{bumps} cm bumps", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def parse_bumps_cm(text: str) -> tuple[float, ...]:
+    """``--bumps-cm 1,7,5`` → (0.01, 0.07, 0.05) m."""
+    try:
+        heights = tuple(float(p) / 100.0 for p in text.split(",") if p.strip())
+    except ValueError:
+        raise EdgeValueError(f"--bumps-cm: expected comma-separated heights in cm, got {text!r}") from None
+    if not heights:
+        raise EdgeValueError(f"--bumps-cm: expected at least one height, got {text!r}")
+    return heights
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """``edge run tyre-load --sim``: run the rig with the CLI's options and print the figures."""
+    faults = frame_loss_faults(args.frame_loss, target="CORNER_FL_SUSPENSION")
+    result = run_tyre_load_sim(args.bundle, args.speed_kmh, parse_bumps_cm(args.bumps_cm), duration_s=args.duration,
+                               faults=faults, backend=args.backend, plot=args.plot)
+
+    def lines():
+        m, summary = result.metrics, result.summary()
+        bumps = ", ".join(f"{h * 100:g}" for h in result.bumps_m)
+        yield (f"edge run tyre-load --sim: {result.speed_kmh:g} km/h over {bumps} cm bumps, {summary['cycles']} cycles "
+               f"at 100 Hz, {summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+        if m["hybrid_rmse_kn"] is not None:
+            yield (f"  tyre load RMSE quarter car {m['physics_rmse_kn']:.4f}  hybrid {m['hybrid_rmse_kn']:.4f} kN "
+                   f"(truth std {m['truth_std_kn']:.4f} kN; seed 003: {SEED_FIGURES['physics']} -> {SEED_FIGURES['hybrid']})")
+        yield f"  estimator: {result.app_stats}  physics resets: {result.physics_resets}"
+
+    return print_report(result, args.json, lines)
