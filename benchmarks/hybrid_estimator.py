@@ -4,7 +4,8 @@
    ``edge.runtime``): RMSE of the physical model alone and of the hybrid, FP32 ONNX and INT8 TFLite,
    beside seed 003's Table 11 (which gives no units; ours are rad, rad/s, kN).
 2. **Cost of one 100 Hz cycle's compute**, timed in interleaved blocks in one process so machine noise
-   hits all alike: the physical models' step (pure Python, ``edge.apps.hybrid_physics``), and the
+   hits all alike, for both bundles (vehicle and tyre load): the physical model's step (pure Python,
+   ``edge.apps.hybrid_physics``: single-track + yaw moment, or the quarter car's 4 RK4 sub-steps), and the
    LSTM window through ``edge.runtime`` as INT8 TFLite (what the device runs), FP32 TFLite and FP32
    ONNX (onnxruntime) — the obvious alternatives — reported as medians and as ratios to INT8 TFLite.
    On this x86 machine INT8 need not be faster than FP32 (DESIGN: XNNPACK); the ratio is what is
@@ -31,7 +32,8 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 import edge.runtime as rt  # noqa: E402
 from edge.apps.hybrid_estimator import physics_constants  # noqa: E402
-from edge.apps.hybrid_physics import VehiclePhysics  # noqa: E402
+from edge.apps.hybrid_physics import QuarterCarLoadModel, VehiclePhysics  # noqa: E402
+from edge.apps.tyre_load_estimator import quarter_car_constants  # noqa: E402
 from edge.bundle import read_bundle  # noqa: E402
 
 
@@ -73,6 +75,18 @@ def timed_blocks(candidates: dict[str, callable], calls: int, blocks: int) -> di
     return {k: np.array(v) for k, v in out.items()}
 
 
+def physics_step(model) -> callable:
+    """One cycle of the bundle's physical model (what the app steps before the LSTM)."""
+    if "quarter_car" in model.manifest.raw["training"]["physics"]:
+        corner = QuarterCarLoadModel(quarter_car_constants(model), 0.01)
+        corner.reset(0.0)
+        road = iter(np.tile(np.linspace(0.0, 0.05, 50), 10**6))  # a ramp: each step sees a new height
+        return lambda: corner.step(next(road))
+    physics = VehiclePhysics(physics_constants(model), 0.01)
+    physics.reset(0.01, 20.0, 1.0)
+    return lambda: physics.step(0.01, 20.0, 1.0)
+
+
 def cost(path: Path, calls: int, blocks: int) -> None:
     models = {}
     for label, backend, artifact in (("INT8 TFLite", "tflite", "model_int8.tflite"),
@@ -87,9 +101,7 @@ def cost(path: Path, calls: int, blocks: int) -> None:
     rng = np.random.default_rng(0)
     norm = first.manifest.raw["inputs"][0]["normalisation"]
     x = (rng.normal(size=shape) * np.asarray(norm["std"]) + np.asarray(norm["mean"])).astype(np.float32)
-    physics = VehiclePhysics(physics_constants(first), 0.01)
-    physics.reset(0.01, 20.0, 1.0)
-    candidates = {"physics step (Python)": lambda: physics.step(0.01, 20.0, 1.0)}
+    candidates = {"physics step (Python)": physics_step(first)}
     for label, model in models.items():
         candidates[f"LSTM {label}"] = (lambda m=model: m(x))
     for fn in candidates.values():  # warm-up
@@ -97,7 +109,7 @@ def cost(path: Path, calls: int, blocks: int) -> None:
             fn()
     times = timed_blocks(candidates, calls, blocks)
     ref = np.median(times["LSTM INT8 TFLite"]) if "LSTM INT8 TFLite" in times else None
-    print(f"## Cost per 100 Hz cycle: window {shape[1]} x {shape[2]} features, one thread, "
+    print(f"## Cost per 100 Hz cycle of {path.name}: window {shape[1]} x {shape[2]} features, one thread, "
           f"{blocks} interleaved blocks of {calls} calls\n")
     print("| stage | median us | min us | ratio to LSTM INT8 TFLite | share of the 10 ms period |")
     print("|---|---:|---:|---:|---:|")
@@ -116,7 +128,8 @@ def main(argv=None) -> int:
     parser.add_argument("--blocks", type=int, default=10)
     args = parser.parse_args(argv)
     figures([Path(args.bundle), Path(args.tyre_bundle)])
-    cost(Path(args.bundle), args.calls, args.blocks)
+    for path in (Path(args.bundle), Path(args.tyre_bundle)):
+        cost(path, args.calls, args.blocks)
     return 0
 
 
