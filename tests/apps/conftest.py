@@ -1,6 +1,7 @@
 """Fixtures the app tests share: a short ``edge_sim`` CAN root, the module's shipped bundle loaded
-through INT8 TFLite, a model wrapper that records what reaches the model, and the check that an app
-module imports only numpy and the standard library."""
+through INT8 TFLite, a model wrapper that records what reaches the model, a CAN source that injects
+NaN into one decoded feature, and the check that an app module imports only numpy and the standard
+library."""
 
 from __future__ import annotations
 
@@ -50,6 +51,31 @@ class RecordingModel:
     def __call__(self, x):
         self.calls.append(np.array(x, dtype=np.float64))
         return self.inner(x)
+
+
+class NaNInjectingSource:
+    """A real CanSource whose decoded ``feature`` reads NaN while ``inject`` is set (a CAN frame cannot
+    carry NaN for an integer-scaled signal, but a decoder or a driver upstream can)."""
+
+    def __init__(self, inner, feature: str):
+        self.inner = inner
+        self._index = list(inner.feature_names).index(feature)
+        self.inject = False
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def features(self, out=None):
+        out, stale = self.inner.features(out)
+        if self.inject:
+            out[self._index] = np.nan
+        return out, stale
+
+
+@pytest.fixture
+def nan_source() -> type[NaNInjectingSource]:
+    """``nan_source(can_source, feature)`` wraps a CanSource in a :class:`NaNInjectingSource`."""
+    return NaNInjectingSource
 
 
 @pytest.fixture

@@ -214,25 +214,7 @@ def test_frame_loss_invalidates_reinitialises_physics_and_refills_the_window(mod
     assert r.app_stats["recoveries"] == 1
 
 
-class NaNInjectingSource:
-    """A real CanSource whose decoded ``ay_mps2`` reads NaN while ``inject`` is set (a CAN frame
-    cannot carry NaN for this integer-scaled signal, but a decoder or a driver upstream can)."""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.inject = False
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def features(self, out=None):
-        out, stale = self.inner.features(out)
-        if self.inject:
-            out[list(self.inner.feature_names).index("ay_mps2")] = np.nan
-        return out, stale
-
-
-def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model, recording):
+def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model, recording, nan_source):
     from edge.drivers.can_source import CanSource
     from hil_sim.clock import SimClock
     from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
@@ -245,7 +227,7 @@ def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model, record
     app_bus = can.Bus(interface="virtual", channel="hybrid-nan")
     node = VirtualCanNode(node_bus, db, lambda t: dict(signals), clock, messages=ECU_MESSAGES, signal_map=mapping,
                           name="van_ecu")
-    source = NaNInjectingSource(CanSource(app_bus, db, mapping, clock=clock, stale_after_s=0.025))
+    source = nan_source(CanSource(app_bus, db, mapping, clock=clock, stale_after_s=0.025), "ay_mps2")
     recorder = recording(model)
     window = model.inputs[0].shape[1]
     try:

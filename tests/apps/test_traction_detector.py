@@ -5,7 +5,6 @@ lost frames, NaN inputs and bus-off (state UNKNOWN, flagged invalid, the model n
 from __future__ import annotations
 
 import json
-import math
 import os
 
 import numpy as np

@@ -106,25 +106,7 @@ class CornerSignals:
                 "road_height_m": 0.0, "speed_mps": self.speed_mps}
 
 
-class NaNRoad:
-    """A real CanSource whose decoded road height reads NaN while ``inject`` is set (a frame cannot
-    carry NaN for this integer-scaled signal; a decoder or driver upstream can)."""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.inject = False
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def features(self, out=None):
-        out, stale = self.inner.features(out)
-        if self.inject:
-            out[list(self.inner.feature_names).index("road_height_m")] = np.nan
-        return out, stale
-
-
-def _virtual_corner(model, channel: str, speed_mps: float):
+def _virtual_corner(channel: str, speed_mps: float, wrap=lambda source: source):
     from edge.drivers.can_source import CanSource
     from hil_sim.clock import SimClock
     from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
@@ -136,7 +118,7 @@ def _virtual_corner(model, channel: str, speed_mps: float):
     app_bus = can.Bus(interface="virtual", channel=channel)
     node = VirtualCanNode(node_bus, db, CornerSignals(speed_mps), clock, messages=ECU_MESSAGES,
                           signal_map=mapping, name="corner_ecu")
-    source = NaNRoad(CanSource(app_bus, db, mapping, clock=clock, stale_after_s=0.025))
+    source = wrap(CanSource(app_bus, db, mapping, clock=clock, stale_after_s=0.025))
     return clock, source, (node, node_bus, app_bus)
 
 
@@ -148,10 +130,10 @@ def _close(app, parts):
     app_bus.shutdown()
 
 
-def test_nan_road_height_is_never_fed_to_the_model_and_the_quarter_car_restarts(model, recording):
+def test_nan_road_height_is_never_fed_to_the_model_and_the_quarter_car_restarts(model, recording, nan_source):
     recorder = recording(model)
     window = model.inputs[0].shape[1]
-    clock, source, parts = _virtual_corner(model, "tyre-nan", speed_mps=6 / 3.6)
+    clock, source, parts = _virtual_corner("tyre-nan", 6 / 3.6, lambda s: nan_source(s, "road_height_m"))
     app = TyreLoadEstimator(recorder, source, clock=clock)
     try:
         results = []
@@ -176,7 +158,7 @@ def test_nan_road_height_is_never_fed_to_the_model_and_the_quarter_car_restarts(
 @pytest.mark.parametrize("speed_kmh", [2.0, 30.0])
 def test_speeds_outside_the_trained_envelope_give_no_estimate(model, recording, speed_kmh):
     recorder = recording(model)
-    clock, source, parts = _virtual_corner(model, f"tyre-speed-{speed_kmh:g}", speed_mps=speed_kmh / 3.6)
+    clock, source, parts = _virtual_corner(f"tyre-speed-{speed_kmh:g}", speed_kmh / 3.6)
     app = TyreLoadEstimator(recorder, source, clock=clock)
     try:
         results = []
