@@ -51,10 +51,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from edge.apps.brake_features import TrainedRange, WindowFeatures
-from edge.apps.can_estimator import (VALID_OUTPUT, CanEstimator, add_can_arguments, open_can_estimator,  # noqa: F401
-                                     run_can_command)
-from edge.errors import EdgeValueError
+from edge.apps.brake_features import TrainedRange
+from edge.apps.can_estimator import (VALID_OUTPUT, CanEstimator, WindowedFeatureEstimator,  # noqa: F401
+                                     add_can_arguments, open_can_estimator, run_can_command)
 
 OUTPUT_NAME = "brake_pressure_mpa"
 #: The estimate's slot fields (SlotWriter), in order.
@@ -80,7 +79,7 @@ class BrakeEstimate:
     input_age_s: float
 
 
-class BrakeEstimator(CanEstimator):
+class BrakeEstimator(WindowedFeatureEstimator):
     """Wheel-cylinder pressure from CAN at the model's rate; see the module docstring for the cycle.
 
     ``model``: an ``edge.runtime`` model with one input whose ``feature_names`` follow
@@ -98,23 +97,14 @@ class BrakeEstimator(CanEstimator):
     output_names = (OUTPUT_NAME,)
 
     def __init__(self, model: Any, source: Any, *, range_margin: float | None = 0.1, **options: Any):
-        spec = model.inputs[0] if len(model.inputs) == 1 else None
-        self.features = WindowFeatures.from_names(spec.feature_names or ()) if spec is not None else None
-        super().__init__(model, source, list(self.features.signals) if self.features is not None else [], **options)
-        manifest = getattr(model, "manifest", None)
-        if manifest is not None and manifest.rate_hz and abs(self.rate_hz - manifest.rate_hz) > 1e-9:
-            raise EdgeValueError(f"rate_hz {self.rate_hz} differs from the bundle's {manifest.rate_hz} Hz: the running windows "
-                                 "count samples at the rate the model was trained at")
+        super().__init__(model, source, **options)
         wanted = list(self.signal_names)
         self._envelope = None
         self._envelope_cols = None
         if range_margin is not None:
-            self._envelope = TrainedRange.from_spec(spec, range_margin)
+            self._envelope = TrainedRange.from_spec(model.inputs[0], range_margin)
             self._envelope_cols = np.array([self.features.names.index(s) for s in wanted if s in self.features.names], dtype=int)
             self._envelope_src = np.array([wanted.index(self.features.names[c]) for c in self._envelope_cols], dtype=int)
-        self._x = np.empty((1, len(self.features.names)), dtype=np.float32)
-        self._nan_features = np.full(len(self.features.names), np.nan, dtype=np.float32)
-        self._features_now = self._nan_features
 
     def _check_inputs(self, signals: np.ndarray, source: Any) -> tuple[str, str]:
         if self._envelope is not None and len(self._envelope_cols):
@@ -128,22 +118,9 @@ class BrakeEstimator(CanEstimator):
                     for n, v, a, b in zip(names, values[bad], lo[bad], hi[bad]))
         return "", ""
 
-    def _on_gap(self) -> None:
-        self.features.reset()  # a window of consecutive samples cannot span a gap: start afresh
-        self._features_now = self._nan_features
-
-    def _model_input(self, signals: np.ndarray) -> tuple[str, str, Any]:
-        features = self._features_now = self.features.push(signals)
-        if not self.features.ready:
-            return ("warming up", f"warming up: {self.features.count}/{self.features.layout.longest_window} samples in the windows",
-                    None)
-        self._x[0] = features
-        return "", "", self._x
-
     def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,
                   stale: np.ndarray, input_age_s: float) -> BrakeEstimate:
-        features, self._features_now = self._features_now, self._nan_features
-        return BrakeEstimate(now, values[0], valid, reason, signals.copy(), stale.copy(), features.copy(), input_age_s)
+        return BrakeEstimate(now, values[0], valid, reason, signals.copy(), stale.copy(), self._take_features(), input_age_s)
 
 
 def open_brake_estimator(bundle: Any, bus: Any, mapping: Any, *, stale_periods: float = 1.5,

@@ -387,6 +387,57 @@ class CanEstimator:
         return loop.run(duration_s=duration_s, cycles=cycles)
 
 
+class WindowedFeatureEstimator(CanEstimator):
+    """A :class:`CanEstimator` whose model input is one row of raw signals and their running
+    statistics, named by the bundle: its input ``feature_names`` are a
+    :mod:`edge.apps.brake_features` layout (``SIGNAL``, ``SIGNAL.mean[N]``, ``SIGNAL.std[N]``), which
+    :class:`~edge.apps.brake_features.WindowFeatures` computes sample by sample exactly as the recipe
+    did. The raw signals are the app's ``signal_names``. A gap in the inputs resets the windows (a
+    window of consecutive samples cannot span it) and the cycles say "warming up" until the longest
+    window is full again. A layout of raw signals only (no windows) is ready on its first sample.
+
+    The windows count samples, so ``rate_hz`` must be the bundle's when the layout has windows.
+    ``_estimate`` takes this cycle's feature row with :meth:`_take_features` (NaN when the model had
+    none this cycle).
+    """
+
+    def __init__(self, model: Any, source: Any, **options: Any):
+        from edge.apps.brake_features import WindowFeatures
+
+        spec = model.inputs[0] if len(model.inputs) == 1 else None
+        names = list(spec.feature_names or ()) if spec is not None else []
+        if spec is not None and not names:
+            raise EdgeValueError(f"{type(self).__name__}: the model's input has no feature_names (the bundle must name "
+                                 "the signals and windows it was trained on)")
+        self.features = WindowFeatures.from_names(names) if names else None
+        super().__init__(model, source, list(self.features.signals) if self.features is not None else [], **options)
+        manifest = getattr(model, "manifest", None)
+        if (self.features.layout.longest_window > 1 and manifest is not None and manifest.rate_hz
+                and abs(self.rate_hz - manifest.rate_hz) > 1e-9):
+            raise EdgeValueError(f"rate_hz {self.rate_hz} differs from the bundle's {manifest.rate_hz} Hz: the running windows "
+                                 "count samples at the rate the model was trained at")
+        self._x = np.empty((1, len(self.features.names)), dtype=np.float32)
+        self._nan_features = np.full(len(self.features.names), np.nan, dtype=np.float32)
+        self._features_now = self._nan_features
+
+    def _on_gap(self) -> None:
+        self.features.reset()  # a window of consecutive samples cannot span a gap: start afresh
+        self._features_now = self._nan_features
+
+    def _model_input(self, signals: np.ndarray) -> tuple[str, str, Any]:
+        features = self._features_now = self.features.push(signals)
+        if not self.features.ready:
+            return ("warming up", f"warming up: {self.features.count}/{self.features.layout.longest_window} samples in the windows",
+                    None)
+        self._x[0] = features
+        return "", "", self._x
+
+    def _take_features(self) -> np.ndarray:
+        """A copy of this cycle's feature row (NaN when none was computed), for the cycle's record."""
+        features, self._features_now = self._features_now, self._nan_features
+        return features.copy()
+
+
 def open_can_estimator(
     app_class: type,
     bundle: Any,

@@ -7,12 +7,13 @@ and its clock; :meth:`VanEstimator.run` drives :meth:`VanEstimator.step` from a
 (:mod:`edge.apps.can_estimator`); for the van:
 
 1. drain the bus (the ``VAN_IMU`` and ``VAN_CHASSIS`` frames update CanSource's latest-value table);
-2. read the six features in the model's order (matched by name: the bundle's input feature names are
-   the mapping's feature names) with their stale flags;
-3. **valid inputs** — every feature received within ``stale_after_s`` (CanSource's per-signal limit;
+2. read the six signals the model needs (matched by name: the bundle's input feature names are the
+   mapping's feature names, or their running statistics, see below) with their stale flags;
+3. **valid inputs** — every signal received within ``stale_after_s`` (CanSource's per-signal limit;
    :func:`open_van_estimator` sets 2.5 model periods: one lost frame is bridged by the value held,
    a second is not), finite, and the speed inside ``speed_range_mps`` (the envelope the model was
-   trained on; sideslip means nothing at walking pace): run the model, publish ``VAN_ESTIMATE``
+   trained on; sideslip means nothing at walking pace): push them into the running windows, and once
+   the windows are full run the model, publish ``VAN_ESTIMATE``
    {RollAngle, SideslipAngle, EstimateValid = 1}, write the slot (``roll_rad``, ``sideslip_rad``,
    ``valid`` = 1) stamped with the oldest input's receive time, so a reader ages the measurement;
 4. **otherwise the model is not run** (it never sees a stale or NaN input): ``VAN_ESTIMATE`` goes out
@@ -20,6 +21,14 @@ and its clock; :meth:`VanEstimator.run` drives :meth:`VanEstimator.step` from a
    ignore the values while it is 0), and the slot gets NaN values with ``valid`` = 0, so a
    :class:`~edge.control.failsafe.Failsafe` on the reader trips in the same cycle instead of waiting
    for the age limit. Estimates resume after ``recover_after`` consecutive good cycles.
+
+**Running windows.** The shipped model sees the six signals and their mean and std over the last
+10 and 25 samples (0.2 s and 0.5 s) for the lateral acceleration, roll rate, yaw rate and steering
+angle: the bundle's feature names say so (:mod:`edge.apps.brake_features` layout), and
+:class:`~edge.apps.can_estimator.WindowedFeatureEstimator` computes them sample by sample as the
+recipe did. A gap in the inputs (stale, NaN, bus-off, speed outside the envelope) resets the windows;
+estimates resume once 25 good samples are in (0.5 s), so no window spans the gap. A bundle of the six
+raw signals alone (no windows) runs from its first sample.
 
 The loop's safe action (it runs on every exit: stop, signal, exception) publishes one last invalid
 frame and NaN slot value, so nothing downstream keeps using an estimate from a dead estimator.
@@ -51,10 +60,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from edge.apps.can_estimator import (  # noqa: F401  (EstimatorStats, VALID_OUTPUT: part of this module's API)
+from edge.apps.can_estimator import (  # noqa: F401  (EstimatorStats, VALID_OUTPUT, CanEstimator: part of this module's API)
     VALID_OUTPUT,
     CanEstimator,
     EstimatorStats,
+    WindowedFeatureEstimator,
     add_can_arguments,
     open_can_estimator,
     run_can_command,
@@ -71,9 +81,11 @@ DEFAULT_BUNDLE = os.path.join("models", "roll_sideslip.edgebundle")
 @dataclass
 class Estimate:
     """One cycle's result. ``roll_rad``/``sideslip_rad`` are the model's output when ``valid``, else
-    the last valid estimate held (NaN before the first). ``features`` are the decoded inputs in the
-    model's order (NaN before a signal's first frame), ``stale`` their stale flags, ``input_age_s``
-    the oldest input's age, ``reason`` why the cycle is invalid ("" when valid)."""
+    the last valid estimate held (NaN before the first). ``features`` are the decoded signals in the
+    app's ``signal_names`` order (NaN before a signal's first frame), ``stale`` their stale flags,
+    ``input_age_s`` the oldest input's age, ``reason`` why the cycle is invalid ("" when valid),
+    ``model_input`` this cycle's feature row in the bundle's order (signals and window statistics;
+    NaN when the model had none)."""
 
     t_s: float
     roll_rad: float
@@ -83,9 +95,10 @@ class Estimate:
     features: np.ndarray
     stale: np.ndarray
     input_age_s: float
+    model_input: np.ndarray | None = None
 
 
-class VanEstimator(CanEstimator):
+class VanEstimator(WindowedFeatureEstimator):
     """Roll + sideslip from CAN at the model's rate; see the module docstring for the cycle.
 
     ``model``: an ``edge.runtime`` model with one input whose ``feature_names`` the source's mapping
@@ -104,17 +117,16 @@ class VanEstimator(CanEstimator):
 
     def __init__(self, model: Any, source: Any, *, speed_range_mps: tuple[float, float] = (5.0, 35.0),
                  speed_feature: str = "vx_mps", **options: Any):
-        wanted = list(model.inputs[0].feature_names or ()) if len(model.inputs) == 1 else []
-        super().__init__(model, source, wanted, **options)
+        super().__init__(model, source, **options)
         lo, hi = speed_range_mps
         if not lo < hi:
             raise EdgeValueError(f"speed_range_mps must be (low, high) with low < high, got {speed_range_mps}")
         self.speed_range_mps = (float(lo), float(hi))
+        wanted = list(self.signal_names)
         if speed_feature not in wanted:
             raise EdgeValueError(f"speed feature {speed_feature!r} is not a model input ({wanted})")
         self._speed_index = wanted.index(speed_feature)
-        self.feature_names = self.signal_names  # the model's inputs are the decoded signals themselves
-        self._x = np.empty((1, len(wanted)), dtype=np.float32)
+        self.feature_names = self.signal_names  # the decoded signals (the model's row adds their windows)
 
     def _check_inputs(self, signals: np.ndarray, source: Any) -> tuple[str, str]:
         speed = float(signals[self._speed_index])
@@ -123,13 +135,10 @@ class VanEstimator(CanEstimator):
             return "speed out of range", f"speed {speed:.2f} m/s outside the trained range {lo:g}..{hi:g} m/s"
         return "", ""
 
-    def _model_input(self, signals: np.ndarray) -> tuple[str, str, Any]:
-        self._x[0] = signals
-        return "", "", self._x
-
     def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,
                   stale: np.ndarray, input_age_s: float) -> Estimate:
-        return Estimate(now, values[0], values[1], valid, reason, signals.copy(), stale.copy(), input_age_s)
+        return Estimate(now, values[0], values[1], valid, reason, signals.copy(), stale.copy(), input_age_s,
+                        self._take_features())
 
 
 def open_van_estimator(bundle: Any, bus: Any, mapping: Any, *, slot_label: str = "van_estimate", **options: Any) -> VanEstimator:
