@@ -8,9 +8,18 @@
    automotive-grade IMU / steering / speed noise) is added to the six inputs; the targets are the
    plant's true roll and sideslip. 15 % of the runs (not of the samples: neighbouring samples of one
    run are nearly the same sample) are held out for early model selection.
-2. **Model** — :func:`export.models.mlp.roll_sideslip_mlp` (6 → 30 → 60 → 90 → 180 → 90 → 2, ReLU),
-   standard per-feature normalisation of inputs and outputs, MSE on normalised outputs, Adam with a
-   one-cycle learning-rate schedule; the epoch with the lowest validation loss is kept.
+   **Inputs**: the six signals plus, for the lateral acceleration, roll rate, yaw rate and steering
+   angle, their running mean and std over the last 10 and 25 samples (0.2 s and 0.5 s;
+   :data:`WINDOWED`, :data:`WINDOWS`), computed by :class:`edge.apps.brake_features.WindowFeatures` —
+   the device's own code — streaming through each run; rows before the 25-sample window is full are
+   dropped (the device app says "warming up" for them). Why: the plant's cornering stiffness scales
+   with road μ, which no instantaneous input carries; half a second of the car's response to the
+   steering does (a seven-input diagnostic with the true μ cut the held-out sideslip error ~6×). The
+   seed's instantaneous six-input model is ``RecipeConfig(windows=())``.
+2. **Model** — :func:`export.models.mlp.roll_sideslip_mlp` (F → 30 → 60 → 90 → 180 → 90 → 2, ReLU; F = 22
+   with the windows, 6 without), standard per-feature normalisation of inputs and outputs, MSE on
+   normalised outputs, Adam with a one-cycle learning-rate schedule; the epoch with the lowest
+   validation loss is kept.
 3. **Export** — :func:`export.export_bundle` (FP32 ONNX, INT8 ONNX, FP32 TFLite, full-INT8 TFLite,
    parity gates through the device runtime). Calibration: random training samples plus the rows that
    hold every feature's and target's extremes, so INT8 ranges cover the whole operating range.
@@ -40,6 +49,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from edge.apps.brake_features import WindowFeatures, window_feature_name
 from edge.errors import EdgeValueError
 from export.train import Trained
 
@@ -47,6 +57,9 @@ from export.train import Trained
 #: device app feeds ``CanSource.features()`` straight in.
 FEATURES = ("ax_mps2", "ay_mps2", "roll_rate_rads", "yaw_rate_rads", "road_wheel_angle_rad", "vx_mps")
 FEATURE_UNITS = ("m/s^2", "m/s^2", "rad/s", "rad/s", "rad", "m/s")
+#: Signals with running statistics (mean and std), and the windows in samples at 50 Hz (0.2 s, 0.5 s).
+WINDOWED = ("ay_mps2", "roll_rate_rads", "yaw_rate_rads", "road_wheel_angle_rad")
+WINDOWS = (10, 25)
 TARGETS = ("true_roll_rad", "true_sideslip_rad")
 OUTPUTS = ("roll_rad", "sideslip_rad")
 SHORT = ("roll", "sideslip")
@@ -99,7 +112,9 @@ class RecipeConfig:
     int8_max_abs_rel: float = 1.0
     parity_samples: int = 1000
     parity_from_validation: bool = True          # half the parity set from the validation runs
-    version: str = "1.0.0"
+    windowed: tuple[str, ...] = WINDOWED          # signals with running mean/std inputs
+    windows: tuple[int, ...] = WINDOWS            # their windows in samples; () = the seed's six inputs
+    version: str = "2.0.0"
 
     @classmethod
     def tiny(cls) -> "RecipeConfig":
@@ -134,7 +149,7 @@ def _jsonable(obj: Any) -> Any:
 
 @dataclasses.dataclass
 class Datasets:
-    """Physical-unit arrays: inputs (N, 6) in :data:`FEATURES` order, targets (N, 2) in rad."""
+    """Physical-unit arrays: inputs (N, F) in :func:`feature_names` order (ready rows only), targets (N, 2) in rad."""
 
     x_train: np.ndarray
     y_train: np.ndarray
@@ -145,7 +160,33 @@ class Datasets:
 
 
 def features_of(data: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The six raw signals, (N, 6) in :data:`FEATURES` order."""
     return np.stack([np.asarray(data[f], dtype=np.float64) for f in FEATURES], axis=1)
+
+
+def feature_names(cfg: "RecipeConfig") -> tuple[str, ...]:
+    """The model's input names: the six signals, then mean and std of each windowed signal per window
+    (an :mod:`edge.apps.brake_features` layout: the device rebuilds the computation from them)."""
+    unknown = [s for s in cfg.windowed if s not in FEATURES]
+    if unknown:
+        raise EdgeValueError(f"windowed signals must be among {list(FEATURES)}, got {unknown}")
+    return FEATURES + tuple(window_feature_name(s, stat, n) for s in cfg.windowed for n in cfg.windows
+                            for stat in ("mean", "std"))
+
+
+def model_rows(names: Sequence[str], raw: np.ndarray, run: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rows (N, len(names)) float64, ready (N,)): each run's raw signals streamed through
+    :class:`~edge.apps.brake_features.WindowFeatures` from a reset, as the device computes them."""
+    feats = WindowFeatures.from_names(names, batch=1)
+    assert feats.signals == FEATURES, feats.signals  # the raw signals come first, in order
+    rows = np.empty((len(raw), len(names)), dtype=np.float64)
+    ready = np.zeros(len(raw), dtype=bool)
+    run = np.asarray(run)
+    starts = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
+    for a, b in zip(starts, np.r_[starts[1:], len(run)]):
+        x, ok = feats.compute(raw[None, a:b])
+        rows[a:b], ready[a:b] = x[0], ok[0]
+    return rows, ready
 
 
 def targets_of(data: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -158,9 +199,11 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset, training_manoeuvres
 
     t0 = time.perf_counter()
+    names = feature_names(cfg)
     clean = seed000_dataset(training_manoeuvres(VAN, cfg.table), cfg.rate_hz)
     noisy = add_sensor_noise(clean, cfg.noise, seed=cfg.noise_seed)
-    x, y = features_of(noisy), targets_of(clean)
+    x, ready = model_rows(names, features_of(noisy), clean["run"])
+    y = targets_of(clean)
     runs = np.unique(clean["run"])
     rng = np.random.default_rng(cfg.split_seed)
     n_val = max(1, int(round(cfg.val_fraction * len(runs))))
@@ -168,6 +211,7 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
         raise EdgeValueError(f"the grid has {len(runs)} stable runs; need more than {n_val} to hold {n_val} out for validation")
     val_runs = np.sort(rng.choice(runs, n_val, replace=False))
     val = np.isin(clean["run"], val_runs)
+    x, y, val, run_of_row = x[ready], y[ready], val[ready], np.asarray(clean["run"])[ready]
     progress(f"[data] training grid: {len(runs)} stable runs, {len(x)} samples at {cfg.rate_hz:g} Hz "
              f"({time.perf_counter() - t0:.0f} s)")
     evaluation = {}
@@ -175,7 +219,9 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
         t1 = time.perf_counter()
         e = seed000_dataset([m], cfg.rate_hz, stable_only=False)
         en = add_sensor_noise(e, cfg.noise, seed=cfg.eval_noise_seed + 1000 * i)
-        evaluation[name] = {"x": features_of(en), "x_clean": features_of(e), "y": targets_of(e), "t_s": e["t_s"],
+        xe, ok = model_rows(names, features_of(en), e["run"])
+        xc, _ = model_rows(names, features_of(e), e["run"])
+        evaluation[name] = {"x": xe[ok], "x_clean": xc[ok], "y": targets_of(e)[ok], "t_s": e["t_s"][ok],
                             "stable": bool(e["run_stable"].all()),
                             "conditions": {k[5:]: float(v[0]) for k, v in e.items() if k.startswith("cond_")}}
         progress(f"[data] held out {name}: {len(e['t_s'])} samples ({time.perf_counter() - t1:.0f} s)")
@@ -189,11 +235,14 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
         "stable_runs": int(len(runs)),
         "samples": int(len(x)),
         "samples_by_manoeuvre": manoeuvre_counts,
+        "runs_in_rows": int(len(np.unique(run_of_row))),
         "validation_runs": [int(r) for r in val_runs],
         "train_samples": int((~val).sum()),
         "validation_samples": int(val.sum()),
         "noise_std": dict(cfg.noise) if cfg.noise is not None else "hil_sim.scenarios.dataset.DEFAULT_SENSOR_NOISE",
-        "features": list(FEATURES),
+        "features": list(names),
+        "warm_up_samples": max((1, *cfg.windows)),
+        "rows": "every sample once the longest window is full (the first warm_up_samples - 1 of each run dropped)",
         "targets": list(TARGETS),
         "sha256_inputs_targets": digest.hexdigest(),
         "simulation_seconds": round(time.perf_counter() - t0, 1),
@@ -220,7 +269,7 @@ def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = l
     yt = apply_normalisation(data.y_train, norm_y)
     xv = apply_normalisation(data.x_val, norm_x)
     yv = apply_normalisation(data.y_val, norm_y)
-    module = roll_sideslip_mlp()
+    module = roll_sideslip_mlp(in_features=data.x_train.shape[1])
     # torch was seeded above, before the module's initialisation: keep that stream (seed_torch=False)
     history = fit(module, xt, yt, x_val=xv, y_val=yv, epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, weight_decay=cfg.weight_decay, 
                   seed=cfg.torch_seed, seed_torch=False, one_cycle=True, keep_best=True, progress=progress,
@@ -299,12 +348,19 @@ def make_evaluator(trained: Trained, data: Datasets) -> Callable[[Mapping[str, A
 
 
 def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, Any]:
+    names = feature_names(cfg)
+    units = [FEATURE_UNITS[FEATURES.index(n.split(".")[0])] for n in names]
     return {
         "model": {"name": "roll_sideslip", "version": cfg.version, "task": "regression",
-                  "description": "van roll + sideslip estimator (seed 000): MLP 6-30-60-90-180-90-2, ReLU, 50 Hz"},
+                  "description": f"van roll + sideslip estimator (seed 000): MLP {len(names)}-30-60-90-180-90-2, ReLU, "
+                                 "50 Hz; inputs: the six signals"
+                                 + (f" and running mean/std over {list(cfg.windows)} samples of {list(cfg.windowed)}"
+                                    if cfg.windows else "")},
         "rate_hz": cfg.rate_hz,
-        "inputs": [{"name": "features", "shape": [1, len(FEATURES)], "layout": "NC", "feature_names": list(FEATURES),
-                    "units": list(FEATURE_UNITS), "normalisation": trained.norm_x}],
+        "inputs": [{"name": "features", "shape": [1, len(names)], "layout": "NC", "feature_names": list(names),
+                    "units": units, "normalisation": trained.norm_x,
+                    "description": "SIGNAL, SIGNAL.mean[N], SIGNAL.std[N] over the last N samples at rate_hz "
+                                   "(edge.apps.brake_features.WindowFeatures)"}],
         "outputs": [{"name": "state", "shape": [1, len(OUTPUTS)], "feature_names": list(OUTPUTS), "units": ["rad", "rad"],
                      "normalisation": trained.norm_y}],
         "training": {

@@ -55,7 +55,8 @@ class VanSimResult:
     """Per-cycle records (arrays of length N cycles) and the run's figures.
 
     ``truth``/``estimate`` (N, 2) rad, roll and sideslip; ``valid`` (N,) the app's flag; ``features``
-    (N, 6) the app's decoded inputs in model order; ``wire`` (N, 3) the ``VAN_ESTIMATE`` frame of
+    (N, 6) the app's decoded signals (``feature_names``); ``model_inputs`` (N, F) the row the model
+    was fed (the signals and their window statistics in the bundle's order; NaN when none); ``wire`` (N, 3) the ``VAN_ESTIMATE`` frame of
     the cycle as the ECU decodes it (roll, sideslip, EstimateValid; NaN when none arrived); ``slot``
     (N, 3) what a SlotReader read (roll, sideslip, valid). ``metrics``: RMSE / max / E_t in degrees
     over the valid cycles (:func:`~hil_sim.scenarios.van.angle_error_metrics`).
@@ -78,6 +79,7 @@ class VanSimResult:
     can_stats: dict[str, Any]
     plot_path: str | None = None
     feature_names: tuple[str, ...] = field(default=())
+    model_inputs: np.ndarray | None = None
     versions: list[str] = field(default_factory=list)  # per cycle, the installed version running (hot reload)
     reload_events: list[str] = field(default_factory=list)  # the reloader's events, oldest first
 
@@ -152,7 +154,7 @@ def run_van_sim(
                 return {"t": est.t_s,
                         "truth": (truth["true_roll_rad"], truth["true_sideslip_rad"]),
                         "est": (est.roll_rad, est.sideslip_rad), "valid": est.valid, "reason": est.reason,
-                        "x": est.features}
+                        "x": est.features, "xin": est.model_input}
 
             loop_stats, rows = rig.run(m.duration_s if duration_s is None else duration_s, record, ESTIMATE_MESSAGE,
                                        WIRE_SIGNALS, at=at)
@@ -170,6 +172,7 @@ def run_van_sim(
                 slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 3),
                 metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
                 feature_names=app.feature_names, versions=rows["version"],
+                model_inputs=np.array(rows["xin"], dtype=np.float64).reshape(len(valid), -1),
                 reload_events=rig.reload_events(),
             )
     finally:

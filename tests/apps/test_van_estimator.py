@@ -14,6 +14,7 @@ pytest.importorskip("can")
 pytest.importorskip("cantools")
 
 import edge.runtime  # noqa: E402
+from edge.apps.brake_features import WindowFeatures  # noqa: E402
 from edge.apps.van_estimator import SLOT_FIELDS, VanEstimator, open_van_estimator  # noqa: E402
 from edge.errors import EdgeValueError  # noqa: E402
 from hil_sim.faults import Fault, FaultSchedule  # noqa: E402
@@ -24,12 +25,13 @@ BUNDLE = os.path.join(REPO, "models", "roll_sideslip.edgebundle")
 FEATURES = ["ax_mps2", "ay_mps2", "roll_rate_rads", "yaw_rate_rads", "road_wheel_angle_rad", "vx_mps"]
 HELD_OUT = "jturn_left_75kmh_75deg_mu0.7"  # 6 s: the shortest held-out manoeuvre
 DBC_STEP_RAD = 1e-4  # VAN_ESTIMATE's RollAngle / SideslipAngle resolution
+WARM_UP = 25  # the shipped model's longest running window (samples): estimates start on the 25th good one
 
 # Bounds on a fresh noise draw of the held-out J-turn, INT8 TFLite through edge.runtime. The shipped
-# bundle measured roll 0.08 deg / sideslip 0.28 deg here (models/README.md); the bounds leave room for
+# bundle measured roll 0.072 deg / sideslip 0.236 deg here (models/README.md); the bounds leave room for
 # another noise draw, and a model that learnt nothing (the tiny recipe's: > 1 deg) fails them.
-ROLL_RMSE_BOUND_DEG = 0.15
-SIDESLIP_RMSE_BOUND_DEG = 0.40
+ROLL_RMSE_BOUND_DEG = 0.12
+SIDESLIP_RMSE_BOUND_DEG = 0.35
 
 
 def test_app_module_imports_only_numpy_and_stdlib(heavy_imports):
@@ -41,14 +43,18 @@ def test_shipped_bundle_meets_bound_on_a_fresh_held_out_manoeuvre(model):
     from hil_sim.scenarios.van import add_sensor_noise, angle_error_metrics, evaluation_manoeuvres, seed000_dataset
 
     manifest = model.manifest.raw
-    assert manifest["inputs"][0]["feature_names"] == FEATURES
+    names = manifest["inputs"][0]["feature_names"]
+    assert names[:6] == FEATURES and len(names) == 6 + 4 * 2 * 2  # + mean/std over 10 and 25 samples of 4 signals
     assert manifest["rate_hz"] == 50
     trained_on = manifest["training"]["evaluation"]["manoeuvres"]
     assert HELD_OUT in trained_on  # a held-out run of the recipe, never in the training grid
     clean = seed000_dataset(evaluation_manoeuvres(VAN, [HELD_OUT]).values(), 50.0, stable_only=False)
     data = add_sensor_noise(clean, seed=98765)  # a noise draw the recipe never used
-    x = np.stack([data[f] for f in FEATURES], axis=1).astype(np.float32)
-    y = np.stack([data["true_roll_rad"], data["true_sideslip_rad"]], axis=1)
+    raw = np.stack([data[f] for f in FEATURES], axis=1)
+    rows, ready = WindowFeatures.from_names(names, batch=1).compute(raw[None])  # the device's computation
+    assert int(ready.sum()) == len(raw) - (WARM_UP - 1)
+    x = rows[0][ready[0]].astype(np.float32)
+    y = np.stack([data["true_roll_rad"], data["true_sideslip_rad"]], axis=1)[ready[0]]
     pred = np.array([np.array(model(x[i:i + 1]))[0] for i in range(len(x))])
     m = angle_error_metrics(pred, y)
     assert m["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG, m
@@ -59,11 +65,16 @@ def test_lockstep_hil_estimates_match_the_model_run_offline_on_the_decoded_featu
     from hil_sim.rigs.van import run_van_sim
 
     r = run_van_sim(model, HELD_OUT, can_root=can_root, seed=3)
-    assert len(r.t_s) == 300 and r.valid[1:].all() and not r.valid[0]  # no frame before the first cycle
+    # no frame before the first cycle, then the windows fill: the 25th good sample gives the first estimate
+    assert len(r.t_s) == 300 and r.valid[WARM_UP:].all() and not r.valid[:WARM_UP].any()
     assert r.reasons[0].startswith("no frame yet")
-    # The same artifact loaded afresh, fed the features the app decoded off the bus.
+    assert all(reason.startswith("warming up") for reason in r.reasons[1:WARM_UP])
+    # The windows the app computed are the recipe's computation over the signals it decoded off the bus.
+    rows, ready = WindowFeatures.from_names(model.inputs[0].feature_names, batch=1).compute(r.features[None, 1:])
+    np.testing.assert_allclose(r.model_inputs[1:][ready[0]], rows[0][ready[0]], rtol=1e-6, atol=1e-6)
+    # The same artifact loaded afresh, fed the rows the app fed its model.
     offline = edge.runtime.load(BUNDLE, artifact=r.artifact, num_threads=1)
-    x = r.features[r.valid].astype(np.float32)
+    x = r.model_inputs[r.valid].astype(np.float32)
     again = np.array([np.array(offline(x[i:i + 1]))[0] for i in range(len(x))])
     np.testing.assert_allclose(r.estimate[r.valid], again, rtol=0, atol=1e-7)
     # What went on the wire (decoded by the ECU) and into the slot is that estimate.
@@ -87,8 +98,13 @@ def test_frame_loss_flags_the_estimate_invalid_holds_it_and_recovers(model, can_
     t = np.round(r.t_s, 6)
     # Inputs are stale after 2.5 periods (50 ms): the IMU frame of 1.98 s is too old from 2.04 s on.
     lost = (t >= 2.04) & (t < 2.5)
-    assert not r.valid[lost].any() and r.valid[(t > 0) & ~lost].all()
-    assert all(reason.startswith("stale input ax_mps2") for reason in np.array(r.reasons, dtype=object)[lost])
+    # the windows restart after the gap (none spans it): estimates resume on the 25th good sample
+    refill = (t >= 2.5) & (t < 2.5 + (WARM_UP - 1) * 0.02 - 1e-9)
+    warm = (t > 0) & (t < (WARM_UP - 0.5) * 0.02)
+    assert not r.valid[lost | refill].any() and r.valid[~(lost | refill | warm) & (t > 0)].all()
+    reasons = np.array(r.reasons, dtype=object)
+    assert all(reason.startswith("stale input ax_mps2") for reason in reasons[lost])
+    assert all(reason.startswith("warming up") for reason in reasons[refill])
     # The model never saw a stale or non-finite input: it ran exactly on the valid cycles.
     assert len(recorder.calls) == int(r.valid.sum())
     assert all(np.isfinite(c).all() for c in recorder.calls)
@@ -98,9 +114,9 @@ def test_frame_loss_flags_the_estimate_invalid_holds_it_and_recovers(model, can_
     assert np.all(held[:, 2] == 0)
     assert np.max(np.abs(held[:, :2] - r.estimate[before])) <= DBC_STEP_RAD / 2 + 1e-9
     assert np.isnan(r.slot[lost][:, :2]).all() and np.all(r.slot[lost][:, 2] == 0.0)
-    # And back: the first frame after the fault makes the estimate valid again.
-    after = np.flatnonzero(t == 2.5)[0]
-    assert r.valid[after] and r.wire[after, 2] == 1 and np.isfinite(r.slot[after]).all()
+    # And back: once the windows are full again the estimate is valid.
+    after = np.flatnonzero(t == round(2.5 + (WARM_UP - 1) * 0.02, 6))[0]
+    assert r.valid[after] and not r.valid[after - 1] and r.wire[after, 2] == 1 and np.isfinite(r.slot[after]).all()
     s = r.app_stats
     assert s["recoveries"] == 1 and s["invalid_events"] == 2  # the wait for the first frame, and the loss
     assert s["reasons"]["stale input"] == int(lost.sum())
@@ -115,7 +131,7 @@ def test_bus_off_holds_sends_flags_invalid_and_recovers(model, can_root):
     r = run_van_sim(model, HELD_OUT, can_root=can_root, faults=faults, seed=3, duration_s=3.0)
     t = np.round(r.t_s, 6)
     during = (t >= 1.54) & (t < 1.9)
-    assert not r.valid[during].any() and r.valid[t >= 1.92].all()
+    assert not r.valid[during].any() and r.valid[t >= 1.92 + (WARM_UP - 1) * 0.02 - 1e-9].all()
     assert np.isnan(r.wire[during][:, 0]).all()  # the controller is bus-off: nothing reaches the wire
     assert r.app_stats["publish_failures"] > 0 and r.can_stats["source"]["bus_off_events"] == 1
     assert r.can_stats["source"]["recoveries"] == 1 and not r.can_stats["bus_off"]
@@ -152,7 +168,7 @@ def test_edge_van_sim_command(tmp_path, can_root, monkeypatch, capsys):
     png = tmp_path / "van.png"
     assert main(["run", "van", BUNDLE, "--sim", "--manoeuvre", HELD_OUT, "--duration", "2", "--plot", str(png), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["cycles"] == 100 and summary["valid_cycles"] == 99
+    assert summary["cycles"] == 100 and summary["valid_cycles"] == 100 - WARM_UP
     assert summary["metrics_over_valid_cycles"]["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG
     assert png.stat().st_size > 10_000
 

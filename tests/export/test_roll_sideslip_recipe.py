@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from export.recipes.roll_sideslip import (FEATURES, Datasets, RecipeConfig, build, calibration_rows, results_table,
-                                          torch_predict, train)
+from edge.apps.brake_features import WindowFeatures
+from export.recipes.roll_sideslip import (FEATURES, Datasets, RecipeConfig, build, calibration_rows, feature_names,
+                                          results_table, torch_predict, train)
 
 MODEL_FILES = ("model.onnx", "model_int8.onnx", "model_fp32.tflite", "model_int8.tflite")
 
@@ -65,7 +66,9 @@ def test_tiny_recipe_end_to_end(tmp_path):
     bundle = read_bundle(out)
     raw = bundle.manifest.raw
     assert {a["file"] for a in raw["artifacts"]} >= set(MODEL_FILES)
-    assert raw["inputs"][0]["feature_names"] == list(FEATURES) and raw["rate_hz"] == 50
+    names = raw["inputs"][0]["feature_names"]
+    assert names == list(feature_names(cfg)) and names[:6] == list(FEATURES) and raw["rate_hz"] == 50
+    assert "ay_mps2.mean[10]" in names and "road_wheel_angle_rad.std[25]" in names and len(names) == 22
     prov = raw["provenance"]
     assert prov["seeds"] == {"noise": 1, "evaluation_noise": 2, "split": 0, "torch": 0}
     assert prov["recipe"]["config"]["epochs"] == cfg.epochs and len(prov["dataset_sha256"]) == 64
@@ -80,8 +83,11 @@ def test_tiny_recipe_end_to_end(tmp_path):
     # the recipe's evaluation noise draw, run the bundle through the runtime.
     clean = seed000_dataset(evaluation_manoeuvres(VAN, [name]).values(), 50.0, stable_only=False)
     noisy = add_sensor_noise(clean, seed=cfg.eval_noise_seed)
-    x = np.stack([noisy[f] for f in FEATURES], axis=1).astype(np.float32)
-    y = np.stack([clean["true_roll_rad"], clean["true_sideslip_rad"]], axis=1)
+    # the device's window computation over the raw signals; only rows with full windows are scored
+    rows, ready = WindowFeatures.from_names(names, batch=1).compute(np.stack([noisy[f] for f in FEATURES], axis=1)[None])
+    x = rows[0][ready[0]].astype(np.float32)
+    y = np.stack([clean["true_roll_rad"], clean["true_sideslip_rad"]], axis=1)[ready[0]]
+    assert len(x) == entry["samples"] == len(clean["t_s"]) - 24
     model = edge.runtime.load(out, artifact="model_int8.tflite", num_threads=1)
     pred = np.array([np.array(model(x[i:i + 1]))[0] for i in range(len(x))])
     again = angle_error_metrics(pred, y)
@@ -89,3 +95,25 @@ def test_tiny_recipe_end_to_end(tmp_path):
         assert again[out_name]["rmse_deg"] == pytest.approx(entry["model_int8.tflite"][out_name]["rmse_deg"], rel=1e-6)
     table = results_table(result.manifest)
     assert name in table and "seed 000 table3" in table
+
+
+def test_model_rows_restart_the_windows_at_every_run_and_match_a_direct_computation():
+    from export.recipes.roll_sideslip import model_rows
+
+    names = feature_names(RecipeConfig())
+    rng = np.random.default_rng(4)
+    raw = rng.normal(size=(130, 6))
+    run = np.repeat([3, 5], [70, 60])
+    rows, ready = model_rows(names, raw, run)
+    assert (ready == np.r_[np.arange(70) >= 24, np.arange(60) >= 24]).all()
+    assert np.isfinite(rows).all()
+    # the second run's rows are what a fresh stream over that run alone gives (nothing carried over)
+    alone, _ = WindowFeatures.from_names(names, batch=1).compute(raw[None, 70:])
+    np.testing.assert_array_equal(rows[70:], alone[0])
+    # and one window statistic by hand: the 0.5 s mean of the yaw rate at the run's last sample
+    col = names.index("yaw_rate_rads.mean[25]")
+    assert rows[-1, col] == pytest.approx(raw[-25:, FEATURES.index("yaw_rate_rads")].mean(), abs=1e-6)
+    # the seed's instantaneous model: no windows, every row ready
+    six = feature_names(RecipeConfig(windows=()))
+    rows6, ready6 = model_rows(six, raw, run)
+    assert six == FEATURES and ready6.all() and np.allclose(rows6, raw, atol=1e-6)
