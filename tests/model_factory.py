@@ -159,9 +159,10 @@ def build_mlp_bundle(directory: Path, mlp: Mlp | None = None, tflite: bool = Tru
     return path, mlp
 
 
-def reversioned_bundle(bundle, out, version: str):
+def reversioned_bundle(bundle, out, version: str, edit=None):
     """A copy of ``bundle`` with another model version in its manifest: the same model, but a new
-    install for ``edge flash`` (which skips a bundle identical to the current one)."""
+    install for ``edge flash`` (which skips a bundle identical to the current one). ``edit``: a
+    function that changes the manifest dict in place too (e.g. the physics constants it records)."""
     import json
     import tarfile
 
@@ -172,6 +173,8 @@ def reversioned_bundle(bundle, out, version: str):
     manifest = json.loads(files.pop("manifest.json"))
     files.pop("manifest.sig", None)
     manifest["model"]["version"] = version
+    if edit is not None:
+        edit(manifest)
     return write_bundle(out, manifest, files)
 
 

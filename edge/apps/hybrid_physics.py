@@ -156,24 +156,24 @@ class SingleTrackModel:
     """Linear single-track model: β (rad), r (rad/s); see the module docstring. Scalar, one vehicle."""
 
     def __init__(self, constants: VehicleConstants, dt_s: float):
-        self.c = constants
+        self.constants = constants
         self.dt_s = _check_dt(dt_s)
         self.beta_rad = 0.0
         self.yaw_rate_rads = 0.0
 
     def reset(self, steer_rad: float = 0.0, vx_mps: float = 0.0) -> None:
         """Start in the steady state for δ, v (the kinematic state below ``min_speed_mps``)."""
-        if vx_mps < self.c.min_speed_mps:
+        if vx_mps < self.constants.min_speed_mps:
             self.beta_rad, self.yaw_rate_rads = self._kinematic(steer_rad, vx_mps)
         else:
-            self.beta_rad, self.yaw_rate_rads = self.c.steady_state(steer_rad, vx_mps)
+            self.beta_rad, self.yaw_rate_rads = self.constants.steady_state(steer_rad, vx_mps)
 
     def _kinematic(self, steer_rad: float, vx_mps: float) -> tuple[float, float]:
-        c = self.c
+        c = self.constants
         return steer_rad * c.cg_to_rear_m / c.wheelbase_m, vx_mps * steer_rad / c.wheelbase_m
 
     def _derivative(self, beta: float, r: float, steer: float, v: float) -> tuple[float, float]:
-        c = self.c
+        c = self.constants
         a, b = c.cg_to_front_m, c.cg_to_rear_m
         fyf = c.cornering_front_n_per_rad * (steer - beta - a * r / v)
         fyr = c.cornering_rear_n_per_rad * (-beta + b * r / v)
@@ -181,13 +181,13 @@ class SingleTrackModel:
 
     def front_force_n(self, steer_rad: float, vx_mps: float) -> float:
         """The front axle's lateral force (N) of the current state: C_f·α_f."""
-        c = self.c
+        c = self.constants
         v = max(float(vx_mps), c.min_speed_mps)
         return c.cornering_front_n_per_rad * (steer_rad - self.beta_rad - c.cg_to_front_m * self.yaw_rate_rads / v)
 
     def step(self, steer_rad: float, vx_mps: float) -> tuple[float, float]:
         """Advance one ``dt_s`` with δ (rad) and v_x (m/s) held; returns (β, r)."""
-        if vx_mps < self.c.min_speed_mps:
+        if vx_mps < self.constants.min_speed_mps:
             self.beta_rad, self.yaw_rate_rads = self._kinematic(steer_rad, vx_mps)
             return self.beta_rad, self.yaw_rate_rads
         h, b0, r0 = self.dt_s, self.beta_rad, self.yaw_rate_rads
@@ -205,7 +205,7 @@ class YawMomentModel:
     (forward Euler, never corrected by a measured yaw rate); see the module docstring."""
 
     def __init__(self, constants: VehicleConstants, dt_s: float):
-        self.c = constants
+        self.constants = constants
         self.dt_s = _check_dt(dt_s)
         self.yaw_rate_rads = 0.0
 
@@ -213,12 +213,12 @@ class YawMomentModel:
         self.yaw_rate_rads = float(yaw_rate_rads)
 
     def yaw_acceleration_radps2(self, front_force_n: float, ay_mps2: float) -> float:
-        c = self.c
+        c = self.constants
         return (c.wheelbase_m * front_force_n - c.cg_to_rear_m * c.mass_kg * ay_mps2 / c.ay_sensor_gain) / c.yaw_inertia_kgm2
 
     def step(self, front_force_n: float, ay_mps2: float, vx_mps: float, steer_rad: float) -> float:
         """Integrate one step; below ``min_speed_mps`` follow the kinematic r = v·δ/L instead."""
-        c = self.c
+        c = self.constants
         if vx_mps < c.min_speed_mps:
             self.yaw_rate_rads = vx_mps * steer_rad / c.wheelbase_m
         else:
@@ -259,7 +259,7 @@ class QuarterCarLoadModel:
     states from static equilibrium, up positive. See the module docstring."""
 
     def __init__(self, constants: QuarterCarConstants, dt_s: float, substeps: int = 4):
-        self.c = constants
+        self.constants = constants
         self.dt_s = _check_dt(dt_s)
         if int(substeps) < 1:
             raise EdgeValueError(f"substeps must be >= 1, got {substeps!r}")
@@ -274,10 +274,10 @@ class QuarterCarLoadModel:
         self._road = z
 
     def load_n(self) -> float:
-        return self.c.static_load_n + self.c.tyre_n_per_m * (self._road - self._z_u)
+        return self.constants.static_load_n + self.constants.tyre_n_per_m * (self._road - self._z_u)
 
     def _derivative(self, y: tuple[float, float, float, float], road: float) -> tuple[float, float, float, float]:
-        c = self.c
+        c = self.constants
         z_s, z_u, v_s, v_u = y
         suspension = c.spring_n_per_m * (z_s - z_u) + c.damper_n_s_per_m * (v_s - v_u)
         tyre = c.tyre_n_per_m * (road - z_u)

@@ -101,7 +101,9 @@ class TyreLoadSimResult:
     """Per-cycle records (N cycles): ``truth``, ``estimate`` (hybrid; the held value when invalid) and
     ``physics`` (N,) in N; ``valid`` (N,); ``sensors`` (N, F) the decoded CAN features; ``wire`` (N, 2)
     the ``TYRE_LOAD_ESTIMATE`` frame the ECU decoded that cycle (NaN when none); ``slot`` (N, 3) what a
-    SlotReader read. ``metrics``: RMSE of the quarter car and of the hybrid over the valid cycles, kN."""
+    SlotReader read. ``metrics``: RMSE of the quarter car and of the hybrid over the valid cycles, kN.
+    ``versions``: the installed version each cycle ran ("" without hot reload); ``reload_events``:
+    the reloader's events."""
 
     speed_kmh: float
     bumps_m: tuple[float, ...]
@@ -122,6 +124,8 @@ class TyreLoadSimResult:
     can_stats: dict[str, Any]
     physics_resets: int = 0
     plot_path: str | None = None
+    versions: list[str] | None = None
+    reload_events: list[str] | None = None
 
     def summary(self) -> dict[str, Any]:
         return {"speed_kmh": self.speed_kmh, "bumps_m": list(self.bumps_m), "backend": self.backend,
@@ -149,11 +153,13 @@ def run_tyre_load_sim(
     channel: str | None = None,
     can_root: str | None = None,
     at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
+    reload_options: Mapping[str, Any] | None = None,
 ) -> TyreLoadSimResult:
     """Run the app against the corner in lockstep (see the module docstring). ``bundle``: a path, a
     loaded model or a flash target directory (hot reload). ``duration_s``: default until 6 m past the
     last bump. ``seed`` seeds the sensor noise and the fault draws. ``at``: ``(t_s, callable)``
-    pairs, each called once with the app when the simulated time reaches ``t_s``."""
+    pairs, each called once with the app when the simulated time reaches ``t_s``. ``reload_options``:
+    the ModelReloader's, for a flash target directory."""
     from edge.apps.tyre_load_estimator import open_tyre_load_estimator
 
     plant = BumpTrackPlant(speed_kmh, bumps_m)
@@ -166,7 +172,7 @@ def run_tyre_load_sim(
         with CanRig(clock, sensors, messages=ECU_MESSAGES, mapping="tyre_load", node_name="corner_ecu",
                     channel_prefix="tyre", faults=faults, channel=channel, can_root=can_root) as rig:
             app = rig.attach(open_tyre_load_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=clock,
-                                                      backend=backend))
+                                                      backend=backend, reload_options=dict(reload_options or {})))
 
             def record(est, tick) -> dict[str, Any]:
                 plant.advance_to(tick.start_s)
@@ -191,7 +197,7 @@ def run_tyre_load_sim(
                 wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, len(WIRE_SIGNALS)),
                 slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 3),
                 metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
-                physics_resets=app.physics_resets,
+                physics_resets=app.physics_resets, versions=rows["version"], reload_events=rig.reload_events(),
             )
     finally:
         if loaded is not None:

@@ -313,23 +313,6 @@ def test_tiny_recipe_builds_a_bundle_the_app_runs(tmp_path, can_root):
     assert r.valid[-1] and r.valid.sum() == 100 - 8
 
 
-def _rebuilt_bundle(bundle, out, version: str, mass_kg: float | None = None):
-    """A copy of ``bundle`` with another model version (and, given ``mass_kg``, another vehicle mass in
-    its physics constants): the same LSTM, a new install for ``edge flash``."""
-    import tarfile
-
-    from edge.bundle import write_bundle
-
-    with tarfile.open(bundle) as tar:
-        files = {m.name: tar.extractfile(m).read() for m in tar.getmembers() if m.isfile()}
-    manifest = json.loads(files.pop("manifest.json"))
-    files.pop("manifest.sig", None)
-    manifest["model"]["version"] = version
-    if mass_kg is not None:
-        manifest["training"]["physics"]["vehicle"]["mass_kg"] = mass_kg
-    return write_bundle(out, manifest, files)
-
-
 @pytest.mark.slow
 def test_hot_reload_from_a_flash_target_swaps_between_cycles_and_restarts_physics_for_new_constants(tmp_path):
     """`edge run hybrid DIR`: v2 (same vehicle) takes over without an invalid cycle; v3 (another
@@ -339,13 +322,17 @@ def test_hot_reload_from_a_flash_target_swaps_between_cycles_and_restarts_physic
     from hil_sim.clock import SimClock
     from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
     from hil_sim.rigs.hybrid import ECU_MESSAGES
-    from tests.model_factory import wait_until_settled
+    from tests.model_factory import reversioned_bundle, wait_until_settled
 
     target = tmp_path / "van-ecu"
     flash(BUNDLE, target)
-    v2 = _rebuilt_bundle(BUNDLE, tmp_path / "hybrid_v2.edgebundle", "9.9.8")
+    v2 = reversioned_bundle(BUNDLE, tmp_path / "hybrid_v2.edgebundle", "9.9.8")
     mass = json.loads(_manifest_text(BUNDLE))["training"]["physics"]["vehicle"]["mass_kg"]
-    v3 = _rebuilt_bundle(BUNDLE, tmp_path / "hybrid_v3.edgebundle", "9.9.9", mass_kg=1.2 * mass)
+
+    def heavier(manifest):
+        manifest["training"]["physics"]["vehicle"]["mass_kg"] = 1.2 * mass
+
+    v3 = reversioned_bundle(BUNDLE, tmp_path / "hybrid_v3.edgebundle", "9.9.9", edit=heavier)
     db, mapping = load_vehicle_db(), vehicle_mapping("hybrid")
     clock = SimClock()
     signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "roll_rate_rads": 0.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}

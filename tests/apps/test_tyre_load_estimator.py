@@ -230,3 +230,37 @@ def test_tiny_recipe_builds_a_bundle_the_app_runs(tmp_path, can_root):
     r = run_tyre_load_sim(str(out), can_root=can_root, duration_s=1.0, backend="onnx")
     assert r.valid[-1] and r.valid.sum() == 100 - 8  # no frame at 0 s, then the 8-row window fills
     assert np.isfinite(r.estimate[r.valid]).all()
+
+
+@pytest.mark.slow
+def test_hot_reload_swaps_between_cycles_and_restarts_the_quarter_car_for_new_constants(tmp_path, can_root):
+    """`edge run tyre-load DIR`: v2 (same corner) takes over without an invalid cycle; v3 (a stiffer
+    tyre in its physics constants) takes over too, and the quarter car restarts with it while the
+    window refills."""
+    pytest.importorskip("ai_edge_litert")
+    from edge.deploy.flash import flash
+    from hil_sim.rigs.tyre_load import run_tyre_load_sim
+    from tests.model_factory import reversioned_bundle, wait_until_settled
+
+    target = tmp_path / "corner-ecu"
+    flash(BUNDLE, target)
+    v2 = reversioned_bundle(BUNDLE, tmp_path / "tyre_v2.edgebundle", "9.9.8")
+
+    def stiffer(manifest):
+        manifest["training"]["physics"]["quarter_car"]["tyre_n_per_m"] *= 1.1
+
+    v3 = reversioned_bundle(BUNDLE, tmp_path / "tyre_v3.edgebundle", "9.9.9", edit=stiffer)
+    r = run_tyre_load_sim(str(target), can_root=can_root, backend="tflite", duration_s=8.0,
+                          reload_options={"poll_interval_s": 0.05, "warmup_calls": 3},
+                          at=[(2.0, lambda app: flash(v2, target)), (2.2, lambda app: wait_until_settled(app.reloader)),
+                              (5.0, lambda app: flash(v3, target)), (5.2, lambda app: wait_until_settled(app.reloader))])
+    versions = r.versions
+    swaps = [k for k in range(1, len(versions)) if versions[k] != versions[k - 1]]
+    assert len(swaps) == 2 and "9.9.8" in versions[swaps[0]] and "9.9.9" in versions[swaps[1]], sorted(set(versions))
+    assert 2.0 <= r.t_s[swaps[0]] <= 2.3 and 5.0 <= r.t_s[swaps[1]] <= 5.3
+    first_valid = int(np.argmax(r.valid))
+    assert r.valid[first_valid:swaps[1]].all()          # the same corner: the swap cost no estimate
+    window = 20
+    assert r.reasons[swaps[1]] == f"window filling (1/{window} rows)"  # another tyre: the physics restarted
+    assert not r.valid[swaps[1]:swaps[1] + window - 1].any() and r.valid[swaps[1] + window - 1:].all()
+    assert r.physics_resets == 2 and r.app_stats["model_swaps"] == 2
