@@ -14,6 +14,8 @@ that wiring once:
   on its slot, closed in order (reader, app, node, then the buses); :meth:`CanRig.run` runs the app's
   loop and records, each cycle, what the rig asks for plus the app's answer frame as the ECU decodes
   it off the wire and the slot as the reader reads it;
+- :class:`CanRigResult`: the per-cycle records and figures every rig returns (each rig's result
+  adds its own truth and estimates);
 - :func:`frame_loss_faults` and :func:`print_report`: the ``edge run X --sim`` command line's
   ``--frame-loss ONSET:DURATION[:P]`` and its printing.
 
@@ -35,7 +37,8 @@ import json
 import math
 import os
 import sys
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Callable, ClassVar, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -43,6 +46,54 @@ from edge.errors import EdgeValueError
 from hil_sim.faults import Fault, FaultSchedule
 
 _channels = itertools.count()
+
+
+@dataclass(kw_only=True)
+class CanRigResult:
+    """What a CAN rig's run returns, per cycle (arrays of N cycles) and in all; each rig's result
+    subclass adds the plant's truth and the app's estimates.
+
+    ``backend``/``artifact``: what the app ran; ``t_s``; ``valid`` the app's flag; ``reasons`` why a
+    cycle was invalid ("" when valid); ``wire`` the app's answer frame as the ECU decoded it that
+    cycle (NaN when none); ``slot`` what a SlotReader read; ``metrics`` the rig's figures; ``loop``
+    the loop's stats; ``app_stats`` / ``can_stats`` the app's and the CAN side's counters;
+    ``versions`` the installed version each cycle ran ("" without hot reload); ``reload_events``
+    the reloader's events, oldest first; ``plot_path`` the PNG written, if any.
+    """
+
+    backend: str
+    artifact: str
+    t_s: np.ndarray
+    valid: np.ndarray
+    reasons: list[str]
+    wire: np.ndarray
+    slot: np.ndarray
+    metrics: dict[str, Any]
+    loop: Any
+    app_stats: dict[str, Any]
+    can_stats: dict[str, Any]
+    plot_path: str | None = None
+    versions: list[str] = field(default_factory=list)
+    reload_events: list[str] = field(default_factory=list)
+
+    #: The summary's names for :attr:`metrics` and :attr:`app_stats`.
+    metrics_key: ClassVar[str] = "metrics_over_valid_cycles"
+    stats_key: ClassVar[str] = "estimator"
+
+    def _summary_head(self) -> dict[str, Any]:
+        """The run's own description, first in the summary (the manoeuvre, scenario, seed…)."""
+        return {}
+
+    def _summary_extra(self) -> dict[str, Any]:
+        """The rig's own counters, after the app's in the summary."""
+        return {}
+
+    def summary(self) -> dict[str, Any]:
+        """The run as JSON-able values (``edge run X --sim --json``)."""
+        return {**self._summary_head(), "backend": self.backend, "artifact": self.artifact,
+                "cycles": int(len(self.t_s)), "valid_cycles": int(self.valid.sum()),
+                self.metrics_key: self.metrics, self.stats_key: self.app_stats, **self._summary_extra(),
+                "can": self.can_stats, "loop": str(self.loop), "plot": self.plot_path}
 
 
 def noise_table(noise: Any, default: Mapping[str, float]) -> dict[str, float]:

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -40,7 +40,7 @@ import numpy as np
 from hil_sim.clock import SimClock
 from hil_sim.faults import FaultSchedule
 from hil_sim.plants.ev_brake import EvOnDyno, EvParams
-from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
+from hil_sim.rigs.can_rig import CanRig, CanRigResult, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
 from hil_sim.scenarios.ev_cycles import DEFAULT_EV_NOISE, CycleDriver, random_speed_profiles
 
 ECU_MESSAGES = ("EV_DRIVE", "EV_BATTERY")
@@ -107,38 +107,21 @@ RIG_NOISE = {("vehicle_speed_mps" if k == "vehicle_speed_kmh" else k): (v / 3.6 
              for k, v in DEFAULT_EV_NOISE.items()}
 
 
-@dataclass
-class EvBrakeSimResult:
-    """Per-cycle records (length N cycles) and the run's figures. ``truth``/``estimate`` (N,) MPa;
-    ``valid`` (N,); ``signals`` (N, 6) the app's decoded raw inputs; ``wire`` (N, 2) the
-    ``EV_BRAKE_ESTIMATE`` frame of the cycle as the ECU decodes it (pressure, EstimateValid; NaN when
-    none arrived); ``slot`` (N, 2) what a SlotReader read. ``metrics``: RMSE / R² / max over the
-    valid cycles."""
+@dataclass(kw_only=True)
+class EvBrakeSimResult(CanRigResult):
+    """The EV brake rig's run (:class:`~hil_sim.rigs.can_rig.CanRigResult` plus): ``seed`` the
+    cycle's; ``truth``/``estimate`` (N,) MPa; ``signals`` (N, 6) the app's decoded raw inputs
+    (``signal_names``); ``wire`` (N, 2) ``EV_BRAKE_ESTIMATE`` (pressure, EstimateValid); ``slot`` (N, 2).
+    ``metrics``: RMSE / R² / max over the valid cycles."""
 
     seed: int
-    backend: str
-    artifact: str
-    t_s: np.ndarray
     truth: np.ndarray
     estimate: np.ndarray
-    valid: np.ndarray
-    reasons: list[str]
     signals: np.ndarray
-    wire: np.ndarray
-    slot: np.ndarray
-    metrics: dict[str, Any]
-    loop: Any
-    app_stats: dict[str, Any]
-    can_stats: dict[str, Any]
-    plot_path: str | None = None
-    signal_names: tuple[str, ...] = field(default=())
-    versions: list[str] = field(default_factory=list)  # per cycle, the installed version running (hot reload)
-    reload_events: list[str] = field(default_factory=list)  # the reloader's events, oldest first
+    signal_names: tuple[str, ...] = ()
 
-    def summary(self) -> dict[str, Any]:
-        return {"cycle_seed": self.seed, "backend": self.backend, "artifact": self.artifact, "cycles": int(len(self.t_s)),
-                "valid_cycles": int(self.valid.sum()), "metrics_over_valid_cycles": self.metrics,
-                "estimator": self.app_stats, "can": self.can_stats, "loop": str(self.loop), "plot": self.plot_path}
+    def _summary_head(self) -> dict[str, Any]:
+        return {"cycle_seed": self.seed}
 
 
 def pressure_metrics(estimate: np.ndarray, truth: np.ndarray) -> dict[str, Any]:

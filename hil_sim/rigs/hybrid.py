@@ -39,7 +39,7 @@ from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
 from hil_sim.faults import FaultSchedule
 from hil_sim.plants.vehicle import VehiclePlant
-from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
+from hil_sim.rigs.can_rig import CanRig, CanRigResult, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.hybrid import test_manoeuvres
 from hil_sim.scenarios.manoeuvres import Manoeuvre
@@ -50,39 +50,25 @@ WIRE_SIGNALS = ("SideslipAngle", "YawRate", "EstimateValid")
 QUANTITIES = ("sideslip", "yaw_rate")
 
 
-@dataclass
-class HybridSimResult:
-    """Per-cycle records (N cycles): ``truth``, ``estimate`` (hybrid; the held value when invalid),
-    ``physics`` (N, 2) sideslip rad / yaw rate rad/s; ``valid`` (N,); ``sensors`` (N, F) the decoded
-    CAN features; ``wire`` (N, 3) the ``HYBRID_ESTIMATE`` frame the ECU decoded that cycle (NaN when
-    none); ``slot`` (N, 5) what a SlotReader read. ``metrics``: per quantity, RMSE of the physics and
-    of the hybrid over the valid cycles."""
+@dataclass(kw_only=True)
+class HybridSimResult(CanRigResult):
+    """The hybrid rig's run (:class:`~hil_sim.rigs.can_rig.CanRigResult` plus): ``truth``,
+    ``estimate`` (hybrid; the held value when invalid), ``physics`` (N, 2) sideslip rad / yaw rate
+    rad/s; ``sensors`` (N, F) the decoded CAN features; ``wire`` (N, 3) ``HYBRID_ESTIMATE``; ``slot``
+    (N, 5). ``metrics``: per quantity, RMSE of the physics and of the hybrid over the valid cycles."""
 
     manoeuvre: str
-    backend: str
-    artifact: str
-    t_s: np.ndarray
     truth: np.ndarray
     estimate: np.ndarray
     physics: np.ndarray
-    valid: np.ndarray
-    reasons: list[str]
     sensors: np.ndarray
-    wire: np.ndarray
-    slot: np.ndarray
-    metrics: dict[str, Any]
-    loop: Any
-    app_stats: dict[str, Any]
-    can_stats: dict[str, Any]
     physics_resets: int = 0
-    plot_path: str | None = None
 
-    def summary(self) -> dict[str, Any]:
-        return {"manoeuvre": self.manoeuvre, "backend": self.backend, "artifact": self.artifact,
-                "cycles": int(len(self.t_s)), "valid_cycles": int(self.valid.sum()),
-                "metrics_over_valid_cycles": self.metrics, "estimator": self.app_stats,
-                "physics_resets": self.physics_resets, "can": self.can_stats, "loop": str(self.loop),
-                "plot": self.plot_path}
+    def _summary_head(self) -> dict[str, Any]:
+        return {"manoeuvre": self.manoeuvre}
+
+    def _summary_extra(self) -> dict[str, Any]:
+        return {"physics_resets": self.physics_resets}
 
 
 def _rmse(a: np.ndarray, b: np.ndarray) -> float | None:
@@ -163,7 +149,7 @@ def run_hybrid_sim(
                 wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 3),
                 slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 5),
                 metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
-                physics_resets=app.physics_resets,
+                physics_resets=app.physics_resets, versions=rows["version"], reload_events=rig.reload_events(),
             )
     finally:
         if loaded is not None:

@@ -40,7 +40,7 @@ from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
 from hil_sim.faults import FaultSchedule
 from hil_sim.plants.vehicle import WHEELS, VehiclePlant
-from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, noise_table, noisy_sensors, print_report
+from hil_sim.rigs.can_rig import CanRig, CanRigResult, frame_loss_faults, noise_table, noisy_sensors, print_report
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.labels import SlipHysteresisLabeller
 from hil_sim.scenarios.manoeuvres import TRACTION_SCENARIOS, Manoeuvre
@@ -60,44 +60,31 @@ SIM_SCENARIOS: dict[str, dict[str, Any]] = {
 }
 
 
-@dataclass
-class TractionSimResult:
-    """Per-cycle records (length N cycles) and the run's figures.
-
-    ``truth`` (N,) class ids from the plant's slips; ``state`` (N,) the app's state codes (0 UNKNOWN,
-    1 + class id otherwise); ``valid`` (N,); ``probabilities`` (N, 6) (NaN when invalid); ``raw_class``
-    (N,) the model's per-window decision (-1 when not run); ``raw`` (N, 12) the app's decoded raw
-    channels; ``wire`` (N, 9) the FS_TRACTION_STATE frame of the cycle as the ECU decodes it
-    (:data:`WIRE_SIGNALS`; NaN when none arrived); ``slot`` (N, 8) what a SlotReader read.
+@dataclass(kw_only=True)
+class TractionSimResult(CanRigResult):
+    """The traction rig's run (:class:`~hil_sim.rigs.can_rig.CanRigResult` plus): ``scenario`` and
+    its ``conditions``; ``two_stage``; ``truth`` (N,) class ids from the plant's slips;
+    ``max_slip_mps`` (N,); ``state`` (N,) the app's state codes (0 UNKNOWN, 1 + class id otherwise);
+    ``probabilities`` (N, 6) (NaN when invalid); ``raw_class`` (N,) the model's per-window decision
+    (-1 when not run); ``raw`` (N, 12) the app's decoded raw channels; ``wire`` (N, 9) the
+    FS_TRACTION_STATE frame (:data:`WIRE_SIGNALS`); ``slot`` (N, 8).
     """
+
+    metrics_key = "metrics"
+    stats_key = "detector"
 
     scenario: str
     conditions: dict[str, float]
-    backend: str
-    artifact: str
     two_stage: bool
-    t_s: np.ndarray
     truth: np.ndarray
     max_slip_mps: np.ndarray
     state: np.ndarray
-    valid: np.ndarray
     probabilities: np.ndarray
     raw_class: np.ndarray
-    reasons: list[str]
     raw: np.ndarray
-    wire: np.ndarray
-    slot: np.ndarray
-    metrics: dict[str, Any]
-    loop: Any
-    app_stats: dict[str, Any]
-    can_stats: dict[str, Any]
-    plot_path: str | None = None
 
-    def summary(self) -> dict[str, Any]:
-        return {"scenario": self.scenario, "conditions": self.conditions, "backend": self.backend,
-                "artifact": self.artifact, "two_stage": self.two_stage, "cycles": int(len(self.t_s)),
-                "valid_cycles": int(self.valid.sum()), "metrics": self.metrics, "detector": self.app_stats,
-                "can": self.can_stats, "loop": str(self.loop), "plot": self.plot_path}
+    def _summary_head(self) -> dict[str, Any]:
+        return {"scenario": self.scenario, "conditions": self.conditions, "two_stage": self.two_stage}
 
 
 def sim_manoeuvre(scenario: str) -> Manoeuvre:
@@ -196,7 +183,8 @@ def run_traction_sim(
                 raw=np.array(rows["raw"], dtype=np.float64).reshape(len(valid), -1),
                 wire=np.array(rows["wire"], dtype=np.float64).reshape(len(valid), -1),
                 slot=np.array(rows["slot"], dtype=np.float64).reshape(len(valid), -1),
-                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats())
+                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
+                versions=rows["version"], reload_events=rig.reload_events())
     finally:
         for mdl in loaded:
             mdl.close()

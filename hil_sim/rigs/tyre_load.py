@@ -43,7 +43,7 @@ from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
 from hil_sim.faults import FaultSchedule
 from hil_sim.plants.quarter_car import QuarterCar, QuarterCarParams
-from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
+from hil_sim.rigs.can_rig import CanRig, CanRigResult, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
 from hil_sim.scenarios.bumps import DEFAULT_BUMP_NOISE, KMH, bump_profile
 
 ECU_MESSAGES = ("CORNER_FL_SUSPENSION", "CORNER_FL_WHEEL")
@@ -96,43 +96,27 @@ class BumpTrackPlant:
         return s
 
 
-@dataclass
-class TyreLoadSimResult:
-    """Per-cycle records (N cycles): ``truth``, ``estimate`` (hybrid; the held value when invalid) and
-    ``physics`` (N,) in N; ``valid`` (N,); ``sensors`` (N, F) the decoded CAN features; ``wire`` (N, 2)
-    the ``TYRE_LOAD_ESTIMATE`` frame the ECU decoded that cycle (NaN when none); ``slot`` (N, 3) what a
-    SlotReader read. ``metrics``: RMSE of the quarter car and of the hybrid over the valid cycles, kN.
-    ``versions``: the installed version each cycle ran ("" without hot reload); ``reload_events``:
-    the reloader's events."""
+@dataclass(kw_only=True)
+class TyreLoadSimResult(CanRigResult):
+    """The tyre-load rig's run (:class:`~hil_sim.rigs.can_rig.CanRigResult` plus): the track
+    (``speed_kmh``, ``bumps_m``); ``truth``, ``estimate`` (hybrid; the held value when invalid) and
+    ``physics`` (N,) in N; ``sensors`` (N, F) the decoded CAN features; ``wire`` (N, 2)
+    ``TYRE_LOAD_ESTIMATE``; ``slot`` (N, 3). ``metrics``: RMSE of the quarter car and of the hybrid
+    over the valid cycles, kN."""
 
     speed_kmh: float
     bumps_m: tuple[float, ...]
-    backend: str
-    artifact: str
-    t_s: np.ndarray
     truth: np.ndarray
     estimate: np.ndarray
     physics: np.ndarray
-    valid: np.ndarray
-    reasons: list[str]
     sensors: np.ndarray
-    wire: np.ndarray
-    slot: np.ndarray
-    metrics: dict[str, Any]
-    loop: Any
-    app_stats: dict[str, Any]
-    can_stats: dict[str, Any]
     physics_resets: int = 0
-    plot_path: str | None = None
-    versions: list[str] | None = None
-    reload_events: list[str] | None = None
 
-    def summary(self) -> dict[str, Any]:
-        return {"speed_kmh": self.speed_kmh, "bumps_m": list(self.bumps_m), "backend": self.backend,
-                "artifact": self.artifact, "cycles": int(len(self.t_s)), "valid_cycles": int(self.valid.sum()),
-                "metrics_over_valid_cycles": self.metrics, "estimator": self.app_stats,
-                "physics_resets": self.physics_resets, "can": self.can_stats, "loop": str(self.loop),
-                "plot": self.plot_path}
+    def _summary_head(self) -> dict[str, Any]:
+        return {"speed_kmh": self.speed_kmh, "bumps_m": list(self.bumps_m)}
+
+    def _summary_extra(self) -> dict[str, Any]:
+        return {"physics_resets": self.physics_resets}
 
 
 def _rmse_kn(a: np.ndarray, b: np.ndarray) -> float | None:

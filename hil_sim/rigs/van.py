@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -39,7 +39,7 @@ import numpy as np
 from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
 from hil_sim.faults import FaultSchedule
-from hil_sim.rigs.can_rig import CanRig, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
+from hil_sim.rigs.can_rig import CanRig, CanRigResult, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
 from hil_sim.plants.vehicle import VAN, VehiclePlant
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.manoeuvres import Manoeuvre
@@ -50,52 +50,25 @@ ESTIMATE_MESSAGE = "VAN_ESTIMATE"
 WIRE_SIGNALS = ("RollAngle", "SideslipAngle", "EstimateValid")
 
 
-@dataclass
-class VanSimResult:
-    """Per-cycle records (arrays of length N cycles) and the run's figures.
-
-    ``truth``/``estimate`` (N, 2) rad, roll and sideslip; ``valid`` (N,) the app's flag; ``features``
-    (N, 6) the app's decoded signals (``feature_names``); ``model_inputs`` (N, F) the row the model
-    was fed (the signals and their window statistics in the bundle's order; NaN when none); ``wire`` (N, 3) the ``VAN_ESTIMATE`` frame of
-    the cycle as the ECU decodes it (roll, sideslip, EstimateValid; NaN when none arrived); ``slot``
-    (N, 3) what a SlotReader read (roll, sideslip, valid). ``metrics``: RMSE / max / E_t in degrees
-    over the valid cycles (:func:`~hil_sim.scenarios.van.angle_error_metrics`).
+@dataclass(kw_only=True)
+class VanSimResult(CanRigResult):
+    """The van rig's run (:class:`~hil_sim.rigs.can_rig.CanRigResult` plus): ``truth``/``estimate``
+    (N, 2) rad, roll and sideslip; ``features`` (N, 6) the app's decoded signals
+    (``feature_names``); ``model_inputs`` (N, F) the row the model was fed (the signals and their
+    window statistics in the bundle's order; NaN when none); ``wire`` (N, 3) ``VAN_ESTIMATE`` (roll,
+    sideslip, EstimateValid); ``slot`` (N, 3) roll, sideslip, valid. ``metrics``: RMSE / max / E_t in
+    degrees over the valid cycles (:func:`~hil_sim.scenarios.van.angle_error_metrics`).
     """
 
     manoeuvre: str
-    backend: str
-    artifact: str
-    t_s: np.ndarray
     truth: np.ndarray
     estimate: np.ndarray
-    valid: np.ndarray
-    reasons: list[str]
     features: np.ndarray
-    wire: np.ndarray
-    slot: np.ndarray
-    metrics: dict[str, Any]
-    loop: Any
-    app_stats: dict[str, Any]
-    can_stats: dict[str, Any]
-    plot_path: str | None = None
-    feature_names: tuple[str, ...] = field(default=())
+    feature_names: tuple[str, ...] = ()
     model_inputs: np.ndarray | None = None
-    versions: list[str] = field(default_factory=list)  # per cycle, the installed version running (hot reload)
-    reload_events: list[str] = field(default_factory=list)  # the reloader's events, oldest first
 
-    def summary(self) -> dict[str, Any]:
-        return {
-            "manoeuvre": self.manoeuvre,
-            "backend": self.backend,
-            "artifact": self.artifact,
-            "cycles": int(len(self.t_s)),
-            "valid_cycles": int(self.valid.sum()),
-            "metrics_over_valid_cycles": self.metrics,
-            "estimator": self.app_stats,
-            "can": self.can_stats,
-            "loop": str(self.loop),
-            "plot": self.plot_path,
-        }
+    def _summary_head(self) -> dict[str, Any]:
+        return {"manoeuvre": self.manoeuvre}
 
 
 def run_van_sim(
