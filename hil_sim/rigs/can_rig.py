@@ -186,6 +186,7 @@ class CanRig:
         from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
 
         self.node_bus = self.app_bus = self.node = self.app = self.reader = None
+        self._wire_width = 0
         self.clock = clock
         self.db = load_vehicle_db()
         self.mapping = vehicle_mapping(mapping)
@@ -225,6 +226,7 @@ class CanRig:
         app ran, "" without hot reload) are appended to the rows. Returns (the loop's stats, rows:
         field name → list over the cycles)."""
         app, reader = self.app, self.reader
+        self._wire_width = len(wire_signals)
         pending = sorted(at, key=lambda item: item[0])
         rows: dict[str, list] = collections.defaultdict(list)
 
@@ -243,6 +245,18 @@ class CanRig:
                 rows[key].append(value)
 
         return app.run(duration_s=duration_s, step=step), rows
+
+    def result_fields(self, loop_stats: Any, rows: Mapping[str, list]) -> dict[str, Any]:
+        """The :class:`CanRigResult` fields of a run from :meth:`run`'s return values (the rig's
+        ``record`` gives each cycle's ``t``, ``valid`` and ``reason``); the rig adds ``metrics`` and
+        its own."""
+        model = self.app.model
+        return {"backend": model.selection.backend, "artifact": model.selection.artifact,
+                "t_s": np.array(rows["t"]), "valid": np.array(rows["valid"], dtype=bool), "reasons": list(rows["reason"]),
+                "wire": np.array(rows["wire"], dtype=np.float64).reshape(-1, self._wire_width),
+                "slot": np.array(rows["slot"], dtype=np.float64).reshape(-1, len(self.reader.fields)),
+                "loop": loop_stats, "app_stats": self.app.stats.as_dict(), "can_stats": self.can_stats(),
+                "versions": list(rows["version"]), "reload_events": self.reload_events()}
 
     def reload_events(self) -> list[str]:
         """The app's model reloader's events, oldest first (none without hot reload)."""

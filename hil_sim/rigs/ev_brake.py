@@ -179,20 +179,15 @@ def run_ev_brake_sim(
             before_step = None if step_hook is None else (lambda app_, t_s: step_hook(app_, plant, t_s))
             loop_stats, rows = rig.run(duration_s, record, ESTIMATE_MESSAGE, WIRE_SIGNALS, at=at,
                                        before_step=before_step)
-            valid = np.array(rows["valid"], dtype=bool)
+            common = rig.result_fields(loop_stats, rows)
+            valid = common["valid"]
             truth = np.array(rows["truth"], dtype=np.float64)
             est = np.array(rows["est"], dtype=np.float64)
             metrics = pressure_metrics(est[valid], truth[valid])
             metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
             result = EvBrakeSimResult(
-                seed=cycle_seed, backend=app.model.selection.backend, artifact=app.model.selection.artifact,
-                t_s=np.array(rows["t"]), truth=truth, estimate=est, valid=valid, reasons=rows["reason"],
-                signals=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
-                wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 2),
-                slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 2),
-                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
-                signal_names=app.signal_names, versions=rows["version"],
-                reload_events=rig.reload_events(),
+                **common, metrics=metrics, seed=cycle_seed, truth=truth, estimate=est,
+                signals=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1), signal_names=app.signal_names,
             )
     finally:
         if loaded is not None:

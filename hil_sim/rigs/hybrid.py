@@ -131,7 +131,8 @@ def run_hybrid_sim(
 
             loop_stats, rows = rig.run(m.duration_s if duration_s is None else duration_s, record, ESTIMATE_MESSAGE,
                                        WIRE_SIGNALS, at=at)
-            valid = np.array(rows["valid"], dtype=bool)
+            common = rig.result_fields(loop_stats, rows)
+            valid = common["valid"]
             truth = np.array(rows["truth"], dtype=np.float64).reshape(-1, 2)
             est = np.array(rows["est"], dtype=np.float64).reshape(-1, 2)
             pm = np.array(rows["pm"], dtype=np.float64).reshape(-1, 2)
@@ -142,14 +143,9 @@ def run_hybrid_sim(
                               "units": "rad" if q == "sideslip" else "rad/s"}
             metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
             result = HybridSimResult(
-                manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
-                backend=model.selection.backend, artifact=model.selection.artifact,
-                t_s=np.array(rows["t"]), truth=truth, estimate=est, physics=pm, valid=valid, reasons=rows["reason"],
-                sensors=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
-                wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 3),
-                slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 5),
-                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
-                physics_resets=app.physics_resets, versions=rows["version"], reload_events=rig.reload_events(),
+                **common, metrics=metrics, manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
+                truth=truth, estimate=est, physics=pm, sensors=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
+                physics_resets=app.physics_resets,
             )
     finally:
         if loaded is not None:

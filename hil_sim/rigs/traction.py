@@ -170,21 +170,18 @@ def run_traction_sim(
 
             loop_stats, rows = rig.run(m.duration_s if duration_s is None else duration_s, record, STATE_MESSAGE,
                                        WIRE_SIGNALS, at=at)
-            valid = np.array(rows["valid"], dtype=bool)
+            common = rig.result_fields(loop_stats, rows)
+            valid = common["valid"]
             truth = np.array(rows["truth"], dtype=np.int64)
             state = np.array(rows["state"], dtype=np.int64)
             metrics = live_metrics(truth, state, valid, app.rate_hz)
             result = TractionSimResult(
-                scenario=m.name, conditions={k: float(np.ravel(v)[0]) for k, v in m.conditions.items()},
-                backend=model.selection.backend, artifact=model.selection.artifact, two_stage=app.two_stage,
-                t_s=np.array(rows["t"]), truth=truth, max_slip_mps=np.array(rows["slip"]), state=state, valid=valid,
+                **common, metrics=metrics, scenario=m.name,
+                conditions={k: float(np.ravel(v)[0]) for k, v in m.conditions.items()}, two_stage=app.two_stage,
+                truth=truth, max_slip_mps=np.array(rows["slip"]), state=state,
                 probabilities=np.array(rows["p"], dtype=np.float64).reshape(len(valid), -1),
-                raw_class=np.array(rows["cls"], dtype=np.int64), reasons=rows["reason"],
-                raw=np.array(rows["raw"], dtype=np.float64).reshape(len(valid), -1),
-                wire=np.array(rows["wire"], dtype=np.float64).reshape(len(valid), -1),
-                slot=np.array(rows["slot"], dtype=np.float64).reshape(len(valid), -1),
-                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
-                versions=rows["version"], reload_events=rig.reload_events())
+                raw_class=np.array(rows["cls"], dtype=np.int64),
+                raw=np.array(rows["raw"], dtype=np.float64).reshape(len(valid), -1))
     finally:
         for mdl in loaded:
             mdl.close()

@@ -166,7 +166,8 @@ def run_tyre_load_sim(
 
             duration = plant.track_duration_s() if duration_s is None else duration_s
             loop_stats, rows = rig.run(duration, record, ESTIMATE_MESSAGE, WIRE_SIGNALS, at=at)
-            valid = np.array(rows["valid"], dtype=bool)
+            common = rig.result_fields(loop_stats, rows)
+            valid = common["valid"]
             truth, est, pm = (np.array(rows[k], dtype=np.float64) for k in ("truth", "est", "pm"))
             metrics = {"physics_rmse_kn": _rmse_kn(pm[valid], truth[valid]),
                        "hybrid_rmse_kn": _rmse_kn(est[valid], truth[valid]),
@@ -174,14 +175,9 @@ def run_tyre_load_sim(
                        "valid_fraction": float(valid.mean()) if len(valid) else 0.0,
                        "seed_rmse": SEED_FIGURES}
             result = TyreLoadSimResult(
-                speed_kmh=float(speed_kmh), bumps_m=tuple(float(h) for h in bumps_m),
-                backend=app.model.selection.backend, artifact=app.model.selection.artifact,
-                t_s=np.array(rows["t"]), truth=truth, estimate=est, physics=pm, valid=valid, reasons=rows["reason"],
-                sensors=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
-                wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, len(WIRE_SIGNALS)),
-                slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 3),
-                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
-                physics_resets=app.physics_resets, versions=rows["version"], reload_events=rig.reload_events(),
+                **common, metrics=metrics, speed_kmh=float(speed_kmh), bumps_m=tuple(float(h) for h in bumps_m),
+                truth=truth, estimate=est, physics=pm, sensors=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
+                physics_resets=app.physics_resets,
             )
     finally:
         if loaded is not None:

@@ -131,22 +131,17 @@ def run_van_sim(
 
             loop_stats, rows = rig.run(m.duration_s if duration_s is None else duration_s, record, ESTIMATE_MESSAGE,
                                        WIRE_SIGNALS, at=at)
-            valid = np.array(rows["valid"], dtype=bool)
+            common = rig.result_fields(loop_stats, rows)
+            valid = common["valid"]
             truth = np.array(rows["truth"], dtype=np.float64).reshape(-1, 2)
             est = np.array(rows["est"], dtype=np.float64).reshape(-1, 2)
             metrics = angle_error_metrics(est[valid], truth[valid])
             metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
             result = VanSimResult(
-                manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
-                backend=app.model.selection.backend, artifact=app.model.selection.artifact,
-                t_s=np.array(rows["t"]), truth=truth, estimate=est, valid=valid, reasons=rows["reason"],
-                features=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
-                wire=np.array(rows["wire"], dtype=np.float64).reshape(-1, 3),
-                slot=np.array(rows["slot"], dtype=np.float64).reshape(-1, 3),
-                metrics=metrics, loop=loop_stats, app_stats=app.stats.as_dict(), can_stats=rig.can_stats(),
-                feature_names=app.feature_names, versions=rows["version"],
+                **common, metrics=metrics, manoeuvre=m.name if isinstance(manoeuvre, Manoeuvre) else manoeuvre,
+                truth=truth, estimate=est, features=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
+                feature_names=app.feature_names,
                 model_inputs=np.array(rows["xin"], dtype=np.float64).reshape(len(valid), -1),
-                reload_events=rig.reload_events(),
             )
     finally:
         if loaded is not None:
