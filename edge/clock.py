@@ -44,9 +44,8 @@ class MonotonicClock:
             raise ValueError(f"spin_s must be >= 0, got {spin_s}")
         self.spin_s = float(spin_s)
 
-    @staticmethod
-    def now() -> float:
-        return time.monotonic()
+    #: ``time.monotonic`` itself, not a wrapper: a control loop or a slot reader polls it every cycle.
+    now = staticmethod(time.monotonic)
 
     def sleep_until(self, deadline_s: float) -> None:
         remaining = deadline_s - time.monotonic()

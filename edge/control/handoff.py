@@ -99,6 +99,7 @@ _META_MAX = 4096 - _HEADER_BYTES
 _CELL_HEAD = 24  # seq u64, crc u32, pad u32, stamp f64
 _SEQ = struct.Struct("<Q")
 _peek_seq = _SEQ.unpack_from  # a load only (unlike pack_into, which zero-fills before it stores)
+_new_sample = object.__new__
 _NEVER_WRITTEN = bytes(8)
 _CRC = struct.Struct("<I")
 _STAMP = struct.Struct("<d")
@@ -684,8 +685,14 @@ class SlotReader:
                     break
                 attempts_left -= 1
                 seq1 = _peek_seq(buf, off)[0]
-        stamp = self._last_stamp
-        return Sample(self._last_seq, stamp, self._now() - stamp, self._last_values, self._index)
+        # Sample built field by field: skips the __init__ call, a third of a poll's cost
+        s = _new_sample(Sample)
+        s.seq = self._last_seq
+        s.stamp_s = stamp = self._last_stamp
+        s.age_s = self._now() - stamp
+        s.values = self._last_values
+        s._index = self._index
+        return s
 
     def read_new(self, after_seq: int) -> Sample | None:
         """The newest value if its ``seq`` is above ``after_seq``, else None. Checks the sequence
