@@ -89,6 +89,14 @@ class RunningWindowStats:
         self._delta = np.zeros(shape)
         self._scratch = np.zeros(shape)
         self._old_mean = np.zeros(shape)
+        # the steady state (every window full) updates all windows at once, with the same float64
+        # operations in the same order as the per-window loop, so both give identical bits
+        self._window_len = np.array(windows, dtype=np.float64).reshape((len(windows),) + (1,) * len(shape))
+        self._all_d = np.zeros((len(windows), *shape))
+        self._all_s = np.zeros((len(windows), *shape))
+        self._all_old = np.zeros((len(windows), *shape))
+        self._all_old_mean = np.zeros((len(windows), *shape))
+        self._vector_ok = min(windows) > 1
         self.count = 0            # samples pushed since reset (saturates at the longest window)
         self._pos = 0
 
@@ -110,7 +118,11 @@ class RunningWindowStats:
         x = np.asarray(x, dtype=np.float64)
         if x.shape != self._shape:
             raise EdgeValueError(f"expected a sample of shape {self._shape}, got {x.shape}")
-        cap, d, s, old_mean = self.capacity, self._delta, self._scratch, self._old_mean
+        cap = self.capacity
+        if self._vector_ok and self.count >= cap:
+            self._push_full(x)
+            return
+        d, s, old_mean = self._delta, self._scratch, self._old_mean
         for k, w in enumerate(self.windows):
             mean, m2 = self.mean[k], self._m2[k]
             if w == 1:                    # exact by definition (the update below would leave rounding in m2)
@@ -142,6 +154,26 @@ class RunningWindowStats:
         self._pos = (self._pos + 1) % cap
         if self.count < cap:
             self.count += 1
+
+    def _push_full(self, x: np.ndarray) -> None:
+        """:meth:`push` once every window is full: the loop's "full" branch for all windows at once."""
+        cap, d, s, old, old_mean = self.capacity, self._all_d, self._all_s, self._all_old, self._all_old_mean
+        mean, m2, w = self.mean, self._m2, self._window_len
+        np.take(self._buffer, [(self._pos - n) % cap for n in self.windows], axis=0, out=old)
+        old_mean[...] = mean
+        np.subtract(x, old, out=d)
+        np.divide(d, w, out=s)
+        mean += s
+        np.subtract(x, mean, out=s)
+        s += old
+        s -= old_mean
+        s *= d
+        m2 += s
+        np.maximum(m2, 0.0, out=m2)
+        np.divide(m2, w, out=self.std)
+        np.sqrt(self.std, out=self.std)
+        self._buffer[self._pos] = x
+        self._pos = (self._pos + 1) % cap
 
 
 @dataclass(frozen=True)
@@ -205,9 +237,13 @@ class WindowFeatures:
         self._value_dst = np.array([i for i, (_s, k, _n) in enumerate(self.layout.columns) if k == "value"], dtype=int)
         self._win_src = np.array([self.signals.index(s) for s in windowed], dtype=int)
         self._stats = RunningWindowStats(len(windowed), windows, batch) if windowed else None
-        # per windowed column: (destination column, stat table, window index, channel index)
-        self._win_cols = [(i, k, windows.index(n), windowed.index(s))
-                          for i, (s, k, n) in enumerate(self.layout.columns) if k != "value"]
+        # per statistic, the windowed columns as index arrays: destination column, window, channel
+        # (one gather per statistic and sample instead of a Python loop over the columns)
+        self._win_cols = {
+            stat: tuple(np.array(a, dtype=int) for a in zip(*[(i, windows.index(n), windowed.index(s))
+                                                               for i, (s, k, n) in enumerate(self.layout.columns)
+                                                               if k == stat]))
+            for stat in ("mean", "std") if any(k == stat for _s, k, _n in self.layout.columns)}
         shape = (len(self.names),) if batch is None else (batch, len(self.names))
         self._out = np.zeros(shape, dtype=np.float32)
         self._sig_shape = (len(self.signals),) if batch is None else (batch, len(self.signals))
@@ -245,8 +281,12 @@ class WindowFeatures:
         stats = self._stats
         if stats is not None:
             stats.push(raw[..., self._win_src])
-            for dst, kind, w, c in self._win_cols:
-                out[..., dst] = (stats.mean if kind == "mean" else stats.std)[w, ..., c]
+            for stat, (dst, w, c) in self._win_cols.items():
+                table = stats.mean if stat == "mean" else stats.std   # (windows, [batch,] channels)
+                if self.batch is None:
+                    out[dst] = table[w, c]
+                else:
+                    out[:, dst] = table[w, :, c].T
         if self._count < self._longest:
             self._count += 1
         return out

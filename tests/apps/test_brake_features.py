@@ -126,3 +126,21 @@ def test_trained_range_reads_the_minmax_normalisation():
                           Normalisation("standard", (0.0, 0.0), (1.0, 1.0)))
     with pytest.raises(EdgeValueError, match="minmax"):
         TrainedRange.from_spec(standard)
+
+
+@pytest.mark.parametrize("batch", [None, 3])
+def test_all_windows_at_once_gives_the_bits_of_the_per_window_update(batch):
+    """Once every window is full, push updates all windows in one set of array operations; the
+    bundles were trained on the per-window update, so both must give identical float64 bits."""
+    rng = np.random.default_rng(11)
+    shape = (4,) if batch is None else (batch, 4)
+    fast, loop = RunningWindowStats(4, (10, 25, 50), batch), RunningWindowStats(4, (10, 25, 50), batch)
+    loop._vector_ok = False  # the per-window update only
+    for i in range(400):
+        if i == 170:
+            fast.reset()
+            loop.reset()
+        x = rng.normal(size=shape) * 30.0 + 5.0
+        fast.push(x)
+        loop.push(x)
+        assert np.array_equal(fast.mean, loop.mean) and np.array_equal(fast.std, loop.std), i
