@@ -1,10 +1,11 @@
 """What every CAN estimator app shares: CAN in, a model at a fixed rate, CAN and a slot out.
 
 The van's roll + sideslip estimator (:mod:`edge.apps.van_estimator`), the EV's brake-pressure
-estimator (:mod:`edge.apps.brake_estimator`), the cascaded hybrid estimator
-(:mod:`edge.apps.hybrid_estimator`) and the traction-loss detector
-(:mod:`edge.apps.traction_detector`) are the same machine with different inputs and outputs, so the
-machine lives here once. :class:`CanEstimator` runs one cycle as
+estimator (:mod:`edge.apps.brake_estimator`), the cascaded hybrid estimators
+(:mod:`edge.apps.hybrid_estimator`, :mod:`edge.apps.tyre_load_estimator`) and the traction-loss
+detector (:mod:`edge.apps.traction_detector`) are the same machine with different inputs and
+outputs, so the machine lives here once; :class:`WindowedFeatureEstimator` adds the running-window
+input row the van and the EV brake apps feed their models. :class:`CanEstimator` runs one cycle as
 
 1. ``update()`` of the :class:`~edge.deploy.reload.ModelReloader`, if there is one: a newly flashed
    model takes over here, between cycles (a pointer swap; the loading happened off this thread);
