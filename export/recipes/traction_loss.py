@@ -273,9 +273,10 @@ class Trained:
 
 
 def train_classifier(name: str, cfg: RecipeConfig, x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
-                     classes: Sequence[str], norm: dict[str, Any], progress: Callable[[str], None]) -> Trained:
-    """Class-weighted cross-entropy (weights ∝ 1/frequency, mean 1), Adam with a one-cycle LR and
-    gradient clipping (:func:`export.train.fit`); keeps the best-val-F1 epoch."""
+                     classes: Sequence[str], norm: dict[str, Any], progress: Callable[[str], None],
+                     weight_scale: Sequence[float] | None = None) -> Trained:
+    """Class-weighted cross-entropy (weights ∝ 1/frequency × ``weight_scale`` per class, mean 1), Adam
+    with a one-cycle LR and gradient clipping (:func:`export.train.fit`); keeps the best-val-F1 epoch."""
     import torch
 
     from export.models.recurrent import traction_gru
@@ -286,6 +287,8 @@ def train_classifier(name: str, cfg: RecipeConfig, x: np.ndarray, y: np.ndarray,
     n = len(classes)
     counts = np.bincount(y, minlength=n).astype(np.float64)
     weights = np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / n, 0.0)
+    if weight_scale is not None:
+        weights = weights * np.asarray(weight_scale, dtype=np.float64)
     weights = weights / weights[counts > 0].mean()
     xv = torch.from_numpy(apply_normalisation(x_val, norm))
     module = traction_gru(n_features=len(FEATURES), window=x.shape[1], hidden=cfg.hidden, n_classes=n)

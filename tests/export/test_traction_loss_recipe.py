@@ -54,3 +54,22 @@ def test_tiny_recipe_builds_three_bundles_with_the_threshold_and_evaluation(tmp_
     assert "false_negative_change" in ev["model_int8.tflite"] and "single_stage_false_negatives" in ev["model.onnx"]
     assert manifests["single"]["inputs"][0]["shape"] == [1, 20, 29]
     assert "two-stage GRU" in results_table(manifests)
+
+
+def test_train_classifier_scales_the_inverse_frequency_class_weights():
+    pytest.importorskip("torch")
+    from export.recipes.traction_loss import RecipeConfig, train_classifier
+    from export.train import fit_normalisation
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(40, 20, 29)).astype(np.float32)
+    y = np.array([0] * 30 + [1] * 10)
+    cfg = RecipeConfig(hidden=4, epochs=1)
+    norm = fit_normalisation(x)
+    plain = train_classifier("t", cfg, x, y, x[:8], y[:8], ("GRIP", "EVENT"), norm, lambda _m: None)
+    scaled = train_classifier("t", cfg, x, y, x[:8], y[:8], ("GRIP", "EVENT"), norm, lambda _m: None,
+                              weight_scale=(1.0, 5.0))
+    # 1/frequency: EVENT (10 windows) weighs 3 x GRIP (30); scaled by 5: 15 x; both normalised to mean 1
+    assert plain.class_weights[1] / plain.class_weights[0] == pytest.approx(3.0)
+    assert scaled.class_weights[1] / scaled.class_weights[0] == pytest.approx(15.0)
+    assert np.mean(scaled.class_weights) == pytest.approx(1.0)
