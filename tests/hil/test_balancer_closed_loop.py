@@ -166,7 +166,11 @@ def test_killed_inference_process_stops_the_motors_within_one_control_period():
     state = tel.cycles("state")
     after_kill = (t - run.t_start_s) >= m["inference_killed_at_s"]
     lost = np.flatnonzero(after_kill & (state == STATE_CODES["lost"]))
-    assert lost.size, "the control role never noticed the dead inference process"
+    # (on an overloaded machine the robot can fall before the kill: then say so, with the control's reason)
+    fell_before = not after_kill[np.argmax(state == STATE_CODES["fallen"])] if (state == STATE_CODES["fallen"]).any() else False
+    assert lost.size, ("the control role never noticed the dead inference process"
+                       + (f"; it had latched a fall before the kill: {run.rig.control.fall_reason} "
+                          f"(loop {m['loop']}, latency {m['latency']})" if fell_before else ""))
     first = lost[0]
     assert not np.any(state[first:] == STATE_CODES["ok"])          # it never resumed (lost, then latched
     assert state[-1] == STATE_CODES["fallen"]                       # as a fall once blind for max_blind_s)
