@@ -522,7 +522,10 @@ def add_can_arguments(parser: argparse.ArgumentParser, *, default_bundle: str, r
     parser.add_argument("--dbc", help="DBC file (default: the one the mapping names)")
     parser.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
     parser.add_argument("--channel", default="can0", help="CAN channel (default can0)")
-    parser.add_argument("--backend", default="auto", help="auto | onnx | tflite (default auto: INT8 TFLite when available)")
+    parser.add_argument("--backend", default="auto",
+                        help="auto | onnx | tflite | edgetpu (default auto: INT8 TFLite when available)")
+    parser.add_argument("--precision", choices=("fp32", "int8"), default=None,
+                        help="the artifact's precision (default: per backend, INT8 for tflite, FP32 for onnx)")
     parser.add_argument("--duration", type=float, default=None, help="seconds to run (default: until Ctrl-C; --sim: the scenario)")
     parser.add_argument("--slot", default=None, help="shared-memory slot name for the estimate (default: a fresh name, printed)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -533,7 +536,12 @@ def add_can_arguments(parser: argparse.ArgumentParser, *, default_bundle: str, r
 
 def run_can_command(args: argparse.Namespace, *, rig_module: str, opener: Callable[..., Any], command: str) -> int:
     """``run(args)`` of a CAN estimator command: with ``--sim`` the rig module's ``run_from_args``
-    (the HIL wiring lives in ``hil_sim``, imported only then), else :func:`run_on_can`."""
+    (the HIL wiring lives in ``hil_sim``, imported only then), else :func:`run_on_can`. ``--precision``
+    joins ``--backend`` as ``edge.runtime.load`` reads it (``tflite`` + ``fp32`` → ``tflite-fp32``)."""
+    if getattr(args, "precision", None):
+        from edge.runtime import split_backend
+
+        args.backend = "-".join(split_backend(args.backend, args.precision))
     if args.sim:
         return importlib.import_module(rig_module).run_from_args(args)
     return run_on_can(args, opener, command)

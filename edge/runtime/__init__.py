@@ -9,6 +9,10 @@
   causes, or the CPU INT8 artifact when ``allow_cpu_fallback=True``.
 - ``"tflite"`` (INT8 unless ``precision="fp32"``) and ``"onnx"`` (FP32 unless ``precision="int8"``).
 
+``backend`` may also carry the precision, as ``edge bench --compare`` spells it: ``"tflite-fp32"``,
+``"tflite-int8"``, ``"onnx-int8"``, ``"onnx-fp32"`` (the same as ``backend="tflite", precision="fp32"``
+and so on), so every command's ``--backend`` option reaches any artifact of a bundle.
+
 Example::
 
     model = edge.runtime.load("models/roll_sideslip.edgebundle", backend="auto", num_threads=1)
@@ -32,6 +36,20 @@ from edge.runtime.model import Model, Selection, native_specs
 log = logging.getLogger("edge.runtime")
 
 BACKEND_CHOICES = ("auto", "onnx", "tflite", "edgetpu")
+
+
+def split_backend(backend: str, precision: str | None = None) -> tuple[str, str | None]:
+    """(backend, precision) from ``"tflite-fp32"``-style names; a plain backend keeps ``precision``.
+    A precision in both places must agree."""
+    name, _, suffix = str(backend).strip().partition("-")
+    if not suffix:
+        return name, precision
+    if name not in BACKEND_CHOICES or suffix not in ("fp32", "int8"):
+        raise ValueError(f"backend: expected one of {BACKEND_CHOICES}, optionally with -fp32 or -int8 "
+                         f"(e.g. tflite-fp32), got {backend!r}")
+    if precision is not None and precision != suffix:
+        raise ValueError(f"backend {backend!r} names precision {suffix!r} but precision={precision!r} was passed")
+    return name, suffix
 
 
 def is_edgetpu_artifact(artifact: Artifact) -> bool:
@@ -108,6 +126,7 @@ def load(
     :class:`~edge.errors.InitialisationError` when the delegate or session cannot be set up.
     """
     t0 = time.perf_counter()
+    backend, precision = split_backend(backend, precision)
     if num_threads is None:
         num_threads = env_threads()
     if isinstance(path, Bundle):
@@ -179,4 +198,4 @@ def _load_bare(path: Path, backend: str, num_threads, delegate_loader, allow_cpu
                  load_time_s=time.perf_counter() - t0)
 
 
-__all__ = ["load", "Model", "Selection", "available_backends", "import_tflite", "BACKEND_CHOICES"]
+__all__ = ["load", "Model", "Selection", "available_backends", "import_tflite", "split_backend", "BACKEND_CHOICES"]

@@ -322,14 +322,17 @@ def environment() -> dict[str, Any]:
 
 def parse_variant(text: str) -> tuple[str, str | None]:
     """``onnx`` / ``onnx-int8`` / ``tflite`` / ``tflite-fp32`` / ``tflite-int8`` / ``edgetpu`` / ``auto``."""
-    from edge.runtime import BACKEND_CHOICES
+    from edge.runtime import BACKEND_CHOICES, split_backend
 
-    backend, _, precision = text.strip().partition("-")
-    if backend not in BACKEND_CHOICES or precision not in ("", "fp32", "int8"):
+    try:
+        backend, precision = split_backend(text)
+    except ValueError:
+        backend = None
+    if backend not in BACKEND_CHOICES:
         raise EdgeValueError(
             f"--compare: expected entries like auto, onnx, onnx-int8, tflite-fp32, tflite-int8, edgetpu; got {text!r}"
         )
-    return backend, precision or None
+    return backend, precision
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

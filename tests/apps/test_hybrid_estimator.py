@@ -298,6 +298,11 @@ def test_edge_run_hybrid_sim_command(tmp_path, can_root, monkeypatch, capsys):
     m = summary["metrics_over_valid_cycles"]
     assert m["yaw_rate"]["hybrid_rmse"] < m["yaw_rate"]["physics_rmse"]
     assert png.stat().st_size > 10_000
+    # --precision reaches any artifact of the bundle: FP32 TFLite, the accurate one for this LSTM
+    assert main(["run", "hybrid", BUNDLE, "--sim", "--duration", "1.5", "--backend", "tflite", "--precision", "fp32",
+                 "--json"]) == 0
+    fp32 = json.loads(capsys.readouterr().out)
+    assert (fp32["backend"], fp32["artifact"]) == ("tflite", "model_fp32.tflite")
 
 
 @pytest.mark.slow

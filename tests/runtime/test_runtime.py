@@ -26,6 +26,22 @@ def test_float_backends_match_reference(mlp_bundle, rng, backend, precision, tol
     np.testing.assert_allclose(got, mlp.physical(xs.astype(np.float64)), atol=tol * 10, rtol=tol)
 
 
+@pytest.mark.parametrize("spelled,artifact", [("tflite-fp32", "model_fp32.tflite"), ("tflite-int8", "model_int8.tflite"),
+                                              ("onnx-fp32", "model.onnx"),
+                                              ("auto-fp32", "model_fp32.tflite")])
+def test_backend_may_carry_the_precision_as_edge_bench_spells_it(mlp_bundle, spelled, artifact):
+    path, _mlp = mlp_bundle
+    with rt.load(path, backend=spelled) as model:
+        assert model.selection.artifact == artifact
+    assert rt.split_backend("tflite") == ("tflite", None) and rt.split_backend("tflite", "fp32") == ("tflite", "fp32")
+    with pytest.raises(ValueError, match="names precision 'fp32' but precision='int8'"):
+        rt.load(path, backend="tflite-fp32", precision="int8")
+    with pytest.raises(ValueError, match="optionally with -fp32 or -int8"):
+        rt.load(path, backend="tflite-fp16")
+    with pytest.raises(BundleError, match="no ONNX artifact of precision int8"):  # this bundle has no INT8 ONNX
+        rt.load(path, backend="onnx-int8")
+
+
 def test_onnx_and_tflite_agree(mlp_bundle, rng):
     path, mlp = mlp_bundle
     xs = mlp.sample_inputs(64, rng)
