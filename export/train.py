@@ -39,6 +39,17 @@ def apply_normalisation(x: np.ndarray, norm: dict[str, Any] | None) -> np.ndarra
     return ((np.asarray(x, dtype=np.float64) - off) / scale).astype(np.float32)
 
 
+def invert_normalisation(y: np.ndarray, norm: dict[str, Any] | None) -> np.ndarray:
+    """Normalised values back to physical units (float64): the inverse of :func:`apply_normalisation`."""
+    y = np.asarray(y, dtype=np.float64)
+    if norm is None:
+        return y
+    if norm["kind"] == "standard":
+        return y * np.asarray(norm["std"]) + np.asarray(norm["mean"])
+    lo = np.asarray(norm["min"])
+    return y * (np.asarray(norm["max"]) - lo) + lo
+
+
 @dataclass
 class Trained:
     """A trained regression module with the normalisations of its inputs (``norm_x``) and targets
@@ -51,6 +62,14 @@ class Trained:
     history: dict[str, list[float]]
     best_epoch: int
     seconds: float
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """The module on physical-unit inputs, its outputs in physical units (float64)."""
+        import torch
+
+        with torch.no_grad():
+            y = self.module(torch.from_numpy(apply_normalisation(x, self.norm_x))).numpy()
+        return invert_normalisation(y, self.norm_y)
 
 
 @dataclass

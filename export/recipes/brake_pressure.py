@@ -238,14 +238,7 @@ def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = l
 
 def torch_predict(trained: Trained, x: np.ndarray) -> np.ndarray:
     """The trained module in MPa, (N,)."""
-    import torch
-
-    from export.train import apply_normalisation
-
-    with torch.no_grad():
-        y = trained.module(torch.from_numpy(apply_normalisation(x, trained.norm_x))).numpy().astype(np.float64)[:, 0]
-    lo, hi = trained.norm_y["min"][0], trained.norm_y["max"][0]
-    return y * (hi - lo) + lo
+    return trained.predict(x)[:, 0]
 
 
 # --------------------------------------------------------------------------------------------------

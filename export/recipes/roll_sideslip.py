@@ -280,13 +280,7 @@ def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = l
 
 def torch_predict(trained: Trained, x: np.ndarray) -> np.ndarray:
     """The trained module in physical units (rad)."""
-    import torch
-
-    from export.train import apply_normalisation
-
-    with torch.no_grad():
-        y = trained.module(torch.from_numpy(apply_normalisation(x, trained.norm_x))).numpy().astype(np.float64)
-    return y * np.asarray(trained.norm_y["std"]) + np.asarray(trained.norm_y["mean"])
+    return trained.predict(x)
 
 
 # --------------------------------------------------------------------------------------------------
