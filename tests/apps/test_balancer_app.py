@@ -186,8 +186,8 @@ def test_camera_estimator_needs_a_reader_and_imu_estimators_need_an_imu():
 
 def test_app_module_imports_no_simulator_and_no_optional_library():
     code = (
-        "import sys, argparse, edge.apps.balancer, edge.apps.run_cmd, edge.apps.van_estimator\n"
-        "edge.apps.run_cmd.add_arguments(argparse.ArgumentParser())  # imports every app's command module\n"
+        "import sys, argparse, edge.apps.balancer, edge.cli.run_cmd, edge.apps.van_estimator\n"
+        "edge.cli.run_cmd.add_arguments(argparse.ArgumentParser())  # imports every app's command module\n"
         "bad = [m for m in ('hil_sim', 'cv2', 'gpiozero', 'smbus2', 'matplotlib', 'torch', 'tensorflow', 'ai_edge_litert', 'onnxruntime') if m in sys.modules]\n"
         "print(','.join(bad))"
     )

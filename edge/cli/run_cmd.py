@@ -1,8 +1,9 @@
 """``edge run APP``: start one of the wired pipelines, on the device or (``--sim``) on the HIL simulator.
 
-Each app's command lives next to the app, in a module with ``add_arguments(parser)`` and
-``run(args) -> int`` (the same protocol as the ``edge`` subcommands); this module only dispatches.
-An app module reaches ``hil_sim`` lazily and only for ``--sim``.
+Each app's command is a module of the ``edge`` command's face (``edge.cli``) with
+``add_arguments(parser)`` and ``run(args) -> int`` (the same protocol as the ``edge`` subcommands);
+this module only dispatches. Only the face reaches ``hil_sim``, lazily and only for ``--sim``:
+``edge.apps`` never imports it.
 
 Example::
 
@@ -19,7 +20,7 @@ import importlib
 
 # name -> (module, one-line help). Add an app here with its own command module.
 APPS: dict[str, tuple[str, str]] = {
-    "balancer": ("edge.apps.balancer_cmd", "the camera-balanced two-wheeled robot (S5): CNN angle -> cascade PID -> L298N"),
+    "balancer": ("edge.cli.balancer_cmd", "the camera-balanced two-wheeled robot (S5): CNN angle -> cascade PID -> L298N"),
     "van": ("edge.apps.van_estimator", "the van's roll + sideslip estimator (S1) on CAN at 50 Hz"),
     "ev-brake": ("edge.apps.brake_estimator", "the EV's sensorless brake-pressure estimator (S3) on CAN at 100 Hz"),
     "hybrid": ("edge.apps.hybrid_estimator", "the cascaded hybrid sideslip + yaw-rate estimator (S4): physics -> LSTM on CAN at 100 Hz"),

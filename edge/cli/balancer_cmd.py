@@ -5,7 +5,8 @@ lockstep HIL with the shipped CNN bundle, live progress, a report (time balanced
 MAE against the truth, the latency budget) and a PNG of true vs estimated angle and motor command.
 Without ``--sim`` the same app runs on the robot with the real camera, pins and I2C.
 
-Like every app's command module, it reaches ``hil_sim`` lazily and only for ``--sim``.
+It lives in the ``edge`` command's face (``edge.cli``), not in ``edge.apps``: the face is the one place that
+reaches ``hil_sim``, lazily and only for ``--sim``.
 
 Example::
 
