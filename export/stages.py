@@ -204,10 +204,30 @@ def export_onnx(module, spec: ExportSpec, example: Mapping[str, np.ndarray], ops
 # --------------------------------------------------------------------------------------------------
 
 
+#: How the INT8 ONNX artifact is quantised, and why (recorded in the manifest's ``quantisation``).
+#: U8U8: uint8 activations and uint8 (per-channel, asymmetric) weights. onnxruntime's x86-64 kernels
+#: run U8S8 (and S8S8, shifted to U8S8) through VPMADDUBSW on AVX2 / AVX-512 hosts without VNNI,
+#: whose int16 pair sums saturate: the camera CNN's INT8 ONNX then answered 0.0086 rad RMS away
+#: from FP32 on an AVX2 host against 0.0035 without saturation, and its probe failed there. U8U8
+#: widens to int16 before multiplying, so no kernel saturates: the integer sums are exact on AVX2,
+#: AVX-512-VNNI, SSE4.1 and ARM alike, and the outputs were bit-identical on AVX2 and SSE4.1 (QEMU
+#: ``-cpu Nehalem``). reduce_range (7-bit weights) also avoids the saturation but cost accuracy
+#: (0.0051 rad). onnxruntime's quantisation docs name both remedies.
+ONNX_INT8_SCHEME = {
+    "name": "U8U8",
+    "activations_dtype": "uint8",
+    "weights_dtype": "uint8",
+    "why": "no kernel saturates (x86 U8S8/S8S8 use VPMADDUBSW without VNNI, which can saturate): the same "
+           "integer result on AVX2, AVX-512-VNNI and ARM",
+}
+
+
 def quantize_onnx(onnx_path: Path, out_path: Path, calib: Mapping[str, np.ndarray], per_channel: bool,
                   activations: str = "int8") -> bytes:
     """``onnxruntime.quantization.quantize_static`` in QDQ format, per-channel weights by default,
-    MinMax calibration over ``calib`` (model-side arrays)."""
+    MinMax calibration over ``calib`` (model-side arrays). 8-bit activations use
+    :data:`ONNX_INT8_SCHEME` (U8U8, the same answer on every CPU kernel); 16-bit activations keep
+    int8 weights (those Q/DQ pairs are not fused into integer kernels, so no VPMADDUBSW path exists)."""
     try:
         from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
     except ImportError as exc:
@@ -222,16 +242,16 @@ def quantize_onnx(onnx_path: Path, out_path: Path, calib: Mapping[str, np.ndarra
             return next(self._it, None)
 
     extra: dict[str, Any] = {}
-    act_type = QuantType.QInt8
+    act_type, weight_type = QuantType.QUInt8, QuantType.QUInt8
     if activations == "int16":
-        act_type = QuantType.QInt16
+        act_type, weight_type = QuantType.QInt16, QuantType.QInt8
         extra["UseQDQContribOps"] = True  # 16-bit Q/DQ before opset 21 lives in the com.microsoft domain
     quantize_static(
         str(onnx_path), str(out_path), Reader(),
         quant_format=QuantFormat.QDQ,
         per_channel=per_channel,
         activation_type=act_type,
-        weight_type=QuantType.QInt8,
+        weight_type=weight_type,
         calibrate_method=CalibrationMethod.MinMax,
         extra_options=extra,
     )
