@@ -4,7 +4,9 @@ and hot reload of the installed model inside a running app.
 - :mod:`edge.deploy.target` — the install layout on the device (versions, ``current`` link, config).
 - :mod:`edge.deploy.flash` — verify a bundle for a target and install it; ``edge flash``.
 - :mod:`edge.deploy.remote` — the same install on a robot over the system ssh (or rsync/scp).
-- :mod:`edge.deploy.reload` — :class:`ModelReloader`: load, check and swap in a new model between cycles.
+- :mod:`edge.deploy.reload` — :class:`ModelReloader`: load, check and swap in a new model between cycles;
+  :mod:`edge.deploy.interface` (what the app needs of a model) and :mod:`edge.deploy.probe` (the parity
+  self-test) are its checks.
 
 Example::
 
@@ -21,7 +23,7 @@ _LAZY = {
     "Target": "edge.deploy.target", "TargetConfig": "edge.deploy.target",
     "flash": "edge.deploy.flash", "rollback": "edge.deploy.flash", "open_target": "edge.deploy.flash",
     "verify_for_target": "edge.deploy.flash",
-    "ModelReloader": "edge.deploy.reload", "ModelInterface": "edge.deploy.reload", "probe_check": "edge.deploy.reload",
+    "ModelReloader": "edge.deploy.reload", "ModelInterface": "edge.deploy.interface", "probe_check": "edge.deploy.probe",
 }
 
 __all__ = sorted(_LAZY)

@@ -51,200 +51,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-import numpy as np
-
-from edge.bundle import Bundle, TensorSpec, read_bundle
+from edge.bundle import Bundle
 from edge.clock import Clock, MonotonicClock
-from edge.deploy.target import CURRENT_LINK, VERSIONS_DIR, BUNDLE_FILE, Target
-from edge.errors import EdgeError, EdgeValueError, OperationError
+from edge.deploy.candidate import Candidate, CandidateRejected, check_candidate, load_candidate, verify_candidate
+from edge.deploy.interface import ModelInterface, TensorNeed
+from edge.deploy.probe import ProbeResult, probe_check
+from edge.deploy.target import BUNDLE_FILE, CURRENT_LINK, VERSIONS_DIR, Target
+from edge.errors import EdgeValueError, OperationError
+
+# The candidate's steps, ModelInterface and probe_check live in edge.deploy.candidate / .interface / .probe;
+# their old home keeps them importable from here.
+__all__ = ["Candidate", "CandidateRejected", "ModelInterface", "ModelReloader", "ProbeResult", "ReloadEvent",
+           "TensorNeed", "probe_check"]
 
 log = logging.getLogger("edge.deploy")
-
-STEPS = ("verify", "load", "interface", "warmup", "probe")
-
-
-# --------------------------------------------------------------------------------------------------
-# What the app needs of a model
-# --------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TensorNeed:
-    """One input or output the app relies on. ``None`` fields are not checked."""
-
-    name: str
-    shape: tuple[int, ...]
-    feature_names: tuple[str, ...] | None = None
-    units: tuple[str, ...] | None = None
-    class_labels: tuple[str, ...] | None = None
-
-    @classmethod
-    def of(cls, spec: TensorSpec) -> "TensorNeed":
-        return cls(spec.name, tuple(spec.shape), spec.feature_names, spec.units, spec.class_labels)
-
-
-@dataclass(frozen=True)
-class ModelInterface:
-    """The inputs and outputs an app was written against (normalisation and precision may change).
-
-    Example::
-
-        need = ModelInterface.of(model)            # what the running model offers
-        problems = need.problems(candidate)        # [] when the candidate can replace it
-    """
-
-    inputs: tuple[TensorNeed, ...]
-    outputs: tuple[TensorNeed, ...]
-
-    @classmethod
-    def of(cls, model: Any) -> "ModelInterface":
-        return cls(tuple(TensorNeed.of(s) for s in model.inputs), tuple(TensorNeed.of(s) for s in model.outputs))
-
-    def problems(self, model: Any) -> list[str]:
-        found = []
-        for kind, needs, specs in (("input", self.inputs, model.inputs), ("output", self.outputs, model.outputs)):
-            names = [s.name for s in specs]
-            if names != [n.name for n in needs]:
-                found.append(f"{kind}s: the app needs {[n.name for n in needs]} in this order, the model has {names}")
-                continue
-            for need, spec in zip(needs, specs):
-                if tuple(spec.shape) != need.shape:
-                    found.append(f"{kind} {need.name!r}: shape {list(need.shape)} needed, the model has {list(spec.shape)}")
-                for attr in ("feature_names", "units", "class_labels"):
-                    want, have = getattr(need, attr), getattr(spec, attr)
-                    if want is not None and tuple(have or ()) != tuple(want):
-                        found.append(f"{kind} {need.name!r}: {attr} {list(want)} needed, the model has "
-                                     f"{list(have) if have else None}")
-        return found
-
-
-# --------------------------------------------------------------------------------------------------
-# The parity self-test
-# --------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ProbeResult:
-    """Outcome of replaying a bundle's probe: max |difference| per output against its tolerance."""
-
-    artifact: str  # whose expected outputs were compared
-    samples: int
-    max_abs_error: dict[str, float]
-    tolerance: dict[str, float]
-    note: str = ""
-
-    @property
-    def passed(self) -> bool:
-        return all(self.max_abs_error[k] <= self.tolerance[k] for k in self.max_abs_error)
-
-    def __str__(self) -> str:
-        parts = [f"{k}: max |diff| {self.max_abs_error[k]:.3g} (tolerance {self.tolerance[k]:.3g})" for k in self.max_abs_error]
-        return f"probe of {self.samples} samples vs {self.artifact}: " + "; ".join(parts) + (f" ({self.note})" if self.note else "")
-
-
-def _samples(array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray | None:
-    """Probe samples as (N, *shape): stored either that way or stacked on a batch axis of 1."""
-    array = np.asarray(array)
-    if array.shape[1:] == tuple(shape):
-        return array
-    if shape and shape[0] == 1 and array.shape[1:] == tuple(shape[1:]):
-        return array.reshape(-1, *shape)
-    return None
-
-
-def _default_tolerance(model: Any, index: int, expected: np.ndarray) -> float:
-    spread = float(np.max(np.abs(expected))) if expected.size else 1.0
-    if (model.selection.precision or "") != "int8":
-        return 1e-4 + 1e-4 * spread
-    # Two output quantisation steps (in output units), as kernels on another CPU may round differently.
-    path = model._out[index]  # the runtime's folded dequantise: out = q * c + d, so c is one step
-    return 2.0 * float(np.max(np.abs(path.c))) + 1e-6
-
-
-def probe_check(model: Any, probe: dict[str, np.ndarray] | None = None) -> ProbeResult:
-    """Replay the probe stored in ``model``'s bundle; raises :class:`EdgeValueError` when it cannot be run.
-
-    Expected outputs are ``outputs/<artifact>/<output>`` of the artifact the model runs; an EdgeTPU
-    artifact without its own is compared with the CPU INT8 artifact's. Tolerances come from the
-    manifest's ``probe.tolerance[<artifact>][<output>]``, else 1e-4 (+1e-4 relative) for float
-    artifacts and two output quantisation steps for INT8.
-    """
-    bundle = getattr(model, "bundle", None)
-    if probe is None:
-        probe = bundle.probe() if bundle is not None else None
-    if probe is None:
-        raise EdgeValueError("the bundle carries no probe (manifest.probe); rebuild it with `edge export`, which stores "
-                             "probe.npz, or accept unprobed models with require_probe=False")
-    artifact = model.selection.artifact
-    manifest = model.manifest
-    candidates = [artifact]
-    note = ""
-    if manifest is not None:
-        art = manifest.artifact(artifact)
-        if art.raw.get("target") == "edgetpu" or artifact.endswith("_edgetpu.tflite"):
-            candidates += [a.file for a in manifest.models if a.format == "tflite" and a.precision == art.precision
-                           and a.file != artifact]
-    compare = next((c for c in candidates if all(f"outputs/{c}/{o.name}" in probe for o in model.outputs)), None)
-    if compare is None:
-        raise EdgeValueError(f"the probe has no expected outputs for {artifact} (keys: {sorted(probe)[:8]}...); "
-                             "rebuild the bundle with `edge export`")
-    if compare != artifact:
-        note = f"the EdgeTPU artifact {artifact} has no expected outputs of its own"
-    inputs = []
-    count = None
-    for spec in model.inputs:
-        raw = probe.get(f"inputs/{spec.name}")
-        arr = _samples(raw, spec.shape) if raw is not None else None
-        if arr is None:
-            raise EdgeValueError(f"probe input {spec.name!r}: expected samples of shape (N, {', '.join(map(str, spec.shape))}), "
-                                 f"got {None if raw is None else list(np.shape(raw))}")
-        inputs.append(arr.astype(np.float32))
-        count = len(arr) if count is None else min(count, len(arr))
-    expected = []
-    for spec in model.outputs:
-        arr = _samples(probe[f"outputs/{compare}/{spec.name}"], spec.shape)
-        if arr is None:
-            raise EdgeValueError(f"probe output {compare}/{spec.name}: expected (N, {', '.join(map(str, spec.shape))}), "
-                                 f"got {list(np.shape(probe[f'outputs/{compare}/{spec.name}']))}")
-        expected.append(arr)
-        count = min(count, len(arr))
-    if not count:
-        raise EdgeValueError("the probe holds no samples")
-    table = ((manifest.raw.get("probe") or {}).get("tolerance") or {}).get(compare, {}) if manifest is not None else {}
-    errors = {spec.name: 0.0 for spec in model.outputs}
-    for i in range(count):
-        got = model(*[x[i] for x in inputs])
-        got = got if isinstance(got, tuple) else (got,)
-        for spec, g, exp in zip(model.outputs, got, expected):
-            err = float(np.max(np.abs(np.asarray(g, np.float64) - exp[i])))
-            errors[spec.name] = max(errors[spec.name], err if np.isfinite(err) else float("inf"))
-    tolerance = {}
-    for j, spec in enumerate(model.outputs):
-        given = table.get(spec.name) if isinstance(table, dict) else None
-        tolerance[spec.name] = float(given) if isinstance(given, (int, float)) else _default_tolerance(model, j, expected[j])
-    return ProbeResult(compare, count, errors, tolerance, note)
-
-
-# --------------------------------------------------------------------------------------------------
-# Preparing a candidate
-# --------------------------------------------------------------------------------------------------
-
-
-class CandidateRejected(EdgeValueError):
-    """A new model failed one of the steps; ``step`` names it, the message says why."""
-
-    def __init__(self, step: str, message: str):
-        super().__init__(f"{step}: {message}")
-        self.step = step
-        self.reason = message
-
-
-@dataclass
-class Candidate:
-    version: str
-    model: Any
-    timings_s: dict[str, float]
-    probe: ProbeResult | None
 
 
 @dataclass(frozen=True)
@@ -261,29 +81,6 @@ class ReloadEvent:
 
     def __str__(self) -> str:
         return f"{self.kind} {self.version}: {self.message}"
-
-
-def _thread_ids() -> set[int]:
-    try:
-        return {int(t) for t in os.listdir("/proc/self/task")}
-    except OSError:  # not Linux
-        return set()
-
-
-def _demote_new_threads(before: set[int]) -> None:
-    """Threads a backend started (an inference thread pool) inherit the real-time priority this thread
-    may hold while preparing; they go back to normal, so the boost never outlives the preparation."""
-    if not before or not hasattr(os, "sched_getscheduler"):
-        return
-    for tid in _thread_ids() - before:
-        try:
-            if os.sched_getscheduler(tid) in (os.SCHED_FIFO, os.SCHED_RR):
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-        except OSError:
-            pass  # it ended meanwhile
-
-
-_perf = time.perf_counter  # step durations of the background work (wall time, for the events)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -463,57 +260,16 @@ class ModelReloader:
         return keys
 
     def _prepare(self, version: str, path: Path) -> Candidate:
-        """Steps 1-5 of the module docstring; raises :class:`CandidateRejected`."""
+        """Steps 1-5 of the module docstring (:mod:`edge.deploy.candidate`); raises :class:`CandidateRejected`."""
         timings: dict[str, float] = {}
-        t = _perf()
+        t = time.perf_counter()
+        bundle = verify_candidate(path, self._trusted_keys, self._extra_keys)
+        timings["verify"] = time.perf_counter() - t
+        t = time.perf_counter()
+        model = load_candidate(bundle, self._loader, self._load_options)
+        timings["load"] = time.perf_counter() - t
         try:
-            bundle = read_bundle(path, trusted_keys=self._trusted_keys())
-            if self._extra_keys is not None:
-                read_bundle(path, trusted_keys=self._extra_keys)
-        except (EdgeError, OSError) as exc:
-            raise CandidateRejected("verify", str(exc)) from exc
-        timings["verify"] = _perf() - t
-        t = _perf()
-        threads_before = _thread_ids()
-        try:
-            if self._loader is not None:
-                model = self._loader(bundle)
-            else:
-                from edge.runtime import load
-
-                model = load(bundle, **self._load_options)
-        except (EdgeError, OSError) as exc:
-            raise CandidateRejected("load", str(exc)) from exc
-        finally:
-            _demote_new_threads(threads_before)
-        timings["load"] = _perf() - t
-        try:
-            t = _perf()
-            if self.required is not None:
-                problems = self.required.problems(model)
-                if problems:
-                    raise CandidateRejected("interface", "; ".join(problems))
-            timings["interface"] = _perf() - t
-            t = _perf()
-            try:
-                from edge.runtime.bench import bench_inputs
-
-                inputs = bench_inputs(model, count=max(1, self.warmup_calls))
-                for x in inputs[: self.warmup_calls]:
-                    model(*x)
-            except EdgeError as exc:
-                raise CandidateRejected("warmup", str(exc)) from exc
-            timings["warmup"] = _perf() - t
-            t = _perf()
-            probe = None
-            try:
-                probe = probe_check(model)
-            except EdgeValueError as exc:
-                if self.require_probe or getattr(model, "bundle", None) is not None and model.bundle.manifest.probe_file:
-                    raise CandidateRejected("probe", str(exc)) from exc
-            if probe is not None and not probe.passed:
-                raise CandidateRejected("probe", f"parity self-test failed: {probe}")
-            timings["probe"] = _perf() - t
+            probe = check_candidate(model, self.required, self.warmup_calls, self.require_probe, timings)
         except BaseException:
             model.close()
             raise
