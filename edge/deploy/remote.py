@@ -3,7 +3,8 @@
 The flasher uses the system ``ssh`` (and ``rsync`` or ``scp`` for the copy when asked), so keys,
 ``~/.ssh/config``, agents and jump hosts work exactly as they do for the user, and nothing prompts
 (``BatchMode=yes``: authorise a key first with ``ssh-copy-id``). On the robot it runs
-``edge/deploy/target.py`` itself, sent as the program text of ``python3 -c``: the robot needs only
+the package ``edge/deploy/target/`` itself, sent as the program text of ``python3 -c``
+(:func:`agent_program`): the robot needs only
 Python 3.7+ and sshd, and a remote install is the very same code as a local one.
 
 Transports (``transport=``):
@@ -126,10 +127,48 @@ def _split_host(text: str) -> tuple[str, str]:
     return text[:start] + host, directory
 
 
-def _agent_program() -> str:
-    """``python3 -c`` text that runs edge/deploy/target.py (compressed, base64: no quoting issues)."""
-    source = Path(_target_module.__file__).read_bytes()
-    blob = base64.b64encode(zlib.compress(source, 9)).decode()
+AGENT_PACKAGE = "edge_target_agent"  # the target package's name on the robot, apart from any installed edge
+
+# Runs on the robot: serve the target package's module sources (SOURCES, by module name) from memory as
+# the package AGENT_PACKAGE, so its relative imports resolve among themselves, then run its agent.
+_AGENT_BOOT = r"""
+import importlib.abc, importlib.util, sys
+
+
+class _Sources(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    def _key(self, name):
+        if name == AGENT_PACKAGE:
+            return "__init__"
+        if name.startswith(AGENT_PACKAGE + "."):
+            return name[len(AGENT_PACKAGE) + 1:]
+        return None
+
+    def find_spec(self, name, path=None, target=None):
+        key = self._key(name)
+        if key not in SOURCES:
+            return None
+        return importlib.util.spec_from_loader(name, self, is_package=key == "__init__")
+
+    def create_module(self, spec):
+        return None
+
+    def exec_module(self, module):
+        key = self._key(module.__name__)
+        exec(compile(SOURCES[key], "%s/%s.py" % (AGENT_PACKAGE, key), "exec"), module.__dict__)
+
+
+sys.meta_path.insert(0, _Sources())
+raise SystemExit(importlib.import_module(AGENT_PACKAGE + ".agent").agent_main(sys.argv[1:]))
+"""
+
+
+def agent_program() -> str:
+    """``python3 -c`` text that runs the package edge/deploy/target/ on the robot: its module sources and a
+    small in-memory importer (compressed, base64: no quoting issues)."""
+    package = Path(_target_module.__file__).parent
+    sources = {p.stem: p.read_text() for p in sorted(package.glob("*.py"))}
+    program = "AGENT_PACKAGE = %r\nSOURCES = %r\n%s" % (AGENT_PACKAGE, sources, _AGENT_BOOT)
+    blob = base64.b64encode(zlib.compress(program.encode(), 9)).decode()
     return ("import base64,zlib;exec(compile(zlib.decompress(base64.b64decode('%s')),"
             "'edge-target-agent','exec'))" % blob)
 
@@ -178,7 +217,7 @@ class SshTarget:
         return [self.ssh, *self._options("-p"), self.spec.destination, remote_command]
 
     def _agent_argv(self, *args: str) -> list[str]:
-        command = " ".join([shlex.quote(self.remote_python), "-c", shlex.quote(_agent_program()),
+        command = " ".join([shlex.quote(self.remote_python), "-c", shlex.quote(agent_program()),
                             *(shlex.quote(a) for a in args)])
         return self.ssh_argv(command)
 
