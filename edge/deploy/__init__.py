@@ -23,7 +23,8 @@ _LAZY = {
     "Target": "edge.deploy.target", "TargetConfig": "edge.deploy.target",
     "flash": "edge.deploy.flash", "rollback": "edge.deploy.flash", "open_target": "edge.deploy.flash",
     "verify_for_target": "edge.deploy.flash",
-    "ModelReloader": "edge.deploy.reload", "ModelInterface": "edge.deploy.interface", "probe_check": "edge.deploy.probe",
+    "ModelReloader": "edge.deploy.reload", "ModelInterface": "edge.deploy.interface",
+    "probe_check": "edge.deploy.probe",
 }
 
 __all__ = sorted(_LAZY)

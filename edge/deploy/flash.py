@@ -120,7 +120,8 @@ def verify_for_target(path: str | os.PathLike, config: TargetConfig, extra_trust
         signed_by = signed_by or local.signed_by
         notes.append(f"signature verified against --trusted-key (key {local.signed_by})")
     if hashlib.sha256(path.read_bytes()).hexdigest() != digest:
-        raise BundleError(f"{path}: the file changed while it was being verified; wait for the writer to finish and flash again")
+        raise BundleError(f"{path}: the file changed while it was being verified; wait for the writer to finish "
+                          "and flash again")
     return Verified(bundle, data, digest, signed_by, "; ".join(notes))
 
 
@@ -146,7 +147,8 @@ class FlashReport:
         return dict(self.__dict__)
 
     def __str__(self) -> str:
-        head = f"{self.model} {self.version} (sha256 {self.sha256[:12]}, {self.size_bytes / 1024:.1f} KiB; {self.signature})"
+        head = (f"{self.model} {self.version} (sha256 {self.sha256[:12]}, {self.size_bytes / 1024:.1f} KiB; "
+                f"{self.signature})")
         if self.dry_run:
             return f"verified {head}; dry run: nothing copied to {self.target}"
         if self.already_current:
@@ -208,7 +210,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     mode.add_argument("--init", action="store_true",
                       help="write the target's edge-target.json (with --require-signature, --trusted-key, --keep)")
     p.add_argument("--trusted-key", action="append", default=None, metavar="KEY",
-                   help="flash: also require a signature by this public key (hex or file); --init: a key the target trusts")
+                   help="flash: also require a signature by this public key (hex or file); "
+                   "--init: a key the target trusts")
     p.add_argument("--require-signature", action="store_true", help="--init: the target accepts only signed bundles")
     p.add_argument("--keep", type=int, default=None, metavar="N",
                    help=f"--init: versions kept for rollback (default {DEFAULT_KEEP_VERSIONS})")
@@ -255,7 +258,8 @@ def run(args: argparse.Namespace) -> int:
     endpoint = open_target(args.target, **options)
     if args.init:
         keys = [k.hex() for k in load_trusted_keys(args.trusted_key)] if args.trusted_key else []
-        config = TargetConfig(args.require_signature, keys, args.keep if args.keep is not None else DEFAULT_KEEP_VERSIONS)
+        config = TargetConfig(args.require_signature, keys,
+                              args.keep if args.keep is not None else DEFAULT_KEEP_VERSIONS)
         TargetConfig.from_dict(config.to_dict(), "the options")  # the same checks the target applies
         status = endpoint.write_config(config)
         _print(args, status, f"{endpoint.label}: wrote edge-target.json {json.dumps(config.to_dict())}")
@@ -266,7 +270,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.rollback:
         result = endpoint.rollback()
-        _print(args, result, f"{endpoint.label}: rolled back from {result['previous']['id']} to {result['installed']['id']}")
+        _print(args, result,
+               f"{endpoint.label}: rolled back from {result['previous']['id']} to {result['installed']['id']}")
         return 0
     report = flash(args.bundle, endpoint, trusted_keys=args.trusted_key, dry_run=args.dry_run)
     _print(args, report.to_json(), str(report))

@@ -51,7 +51,8 @@ class ModelInterface:
                 continue
             for need, spec in zip(needs, specs):
                 if tuple(spec.shape) != need.shape:
-                    found.append(f"{kind} {need.name!r}: shape {list(need.shape)} needed, the model has {list(spec.shape)}")
+                    found.append(f"{kind} {need.name!r}: shape {list(need.shape)} needed, the model has "
+                                 f"{list(spec.shape)}")
                 for attr in ("feature_names", "units", "class_labels"):
                     want, have = getattr(need, attr), getattr(spec, attr)
                     if want is not None and tuple(have or ()) != tuple(want):

@@ -31,8 +31,10 @@ class ProbeResult:
         return all(self.max_abs_error[k] <= self.tolerance[k] for k in self.max_abs_error)
 
     def __str__(self) -> str:
-        parts = [f"{k}: max |diff| {self.max_abs_error[k]:.3g} (tolerance {self.tolerance[k]:.3g})" for k in self.max_abs_error]
-        return f"probe of {self.samples} samples vs {self.artifact}: " + "; ".join(parts) + (f" ({self.note})" if self.note else "")
+        parts = [f"{k}: max |diff| {self.max_abs_error[k]:.3g} (tolerance {self.tolerance[k]:.3g})"
+                 for k in self.max_abs_error]
+        return (f"probe of {self.samples} samples vs {self.artifact}: " + "; ".join(parts)
+                + (f" ({self.note})" if self.note else ""))
 
 
 def _samples(array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray | None:
@@ -66,8 +68,8 @@ def probe_check(model: Any, probe: dict[str, np.ndarray] | None = None) -> Probe
     if probe is None:
         probe = bundle.probe() if bundle is not None else None
     if probe is None:
-        raise EdgeValueError("the bundle carries no probe (manifest.probe); rebuild it with `edge export`, which stores "
-                             "probe.npz, or accept unprobed models with require_probe=False")
+        raise EdgeValueError("the bundle carries no probe (manifest.probe); rebuild it with `edge export`, which "
+                             "stores probe.npz, or accept unprobed models with require_probe=False")
     compare, note = _compared_artifact(model, probe)
     inputs, expected, count = _probe_samples(model, probe, compare)
     manifest = model.manifest
@@ -124,7 +126,8 @@ def _probe_samples(model: Any, probe: dict[str, np.ndarray],
     for spec in model.outputs:
         arr = _samples(probe[f"outputs/{compare}/{spec.name}"], spec.shape)
         if arr is None:
-            raise EdgeValueError(f"probe output {compare}/{spec.name}: expected (N, {', '.join(map(str, spec.shape))}), "
+            raise EdgeValueError(f"probe output {compare}/{spec.name}: "
+                                 f"expected (N, {', '.join(map(str, spec.shape))}), "
                                  f"got {list(np.shape(probe[f'outputs/{compare}/{spec.name}']))}")
         expected.append(arr)
         count = min(count, len(arr))

@@ -100,8 +100,9 @@ class ModelReloader:
     ``warmup_calls``: inferences before a candidate is ready. ``poll_interval_s``: how often
     ``update`` looks at the watch (clock seconds). ``on_event``: called with each
     :class:`ReloadEvent`, from the background thread (the start-up load's, from the constructor).
-    ``loader``: replaces ``edge.runtime.load`` (``loader(bundle) -> Model``). ``worker_rt_priority``: the SCHED_FIFO priority the background
-    thread prepares at when the control thread is real-time (None: never; see the module docstring).
+    ``loader``: replaces ``edge.runtime.load`` (``loader(bundle) -> Model``). ``worker_rt_priority``: the
+    SCHED_FIFO priority the background thread prepares at when the control thread is real-time (None:
+    never; see the module docstring).
     ``worker_poll_s``: how often the background thread looks for work; the control thread never
     signals it (a signal takes a lock), it only sets attributes.
 
@@ -361,7 +362,8 @@ class ModelReloader:
             control = os.sched_getparam(tid).sched_priority
             mine = min(int(self.worker_rt_priority), control - 1)
             if mine < os.sched_get_priority_min(os.SCHED_FIFO):
-                self.worker_priority_note = f"normal (the control thread's SCHED_FIFO {control} leaves no level below it)"
+                self.worker_priority_note = (f"normal (the control thread's SCHED_FIFO {control} leaves no level "
+                                             "below it)")
                 return None
             old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(mine))  # pid 0: this thread only (Linux)

@@ -198,7 +198,8 @@ class SshTarget:
         self.label = str(SshSpec(spec.host, spec.user, self.port, spec.directory))
         self._remote_dir: str | None = None
         if shutil.which(ssh) is None:
-            raise UnavailableError(f"no {ssh!r} command on this machine; install OpenSSH's client (apt install openssh-client)")
+            raise UnavailableError(f"no {ssh!r} command on this machine; install OpenSSH's client (apt install "
+                                   "openssh-client)")
 
     # -- command lines ----------------------------------------------------------------------------
 
@@ -259,7 +260,8 @@ class SshTarget:
         if isinstance(result, dict) and "error" in result:
             kind = result["error"].get("type")
             message = f"{self.label}: {result['error'].get('message')}"
-            raise {"IntegrityError": IntegrityError, "EdgeValueError": EdgeValueError}.get(kind, OperationError)(message)
+            error_class = {"IntegrityError": IntegrityError, "EdgeValueError": EdgeValueError}.get(kind, OperationError)
+            raise error_class(message)
         if code == 0 and isinstance(result, dict):
             return result
         tail = errs.splitlines()[-3:] if errs else []
@@ -274,7 +276,8 @@ class SshTarget:
                 f"{self.label}: {self.remote_python!r} was not found on the robot; install Python 3 there "
                 "(sudo apt install python3) or pass --remote-python"
             )
-        raise OperationError(f"{self.label}: {what} failed on the robot (exit {code}): {'; '.join(tail) or text[-300:]}")
+        raise OperationError(
+            f"{self.label}: {what} failed on the robot (exit {code}): {'; '.join(tail) or text[-300:]}")
 
     # -- the target API ---------------------------------------------------------------------------
 
@@ -291,12 +294,14 @@ class SshTarget:
         return self._run_agent(["list", self.spec.directory], what="listing versions")
 
     def write_config(self, config: TargetConfig) -> dict[str, Any]:
-        return self._run_agent(["init", self.spec.directory, "--config", json.dumps(config.to_dict())], what="writing edge-target.json")
+        return self._run_agent(["init", self.spec.directory, "--config", json.dumps(config.to_dict())],
+                               what="writing edge-target.json")
 
     def rollback(self) -> dict[str, Any]:
         return self._run_agent(["rollback", self.spec.directory], what="rollback")
 
-    def install_bytes(self, data: bytes, sha256: str, meta: dict[str, Any], source_path: str | os.PathLike | None = None) -> dict[str, Any]:
+    def install_bytes(self, data: bytes, sha256: str, meta: dict[str, Any],
+                      source_path: str | os.PathLike | None = None) -> dict[str, Any]:
         """Install ``data`` (the verified bundle's bytes, hashing to ``sha256``) on the robot."""
         meta_json = json.dumps(meta)
         if self.transport == "ssh":

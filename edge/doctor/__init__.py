@@ -56,8 +56,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print every check as JSON")
     p.add_argument("--strict", action="store_true", help="exit 1 when any check fails")
     p.add_argument("--no-probe", action="store_true", help="do not read the I2C buses or list cameras")
-    p.add_argument("--i2c-bus", type=int, action="append", default=None, metavar="N", help="probe only this bus (repeatable)")
-    p.add_argument("--section", action="append", choices=SECTIONS, default=None, help="run only this section (repeatable)")
+    p.add_argument("--i2c-bus", type=int, action="append", default=None, metavar="N",
+                   help="probe only this bus (repeatable)")
+    p.add_argument("--section", action="append", choices=SECTIONS, default=None,
+                   help="run only this section (repeatable)")
     p.add_argument("--root", default="/", help="read files under this directory instead of / (a mounted SD card); "
                    "Python, packages and limits are still this machine's")
 

@@ -115,14 +115,17 @@ class InferenceChecks(DoctorBase):
         for d in self.glob("/sys/bus/usb/devices/*"):
             vendor, product = self.read(d + "/idVendor"), self.read(d + "/idProduct")
             if vendor and product:
-                devices.append({"path": d, "id": f"{vendor.lower()}:{product.lower()}", "speed": self.read(d + "/speed") or "?"})
+                devices.append({"path": d, "id": f"{vendor.lower()}:{product.lower()}",
+                                "speed": self.read(d + "/speed") or "?"})
         return devices
 
     def check_edgetpu(self) -> Iterator[Check]:
         s = "edgetpu"
-        libs = [p for pattern in ("/usr/lib/*/libedgetpu.so.1*", "/usr/lib/libedgetpu.so.1*", "/usr/local/lib/libedgetpu.so.1*",
+        libs = [p for pattern in ("/usr/lib/*/libedgetpu.so.1*", "/usr/lib/libedgetpu.so.1*",
+                                  "/usr/local/lib/libedgetpu.so.1*",
                                   "/usr/local/lib/*/libedgetpu.so.1*") for p in self.glob(pattern)]
-        packages = self._dpkg_versions(("libedgetpu1-std", "libedgetpu1-max", "libedgetpu1-legacy-std", "libedgetpu1-legacy-max"))
+        packages = self._dpkg_versions(("libedgetpu1-std", "libedgetpu1-max", "libedgetpu1-legacy-std",
+                                        "libedgetpu1-legacy-max"))
         usb = self._usb_devices()
         boot = [d for d in usb if d["id"] == ":".join(CORAL_USB_BOOT)]
         ready = [d for d in usb if d["id"] == ":".join(CORAL_USB_READY)]
@@ -130,27 +133,33 @@ class InferenceChecks(DoctorBase):
         self._coral_present = bool(boot or ready or apex)
         if libs:
             pkg = ", ".join(f"{k} {v}" for k, v in packages.items()) or "not from a Debian package"
-            yield Check(s, "libedgetpu", OK, f"{libs[0]} ({pkg})" + ("; -max runs the TPU at full clock and hot" if any("max" in k for k in packages) else ""))
+            yield Check(s, "libedgetpu", OK, f"{libs[0]} ({pkg})"
+                        + ("; -max runs the TPU at full clock and hot" if any("max" in k for k in packages) else ""))
         else:
             yield Check(s, "libedgetpu", FAIL if self._coral_present else WARN,
-                        "libedgetpu.so.1 is not installed" + ("" if self._coral_present else
-                                                              "; the runtime will run the CPU INT8 artifact"), CORAL_APT)
+                        "libedgetpu.so.1 is not installed"
+                        + ("" if self._coral_present else "; the runtime will run the CPU INT8 artifact"), CORAL_APT)
         for d in boot:
-            yield Check(s, "coral usb", OK, f"Coral USB Accelerator at {d['path']} ({d['id']}: firmware not loaded yet; the "
-                        f"runtime loads it when a model first runs and the device re-enumerates as {':'.join(CORAL_USB_READY)})")
+            yield Check(s, "coral usb", OK,
+                        f"Coral USB Accelerator at {d['path']} ({d['id']}: firmware not loaded yet; the "
+                        "runtime loads it when a model first runs and the device re-enumerates as "
+                        f"{':'.join(CORAL_USB_READY)})")
         for d in ready:
             yield Check(s, "coral usb", OK, f"Coral USB Accelerator at {d['path']} ({d['id']}: firmware loaded)")
         for d in boot + ready:
             if d["speed"] not in ("5000", "10000", "20000", "?"):
-                yield Check(s, "coral usb speed", WARN, f"{d['path']} runs at {d['speed']} Mb/s (USB 2): inference is several times slower",
+                yield Check(s, "coral usb speed", WARN,
+                            f"{d['path']} runs at {d['speed']} Mb/s (USB 2): inference is several times slower",
                             "plug the Coral into a USB 3 (blue) port with a USB 3 cable")
         for a in apex:
             access = os.access(self.path(a), os.R_OK | os.W_OK)
             yield Check(s, "coral pcie", OK if access else FAIL, f"{a} (PCIe/M.2 EdgeTPU, gasket/apex driver)" +
                         ("" if access else ": not accessible for this user"),
-                        "" if access else "add the udev rule SUBSYSTEM==\"apex\", MODE=\"0660\", GROUP=\"apex\" and join the apex group")
+                        "" if access else
+                        "add the udev rule SUBSYSTEM==\"apex\", MODE=\"0660\", GROUP=\"apex\" and join the apex group")
         if not self._coral_present:
-            yield Check(s, "coral", WARN, f"no Coral found (USB {':'.join(CORAL_USB_BOOT)} or {':'.join(CORAL_USB_READY)}, "
+            yield Check(s, "coral", WARN,
+                        f"no Coral found (USB {':'.join(CORAL_USB_BOOT)} or {':'.join(CORAL_USB_READY)}, "
                         "or /dev/apex_0); bundles run their CPU INT8 artifact",
                         "plug in the Coral USB Accelerator; lsusb should then list 1a6e:089a")
         rules = []
@@ -167,8 +176,10 @@ class InferenceChecks(DoctorBase):
             missing = sorted({"1a6e", "18d1"} - covered)
             yield Check(s, "udev rules", FAIL if (boot or ready) else WARN,
                         f"no udev rule gives the plugdev group access to USB vendor(s) {missing}"
-                        + (" (the Coral then fails with 'Failed to load delegate' unless run as root)" if (boot or ready) else ""),
+                        + (" (the Coral then fails with 'Failed to load delegate' unless run as root)"
+                           if (boot or ready) else ""),
                         "sudo tee /etc/udev/rules.d/99-edgetpu-accelerator.rules <<'EOF'\n" + UDEV_RULE +
                         "\nEOF\nsudo udevadm control --reload-rules && sudo udevadm trigger, then replug the Coral")
-        yield self._group_check(s, "plugdev", "plugdev", "the Coral's udev rules grant access to it", bool(boot or ready))
+        yield self._group_check(s, "plugdev", "plugdev", "the Coral's udev rules grant access to it",
+                                bool(boot or ready))
 

@@ -120,7 +120,8 @@ class DoctorBase:
             try:
                 checks.extend(method())
             except Exception as exc:  # a check that breaks is itself a finding, never a crash
-                checks.append(Check(section, "checks", WARN, f"could not complete these checks: {type(exc).__name__}: {exc}",
+                checks.append(Check(section, "checks", WARN,
+                                    f"could not complete these checks: {type(exc).__name__}: {exc}",
                                     "please report this with `edge doctor --json`"))
         return checks
 

@@ -28,16 +28,20 @@ class DeviceChecks(DoctorBase):
         buses = self.glob("/dev/i2c-*")
         if not buses:
             enabled = re.search(r"^\s*dtparam=i2c(_arm)?=on", self._boot_config(), re.M)
-            yield Check(s, "buses", WARN, "no I2C bus (/dev/i2c-*)" + ("; config.txt enables it: reboot, or load i2c-dev" if enabled else ""),
-                        "sudo raspi-config nonint do_i2c 0 (or dtparam=i2c_arm=on in /boot/firmware/config.txt), then reboot")
+            yield Check(s, "buses", WARN, "no I2C bus (/dev/i2c-*)"
+                        + ("; config.txt enables it: reboot, or load i2c-dev" if enabled else ""),
+                        "sudo raspi-config nonint do_i2c 0 (or dtparam=i2c_arm=on in /boot/firmware/config.txt), "
+                        "then reboot")
             return
         blocked = [b for b in buses if not os.access(self.path(b), os.R_OK | os.W_OK)]
-        yield Check(s, "buses", OK if not blocked else FAIL, ", ".join(buses) + (f"; not accessible: {blocked}" if blocked else ""),
+        yield Check(s, "buses", OK if not blocked else FAIL, ", ".join(buses)
+                    + (f"; not accessible: {blocked}" if blocked else ""),
                     "" if not blocked else "sudo usermod -aG i2c $USER, then log out and back in")
         if not self.probe:
             yield Check(s, "mpu-6050", OK, "not probed (--no-probe)")
             return
-        numbers = self.i2c_buses if self.i2c_buses is not None else sorted(int(b.rsplit("-", 1)[1]) for b in buses if b.rsplit("-", 1)[1].isdigit())
+        numbers = self.i2c_buses if self.i2c_buses is not None else sorted(
+            int(b.rsplit("-", 1)[1]) for b in buses if b.rsplit("-", 1)[1].isdigit())
         opener = self.open_i2c
         if opener is None:
             if not self.live:
@@ -75,27 +79,32 @@ class DeviceChecks(DoctorBase):
         if found:
             yield Check(s, "mpu-6050", OK, "; ".join(found + odd))
         elif odd:
-            yield Check(s, "mpu-6050", WARN, "; ".join(odd), "edge's MPU6050 driver expects WHO_AM_I 0x68; check the part number")
+            yield Check(s, "mpu-6050", WARN, "; ".join(odd),
+                        "edge's MPU6050 driver expects WHO_AM_I 0x68; check the part number")
         else:
             yield Check(s, "mpu-6050", WARN, f"no MPU-6050 answers at 0x68/0x69 on bus(es) {numbers}" +
                         (f" ({'; '.join(errors)})" if errors else ""),
-                        "check the wiring: VCC to 3.3 V (pin 1), GND (pin 6), SDA to GPIO2 (pin 3), SCL to GPIO3 (pin 5); "
+                        "check the wiring: VCC to 3.3 V (pin 1), GND (pin 6), SDA to GPIO2 (pin 3), "
+                        "SCL to GPIO3 (pin 5); "
                         "AD0 low gives 0x68; `i2cdetect -y 1` lists what answers")
 
     # -- CAN --------------------------------------------------------------------------------------
 
     def check_can(self) -> Iterator[Check]:
         s = "can"
-        interfaces = [os.path.basename(p) for p in self.glob("/sys/class/net/*") if self.read(p + "/type") == CAN_ARPHRD]
+        interfaces = [os.path.basename(p) for p in self.glob("/sys/class/net/*")
+                      if self.read(p + "/type") == CAN_ARPHRD]
         pycan = _version("python-can")
         if pycan is None:
             yield Check(s, "python-can", WARN, "python-can is not installed", "pip install 'edge-robotics[drivers]'")
         else:
-            yield Check(s, "python-can", OK, f"python-can {pycan}" + (f", cantools {_version('cantools')}" if _version("cantools") else ""))
+            yield Check(s, "python-can", OK, f"python-can {pycan}"
+                        + (f", cantools {_version('cantools')}" if _version("cantools") else ""))
         if not interfaces:
             yield Check(s, "interfaces", WARN, "no SocketCAN interface",
-                        "for an MCP2515 HAT add dtoverlay=mcp2515-can0,oscillator=16000000,interrupt=25 to config.txt and "
-                        "reboot; without hardware: sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0")
+                        "for an MCP2515 HAT add dtoverlay=mcp2515-can0,oscillator=16000000,interrupt=25 to config.txt "
+                        "and reboot; without hardware: sudo modprobe vcan && sudo ip link add dev vcan0 type vcan "
+                        "&& sudo ip link set up vcan0")
             return
         for name in interfaces:
             operstate = self.read(f"/sys/class/net/{name}/operstate") or "unknown"
@@ -106,12 +115,16 @@ class DeviceChecks(DoctorBase):
             bitrate = info.get("bitrate")
             flags = self.read(f"/sys/class/net/{name}/flags")
             up = operstate in ("up", "unknown") and (flags is None or int(flags, 16) & 0x1)
-            desc = f"{name} ({kind}): {operstate}" + (f", {bitrate // 1000} kbit/s" if bitrate else "") + (f", {state}" if state else "")
+            desc = (f"{name} ({kind}): {operstate}" + (f", {bitrate // 1000} kbit/s" if bitrate else "")
+                    + (f", {state}" if state else ""))
             if not up:
-                yield Check(s, name, WARN, desc, f"sudo ip link set {name} up type can bitrate 500000" if kind == "can" else f"sudo ip link set up {name}")
+                yield Check(s, name, WARN, desc,
+                            f"sudo ip link set {name} up type can bitrate 500000" if kind == "can"
+                            else f"sudo ip link set up {name}")
             elif state == "BUS-OFF":
                 yield Check(s, name, FAIL, desc + ": the controller stopped after too many errors",
-                            f"fix the bus (termination, bitrate, wiring), then sudo ip link set {name} type can restart-ms 100")
+                            f"fix the bus (termination, bitrate, wiring), then sudo ip link set {name} type can "
+                            "restart-ms 100")
             elif state in ("ERROR-WARNING", "ERROR-PASSIVE"):
                 yield Check(s, name, WARN, desc + ": the bus sees errors",
                             "check 120 Ω termination at both ends, the bitrate and CAN-H/CAN-L wiring")
@@ -135,32 +148,41 @@ class DeviceChecks(DoctorBase):
     def check_camera(self) -> Iterator[Check]:
         s = "camera"
         picam = _version("picamera2")
-        libcamera = self.glob("/usr/lib/*/libcamera.so*") + self.glob("/usr/lib/libcamera.so*") + self.glob("/usr/local/lib/*/libcamera.so*")
+        libcamera = (self.glob("/usr/lib/*/libcamera.so*") + self.glob("/usr/lib/libcamera.so*")
+                     + self.glob("/usr/local/lib/*/libcamera.so*"))
         if picam is not None:
             err = _try_import("picamera2") if self.live else None
-            yield Check(s, "picamera2", FAIL if err else OK, f"picamera2 {picam}" + (f" does not import: {err}" if err else ""),
-                        "sudo apt install python3-picamera2 (and create the venv with --system-site-packages)" if err else "")
+            yield Check(s, "picamera2", FAIL if err else OK, f"picamera2 {picam}"
+                        + (f" does not import: {err}" if err else ""),
+                        "sudo apt install python3-picamera2 (and create the venv with --system-site-packages)"
+                        if err else "")
         else:
             yield Check(s, "picamera2", WARN, "picamera2 is not installed (the Pi camera source)",
                         "on a Pi: sudo apt install python3-picamera2, and create the venv with --system-site-packages")
         if libcamera:
             yield Check(s, "libcamera", OK, libcamera[0])
         else:
-            yield Check(s, "libcamera", WARN, "libcamera is not installed (picamera2 needs it)", "sudo apt install libcamera-apps (Raspberry Pi OS)")
+            yield Check(s, "libcamera", WARN, "libcamera is not installed (picamera2 needs it)",
+                        "sudo apt install libcamera-apps (Raspberry Pi OS)")
         config = self._boot_config()
         if re.search(r"^\s*start_x\s*=\s*1", config, re.M):
-            yield Check(s, "camera stack", WARN, "the legacy camera stack is enabled (start_x=1): libcamera/picamera2 cannot use the camera",
+            yield Check(s, "camera stack", WARN,
+                        "the legacy camera stack is enabled (start_x=1): libcamera/picamera2 cannot use the camera",
                         "remove start_x=1 and set camera_auto_detect=1 in config.txt, then reboot")
-        lister = next((c for c in ("rpicam-hello", "libcamera-hello") if shutil.which(c)), None) if self.live and self.probe else None
+        lister = (next((c for c in ("rpicam-hello", "libcamera-hello") if shutil.which(c)), None)
+                  if self.live and self.probe else None)
         if lister:
             out = self.command(lister, "--list-cameras") or ""
             cams = re.findall(r"^\s*\d+\s*:\s*(.+)$", out, re.M)
-            yield Check(s, "cameras", OK if cams else WARN, "; ".join(cams) if cams else f"{lister} --list-cameras found none",
-                        "" if cams else "check the ribbon cable (contacts towards the board's HDMI side on a Pi 4) and camera_auto_detect=1")
+            yield Check(s, "cameras", OK if cams else WARN,
+                        "; ".join(cams) if cams else f"{lister} --list-cameras found none",
+                        "" if cams else "check the ribbon cable (contacts towards the board's HDMI side on a Pi 4) "
+                                        "and camera_auto_detect=1")
         video = self.glob("/dev/video*")
         cv2 = _first_version("opencv-python-headless", "opencv-python", "opencv-contrib-python")
         detail = (f"{len(video)} V4L2 device(s): {', '.join(video[:6])}" if video else "no /dev/video* device") + \
-                 (f"; OpenCV {cv2[1]} ({cv2[0]}) can read USB cameras and files" if cv2[0] else "; OpenCV is not installed")
+                 (f"; OpenCV {cv2[1]} ({cv2[0]}) can read USB cameras and files" if cv2[0]
+                  else "; OpenCV is not installed")
         yield Check(s, "video devices", OK if video or cv2[0] else WARN, detail,
                     "" if video or cv2[0] else "pip install 'edge-robotics[drivers]' for the OpenCV source")
 
@@ -172,7 +194,8 @@ class DeviceChecks(DoctorBase):
 
         gz = _version("gpiozero")
         if gz is None:
-            yield Check(s, "gpiozero", WARN, "gpiozero is not installed (drives the L298N)", "pip install 'edge-robotics[drivers]'")
+            yield Check(s, "gpiozero", WARN, "gpiozero is not installed (drives the L298N)",
+                        "pip install 'edge-robotics[drivers]'")
         else:
             yield Check(s, "gpiozero", OK, f"gpiozero {gz}")
 
@@ -184,11 +207,13 @@ class DeviceChecks(DoctorBase):
 
         chips = self.glob("/dev/gpiochip*")
         forced = os.environ.get("GPIOZERO_PIN_FACTORY")
-        libraries = [(name, module) for name, module in (("lgpio", "lgpio"), ("rpigpio", "RPi.GPIO"), ("pigpio", "pigpio"))
+        libraries = [(name, module)
+                     for name, module in (("lgpio", "lgpio"), ("rpigpio", "RPi.GPIO"), ("pigpio", "pigpio"))
                      if importable(module)]
         if forced:
             yield Check(s, "pin factory", OK if forced != "mock" else WARN,
-                        f"GPIOZERO_PIN_FACTORY={forced}" + (": pins are simulated, nothing moves" if forced == "mock" else ""))
+                        f"GPIOZERO_PIN_FACTORY={forced}"
+                        + (": pins are simulated, nothing moves" if forced == "mock" else ""))
         elif libraries:
             name = libraries[0][0]
             extra = ""
@@ -200,13 +225,16 @@ class DeviceChecks(DoctorBase):
             yield Check(s, "pin factory", OK if not extra else WARN,
                         f"gpiozero will use {name} (found: {', '.join(n for n, _ in libraries)}){extra}")
         elif chips:
-            yield Check(s, "pin factory", WARN, "none of lgpio, RPi.GPIO, pigpio is installed: gpiozero falls back to its "
+            yield Check(s, "pin factory", WARN,
+                        "none of lgpio, RPi.GPIO, pigpio is installed: gpiozero falls back to its "
                         "native factory (no hardware PWM)", "sudo apt install python3-lgpio (or pip install lgpio)")
         else:
-            yield Check(s, "pin factory", WARN, "no GPIO on this machine (no /dev/gpiochip*, no pin library): motor code "
+            yield Check(s, "pin factory", WARN,
+                        "no GPIO on this machine (no /dev/gpiochip*, no pin library): motor code "
                         "needs gpiozero's mock factory here (GPIOZERO_PIN_FACTORY=mock), as the tests use")
         if chips:
             blocked = [c for c in chips if not os.access(self.path(c), os.R_OK | os.W_OK)]
-            yield Check(s, "gpiochips", OK if not blocked else FAIL, ", ".join(chips) + (f"; not accessible: {blocked}" if blocked else ""),
+            yield Check(s, "gpiochips", OK if not blocked else FAIL, ", ".join(chips)
+                        + (f"; not accessible: {blocked}" if blocked else ""),
                         "" if not blocked else "sudo usermod -aG gpio $USER, then log out and back in")
 

@@ -31,10 +31,12 @@ class PlatformChecks(DoctorBase):
         if model and model.startswith("Raspberry Pi"):
             yield Check(s, "device", OK, model)
         elif model:
-            yield Check(s, "device", WARN, f"{model}: not a Raspberry Pi; edge runs, but the Pi-specific advice below may not apply")
+            yield Check(s, "device", WARN,
+                        f"{model}: not a Raspberry Pi; edge runs, but the Pi-specific advice below may not apply")
         else:
             yield Check(s, "device", WARN, "no device-tree model (/proc/device-tree/model): not a Raspberry Pi "
-                        f"({platform.machine()} {platform.system()}); fine for development, the hardware checks below say what is absent")
+                        f"({platform.machine()} {platform.system()}); fine for development, the hardware checks below "
+                        "say what is absent")
         cpuinfo = self.read("/proc/cpuinfo") or ""
         names = re.findall(r"^(?:model name|Hardware|Model)\s*:\s*(.+)$", cpuinfo, re.M)
         cores = len(re.findall(r"^processor\s*:", cpuinfo, re.M)) or os.cpu_count()
@@ -61,7 +63,8 @@ class PlatformChecks(DoctorBase):
                 yield Check(s, "temperature", FAIL, f"{celsius:.1f} °C: the SoC throttles at 80-85 °C",
                             "add a heatsink or fan; a throttled CPU misses control deadlines")
             elif celsius >= 70:
-                yield Check(s, "temperature", WARN, f"{celsius:.1f} °C: close to the 80 °C throttling point", "improve cooling")
+                yield Check(s, "temperature", WARN, f"{celsius:.1f} °C: close to the 80 °C throttling point",
+                            "improve cooling")
             else:
                 yield Check(s, "temperature", OK, f"{celsius:.1f} °C")
         throttled = self.command("vcgencmd", "get_throttled")
@@ -72,7 +75,8 @@ class PlatformChecks(DoctorBase):
                 yield Check(s, "power", FAIL, f"get_throttled={throttled.strip()}: under-voltage or throttling now",
                             "use the official supply (5 V 3 A for a Pi 4, 5 A for a Pi 5) and short, thick cables")
             elif bits_set & 0x50000:
-                yield Check(s, "power", WARN, f"get_throttled={throttled.strip()}: under-voltage or throttling happened since boot",
+                yield Check(s, "power", WARN,
+                            f"get_throttled={throttled.strip()}: under-voltage or throttling happened since boot",
                             "check the power supply under load (motors on a separate supply)")
             else:
                 yield Check(s, "power", OK, "no under-voltage or throttling since boot")
@@ -83,9 +87,11 @@ class PlatformChecks(DoctorBase):
         py = sys.version_info
         py_text = f"Python {platform.python_version()} ({sys.executable})"
         if py < (3, 10):
-            yield Check(s, "python", FAIL, py_text + ": edge needs Python >= 3.10", "use the OS's python3 (Bookworm has 3.11) or pyenv")
+            yield Check(s, "python", FAIL, py_text + ": edge needs Python >= 3.10",
+                        "use the OS's python3 (Bookworm has 3.11) or pyenv")
         else:
-            yield Check(s, "python", OK, py_text + ("; tflite-runtime has no wheels above 3.11 (use ai-edge-litert)" if py >= (3, 12) else ""))
+            yield Check(s, "python", OK, py_text
+                        + ("; tflite-runtime has no wheels above 3.11 (use ai-edge-litert)" if py >= (3, 12) else ""))
         numpy = _version("numpy")
         if numpy is None:
             yield Check(s, "numpy", FAIL, "numpy is not installed; edge needs it", "pip install numpy")

@@ -57,24 +57,30 @@ class RealtimeChecks(DoctorBase):
         if allowed:
             yield Check(s, "sched_fifo", OK, f"SCHED_FIFO allowed ({span}); the control loop can run real-time")
         else:
-            yield Check(s, "sched_fifo", WARN, f"SCHED_FIFO refused: {why}; the control loop will run at normal priority",
-                        f"echo '@realtime - rtprio 90' | sudo tee /etc/security/limits.d/99-realtime.conf; sudo groupadd -f realtime; "
+            yield Check(s, "sched_fifo", WARN,
+                        f"SCHED_FIFO refused: {why}; the control loop will run at normal priority",
+                        "echo '@realtime - rtprio 90' | sudo tee /etc/security/limits.d/99-realtime.conf; "
+                        "sudo groupadd -f realtime; "
                         f"sudo usermod -aG realtime {user}; log in again (or: sudo setcap cap_sys_nice+ep "
                         f"$(readlink -f {sys.executable}))")
         soft, hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
         fmt = lambda v: "unlimited" if v == resource.RLIM_INFINITY else str(v)  # noqa: E731
         if uid == 0 or soft > 0:
-            yield Check(s, "rtprio limit", OK, f"soft {fmt(soft)}, hard {fmt(hard)}" + (" (root is not bound by it)" if uid == 0 else ""))
+            yield Check(s, "rtprio limit", OK, f"soft {fmt(soft)}, hard {fmt(hard)}"
+                        + (" (root is not bound by it)" if uid == 0 else ""))
         else:
-            yield Check(s, "rtprio limit", WARN, f"soft {fmt(soft)}, hard {fmt(hard)}: an unprivileged SCHED_FIFO needs rtprio > 0",
+            yield Check(s, "rtprio limit", WARN,
+                        f"soft {fmt(soft)}, hard {fmt(hard)}: an unprivileged SCHED_FIFO needs rtprio > 0",
                         "see sched_fifo's fix (limits.d rtprio 90)")
         soft, hard = resource.getrlimit(resource.RLIMIT_MEMLOCK)
         mib = lambda v: "unlimited" if v == resource.RLIM_INFINITY else f"{v / 2**20:g} MiB"  # noqa: E731
         enough = soft == resource.RLIM_INFINITY or soft >= 256 * 2**20
         if uid == 0 or enough:
-            yield Check(s, "memlock limit", OK, f"soft {mib(soft)}, hard {mib(hard)}" + (" (root may lock beyond it)" if uid == 0 and not enough else ""))
+            yield Check(s, "memlock limit", OK, f"soft {mib(soft)}, hard {mib(hard)}"
+                        + (" (root may lock beyond it)" if uid == 0 and not enough else ""))
         else:
-            yield Check(s, "memlock limit", WARN, f"soft {mib(soft)}, hard {mib(hard)}: mlockall() of a process with a model loaded "
+            yield Check(s, "memlock limit", WARN,
+                        f"soft {mib(soft)}, hard {mib(hard)}: mlockall() of a process with a model loaded "
                         "will fail, so page faults can stall cycles",
                         "add '@realtime - memlock unlimited' to /etc/security/limits.d/99-realtime.conf")
         rt_flag = self.read("/sys/kernel/realtime")
@@ -82,13 +88,17 @@ class RealtimeChecks(DoctorBase):
         if rt_flag == "1" or "PREEMPT_RT" in version:
             yield Check(s, "kernel", OK, f"PREEMPT_RT kernel ({version.strip()[:60]})")
         elif "PREEMPT" in version:
-            yield Check(s, "kernel", WARN, f"preemptible but not PREEMPT_RT ({version.strip()[:60]}): fine for 50-100 Hz loops "
+            yield Check(s, "kernel", WARN,
+                        f"preemptible but not PREEMPT_RT ({version.strip()[:60]}): fine for 50-100 Hz loops "
                         "with SCHED_FIFO, worst-case latency in the hundreds of µs",
                         "for tighter deadlines boot a PREEMPT_RT kernel (CONFIG_PREEMPT_RT, mainline since 6.12)")
         else:
-            yield Check(s, "kernel", WARN, f"not a preemptible kernel ({version.strip()[:60] or 'unknown'}): latency spikes of milliseconds are possible",
+            yield Check(s, "kernel", WARN,
+                        f"not a preemptible kernel ({version.strip()[:60] or 'unknown'}): latency spikes of "
+                        "milliseconds are possible",
                         "use a PREEMPT or PREEMPT_RT kernel")
         isolated = self.read("/sys/devices/system/cpu/isolated")
         yield Check(s, "isolated cpus", OK, f"CPUs {isolated} are isolated for the control loop" if isolated else
-                    "none (optional: isolcpus=3 in cmdline.txt keeps one core for the control loop; pin it with RealtimeOptions(cpus={3}))")
+                    "none (optional: isolcpus=3 in cmdline.txt keeps one core for the control loop; pin it with "
+                    "RealtimeOptions(cpus={3}))")
 

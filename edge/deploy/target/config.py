@@ -34,7 +34,8 @@ class TargetConfig:
         if not isinstance(req, bool):
             problems.append("require_signature: expected true or false, got %r" % (req,))
         keys = data.get("trusted_keys", [])
-        if not isinstance(keys, list) or not all(isinstance(k, str) and re.fullmatch(r"[0-9a-fA-F]{64}", k.strip()) for k in keys):
+        if not isinstance(keys, list) or not all(isinstance(k, str) and re.fullmatch(r"[0-9a-fA-F]{64}", k.strip())
+                                                 for k in keys):
             problems.append("trusted_keys: expected a list of Ed25519 public keys as 64 hex digits, got %r" % (keys,))
         keep = data.get("keep_versions", DEFAULT_KEEP_VERSIONS)
         if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
@@ -42,7 +43,8 @@ class TargetConfig:
         if req is True and isinstance(keys, list) and not keys:
             problems.append("require_signature is true but trusted_keys is empty: nothing could ever be installed")
         if problems:
-            raise EdgeValueError("%s: %s. Fix the file or rewrite it with `edge flash --init`." % (source, "; ".join(problems)))
+            raise EdgeValueError("%s: %s. Fix the file or rewrite it with `edge flash --init`."
+                                 % (source, "; ".join(problems)))
         return cls(req, keys, keep)
 
     def to_dict(self) -> dict:

@@ -157,7 +157,8 @@ class TargetDirectory:
             "has_config": self.has_config(),
             "current": cur,
             "current_problem": problem,
-            "free_bytes": _free_bytes(self.directory if os.path.isdir(self.directory) else os.path.dirname(self.directory)),
+            "free_bytes": _free_bytes(self.directory if os.path.isdir(self.directory)
+                                      else os.path.dirname(self.directory)),
             "python": sys.version.split()[0],
             "host": socket.gethostname(),
             "user": _who(),
@@ -191,7 +192,8 @@ class TargetDirectory:
                                      % (self.directory, holder)) from exc
             raise self._os_error(exc, "locking the target") from exc
         os.ftruncate(fd, 0)
-        os.write(fd, ("pid %d on %s since %s\n" % (os.getpid(), socket.gethostname(), time.strftime("%Y-%m-%d %H:%M:%S"))).encode())
+        holder = "pid %d on %s since %s\n" % (os.getpid(), socket.gethostname(), time.strftime("%Y-%m-%d %H:%M:%S"))
+        os.write(fd, holder.encode())
         self._lock_fd = fd
         checkpoint("locked")
 
@@ -242,7 +244,8 @@ class TargetDirectory:
         checkpoint("linked")
         if os.path.isdir(self.current_link) and not os.path.islink(self.current_link):
             os.unlink(tmp)
-            raise OperationError("%s is a real directory, not edge's link; move it away and flash again" % self.current_link)
+            raise OperationError("%s is a real directory, not edge's link; move it away and flash again"
+                                 % self.current_link)
         os.replace(tmp, self.current_link)
         _fsync_dir(self.directory)
         checkpoint("switched")
@@ -266,7 +269,7 @@ class TargetDirectory:
                 % (self.directory, doing, exc.filename or exc, _who(), kept, self.directory)
             )
         if exc.errno == errno.EROFS:
-            return OperationError("%s: the file system is read-only (%s).%s Remount it read-write or choose another directory."
-                                  % (self.directory, doing, kept))
+            return OperationError("%s: the file system is read-only (%s).%s Remount it read-write or choose "
+                                  "another directory." % (self.directory, doing, kept))
         return OperationError("%s: %s failed: %s.%s" % (self.directory, doing, exc, kept))
 

@@ -71,7 +71,8 @@ class Target(TargetDirectory):
             size = os.path.getsize(path)
             fh = open(path, "rb")
         except OSError as exc:
-            raise OperationError("%s: the uploaded bundle is missing (%s); the copy did not complete" % (path, exc)) from exc
+            raise OperationError("%s: the uploaded bundle is missing (%s); the copy did not complete"
+                                 % (path, exc)) from exc
         with fh:
             result = self.install(fh, size, sha256 or upload_name.split(".")[0], meta)
         try:
@@ -191,7 +192,8 @@ class Target(TargetDirectory):
             if digest.hexdigest() != sha256:
                 raise IntegrityError(
                     "%s: the received bundle hashes to %s..., expected %s...; it was damaged in transfer. The "
-                    "installed version is unchanged; flash again." % (self.directory, digest.hexdigest()[:12], sha256[:12])
+                    "installed version is unchanged; flash again."
+                    % (self.directory, digest.hexdigest()[:12], sha256[:12])
                 )
             os.fsync(fd)
         finally:
@@ -228,7 +230,8 @@ class Target(TargetDirectory):
             prev = self.version(cur.previous)
             if prev is None:
                 raise OperationError(
-                    "%s: %s replaced %s, which is no longer kept (keep_versions=%d in %s); flash the older bundle instead"
+                    "%s: %s replaced %s, which is no longer kept (keep_versions=%d in %s); "
+                    "flash the older bundle instead"
                     % (self.directory, cur.id, cur.previous, self.config().keep_versions, CONFIG_NAME)
                 )
             prev.check_bundle()
