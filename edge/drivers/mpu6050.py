@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -500,10 +500,3 @@ def open_mpu6050(bus_number: int = 1, address: int = 0x68, **kwargs: Any) -> MPU
         bus.close()
         raise
 
-
-def sample_from_counts(counts: Sequence[int], accel_range_g: int = 2, gyro_range_dps: int = 250) -> tuple[np.ndarray, np.ndarray, float]:
-    """Decode seven raw int16 counts (ax, ay, az, temp, gx, gy, gz) into (m/s², rad/s, °C), sensor frame."""
-    a_lsb = ACCEL_RANGES[accel_range_g][1]
-    g_lsb = GYRO_RANGES[gyro_range_dps][1]
-    c = np.asarray(counts, dtype=float)
-    return c[0:3] / a_lsb * STANDARD_GRAVITY_MPS2, np.radians(c[4:7] / g_lsb), c[3] / TEMP_LSB_PER_C + TEMP_OFFSET_C

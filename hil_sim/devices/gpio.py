@@ -59,17 +59,6 @@ class PinEventLog:
         """``(pin, state)`` for the given pins (all pins if none), in order."""
         return [(e.pin, e.state) for e in self.events if not pins or e.pin in pins]
 
-    def levels_over_time(self, *pins: str, initial: Mapping[str, float] | None = None) -> list[dict[str, float]]:
-        """The combined levels of ``pins`` after each change: lets a test assert an invariant at every
-        instant (e.g. never ENA on while IN1 and IN2 change)."""
-        levels = dict(initial or {p: 0.0 for p in pins})
-        out = []
-        for e in self.events:
-            if e.pin in pins:
-                levels[e.pin] = e.state
-                out.append(dict(levels))
-        return out
-
 
 class LoggedMockPWMPin(MockPWMPin):
     """gpiozero's ``MockPWMPin`` that also records each change in its factory's ``event_log``."""

@@ -101,12 +101,6 @@ class DCMotorParams:
         speed = drive / (self.electrical_damping_nm_s_per_rad + self.viscous_nm_s_per_rad)
         return math.copysign(speed, voltage_v)
 
-    def speed_gain_radps_per_v(self) -> float:
-        """K of the linear first-order response (friction aside)."""
-        return self.torque_constant_nm_per_a / (
-            self.torque_constant_nm_per_a * self.back_emf_v_s_per_rad + self.resistance_ohm * self.viscous_nm_s_per_rad
-        )
-
     def time_constant_s(self, load_inertia_kgm2: float = 0.0) -> float:
         """T of the linear first-order response with ``load_inertia_kgm2`` on the shaft."""
         damping = self.electrical_damping_nm_s_per_rad + self.viscous_nm_s_per_rad
