@@ -37,54 +37,12 @@ import numpy as np
 from edge.clock import Clock, MonotonicClock
 from edge.errors import EdgeValueError, InitialisationError, OperationError
 
-# Register addresses (Register Map rev 4.2).
-SMPLRT_DIV = 0x19
-CONFIG = 0x1A
-GYRO_CONFIG = 0x1B
-ACCEL_CONFIG = 0x1C
-FIFO_EN = 0x23
-INT_ENABLE = 0x38
-INT_STATUS = 0x3A
-ACCEL_XOUT_H = 0x3B
-TEMP_OUT_H = 0x41
-GYRO_XOUT_H = 0x43
-SIGNAL_PATH_RESET = 0x68
-USER_CTRL = 0x6A
-PWR_MGMT_1 = 0x6B
-PWR_MGMT_2 = 0x6C
-FIFO_COUNTH = 0x72
-FIFO_R_W = 0x74
-WHO_AM_I = 0x75
+from edge.drivers import mpu6050_regs as reg
 
-WHO_AM_I_VALUE = 0x68
-PWR_MGMT_1_DEVICE_RESET = 0x80
-PWR_MGMT_1_SLEEP = 0x40
-CLKSEL_PLL_XGYRO = 0x01
-USER_CTRL_FIFO_EN = 0x40
-USER_CTRL_FIFO_RESET = 0x04
-FIFO_EN_ACCEL_GYRO = 0x78  # XG | YG | ZG | ACCEL: 12 bytes per sample, no temperature
-INT_STATUS_FIFO_OFLOW = 0x10
-FIFO_CAPACITY_BYTES = 1024
+# The driver's FIFO set-up: accel + gyro, 12 bytes per sample, no temperature.
+FIFO_EN_ACCEL_GYRO = reg.FIFO_EN_XG | reg.FIFO_EN_YG | reg.FIFO_EN_ZG | reg.FIFO_EN_ACCEL
 FIFO_PACKET_BYTES = 12
-SMBUS_BLOCK_MAX = 32
-
-STANDARD_GRAVITY_MPS2 = 9.80665
-#: full scale in g -> (AFS_SEL, LSB per g)
-ACCEL_RANGES = {2: (0, 16384.0), 4: (1, 8192.0), 8: (2, 4096.0), 16: (3, 2048.0)}
-#: full scale in °/s -> (FS_SEL, LSB per °/s)
-GYRO_RANGES = {250: (0, 131.0), 500: (1, 65.5), 1000: (2, 32.8), 2000: (3, 16.4)}
-#: DLPF_CFG -> (accel bandwidth Hz, accel delay s, gyro bandwidth Hz, gyro delay s, gyro output rate Hz)
-DLPF_TABLE = {
-    0: (260.0, 0.0, 256.0, 0.00098, 8000.0),
-    1: (184.0, 0.0020, 188.0, 0.0019, 1000.0),
-    2: (94.0, 0.0030, 98.0, 0.0028, 1000.0),
-    3: (44.0, 0.0049, 42.0, 0.0048, 1000.0),
-    4: (21.0, 0.0085, 20.0, 0.0083, 1000.0),
-    5: (10.0, 0.0138, 10.0, 0.0134, 1000.0),
-    6: (5.0, 0.0190, 5.0, 0.0186, 1000.0),
-}
-TEMP_LSB_PER_C = 340.0
-TEMP_OFFSET_C = 36.53
+SMBUS_BLOCK_MAX = 32  # smbus2's limit on one block transfer
 
 _BURST = struct.Struct(">7h")
 _FIFO_PACKET = struct.Struct(">6h")
@@ -164,7 +122,7 @@ class MPU6050:
     ``read_i2c_block_data``).
 
     Parameters: ``accel_range_g`` in {2, 4, 8, 16}; ``gyro_range_dps`` in {250, 500, 1000, 2000};
-    ``dlpf_cfg`` 0..6 (bandwidth/delay per :data:`DLPF_TABLE`); ``sample_rate_hz`` sets SMPLRT_DIV
+    ``dlpf_cfg`` 0..6 (bandwidth/delay per :data:`~edge.drivers.mpu6050_regs.DLPF_TABLE`); ``sample_rate_hz`` sets SMPLRT_DIV
     (rate = gyro output rate / (1 + div)); ``orientation`` maps sensor to body axes
     (:func:`orientation_matrix`); ``retries`` bounded retries per bus transfer; ``stuck_after``
     identical bursts before a sample is marked stuck (0 disables); ``bus_name`` only names the bus
@@ -187,11 +145,11 @@ class MPU6050:
         bus_name: str = "/dev/i2c-1",
     ):
         self._bus = None
-        if accel_range_g not in ACCEL_RANGES:
-            raise EdgeValueError(f"accel_range_g must be one of {sorted(ACCEL_RANGES)}, got {accel_range_g}")
-        if gyro_range_dps not in GYRO_RANGES:
-            raise EdgeValueError(f"gyro_range_dps must be one of {sorted(GYRO_RANGES)}, got {gyro_range_dps}")
-        if dlpf_cfg not in DLPF_TABLE:
+        if accel_range_g not in reg.ACCEL_RANGES:
+            raise EdgeValueError(f"accel_range_g must be one of {sorted(reg.ACCEL_RANGES)}, got {accel_range_g}")
+        if gyro_range_dps not in reg.GYRO_RANGES:
+            raise EdgeValueError(f"gyro_range_dps must be one of {sorted(reg.GYRO_RANGES)}, got {gyro_range_dps}")
+        if dlpf_cfg not in reg.DLPF_TABLE:
             raise EdgeValueError(f"dlpf_cfg must be 0..6, got {dlpf_cfg}")
         if retries < 0:
             raise EdgeValueError(f"retries must be >= 0, got {retries}")
@@ -203,29 +161,29 @@ class MPU6050:
         self.accel_range_g = accel_range_g
         self.gyro_range_dps = gyro_range_dps
         self.dlpf_cfg = dlpf_cfg
-        gyro_rate_hz = DLPF_TABLE[dlpf_cfg][4]
+        gyro_rate_hz = reg.DLPF_TABLE[dlpf_cfg][4]
         if not 0 < sample_rate_hz <= gyro_rate_hz:
             raise EdgeValueError(f"sample_rate_hz must be in (0, {gyro_rate_hz}] for dlpf_cfg={dlpf_cfg}, got {sample_rate_hz}")
         self.smplrt_div = min(255, max(0, round(gyro_rate_hz / sample_rate_hz) - 1))
         self.sample_rate_hz = gyro_rate_hz / (1 + self.smplrt_div)
         self.rotation = orientation_matrix(orientation)
-        afs_sel, accel_lsb = ACCEL_RANGES[accel_range_g]
-        fs_sel, gyro_lsb = GYRO_RANGES[gyro_range_dps]
+        afs_sel, accel_lsb = reg.ACCEL_RANGES[accel_range_g]
+        fs_sel, gyro_lsb = reg.GYRO_RANGES[gyro_range_dps]
         self._expected_config = {
-            PWR_MGMT_1: CLKSEL_PLL_XGYRO,
-            SMPLRT_DIV: self.smplrt_div,
-            CONFIG: dlpf_cfg,
-            GYRO_CONFIG: fs_sel << 3,
-            ACCEL_CONFIG: afs_sel << 3,
+            reg.PWR_MGMT_1: reg.CLKSEL_PLL_XGYRO,
+            reg.SMPLRT_DIV: self.smplrt_div,
+            reg.CONFIG: dlpf_cfg,
+            reg.GYRO_CONFIG: fs_sel << reg.FS_SEL_SHIFT,
+            reg.ACCEL_CONFIG: afs_sel << reg.FS_SEL_SHIFT,
         }
         # Body-frame scale matrices: one matmul turns raw counts into physical units.
-        self._accel_scale = self.rotation * (STANDARD_GRAVITY_MPS2 / accel_lsb)
+        self._accel_scale = self.rotation * (reg.STANDARD_GRAVITY_MPS2 / accel_lsb)
         self._gyro_scale = self.rotation * (math.pi / 180.0 / gyro_lsb)
         # One 7x7 affine map turns the burst's counts (ax ay az t gx gy gz) into (accel, temp, gyro):
         # a single matmul per sample instead of slicing and scaling each part.
         self._decode_matrix = np.zeros((7, 7))
         self._decode_matrix[0:3, 0:3] = self._accel_scale
-        self._decode_matrix[3, 3] = 1.0 / TEMP_LSB_PER_C
+        self._decode_matrix[3, 3] = 1.0 / reg.TEMP_LSB_PER_C
         self._decode_matrix[4:7, 4:7] = self._gyro_scale
         self._decode_offset = np.zeros(7)
         self.gyro_bias_rads = np.zeros(3)
@@ -249,7 +207,7 @@ class MPU6050:
         bus, self._bus = self._bus, None
         if bus is not None:
             try:
-                bus.write_byte_data(self.address, PWR_MGMT_1, PWR_MGMT_1_SLEEP)
+                bus.write_byte_data(self.address, reg.PWR_MGMT_1, reg.PWR_MGMT_1_SLEEP)
             except OSError:
                 pass  # closing after a dead bus must not raise
 
@@ -280,52 +238,52 @@ class MPU6050:
         )
         raise err from last
 
-    def _read_reg(self, reg: int) -> int:
-        return self._transfer(f"read of register 0x{reg:02x}", "read_byte_data", reg)
+    def _read_reg(self, register: int) -> int:
+        return self._transfer(f"read of register 0x{register:02x}", "read_byte_data", register)
 
-    def _write_reg(self, reg: int, value: int) -> None:
-        self._transfer(f"write of 0x{value:02x} to register 0x{reg:02x}", "write_byte_data", reg, value)
+    def _write_reg(self, register: int, value: int) -> None:
+        self._transfer(f"write of 0x{value:02x} to register 0x{register:02x}", "write_byte_data", register, value)
 
-    def _read_block(self, reg: int, length: int) -> list[int]:
-        return self._transfer(f"read of {length} bytes at 0x{reg:02x}", "read_i2c_block_data", reg, length)
+    def _read_block(self, register: int, length: int) -> list[int]:
+        return self._transfer(f"read of {length} bytes at 0x{register:02x}", "read_i2c_block_data", register, length)
 
     # ---- set-up -------------------------------------------------------------------------
     def _initialise(self) -> None:
         try:
-            who = self._bus.read_byte_data(self.address, WHO_AM_I)
+            who = self._bus.read_byte_data(self.address, reg.WHO_AM_I)
         except OSError as exc:
             raise InitialisationError(
                 f"no MPU-6050 answered at address 0x{self.address:02x} on {self.bus_name} ({exc}); "
                 "check power and wiring (SDA GPIO2, SCL GPIO3), the AD0 level (0x68 low, 0x69 high), "
                 "and run `i2cdetect -y 1`"
             ) from exc
-        if who != WHO_AM_I_VALUE:
+        if who != reg.WHO_AM_I_VALUE:
             raise InitialisationError(
-                f"expected WHO_AM_I 0x{WHO_AM_I_VALUE:02x} at address 0x{self.address:02x} on {self.bus_name}, "
+                f"expected WHO_AM_I 0x{reg.WHO_AM_I_VALUE:02x} at address 0x{self.address:02x} on {self.bus_name}, "
                 f"read 0x{who:02x}; this is not an MPU-6050 (0x70 is an MPU-6500, 0x71 an MPU-9250); "
                 "check the part and `i2cdetect -y 1`"
             )
-        self._write_reg(PWR_MGMT_1, PWR_MGMT_1_DEVICE_RESET)
+        self._write_reg(reg.PWR_MGMT_1, reg.PWR_MGMT_1_DEVICE_RESET)
         self.clock.sleep(0.100)  # the register map asks for 100 ms after DEVICE_RESET
         self._configure()
 
     def _configure(self) -> None:
         # Wake with the PLL on the X gyro as clock: more stable than the internal 8 MHz oscillator.
-        self._write_reg(PWR_MGMT_1, CLKSEL_PLL_XGYRO)
+        self._write_reg(reg.PWR_MGMT_1, reg.CLKSEL_PLL_XGYRO)
         self.clock.sleep(0.010)
-        for reg in (SMPLRT_DIV, CONFIG, GYRO_CONFIG, ACCEL_CONFIG):
-            self._write_reg(reg, self._expected_config[reg])
+        for register in (reg.SMPLRT_DIV, reg.CONFIG, reg.GYRO_CONFIG, reg.ACCEL_CONFIG):
+            self._write_reg(register, self._expected_config[register])
         self._verify_config(raise_on_mismatch=True)
         if self._fifo_enabled:
             self.enable_fifo()
 
     def _verify_config(self, raise_on_mismatch: bool) -> bool:
-        for reg, expected in self._expected_config.items():
-            got = self._read_reg(reg)
+        for register, expected in self._expected_config.items():
+            got = self._read_reg(register)
             if got != expected:
                 if raise_on_mismatch:
                     raise InitialisationError(
-                        f"MPU-6050 at 0x{self.address:02x} on {self.bus_name}: register 0x{reg:02x} reads "
+                        f"MPU-6050 at 0x{self.address:02x} on {self.bus_name}: register 0x{register:02x} reads "
                         f"0x{got:02x} after writing 0x{expected:02x}; the chip is not accepting writes "
                         "(check power and bus noise)"
                     )
@@ -339,7 +297,7 @@ class MPU6050:
         that is returned with ``valid=False, status="recovering"``."""
         if self._recovering:
             self._recover()
-        raw = bytes(self._read_block(ACCEL_XOUT_H, 14))
+        raw = bytes(self._read_block(reg.ACCEL_XOUT_H, 14))
         t_s = self.clock.now()
         self.stats.reads += 1
         self._seq += 1
@@ -375,7 +333,7 @@ class MPU6050:
     @gyro_bias_rads.setter
     def gyro_bias_rads(self, bias: Any) -> None:
         self._gyro_bias_rads = np.array(bias, dtype=float).reshape(3)
-        self._decode_offset[3] = TEMP_OFFSET_C
+        self._decode_offset[3] = reg.TEMP_OFFSET_C
         self._decode_offset[4:7] = -self._gyro_bias_rads
 
     def _decode(self, raw: bytes, t_s: float, status: str) -> ImuSample:
@@ -435,10 +393,10 @@ class MPU6050:
     # ---- FIFO ------------------------------------------------------------------------------
     def enable_fifo(self) -> None:
         """Route accel + gyro samples (12 bytes each, no temperature) into the 1024-byte FIFO."""
-        self._write_reg(USER_CTRL, USER_CTRL_FIFO_RESET)
-        self._write_reg(FIFO_EN, FIFO_EN_ACCEL_GYRO)
-        self._write_reg(USER_CTRL, USER_CTRL_FIFO_EN)
-        self._read_reg(INT_STATUS)  # clear a stale overflow flag
+        self._write_reg(reg.USER_CTRL, reg.USER_CTRL_FIFO_RESET)
+        self._write_reg(reg.FIFO_EN, FIFO_EN_ACCEL_GYRO)
+        self._write_reg(reg.USER_CTRL, reg.USER_CTRL_FIFO_EN)
+        self._read_reg(reg.INT_STATUS)  # clear a stale overflow flag
         self._fifo_enabled = True
 
     def read_fifo(self, max_samples: int | None = None) -> FifoBatch:
@@ -447,13 +405,13 @@ class MPU6050:
         ``overflowed=True`` is returned: samples were lost and the caller must know."""
         if not self._fifo_enabled:
             raise OperationError("read_fifo() needs enable_fifo() first")
-        status = self._read_reg(INT_STATUS)
-        count_hl = self._read_block(FIFO_COUNTH, 2)
+        status = self._read_reg(reg.INT_STATUS)
+        count_hl = self._read_block(reg.FIFO_COUNTH, 2)
         t_s = self.clock.now()
         count = (count_hl[0] << 8) | count_hl[1]
-        if status & INT_STATUS_FIFO_OFLOW or count >= FIFO_CAPACITY_BYTES:
+        if status & reg.INT_STATUS_FIFO_OFLOW or count >= reg.FIFO_CAPACITY_BYTES:
             self.stats.fifo_overflows += 1
-            self._write_reg(USER_CTRL, USER_CTRL_FIFO_RESET | USER_CTRL_FIFO_EN)
+            self._write_reg(reg.USER_CTRL, reg.USER_CTRL_FIFO_RESET | reg.USER_CTRL_FIFO_EN)
             empty = np.zeros((0, 3))
             return FifoBatch(np.zeros(0), empty, empty.copy(), True)
         n = count // FIFO_PACKET_BYTES
@@ -463,7 +421,7 @@ class MPU6050:
         remaining = n * FIFO_PACKET_BYTES
         while remaining:
             chunk = min(remaining, SMBUS_BLOCK_MAX - SMBUS_BLOCK_MAX % FIFO_PACKET_BYTES)
-            data += bytes(self._read_block(FIFO_R_W, chunk))
+            data += bytes(self._read_block(reg.FIFO_R_W, chunk))
             remaining -= chunk
         counts = np.array([_FIFO_PACKET.unpack_from(data, i * FIFO_PACKET_BYTES) for i in range(n)], dtype=float).reshape(n, 6)
         accel = counts[:, 0:3] @ self._accel_scale.T

@@ -2,7 +2,8 @@
 
 :class:`VirtualSMBus` routes each transfer to the device at its address (a missing address NACKs with
 ``OSError(EREMOTEIO)``, as ``smbus2`` on ``/dev/i2c-1`` does). :class:`VirtualMPU6050` answers the
-chip's register protocol from a plant's true specific force and angular rate:
+chip's register protocol from a plant's true specific force and angular rate, with its own register
+map (:mod:`hil_sim.devices.mpu6050_regmap`, not the driver's):
 
 - WHO_AM_I 0x68; PWR_MGMT_1 reset value 0x40 (asleep): while SLEEP is set the data registers hold
   their last values; DEVICE_RESET restores every register's reset value; SIGNAL_PATH_RESET zeroes data.
@@ -36,7 +37,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from edge.drivers import mpu6050 as reg
+from edge.drivers.mpu6050 import orientation_matrix
+from hil_sim.devices import mpu6050_regmap as reg
 from hil_sim.faults import FaultSchedule
 
 Truth = Callable[[float], "tuple[np.ndarray, np.ndarray]"]
@@ -44,10 +46,6 @@ Truth = Callable[[float], "tuple[np.ndarray, np.ndarray]"]
 #: datasheet noise densities: accel 400 µg/√Hz, gyro 0.005 °/s/√Hz
 ACCEL_NOISE_DENSITY_MPS2 = 400e-6 * reg.STANDARD_GRAVITY_MPS2
 GYRO_NOISE_DENSITY_RADS = math.radians(0.005)
-
-_ACCEL_LSB_PER_G = [lsb for _, (_, lsb) in sorted(reg.ACCEL_RANGES.items())]
-_GYRO_LSB_PER_DPS = [lsb for _, (_, lsb) in sorted(reg.GYRO_RANGES.items())]
-_READ_ONLY = set(range(reg.ACCEL_XOUT_H, reg.ACCEL_XOUT_H + 14)) | {reg.WHO_AM_I, reg.INT_STATUS, 0x72, 0x73}
 
 
 STANDARD_GRAVITY_WORLD_MPS2 = np.array([0.0, 0.0, -reg.STANDARD_GRAVITY_MPS2])  # z up
@@ -98,7 +96,7 @@ class VirtualMPU6050:
     ):
         self.truth = truth
         self.clock = clock
-        self.mounting = reg.orientation_matrix(mounting)
+        self.mounting = orientation_matrix(mounting)
         self.noise = float(noise)
         self.accel_bias_mps2 = np.asarray(accel_bias_mps2, dtype=float)
         self.gyro_bias_rads = np.asarray(gyro_bias_rads, dtype=float)
@@ -107,7 +105,7 @@ class VirtualMPU6050:
         self.rng = np.random.default_rng(seed)
         self.faults = faults if faults is not None else FaultSchedule()
         self.name = name
-        self.regs = bytearray(128)
+        self.regs = bytearray(reg.REGISTER_COUNT)
         self.fifo = bytearray()
         self.samples_taken = 0
         self._reset_registers()
@@ -184,11 +182,11 @@ class VirtualMPU6050:
             self.fifo.clear()
             value &= ~reg.USER_CTRL_FIFO_RESET & 0xFF  # self-clearing
         if address == reg.SIGNAL_PATH_RESET:
-            self.regs[reg.ACCEL_XOUT_H : reg.ACCEL_XOUT_H + 14] = bytes(14)
+            self.regs[reg.ACCEL_XOUT_H : reg.ACCEL_XOUT_H + reg.DATA_BYTES] = bytes(reg.DATA_BYTES)
             return
         if address == reg.FIFO_R_W:
             return
-        if address in _READ_ONLY:
+        if address in reg.READ_ONLY:
             return
         was_asleep = self.asleep
         self.regs[address] = value
@@ -214,14 +212,13 @@ class VirtualMPU6050:
 
     @property
     def sample_rate_hz(self) -> float:
-        dlpf = self.regs[reg.CONFIG] & 0x07
-        gyro_rate = 8000.0 if dlpf in (0, 7) else 1000.0
-        return gyro_rate / (1 + self.regs[reg.SMPLRT_DIV])
+        dlpf = self.regs[reg.CONFIG] & reg.DLPF_CFG_MASK
+        return reg.gyro_output_rate_hz(dlpf) / (1 + self.regs[reg.SMPLRT_DIV])
 
     def _reset_registers(self) -> None:
-        self.regs[:] = bytes(128)
-        self.regs[reg.PWR_MGMT_1] = reg.PWR_MGMT_1_SLEEP
-        self.regs[reg.WHO_AM_I] = reg.WHO_AM_I_VALUE
+        self.regs[:] = bytes(reg.REGISTER_COUNT)
+        for address, value in reg.RESET_VALUES.items():
+            self.regs[address] = value
         self.fifo.clear()
         self._last_sample_s = 0.0
 
@@ -236,9 +233,10 @@ class VirtualMPU6050:
         last = math.floor(t_now * rate + 1e-6)
         if last < first:
             return
-        fifo_on = bool(self.regs[reg.USER_CTRL] & reg.USER_CTRL_FIFO_EN) and bool(self.regs[reg.FIFO_EN] & 0x78)
+        packet_bytes = reg.fifo_packet_bytes(self.regs[reg.FIFO_EN])
+        fifo_on = bool(self.regs[reg.USER_CTRL] & reg.USER_CTRL_FIFO_EN) and packet_bytes > 0
         # Only samples that can still matter are computed: the newest one, or a FIFO's worth.
-        keep = reg.FIFO_CAPACITY_BYTES // reg.FIFO_PACKET_BYTES + 1 if fifo_on else 1
+        keep = reg.FIFO_CAPACITY_BYTES // packet_bytes + 1 if fifo_on else 1
         if last - first + 1 > keep:
             if fifo_on:  # the samples skipped over would have overflowed the FIFO
                 self.regs[reg.INT_STATUS] |= reg.INT_STATUS_FIFO_OFLOW
@@ -247,16 +245,16 @@ class VirtualMPU6050:
         for k in range(first, last + 1):
             counts = self._sample_counts(k / rate)
             if not stuck:
-                self.regs[reg.ACCEL_XOUT_H : reg.ACCEL_XOUT_H + 14] = counts
+                self.regs[reg.ACCEL_XOUT_H : reg.ACCEL_XOUT_H + reg.DATA_BYTES] = counts
             if fifo_on:
                 self._push_fifo(counts)
-            self.regs[reg.INT_STATUS] |= 0x01  # DATA_RDY
+            self.regs[reg.INT_STATUS] |= reg.INT_STATUS_DATA_RDY
             self.samples_taken += 1
         self._last_sample_s = last / rate
 
     def _sample_counts(self, t_s: float) -> bytes:
-        dlpf = self.regs[reg.CONFIG] & 0x07
-        a_bw, a_delay, g_bw, g_delay, _ = reg.DLPF_TABLE.get(dlpf, reg.DLPF_TABLE[0])
+        dlpf = self.regs[reg.CONFIG] & reg.DLPF_CFG_MASK
+        a_bw, a_delay, g_bw, g_delay = reg.DLPF.get(dlpf, reg.DLPF[0])
         force_body, rate_body = self._truth_at(t_s - a_delay)
         if g_delay != a_delay:
             _, rate_body = self._truth_at(t_s - g_delay)
@@ -268,10 +266,10 @@ class VirtualMPU6050:
             rate = rate + self.rng.normal(0.0, GYRO_NOISE_DENSITY_RADS * math.sqrt(g_bw) * noise_gain, 3)
         for fault in self.faults.active("bias_drift", t_s, self.name):
             rate = rate + fault.magnitude * (t_s - fault.onset_s)
-        afs = (self.regs[reg.ACCEL_CONFIG] >> 3) & 0x03
-        fs = (self.regs[reg.GYRO_CONFIG] >> 3) & 0x03
-        accel_lsb_per_mps2 = _ACCEL_LSB_PER_G[afs] / reg.STANDARD_GRAVITY_MPS2
-        gyro_lsb_per_rads = _GYRO_LSB_PER_DPS[fs] * 180.0 / math.pi
+        afs = (self.regs[reg.ACCEL_CONFIG] >> reg.FS_SEL_SHIFT) & reg.FS_SEL_MASK
+        fs = (self.regs[reg.GYRO_CONFIG] >> reg.FS_SEL_SHIFT) & reg.FS_SEL_MASK
+        accel_lsb_per_mps2 = reg.ACCEL_LSB_PER_G[afs] / reg.STANDARD_GRAVITY_MPS2
+        gyro_lsb_per_rads = reg.GYRO_LSB_PER_DPS[fs] * 180.0 / math.pi
         temp = self.temperature_c(t_s) if callable(self.temperature_c) else self.temperature_c
         values = np.concatenate([
             force * accel_lsb_per_mps2 * self.scale[:3],
@@ -283,15 +281,7 @@ class VirtualMPU6050:
 
     def _push_fifo(self, counts: bytes) -> None:
         en = self.regs[reg.FIFO_EN]
-        packet = b""
-        if en & 0x08:
-            packet += counts[0:6]
-        if en & 0x80:
-            packet += counts[6:8]
-        for bit, off in ((0x40, 8), (0x20, 10), (0x10, 12)):
-            if en & bit:
-                packet += counts[off : off + 2]
-        self.fifo += packet
+        self.fifo += b"".join(counts[start:end] for bit, start, end in reg.FIFO_SOURCES if en & bit)
         overflow = len(self.fifo) - reg.FIFO_CAPACITY_BYTES
         if overflow > 0:  # the oldest bytes are overwritten, alignment is lost
             del self.fifo[:overflow]
@@ -307,8 +297,8 @@ class VirtualMPU6050:
 
     def _set_fifo_count(self) -> None:
         n = len(self.fifo)
-        self.regs[0x72] = (n >> 8) & 0xFF
-        self.regs[0x73] = n & 0xFF
+        self.regs[reg.FIFO_COUNTH] = (n >> 8) & 0xFF
+        self.regs[reg.FIFO_COUNTL] = n & 0xFF
 
 
 class VirtualSMBus:
