@@ -38,6 +38,7 @@ from edge.clock import Clock, MonotonicClock
 from edge.errors import EdgeValueError, InitialisationError, OperationError
 
 from edge.drivers import mpu6050_regs as reg
+from edge.drivers.orientation import orientation_matrix
 
 # The driver's FIFO set-up: accel + gyro, 12 bytes per sample, no temperature.
 FIFO_EN_ACCEL_GYRO = reg.FIFO_EN_XG | reg.FIFO_EN_YG | reg.FIFO_EN_ZG | reg.FIFO_EN_ACCEL
@@ -46,7 +47,6 @@ SMBUS_BLOCK_MAX = 32  # smbus2's limit on one block transfer
 
 _BURST = struct.Struct(">7h")
 _FIFO_PACKET = struct.Struct(">6h")
-_AXES = {"x": 0, "y": 1, "z": 2}
 
 
 @dataclass
@@ -92,29 +92,27 @@ class ImuStats:
     extra: dict[str, int] = field(default_factory=dict)
 
 
-def orientation_matrix(spec: Any) -> np.ndarray:
-    """The 3×3 rotation that maps sensor axes onto body axes (``body = R @ sensor``).
+def _check_settings(accel_range_g: int, gyro_range_dps: int, dlpf_cfg: int, retries: int) -> None:
+    if accel_range_g not in reg.ACCEL_RANGES:
+        raise EdgeValueError(f"accel_range_g must be one of {sorted(reg.ACCEL_RANGES)}, got {accel_range_g}")
+    if gyro_range_dps not in reg.GYRO_RANGES:
+        raise EdgeValueError(f"gyro_range_dps must be one of {sorted(reg.GYRO_RANGES)}, got {gyro_range_dps}")
+    if dlpf_cfg not in reg.DLPF_TABLE:
+        raise EdgeValueError(f"dlpf_cfg must be 0..6, got {dlpf_cfg}")
+    if retries < 0:
+        raise EdgeValueError(f"retries must be >= 0, got {retries}")
 
-    ``spec`` is a 3×3 array, ``None`` (identity) or three signed axis names giving, for each body
-    axis, the sensor axis it reads, e.g. ``("-y", "x", "z")`` for a chip turned 90° about Z.
-    """
-    if spec is None:
-        return np.eye(3)
-    if isinstance(spec, str):
-        spec = [s.strip() for s in spec.split(",")]
-    if len(spec) == 3 and all(isinstance(s, str) for s in spec):
-        r = np.zeros((3, 3))
-        for row, name in enumerate(spec):
-            sign = -1.0 if name.startswith("-") else 1.0
-            axis = name.lstrip("+-").lower()
-            if axis not in _AXES:
-                raise EdgeValueError(f"orientation axis must be one of x, y, z with optional sign, got {name!r}")
-            r[row, _AXES[axis]] = sign
-    else:
-        r = np.asarray(spec, dtype=float)
-    if r.shape != (3, 3) or not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or not np.isclose(np.linalg.det(r), 1.0):
-        raise EdgeValueError(f"orientation must be a proper rotation (3x3, orthonormal, det +1), got {spec!r}")
-    return r
+
+def _sample_rate_divider(dlpf_cfg: int, sample_rate_hz: float) -> tuple[int, float]:
+    """SMPLRT_DIV for the nearest rate to ``sample_rate_hz`` (rate = gyro output rate / (1 + div)), and
+    that rate in Hz."""
+    gyro_rate_hz = reg.DLPF_TABLE[dlpf_cfg][4]
+    if not 0 < sample_rate_hz <= gyro_rate_hz:
+        raise EdgeValueError(
+            f"sample_rate_hz must be in (0, {gyro_rate_hz}] for dlpf_cfg={dlpf_cfg}, got {sample_rate_hz}"
+        )
+    divider = min(255, max(0, round(gyro_rate_hz / sample_rate_hz) - 1))
+    return divider, gyro_rate_hz / (1 + divider)
 
 
 class MPU6050:
@@ -122,11 +120,11 @@ class MPU6050:
     ``read_i2c_block_data``).
 
     Parameters: ``accel_range_g`` in {2, 4, 8, 16}; ``gyro_range_dps`` in {250, 500, 1000, 2000};
-    ``dlpf_cfg`` 0..6 (bandwidth/delay per :data:`~edge.drivers.mpu6050_regs.DLPF_TABLE`); ``sample_rate_hz`` sets SMPLRT_DIV
-    (rate = gyro output rate / (1 + div)); ``orientation`` maps sensor to body axes
-    (:func:`orientation_matrix`); ``retries`` bounded retries per bus transfer; ``stuck_after``
-    identical bursts before a sample is marked stuck (0 disables); ``bus_name`` only names the bus
-    in error messages.
+    ``dlpf_cfg`` 0..6 (bandwidth/delay per :data:`~edge.drivers.mpu6050_regs.DLPF_TABLE`);
+    ``sample_rate_hz`` sets SMPLRT_DIV (rate = gyro output rate / (1 + div)); ``orientation`` maps
+    sensor to body axes (:func:`~edge.drivers.orientation.orientation_matrix`); ``retries`` bounded
+    retries per bus transfer; ``stuck_after`` identical bursts before a sample is marked stuck (0
+    disables); ``bus_name`` only names the bus in error messages.
     """
 
     def __init__(
@@ -145,14 +143,8 @@ class MPU6050:
         bus_name: str = "/dev/i2c-1",
     ):
         self._bus = None
-        if accel_range_g not in reg.ACCEL_RANGES:
-            raise EdgeValueError(f"accel_range_g must be one of {sorted(reg.ACCEL_RANGES)}, got {accel_range_g}")
-        if gyro_range_dps not in reg.GYRO_RANGES:
-            raise EdgeValueError(f"gyro_range_dps must be one of {sorted(reg.GYRO_RANGES)}, got {gyro_range_dps}")
-        if dlpf_cfg not in reg.DLPF_TABLE:
-            raise EdgeValueError(f"dlpf_cfg must be 0..6, got {dlpf_cfg}")
-        if retries < 0:
-            raise EdgeValueError(f"retries must be >= 0, got {retries}")
+        _check_settings(accel_range_g, gyro_range_dps, dlpf_cfg, retries)
+        self.smplrt_div, self.sample_rate_hz = _sample_rate_divider(dlpf_cfg, sample_rate_hz)
         self.address = int(address)
         self.bus_name = bus_name
         self.clock = clock if clock is not None else MonotonicClock()
@@ -161,11 +153,6 @@ class MPU6050:
         self.accel_range_g = accel_range_g
         self.gyro_range_dps = gyro_range_dps
         self.dlpf_cfg = dlpf_cfg
-        gyro_rate_hz = reg.DLPF_TABLE[dlpf_cfg][4]
-        if not 0 < sample_rate_hz <= gyro_rate_hz:
-            raise EdgeValueError(f"sample_rate_hz must be in (0, {gyro_rate_hz}] for dlpf_cfg={dlpf_cfg}, got {sample_rate_hz}")
-        self.smplrt_div = min(255, max(0, round(gyro_rate_hz / sample_rate_hz) - 1))
-        self.sample_rate_hz = gyro_rate_hz / (1 + self.smplrt_div)
         self.rotation = orientation_matrix(orientation)
         afs_sel, accel_lsb = reg.ACCEL_RANGES[accel_range_g]
         fs_sel, gyro_lsb = reg.GYRO_RANGES[gyro_range_dps]
@@ -176,16 +163,7 @@ class MPU6050:
             reg.GYRO_CONFIG: fs_sel << reg.FS_SEL_SHIFT,
             reg.ACCEL_CONFIG: afs_sel << reg.FS_SEL_SHIFT,
         }
-        # Body-frame scale matrices: one matmul turns raw counts into physical units.
-        self._accel_scale = self.rotation * (reg.STANDARD_GRAVITY_MPS2 / accel_lsb)
-        self._gyro_scale = self.rotation * (math.pi / 180.0 / gyro_lsb)
-        # One 7x7 affine map turns the burst's counts (ax ay az t gx gy gz) into (accel, temp, gyro):
-        # a single matmul per sample instead of slicing and scaling each part.
-        self._decode_matrix = np.zeros((7, 7))
-        self._decode_matrix[0:3, 0:3] = self._accel_scale
-        self._decode_matrix[3, 3] = 1.0 / reg.TEMP_LSB_PER_C
-        self._decode_matrix[4:7, 4:7] = self._gyro_scale
-        self._decode_offset = np.zeros(7)
+        self._set_scales(accel_lsb, gyro_lsb)
         self.gyro_bias_rads = np.zeros(3)
         self.stats = ImuStats()
         self._seq = 0
@@ -199,6 +177,18 @@ class MPU6050:
         except BaseException:
             self._bus = None
             raise
+
+    def _set_scales(self, accel_lsb_per_g: float, gyro_lsb_per_dps: float) -> None:
+        # Body-frame scale matrices: one matmul turns raw counts into physical units.
+        self._accel_scale = self.rotation * (reg.STANDARD_GRAVITY_MPS2 / accel_lsb_per_g)
+        self._gyro_scale = self.rotation * (math.pi / 180.0 / gyro_lsb_per_dps)
+        # One 7x7 affine map turns the burst's counts (ax ay az t gx gy gz) into (accel, temp, gyro):
+        # a single matmul per sample instead of slicing and scaling each part.
+        self._decode_matrix = np.zeros((7, 7))
+        self._decode_matrix[0:3, 0:3] = self._accel_scale
+        self._decode_matrix[3, 3] = 1.0 / reg.TEMP_LSB_PER_C
+        self._decode_matrix[4:7, 4:7] = self._gyro_scale
+        self._decode_offset = np.zeros(7)  # the temperature offset and gyro bias: see gyro_bias_rads
 
     # ---- lifecycle -------------------------------------------------------------------------
     def close(self) -> None:

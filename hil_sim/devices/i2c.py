@@ -37,7 +37,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from edge.drivers.mpu6050 import orientation_matrix
+from edge.drivers.orientation import orientation_matrix
 from hil_sim.devices import mpu6050_regmap as reg
 from hil_sim.faults import FaultSchedule
 
