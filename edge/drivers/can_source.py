@@ -3,8 +3,9 @@
 :class:`CanSource` drains the bus, decodes the configured signals into a latest-value table (value and
 receive time per signal; stale when its frame stops arriving), sends and periodically sends frames
 defined in the DBC (the estimators publish this way), and reports bus errors and bus-off. A mapping
-file (:class:`SignalMapping`) maps DBC signal names to the feature names a model expects, so a user
-brings their own vehicle's DBC and a JSON file, not code.
+file (:class:`~edge.drivers.can_mapping.SignalMapping`, in :mod:`edge.drivers.can_mapping` with the
+DBC loading) maps DBC signal names to the feature names a model expects, so a user brings their own
+vehicle's DBC and a JSON file, not code.
 
 Timestamps are the injected clock's time at the :meth:`CanSource.poll` that decoded the frame (a poll
 each control period bounds the error by that period), so one clock ages CAN values, IMU samples and
@@ -29,78 +30,22 @@ Example::
 
 from __future__ import annotations
 
-import json
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
 from edge.clock import Clock, MonotonicClock
+from edge.drivers.can_mapping import SignalMapping, clip_to_signal_range, find_message, find_signal, load_mapping
+from edge.drivers.can_mapping import load_database as load_database  # re-exported: callers import it from here
 from edge.errors import EdgeValueError, OperationError, missing_extra
 
 # linux/can/error.h: error classes carried in an error frame's id.
 CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_RESTARTED = 0x00000100
 _EXTENDED_KEY = 0x80000000
-
-
-@dataclass
-class SignalMapping:
-    """Feature name → ``"MESSAGE.Signal"`` for model inputs (``features``, in model order), training
-    targets (``targets``) and published outputs (``outputs``). ``dbc`` is the DBC file the mapping was
-    written for (relative to the mapping file)."""
-
-    features: dict[str, str]
-    outputs: dict[str, str] = field(default_factory=dict)
-    targets: dict[str, str] = field(default_factory=dict)
-    dbc: str | None = None
-    stale_after_s: float | None = None
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any], base_dir: str | None = None) -> "SignalMapping":
-        if not isinstance(data, Mapping) or not isinstance(data.get("features"), Mapping):
-            raise EdgeValueError(
-                "a CAN mapping must be a JSON object with a 'features' object mapping feature names to "
-                f"'MESSAGE.Signal'; got keys {sorted(data) if isinstance(data, Mapping) else type(data).__name__}"
-            )
-        dbc = data.get("dbc")
-        if dbc and base_dir and not os.path.isabs(dbc):
-            dbc = os.path.join(base_dir, dbc)
-        for section in ("features", "outputs", "targets"):
-            for feat, sig in dict(data.get(section, {})).items():
-                if not isinstance(sig, str) or sig.count(".") != 1:
-                    raise EdgeValueError(f"mapping {section}[{feat!r}] must be 'MESSAGE.Signal', got {sig!r}")
-        return cls(
-            features=dict(data["features"]),
-            outputs=dict(data.get("outputs", {})),
-            targets=dict(data.get("targets", {})),
-            dbc=dbc,
-            stale_after_s=data.get("stale_after_s"),
-        )
-
-
-def load_mapping(path: str) -> SignalMapping:
-    """Read a mapping JSON file (see :class:`SignalMapping`)."""
-    try:
-        with open(path, encoding="utf-8") as fh:
-            data = json.load(fh)
-    except (OSError, json.JSONDecodeError) as exc:
-        raise EdgeValueError(f"cannot read CAN mapping {path!r}: {exc}; expected a JSON file with 'features'") from exc
-    return SignalMapping.from_dict(data, base_dir=os.path.dirname(os.path.abspath(path)))
-
-
-def load_database(path: str) -> Any:
-    """Load a DBC (or any format cantools reads) as a ``cantools.database.Database``."""
-    try:
-        import cantools
-    except ImportError as exc:
-        raise missing_extra("cantools", "drivers", exc) from exc
-    try:
-        return cantools.database.load_file(path)
-    except Exception as exc:  # cantools raises its own parse errors and OSError
-        raise EdgeValueError(f"cannot load CAN database {path!r}: {exc}") from exc
 
 
 def open_can_bus(interface: str = "socketcan", channel: str = "can0", **kwargs: Any) -> Any:
@@ -217,7 +162,18 @@ class CanSource:
         self._periodic: list[PeriodicSend] = []
         self._published: dict[str, dict[str, float]] = {}
 
-        # The table: one slot per tracked signal; names are "MESSAGE.Signal" and feature aliases.
+        self._build_table(signals, stale_after_s, stale_cycles)
+        try:
+            import can
+        except ImportError as exc:
+            raise missing_extra("python-can", "drivers", exc) from exc
+        self._can = can
+        self._bus = bus
+
+    # ---- set-up -------------------------------------------------------------------------------
+    def _build_table(self, signals: Iterable[str], stale_after_s: float | None, stale_cycles: float) -> None:
+        """The latest-value table: one slot per tracked signal, found by its "MESSAGE.Signal" name or a
+        feature alias; per frame id, the (signal, slot, DBC min, DBC max) it decodes."""
         names: list[str] = []
         for section in (self.mapping.features, self.mapping.targets):
             names += [s for s in section.values() if s not in names]
@@ -228,7 +184,7 @@ class CanSource:
         by_frame: dict[int, list[tuple[str, int, float, float]]] = {}
         self._messages: dict[int, Any] = {}
         for i, qualified in enumerate(names):
-            message, signal = self._lookup(qualified)
+            message, signal = find_signal(self.db, qualified)
             self._index[qualified] = i
             key = _frame_key(message.frame_id, message.is_extended_frame)
             self._messages[key] = message
@@ -245,30 +201,6 @@ class CanSource:
         self.times_s = np.full(len(names), -np.inf)
         self.stale_after_s = np.array(stale, dtype=float)
         self._feature_idx = np.array([self._index[f] for f in self.mapping.features], dtype=int)
-        try:
-            import can
-        except ImportError as exc:
-            raise missing_extra("python-can", "drivers", exc) from exc
-        self._can = can
-        self._bus = bus
-
-    # ---- set-up helpers --------------------------------------------------------------------
-    def _lookup(self, qualified: str) -> tuple[Any, Any]:
-        msg_name, _, sig_name = qualified.partition(".")
-        try:
-            message = self.db.get_message_by_name(msg_name)
-        except KeyError:
-            raise EdgeValueError(
-                f"CAN signal {qualified!r}: no message {msg_name!r} in the database; it has "
-                f"{', '.join(m.name for m in self.db.messages)}"
-            ) from None
-        for signal in message.signals:
-            if signal.name == sig_name:
-                return message, signal
-        raise EdgeValueError(
-            f"CAN signal {qualified!r}: message {msg_name} has no signal {sig_name!r}; it has "
-            f"{', '.join(s.name for s in message.signals)}"
-        )
 
     @property
     def bus(self) -> Any:
@@ -413,7 +345,7 @@ class CanSource:
         """Encode ``values`` (DBC signal names) as ``message_name`` and send it. Values outside the
         DBC range are clipped (the receiver would drop them). Returns False when the frame was not
         sent (bus-off, or a send error, counted and kept in ``last_error``)."""
-        message = self._message(message_name)
+        message = find_message(self.db, message_name)
         data = self._encode(message, values)
         return self._send_frame(message, data)
 
@@ -431,14 +363,14 @@ class CanSource:
         for msg_name, sigs in grouped.items():
             previous = self._published.get(msg_name)
             if previous is None:
-                previous = self._published[msg_name] = {s.name: 0.0 for s in self._message(msg_name).signals}
+                previous = self._published[msg_name] = {s.name: 0.0 for s in find_message(self.db, msg_name).signals}
             previous.update(sigs)
             ok = self.send(msg_name, previous) and ok
         return ok
 
     def start_periodic(self, message_name: str, values: Mapping[str, float] | Callable[[], Mapping[str, float]], period_s: float | None = None) -> PeriodicSend:
         """Send ``message_name`` every ``period_s`` (default: its DBC cycle time) from :meth:`poll`."""
-        message = self._message(message_name)
+        message = find_message(self.db, message_name)
         if period_s is None:
             if not message.cycle_time:
                 raise EdgeValueError(f"message {message_name} has no cycle time in the DBC; pass period_s")
@@ -474,24 +406,13 @@ class CanSource:
                 self._bus = new_bus
         self._probe = True
 
-    def _message(self, name: str) -> Any:
-        try:
-            return self.db.get_message_by_name(name)
-        except KeyError:
-            raise EdgeValueError(f"no message {name!r} in the CAN database; it has {', '.join(m.name for m in self.db.messages)}") from None
-
     @staticmethod
     def _encode(message: Any, values: Mapping[str, float]) -> bytes:
         clipped = {}
         for signal in message.signals:
             if signal.name not in values:
                 raise EdgeValueError(f"message {message.name} needs signal {signal.name}; got {', '.join(values)}")
-            v = float(values[signal.name])
-            if signal.minimum is not None:
-                v = max(v, float(signal.minimum))
-            if signal.maximum is not None:
-                v = min(v, float(signal.maximum))
-            clipped[signal.name] = v
+            clipped[signal.name] = clip_to_signal_range(signal, float(values[signal.name]))
         return message.encode(clipped, scaling=True, strict=False)
 
     def _send_frame(self, message: Any, data: bytes) -> bool:

@@ -34,7 +34,8 @@ from typing import Any, Callable, Iterable, Mapping
 import can
 import numpy as np
 
-from edge.drivers.can_source import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, SignalMapping, load_database, load_mapping
+from edge.drivers.can_mapping import SignalMapping, clip_to_signal_range, load_database, load_mapping
+from edge.drivers.can_source import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
 from edge.errors import EdgeValueError
 from hil_sim.faults import FaultSchedule
 
@@ -207,11 +208,7 @@ class VirtualCanNode:
             v = float(v)
             if math.isnan(v):
                 v = 0.0
-            if signal.minimum is not None:
-                v = max(v, float(signal.minimum))
-            if signal.maximum is not None:
-                v = min(v, float(signal.maximum))
-            values[signal.name] = v
+            values[signal.name] = clip_to_signal_range(signal, v)
         return message.encode(values, scaling=True, strict=False)
 
     def _send(self, frame: can.Message) -> None:

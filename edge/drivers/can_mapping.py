@@ -1,0 +1,122 @@
+"""The CAN mapping and its database: which DBC signal feeds which model feature, and how to find it.
+
+A mapping file (:class:`SignalMapping`, JSON) names, for each model input (``features``, in model
+order), training target (``targets``) and published output (``outputs``), the ``"MESSAGE.Signal"`` in
+the vehicle's DBC, so a user brings their own DBC and a mapping, not code. :func:`load_database`
+reads the DBC with cantools; :func:`find_signal` and :func:`find_message` resolve names in it with
+errors that list what the database has; :func:`clip_to_signal_range` clips a value to a signal's DBC
+[minimum, maximum] before encoding (a receiver drops values outside it).
+
+The live side (draining the bus, the latest-value table, sending) is :mod:`edge.drivers.can_source`;
+the virtual ECU of the HIL (``hil_sim.devices.can_node``) encodes with the same helpers.
+
+Example::
+
+    db = load_database("vehicles.dbc")
+    mapping = load_mapping("van.mapping.json")
+    message, signal = find_signal(db, "VAN_ESTIMATE.RollAngle")
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from edge.errors import EdgeValueError, missing_extra
+
+
+@dataclass
+class SignalMapping:
+    """Feature name → ``"MESSAGE.Signal"`` for model inputs (``features``, in model order), training
+    targets (``targets``) and published outputs (``outputs``). ``dbc`` is the DBC file the mapping was
+    written for (relative to the mapping file)."""
+
+    features: dict[str, str]
+    outputs: dict[str, str] = field(default_factory=dict)
+    targets: dict[str, str] = field(default_factory=dict)
+    dbc: str | None = None
+    stale_after_s: float | None = None
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], base_dir: str | None = None) -> "SignalMapping":
+        if not isinstance(data, Mapping) or not isinstance(data.get("features"), Mapping):
+            raise EdgeValueError(
+                "a CAN mapping must be a JSON object with a 'features' object mapping feature names to "
+                f"'MESSAGE.Signal'; got keys {sorted(data) if isinstance(data, Mapping) else type(data).__name__}"
+            )
+        dbc = data.get("dbc")
+        if dbc and base_dir and not os.path.isabs(dbc):
+            dbc = os.path.join(base_dir, dbc)
+        for section in ("features", "outputs", "targets"):
+            for feat, sig in dict(data.get(section, {})).items():
+                if not isinstance(sig, str) or sig.count(".") != 1:
+                    raise EdgeValueError(f"mapping {section}[{feat!r}] must be 'MESSAGE.Signal', got {sig!r}")
+        return cls(
+            features=dict(data["features"]),
+            outputs=dict(data.get("outputs", {})),
+            targets=dict(data.get("targets", {})),
+            dbc=dbc,
+            stale_after_s=data.get("stale_after_s"),
+        )
+
+
+def load_mapping(path: str) -> SignalMapping:
+    """Read a mapping JSON file (see :class:`SignalMapping`)."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise EdgeValueError(f"cannot read CAN mapping {path!r}: {exc}; expected a JSON file with 'features'") from exc
+    return SignalMapping.from_dict(data, base_dir=os.path.dirname(os.path.abspath(path)))
+
+
+def load_database(path: str) -> Any:
+    """Load a DBC (or any format cantools reads) as a ``cantools.database.Database``."""
+    try:
+        import cantools
+    except ImportError as exc:
+        raise missing_extra("cantools", "drivers", exc) from exc
+    try:
+        return cantools.database.load_file(path)
+    except Exception as exc:  # cantools raises its own parse errors and OSError
+        raise EdgeValueError(f"cannot load CAN database {path!r}: {exc}") from exc
+
+
+def find_message(db: Any, name: str) -> Any:
+    """The database's message ``name`` (a ``cantools`` Message); the error lists the messages it has."""
+    try:
+        return db.get_message_by_name(name)
+    except KeyError:
+        raise EdgeValueError(
+            f"no message {name!r} in the CAN database; it has {', '.join(m.name for m in db.messages)}"
+        ) from None
+
+
+def find_signal(db: Any, qualified: str) -> tuple[Any, Any]:
+    """``(message, signal)`` for a ``"MESSAGE.Signal"`` name; the error lists what the database has."""
+    msg_name, _, sig_name = qualified.partition(".")
+    try:
+        message = db.get_message_by_name(msg_name)
+    except KeyError:
+        raise EdgeValueError(
+            f"CAN signal {qualified!r}: no message {msg_name!r} in the database; it has "
+            f"{', '.join(m.name for m in db.messages)}"
+        ) from None
+    for signal in message.signals:
+        if signal.name == sig_name:
+            return message, signal
+    raise EdgeValueError(
+        f"CAN signal {qualified!r}: message {msg_name} has no signal {sig_name!r}; it has "
+        f"{', '.join(s.name for s in message.signals)}"
+    )
+
+
+def clip_to_signal_range(signal: Any, value: float) -> float:
+    """``value`` clipped to the signal's DBC [minimum, maximum] (either may be absent)."""
+    if signal.minimum is not None:
+        value = max(value, float(signal.minimum))
+    if signal.maximum is not None:
+        value = min(value, float(signal.maximum))
+    return value
