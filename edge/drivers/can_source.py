@@ -39,7 +39,7 @@ import numpy as np
 
 from edge.clock import Clock, MonotonicClock
 from edge.drivers.can_mapping import SignalMapping, clip_to_signal_range, find_message, find_signal, load_mapping
-from edge.drivers.can_mapping import load_database as load_database  # re-exported: callers import it from here
+from edge.drivers.can_mapping import load_database as load_database  # "X as X": re-exported, callers import it here
 from edge.errors import EdgeValueError, OperationError, missing_extra
 
 # linux/can/error.h: error classes carried in an error frame's id.

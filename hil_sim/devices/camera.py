@@ -13,7 +13,7 @@ balls, lamps) and the room's lighting (a gradient and a light pool). Scenes are 
 offset and zoom) straight into the output size, then the augmentations: exposure gain, gamma, Gaussian
 blur, motion blur, sensor noise, vignetting.
 
-:class:`VirtualCamera` is a :class:`edge.drivers.camera.FrameSource`: frames fall on the grid k / fps
+:class:`VirtualCamera` is a :class:`edge.drivers.camera_sources.FrameSource`: frames fall on the grid k / fps
 of the clock, rendered from ``pose(t_s)`` (lean angle in rad, or a dict with ``angle_rad`` and
 optionally ``offset_px`` (dx, dy)), with per-frame sensor noise, and with the camera faults of
 :mod:`hil_sim.faults` (freeze, black frames, corrupt buffers).
@@ -37,7 +37,7 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from edge.drivers.camera import FrameSource
+from edge.drivers.camera_sources import FrameSource
 from hil_sim.faults import FaultSchedule
 
 WALL_TEXTURES = ("plaster", "bricks", "panels", "stripes", "tiles")
