@@ -19,8 +19,7 @@ Example::
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from edge.lazy import lazy_exports
 
 _EXPORTS = {
     "MPU6050": "edge.drivers.mpu6050",
@@ -47,10 +46,4 @@ _EXPORTS = {
 }
 
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'edge.drivers' has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
+__getattr__ = lazy_exports(__name__, _EXPORTS)

@@ -36,8 +36,7 @@ Example::
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from edge.lazy import lazy_exports
 
 _EXPORTS = {
     "VirtualSMBus": "hil_sim.devices.i2c",
@@ -57,11 +56,5 @@ _EXPORTS = {
 }
 
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    # Lazy: importing hil_sim.devices must not pull in OpenCV, python-can or gpiozero.
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'hil_sim.devices' has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
+# Lazy: importing hil_sim.devices must not pull in OpenCV, python-can or gpiozero.
+__getattr__ = lazy_exports(__name__, _EXPORTS)
