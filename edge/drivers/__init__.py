@@ -19,26 +19,25 @@ Example::
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from edge.lazy import lazy_exports
 
 _EXPORTS = {
     "MPU6050": "edge.drivers.mpu6050",
     "ImuSample": "edge.drivers.mpu6050",
     "open_mpu6050": "edge.drivers.mpu6050",
     "CanSource": "edge.drivers.can_source",
-    "SignalMapping": "edge.drivers.can_source",
-    "load_mapping": "edge.drivers.can_source",
-    "load_database": "edge.drivers.can_source",
+    "SignalMapping": "edge.drivers.can_mapping",
+    "load_mapping": "edge.drivers.can_mapping",
+    "load_database": "edge.drivers.can_mapping",
     "open_can_bus": "edge.drivers.can_source",
     "Camera": "edge.drivers.camera",
     "Frame": "edge.drivers.camera",
-    "FrameSource": "edge.drivers.camera",
-    "FileSource": "edge.drivers.camera",
-    "OpenCVSource": "edge.drivers.camera",
-    "Picamera2Source": "edge.drivers.camera",
+    "FrameSource": "edge.drivers.camera_sources",
+    "FileSource": "edge.drivers.camera_sources",
+    "OpenCVSource": "edge.drivers.camera_sources",
+    "Picamera2Source": "edge.drivers.camera_sources",
     "Preprocessor": "edge.drivers.camera",
-    "open_camera": "edge.drivers.camera",
+    "open_camera": "edge.drivers.camera_sources",
     "L298N": "edge.drivers.l298n",
     "MotorPair": "edge.drivers.l298n",
     "WheelEncoder": "edge.drivers.l298n",
@@ -47,10 +46,4 @@ _EXPORTS = {
 }
 
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'edge.drivers' has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
+__getattr__ = lazy_exports(__name__, _EXPORTS)
