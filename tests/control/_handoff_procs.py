@@ -35,10 +35,10 @@ def stress_writer(name_queue, n_updates: int, start_event, release_event, checks
 def stress_reader(name: str, n_updates: int, result_queue, start_event) -> None:
     from edge.control.handoff import SlotReader
 
-    from edge.control.handoff import _SEQ
+    from edge.control.handoff.segment import SEQ
 
     r = SlotReader(name, fields=STRESS_FIELDS)
-    peek_seq = _SEQ.unpack_from
+    peek_seq = SEQ.unpack_from
     buf, off = r._seg.buf, r._off
     start_event.wait(60)
     torn = reads = distinct = 0

@@ -24,6 +24,8 @@ from edge.control.handoff import (
     SlotWriter,
     sweep_stale_segments,
 )
+from edge.control.handoff.segment import SEQ
+from edge.control.handoff.slot import read_cell
 from edge.errors import EdgeValueError, InitialisationError, OperationError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -323,6 +325,48 @@ def test_without_checksum_the_sequence_check_still_rejects_a_write_in_progress()
         buf[w._off] |= 1  # the writer stopped between its first and last store
         buf[w._off + 24:w._off + 32] = bytes(8)
         assert r.read()["a"] == 1.0 and r.stats.retries == 3 and r.stats.fallbacks == 1
+
+
+# Per state: the stats of one read with max_retries=3 and CRCs on (4 attempts before the fallback).
+CELL_STATES = {
+    "valid": {"reads": 1, "retries": 0, "crc_rejects": 0, "fallbacks": 0},
+    "odd sequence": {"reads": 0, "retries": 4, "crc_rejects": 0, "fallbacks": 1},
+    "bad crc": {"reads": 0, "retries": 0, "crc_rejects": 4, "fallbacks": 1},
+    "never written": {"reads": 1, "retries": 0, "crc_rejects": 0, "fallbacks": 0},
+}
+
+
+@pytest.mark.parametrize("checksum", [True, False])
+@pytest.mark.parametrize("state", list(CELL_STATES))
+def test_slot_reads_inlined_seqlock_behaves_as_read_cell(state, checksum):
+    """SlotReader.read carries its own copy of read_cell (inlined for speed): the same segment must
+    give both the same accepted value (or none) and the same stats."""
+    with SlotWriter(("a", "b"), checksum=checksum) as w:
+        buf, off = w._seg.buf, w._off
+        if state != "never written":
+            w.write_values((1.0, 2.0))
+        if state == "odd sequence":
+            buf[off] |= 1  # the writer stopped between its first and last store
+        if state == "bad crc":
+            buf[off + 32] ^= 0xFF
+        with SlotReader(w.name, max_retries=3) as inlined, SlotReader(w.name, max_retries=3) as shared:
+            # As if it had accepted a value of another segment: read() then takes its full seqlock path
+            # even for a never-written cell, instead of the unchanged-sequence shortcut.
+            inlined._last_raw = 2 ** 64 - 2
+            s = inlined.read()
+            by_inlined = (s.seq, s.values) if s.seq else None
+            got = read_cell(shared._buf, shared._off, shared._body_slice, shared.max_retries, shared.stats,
+                            shared.checksum, SEQ.unpack_from(shared._buf, shared._off)[0])
+            if got is not None:
+                shared.stats.reads += 1  # read_cell's callers count the read they accept
+            by_read_cell = None
+            if got is not None and got[0] != 0:
+                by_read_cell = (got[0] >> 1, shared._body.unpack_from(got[1], 8)[1:])
+            assert by_inlined == by_read_cell
+            assert inlined.stats.as_dict() == shared.stats.as_dict()
+            if checksum:
+                assert inlined.stats.as_dict() == CELL_STATES[state], state
+                assert (by_inlined is not None) == (state == "valid")
 
 
 # -- frame ring ----------------------------------------------------------------------------------
