@@ -212,10 +212,6 @@ class FixedRateLoop:
             realtime=str(self._realtime_report),
         )
 
-    @property
-    def realtime_report(self) -> RealtimeReport:
-        return self._realtime_report
-
     # -- running --------------------------------------------------------------------------------
 
     @property
