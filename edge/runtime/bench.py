@@ -147,6 +147,16 @@ def measure(
     *deadline miss* is a call whose latency exceeds the period; in paced mode a call that starts late
     because the previous one overran counts the lateness too, as a control loop would see it.
     """
+    duration_s = _checked_stop(rate_hz, mode, runs, duration_s)
+    clock = clock or MonotonicClock()
+    first_s, warm = _warm_up(model, inputs, warmup, clock.now)
+    period_s = 1.0 / rate_hz
+    latencies, misses = _timed_calls(model, inputs, period_s, mode, runs, duration_s, clock, name, progress)
+    return _result(latencies, misses, first_s, warm, warmup, rate_hz, period_s, mode, name, selection, load_time_s)
+
+
+def _checked_stop(rate_hz: float, mode: str, runs: int | None, duration_s: float | None) -> float | None:
+    """Validate :func:`measure`'s arguments; returns ``duration_s`` (5 s when neither it nor ``runs`` is given)."""
     if not rate_hz > 0:
         raise EdgeValueError(f"rate: expected a positive rate in Hz, got {rate_hz}")
     if mode not in ("back-to-back", "paced"):
@@ -155,20 +165,29 @@ def measure(
         duration_s = 5.0
     if runs is not None and runs < 1:
         raise EdgeValueError(f"runs: expected >= 1, got {runs}")
-    clock = clock or MonotonicClock()
-    now = clock.now
-    period_s = 1.0 / rate_hz
-    n_inputs = len(inputs)
+    return duration_s
 
+
+def _warm_up(model: Callable[..., Any], inputs: Sequence[tuple[np.ndarray, ...]], warmup: int,
+             now: Callable[[], float]) -> tuple[float, list[float]]:
+    """The first call's latency and ``warmup`` more (seconds), before anything is measured."""
     t = now()
     model(*inputs[0])
     first_s = now() - t
     warm = []
     for i in range(warmup):
         t = now()
-        model(*inputs[i % n_inputs])
+        model(*inputs[i % len(inputs)])
         warm.append(now() - t)
+    return first_s, warm
 
+
+def _timed_calls(model: Callable[..., Any], inputs: Sequence[tuple[np.ndarray, ...]], period_s: float, mode: str,
+                 runs: int | None, duration_s: float | None, clock: Clock, name: str,
+                 progress: Callable[[str, int, float], None] | None) -> tuple[list[float], int]:
+    """The measured calls: their latencies (seconds) and how many missed the period's deadline."""
+    now = clock.now
+    n_inputs = len(inputs)
     latencies: list[float] = []
     misses = 0
     start = now()
@@ -201,7 +220,12 @@ def measure(
         if progress is not None and done - last_report >= 0.5:
             last_report = done
             progress(name, i, done - start)
+    return latencies, misses
 
+
+def _result(latencies: list[float], misses: int, first_s: float, warm: list[float], warmup: int, rate_hz: float,
+            period_s: float, mode: str, name: str, selection: str, load_time_s: float) -> BenchResult:
+    """The figures of the measured latencies (seconds), in milliseconds."""
     lat_ms = np.asarray(latencies) * 1e3
     pct = np.percentile(lat_ms, PERCENTILES)
     period_ms = period_s * 1e3
