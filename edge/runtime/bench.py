@@ -346,7 +346,7 @@ def environment() -> dict[str, Any]:
 
 def parse_variant(text: str) -> tuple[str, str | None]:
     """``onnx`` / ``onnx-int8`` / ``tflite`` / ``tflite-fp32`` / ``tflite-int8`` / ``edgetpu`` / ``auto``."""
-    from edge.runtime import BACKEND_CHOICES, split_backend
+    from edge.runtime.loader import BACKEND_CHOICES, split_backend
 
     try:
         backend, precision = split_backend(text)
