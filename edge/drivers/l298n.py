@@ -36,6 +36,7 @@ from typing import Any, Iterator
 
 from edge.clock import Clock, MonotonicClock
 from edge.errors import EdgeValueError, InitialisationError, missing_extra
+from edge.lifecycle import close_quietly
 
 _OPEN_MOTORS: "weakref.WeakSet[L298N]" = weakref.WeakSet()
 
@@ -187,14 +188,9 @@ class L298N:
             if self._ena is not None and self._in1 is not None and self._in2 is not None:
                 self.coast()
         finally:
-            for attr in ("_ena", "_in1", "_in2"):
-                dev = getattr(self, attr)
-                setattr(self, attr, None)
-                if dev is not None:
-                    try:
-                        dev.close()
-                    except Exception:
-                        pass
+            pins = (self._ena, self._in1, self._in2)
+            self._ena = self._in1 = self._in2 = None
+            close_quietly(*pins)
             _OPEN_MOTORS.discard(self)
 
     def __enter__(self) -> "L298N":
