@@ -1,0 +1,160 @@
+"""The lean-angle estimators the control role chooses from, behind one small interface.
+
+Each cycle the control role hands the estimator what it read (:meth:`Estimator.measure`), asks the
+failsafe to judge the age and values it returns, and only if they pass takes the estimate
+(:meth:`Estimator.accept`). :meth:`Estimator.reset` runs when control resumes after a loss or a rearm.
+
+* :class:`CameraEstimator` — the slot's angle as it is; the rate is the filtered difference of
+  successive frames at their capture times.
+* :class:`ImuEstimator` — a complementary filter on the MPU-6050's gyro and accelerometer.
+* :class:`FusionEstimator` — a Kalman filter that integrates the gyro every cycle and fuses each new
+  camera angle at its capture time; the gyro carries it through camera gaps.
+
+Example::
+
+    estimator = make_estimator(config, devices.imu)
+    age_s, values = estimator.measure(sample, new_frame, now_s, dt_s)
+    if failsafe.check_values(age_s, values):
+        angle_rad, rate_rads = estimator.accept()
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+from edge.apps.balancer.config import BalancerConfig
+from edge.control import AngleKalmanFilter, ComplementaryFilter, LowPassFilter
+
+__all__ = ["Estimator", "CameraEstimator", "ImuEstimator", "FusionEstimator", "ESTIMATOR_TYPES", "make_estimator"]
+
+
+class Estimator:
+    """The interface. ``max_age_s``: the failsafe's limit on the age :meth:`measure` returns (s)."""
+
+    max_age_s: float
+
+    def measure(self, sample: Any, new_frame: bool, now_s: float, dt_s: float) -> tuple[float, Sequence[float]]:
+        """Take this cycle's inputs: the slot's ``sample`` (None without a slot), whether it holds a
+        frame not seen before, the clock's ``now_s`` and the cycle's ``dt_s``. Returns the estimate's
+        age (s) and the values the failsafe checks for finiteness."""
+        raise NotImplementedError
+
+    def accept(self) -> tuple[float, float]:
+        """The estimate from this cycle's :meth:`measure`, once the failsafe passed it: (angle_rad, rate_rads)."""
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        """Control resumes (after a loss or a rearm): forget what would make a jump out of the gap."""
+
+
+class CameraEstimator(Estimator):
+    """The CNN's angle from the slot, its rate from successive frames (low-passed at the derivative
+    cutoff). Needs no IMU (``imu`` is accepted for the common constructor and ignored)."""
+
+    def __init__(self, config: BalancerConfig, imu: Any = None):
+        self.max_age_s = config.max_estimate_age_s
+        self._rate_filter = LowPassFilter(cutoff_hz=config.gains.derivative_cutoff_hz,
+                                          sample_rate_hz=1.0 / config.control_period_s)
+        self.rate_rads = 0.0
+        self._prev_angle: float | None = None
+        self._prev_angle_t: float | None = None
+        self._sample: Any = None
+        self._new_frame = False
+
+    def measure(self, sample: Any, new_frame: bool, now_s: float, dt_s: float) -> tuple[float, Sequence[float]]:
+        self._sample, self._new_frame = sample, new_frame
+        if sample.seq == 0:            # nothing written yet
+            return math.inf, ()
+        return sample.age_s, sample.values
+
+    def accept(self) -> tuple[float, float]:
+        sample = self._sample
+        angle = sample["angle_rad"]
+        if self._new_frame:
+            if self._prev_angle is not None and sample.stamp_s > self._prev_angle_t:
+                raw_rate = (angle - self._prev_angle) / (sample.stamp_s - self._prev_angle_t)
+                self.rate_rads = self._rate_filter.update(raw_rate)
+            self._prev_angle, self._prev_angle_t = angle, sample.stamp_s
+        return angle, self.rate_rads
+
+    def reset(self) -> None:
+        self._rate_filter.reset()
+        self._prev_angle = None
+        self.rate_rads = 0.0
+
+
+def _imu_rates(reading: Any) -> tuple[float, float]:
+    """(pitch rate rad/s from the gyro's y axis, tilt rad from the accelerometer); NaN for an invalid read.
+    The MPU-6050 sits x forward, z up along the body."""
+    if not reading.valid:
+        return math.nan, math.nan
+    return float(reading.gyro_rads[1]), math.atan2(-float(reading.accel_mps2[0]), float(reading.accel_mps2[2]))
+
+
+class ImuEstimator(Estimator):
+    """A complementary filter (time constant ``config.complementary_tau_s``) on the MPU-6050."""
+
+    def __init__(self, config: BalancerConfig, imu: Any):
+        self.max_age_s = config.max_estimate_age_s
+        self.imu = imu
+        self._cf = ComplementaryFilter(config.complementary_tau_s)
+        self._estimate = (math.nan, math.nan)
+
+    def measure(self, sample: Any, new_frame: bool, now_s: float, dt_s: float) -> tuple[float, Sequence[float]]:
+        reading = self.imu.try_read()
+        gyro_rate, accel_angle = _imu_rates(reading)
+        angle = self._cf.update(gyro_rate, accel_angle, dt_s) if reading.valid else math.nan
+        self._estimate = (angle, gyro_rate)
+        return now_s - reading.t_s, (angle if angle is not None else math.nan,)
+
+    def accept(self) -> tuple[float, float]:
+        return self._estimate
+
+
+class FusionEstimator(Estimator):
+    """Gyro + delayed camera angle in an :class:`~edge.control.AngleKalmanFilter`, started at the first
+    finite camera angle. The age is the time since the last *usable* camera angle (NaN frames do not
+    count), judged against ``config.fusion_max_camera_age_s``."""
+
+    def __init__(self, config: BalancerConfig, imu: Any):
+        self.config = config
+        self.max_age_s = config.fusion_max_camera_age_s
+        self.imu = imu
+        self._kf: AngleKalmanFilter | None = None
+        self._last_camera_fix_s = -math.inf
+        self._gyro_rate = math.nan
+
+    def measure(self, sample: Any, new_frame: bool, now_s: float, dt_s: float) -> tuple[float, Sequence[float]]:
+        reading = self.imu.try_read()       # every cycle, the filter started or not
+        gyro_rate, _ = _imu_rates(reading)
+        self._gyro_rate = gyro_rate
+        if self._kf is None:
+            if sample is None or sample.seq == 0 or not math.isfinite(sample["angle_rad"]):
+                return math.inf, ()
+            self._start(sample, now_s)
+        kf = self._kf
+        kf.predict(gyro_rate, dt_s, t_s=now_s)
+        if new_frame and math.isfinite(sample["angle_rad"]):
+            kf.update(sample["angle_rad"], t_s=sample.stamp_s)
+            self._last_camera_fix_s = sample.stamp_s
+        return now_s - self._last_camera_fix_s, (kf.angle_rad, gyro_rate)
+
+    def _start(self, sample: Any, now_s: float) -> None:
+        cfg = self.config
+        self._kf = AngleKalmanFilter(cfg.kalman_q_angle, cfg.kalman_q_bias, cfg.kalman_r_camera_rad2,
+                                     angle_rad=sample["angle_rad"], initial_variance=(cfg.kalman_r_camera_rad2, 0.01),
+                                     t0_s=now_s, history=64)
+        self._last_camera_fix_s = sample.stamp_s
+
+    def accept(self) -> tuple[float, float]:
+        return self._kf.angle_rad, self._gyro_rate - self._kf.bias_rad_s
+
+
+#: The estimator classes by the name ``BalancerConfig.estimator`` takes.
+ESTIMATOR_TYPES = {"camera": CameraEstimator, "imu": ImuEstimator, "fusion": FusionEstimator}
+
+
+def make_estimator(config: BalancerConfig, imu: Any = None) -> Estimator:
+    """The estimator ``config.estimator`` names; ``imu`` the MPU-6050 for ``imu`` and ``fusion``."""
+    return ESTIMATOR_TYPES[config.estimator](config, imu)
