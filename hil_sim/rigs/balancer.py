@@ -25,11 +25,11 @@ seconds). While a result is pending the role is busy and takes no new frame, as 
 inference process would: a latency above the frame period lowers the frame rate. So "one frame of
 estimator delay" is exactly what the control role sees: every angle it reads is ≥ 10 ms old.
 
-:func:`run_realtime` runs the same roles as **two OS processes** paced by the wall clock: this process
-holds the plant, the pins, the encoders and the control loop on a :class:`~hil_sim.clock.RealTimeClock`;
-a spawned process runs :func:`edge.apps.balancer.inference_process_main` (the device's own entry point)
-with a virtual camera fed the plant's pose through a second shared-memory slot. Killing that process
-is then a real kill.
+:func:`run_realtime` (a :class:`RealtimeSession`) runs the same roles as **two OS processes** paced by
+the wall clock: this process holds the plant, the pins, the encoders and the control loop on a
+:class:`~hil_sim.clock.RealTimeClock`; a spawned process runs
+:func:`edge.apps.balancer.inference_process_main` (the device's own entry point) with a virtual camera
+fed the plant's pose through a second shared-memory slot. Killing that process is then a real kill.
 
 Not modelled here (see the plant's and devices' docstrings for theirs): camera exposure time and
 rolling shutter, the camera's own latency before a frame is readable (0 in lockstep), the inference
@@ -56,26 +56,29 @@ import numpy as np
 
 from edge.apps.balancer import (
     SLOT_FIELDS,
-    align_to_frames,
     STATE_CODES,
     BalancerConfig,
     ControlRole,
     InferenceRole,
     Telemetry,
+    align_to_frames,
     camera_size_for,
     default_bundle_path,
     format_latency_table,
+    inference_process_main,
     latency_budget,
     open_control_devices,
 )
 from edge.control.handoff import SlotReader, SlotWriter
 from edge.control.loop import FixedRateLoop, LoopStats
 from edge.errors import EdgeValueError, InitialisationError
+from edge.lifecycle import close_quietly
 from hil_sim.clock import RealTimeClock, SimClock
 from hil_sim.faults import FaultSchedule
 from hil_sim.plants.wip_robot import WipRobot, WipRobotParams
 
-__all__ = ["Push", "BalancerRig", "BalancerRun", "run_realtime", "motor_stop_time", "UNSEEN_SCENE", "PoseSlotCamera", "SharedClock"]
+__all__ = ["Push", "BalancerRig", "BalancerRun", "RealtimeSession", "run_realtime", "motor_stop_time", "UNSEEN_SCENE",
+           "PoseSlotCamera", "SharedClock"]
 
 _PLANT_PERIOD_S = 0.001
 
@@ -174,6 +177,63 @@ def _load_model(bundle: str | os.PathLike | None, backend: str, precision: str |
     return edge.runtime.load(path, backend=backend, precision=precision, num_threads=1)
 
 
+class _OneShot:
+    """A one-shot event on ``clock`` at ``t_s``: a ticker that removes itself, then runs ``action(t_s)``."""
+
+    def __init__(self, clock: Any, t_s: float, action: Callable[[float], Any]):
+        self.clock = clock
+        self.action = action
+        self.handle = clock.add_ticker(3600.0, self._fire, first_s=t_s)
+
+    def _fire(self, t_s: float) -> None:
+        self.clock.remove_ticker(self.handle)
+        self.action(t_s)
+
+
+class _RunWatch:
+    """Runs after each control step of a rig: notes when the plant fell, stops the loop
+    ``stop_after_fall_s`` later (None: never), and hands ``on_progress`` the line
+    ``progress_line(t_rel_s, wall_s)`` every ``progress_every_s`` of clock time (None: never)."""
+
+    def __init__(self, robot: WipRobot, loop: FixedRateLoop, t_start_s: float, *, stop_after_fall_s: float | None,
+                 progress_every_s: float | None, progress_line: Callable[[float, float], str],
+                 on_progress: Callable[[str], Any]):
+        self.robot = robot
+        self.loop = loop
+        self.t_start_s = t_start_s
+        self.stop_after_fall_s = stop_after_fall_s
+        self.progress_every_s = progress_every_s
+        self.progress_line = progress_line
+        self.on_progress = on_progress
+        self.fell_at_s = math.nan
+        self.next_progress_s = t_start_s + (progress_every_s or math.inf)
+        self.wall0_s = time.perf_counter()
+
+    def after_step(self, now_s: float) -> None:
+        if self.robot.fallen and not math.isfinite(self.fell_at_s):
+            self.fell_at_s = now_s
+        if (self.stop_after_fall_s is not None and math.isfinite(self.fell_at_s)
+                and now_s - self.fell_at_s >= self.stop_after_fall_s):
+            self.loop.request_stop("the robot fell")
+        if now_s >= self.next_progress_s:
+            self.next_progress_s += self.progress_every_s
+            self.on_progress(self.progress_line(now_s - self.t_start_s, time.perf_counter() - self.wall0_s))
+
+    def wall_s(self) -> float:
+        """Wall-clock seconds since the watch was set up (just before the loop started)."""
+        return time.perf_counter() - self.wall0_s
+
+
+def _check_latency(inference_latency_s: float | str) -> float | str:
+    if isinstance(inference_latency_s, str):
+        if inference_latency_s not in ("frame", "measured"):
+            raise EdgeValueError(
+                f"inference_latency_s must be 'frame', 'measured' or seconds >= 0, got {inference_latency_s!r}")
+    elif not (inference_latency_s >= 0 and math.isfinite(inference_latency_s)):
+        raise EdgeValueError(f"inference_latency_s must be >= 0 s, got {inference_latency_s!r}")
+    return inference_latency_s
+
+
 # --------------------------------------------------------------------------------------------------
 # Lockstep
 # --------------------------------------------------------------------------------------------------
@@ -217,19 +277,13 @@ class BalancerRig:
     ):
         self.config = config if config is not None else BalancerConfig()
         cfg = self.config
-        if isinstance(inference_latency_s, str):
-            if inference_latency_s not in ("frame", "measured"):
-                raise EdgeValueError(f"inference_latency_s must be 'frame', 'measured' or seconds >= 0, got {inference_latency_s!r}")
-        elif not (inference_latency_s >= 0 and math.isfinite(inference_latency_s)):
-            raise EdgeValueError(f"inference_latency_s must be >= 0 s, got {inference_latency_s!r}")
-        self.inference_latency = inference_latency_s
+        self.inference_latency = _check_latency(inference_latency_s)
         self.faults = faults if faults is not None else FaultSchedule()
         self.pushes = tuple(sorted(pushes, key=lambda p: p.t_s))
         self.kill_inference_at_s = kill_inference_at_s
         self.stop_after_fall_s = stop_after_fall_s
         self.max_duration_s = float(max_duration_s)
         self.clock = SimClock()
-        self._segments: list[Any] = []
         self.plant: _PlantSide | None = None
         self.model = None
         self.reloader = None  # a ModelReloader when ``bundle`` is a flash target directory
@@ -245,19 +299,25 @@ class BalancerRig:
             self.plant = _PlantSide(cfg, self.clock, theta0_rad=theta0_rad, params=robot_params, faults=self.faults,
                                     imu_noise=imu_noise, gyro_bias_rads=gyro_bias_rads, capacity_s=max_duration_s + 1.0)
             if cfg.estimator in ("camera", "fusion"):
-                self._build_inference(bundle, model, backend, precision, camera_size_px, scene_seed, camera_noise_std, camera_seed)
+                self._build_inference(bundle, model, backend, precision, camera_size_px, scene_seed, camera_noise_std,
+                                      camera_seed)
             self.telemetry = Telemetry(cycles=int(max_duration_s / cfg.control_period_s) + 16,
                                        frames=int(max_duration_s / cfg.frame_period_s) + 16)
             self.control = ControlRole(self.reader, self.plant.devices, cfg, clock=self.clock, telemetry=self.telemetry)
             if self.plant.devices.imu is not None:
                 self.plant.devices.imu.calibrate_gyro(n_samples=100)   # held still: the bias comes out
-            for push in self.pushes:
-                self.at(push.t_s, lambda _t, p=push: self.plant.robot.push(impulse_ns=p.impulse_ns, angle_delta_rad=p.angle_delta_rad))
-            if kill_inference_at_s is not None:
-                self.at(kill_inference_at_s, lambda _t: self._kill_inference())
+            self._schedule_events()
         except BaseException:
             self.close()
             raise
+
+    def _schedule_events(self) -> None:
+        """The pushes and the inference kill, as one-shot events on the simulated clock."""
+        for push in self.pushes:
+            self.at(push.t_s, lambda _t, p=push: self.plant.robot.push(impulse_ns=p.impulse_ns,
+                                                                       angle_delta_rad=p.angle_delta_rad))
+        if self.kill_inference_at_s is not None:
+            self.at(self.kill_inference_at_s, lambda _t: self._kill_inference())
 
     def _build_inference(self, bundle, model, backend, precision, camera_size_px, scene_seed, noise_std, seed) -> None:
         from edge.drivers.camera import Camera
@@ -284,13 +344,7 @@ class BalancerRig:
     def at(self, t_s: float, action: Callable[[float], Any]) -> None:
         """A one-shot event at simulated time ``t_s`` (a ticker removed after it fires): ``action(t_s)``
         runs with the simulated clock standing still (e.g. a flash, a fault, a push)."""
-        handle: list[int] = []
-
-        def fire(t: float) -> None:
-            self.clock.remove_ticker(handle[0])
-            action(t)
-
-        handle.append(self.clock.add_ticker(3600.0, fire, first_s=t_s))
+        _OneShot(self.clock, t_s, action)
 
     def _kill_inference(self) -> None:
         self.inference_alive = False
@@ -327,29 +381,19 @@ class BalancerRig:
         if not 0 < duration_s <= self.max_duration_s:
             raise EdgeValueError(f"duration_s must be in (0, {self.max_duration_s}] s (max_duration_s), got {duration_s}")
         cfg = self.config
-        plant = self.plant
         t_start = self.clock.now()
-        plant.release()
+        self.plant.release()
         loop = FixedRateLoop(cfg.control_period_s, clock=self.clock, safe_action=self.control.stop_motors,
                              name="balancer-control")
-        next_progress = [t_start + (progress_every_s or math.inf)]
-        fell_at = [math.nan]
-        wall0 = time.perf_counter()
+        watch = _RunWatch(self.plant.robot, loop, t_start, stop_after_fall_s=self.stop_after_fall_s,
+                          progress_every_s=progress_every_s, progress_line=self._progress_line, on_progress=on_progress)
 
         def step(tick) -> None:
             self.control.step(tick)
-            now = tick.start_s
-            if plant.robot.fallen and not math.isfinite(fell_at[0]):
-                fell_at[0] = now
-            if self.stop_after_fall_s is not None and math.isfinite(fell_at[0]) and now - fell_at[0] >= self.stop_after_fall_s:
-                loop.request_stop("the robot fell")
-            if now >= next_progress[0]:
-                next_progress[0] += progress_every_s
-                on_progress(self._progress_line(now - t_start, time.perf_counter() - wall0))
+            watch.after_step(tick.start_s)
 
         stats = loop.run(step, duration_s=duration_s)
-        wall = time.perf_counter() - wall0
-        return BalancerRun(self, stats, t_start, duration_s, wall, mode="lockstep")
+        return BalancerRun(self, stats, t_start, duration_s, watch.wall_s(), mode="lockstep")
 
     def _progress_line(self, t_rel: float, wall_s: float) -> str:
         c = self.control
@@ -364,13 +408,8 @@ class BalancerRig:
 
     def close(self) -> None:
         """Release every resource (motors coast, slot unlinked). Safe to call twice."""
-        for obj in (getattr(self, "camera", None), getattr(self, "reader", None), getattr(self, "writer", None),
-                    getattr(self, "reloader", None)):
-            if obj is not None:
-                try:
-                    obj.close()
-                except Exception:
-                    pass
+        close_quietly(getattr(self, "camera", None), getattr(self, "reader", None), getattr(self, "writer", None),
+                      getattr(self, "reloader", None))
         self.camera = self.reader = self.writer = self.reloader = None
         if getattr(self, "plant", None) is not None:
             self.plant.close()
@@ -422,6 +461,10 @@ class BalancerRun:
     wall_s: float
     mode: str
     extra: dict[str, Any] = field(default_factory=dict)
+    #: Real-time runs: the ordered motor pin log (a lockstep rig has it live, ``rig.plant.factory.event_log``).
+    pin_events: list[Any] | None = None
+    #: Real-time runs: the capture stamp (clock seconds) of the last estimate the slot held at the end.
+    last_stamp_s: float = math.nan
 
     # -- the series ---------------------------------------------------------------------------------
     @property
@@ -631,144 +674,194 @@ def _reclaim_slot(name: str) -> None:
             pass
 
 
+@dataclass
 class _RealtimeRig:
     """What :class:`BalancerRun` reads from a real-time run (the same attributes as a lockstep rig)."""
 
-    def __init__(self, config, plant, control, telemetry, model_path, pushes):
-        self.config, self.plant, self.control, self.telemetry = config, plant, control, telemetry
-        self.model = None
-        self.model_path = model_path
-        self.pushes = pushes
+    config: BalancerConfig
+    plant: _PlantSide
+    control: ControlRole
+    telemetry: Telemetry
+    model_path: Path
+    pushes: tuple[Push, ...]
+    model: Any = None
 
 
-def run_realtime(
-    config: BalancerConfig | None = None,
-    *,
-    bundle: str | os.PathLike | None = None,
-    backend: str = "auto",
-    precision: str | None = None,
-    duration_s: float = 5.0,
-    theta0_rad: float = math.radians(1.0),
-    camera_size_px: int = 128,
-    scene_seed: int = UNSEEN_SCENE,
-    camera_noise_std: float = 2.0,
-    pushes: Sequence[Push] = (),
-    kill_inference_at_s: float | None = None,
-    progress_every_s: float | None = None,
-    on_progress: Callable[[str], Any] = print,
-    startup_timeout_s: float = 90.0,
-    stop_after_fall_s: float | None = 1.0,
-    control_phase_s: float | None = None,
-) -> BalancerRun:
+@dataclass
+class RealtimeSession:
     """The balancer as on the robot: the inference role in its own OS process, the control role here,
-    both on the wall clock (one shared time axis). ``kill_inference_at_s`` (release-relative) sends
-    the inference process SIGKILL. The returned run's ``extra`` holds the kill time (release-relative)
-    and the clock's worst lateness; ``run.pin_events`` is the ordered motor pin log and
-    ``run.last_stamp_s`` the capture stamp of the last estimate the slot held (clock seconds).
-    ``control_phase_s``: start the control loop that long after a camera exposure
-    (:func:`edge.apps.balancer.align_to_frames`); None leaves the phase to chance, as a plain start does."""
-    import multiprocessing
-    import secrets
+    both on the wall clock (one shared time axis). Build it with the run's options, then :meth:`run`
+    once; it releases everything it opened before returning (or raising).
 
-    from edge.apps.balancer import inference_process_main
+    ``kill_inference_at_s`` (release-relative) sends the inference process SIGKILL. The returned run's
+    ``extra`` holds the kill time (release-relative), the clock's worst lateness and the inference
+    process's exit code; ``run.pin_events`` is the ordered motor pin log and ``run.last_stamp_s`` the
+    capture stamp of the last estimate the slot held (clock seconds). ``control_phase_s``: start the
+    control loop that long after a camera exposure (:func:`edge.apps.balancer.align_to_frames`); None
+    leaves the phase to chance, as a plain start does. ``startup_timeout_s``: how long the inference
+    process may take to publish its first estimate.
+    """
 
-    cfg = config if config is not None else BalancerConfig()
-    if cfg.estimator == "imu":
-        raise EdgeValueError("the real-time two-process mode runs the camera pipeline; use estimator 'camera' or 'fusion'")
-    model_path = Path(bundle) if bundle is not None else default_bundle_path(64)
-    if not model_path.exists():
-        raise InitialisationError(f"no camera-angle bundle at {model_path}; pass bundle=PATH")
-    epoch = time.monotonic()
-    clock = RealTimeClock(epoch_s=epoch, spin_s=0.0)
-    pose = SlotWriter(POSE_FIELDS, clock=clock, label="pose")
-    plant = proc = reader = run = None
-    slot_name = f"edge_angle_{os.getpid()}_{secrets.token_hex(3)}"
-    try:
-        pose.write_values((theta0_rad,))               # what the camera sees until the plant runs
+    config: BalancerConfig = field(default_factory=BalancerConfig)
+    bundle: str | os.PathLike | None = None
+    backend: str = "auto"
+    precision: str | None = None
+    duration_s: float = 5.0
+    theta0_rad: float = math.radians(1.0)
+    camera_size_px: int = 128
+    scene_seed: int = UNSEEN_SCENE
+    camera_noise_std: float = 2.0
+    pushes: Sequence[Push] = ()
+    kill_inference_at_s: float | None = None
+    progress_every_s: float | None = None
+    on_progress: Callable[[str], Any] = print
+    startup_timeout_s: float = 90.0
+    stop_after_fall_s: float | None = 1.0
+    control_phase_s: float | None = None
+    # -- what a run holds (set by run(), released by close()) -----------------------------------
+    clock: RealTimeClock | None = field(default=None, init=False)
+    pose: SlotWriter | None = field(default=None, init=False)         # the plant's lean, for the camera
+    slot_name: str = field(default="", init=False)                     # the inference process's slot
+    proc: Any = field(default=None, init=False)                        # the inference process
+    reader: SlotReader | None = field(default=None, init=False)
+    plant: _PlantSide | None = field(default=None, init=False)
+    rig: _RealtimeRig | None = field(default=None, init=False)
+    t_start_s: float = field(default=math.nan, init=False)            # release time (clock seconds)
+    killed_at_s: float = field(default=math.nan, init=False)          # when SIGKILL was sent (clock seconds)
+    result: BalancerRun | None = field(default=None, init=False)
+
+    def run(self) -> BalancerRun:
+        """Start the inference process, build the plant and the control role, run, release everything."""
+        model_path = self._model_path()
+        try:
+            self._start_inference(model_path)
+            self._build_control(model_path)
+            self._schedule_events()
+            return self._run_loop()
+        finally:
+            self.close()
+
+    def _model_path(self) -> Path:
+        if self.config.estimator == "imu":
+            raise EdgeValueError("the real-time two-process mode runs the camera pipeline; use estimator 'camera' "
+                                 "or 'fusion'")
+        model_path = Path(self.bundle) if self.bundle is not None else default_bundle_path(64)
+        if not model_path.exists():
+            raise InitialisationError(f"no camera-angle bundle at {model_path}; pass bundle=PATH")
+        return model_path
+
+    def _start_inference(self, model_path: Path) -> None:
+        """Spawn the device's inference entry point on a camera fed the plant's pose; wait for its
+        first estimate (the camera and the model work)."""
+        import multiprocessing
+        import secrets
+
+        cfg = self.config
+        epoch = time.monotonic()
+        self.clock = RealTimeClock(epoch_s=epoch, spin_s=0.0)
+        self.pose = SlotWriter(POSE_FIELDS, clock=self.clock, label="pose")
+        self.slot_name = f"edge_angle_{os.getpid()}_{secrets.token_hex(3)}"
+        self.pose.write_values((self.theta0_rad,))               # what the camera sees until the plant runs
         ctx = multiprocessing.get_context("spawn")
         ready = ctx.Event()
-        camera = PoseSlotCamera(pose.name, camera_size_px, 1.0 / cfg.frame_period_s, scene_seed, camera_noise_std)
-        proc = ctx.Process(target=inference_process_main, name="edge-inference",
-                           args=(slot_name, str(model_path), cfg, camera),
-                           kwargs={"clock_factory": SharedClock(epoch), "backend": backend, "precision": precision,
-                                   "ready": ready}, daemon=True)
-        proc.start()
-        deadline = time.monotonic() + startup_timeout_s
+        camera = PoseSlotCamera(self.pose.name, self.camera_size_px, 1.0 / cfg.frame_period_s, self.scene_seed,
+                                self.camera_noise_std)
+        self.proc = ctx.Process(target=inference_process_main, name="edge-inference",
+                                args=(self.slot_name, str(model_path), cfg, camera),
+                                kwargs={"clock_factory": SharedClock(epoch), "backend": self.backend,
+                                        "precision": self.precision, "ready": ready}, daemon=True)
+        self.proc.start()
+        deadline = time.monotonic() + self.startup_timeout_s
         while not ready.wait(0.05):
-            if not proc.is_alive() or time.monotonic() > deadline:
-                raise InitialisationError(f"the inference process did not start (exit code {proc.exitcode}); see its error above")
-        reader = SlotReader(slot_name, clock=clock, fields=SLOT_FIELDS)
-        while reader.read().seq == 0:                  # its first estimate: the camera and model work
-            if not proc.is_alive() or time.monotonic() > deadline:
-                raise InitialisationError(f"the inference process published nothing (exit code {proc.exitcode})")
+            if not self.proc.is_alive() or time.monotonic() > deadline:
+                raise InitialisationError(f"the inference process did not start (exit code {self.proc.exitcode}); "
+                                          "see its error above")
+        self.reader = SlotReader(self.slot_name, clock=self.clock, fields=SLOT_FIELDS)
+        while self.reader.read().seq == 0:
+            if not self.proc.is_alive() or time.monotonic() > deadline:
+                raise InitialisationError(f"the inference process published nothing (exit code {self.proc.exitcode})")
             time.sleep(0.01)
+
+    def _build_control(self, model_path: Path) -> None:
         # The plant and its devices join the clock only now, so no backlog of ticks piles up while the
         # inference process starts (it imports OpenCV and the interpreter and loads the model).
-        plant = _PlantSide(cfg, clock, theta0_rad=theta0_rad, params=None, faults=FaultSchedule(), imu_noise=1.0,
-                           gyro_bias_rads=0.0, capacity_s=duration_s + 5.0)
-        telemetry = Telemetry(cycles=int(duration_s / cfg.control_period_s) + 64, frames=int(duration_s / cfg.frame_period_s) + 64)
-        control = ControlRole(reader, plant.devices, cfg, clock=clock, telemetry=telemetry)
+        cfg, clock = self.config, self.clock
+        plant = self.plant = _PlantSide(cfg, clock, theta0_rad=self.theta0_rad, params=None, faults=FaultSchedule(),
+                                        imu_noise=1.0, gyro_bias_rads=0.0, capacity_s=self.duration_s + 5.0)
+        telemetry = Telemetry(cycles=int(self.duration_s / cfg.control_period_s) + 64,
+                              frames=int(self.duration_s / cfg.frame_period_s) + 64)
+        control = ControlRole(self.reader, plant.devices, cfg, clock=clock, telemetry=telemetry)
+        pose = self.pose
         clock.add_ticker(_PLANT_PERIOD_S, lambda _t: pose.write_values((plant.robot.pitch_rad,)))
-        rig = _RealtimeRig(cfg, plant, control, telemetry, model_path, tuple(pushes))
-        killed = {"t_s": math.nan}
-        if control_phase_s is not None:
-            align_to_frames(reader, clock, cfg.frame_period_s, control_phase_s)
-        t_start = clock.now()
+        self.rig = _RealtimeRig(cfg, plant, control, telemetry, model_path, tuple(self.pushes))
 
-        def one_shot(t_rel: float, action: Callable[[], Any]) -> None:
-            handle: list[int] = []
+    def _schedule_events(self) -> None:
+        """Phase-lock if asked, take the release time, and schedule the pushes and the kill from it."""
+        if self.control_phase_s is not None:
+            align_to_frames(self.reader, self.clock, self.config.frame_period_s, self.control_phase_s)
+        self.t_start_s = self.clock.now()
+        robot = self.plant.robot
+        for p in self.pushes:
+            _OneShot(self.clock, self.t_start_s + p.t_s,
+                     lambda _t, p=p: robot.push(impulse_ns=p.impulse_ns, angle_delta_rad=p.angle_delta_rad))
+        if self.kill_inference_at_s is not None:
+            _OneShot(self.clock, self.t_start_s + self.kill_inference_at_s, self._kill_inference)
 
-            def fire(_t: float) -> None:
-                clock.remove_ticker(handle[0])
-                action()
+    def _kill_inference(self, _t_s: float) -> None:
+        self.killed_at_s = self.clock.now()
+        os.kill(self.proc.pid, signal.SIGKILL)
 
-            handle.append(clock.add_ticker(3600.0, fire, first_s=t_start + t_rel))
-
-        for p in pushes:
-            one_shot(p.t_s, lambda p=p: plant.robot.push(impulse_ns=p.impulse_ns, angle_delta_rad=p.angle_delta_rad))
-        if kill_inference_at_s is not None:
-            def kill() -> None:
-                killed["t_s"] = clock.now()
-                os.kill(proc.pid, signal.SIGKILL)
-            one_shot(kill_inference_at_s, kill)
-
+    def _run_loop(self) -> BalancerRun:
+        cfg, clock, plant, control = self.config, self.clock, self.plant, self.rig.control
         plant.release()
         loop = FixedRateLoop(cfg.control_period_s, clock=clock, safe_action=control.stop_motors, name="balancer-control")
-        next_progress = [t_start + (progress_every_s or math.inf)]
-        fell_at = [math.nan]
-        wall0 = time.perf_counter()
+        watch = _RunWatch(plant.robot, loop, self.t_start_s, stop_after_fall_s=self.stop_after_fall_s,
+                          progress_every_s=self.progress_every_s, progress_line=self._progress_line,
+                          on_progress=self.on_progress)
 
         def step(tick) -> None:
             control.step(tick)
-            now = tick.start_s
-            if plant.robot.fallen and not math.isfinite(fell_at[0]):
-                fell_at[0] = now
-            if stop_after_fall_s is not None and math.isfinite(fell_at[0]) and now - fell_at[0] >= stop_after_fall_s:
-                loop.request_stop("the robot fell")
-            if now >= next_progress[0]:
-                next_progress[0] += progress_every_s
-                on_progress(f"t {now - t_start:6.1f} s  true {math.degrees(plant.robot.pitch_rad):+6.2f}°  "
-                            f"est {math.degrees(control.angle_rad):+6.2f}°  cmd {control.command:+.2f}  state {control.state}")
+            watch.after_step(tick.start_s)
 
-        stats = loop.run(step, duration_s=duration_s)
-        wall = time.perf_counter() - wall0
-        extra: dict[str, Any] = {"inference_killed_at_s": killed["t_s"] - t_start if math.isfinite(killed["t_s"]) else math.nan,
-                                 "clock_lag_s": clock.lag_s}
-        run = BalancerRun(rig, stats, t_start, duration_s, wall, mode="real time, two processes", extra=extra)
-        run.pin_events = list(plant.factory.event_log.events)
-        run.last_stamp_s = reader.read().stamp_s
-        return run
-    finally:
-        if reader is not None:
-            reader.close()
+        stats = loop.run(step, duration_s=self.duration_s)
+        wall = watch.wall_s()
+        killed = self.killed_at_s - self.t_start_s if math.isfinite(self.killed_at_s) else math.nan
+        extra: dict[str, Any] = {"inference_killed_at_s": killed, "clock_lag_s": clock.lag_s}
+        self.result = BalancerRun(self.rig, stats, self.t_start_s, self.duration_s, wall,
+                                  mode="real time, two processes", extra=extra,
+                                  pin_events=list(plant.factory.event_log.events),
+                                  last_stamp_s=self.reader.read().stamp_s)
+        return self.result
+
+    def _progress_line(self, t_rel_s: float, _wall_s: float) -> str:
+        robot, control = self.plant.robot, self.rig.control
+        return (f"t {t_rel_s:6.1f} s  true {math.degrees(robot.pitch_rad):+6.2f}°  "
+                f"est {math.degrees(control.angle_rad):+6.2f}°  cmd {control.command:+.2f}  state {control.state}")
+
+    def close(self) -> None:
+        """Stop the inference process (reclaiming its slot if it was killed), release the plant's
+        devices and the pose slot. Records the process's exit code in the run's ``extra``."""
+        if self.reader is not None:
+            self.reader.close()
+            self.reader = None
+        proc, self.proc = self.proc, None
         if proc is not None and proc.pid is not None:
             if proc.is_alive():
                 proc.terminate()
             proc.join(10.0)
             if proc.exitcode not in (0, None):
-                _reclaim_slot(slot_name)
-            if run is not None:
-                run.extra["inference_exit_code"] = proc.exitcode
+                _reclaim_slot(self.slot_name)
+            if self.result is not None:
+                self.result.extra["inference_exit_code"] = proc.exitcode
+        plant, self.plant = self.plant, None
         if plant is not None:
             plant.close()
-        pose.close()
+        pose, self.pose = self.pose, None
+        if pose is not None:
+            pose.close()
+
+
+def run_realtime(config: BalancerConfig | None = None, **options: Any) -> BalancerRun:
+    """Run one :class:`RealtimeSession` (``options``: its fields, e.g. ``bundle``, ``duration_s``,
+    ``kill_inference_at_s``, ``on_progress``) and return its :class:`BalancerRun`."""
+    return RealtimeSession(config if config is not None else BalancerConfig(), **options).run()

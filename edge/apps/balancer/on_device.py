@@ -106,7 +106,8 @@ def _spawn_inference_process(config: BalancerConfig, model_path: str, camera_siz
     ctx = multiprocessing.get_context("spawn")
     ready = ctx.Event()
     camera = PiCameraFactory(camera_size_px, 1.0 / config.frame_period_s)
-    proc = ctx.Process(target=inference_process_main, name="edge-inference", args=(slot_name, model_path, config, camera),
+    proc = ctx.Process(target=inference_process_main, name="edge-inference",
+                       args=(slot_name, model_path, config, camera),
                        kwargs={"backend": backend, "precision": precision, "ready": ready}, daemon=True)
     proc.start()
     return proc, slot_name, ready
