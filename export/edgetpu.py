@@ -109,6 +109,17 @@ def compatibility_report(model_bytes: bytes) -> dict[str, Any]:
     }
 
 
+def report_line(report: dict[str, Any]) -> str:
+    """One line for the user from :func:`compatibility_report`: compatible, or where the CPU takes over."""
+    if report["compatible"]:
+        return "compatible: every op maps to the EdgeTPU"
+    first = report["first_unsupported"]
+    if first is None:
+        return f"not compatible: {report['model_problems'][0]['reason']}"
+    return (f"op #{first['index']} {first['op']} would be the first to run on the CPU "
+            f"({first['reason']}); {report['ops_before_first_unsupported']} of {report['ops_total']} ops map")
+
+
 def compiler_path() -> str | None:
     return shutil.which("edgetpu_compiler")
 

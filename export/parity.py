@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from export.spec import Gates, TensorPlan
+from export.data import SampleSet
+from export.spec import ExportSpec, Gates, TensorPlan
 
 
 def regression_metrics(pred: np.ndarray, ref: np.ndarray, columns: list[str],
@@ -136,3 +137,33 @@ def gate_hint(failures: list[dict[str, Any]], per_channel: bool, activations: st
         tips.append("int16 activations (--int16-activations: 16-bit activations, 8-bit weights)")
     tips.append("or, if the loss is acceptable, looser gates (--gate)")
     return "What to try: " + "; ".join(tips) + "."
+
+
+def parity_line(per_output: dict[str, Any]) -> str:
+    """One progress line from one artifact's metrics per output (agreement and F1, or RMSE and max per column)."""
+    parts = []
+    for name, m in per_output.items():
+        if m["kind"] == "classification":
+            parts.append(f"{name}: agreement {m['argmax_agreement']:.1%}, F1 delta {m['f1_delta']:+.3f}")
+        else:
+            for col, c in m["columns"].items():
+                parts.append(f"{name}[{col}] rmse {c['rmse']:.3g} max {c['max_abs']:.3g}")
+    return "; ".join(parts)
+
+
+def range_coverage(spec: ExportSpec, calib: SampleSet, evalset: SampleSet) -> dict[str, Any]:
+    """Per input: how many evaluation samples hold a value outside the calibration set's range (per
+    feature of the last axis). Quantised artifacts clip such values, so they explain large errors."""
+    out: dict[str, Any] = {}
+    for t in spec.inputs:
+        width = t.shape[-1]
+        c = calib.inputs[t.name].reshape(-1, width)
+        lo, hi = c.min(axis=0), c.max(axis=0)
+        e = evalset.inputs[t.name].reshape(len(evalset), -1, width)
+        outside = (e < lo) | (e > hi)
+        names = t.column_names()
+        out[t.name] = {
+            "samples": int(outside.any(axis=(1, 2)).sum()),
+            "features": [names[j] for j in np.flatnonzero(outside.any(axis=(0, 1)))][:12],
+        }
+    return out

@@ -414,10 +414,10 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
     from safetensors.torch import save_file
 
     from export import ExportOptions, Gates, export_bundle
-    from export.pipeline import _git_revision
+    from export.provenance import git_revision
 
     t0 = time.perf_counter()
-    revision = _git_revision()
+    revision = git_revision()
     data = build_datasets(cfg, progress)
     trained = train(cfg, data, progress)
     rng = np.random.default_rng(cfg.split_seed + 1)

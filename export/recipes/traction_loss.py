@@ -396,13 +396,13 @@ def build(cfg: RecipeConfig, out_dir: str | Path, *, progress: Callable[[str], N
     import torch  # noqa: F401  (fail before the simulation when the export extra is missing)
 
     from edge.runtime import load
-    from export.pipeline import _git_revision
+    from export.provenance import git_revision
     from export.train import fit_normalisation
     from hil_sim.scenarios.traction import CLASSES, EVENT_CLASSES
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
-    revision = _git_revision()
+    revision = git_revision()
     data = build_datasets(cfg, progress)
     norm = fit_normalisation(data.x_train)
     provenance = {"command": command or f"python -m export.recipes.traction_loss --out-dir {out_dir}",
