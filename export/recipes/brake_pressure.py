@@ -37,7 +37,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -45,6 +44,8 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from edge.apps.brake_features import WindowFeatures, window_feature_name
+from export.recipes.shared import (SplitData, calibration_picks, export_trained, parity_samples, recipe_options,
+                                    recipe_provenance, train_regression)
 from export.train import Trained
 
 #: The raw CAN signals (the ev_dyno mapping's feature names, ``hil_sim/data/ev_dyno.mapping.json``).
@@ -158,16 +159,9 @@ def cycle_features(runs: int, duration_s: float, seed: int, cfg: RecipeConfig, s
             "speed_kmh": np.asarray(data["vehicle_speed_kmh"])[keep]}
 
 
-@dataclasses.dataclass
-class Datasets:
-    """Inputs (N, 18) in :data:`FEATURE_NAMES` order (physical units), targets (N, 1) MPa."""
-
-    x_train: np.ndarray
-    y_train: np.ndarray
-    x_val: np.ndarray
-    y_val: np.ndarray
-    evaluation: dict[str, np.ndarray]
-    info: dict[str, Any]
+class Datasets(SplitData):
+    """Inputs (N, 18) in :data:`FEATURE_NAMES` order (physical units), targets (N, 1) MPa; ``evaluation``:
+    the held-out cycles' :func:`cycle_features` (x, y, run, t_s, speed_kmh)."""
 
 
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
@@ -215,25 +209,14 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
 
 def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = lambda _m: None) -> Trained:
     """Adam on 0..1-scaled inputs and target; keep the epoch with the lowest validation loss."""
-    import torch
-
     from export.models.mlp import brake_pressure_mlp
-    from export.train import apply_normalisation, fit, fit_normalisation
 
-    torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.torch_seed)
-    norm_x, norm_y = fit_normalisation(data.x_train, "minmax"), fit_normalisation(data.y_train, "minmax")
-    xt = apply_normalisation(data.x_train, norm_x)
-    yt = apply_normalisation(data.y_train, norm_y)
-    xv = apply_normalisation(data.x_val, norm_x)
-    yv = apply_normalisation(data.y_val, norm_y)
-    module = brake_pressure_mlp(in_features=len(FEATURE_NAMES), dropout_p=cfg.dropout_p, input_dropout=True)
-    # torch was seeded above, before the module's initialisation: keep that stream (seed_torch=False)
-    history = fit(module, xt, yt, x_val=xv, y_val=yv, epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size,
-                  seed=cfg.torch_seed, seed_torch=False, one_cycle=True, keep_best=True, progress=progress,
-                  progress_every=5)
-    rounded = {"loss": [round(v, 8) for v in history.loss], "val_loss": [round(v, 8) for v in history.val_loss]}
-    return Trained(module, norm_x, norm_y, rounded, history.best_epoch, history.seconds)
+    def make_module():
+        return brake_pressure_mlp(in_features=len(FEATURE_NAMES), dropout_p=cfg.dropout_p, input_dropout=True)
+
+    return train_regression(make_module, data, threads=cfg.threads, torch_seed=cfg.torch_seed, norm="minmax",
+                            history_digits=8, progress=progress, epochs=cfg.epochs, lr=cfg.lr,
+                            batch_size=cfg.batch_size, one_cycle=True, progress_every=5)
 
 
 def torch_predict(trained: Trained, x: np.ndarray) -> np.ndarray:
@@ -318,21 +301,16 @@ def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, 
 
 
 def calibration_rows(cfg: RecipeConfig, data: Datasets) -> np.ndarray:
-    rng = np.random.default_rng(cfg.split_seed + 1)
-    n = len(data.x_train)
-    pick = set(rng.choice(n, min(cfg.calibration_samples, n), replace=False).tolist())
-    for a in (data.x_train, data.y_train):
-        pick |= set(np.argmin(a, axis=0).tolist()) | set(np.argmax(a, axis=0).tolist())
-    return np.sort(np.fromiter(pick, dtype=int))
+    """Random training rows plus every feature's and the target's extreme rows."""
+    return calibration_picks(np.random.default_rng(cfg.split_seed + 1), len(data.x_train), cfg.calibration_samples,
+                             (data.x_train, data.y_train))
 
 
 def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
           command: str | None = None, keep: str | Path | None = None):
     """Data → training → export → metrics; returns the :class:`export.ExportResult`."""
     import torch  # noqa: F401  (fail before the simulation when the export extra is missing)
-    from safetensors.torch import save_file
 
-    from export import ExportOptions, export_bundle
     from export.provenance import git_revision
 
     t0 = time.perf_counter()
@@ -342,31 +320,18 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
     rng = np.random.default_rng(cfg.split_seed + 2)
     rows = calibration_rows(cfg, data)
     calib = data.x_train[rows].astype(np.float32)
-    half = cfg.parity_samples // 2 if cfg.parity_from_validation else 0
-    rest = np.delete(data.x_train, rows, axis=0)
-    parity = np.concatenate([
-        data.x_val[np.sort(rng.choice(len(data.x_val), min(half, len(data.x_val)), replace=False))],
-        rest[np.sort(rng.choice(len(rest), min(cfg.parity_samples - half, len(rest)), replace=False))],
-    ])
-    options = ExportOptions(max_calibration_samples=len(calib), min_calibration_samples=min(32, len(calib)),
-                            min_eval_samples=min(16, len(parity)))
-    provenance = {
-        "command": command or f"python -m export.recipes.brake_pressure --out {out}",
-        "recipe": {"module": "export.recipes.brake_pressure", "config": cfg.to_dict()},
-        "seeds": {"cycles": cfg.cycle_seed, "evaluation": cfg.eval_seed, "split": cfg.split_seed, "torch": cfg.torch_seed},
-        "dataset_sha256": data.info["sha256"],
-        "git_revision": revision,
-    }
+    parity = parity_samples(rng, data.x_val, np.delete(data.x_train, rows, axis=0), cfg.parity_samples,
+                            cfg.parity_from_validation)
+    provenance = recipe_provenance(
+        "export.recipes.brake_pressure", command or f"python -m export.recipes.brake_pressure --out {out}",
+        cfg.to_dict(),
+        {"cycles": cfg.cycle_seed, "evaluation": cfg.eval_seed, "split": cfg.split_seed, "torch": cfg.torch_seed},
+        data.info["sha256"], revision)
     evaluate = make_evaluator(trained, data)
-    with tempfile.TemporaryDirectory(prefix="brake_pressure-") as tmp:
-        wdir = Path(keep) if keep is not None else Path(tmp)
-        wdir.mkdir(parents=True, exist_ok=True)
-        weights = wdir / "brake_pressure.safetensors"
-        save_file({k: v.contiguous() for k, v in trained.module.state_dict().items()}, str(weights))
-        result = export_bundle(trained.module, spec_dict(cfg, trained, data), {"features": calib}, out,
-                               weights=weights, evaluation={"features": parity.astype(np.float32)}, options=options,
-                               progress=progress, provenance=provenance,
-                               evaluate=lambda models: _with_seed(evaluate(models), cfg.eval_seed))
+    result = export_trained(trained.module, "brake_pressure.safetensors", spec_dict(cfg, trained, data),
+                            {"features": calib}, {"features": parity.astype(np.float32)}, out, keep=keep,
+                            options=recipe_options(len(calib), len(parity)), progress=progress,
+                            provenance=provenance, evaluate=lambda models: _with_seed(evaluate(models), cfg.eval_seed))
     progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
     return result
 

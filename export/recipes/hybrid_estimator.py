@@ -41,7 +41,6 @@ import argparse
 import dataclasses
 import hashlib
 import shlex
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -55,6 +54,8 @@ from edge.apps.hybrid_physics import (
     vehicle_physics_over_runs,
 )
 from edge.errors import EdgeValueError
+from export.recipes.shared import (SplitData, calibration_picks, export_trained, recipe_options, recipe_provenance,
+                                    train_regression)
 from export.train import Trained
 from hil_sim.scenarios.bumps import DEFAULT_BUMP_NOISE
 
@@ -208,14 +209,9 @@ def windows(data: Mapping[str, np.ndarray], features: Sequence[str], targets: Se
     return x_all[idx], y_all[last], last
 
 
-@dataclasses.dataclass
-class Datasets:
-    x_train: np.ndarray
-    y_train: np.ndarray
-    x_val: np.ndarray
-    y_val: np.ndarray
-    evaluation: dict[str, dict[str, np.ndarray]]   # name -> x, y, x_clean, y_clean (windows)
-    info: dict[str, Any]
+class Datasets(SplitData):
+    """Windows (N, window, F) in the task's feature order (physical units), targets (N, T);
+    ``evaluation``: held-out run name -> x, y, x_clean, y_clean (windows)."""
 
 
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
@@ -281,26 +277,16 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
 def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = lambda _m: None) -> Trained:
     """Adam on normalised windows, MSE, gradient clipping, cosine LR (:func:`export.train.fit`); the
     best validation epoch is kept."""
-    import torch
-
     from export.models.recurrent import hybrid_lstm
-    from export.train import apply_normalisation, fit, fit_normalisation
 
-    torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.torch_seed)
-    norm_x, norm_y = fit_normalisation(data.x_train), fit_normalisation(data.y_train)
-    xt = apply_normalisation(data.x_train, norm_x)
-    yt = apply_normalisation(data.y_train, norm_y)
-    xv = apply_normalisation(data.x_val, norm_x)
-    yv = apply_normalisation(data.y_val, norm_y)
-    module = hybrid_lstm(n_features=xt.shape[2], window=cfg.window, hidden=cfg.hidden, fc=cfg.fc,
-                         n_outputs=yt.shape[1], dropout_p=cfg.dropout_p)
-    # torch was seeded above, before the module's initialisation: keep that stream (seed_torch=False)
-    fitted = fit(module, xt, yt, x_val=xv, y_val=yv, loss="mse", epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size,
-                 weight_decay=cfg.weight_decay, seed=cfg.torch_seed, seed_torch=False, cosine=True,
-                 clip_grad_norm=cfg.grad_clip, keep_best=True, progress=progress, progress_every=5)
-    history = {"loss": [round(v, 7) for v in fitted.loss], "val_loss": [round(v, 7) for v in fitted.val_loss]}
-    return Trained(module, norm_x, norm_y, history, fitted.best_epoch, fitted.seconds)
+    def make_module():
+        return hybrid_lstm(n_features=data.x_train.shape[2], window=cfg.window, hidden=cfg.hidden, fc=cfg.fc,
+                           n_outputs=data.y_train.shape[1], dropout_p=cfg.dropout_p)
+
+    return train_regression(make_module, data, threads=cfg.threads, torch_seed=cfg.torch_seed, norm="standard",
+                            history_digits=7, progress=progress, loss="mse", epochs=cfg.epochs, lr=cfg.lr,
+                            batch_size=cfg.batch_size, weight_decay=cfg.weight_decay, cosine=True,
+                            clip_grad_norm=cfg.grad_clip, progress_every=5)
 
 
 def torch_predict(trained: Trained, x: np.ndarray) -> np.ndarray:
@@ -411,9 +397,8 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
           command: str | None = None):
     """Data → training → export → metrics; returns the :class:`export.ExportResult`."""
     import torch  # noqa: F401  (fail early when the export extra is missing)
-    from safetensors.torch import save_file
 
-    from export import ExportOptions, Gates, export_bundle
+    from export import Gates
     from export.provenance import git_revision
 
     t0 = time.perf_counter()
@@ -421,31 +406,22 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
     data = build_datasets(cfg, progress)
     trained = train(cfg, data, progress)
     rng = np.random.default_rng(cfg.split_seed + 1)
-    n = len(data.x_train)
-    pick = set(rng.choice(n, min(cfg.calibration_samples, n), replace=False).tolist())
-    flat_last = data.x_train[:, -1, :]
-    for a in (flat_last, data.y_train) if cfg.calibration_extremes else ():
-        # INT8 clips outside the calibration range: keep the extremes in it
-        pick |= set(np.argmin(a, axis=0).tolist()) | set(np.argmax(a, axis=0).tolist())
-    calib = data.x_train[np.sort(np.fromiter(pick, dtype=int))].astype(np.float32)
+    # the extremes of each window's last step and of the targets
+    extremes = (data.x_train[:, -1, :], data.y_train) if cfg.calibration_extremes else ()
+    calib = data.x_train[calibration_picks(rng, len(data.x_train), cfg.calibration_samples, extremes)]
+    calib = calib.astype(np.float32)
     parity = data.x_val[np.sort(rng.choice(len(data.x_val), min(cfg.parity_samples, len(data.x_val)), replace=False))]
-    options = ExportOptions(max_calibration_samples=len(calib), min_calibration_samples=min(32, len(calib)),
-                            min_eval_samples=min(16, len(parity)),
-                            gates=Gates(int8_rmse_rel=cfg.int8_rmse_rel, int8_max_abs_rel=cfg.int8_max_abs_rel))
-    provenance = {
-        "command": command or f"python -m export.recipes.hybrid_estimator --task {cfg.task} --out {out}",
-        "recipe": {"module": "export.recipes.hybrid_estimator", "config": cfg.to_dict()},
-        "seeds": {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
-                  "torch": cfg.torch_seed},
-        "dataset_sha256": data.info["sha256_inputs_targets"],
-        "git_revision": revision,
-    }
-    with tempfile.TemporaryDirectory(prefix="hybrid-") as tmp:
-        weights = Path(tmp) / "hybrid.safetensors"
-        save_file({k: v.contiguous() for k, v in trained.module.state_dict().items()}, str(weights))
-        result = export_bundle(trained.module, spec_dict(cfg, trained, data), {"window": calib}, out, weights=weights,
-                               evaluation={"window": parity.astype(np.float32)}, options=options, progress=progress,
-                               provenance=provenance, evaluate=make_evaluator(cfg, trained, data))
+    gates = Gates(int8_rmse_rel=cfg.int8_rmse_rel, int8_max_abs_rel=cfg.int8_max_abs_rel)
+    provenance = recipe_provenance(
+        "export.recipes.hybrid_estimator",
+        command or f"python -m export.recipes.hybrid_estimator --task {cfg.task} --out {out}", cfg.to_dict(),
+        {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
+         "torch": cfg.torch_seed},
+        data.info["sha256_inputs_targets"], revision)
+    result = export_trained(trained.module, "hybrid.safetensors", spec_dict(cfg, trained, data), {"window": calib},
+                            {"window": parity.astype(np.float32)}, out,
+                            options=recipe_options(len(calib), len(parity), gates), progress=progress,
+                            provenance=provenance, evaluate=make_evaluator(cfg, trained, data))
     progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
     return result
 

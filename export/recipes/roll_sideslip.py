@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -51,6 +50,8 @@ import numpy as np
 
 from edge.apps.brake_features import WindowFeatures, window_feature_name
 from edge.errors import EdgeValueError
+from export.recipes.shared import (SplitData, calibration_picks, export_trained, jsonable, parity_samples,
+                                    recipe_options, recipe_provenance, train_regression)
 from export.train import Trained
 
 #: Model inputs, in order: the van mapping's feature names (``hil_sim/data/van.mapping.json``), so the
@@ -128,18 +129,9 @@ class RecipeConfig:
         from hil_sim.scenarios.van import TABLE1
 
         out = dataclasses.asdict(self)
-        out["table"] = _jsonable({**TABLE1, **(self.table or {})})
+        out["table"] = jsonable({**TABLE1, **(self.table or {})})
         out["table_is_seed_table1"] = self.table is None
         return out
-
-
-def _jsonable(obj: Any) -> Any:
-    """Dict keys as strings (tuples joined with '/'), tuples as lists."""
-    if isinstance(obj, Mapping):
-        return {("/".join(map(str, k)) if isinstance(k, tuple) else str(k)): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    return obj
 
 
 # --------------------------------------------------------------------------------------------------
@@ -147,16 +139,9 @@ def _jsonable(obj: Any) -> Any:
 # --------------------------------------------------------------------------------------------------
 
 
-@dataclasses.dataclass
-class Datasets:
-    """Physical-unit arrays: inputs (N, F) in :func:`feature_names` order (ready rows only), targets (N, 2) in rad."""
-
-    x_train: np.ndarray
-    y_train: np.ndarray
-    x_val: np.ndarray
-    y_val: np.ndarray
-    evaluation: dict[str, dict[str, np.ndarray]]   # name -> x (noisy), x_clean, y, t_s
-    info: dict[str, Any]
+class Datasets(SplitData):
+    """Physical-unit arrays: inputs (N, F) in :func:`feature_names` order (ready rows only), targets (N, 2) in
+    rad; ``evaluation``: held-out manoeuvre name -> x (noisy), x_clean, y, t_s, stable, conditions."""
 
 
 def features_of(data: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -257,25 +242,12 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
 
 def train(cfg: RecipeConfig, data: Datasets, progress: Callable[[str], None] = lambda _m: None) -> Trained:
     """Train the MLP on normalised data; keep the weights of the epoch with the lowest validation loss."""
-    import torch
-
     from export.models.mlp import roll_sideslip_mlp
-    from export.train import apply_normalisation, fit, fit_normalisation
 
-    torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.torch_seed)
-    norm_x, norm_y = fit_normalisation(data.x_train), fit_normalisation(data.y_train)
-    xt = apply_normalisation(data.x_train, norm_x)
-    yt = apply_normalisation(data.y_train, norm_y)
-    xv = apply_normalisation(data.x_val, norm_x)
-    yv = apply_normalisation(data.y_val, norm_y)
-    module = roll_sideslip_mlp(in_features=data.x_train.shape[1])
-    # torch was seeded above, before the module's initialisation: keep that stream (seed_torch=False)
-    history = fit(module, xt, yt, x_val=xv, y_val=yv, epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, weight_decay=cfg.weight_decay, 
-                  seed=cfg.torch_seed, seed_torch=False, one_cycle=True, keep_best=True, progress=progress,
-                  progress_every=10)
-    rounded = {"loss": [round(v, 7) for v in history.loss], "val_loss": [round(v, 7) for v in history.val_loss]}
-    return Trained(module, norm_x, norm_y, rounded, history.best_epoch, history.seconds)
+    return train_regression(lambda: roll_sideslip_mlp(in_features=data.x_train.shape[1]), data, threads=cfg.threads,
+                            torch_seed=cfg.torch_seed, norm="standard", history_digits=7, progress=progress,
+                            epochs=cfg.epochs, lr=cfg.lr, batch_size=cfg.batch_size, weight_decay=cfg.weight_decay,
+                            one_cycle=True, progress_every=10)
 
 
 def torch_predict(trained: Trained, x: np.ndarray) -> np.ndarray:
@@ -372,12 +344,8 @@ def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, 
 def calibration_rows(cfg: RecipeConfig, data: Datasets) -> np.ndarray:
     """Random training rows plus every feature's and target's extreme rows (INT8 clips outside the
     calibration range, so the extremes must be in it)."""
-    rng = np.random.default_rng(cfg.split_seed + 1)
-    n = len(data.x_train)
-    pick = set(rng.choice(n, min(cfg.calibration_samples, n), replace=False).tolist())
-    for a in (data.x_train, data.y_train):
-        pick |= set(np.argmin(a, axis=0).tolist()) | set(np.argmax(a, axis=0).tolist())
-    return np.sort(np.fromiter(pick, dtype=int))
+    return calibration_picks(np.random.default_rng(cfg.split_seed + 1), len(data.x_train), cfg.calibration_samples,
+                             (data.x_train, data.y_train))
 
 
 def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
@@ -385,9 +353,8 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
     """Data → training → export → metrics. Returns the :class:`export.ExportResult`. ``keep``: a
     directory to keep the trained weights (safetensors) in."""
     import torch  # noqa: F401  (fail early, before minutes of simulation, when the export extra is missing)
-    from safetensors.torch import save_file
 
-    from export import ExportOptions, Gates, export_bundle
+    from export import Gates
     from export.provenance import git_revision
 
     t0 = time.perf_counter()
@@ -399,31 +366,18 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
     calib = data.x_train[rows].astype(np.float32)
     # Parity (artifact vs torch) needs samples the calibration did not see: the validation runs and
     # the training rows outside the calibration set, drawn evenly from both.
-    rest = np.delete(data.x_train, rows, axis=0)
-    half = cfg.parity_samples // 2 if cfg.parity_from_validation else 0
-    parity = np.concatenate([
-        data.x_val[np.sort(rng.choice(len(data.x_val), min(half, len(data.x_val)), replace=False))],
-        rest[np.sort(rng.choice(len(rest), min(cfg.parity_samples - half, len(rest)), replace=False))],
-    ])
+    parity = parity_samples(rng, data.x_val, np.delete(data.x_train, rows, axis=0), cfg.parity_samples,
+                            cfg.parity_from_validation)
     gates = Gates(int8_rmse_rel=cfg.int8_rmse_rel, int8_max_abs_rel=cfg.int8_max_abs_rel)
-    options = ExportOptions(max_calibration_samples=len(calib), min_calibration_samples=min(32, len(calib)),
-                            min_eval_samples=min(16, len(parity)), gates=gates)
-    provenance = {
-        "command": command or f"python -m export.recipes.roll_sideslip --out {out}",
-        "recipe": {"module": "export.recipes.roll_sideslip", "config": cfg.to_dict()},
-        "seeds": {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
-                  "torch": cfg.torch_seed},
-        "dataset_sha256": data.info["sha256_inputs_targets"],
-        "git_revision": revision,
-    }
-    with tempfile.TemporaryDirectory(prefix="roll_sideslip-") as tmp:
-        wdir = Path(keep) if keep is not None else Path(tmp)
-        wdir.mkdir(parents=True, exist_ok=True)
-        weights = wdir / "roll_sideslip.safetensors"
-        save_file({k: v.contiguous() for k, v in trained.module.state_dict().items()}, str(weights))
-        result = export_bundle(trained.module, spec_dict(cfg, trained, data), {"features": calib}, out,
-                               weights=weights, evaluation={"features": parity.astype(np.float32)}, options=options,
-                               progress=progress, provenance=provenance, evaluate=make_evaluator(trained, data))
+    provenance = recipe_provenance(
+        "export.recipes.roll_sideslip", command or f"python -m export.recipes.roll_sideslip --out {out}", cfg.to_dict(),
+        {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
+         "torch": cfg.torch_seed},
+        data.info["sha256_inputs_targets"], revision)
+    result = export_trained(trained.module, "roll_sideslip.safetensors", spec_dict(cfg, trained, data),
+                            {"features": calib}, {"features": parity.astype(np.float32)}, out, keep=keep,
+                            options=recipe_options(len(calib), len(parity), gates), progress=progress,
+                            provenance=provenance, evaluate=make_evaluator(trained, data))
     progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
     return result
 

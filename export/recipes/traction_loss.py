@@ -42,7 +42,6 @@ import argparse
 import dataclasses
 import hashlib
 import shlex
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -51,6 +50,7 @@ import numpy as np
 
 from edge.apps.traction_features import FEATURE_UNITS, FEATURES
 from edge.errors import EdgeValueError
+from export.recipes.shared import export_trained, jsonable, recipe_options, recipe_provenance
 
 #: Seed 001's figures for the GRU, controls omitted (§4.1, §4.2).
 SEED_FIGURES = {"accuracy": 0.9544, "macro_f1": 0.904, "mean_ttd_s": -0.264, "two_stage_fn_reduction": 0.20}
@@ -95,20 +95,10 @@ class RecipeConfig:
         from hil_sim.scenarios.traction import HELD_OUT_GRID, TRAINING_GRID
 
         out = dataclasses.asdict(self)
-        out["grid"] = _jsonable(self.grid or TRAINING_GRID)
-        out["held_out"] = _jsonable(self.held_out or HELD_OUT_GRID)
+        out["grid"] = jsonable(self.grid or TRAINING_GRID)
+        out["held_out"] = jsonable(self.held_out or HELD_OUT_GRID)
         out["thresholds"] = [float(t) for t in self.thresholds]
         return out
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
 
 
 # --------------------------------------------------------------------------------------------------
@@ -369,19 +359,13 @@ def _calibration_and_parity(cfg: RecipeConfig, x: np.ndarray, y: np.ndarray, x_v
     return calib, {INPUT_NAME: x_val[sel], "labels": y_val[sel]}
 
 
-def _export(cfg: RecipeConfig, trained: Trained, data: Datasets, out: Path, spec: dict[str, Any], calib, parity,
-            evaluate, provenance: dict[str, Any], progress) -> Any:
-    from safetensors.torch import save_file
+def _export(trained: Trained, out: Path, spec: dict[str, Any], calib, parity, evaluate, provenance: dict[str, Any],
+            progress) -> Any:
+    from export import Gates
 
-    from export import ExportOptions, Gates, export_bundle
-
-    options = ExportOptions(max_calibration_samples=len(calib), min_calibration_samples=min(32, len(calib)),
-                            min_eval_samples=min(16, len(parity["labels"])), gates=Gates(int8_min_agreement=0.93))
-    with tempfile.TemporaryDirectory(prefix=f"{trained.name}-") as tmp:
-        weights = Path(tmp) / f"{trained.name}.safetensors"
-        save_file({k: v.contiguous() for k, v in trained.module.state_dict().items()}, str(weights))
-        return export_bundle(trained.module, spec, {INPUT_NAME: calib}, out, weights=weights, evaluation=parity,
-                             options=options, progress=progress, provenance=provenance, evaluate=evaluate)
+    options = recipe_options(len(calib), len(parity["labels"]), Gates(int8_min_agreement=0.93))
+    return export_trained(trained.module, f"{trained.name}.safetensors", spec, {INPUT_NAME: calib}, parity, out,
+                          options=options, progress=progress, provenance=provenance, evaluate=evaluate)
 
 
 @dataclasses.dataclass
@@ -390,56 +374,80 @@ class BuildResult:
     manifests: dict[str, dict[str, Any]]
 
 
+@dataclasses.dataclass
+class _Build:
+    """What the three models' builds share: the data, the input normalisation, where the bundles go,
+    the provenance, and the single-stage predictions the two-stage figures compare against."""
+
+    cfg: RecipeConfig
+    data: Datasets
+    norm: dict[str, Any]
+    paths: dict[str, Path]
+    provenance: dict[str, Any]
+    progress: Callable[[str], None]
+    single_preds: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # artifact -> held-out class ids
+
+
 def build(cfg: RecipeConfig, out_dir: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
           command: str | None = None) -> BuildResult:
     """Data → three models → three bundles in ``out_dir`` (see the module docstring)."""
     import torch  # noqa: F401  (fail before the simulation when the export extra is missing)
 
-    from edge.runtime import load
     from export.provenance import git_revision
     from export.train import fit_normalisation
-    from hil_sim.scenarios.traction import CLASSES, EVENT_CLASSES
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     revision = git_revision()
     data = build_datasets(cfg, progress)
     norm = fit_normalisation(data.x_train)
-    provenance = {"command": command or f"python -m export.recipes.traction_loss --out-dir {out_dir}",
-                  "recipe": {"module": "export.recipes.traction_loss", "config": cfg.to_dict()},
-                  "seeds": {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
-                            "torch": cfg.torch_seed},
-                  "dataset_sha256": data.info["sha256"], "git_revision": revision}
-    paths = {k: out_dir / v for k, v in BUNDLES.items()}
-    manifests: dict[str, dict[str, Any]] = {}
-    single_preds: dict[str, np.ndarray] = {}
+    provenance = recipe_provenance(
+        "export.recipes.traction_loss", command or f"python -m export.recipes.traction_loss --out-dir {out_dir}",
+        cfg.to_dict(),
+        {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
+         "torch": cfg.torch_seed},
+        data.info["sha256"], revision)
+    b = _Build(cfg, data, norm, {k: out_dir / v for k, v in BUNDLES.items()}, provenance, progress)
+    manifests = {"single": _build_single(b)}
+    stage1, threshold, manifests["stage1"] = _build_stage1(b)
+    manifests["stage2"] = _build_stage2(b, stage1, threshold)
+    progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
+    return BuildResult(b.paths, manifests)
 
-    # ---- single stage ------------------------------------------------------------------------
-    single = train_classifier("traction_gru", cfg, data.x_train, data.y_train, data.x_val, data.y_val, CLASSES, norm,
-                              progress)
+
+def _build_single(b: _Build) -> dict[str, Any]:
+    """GRIP + the five events in one GRU; its held-out predictions are kept in ``b.single_preds``."""
+    from hil_sim.scenarios.traction import CLASSES
+
+    cfg, data = b.cfg, b.data
+    single = train_classifier("traction_gru", cfg, data.x_train, data.y_train, data.x_val, data.y_val, CLASSES, b.norm,
+                              b.progress)
 
     def evaluate_single(models: Mapping[str, Any]) -> dict[str, Any]:
-        single_preds["torch_fp32"] = torch_logits(single, data.x_test).argmax(1)
+        b.single_preds["torch_fp32"] = torch_logits(single, data.x_test).argmax(1)
         for file, model in models.items():
-            single_preds[file] = runtime_logits(model, data.x_test).argmax(1)
+            b.single_preds[file] = runtime_logits(model, data.x_test).argmax(1)
         return {"set": "held-out scenarios (HELD_OUT_GRID), natural class distribution",
                 "classes": list(CLASSES),
-                "models": {k: classification_report(p, data.y_test, CLASSES, data.test_run) for k, p in single_preds.items()},
+                "models": {k: classification_report(p, data.y_test, CLASSES, data.test_run)
+                           for k, p in b.single_preds.items()},
                 "seed_figures": SEED_FIGURES}
 
     calib, parity = _calibration_and_parity(cfg, data.x_train, data.y_train, data.x_val, data.y_val, cfg.split_seed + 1)
     spec = spec_dict(cfg, single, data, "traction-loss detector (seed 001): GRU over 20 x 29 features at 20 Hz, "
                      "GRIP + 5 event types", {})
-    manifests["single"] = _export(cfg, single, data, paths["single"], spec, calib, parity, evaluate_single,
-                                  provenance, progress).manifest
+    return _export(single, b.paths["single"], spec, calib, parity, evaluate_single, b.provenance, b.progress).manifest
 
-    # ---- stage 1: event or not -----------------------------------------------------------------
+
+def _build_stage1(b: _Build) -> tuple[Trained, float, dict[str, Any]]:
+    """Stage 1, event or not, and its P(EVENT) threshold tuned on validation: (model, threshold, manifest)."""
+    cfg, data = b.cfg, b.data
     y1_train, y1_val = (data.y_train != 0).astype(np.int64), (data.y_val != 0).astype(np.int64)
-    stage1 = train_classifier("traction_stage1", cfg, data.x_train, y1_train, data.x_val, y1_val, STAGE1_CLASSES, norm,
-                              progress)
+    stage1 = train_classifier("traction_stage1", cfg, data.x_train, y1_train, data.x_val, y1_val, STAGE1_CLASSES,
+                              b.norm, b.progress)
     p_val = softmax(torch_logits(stage1, data.x_val))[:, 1]
     threshold, sweep = tune_threshold(p_val, y1_val.astype(bool), cfg.thresholds)
-    progress(f"[two-stage] threshold {threshold:.2f} (validation score detection − 2·FP)")
+    b.progress(f"[two-stage] threshold {threshold:.2f} (validation score detection − 2·FP)")
     y1_test = (data.y_test != 0).astype(np.int64)
 
     def evaluate_stage1(models: Mapping[str, Any]) -> dict[str, Any]:
@@ -454,13 +462,19 @@ def build(cfg: RecipeConfig, out_dir: str | Path, *, progress: Callable[[str], N
     spec1 = spec_dict(cfg, stage1, data, "traction-loss detector, two-stage GRU, stage 1: GRIP or EVENT",
                       {"two_stage": {"role": "stage1", "threshold": threshold, "threshold_on": "softmax P(EVENT)",
                                      "stage2_bundle": BUNDLES["stage2"], "validation_sweep": sweep}})
-    manifests["stage1"] = _export(cfg, stage1, data, paths["stage1"], spec1, calib1, parity1, evaluate_stage1,
-                                  provenance, progress).manifest
+    result = _export(stage1, b.paths["stage1"], spec1, calib1, parity1, evaluate_stage1, b.provenance, b.progress)
+    return stage1, threshold, result.manifest
 
-    # ---- stage 2: which event (trained on event windows only) -----------------------------------
+
+def _build_stage2(b: _Build, stage1: Trained, threshold: float) -> dict[str, Any]:
+    """Stage 2, which event (trained on event windows only); its bundle carries the two-stage figures."""
+    from edge.runtime import load
+    from hil_sim.scenarios.traction import CLASSES, EVENT_CLASSES
+
+    cfg, data = b.cfg, b.data
     ev_tr, ev_val = data.y_train != 0, data.y_val != 0
     stage2 = train_classifier("traction_stage2", cfg, data.x_train[ev_tr], data.y_train[ev_tr] - 1,
-                              data.x_val[ev_val], data.y_val[ev_val] - 1, EVENT_CLASSES, norm, progress)
+                              data.x_val[ev_val], data.y_val[ev_val] - 1, EVENT_CLASSES, b.norm, b.progress)
 
     def evaluate_stage2(models: Mapping[str, Any]) -> dict[str, Any]:
         ev_te = data.y_test != 0
@@ -469,12 +483,12 @@ def build(cfg: RecipeConfig, out_dir: str | Path, *, progress: Callable[[str], N
         s2 = {"torch_fp32": torch_logits(stage2, data.x_test)}
         for file, model in models.items():
             s2[file] = runtime_logits(model, data.x_test)
-            with load(paths["stage1"], artifact=file) as m1:
+            with load(b.paths["stage1"], artifact=file) as m1:
                 s1[file] = runtime_logits(m1, data.x_test)
         for k in s2:
             pred = two_stage_predict(s1[k], s2[k], threshold)
             report = classification_report(pred, data.y_test, CLASSES, data.test_run)
-            base = single_preds.get(k)
+            base = b.single_preds.get(k)
             if base is not None:
                 fn1 = int(np.sum((data.y_test != 0) & (base == 0)))
                 report["single_stage_false_negatives"] = fn1
@@ -489,10 +503,8 @@ def build(cfg: RecipeConfig, out_dir: str | Path, *, progress: Callable[[str], N
                                               data.y_val[ev_val] - 1, cfg.split_seed + 3)
     spec2 = spec_dict(cfg, stage2, data, "traction-loss detector, two-stage GRU, stage 2: which event",
                       {"two_stage": {"role": "stage2", "stage1_bundle": BUNDLES["stage1"], "threshold": threshold}})
-    manifests["stage2"] = _export(cfg, stage2, data, paths["stage2"], spec2, calib2, parity2, evaluate_stage2,
-                                  provenance, progress).manifest
-    progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
-    return BuildResult(paths, manifests)
+    return _export(stage2, b.paths["stage2"], spec2, calib2, parity2, evaluate_stage2, b.provenance,
+                   b.progress).manifest
 
 
 # --------------------------------------------------------------------------------------------------

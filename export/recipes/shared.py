@@ -1,0 +1,136 @@
+"""What the recipes share between their data and their bundle (the command line they share is
+:mod:`export.recipes.cli`).
+
+- :func:`jsonable` — a recipe's configuration (grids keyed by numbers or tuples, numpy scalars) in
+  the JSON form its manifest's provenance records.
+- :class:`SplitData` — the training / validation arrays, the held-out evaluation sets and the
+  dataset's description, as the regression recipes build them.
+- :func:`train_regression` — seeded, single-threaded training of a regression module on normalised
+  inputs and targets (:func:`export.train.fit`), returned as an :class:`export.train.Trained`.
+- :func:`calibration_picks`, :func:`parity_samples` — which rows calibrate the INT8 artifacts and
+  which ones (never calibrated on) measure their parity.
+- :func:`recipe_provenance`, :func:`recipe_options`, :func:`export_trained` — the provenance block,
+  the export options sized to the sets, and the export itself with the trained weights as safetensors.
+
+Example::
+
+    trained = train_regression(make_module, data, threads=1, torch_seed=0, norm="standard", history_digits=7,
+                               progress=print, epochs=60, lr=2e-3, batch_size=512, one_cycle=True)
+    rows = calibration_picks(np.random.default_rng(1), len(data.x_train), 1500, (data.x_train, data.y_train))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from export.train import Trained
+
+
+def jsonable(obj: Any) -> Any:
+    """Mappings with string keys (tuple keys joined with '/'), tuples as lists, numpy scalars as
+    Python numbers; everything else as it is."""
+    if isinstance(obj, Mapping):
+        return {("/".join(map(str, k)) if isinstance(k, tuple) else str(k)): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+@dataclasses.dataclass
+class SplitData:
+    """Physical-unit arrays of a regression recipe: training and validation inputs and targets, the
+    held-out evaluation sets (what they hold is the recipe's) and the dataset's description for the
+    manifest (``info``)."""
+
+    x_train: np.ndarray
+    y_train: np.ndarray
+    x_val: np.ndarray
+    y_val: np.ndarray
+    evaluation: dict[str, Any]
+    info: dict[str, Any]
+
+
+def train_regression(make_module: Callable[[], Any], data: SplitData, *, threads: int, torch_seed: int, norm: str,
+                     history_digits: int, progress: Callable[[str], None], **fit_kwargs: Any) -> Trained:
+    """``make_module()`` trained on ``norm``-normalised (``standard`` or ``minmax``) inputs and targets
+    with MSE (:func:`export.train.fit`, ``fit_kwargs`` passed on), keeping the epoch with the lowest
+    validation loss. torch is seeded before the module is made, and that stream is kept."""
+    import torch
+
+    from export.train import apply_normalisation, fit, fit_normalisation
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(torch_seed)
+    norm_x, norm_y = fit_normalisation(data.x_train, norm), fit_normalisation(data.y_train, norm)
+    xt = apply_normalisation(data.x_train, norm_x)
+    yt = apply_normalisation(data.y_train, norm_y)
+    xv = apply_normalisation(data.x_val, norm_x)
+    yv = apply_normalisation(data.y_val, norm_y)
+    module = make_module()
+    fitted = fit(module, xt, yt, x_val=xv, y_val=yv, seed=torch_seed, seed_torch=False, keep_best=True,
+                 progress=progress, **fit_kwargs)
+    history = {"loss": [round(v, history_digits) for v in fitted.loss],
+               "val_loss": [round(v, history_digits) for v in fitted.val_loss]}
+    return Trained(module, norm_x, norm_y, history, fitted.best_epoch, fitted.seconds)
+
+
+def calibration_picks(rng: np.random.Generator, n: int, samples: int, extremes_of: Sequence[np.ndarray]) -> np.ndarray:
+    """Sorted row indices: ``samples`` random rows of ``n`` plus, for each array in ``extremes_of``
+    (rows on axis 0, features on axis 1), the rows holding each feature's minimum and maximum. INT8
+    clips outside the calibration range, so the extremes must be in it."""
+    pick = set(rng.choice(n, min(samples, n), replace=False).tolist())
+    for a in extremes_of:
+        pick |= set(np.argmin(a, axis=0).tolist()) | set(np.argmax(a, axis=0).tolist())
+    return np.sort(np.fromiter(pick, dtype=int))
+
+
+def parity_samples(rng: np.random.Generator, x_val: np.ndarray, rest: np.ndarray, samples: int,
+                   from_validation: bool) -> np.ndarray:
+    """The parity set (artifact vs torch) from rows the calibration did not see: half from the
+    validation runs (``from_validation``), the rest from ``rest`` (training rows outside the
+    calibration set), each drawn at random and kept in order."""
+    half = samples // 2 if from_validation else 0
+    return np.concatenate([
+        x_val[np.sort(rng.choice(len(x_val), min(half, len(x_val)), replace=False))],
+        rest[np.sort(rng.choice(len(rest), min(samples - half, len(rest)), replace=False))],
+    ])
+
+
+def recipe_provenance(module: str, command: str, config: Mapping[str, Any], seeds: Mapping[str, int],
+                      dataset_sha256: str, git_revision: str | None) -> dict[str, Any]:
+    """The recipe's part of the manifest's provenance: how to rebuild the bundle."""
+    return {"command": command, "recipe": {"module": module, "config": config}, "seeds": dict(seeds),
+            "dataset_sha256": dataset_sha256, "git_revision": git_revision}
+
+
+def recipe_options(calibration_samples: int, parity_samples: int, gates: Any = None):
+    """Export options that take every calibration sample given and accept small sets (tiny recipes)."""
+    from export import ExportOptions, Gates
+
+    return ExportOptions(max_calibration_samples=calibration_samples,
+                         min_calibration_samples=min(32, calibration_samples),
+                         min_eval_samples=min(16, parity_samples), gates=gates if gates is not None else Gates())
+
+
+def export_trained(module: Any, weights_name: str, spec: Mapping[str, Any], calibration: Mapping[str, np.ndarray],
+                   evaluation: Mapping[str, np.ndarray], out: str | Path, *, keep: str | Path | None = None,
+                   **export_kwargs: Any):
+    """Save ``module``'s weights as ``weights_name`` (safetensors; in ``keep`` when given, else a
+    temporary directory) and export the bundle from them (:func:`export.export_bundle`)."""
+    from safetensors.torch import save_file
+
+    from export import export_bundle
+
+    with tempfile.TemporaryDirectory(prefix=f"{Path(weights_name).stem}-") as tmp:
+        wdir = Path(keep) if keep is not None else Path(tmp)
+        wdir.mkdir(parents=True, exist_ok=True)
+        weights = wdir / weights_name
+        save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(weights))
+        return export_bundle(module, spec, calibration, out, weights=weights, evaluation=evaluation, **export_kwargs)
