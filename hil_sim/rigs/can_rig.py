@@ -5,8 +5,13 @@ The van, traction, EV brake, hybrid and tyre-load rigs (:mod:`hil_sim.rigs.van`,
 :mod:`~hil_sim.rigs.tyre_load`) each wire a plant to a
 :class:`~hil_sim.devices.can_node.VirtualCanNode` (the vehicle's ECU) and a device app from
 ``edge.apps`` on two bus objects of one ``can.Bus(interface="edge_sim")`` channel. This module holds
-that wiring once:
+that wiring and the run once:
 
+- :class:`CanRigSpec`: what one rig is (its ECU's frames, mapping and noise, its plant, the app it
+  opens, what it records each cycle, its result, plot and report lines) and :meth:`CanRigSpec.run`,
+  the one run loop every rig's ``run_X_sim`` is; :meth:`CanRigSpec.run_from_args` is every rig's
+  ``edge run X --sim``. :class:`VehicleRig` is the spec whose plant is a
+  :class:`~hil_sim.plants.vehicle.VehiclePlant` driven through one manoeuvre (van, hybrid, traction);
 - :func:`noise_table` / :func:`noisy_sensors`: the ECU's seeded Gaussian sensor noise;
 - :func:`load_rig_model`: a bundle path loaded once for the run (a loaded model or a flash target
   directory passes through);
@@ -17,16 +22,17 @@ that wiring once:
 - :class:`CanRigResult`: the per-cycle records and figures every rig returns (each rig's result
   adds its own truth and estimates);
 - :func:`frame_loss_faults` and :func:`print_report`: the ``edge run X --sim`` command line's
-  ``--frame-loss ONSET:DURATION[:P]`` and its printing.
+  ``--frame-loss ONSET:DURATION[:P]`` and its printing; :func:`pyplot`, :func:`shade_invalid`,
+  :func:`save_figure` and :func:`or_dash` the plots' common steps.
 
 Not modelled here: see each rig (no transport latency, arbitration or bus load).
 
-Example::
+Example (a rig: see :mod:`hil_sim.rigs.van`)::
 
-    with CanRig(clock, sensors, messages=("VAN_IMU", "VAN_CHASSIS"), mapping="van", node_name="van_ecu",
-                channel_prefix="van", faults=faults) as rig:
-        app = rig.attach(open_van_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=clock))
-        loop_stats, rows = rig.run(10.0, lambda est, tick: {"est": est.roll_rad}, "VAN_ESTIMATE", ("RollAngle",))
+    class VanRig(VehicleRig):
+        messages, mapping, node_name, channel_prefix = ("VAN_IMU", "VAN_CHASSIS"), "van", "van_ecu", "van"
+        ...
+    result = VanRig("sine_sweep_40kmh_mu0.85").run("models/roll_sideslip.edgebundle", duration_s=10.0)
 """
 
 from __future__ import annotations
@@ -38,12 +44,14 @@ import math
 import os
 import sys
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Iterable, Mapping, Sequence
+from typing import Any, Callable, ClassVar, Iterable, Mapping, Sequence, TypedDict
 
 import numpy as np
 
 from edge.errors import EdgeValueError
+from hil_sim.clock import SimClock
 from hil_sim.faults import Fault, FaultSchedule
+from hil_sim.plants.vehicle import VehiclePlant
 
 _channels = itertools.count()
 
@@ -286,3 +294,200 @@ class CanRig:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
+
+
+class RigOptions(TypedDict, total=False):
+    """The options every CAN rig's run takes beside its own (:meth:`CanRigSpec.run` says what each is)."""
+
+    noise: str | Mapping[str, float] | None
+    seed: int
+    faults: FaultSchedule | None
+    backend: str
+    plot: str | os.PathLike | None
+    channel: str | None
+    can_root: str | None
+    at: Sequence[tuple[float, Callable[[Any], Any]]]
+    reload_options: Mapping[str, Any] | None
+
+
+class CanRigSpec:
+    """One CAN rig: what differs between the rigs; :meth:`run` is the loop they share.
+
+    A subclass sets the class attributes (its ECU and the app's answer) and, in ``__init__``, builds
+    its plant and sets :attr:`duration_s`; it implements :meth:`signals_at`, :meth:`open_app`,
+    :meth:`record`, :meth:`result`, :meth:`plot`, :meth:`report_lines` and :meth:`from_args`, and may
+    take over :meth:`attach` (a plant on the clock's ticks), :meth:`load_models` and
+    :attr:`before_step`. An object is one run: its plant moves on as the run goes.
+    """
+
+    #: The frames the ECU sends, the shipped mapping's name, the ECU node's name, the channel's prefix.
+    messages: ClassVar[tuple[str, ...]] = ()
+    mapping: ClassVar[str] = ""
+    node_name: ClassVar[str] = ""
+    channel_prefix: ClassVar[str] = ""
+    #: The app's answer frame and its signals recorded each cycle (:attr:`CanRigResult.wire`).
+    answer_message: ClassVar[str] = ""
+    answer_signals: ClassVar[tuple[str, ...]] = ()
+    #: The ECU frame ``--frame-loss`` drops.
+    lost_message: ClassVar[str] = ""
+    #: The sensor noise ``noise="default"`` means (the training set's; signal name → std).
+    default_noise: ClassVar[Mapping[str, float]] = {}
+    #: Whether the bundle may be a flash target directory (the app then hot-reloads from it).
+    hot_reload: ClassVar[bool] = True
+    #: ``before_step(app, t_s)``, called before each app cycle, or None.
+    before_step: Callable[[Any, float], Any] | None = None
+    #: The run's length when :meth:`run` is given none, simulated seconds.
+    duration_s: float
+
+    # ---- what a rig provides ---------------------------------------------------------------------
+    def attach(self, clock: SimClock) -> None:
+        """Put the plant on the clock's ticks (default: nothing, the plant advances on demand)."""
+
+    def signals_at(self, t_s: float) -> dict[str, float]:
+        """The plant's signals at ``t_s`` (mapping names and units), the plant brought there first: a
+        frame carries the plant's state at its send instant."""
+        raise NotImplementedError
+
+    def load_models(self, bundle: Any, backend: str) -> tuple[Any, tuple]:
+        """(what :meth:`open_app` takes, the models loaded here: the run closes them)."""
+        model, loaded = load_rig_model(bundle, backend, allow_target_dir=self.hot_reload)
+        return model, (loaded,) if loaded is not None else ()
+
+    def open_app(self, model: Any, rig: CanRig, *, backend: str, reload_options: dict[str, Any]) -> Any:
+        """The device app on ``rig.app_bus`` (``rig.mapping``, ``rig.db``, ``rig.clock``)."""
+        raise NotImplementedError
+
+    def record(self, out: Any, tick: Any) -> Mapping[str, Any]:
+        """One cycle's fields from the app's output and the plant: ``t``, ``valid``, ``reason`` and the rig's own."""
+        raise NotImplementedError
+
+    def result(self, app: Any, rows: Mapping[str, list], common: dict[str, Any]) -> CanRigResult:
+        """The rig's result from the rows of :meth:`record` and :meth:`CanRig.result_fields`' ``common``."""
+        raise NotImplementedError
+
+    def plot(self, result: Any, path: str | os.PathLike) -> str:
+        """Write the run's PNG to ``path``; returns the path."""
+        raise NotImplementedError
+
+    def report_lines(self, result: Any) -> Iterable[str]:
+        """The lines ``edge run X --sim`` prints before the loop's figures."""
+        raise NotImplementedError
+
+    @classmethod
+    def from_args(cls, args: Any) -> "CanRigSpec":
+        """The rig of ``edge run X --sim``'s own options (the manoeuvre, scenario, track…)."""
+        raise NotImplementedError
+
+    # ---- the run every rig shares ----------------------------------------------------------------
+    def run(self, bundle: Any, *, duration_s: float | None = None, noise: str | Mapping[str, float] | None = "default",
+            seed: int = 7, faults: FaultSchedule | None = None, backend: str = "auto",
+            plot: str | os.PathLike | None = None, channel: str | None = None, can_root: str | None = None,
+            at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
+            reload_options: Mapping[str, Any] | None = None) -> Any:
+        """Run the app against the plant in lockstep on a fresh SimClock for ``duration_s`` simulated
+        seconds (default :attr:`duration_s`). ``bundle``: a path or a loaded ``edge.runtime`` model
+        (or, with :attr:`hot_reload`, a flash target directory: the app then hot-reloads what is
+        flashed there, ``reload_options`` for its ModelReloader). ``noise``: None, "default"
+        (:attr:`default_noise`) or signal → std; ``seed`` seeds the noise and, without ``faults`` (the
+        ECU's FaultSchedule), the fault draws. ``at``: ``(t_s, callable)`` pairs, each called once
+        with the app when the simulated time reaches ``t_s`` (the clock stands still while it runs),
+        e.g. a flash. ``channel``/``can_root``: the ``edge_sim`` medium (default: a fresh channel
+        under the default root). ``plot``: a PNG path. Returns the rig's :class:`CanRigResult`."""
+        if reload_options and not self.hot_reload:
+            raise EdgeValueError(f"{type(self).__name__} has no hot reload: reload_options are for a flash target directory")
+        clock = SimClock()
+        self.attach(clock)
+        sensors = noisy_sensors(self.signals_at, noise_table(noise, self.default_noise), np.random.default_rng(seed))
+        faults = faults if faults is not None else FaultSchedule(seed=seed)
+        model, loaded = self.load_models(bundle, backend)
+        try:
+            with CanRig(clock, sensors, messages=self.messages, mapping=self.mapping, node_name=self.node_name,
+                        channel_prefix=self.channel_prefix, faults=faults, channel=channel, can_root=can_root) as rig:
+                app = rig.attach(self.open_app(model, rig, backend=backend, reload_options=dict(reload_options or {})))
+                loop_stats, rows = rig.run(self.duration_s if duration_s is None else duration_s, self.record,
+                                           self.answer_message, self.answer_signals, at=at, before_step=self.before_step)
+                result = self.result(app, rows, rig.result_fields(loop_stats, rows))
+        finally:
+            for m in loaded:
+                m.close()
+        if plot is not None:
+            result.plot_path = str(self.plot(result, plot))
+        return result
+
+    @classmethod
+    def run_from_args(cls, args: Any) -> int:
+        """``edge run X --sim``: the rig of the command line's options (:meth:`from_args`, the bundle,
+        ``--duration``, ``--frame-loss`` of :attr:`lost_message`, ``--backend``, ``--plot``), its
+        figures printed (``--json``: the summary). Returns the exit code 0."""
+        faults = frame_loss_faults(args.frame_loss, target=cls.lost_message)
+        rig = cls.from_args(args)
+        result = rig.run(args.bundle, duration_s=args.duration, faults=faults, backend=args.backend, plot=args.plot)
+        return print_report(result, args.json, lambda: rig.report_lines(result))
+
+
+class VehicleRig(CanRigSpec):
+    """A rig whose plant is a :class:`~hil_sim.plants.vehicle.VehiclePlant` driven through one
+    manoeuvre of batch 1 (the van, hybrid and traction rigs): :attr:`manoeuvre` the Manoeuvre,
+    :attr:`manoeuvre_name` the name it was asked by (its own name when given as a Manoeuvre)."""
+
+    def __init__(self, manoeuvre: Any, name: str | None = None):
+        if manoeuvre.batch != 1:
+            raise EdgeValueError(f"the HIL rig drives one vehicle; manoeuvre {manoeuvre.name!r} has a batch of {manoeuvre.batch}")
+        self.manoeuvre = m = manoeuvre
+        self.manoeuvre_name = m.name if name is None else name
+        self.duration_s = m.duration_s
+        self.plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(np.ravel(m.initial_speed_mps)[0]),
+                                  driver=m.driver, control_period_s=0.01)
+
+    def attach(self, clock: SimClock) -> None:
+        self.plant.attach(clock)
+
+    def signals_at(self, t_s: float) -> dict[str, float]:
+        # Step the plant to the send instant first (its own ticker at that instant then has nothing left to do).
+        self.plant.advance_to(t_s)
+        return self.plant.signals(t_s)
+
+
+def rows_array(rows: Mapping[str, list], key: str, columns: int | None = None, dtype: Any = np.float64) -> np.ndarray:
+    """The cycles' ``key`` values as an array: (N,) without ``columns``, else (N, ``columns``)
+    (``-1``: as many as each cycle recorded)."""
+    values = np.array(rows[key], dtype=dtype)
+    if columns is None:
+        return values
+    return values.reshape(len(rows[key]), -1) if columns == -1 else values.reshape(-1, columns)
+
+
+def valid_fraction(valid: np.ndarray) -> float:
+    """The fraction of the cycles that were valid (0 for none)."""
+    return float(valid.mean()) if len(valid) else 0.0
+
+
+def or_dash(value: float | None, spec: str = ".4f", unit: str = "") -> str:
+    """A figure for a title or a report line: ``value`` formatted with ``spec`` and ``unit``, "-" when None."""
+    return "-" if value is None else f"{value:{spec}}{unit}"
+
+
+def pyplot() -> Any:
+    """matplotlib's pyplot on the Agg backend (files only, no display)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def shade_invalid(ax: Any, t_s: np.ndarray, valid: np.ndarray, *, color: str = "grey", alpha: float = 0.15,
+                  step: str = "mid", label: str | None = "estimate invalid") -> None:
+    """Shade ``ax``'s full height over the invalid cycles (nothing when every cycle was valid)."""
+    if (~valid).any():
+        ax.fill_between(t_s, 0, 1, where=~valid, transform=ax.get_xaxis_transform(), color=color, alpha=alpha,
+                        step=step, label=label)
+
+
+def save_figure(fig: Any, path: str | os.PathLike) -> str:
+    """Lay ``fig`` out, write it to ``path`` as a PNG (110 dpi), close it; returns the path."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    pyplot().close(fig)
+    return str(path)

@@ -30,18 +30,20 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import os
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
-from hil_sim.clock import SimClock
-from hil_sim.faults import FaultSchedule
+from edge.apps.brake_estimator import DEFAULT_BUNDLE, open_brake_estimator
 from hil_sim.plants.ev_brake import EvOnDyno, EvParams
-from hil_sim.rigs.can_rig import CanRig, CanRigResult, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
+from hil_sim.rigs.can_rig import (CanRigResult, CanRigSpec, RigOptions, pyplot, rows_array, save_figure, shade_invalid,
+                                  valid_fraction)
 from hil_sim.scenarios.ev_cycles import DEFAULT_EV_NOISE, CycleDriver, random_speed_profiles
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing's own from Python 3.11
 
 ECU_MESSAGES = ("EV_DRIVE", "EV_BATTERY")
 ESTIMATE_MESSAGE = "EV_BRAKE_ESTIMATE"
@@ -134,85 +136,81 @@ def pressure_metrics(estimate: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
             "r2": float(1 - np.sum(err**2) / ss_tot) if ss_tot > 0 else None, "samples": int(len(truth))}
 
 
-def run_ev_brake_sim(
-    bundle: Any = os.path.join("models", "brake_pressure.edgebundle"),
-    *,
-    cycle_seed: int = HELD_OUT_SEED,
-    duration_s: float = 120.0,
-    noise: str | Mapping[str, float] | None = "default",
-    seed: int = 7,
-    faults: FaultSchedule | None = None,
-    backend: str = "auto",
-    plot: str | os.PathLike | None = None,
-    channel: str | None = None,
-    can_root: str | None = None,
-    step_hook: Any = None,
-    soc0: float | tuple[float, float] = HELD_OUT_SOC,
-    at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
-    reload_options: Mapping[str, Any] | None = None,
-) -> EvBrakeSimResult:
-    """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path or a
-    loaded ``edge.runtime`` model. ``seed`` seeds the sensor noise and the fault draws. ``soc0``: the
-    battery's initial charge (0..1) or the range it is drawn from as the recipe's held-out cycles.
+class EvBrakeRig(CanRigSpec):
+    """The EV brake rig (see the module docstring): the EV on the dyno along cycle ``cycle_seed`` for
+    ``duration_s``, from ``soc0``; ``step_hook(app, plant, t_s)`` called before each app cycle."""
+
+    messages, mapping, node_name, channel_prefix = ECU_MESSAGES, "ev_dyno", "ev_ecu", "evb"
+    answer_message, answer_signals, lost_message = ESTIMATE_MESSAGE, WIRE_SIGNALS, "EV_DRIVE"
+    default_noise = RIG_NOISE
+
+    def __init__(self, cycle_seed: int = HELD_OUT_SEED, duration_s: float = 120.0, *,
+                 soc0: float | tuple[float, float] = HELD_OUT_SOC, step_hook: Any = None):
+        self.cycle_seed, self.duration_s = cycle_seed, duration_s
+        self.plant = EvDynoPlant(cycle_seed, duration_s, soc0=soc0)
+        if step_hook is not None:
+            self.before_step = lambda app, t_s: step_hook(app, self.plant, t_s)
+
+    def attach(self, clock: Any) -> None:
+        self.plant.attach(clock)
+
+    def signals_at(self, t_s: float) -> dict[str, float]:
+        return self.plant.signals(t_s)
+
+    def open_app(self, model: Any, rig: Any, *, backend: str, reload_options: dict[str, Any]) -> Any:
+        return open_brake_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=rig.clock, backend=backend,
+                                    reload_options=reload_options)
+
+    def record(self, est: Any, tick: Any) -> dict[str, Any]:
+        return {"t": est.t_s, "truth": self.plant.signals(tick.start_s)["true_brake_pressure_mpa"],
+                "est": est.pressure_mpa, "valid": est.valid, "reason": est.reason, "x": est.signals}
+
+    def result(self, app: Any, rows: dict[str, list], common: dict[str, Any]) -> EvBrakeSimResult:
+        valid = common["valid"]
+        truth, est = rows_array(rows, "truth"), rows_array(rows, "est")
+        metrics = pressure_metrics(est[valid], truth[valid])
+        metrics["valid_fraction"] = valid_fraction(valid)
+        return EvBrakeSimResult(**common, metrics=metrics, seed=self.cycle_seed, truth=truth, estimate=est,
+                                signals=rows_array(rows, "x", -1), signal_names=app.signal_names)
+
+    def plot(self, result: EvBrakeSimResult, path: str | os.PathLike) -> str:
+        return plot_ev_brake_sim(result, path)
+
+    def report_lines(self, result: EvBrakeSimResult) -> Iterable[str]:
+        m, summary = result.metrics, result.summary()
+        yield (f"edge run ev-brake --sim: cycle seed {result.seed}, {summary['cycles']} cycles at 100 Hz, "
+               f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+        if m["rmse_mpa"] is not None:
+            yield f"  brake pressure RMSE {m['rmse_mpa']:.4f} MPa  R² {m['r2']:.4f}  max {m['max_abs_mpa']:.3f} MPa"
+        yield f"  estimator: {result.app_stats}"
+
+    @classmethod
+    def from_args(cls, args: Any) -> "EvBrakeRig":
+        return cls(HELD_OUT_SEED if args.cycle_seed is None else args.cycle_seed,
+                   120.0 if args.duration is None else args.duration)
+
+
+def run_ev_brake_sim(bundle: Any = DEFAULT_BUNDLE, *, cycle_seed: int = HELD_OUT_SEED, duration_s: float = 120.0,
+                     step_hook: Any = None, soc0: float | tuple[float, float] = HELD_OUT_SOC,
+                     **options: Unpack[RigOptions]) -> EvBrakeSimResult:
+    """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path, a
+    loaded ``edge.runtime`` model or a flash target directory (hot reload). ``soc0``: the battery's
+    initial charge (0..1) or the range it is drawn from as the recipe's held-out cycles.
     ``step_hook(app, plant, t_s)``: called before each app cycle (tests inject faults with it).
-    ``bundle`` may be a flash target directory and ``at`` schedule actions such as a flash, as in
-    :func:`hil_sim.rigs.van.run_van_sim` (``reload_options`` for the app's ModelReloader)."""
-    from edge.apps.brake_estimator import open_brake_estimator
-
-    clock = SimClock()
-    plant = EvDynoPlant(cycle_seed, duration_s, soc0=soc0)
-    plant.attach(clock)
-    sensors = noisy_sensors(plant.signals, noise_table(noise, RIG_NOISE), np.random.default_rng(seed))
-    faults = faults if faults is not None else FaultSchedule(seed=seed)
-    model, loaded = load_rig_model(bundle, backend, allow_target_dir=True)
-    try:
-        with CanRig(clock, sensors, messages=ECU_MESSAGES, mapping="ev_dyno", node_name="ev_ecu", channel_prefix="evb",
-                    faults=faults, channel=channel, can_root=can_root) as rig:
-            app = rig.attach(open_brake_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=clock, backend=backend,
-                                                  reload_options=dict(reload_options or {})))
-
-            def record(est, tick) -> dict[str, Any]:
-                return {"t": est.t_s,
-                        "truth": plant.signals(tick.start_s)["true_brake_pressure_mpa"], "est": est.pressure_mpa,
-                        "valid": est.valid, "reason": est.reason, "x": est.signals}
-
-            before_step = None if step_hook is None else (lambda app_, t_s: step_hook(app_, plant, t_s))
-            loop_stats, rows = rig.run(duration_s, record, ESTIMATE_MESSAGE, WIRE_SIGNALS, at=at,
-                                       before_step=before_step)
-            common = rig.result_fields(loop_stats, rows)
-            valid = common["valid"]
-            truth = np.array(rows["truth"], dtype=np.float64)
-            est = np.array(rows["est"], dtype=np.float64)
-            metrics = pressure_metrics(est[valid], truth[valid])
-            metrics["valid_fraction"] = float(valid.mean()) if len(valid) else 0.0
-            result = EvBrakeSimResult(
-                **common, metrics=metrics, seed=cycle_seed, truth=truth, estimate=est,
-                signals=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1), signal_names=app.signal_names,
-            )
-    finally:
-        if loaded is not None:
-            loaded.close()
-    if plot is not None:
-        result.plot_path = plot_ev_brake_sim(result, plot)
-    return result
+    ``options`` (noise, seed, faults, backend, plot, channel, can_root, at, reload_options):
+    :meth:`~hil_sim.rigs.can_rig.CanRigSpec.run`'s."""
+    return EvBrakeRig(cycle_seed, duration_s, soc0=soc0, step_hook=step_hook).run(bundle, **options)
 
 
 def plot_ev_brake_sim(result: EvBrakeSimResult, path: str | os.PathLike) -> str:
     """True vs estimated wheel-cylinder pressure and vehicle speed over time; invalid cycles shaded."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax, ax_v) = plt.subplots(2, 1, figsize=(11, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    fig, (ax, ax_v) = pyplot().subplots(2, 1, figsize=(11, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     t = result.t_s
     ax.plot(t, result.truth, color="black", lw=1.3, label="plant wheel-cylinder pressure (truth)")
     ax.plot(t, np.where(result.valid, result.estimate, np.nan), color="tab:orange", lw=1.0, ls="--",
             label=f"estimate ({result.backend} {result.artifact})")
     for a in (ax, ax_v):
-        if (~result.valid).any():
-            a.fill_between(t, 0, 1, where=~result.valid, transform=a.get_xaxis_transform(), color="tab:red", alpha=0.15,
-                           step="mid", label="estimate invalid" if a is ax else None)
+        shade_invalid(a, t, result.valid, color="tab:red", label="estimate invalid" if a is ax else None)
     m = result.metrics
     title = "no valid cycles" if m["rmse_mpa"] is None else \
         f"RMSE {m['rmse_mpa']:.4f} MPa, R² {m['r2']:.4f}, max error {m['max_abs_mpa']:.3f} MPa over valid cycles"
@@ -226,24 +224,8 @@ def plot_ev_brake_sim(result: EvBrakeSimResult, path: str | os.PathLike) -> str:
     ax_v.set_xlabel("time [s]")
     ax_v.grid(alpha=0.3)
     fig.suptitle(f"EV brake-pressure estimator, lockstep HIL over edge_sim CAN: cycle seed {result.seed}", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
+    return save_figure(fig, path)
 
 
-def run_from_args(args: argparse.Namespace) -> int:
-    """``edge run ev-brake --sim``: run the rig with the CLI's options and print the figures."""
-    faults = frame_loss_faults(args.frame_loss, target="EV_DRIVE")
-    result = run_ev_brake_sim(args.bundle, cycle_seed=HELD_OUT_SEED if args.cycle_seed is None else args.cycle_seed,
-                              duration_s=120.0 if args.duration is None else args.duration, faults=faults,
-                              backend=args.backend, plot=args.plot)
-    def lines():
-        m, summary = result.metrics, result.summary()
-        yield (f"edge run ev-brake --sim: cycle seed {result.seed}, {summary['cycles']} cycles at 100 Hz, "
-               f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
-        if m["rmse_mpa"] is not None:
-            yield f"  brake pressure RMSE {m['rmse_mpa']:.4f} MPa  R² {m['r2']:.4f}  max {m['max_abs_mpa']:.3f} MPa"
-        yield f"  estimator: {result.app_stats}"
-
-    return print_report(result, args.json, lines)
+#: ``edge run ev-brake --sim``: the rig with the command line's options, its figures printed.
+run_from_args = EvBrakeRig.run_from_args

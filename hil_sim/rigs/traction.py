@@ -28,23 +28,25 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import os
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
+from edge.apps.traction_detector import DEFAULT_BUNDLE, load_traction_models, open_traction_detector
 from edge.apps.traction_features import CLASSES
 from edge.errors import EdgeValueError
-from hil_sim.clock import SimClock
-from hil_sim.faults import FaultSchedule
-from hil_sim.plants.vehicle import WHEELS, VehiclePlant
-from hil_sim.rigs.can_rig import CanRig, CanRigResult, frame_loss_faults, noise_table, noisy_sensors, print_report
+from hil_sim.plants.vehicle import WHEELS
+from hil_sim.rigs.can_rig import (CanRigResult, RigOptions, VehicleRig, or_dash, pyplot, rows_array, save_figure,
+                                  shade_invalid)
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.labels import SlipHysteresisLabeller
 from hil_sim.scenarios.manoeuvres import TRACTION_SCENARIOS, Manoeuvre
 from hil_sim.scenarios.traction import time_to_detect
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing's own from Python 3.11
 
 ECU_MESSAGES = ("FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN")
 STATE_MESSAGE = "FS_TRACTION_STATE"
@@ -111,93 +113,83 @@ def live_metrics(truth: np.ndarray, state: np.ndarray, valid: np.ndarray, rate_h
     }
 
 
-def run_traction_sim(
-    bundle: Any = os.path.join("models", "traction_stage1.edgebundle"),
-    scenario: str | Manoeuvre = "powerover",
-    *,
-    stage2: Any = None,
-    duration_s: float | None = None,
-    noise: str | Mapping[str, float] | None = "default",
-    seed: int = 7,
-    faults: FaultSchedule | None = None,
-    backend: str = "auto",
-    threshold: float | None = None,
-    plot: str | os.PathLike | None = None,
-    channel: str | None = None,
-    can_root: str | None = None,
-    at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
-) -> TractionSimResult:
+class TractionRig(VehicleRig):
+    """The traction rig (see the module docstring): ``scenario`` a name of :data:`SIM_SCENARIOS` or a
+    traction Manoeuvre of batch 1; ``stage2``/``threshold`` as the app's. No hot reload."""
+
+    messages, mapping, node_name, channel_prefix = ECU_MESSAGES, "formula_student", "fs_ecu", "fs"
+    answer_message, answer_signals, lost_message = STATE_MESSAGE, WIRE_SIGNALS, "FS_WHEEL_SPEEDS"
+    default_noise = DEFAULT_SENSOR_NOISE
+    hot_reload = False
+
+    def __init__(self, scenario: str | Manoeuvre = "powerover", *, stage2: Any = None, threshold: float | None = None):
+        m = sim_manoeuvre(scenario) if isinstance(scenario, str) else scenario
+        if m.batch != 1 or m.traction_event is None:
+            raise EdgeValueError(f"the rig drives one car through one traction event; {m.name!r} has batch {m.batch} "
+                                 f"and event {m.traction_event}")
+        super().__init__(m)
+        self.stage2, self.threshold = stage2, threshold
+        self.event = event = m.traction_event
+        self.labeller = SlipHysteresisLabeller(event.threshold_mps, event.exit_multiplier, event.label, event.history)
+        self.event_class = CLASSES.index(event.label)
+
+    def load_models(self, bundle: Any, backend: str) -> tuple[Any, tuple]:
+        model, self.stage2, loaded = load_traction_models(bundle, stage2=self.stage2, backend=backend)
+        return model, loaded
+
+    def open_app(self, model: Any, rig: Any, *, backend: str, reload_options: dict[str, Any]) -> Any:
+        return open_traction_detector(model, rig.app_bus, rig.mapping, stage2=self.stage2, db=rig.db, clock=rig.clock,
+                                      threshold=self.threshold)
+
+    def record(self, det: Any, tick: Any) -> dict[str, Any]:
+        truth = self.plant.signals(tick.start_s)
+        slip = max(abs(truth[f"true_slip_{w}_mps"]) for w in WHEELS)
+        label = self.labeller.update(slip)
+        return {"t": det.t_s, "truth": self.event_class if label == self.event.label else 0, "slip": slip,
+                "state": det.state, "valid": det.valid, "p": det.probabilities, "cls": det.raw_class,
+                "reason": det.reason, "raw": det.raw}
+
+    def result(self, app: Any, rows: dict[str, list], common: dict[str, Any]) -> TractionSimResult:
+        truth, state = rows_array(rows, "truth", dtype=np.int64), rows_array(rows, "state", dtype=np.int64)
+        m = self.manoeuvre
+        return TractionSimResult(
+            **common, metrics=live_metrics(truth, state, common["valid"], app.rate_hz), scenario=m.name,
+            conditions={k: float(np.ravel(v)[0]) for k, v in m.conditions.items()}, two_stage=app.two_stage,
+            truth=truth, max_slip_mps=np.array(rows["slip"]), state=state, probabilities=rows_array(rows, "p", -1),
+            raw_class=rows_array(rows, "cls", dtype=np.int64), raw=rows_array(rows, "raw", -1))
+
+    def plot(self, result: TractionSimResult, path: str | os.PathLike) -> str:
+        return plot_traction_sim(result, path)
+
+    def report_lines(self, result: TractionSimResult) -> Iterable[str]:
+        m, summary = result.metrics, result.summary()
+        acc, ttd = or_dash(m["state_accuracy"], ".3f"), or_dash(m["time_to_detect_s"], "+.2f", " s")
+        yield (f"edge run traction --sim: {result.scenario} {result.conditions}, {summary['cycles']} cycles at 20 Hz, "
+               f"{summary['valid_cycles']} valid; {'two-stage' if result.two_stage else 'single-stage'} "
+               f"{result.backend} {result.artifact}")
+        yield (f"  state accuracy {acc}, events detected {m['events_detected']}/{m['events']}, time to detect {ttd}, "
+               f"GRIP false-alarm cycles {m['grip_false_alarm_cycles']}")
+        yield f"  detector: {result.app_stats}"
+
+    @classmethod
+    def from_args(cls, args: Any) -> "TractionRig":
+        return cls(args.scenario, stage2=args.stage2, threshold=args.threshold)
+
+
+def run_traction_sim(bundle: Any = DEFAULT_BUNDLE, scenario: str | Manoeuvre = "powerover", *, stage2: Any = None,
+                     threshold: float | None = None, duration_s: float | None = None,
+                     **options: Unpack[RigOptions]) -> TractionSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``/``stage2``:
     paths or loaded ``edge.runtime`` models (a stage-1 path brings its stage 2). ``scenario``: a name
-    of :data:`SIM_SCENARIOS` or a traction Manoeuvre of batch 1. ``seed`` seeds noise and faults.
-    ``at``: ``(t_s, callable)`` pairs, each called once with the app when the simulated time reaches
-    ``t_s`` (as :func:`hil_sim.rigs.van.run_van_sim`)."""
-    from edge.apps.traction_detector import load_traction_models, open_traction_detector
-
-    m = sim_manoeuvre(scenario) if isinstance(scenario, str) else scenario
-    if m.batch != 1 or m.traction_event is None:
-        raise EdgeValueError(f"the rig drives one car through one traction event; {m.name!r} has batch {m.batch} "
-                             f"and event {m.traction_event}")
-    noise_std = noise_table(noise, DEFAULT_SENSOR_NOISE)
-    clock = SimClock()
-    plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(np.ravel(m.initial_speed_mps)[0]),
-                         driver=m.driver, control_period_s=0.01)
-    plant.attach(clock)
-    event = m.traction_event
-    labeller = SlipHysteresisLabeller(event.threshold_mps, event.exit_multiplier, event.label, event.history)
-    event_class = CLASSES.index(event.label)
-
-    def signals_at(t_s: float) -> dict[str, float]:
-        plant.advance_to(t_s)     # a frame carries the plant's state at its send instant
-        return plant.signals(t_s)
-
-    sensors = noisy_sensors(signals_at, noise_std, np.random.default_rng(seed))
-    faults = faults if faults is not None else FaultSchedule(seed=seed)
-    model, stage2_model, loaded = load_traction_models(bundle, stage2=stage2, backend=backend)
-    try:
-        with CanRig(clock, sensors, messages=ECU_MESSAGES, mapping="formula_student", node_name="fs_ecu",
-                    channel_prefix="fs", faults=faults, channel=channel, can_root=can_root) as rig:
-            app = rig.attach(open_traction_detector(model, rig.app_bus, rig.mapping, stage2=stage2_model, db=rig.db,
-                                                    clock=clock, threshold=threshold))
-
-            def record(det, tick) -> dict[str, Any]:
-                truth = plant.signals(tick.start_s)
-                slip = max(abs(truth[f"true_slip_{w}_mps"]) for w in WHEELS)
-                label = labeller.update(slip)
-                return {"t": det.t_s, "truth": event_class if label == event.label else 0, "slip": slip,
-                        "state": det.state, "valid": det.valid, "p": det.probabilities, "cls": det.raw_class,
-                        "reason": det.reason, "raw": det.raw}
-
-            loop_stats, rows = rig.run(m.duration_s if duration_s is None else duration_s, record, STATE_MESSAGE,
-                                       WIRE_SIGNALS, at=at)
-            common = rig.result_fields(loop_stats, rows)
-            valid = common["valid"]
-            truth = np.array(rows["truth"], dtype=np.int64)
-            state = np.array(rows["state"], dtype=np.int64)
-            metrics = live_metrics(truth, state, valid, app.rate_hz)
-            result = TractionSimResult(
-                **common, metrics=metrics, scenario=m.name,
-                conditions={k: float(np.ravel(v)[0]) for k, v in m.conditions.items()}, two_stage=app.two_stage,
-                truth=truth, max_slip_mps=np.array(rows["slip"]), state=state,
-                probabilities=np.array(rows["p"], dtype=np.float64).reshape(len(valid), -1),
-                raw_class=np.array(rows["cls"], dtype=np.int64),
-                raw=np.array(rows["raw"], dtype=np.float64).reshape(len(valid), -1))
-    finally:
-        for mdl in loaded:
-            mdl.close()
-    if plot is not None:
-        result.plot_path = plot_traction_sim(result, plot)
-    return result
+    of :data:`SIM_SCENARIOS` or a traction Manoeuvre of batch 1; ``duration_s`` defaults to its own.
+    ``threshold``: the detector's (default: the bundle's). ``options`` (noise, seed, faults, backend,
+    plot, channel, can_root, at): :meth:`~hil_sim.rigs.can_rig.CanRigSpec.run`'s."""
+    return TractionRig(scenario, stage2=stage2, threshold=threshold).run(bundle, duration_s=duration_s, **options)
 
 
 def plot_traction_sim(result: TractionSimResult, path: str | os.PathLike) -> str:
     """Max wheel slip, truth vs detected state, and the class probabilities over time."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
+    fig, axes = pyplot().subplots(3, 1, figsize=(10, 7.5), sharex=True)
     t = result.t_s
     axes[0].plot(t, result.max_slip_mps, color="black", lw=1.2)
     axes[0].set_ylabel("max |slip| [m/s]")
@@ -213,34 +205,13 @@ def plot_traction_sim(result: TractionSimResult, path: str | os.PathLike) -> str
     axes[2].legend(loc="upper right", fontsize=7, ncol=3)
     for ax in axes:
         ax.grid(alpha=0.3)
-        if (~result.valid).any():
-            ax.fill_between(t, 0, 1, where=~result.valid, transform=ax.get_xaxis_transform(), color="tab:red",
-                            alpha=0.12, step="post")
+        shade_invalid(ax, t, result.valid, color="tab:red", alpha=0.12, step="post", label=None)
     m = result.metrics
-    ttd = "-" if m["time_to_detect_s"] is None else f"{m['time_to_detect_s']:+.2f} s"
-    acc = "-" if m["state_accuracy"] is None else f"{m['state_accuracy']:.3f}"
+    acc, ttd = or_dash(m["state_accuracy"], ".3f"), or_dash(m["time_to_detect_s"], "+.2f", " s")
     fig.suptitle(f"traction detector ({'two-stage' if result.two_stage else 'single-stage'} {result.backend}), "
                  f"lockstep HIL: {result.scenario}; state accuracy {acc}, TTD {ttd}", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
+    return save_figure(fig, path)
 
 
-def run_from_args(args: argparse.Namespace) -> int:
-    """``edge run traction --sim``: run the rig with the CLI's options and print the figures."""
-    faults = frame_loss_faults(args.frame_loss, target="FS_WHEEL_SPEEDS")
-    result = run_traction_sim(args.bundle, args.scenario, stage2=args.stage2, duration_s=args.duration, faults=faults,
-                              backend=args.backend, threshold=args.threshold, plot=args.plot)
-    def lines():
-        m, summary = result.metrics, result.summary()
-        acc = "-" if m["state_accuracy"] is None else f"{m['state_accuracy']:.3f}"
-        ttd = "-" if m["time_to_detect_s"] is None else f"{m['time_to_detect_s']:+.2f} s"
-        yield (f"edge run traction --sim: {result.scenario} {result.conditions}, {summary['cycles']} cycles at 20 Hz, "
-               f"{summary['valid_cycles']} valid; {'two-stage' if result.two_stage else 'single-stage'} "
-               f"{result.backend} {result.artifact}")
-        yield (f"  state accuracy {acc}, events detected {m['events_detected']}/{m['events']}, time to detect {ttd}, "
-               f"GRIP false-alarm cycles {m['grip_false_alarm_cycles']}")
-        yield f"  detector: {result.app_stats}"
-
-    return print_report(result, args.json, lines)
+#: ``edge run traction --sim``: the rig with the command line's options, its figures printed.
+run_from_args = TractionRig.run_from_args

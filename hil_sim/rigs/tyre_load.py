@@ -31,20 +31,22 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Sequence
 
 import numpy as np
 
+from edge.apps.tyre_load_estimator import DEFAULT_BUNDLE, open_tyre_load_estimator
 from edge.errors import EdgeValueError
-from hil_sim.clock import SimClock
-from hil_sim.faults import FaultSchedule
 from hil_sim.plants.quarter_car import QuarterCar, QuarterCarParams
-from hil_sim.rigs.can_rig import CanRig, CanRigResult, frame_loss_faults, load_rig_model, noise_table, noisy_sensors, print_report
+from hil_sim.rigs.can_rig import (CanRigResult, CanRigSpec, RigOptions, or_dash, pyplot, rows_array, save_figure,
+                                  shade_invalid, valid_fraction)
 from hil_sim.scenarios.bumps import DEFAULT_BUMP_NOISE, KMH, bump_profile
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack  # typing's own from Python 3.11
 
 ECU_MESSAGES = ("CORNER_FL_SUSPENSION", "CORNER_FL_WHEEL")
 ESTIMATE_MESSAGE = "TYRE_LOAD_ESTIMATE"
@@ -123,90 +125,85 @@ def _rmse_kn(a: np.ndarray, b: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean((a - b) ** 2))) / 1e3 if len(a) else None
 
 
-def run_tyre_load_sim(
-    bundle: Any = os.path.join("models", "hybrid_tyre_load.edgebundle"),
-    speed_kmh: float = TEST_SPEED_KMH,
-    bumps_m: Sequence[float] = TEST_BUMPS_M,
-    *,
-    duration_s: float | None = None,
-    noise: Mapping[str, float] | None | str = "default",
-    seed: int = 7,
-    faults: FaultSchedule | None = None,
-    backend: str = "auto",
-    plot: str | os.PathLike | None = None,
-    channel: str | None = None,
-    can_root: str | None = None,
-    at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
-    reload_options: Mapping[str, Any] | None = None,
-) -> TyreLoadSimResult:
+class TyreLoadRig(CanRigSpec):
+    """The tyre-load rig (see the module docstring): the corner at ``speed_kmh`` over ``bumps_m``,
+    by default until 6 m past the last bump. The plant advances on demand (no ticker of its own)."""
+
+    messages, mapping, node_name, channel_prefix = ECU_MESSAGES, "tyre_load", "corner_ecu", "tyre"
+    answer_message, answer_signals, lost_message = ESTIMATE_MESSAGE, WIRE_SIGNALS, "CORNER_FL_SUSPENSION"
+    default_noise = DEFAULT_BUMP_NOISE
+
+    def __init__(self, speed_kmh: float = TEST_SPEED_KMH, bumps_m: Sequence[float] = TEST_BUMPS_M):
+        self.plant = BumpTrackPlant(speed_kmh, bumps_m)
+        self.speed_kmh, self.bumps_m = float(speed_kmh), tuple(float(h) for h in bumps_m)
+        self.duration_s = self.plant.track_duration_s()
+
+    def signals_at(self, t_s: float) -> dict[str, float]:
+        return self.plant.signals(t_s)
+
+    def open_app(self, model: Any, rig: Any, *, backend: str, reload_options: dict[str, Any]) -> Any:
+        return open_tyre_load_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=rig.clock, backend=backend,
+                                        reload_options=reload_options)
+
+    def record(self, est: Any, tick: Any) -> dict[str, Any]:
+        self.plant.advance_to(tick.start_s)
+        truth = float(self.plant.car.signals()["true_tyre_load_n"][0])
+        return {"t": est.t_s, "truth": truth, "est": est.tyre_load_n, "pm": est.tyre_load_pm_n,
+                "valid": est.valid, "reason": est.reason, "x": est.sensors}
+
+    def result(self, app: Any, rows: dict[str, list], common: dict[str, Any]) -> TyreLoadSimResult:
+        valid = common["valid"]
+        truth, est, pm = (rows_array(rows, k) for k in ("truth", "est", "pm"))
+        metrics = {"physics_rmse_kn": _rmse_kn(pm[valid], truth[valid]),
+                   "hybrid_rmse_kn": _rmse_kn(est[valid], truth[valid]),
+                   "truth_std_kn": float(np.std(truth[valid])) / 1e3 if valid.any() else None,
+                   "valid_fraction": valid_fraction(valid),
+                   "seed_rmse": SEED_FIGURES}
+        return TyreLoadSimResult(**common, metrics=metrics, speed_kmh=self.speed_kmh, bumps_m=self.bumps_m, truth=truth,
+                                 estimate=est, physics=pm, sensors=rows_array(rows, "x", -1),
+                                 physics_resets=app.physics_resets)
+
+    def plot(self, result: TyreLoadSimResult, path: str | os.PathLike) -> str:
+        return plot_tyre_load_sim(result, path)
+
+    def report_lines(self, result: TyreLoadSimResult) -> Iterable[str]:
+        m, summary = result.metrics, result.summary()
+        bumps = ", ".join(f"{h * 100:g}" for h in result.bumps_m)
+        yield (f"edge run tyre-load --sim: {result.speed_kmh:g} km/h over {bumps} cm bumps, {summary['cycles']} cycles "
+               f"at 100 Hz, {summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+        if m["hybrid_rmse_kn"] is not None:
+            yield (f"  tyre load RMSE quarter car {m['physics_rmse_kn']:.4f}  hybrid {m['hybrid_rmse_kn']:.4f} kN "
+                   f"(truth std {m['truth_std_kn']:.4f} kN; seed 003: {SEED_FIGURES['physics']} -> "
+                   f"{SEED_FIGURES['hybrid']})")
+        yield f"  estimator: {result.app_stats}  physics resets: {result.physics_resets}"
+
+    @classmethod
+    def from_args(cls, args: Any) -> "TyreLoadRig":
+        return cls(args.speed_kmh, parse_bumps_cm(args.bumps_cm))
+
+
+def run_tyre_load_sim(bundle: Any = DEFAULT_BUNDLE, speed_kmh: float = TEST_SPEED_KMH,
+                      bumps_m: Sequence[float] = TEST_BUMPS_M, *, duration_s: float | None = None,
+                      **options: Unpack[RigOptions]) -> TyreLoadSimResult:
     """Run the app against the corner in lockstep (see the module docstring). ``bundle``: a path, a
     loaded model or a flash target directory (hot reload). ``duration_s``: default until 6 m past the
-    last bump. ``seed`` seeds the sensor noise and the fault draws. ``at``: ``(t_s, callable)``
-    pairs, each called once with the app when the simulated time reaches ``t_s``. ``reload_options``:
-    the ModelReloader's, for a flash target directory."""
-    from edge.apps.tyre_load_estimator import open_tyre_load_estimator
-
-    plant = BumpTrackPlant(speed_kmh, bumps_m)
-    noise_std = noise_table(noise, DEFAULT_BUMP_NOISE)
-    clock = SimClock()
-    sensors = noisy_sensors(plant.signals, noise_std, np.random.default_rng(seed))
-    faults = faults if faults is not None else FaultSchedule(seed=seed)
-    model, loaded = load_rig_model(bundle, backend, allow_target_dir=True)
-    try:
-        with CanRig(clock, sensors, messages=ECU_MESSAGES, mapping="tyre_load", node_name="corner_ecu",
-                    channel_prefix="tyre", faults=faults, channel=channel, can_root=can_root) as rig:
-            app = rig.attach(open_tyre_load_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=clock,
-                                                      backend=backend, reload_options=dict(reload_options or {})))
-
-            def record(est, tick) -> dict[str, Any]:
-                plant.advance_to(tick.start_s)
-                truth = float(plant.car.signals()["true_tyre_load_n"][0])
-                return {"t": est.t_s, "truth": truth, "est": est.tyre_load_n, "pm": est.tyre_load_pm_n,
-                        "valid": est.valid, "reason": est.reason, "x": est.sensors}
-
-            duration = plant.track_duration_s() if duration_s is None else duration_s
-            loop_stats, rows = rig.run(duration, record, ESTIMATE_MESSAGE, WIRE_SIGNALS, at=at)
-            common = rig.result_fields(loop_stats, rows)
-            valid = common["valid"]
-            truth, est, pm = (np.array(rows[k], dtype=np.float64) for k in ("truth", "est", "pm"))
-            metrics = {"physics_rmse_kn": _rmse_kn(pm[valid], truth[valid]),
-                       "hybrid_rmse_kn": _rmse_kn(est[valid], truth[valid]),
-                       "truth_std_kn": float(np.std(truth[valid])) / 1e3 if valid.any() else None,
-                       "valid_fraction": float(valid.mean()) if len(valid) else 0.0,
-                       "seed_rmse": SEED_FIGURES}
-            result = TyreLoadSimResult(
-                **common, metrics=metrics, speed_kmh=float(speed_kmh), bumps_m=tuple(float(h) for h in bumps_m),
-                truth=truth, estimate=est, physics=pm, sensors=np.array(rows["x"], dtype=np.float64).reshape(len(valid), -1),
-                physics_resets=app.physics_resets,
-            )
-    finally:
-        if loaded is not None:
-            loaded.close()
-    if plot is not None:
-        result.plot_path = str(plot_tyre_load_sim(result, plot))
-    return result
+    last bump. ``options`` (noise, seed, faults, backend, plot, channel, can_root, at,
+    reload_options): :meth:`~hil_sim.rigs.can_rig.CanRigSpec.run`'s."""
+    return TyreLoadRig(speed_kmh, bumps_m).run(bundle, duration_s=duration_s, **options)
 
 
 def plot_tyre_load_sim(result: TyreLoadSimResult, path: str | os.PathLike) -> str:
     """Truth, quarter-car and hybrid tyre load (kN) over time; invalid cycles shaded."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(1, 1, figsize=(10, 4.5))
+    fig, ax = pyplot().subplots(1, 1, figsize=(10, 4.5))
     t = result.t_s
     ax.plot(t, result.truth / 1e3, color="tab:red", lw=1.4, label="plant (truth)")
     ax.plot(t, result.physics / 1e3, color="tab:blue", lw=0.8, alpha=0.8, label="quarter-car model")
     ax.plot(t, np.where(result.valid, result.estimate / 1e3, np.nan), color="tab:green", lw=1.0, ls="--",
             label=f"hybrid ({result.backend} {result.artifact})")
-    if (~result.valid).any():
-        ax.fill_between(t, 0, 1, where=~result.valid, transform=ax.get_xaxis_transform(), color="grey", alpha=0.15,
-                        step="mid", label="estimate invalid")
+    shade_invalid(ax, t, result.valid)
     m = result.metrics
-    fmt = lambda v: "-" if v is None else f"{v:.4f}"
-    ax.set_title(f"tyre load: RMSE quarter car {fmt(m['physics_rmse_kn'])}, hybrid {fmt(m['hybrid_rmse_kn'])} kN "
-                 f"over valid cycles", fontsize=10)
+    ax.set_title(f"tyre load: RMSE quarter car {or_dash(m['physics_rmse_kn'])}, hybrid {or_dash(m['hybrid_rmse_kn'])} "
+                 f"kN over valid cycles", fontsize=10)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("front-left tyre load [kN]")
     ax.grid(alpha=0.3)
@@ -214,10 +211,7 @@ def plot_tyre_load_sim(result: TyreLoadSimResult, path: str | os.PathLike) -> st
     bumps = ", ".join(f"{h * 100:g}" for h in result.bumps_m)
     fig.suptitle(f"cascaded hybrid tyre-load estimator, lockstep HIL over edge_sim CAN: {result.speed_kmh:g} km/h over "
                  f"{bumps} cm bumps", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
+    return save_figure(fig, path)
 
 
 def parse_bumps_cm(text: str) -> tuple[float, ...]:
@@ -231,20 +225,5 @@ def parse_bumps_cm(text: str) -> tuple[float, ...]:
     return heights
 
 
-def run_from_args(args: argparse.Namespace) -> int:
-    """``edge run tyre-load --sim``: run the rig with the CLI's options and print the figures."""
-    faults = frame_loss_faults(args.frame_loss, target="CORNER_FL_SUSPENSION")
-    result = run_tyre_load_sim(args.bundle, args.speed_kmh, parse_bumps_cm(args.bumps_cm), duration_s=args.duration,
-                               faults=faults, backend=args.backend, plot=args.plot)
-
-    def lines():
-        m, summary = result.metrics, result.summary()
-        bumps = ", ".join(f"{h * 100:g}" for h in result.bumps_m)
-        yield (f"edge run tyre-load --sim: {result.speed_kmh:g} km/h over {bumps} cm bumps, {summary['cycles']} cycles "
-               f"at 100 Hz, {summary['valid_cycles']} valid; {result.backend} {result.artifact}")
-        if m["hybrid_rmse_kn"] is not None:
-            yield (f"  tyre load RMSE quarter car {m['physics_rmse_kn']:.4f}  hybrid {m['hybrid_rmse_kn']:.4f} kN "
-                   f"(truth std {m['truth_std_kn']:.4f} kN; seed 003: {SEED_FIGURES['physics']} -> {SEED_FIGURES['hybrid']})")
-        yield f"  estimator: {result.app_stats}  physics resets: {result.physics_resets}"
-
-    return print_report(result, args.json, lines)
+#: ``edge run tyre-load --sim``: the rig with the command line's options, its figures printed.
+run_from_args = TyreLoadRig.run_from_args
