@@ -44,16 +44,15 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import os
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from edge.apps.brake_features import TrainedRange
 from edge.apps.can_estimator import (VALID_OUTPUT, CanEstimator, WindowedFeatureEstimator,  # noqa: F401
-                                     add_can_arguments, open_can_estimator, run_can_command)
+                                     open_can_estimator)
 
 OUTPUT_NAME = "brake_pressure_mpa"
 #: The estimate's slot fields (SlotWriter), in order.
@@ -131,25 +130,3 @@ def open_brake_estimator(bundle: Any, bus: Any, mapping: Any, *, stale_periods: 
     bring a new frame (a held value would enter the running windows as a new sample)."""
     return open_can_estimator(BrakeEstimator, bundle, bus, mapping, stale_periods=stale_periods, slot_label=slot_label,
                               **options)
-
-
-# --------------------------------------------------------------------------------------------------
-# ``edge run ev-brake``
-# --------------------------------------------------------------------------------------------------
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.ev_brake: EV on the dyno", mapping_name="ev_dyno",
-                      lost_message="EV_DRIVE", plot="true vs estimated pressure")
-    parser.add_argument("--cycle-seed", type=int, default=None,
-                        help="--sim: seed of the random drive cycle (default: the recipe's first held-out cycle)")
-
-
-def run(args: argparse.Namespace) -> int:
-    return run_can_command(args, rig_module="hil_sim.rigs.ev_brake", opener=open_brake_estimator, command="edge run ev-brake")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="edge run ev-brake", description="the EV's sensorless brake-pressure estimator")
-    add_arguments(parser)
-    return run(parser.parse_args(argv))

@@ -29,9 +29,9 @@ input row the van and the EV brake apps feed their models. :class:`CanEstimator`
 
 The loop's safe action (every exit: stop, signal, exception) publishes one last invalid frame and NaN
 slot value. :func:`open_can_estimator` builds an app from a bundle path, a flash target directory
-(hot reload) or a loaded model; :func:`add_can_arguments` / :func:`run_can_command` are its command line.
+(hot reload) or a loaded model; the apps' command line is the ``edge`` command's face, :mod:`edge.cli.can_cmd`.
 
-Example (a subclass: see the four apps)::
+Example (a subclass: see the five apps)::
 
     app = open_can_estimator(VanEstimator, "models/roll_sideslip.edgebundle", bus, "van.mapping.json")
     app.run(duration_s=60)
@@ -39,15 +39,11 @@ Example (a subclass: see the four apps)::
 
 from __future__ import annotations
 
-import argparse
-import importlib
-import json
 import logging
 import math
 import os
-import sys
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -439,22 +435,10 @@ class WindowedFeatureEstimator(CanEstimator):
         return features.copy()
 
 
-def open_can_estimator(
-    app_class: type,
-    bundle: Any,
-    bus: Any,
-    mapping: Any,
-    *,
-    db: Any = None,
-    clock: Clock | None = None,
-    backend: str = "auto",
-    slot_name: str | None = None,
-    with_slot: bool = True,
-    stale_periods: float = 2.5,
-    slot_label: str = "estimate",
-    reload_options: dict[str, Any] | None = None,
-    **kwargs: Any,
-) -> Any:
+def open_can_estimator(app_class: type, bundle: Any, bus: Any, mapping: Any, *, db: Any = None, clock: Clock | None = None,
+                       backend: str = "auto", slot_name: str | None = None, with_slot: bool = True,
+                       stale_periods: float = 2.5, slot_label: str = "estimate",
+                       reload_options: dict[str, Any] | None = None, **kwargs: Any) -> Any:
     """Build ``app_class`` (a :class:`CanEstimator`) from a bundle path, a flash target directory (hot
     reload: a :class:`~edge.deploy.reload.ModelReloader` with ``reload_options`` watches it) or a
     loaded model, a ``can.BusABC`` and a mapping (path or
@@ -502,70 +486,3 @@ def open_can_estimator(
             if closer is not None:
                 closer.close()
         raise
-
-
-# --------------------------------------------------------------------------------------------------
-# The command line of a CAN estimator (``edge run van | ev-brake | hybrid | traction``)
-# --------------------------------------------------------------------------------------------------
-
-
-def add_can_arguments(parser: argparse.ArgumentParser, *, default_bundle: str, rig: str, mapping_name: str,
-                      lost_message: str, plot: str) -> None:
-    """The options every CAN estimator command has, the ``--sim`` ones every rig takes included
-    (``--frame-loss`` of the ECU's ``lost_message``, ``--plot`` of ``plot``); an app adds its own
-    ``--sim`` options (the manoeuvre or scenario) after these."""
-    parser.add_argument("bundle", nargs="?", default=default_bundle,
-                        help=f"the estimator bundle (default {default_bundle}), or a flash target directory: "
-                             "then a newly flashed model takes over between cycles (hot reload)")
-    parser.add_argument("--sim", action="store_true", help=f"run against the HIL ({rig}): plant, virtual ECU, edge_sim CAN")
-    parser.add_argument("--mapping", help=f"CAN mapping JSON (features, outputs, dbc); --sim uses the shipped {mapping_name} mapping")
-    parser.add_argument("--dbc", help="DBC file (default: the one the mapping names)")
-    parser.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
-    parser.add_argument("--channel", default="can0", help="CAN channel (default can0)")
-    parser.add_argument("--backend", default="auto",
-                        help="auto | onnx | tflite | edgetpu (default auto: INT8 TFLite when available)")
-    parser.add_argument("--precision", choices=("fp32", "int8"), default=None,
-                        help="the artifact's precision (default: per backend, INT8 for tflite, FP32 for onnx)")
-    parser.add_argument("--duration", type=float, default=None, help="seconds to run (default: until Ctrl-C; --sim: the scenario)")
-    parser.add_argument("--slot", default=None, help="shared-memory slot name for the estimate (default: a fresh name, printed)")
-    parser.add_argument("--json", action="store_true", help="print the result as JSON")
-    parser.add_argument("--frame-loss", default=None, metavar="ONSET:DURATION[:P]",
-                        help=f"--sim: drop {lost_message} frames from ONSET s for DURATION s with probability P (default 1)")
-    parser.add_argument("--plot", default=None, help=f"--sim: write {plot} to this PNG")
-
-
-def run_can_command(args: argparse.Namespace, *, rig_module: str, opener: Callable[..., Any], command: str) -> int:
-    """``run(args)`` of a CAN estimator command: with ``--sim`` the rig module's ``run_from_args``
-    (the HIL wiring lives in ``hil_sim``, imported only then), else :func:`run_on_can`. ``--precision``
-    joins ``--backend`` as ``edge.runtime.load`` reads it (``tflite`` + ``fp32`` → ``tflite-fp32``)."""
-    if getattr(args, "precision", None):
-        from edge.runtime import split_backend
-
-        args.backend = "-".join(split_backend(args.backend, args.precision))
-    if args.sim:
-        return importlib.import_module(rig_module).run_from_args(args)
-    return run_on_can(args, opener, command)
-
-
-def run_on_can(args: argparse.Namespace, opener: Callable[..., Any], command: str) -> int:
-    """The device side of a CAN estimator command: open the bus, run the app built by
-    ``opener(bundle, bus, mapping, db=, backend=, slot_name=)`` until the duration or Ctrl-C, print
-    its figures."""
-    if not args.mapping:
-        raise EdgeValueError(f"{command}: --mapping is required on a device (the JSON that maps your DBC's signals to the model's features)")
-    from edge.drivers.can_source import load_database, open_can_bus
-
-    bus = open_can_bus(args.interface, args.channel)
-    try:
-        db = load_database(args.dbc) if args.dbc else None
-        with opener(args.bundle, bus, args.mapping, db=db, backend=args.backend, slot_name=args.slot) as app:
-            print(f"{command}: {app.model.selection.backend} {app.model.selection.artifact} at {app.rate_hz:g} Hz; "
-                  f"estimate slot {app.writer.name!r}"
-                  + (f"; hot reload from {args.bundle} (running {app.reloader.version})" if app.reloader is not None else ""),
-                  file=sys.stderr, flush=True)
-            loop_stats = app.run(duration_s=args.duration)
-            result = {"loop": str(loop_stats), **app.summary()}
-    finally:
-        bus.shutdown()
-    print(json.dumps(result, indent=2) if args.json else "\n".join(str(v) for v in result.values()))
-    return 0

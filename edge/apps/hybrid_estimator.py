@@ -47,16 +47,14 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
-from edge.apps.can_estimator import (VALID_OUTPUT, CanEstimator, add_can_arguments, open_can_estimator,  # noqa: F401
-                                     run_can_command)
+from edge.apps.can_estimator import VALID_OUTPUT, CanEstimator, open_can_estimator  # noqa: F401
 from edge.apps.hybrid_physics import VehicleConstants, VehiclePhysics
 from edge.errors import EdgeValueError
 
@@ -275,24 +273,3 @@ def open_hybrid_estimator(bundle: Any, bus: Any, mapping: Any, *, slot_label: st
     options (``db``, ``clock``, ``backend``, ``slot_name``, ``with_slot``, ``stale_periods`` = 2.5
     model periods, ``reload_options``) and :class:`HybridEstimator` for the app's own."""
     return open_can_estimator(HybridEstimator, bundle, bus, mapping, slot_label=slot_label, **options)
-
-
-# --------------------------------------------------------------------------------------------------
-# ``edge run hybrid``
-# --------------------------------------------------------------------------------------------------
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.hybrid", mapping_name="hybrid",
-                      lost_message="HYBRID_IMU", plot="true vs physics vs hybrid sideslip and yaw rate")
-    parser.add_argument("--manoeuvre", default="iso_dlc_90kmh", help="--sim: the held-out manoeuvre to drive")
-
-
-def run(args: argparse.Namespace) -> int:
-    return run_can_command(args, rig_module="hil_sim.rigs.hybrid", opener=open_hybrid_estimator, command="edge run hybrid")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="edge run hybrid", description="the cascaded hybrid sideslip + yaw-rate estimator")
-    add_arguments(parser)
-    return run(parser.parse_args(argv))

@@ -46,8 +46,6 @@ Example::
 
 from __future__ import annotations
 
-import argparse
-import functools
 import logging
 import os
 from dataclasses import dataclass
@@ -55,7 +53,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from edge.apps.can_estimator import CanEstimator, EstimatorStats, add_can_arguments, open_can_estimator, run_can_command
+from edge.apps.can_estimator import CanEstimator, EstimatorStats, open_can_estimator
 from edge.apps.traction_features import CLASSES, EVENT_CLASSES, N_FEATURES, RAW_CHANNELS, TractionFeatures
 from edge.errors import EdgeValueError
 
@@ -411,29 +409,3 @@ def open_traction_detector(bundle: Any, bus: Any, mapping: Any, *, stage2: Any =
         for m in loaded:
             m.close()
         raise
-
-
-# --------------------------------------------------------------------------------------------------
-# ``edge run traction``
-# --------------------------------------------------------------------------------------------------
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.traction: FS plant",
-                      mapping_name="formula_student", lost_message="FS_WHEEL_SPEEDS",
-                      plot="the slip, the state and the probabilities")
-    parser.add_argument("--stage2", default=None, help="stage-2 bundle (default: the one the stage-1 bundle names, beside it; "
-                                                       "required with a flash target directory of a stage 1)")
-    parser.add_argument("--threshold", type=float, default=None, help="stage-1 P(EVENT) threshold (default: the bundle's tuned one)")
-    parser.add_argument("--scenario", default="powerover", help="--sim: standstill | lockup | powerover | liftoff | understeer")
-
-
-def run(args: argparse.Namespace) -> int:
-    opener = functools.partial(open_traction_detector, stage2=args.stage2, threshold=args.threshold)
-    return run_can_command(args, rig_module="hil_sim.rigs.traction", opener=opener, command="edge run traction")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="edge run traction", description="the Formula-Student traction-loss detector")
-    add_arguments(parser)
-    return run(parser.parse_args(argv))

@@ -38,14 +38,13 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import os
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
-from edge.apps.can_estimator import add_can_arguments, open_can_estimator, run_can_command
+from edge.apps.can_estimator import open_can_estimator
 from edge.apps.hybrid_estimator import CascadedEstimator, manifest_physics
 from edge.apps.hybrid_physics import QuarterCarConstants, QuarterCarLoadModel
 
@@ -127,27 +126,3 @@ def open_tyre_load_estimator(bundle: Any, bus: Any, mapping: Any, *, slot_label:
     ``can.BusABC`` and a mapping; see :func:`~edge.apps.can_estimator.open_can_estimator` for the
     options and :class:`TyreLoadEstimator` for the app's own."""
     return open_can_estimator(TyreLoadEstimator, bundle, bus, mapping, slot_label=slot_label, **options)
-
-
-# --------------------------------------------------------------------------------------------------
-# ``edge run tyre-load``
-# --------------------------------------------------------------------------------------------------
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.tyre_load", mapping_name="tyre_load",
-                      lost_message="CORNER_FL_SUSPENSION", plot="true vs quarter-car vs hybrid tyre load")
-    parser.add_argument("--speed-kmh", type=float, default=6.0, help="--sim: the car's speed over the bumps (default 6, seed 003's test)")
-    parser.add_argument("--bumps-cm", default="1,7,5",
-                        help="--sim: the bump heights in cm, comma-separated (default 1,7,5: seed 003's test track)")
-
-
-def run(args: argparse.Namespace) -> int:
-    return run_can_command(args, rig_module="hil_sim.rigs.tyre_load", opener=open_tyre_load_estimator,
-                           command="edge run tyre-load")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="edge run tyre-load", description="the cascaded hybrid tyre-load estimator")
-    add_arguments(parser)
-    return run(parser.parse_args(argv))

@@ -53,10 +53,9 @@ Example::
 
 from __future__ import annotations
 
-import argparse
 import os
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -65,9 +64,7 @@ from edge.apps.can_estimator import (  # noqa: F401  (EstimatorStats, VALID_OUTP
     CanEstimator,
     EstimatorStats,
     WindowedFeatureEstimator,
-    add_can_arguments,
     open_can_estimator,
-    run_can_command,
 )
 from edge.errors import EdgeValueError
 
@@ -148,24 +145,3 @@ def open_van_estimator(bundle: Any, bus: Any, mapping: Any, *, slot_label: str =
     model periods: one lost frame is bridged, a second is not, ``reload_options``) and
     :class:`VanEstimator` for the app's own."""
     return open_can_estimator(VanEstimator, bundle, bus, mapping, slot_label=slot_label, **options)
-
-
-# --------------------------------------------------------------------------------------------------
-# ``edge run van``
-# --------------------------------------------------------------------------------------------------
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_can_arguments(parser, default_bundle=DEFAULT_BUNDLE, rig="hil_sim.rigs.van", mapping_name="van",
-                      lost_message="VAN_IMU", plot="true vs estimated roll and sideslip")
-    parser.add_argument("--manoeuvre", default="sine_sweep_40kmh_mu0.85", help="--sim: the held-out manoeuvre to drive")
-
-
-def run(args: argparse.Namespace) -> int:
-    return run_can_command(args, rig_module="hil_sim.rigs.van", opener=open_van_estimator, command="edge run van")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="edge run van", description="the van's roll + sideslip estimator")
-    add_arguments(parser)
-    return run(parser.parse_args(argv))

@@ -260,7 +260,8 @@ class CanRig:
         its own."""
         model = self.app.model
         return {"backend": model.selection.backend, "artifact": model.selection.artifact,
-                "t_s": np.array(rows["t"]), "valid": np.array(rows["valid"], dtype=bool), "reasons": list(rows["reason"]),
+                "t_s": np.array(rows["t"]), "valid": np.array(rows["valid"], dtype=bool),
+                "reasons": list(rows["reason"]),
                 "wire": np.array(rows["wire"], dtype=np.float64).reshape(-1, self._wire_width),
                 "slot": np.array(rows["slot"], dtype=np.float64).reshape(-1, len(self.reader.fields)),
                 "loop": loop_stats, "app_stats": self.app.stats.as_dict(), "can_stats": self.can_stats(),
@@ -394,7 +395,8 @@ class CanRigSpec:
         e.g. a flash. ``channel``/``can_root``: the ``edge_sim`` medium (default: a fresh channel
         under the default root). ``plot``: a PNG path. Returns the rig's :class:`CanRigResult`."""
         if reload_options and not self.hot_reload:
-            raise EdgeValueError(f"{type(self).__name__} has no hot reload: reload_options are for a flash target directory")
+            raise EdgeValueError(f"{type(self).__name__} has no hot reload: reload_options are for a flash target "
+                                 "directory")
         clock = SimClock()
         self.attach(clock)
         sensors = noisy_sensors(self.signals_at, noise_table(noise, self.default_noise), np.random.default_rng(seed))
@@ -404,8 +406,9 @@ class CanRigSpec:
             with CanRig(clock, sensors, messages=self.messages, mapping=self.mapping, node_name=self.node_name,
                         channel_prefix=self.channel_prefix, faults=faults, channel=channel, can_root=can_root) as rig:
                 app = rig.attach(self.open_app(model, rig, backend=backend, reload_options=dict(reload_options or {})))
-                loop_stats, rows = rig.run(self.duration_s if duration_s is None else duration_s, self.record,
-                                           self.answer_message, self.answer_signals, at=at, before_step=self.before_step)
+                duration_s = self.duration_s if duration_s is None else duration_s
+                loop_stats, rows = rig.run(duration_s, self.record, self.answer_message, self.answer_signals, at=at,
+                                           before_step=self.before_step)
                 result = self.result(app, rows, rig.result_fields(loop_stats, rows))
         finally:
             for m in loaded:
@@ -432,7 +435,8 @@ class VehicleRig(CanRigSpec):
 
     def __init__(self, manoeuvre: Any, name: str | None = None):
         if manoeuvre.batch != 1:
-            raise EdgeValueError(f"the HIL rig drives one vehicle; manoeuvre {manoeuvre.name!r} has a batch of {manoeuvre.batch}")
+            raise EdgeValueError(f"the HIL rig drives one vehicle; manoeuvre {manoeuvre.name!r} has a batch of "
+                                 f"{manoeuvre.batch}")
         self.manoeuvre = m = manoeuvre
         self.manoeuvre_name = m.name if name is None else name
         self.duration_s = m.duration_s

@@ -67,8 +67,8 @@ class EvDynoPlant:
         clock.sleep(1.0); plant.signals()["vehicle_speed_mps"]
     """
 
-    def __init__(self, seed: int = HELD_OUT_SEED, duration_s: float = 120.0, *, soc0: float | tuple[float, float] = HELD_OUT_SOC,
-                 params: EvParams | None = None, dt_s: float = 0.005):
+    def __init__(self, seed: int = HELD_OUT_SEED, duration_s: float = 120.0, *,
+                 soc0: float | tuple[float, float] = HELD_OUT_SOC, params: EvParams | None = None, dt_s: float = 0.005):
         self.dt_s = float(dt_s)
         target, accel = random_speed_profiles(1, duration_s, self.dt_s, seed)
         if isinstance(soc0, tuple):

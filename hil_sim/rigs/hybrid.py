@@ -36,8 +36,8 @@ import numpy as np
 
 from edge.apps.hybrid_estimator import DEFAULT_BUNDLE, open_hybrid_estimator
 from edge.errors import EdgeValueError
-from hil_sim.rigs.can_rig import (CanRigResult, RigOptions, VehicleRig, or_dash, pyplot, rows_array, save_figure, shade_invalid,
-                                  valid_fraction)
+from hil_sim.rigs.can_rig import (CanRigResult, RigOptions, VehicleRig, or_dash, pyplot, rows_array, save_figure,
+                                  shade_invalid, valid_fraction)
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.hybrid import test_manoeuvres
 from hil_sim.scenarios.manoeuvres import Manoeuvre

@@ -37,8 +37,8 @@ import numpy as np
 
 from edge.apps.van_estimator import DEFAULT_BUNDLE, open_van_estimator
 from hil_sim.plants.vehicle import VAN
-from hil_sim.rigs.can_rig import (CanRigResult, RigOptions, VehicleRig, or_dash, pyplot, rows_array, save_figure, shade_invalid,
-                                  valid_fraction)
+from hil_sim.rigs.can_rig import (CanRigResult, RigOptions, VehicleRig, or_dash, pyplot, rows_array, save_figure,
+                                  shade_invalid, valid_fraction)
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.manoeuvres import Manoeuvre
 from hil_sim.scenarios.van import angle_error_metrics, evaluation_manoeuvres
