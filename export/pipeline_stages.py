@@ -41,8 +41,8 @@ from export.parity import (check_gates, classification_metrics, gate_hint, parit
                            regression_metrics)
 from export.provenance import export_provenance
 from export.spec import ExportSpec, TensorPlan, denormalise, normalise
-from export.stages import (StageRecord, TfliteResult, convert_tflite, export_onnx, quantize_onnx, stage_log,
-                           tflite_bindings, torch_forward)
+from export.stages import (StageRecord, TfliteResult, convert_tflite, export_onnx, measured_on,
+                           onnx_quantisation_record, quantize_onnx, stage_log, tflite_bindings, torch_forward)
 
 if TYPE_CHECKING:  # the options live with the pipeline's front, which imports this module
     from export.pipeline import ExportOptions
@@ -223,6 +223,7 @@ def manifest_skeleton(run: ExportRun) -> None:
     }
     quant_info = {"per_channel": options.per_channel, "activations": options.activations, "weights": "int8",
                   "calibration_samples": len(calib), "calibration_source": calib.source}
+    onnx_quant = {**quant_info, **onnx_quantisation_record(options.activations)}
     fp32_stats = tflite_stats(run.tfl.fp32, activations="")
     fp32_stats.pop("integer", None)
     run.artifacts = [
@@ -230,7 +231,7 @@ def manifest_skeleton(run: ExportRun) -> None:
          "tensor_map": onnx_map, **onnx_stats(run.onnx_bytes)},
         {"file": f"model_{qp}.onnx", "role": "model", "format": "onnx", "precision": qp, "opset": options.opset,
          "tensor_map": onnx_map, "quantisation": {"tool": "onnxruntime.quantization.quantize_static", "format": "QDQ",
-                                                  "calibration": "MinMax", **quant_info},
+                                                  "calibration": "MinMax", **onnx_quant},
          **onnx_stats(run.q_bytes)},
         {"file": "model_fp32.tflite", "role": "model", "format": "tflite", "precision": "fp32",
          "tensor_map": run.fp32_map, "converter": "onnx2tf -> SavedModel -> TFLiteConverter", **fp32_stats},
@@ -277,6 +278,7 @@ def stage_parity(run: ExportRun) -> None:
             run.parity_by_file[art["file"]] = per_output
             rec.note(f"{art['file']}: {parity_line(per_output)}")
         rec.info["failures"] = failures
+        run.parity_extra["measured_on"] = measured_on()
         coverage = range_coverage(spec, run.calib, evalset)
         run.parity_extra["evaluation_outside_calibration_range"] = coverage
         if failures:

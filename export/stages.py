@@ -214,12 +214,35 @@ def export_onnx(module, spec: ExportSpec, example: Mapping[str, np.ndarray], ops
 #: ``-cpu Nehalem``). reduce_range (7-bit weights) also avoids the saturation but cost accuracy
 #: (0.0051 rad). onnxruntime's quantisation docs name both remedies.
 ONNX_INT8_SCHEME = {
-    "name": "U8U8",
+    "scheme": "U8U8",
     "activations_dtype": "uint8",
     "weights_dtype": "uint8",
     "why": "no kernel saturates (x86 U8S8/S8S8 use VPMADDUBSW without VNNI, which can saturate): the same "
            "integer result on AVX2, AVX-512-VNNI and ARM",
 }
+
+
+def onnx_quantisation_record(activations: str) -> dict[str, Any]:
+    """What the INT8 ONNX artifact's manifest entry says of its quantisation scheme (16-bit activations
+    keep int8 weights: see :func:`quantize_onnx`)."""
+    if activations == "int16":
+        return {"scheme": "S16S8", "activations_dtype": "int16", "weights_dtype": "int8"}
+    return dict(ONNX_INT8_SCHEME)
+
+
+def measured_on() -> dict[str, str]:
+    """The machine and integer-kernel class a parity figure was measured on (``parity.measured_on``)."""
+    import platform
+
+    from edge.runtime.cpu import kernel_class
+
+    try:
+        import onnxruntime
+
+        ort_version = onnxruntime.__version__
+    except ImportError:
+        ort_version = "not installed"
+    return {"machine": platform.machine(), "kernel_class": kernel_class(), "onnxruntime": ort_version}
 
 
 def quantize_onnx(onnx_path: Path, out_path: Path, calib: Mapping[str, np.ndarray], per_channel: bool,

@@ -179,9 +179,12 @@ def _data_key(recipe: Recipe, what: str) -> str:
     return hashlib.sha256(json.dumps({"what": what, "v": 1, **fields}, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def make_datasets(recipe: Recipe, cache_dir: str | Path | None = None, progress: Progress | None = None) -> dict[str, FrameSet]:
+def make_datasets(recipe: Recipe, cache_dir: str | Path | None = None, progress: Progress | None = None,
+                  splits: Sequence[str] = ("train", "val", "test")) -> dict[str, FrameSet]:
     """Training, validation and test frames for ``recipe`` (rendered, or read from ``cache_dir``,
-    keyed by a hash of everything that decides them). Test and validation leans are uniform in ±30°."""
+    keyed by a hash of everything that decides them); only ``splits`` of them (each split has its
+    own random stream, so one can be rendered without the others). Test and validation leans are
+    uniform in ±30°."""
     say = progress or (lambda _m: None)
     r = recipe
     plans = {
@@ -194,6 +197,8 @@ def make_datasets(recipe: Recipe, cache_dir: str | Path | None = None, progress:
     }
     out: dict[str, FrameSet] = {}
     for name, plan in plans.items():
+        if name not in splits:
+            continue
         path = Path(cache_dir) / f"camera_angle_{r.size}px_{name}_{_data_key(r, name)}.npz" if cache_dir else None
         if path is not None and path.exists():
             with np.load(path, allow_pickle=False) as z:
@@ -411,6 +416,30 @@ def evaluate_models(models: Mapping[str, Any], test: FrameSet, progress: Progres
     return out
 
 
+def export_samples(recipe: Recipe, data: Mapping[str, FrameSet]) -> tuple[np.ndarray, np.ndarray]:
+    """(calibration, parity) model inputs of the export: ``calibration_frames`` spread evenly over the
+    training frames, and the first ``parity_frames`` validation frames."""
+    pick = np.linspace(0, len(data["train"]) - 1, recipe.calibration_frames).round().astype(int)
+    return to_model_input(data["train"].frames[pick]), to_model_input(data["val"].frames[: recipe.parity_frames])
+
+
+def requantize(path: str | Path, *, cache_dir: str | Path | None = None, progress: Progress | None = None) -> Path:
+    """Rebuild ``path``'s INT8 ONNX artifact with the current scheme from its own FP32 ONNX
+    (:mod:`export.requantize`), over the export's calibration and parity frames, rendered again from
+    the recipe recorded in the bundle (no training; every other artifact is kept)."""
+    from edge.bundle import read_bundle
+
+    from export.data import SampleSet
+    from export.requantize import requantize_bundle
+
+    recorded = read_bundle(path).manifest.raw["training"]["recipe"]
+    recipe = Recipe(**recorded)
+    data = make_datasets(recipe, cache_dir, progress, splits=("train", "val"))
+    calibration, parity = export_samples(recipe, data)
+    return requantize_bundle(path, SampleSet({"image": calibration}, None, "<calibration arrays>"),
+                             SampleSet({"image": parity}, None, "<evaluation arrays>"), progress=progress)
+
+
 def build(recipe: Recipe, out: str | Path, *, cache_dir: str | Path | None = None, command: str | None = None,
           progress: Progress | None = None, edgetpu: str = "auto", gates: Mapping[str, Any] | None = None):
     """Render, train, export to ``out`` and measure on the test scenes. Returns the ExportResult.
@@ -428,9 +457,7 @@ def build(recipe: Recipe, out: str | Path, *, cache_dir: str | Path | None = Non
     torch_test = angle_metrics(predict_torch(module, data["test"].frames), data["test"].lean_rad)
     say(f"[train] torch FP32 test MAE {torch_test['overall']['mae_deg']:.3f}°")
 
-    pick = np.linspace(0, len(data["train"]) - 1, recipe.calibration_frames).round().astype(int)
-    calibration = to_model_input(data["train"].frames[pick])
-    parity = to_model_input(data["val"].frames[: recipe.parity_frames])
+    calibration, parity = export_samples(recipe, data)
     training = {
         "recipe": recipe.to_dict(),
         "data": {
@@ -534,6 +561,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--report", nargs="+", metavar="BUNDLE", help="print the test-metric table stored in these bundles")
     p.add_argument("--evaluate", nargs="+", metavar="BUNDLE", help="re-measure these bundles on fresh rooms (guard seeds)")
     p.add_argument("--eval-frames", type=int, default=1000, help="frames for --evaluate")
+    p.add_argument("--requantize", nargs="+", metavar="BUNDLE",
+                   help="rebuild these bundles' INT8 ONNX artifact with the current quantisation scheme from their own "
+                        "FP32 ONNX, on the recipe's own calibration frames (no training; other artifacts kept)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
@@ -552,6 +582,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for b in args.evaluate:
             results[b] = evaluate_bundle(b, args.eval_frames, progress=say)
         print(json.dumps(results, indent=1))
+        return 0
+    if args.requantize:
+        for b in args.requantize:
+            requantize(b, cache_dir=args.cache, progress=say)
         return 0
     if not args.out:
         p.error("--out is required to build a bundle")
