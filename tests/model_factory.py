@@ -82,13 +82,43 @@ def mlp_onnx(mlp: Mlp, input_name: str = "features", output_name: str = "state")
     return model.SerializeToString()
 
 
+#: A directory of TFLite files built earlier (``.ci/aarch64.sh`` fills it on the host, where TensorFlow
+#: is installed, and the emulated Pi, which has no TensorFlow, reads it): keyed by the weights and options.
+TFLITE_CACHE_ENV = "EDGE_TEST_TFLITE_CACHE"
+
+
 def mlp_tflite(mlp: Mlp, int8: bool, calibration_n: int = 256) -> bytes:
     """TFLite from the same weights; with ``int8`` a full-integer model (int8 in and out) calibrated on
-    normalised inputs drawn like the physical ones."""
+    normalised inputs drawn like the physical ones. With ``$EDGE_TEST_TFLITE_CACHE`` set, a model built
+    before with the same weights is read from there (and a new one stored); without TensorFlow and
+    without a cached file the calling test is skipped."""
+    import hashlib
+    import os
+
+    cache = os.environ.get(TFLITE_CACHE_ENV)
+    key = hashlib.sha256(b"".join(np.ascontiguousarray(a, np.float32).tobytes() for a in (mlp.w1, mlp.b1, mlp.w2, mlp.b2))
+                         + f"|int8={int8}|n={calibration_n}|v1".encode()).hexdigest()[:24]
+    cached = Path(cache) / f"mlp-{key}.tflite" if cache else None
+    if cached is not None and cached.exists():
+        return cached.read_bytes()
+    model = _convert_mlp_tflite(mlp, int8, calibration_n)
+    if cached is not None:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        cached.write_bytes(model)
+    return model
+
+
+def _convert_mlp_tflite(mlp: Mlp, int8: bool, calibration_n: int) -> bytes:
     import os
 
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    import tensorflow as tf
+    try:
+        import tensorflow as tf
+    except ImportError:
+        import pytest
+
+        pytest.skip(f"TensorFlow is not installed and ${TFLITE_CACHE_ENV} holds no TFLite of this MLP "
+                    "(.ci/aarch64.sh builds them on the host first)")
 
     w1, b1, w2, b2 = (tf.constant(a) for a in (mlp.w1, mlp.b1, mlp.w2, mlp.b2))
 

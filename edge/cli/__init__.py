@@ -13,6 +13,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("edge.runtime.bench", "measure a bundle's latency against a rate budget"),
     "export": ("export.cli", "export a trained torch module to a checked bundle (ONNX, INT8 ONNX, INT8 TFLite)"),
     "flash": ("edge.deploy.flash", "install a bundle on a device (DIR or user@host) atomically; --rollback, --list, --init"),
+    "probe": ("edge.cli.probe_cmd", "replay bundles' probes on this CPU: does each artifact give its export answers?"),
     "doctor": ("edge.doctor", "check this device: platform, backends, Coral, I2C/IMU, CAN, camera, GPIO, real-time"),
     "run": ("edge.cli.run_cmd",
             "run an app: balancer, van, ev-brake, hybrid, tyre-load, traction (--sim: on the HIL simulator)"),
