@@ -53,7 +53,7 @@ def frame_to_angle(bundle: Path, configs: list[tuple[str, str]], frames: list[np
 
     models = [edge.runtime.load(bundle, backend=b, precision=p, num_threads=1) for b, p in configs]
     pres = [preprocessor_for(m) for m in models]
-    for m, pre in zip(models, pres):
+    for m, pre in zip(models, pres, strict=True):
         for f in frames[:warmup]:
             m(pre(f))
     n, k = len(frames), len(models)
@@ -70,7 +70,7 @@ def frame_to_angle(bundle: Path, configs: list[tuple[str, str]], frames: list[np
             t2 = perf()
             total[c, i], pre_t[c, i] = t2 - t0, t1 - t0
     rows = []
-    for c, (m, (b, p)) in enumerate(zip(models, configs)):
+    for c, (m, (b, p)) in enumerate(zip(models, configs, strict=True)):
         rows.append({"name": f"{b} {p}", "artifact": m.selection.artifact,
                      "p50_ms": 1e3 * float(np.percentile(total[c], 50)), "p99_ms": 1e3 * float(np.percentile(total[c], 99)),
                      "mean_ms": 1e3 * float(total[c].mean()), "preprocess_p50_ms": 1e3 * float(np.percentile(pre_t[c], 50)),

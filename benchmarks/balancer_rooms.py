@@ -62,7 +62,7 @@ def main() -> None:
         mae_txt = f"{np.nanmean(mae):10.2f}" if np.isfinite(mae).any() else f"{'-':>10}"
         print(f"{name:<34} {up:>5}/{len(rows):<2} {rms.mean():9.2f} / {rms.max():<8.2f} {mae_txt} {travel.max():13.2f}")
         results[name] = [{"room": room, **{k: r[k] for k in ("fell", "balanced_s", "rms_tilt_deg", "estimator_mae_deg", "max_travel_m")}}
-                         for room, r in zip(rooms, rows)]
+                         for room, r in zip(rooms, rows, strict=True)]
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2, default=lambda v: None))
 

@@ -36,8 +36,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import can  # noqa: E402
 import cv2  # noqa: E402
 
-from edge.drivers.can_source import CanSource  # noqa: E402
 from edge.drivers.camera import Preprocessor  # noqa: E402
+from edge.drivers.can_source import CanSource  # noqa: E402
 from edge.drivers.mpu6050 import MPU6050  # noqa: E402
 from hil_sim.clock import SimClock  # noqa: E402
 from hil_sim.devices.camera import render  # noqa: E402
@@ -163,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         wire = f"{r['wire_us']:8.0f}" if "wire_us" in r else f"{'':8s}"
         print(f"{r['row']:62s} {r['us']:10.1f} {100 * r['us'] / BUDGET_US:9.2f}% {wire}")
-    ratio = lambda a, b: rows[b]["us"] / rows[a]["us"]
+    def ratio(a, b):
+        return rows[b]["us"] / rows[a]["us"]
     print(f"\nper-register / burst (CPU): {ratio(0, 1):.1f}x;  CanSource / bare cantools: {rows[3]['us'] / rows[4]['us']:.2f}x;  "
           f"allocating / preallocated 96 px: {ratio(6, 7):.2f}x, 64 px: {ratio(8, 9):.2f}x")
     if args.json:

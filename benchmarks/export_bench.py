@@ -122,7 +122,7 @@ def main() -> int:
             out = Path(tmp) / f"{name}.edgebundle"
             t = time.perf_counter()
             res = export_bundle(model, spec, data, out, options=ExportOptions(),
-                                progress=lambda m: print(f"  {name}: {m}", file=sys.stderr))
+                                progress=lambda m, name=name: print(f"  {name}: {m}", file=sys.stderr))
             total_s = time.perf_counter() - t
             bench_json = Path(tmp) / f"{name}.bench.json"
             cmd = [sys.executable, "-m", "edge", "bench", str(out), "--compare", "onnx,tflite-fp32,tflite-int8",
@@ -136,7 +136,7 @@ def main() -> int:
             for a in m["artifacts"]:
                 if a.get("role") != "model":
                     continue
-                for out_name, met in a["parity"].items():
+                for _out_name, met in a["parity"].items():
                     if met["kind"] == "classification":
                         parity[a["file"]] = {"agreement": met["argmax_agreement"], "f1_delta": met["f1_delta"]}
                     else:

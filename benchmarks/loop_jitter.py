@@ -23,7 +23,16 @@ import time
 import numpy as np
 
 from edge.clock import MonotonicClock
-from edge.control import PID, CascadePID, Failsafe, FixedRateLoop, RealtimeOptions, SlotReader, SlotWriter, apply_realtime
+from edge.control import (
+    PID,
+    CascadePID,
+    Failsafe,
+    FixedRateLoop,
+    RealtimeOptions,
+    SlotReader,
+    SlotWriter,
+    apply_realtime,
+)
 
 
 def make_step(reader: SlotReader, writer: SlotWriter):

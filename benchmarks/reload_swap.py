@@ -121,7 +121,7 @@ def _busy_and_steal(before: list[int] | None, after: list[int] | None) -> tuple[
     """Share of all CPU time that was busy (not idle/iowait) and stolen by the hypervisor, in %."""
     if not before or not after:
         return float("nan"), float("nan")
-    d = [a - b for a, b in zip(after, before)]
+    d = [a - b for a, b in zip(after, before, strict=True)]
     total = sum(d[:8]) or 1
     return 100.0 * (total - d[3] - d[4]) / total, 100.0 * d[7] / total
 
@@ -296,10 +296,10 @@ def main() -> None:
             agg["prepare_ms_median"] = {k: float(np.median([p[k] for p in prep])) for k in prep[0]}
         summary[kind] = agg
     widths = [28, 12, 12, 12]
-    print("".join(h.ljust(w) if i == 0 else h.rjust(w) for i, (h, w) in enumerate(zip(["", *results], widths))))
+    print("".join(h.ljust(w) if i == 0 else h.rjust(w) for i, (h, w) in enumerate(zip(["", *results], widths, strict=True))))
     for label, key, fmt in rows:
         cells = [fmt.format(summary[k][key]) if key in summary[k] else "-" for k in results]
-        print(label.ljust(widths[0]) + "".join(c.rjust(w) for c, w in zip(cells, widths[1:])))
+        print(label.ljust(widths[0]) + "".join(c.rjust(w) for c, w in zip(cells, widths[1:], strict=True)))
     base = summary["no reload"]
     for kind in ("inline", "reloader"):
         s = summary[kind]

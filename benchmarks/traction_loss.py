@@ -140,7 +140,8 @@ def latency(models_dir: Path, calls: int, blocks: int) -> dict:
             elif len(ms) == 1:
                 fn = ms[0]
             else:
-                fn = lambda w, a=ms[0], b=ms[1]: (a(w), b(w))
+                def fn(w, a=ms[0], b=ms[1]):
+                    return (a(w), b(w))
             fn(x)
             t0 = time.perf_counter()
             for _ in range(per_block):

@@ -48,8 +48,16 @@ def held_out_threshold(p_event: np.ndarray, is_grip: np.ndarray, fp_rate: float)
 
 
 def main(argv=None) -> int:
-    from export.recipes.traction_loss import (STAGE1_CLASSES, RecipeConfig, build_datasets, classification_report,
-                                              softmax, torch_logits, train_classifier, tune_threshold)
+    from export.recipes.traction_loss import (
+        STAGE1_CLASSES,
+        RecipeConfig,
+        build_datasets,
+        classification_report,
+        softmax,
+        torch_logits,
+        train_classifier,
+        tune_threshold,
+    )
     from export.train import fit_normalisation
     from hil_sim.scenarios.traction import CLASSES
 

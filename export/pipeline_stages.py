@@ -31,18 +31,33 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping
 import numpy as np
 
 from edge.bundle import BUNDLE_SUFFIX, read_bundle, write_bundle
-
 from export import edgetpu
 from export.data import SampleSet
 from export.errors import ParityGateError, SpecError, StageError
 from export.evaluators import OnnxRaw, TfliteRaw
 from export.graph_stats import onnx_stats, tflite_stats
-from export.parity import (check_gates, classification_metrics, gate_hint, parity_line, range_coverage,
-                           regression_metrics)
+from export.parity import (
+    check_gates,
+    classification_metrics,
+    gate_hint,
+    parity_line,
+    range_coverage,
+    regression_metrics,
+)
 from export.provenance import export_provenance
 from export.spec import ExportSpec, TensorPlan, denormalise, normalise
-from export.stages import (StageRecord, TfliteResult, convert_tflite, export_onnx, measured_on,
-                           onnx_quantisation_record, quantize_onnx, stage_log, tflite_bindings, torch_forward)
+from export.stages import (
+    StageRecord,
+    TfliteResult,
+    convert_tflite,
+    export_onnx,
+    measured_on,
+    onnx_quantisation_record,
+    quantize_onnx,
+    stage_log,
+    tflite_bindings,
+    torch_forward,
+)
 
 if TYPE_CHECKING:  # the options live with the pipeline's front, which imports this module
     from export.pipeline import ExportOptions
@@ -129,7 +144,7 @@ def stage_onnx(run: ExportRun) -> None:
         form.eval()
         if form is not run.module:
             unrolled = torch_forward(form, spec, run.ev_module)
-            diffs = {p.name: _max_err(u, r) for p, u, r in zip(spec.outputs, unrolled, run.reference)}
+            diffs = {p.name: _max_err(u, r) for p, u, r in zip(spec.outputs, unrolled, run.reference, strict=True)}
             run.parity_extra["export_form"] = {"form": type(form).__name__, "vs": type(run.module).__name__,
                                                "max_abs_model_units": diffs, "samples": len(run.evalset)}
             _check_close("onnx", f"export form {type(form).__name__} vs the trained module", unrolled, run.reference,
@@ -167,7 +182,7 @@ def stage_tflite(run: ExportRun) -> None:
                                "express it with other ops in the module.")
         raw = TfliteRaw(tfl.fp32)
         feeds = {}
-        for b, t in zip(run.fp32_map["inputs"], spec.inputs):
+        for b, t in zip(run.fp32_map["inputs"], spec.inputs, strict=True):
             x = run.ev_user[t.name]
             feeds[b["tensor"]] = x if b["perm"] is None else np.transpose(x, b["perm"])
         outs = [raw({k: v[i:i + 1] for k, v in feeds.items()}) for i in range(len(run.evalset))]
@@ -253,7 +268,7 @@ def stage_parity(run: ExportRun) -> None:
     path) on the evaluation set; metrics in output units against torch; a gate miss raises
     :class:`~export.errors.ParityGateError` with a hint."""
     spec, evalset = run.spec, run.evalset
-    run.reference_user = [denormalise(r, t.normalisation) for r, t in zip(run.reference, spec.outputs)]
+    run.reference_user = [denormalise(r, t.normalisation) for r, t in zip(run.reference, spec.outputs, strict=True)]
     with run.stage("parity") as rec:
         provisional = run.tmp / ("provisional" + BUNDLE_SUFFIX)
         write_bundle(provisional, {**run.base, "artifacts": run.artifacts, "provenance": run.provenance}, run.files)
@@ -263,7 +278,7 @@ def stage_parity(run: ExportRun) -> None:
             run.runners[art["file"]] = model
             preds = _run_user(model, spec, evalset)
             per_output = {}
-            for plan, pred, ref in zip(spec.outputs, preds, run.reference_user):
+            for plan, pred, ref in zip(spec.outputs, preds, run.reference_user, strict=True):
                 if spec.is_classification:
                     m = classification_metrics(pred, ref, evalset.labels)
                 else:
@@ -337,7 +352,7 @@ def _max_err(a: np.ndarray, b: np.ndarray) -> float:
 def _check_close(stage: str, what: str, got: list[np.ndarray], ref: list[np.ndarray], spec: ExportSpec,
                  atol: float) -> dict[str, float]:
     out = {}
-    for plan, g, r in zip(spec.outputs, got, ref):
+    for plan, g, r in zip(spec.outputs, got, ref, strict=True):
         err = _max_err(g, r)
         tol = atol + 1e-3 * float(np.max(np.abs(r)))
         out[plan.name] = err
@@ -378,10 +393,10 @@ def _add_probe(run: ExportRun) -> tuple[int, dict[str, dict[str, float]]]:
         preds = _run_user(model, spec, probe_set)
         precision = next(a["precision"] for a in run.artifacts if a["file"] == file)
         tolerance[file] = {}
-        for plan, pred in zip(spec.outputs, preds):
+        for plan, pred in zip(spec.outputs, preds, strict=True):
             probe_arrays[f"outputs/{file}/{plan.name}"] = pred
             tolerance[file][plan.name] = _probe_tolerance(precision, pred, plan, steps.get(plan.name))
-    for plan, ref in zip(spec.outputs, run.reference_user):
+    for plan, ref in zip(spec.outputs, run.reference_user, strict=True):
         probe_arrays[f"reference/{plan.name}"] = ref[:k]
     buf = io.BytesIO()
     np.savez(buf, **probe_arrays)
@@ -456,7 +471,7 @@ def _self_test(path: Path, bundle, spec: ExportSpec, artifacts: list[dict[str, A
     inputs = SampleSet({t.name: probe[f"inputs/{t.name}"] for t in spec.inputs}, None, "probe")
     for art in _cpu_models(artifacts):
         preds = _run_user(_runtime_model(path, art), spec, inputs)
-        for plan, pred in zip(spec.outputs, preds):
+        for plan, pred in zip(spec.outputs, preds, strict=True):
             want = probe[f"outputs/{art['file']}/{plan.name}"]
             err = _max_err(pred, want)
             if err > tol[art["file"]][plan.name]:

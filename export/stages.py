@@ -26,10 +26,8 @@ from typing import Any, Callable, Iterator, Mapping
 import numpy as np
 
 from edge.errors import EdgeError, missing_extra
-
 from export.errors import SpecError, StageError, TraceError
 from export.spec import ExportSpec, channels_last, layout_perm
-
 
 # --------------------------------------------------------------------------------------------------
 # Stage logging
@@ -183,7 +181,7 @@ def export_onnx(module, spec: ExportSpec, example: Mapping[str, np.ndarray], ops
         if len(values) != len(plans):
             raise SpecError(f"the ONNX graph has {len(values)} {kind}(s) {[v.name for v in values]} but the spec lists "
                             f"{[t.name for t in plans]}; an input the module ignores is dropped by the tracer")
-        for value, plan in zip(values, plans):
+        for value, plan in zip(values, plans, strict=True):
             dims = value.type.tensor_type.shape.dim
             if any(d.dim_param or d.dim_value <= 0 for d in dims):
                 raise SpecError(f"ONNX {kind} {value.name!r} has dynamic shape {[d.dim_param or d.dim_value for d in dims]}; "
@@ -252,7 +250,13 @@ def quantize_onnx(onnx_path: Path, out_path: Path, calib: Mapping[str, np.ndarra
     :data:`ONNX_INT8_SCHEME` (U8U8, the same answer on every CPU kernel); 16-bit activations keep
     int8 weights (those Q/DQ pairs are not fused into integer kernels, so no VPMADDUBSW path exists)."""
     try:
-        from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
+        from onnxruntime.quantization import (
+            CalibrationDataReader,
+            CalibrationMethod,
+            QuantFormat,
+            QuantType,
+            quantize_static,
+        )
     except ImportError as exc:
         raise missing_extra("onnxruntime (quantization tools)", "export", exc) from exc
 
@@ -421,7 +425,7 @@ def tflite_bindings(model_bytes: bytes, spec: ExportSpec, perms_in: Mapping[str,
         in_idx = {k: v for k, v in sig["inputs"].items()}
         out_idx = {k: v for k, v in sig["outputs"].items()}
     else:  # no signature: fall back on order
-        in_idx = {t.name: d["index"] for t, d in zip(spec.inputs, it.get_input_details())}
+        in_idx = {t.name: d["index"] for t, d in zip(spec.inputs, it.get_input_details(), strict=True)}
         out_idx = {f"output_{k}": d["index"] for k, d in enumerate(it.get_output_details())}
     inputs, outputs = [], []
     for i, t in enumerate(spec.inputs):

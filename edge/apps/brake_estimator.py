@@ -51,8 +51,7 @@ from typing import Any
 import numpy as np
 
 from edge.apps.brake_features import TrainedRange
-from edge.apps.can_estimator import (VALID_OUTPUT, CanEstimator, WindowedFeatureEstimator,  # noqa: F401
-                                     open_can_estimator)
+from edge.apps.can_estimator import VALID_OUTPUT, CanEstimator, WindowedFeatureEstimator, open_can_estimator  # noqa: F401
 
 OUTPUT_NAME = "brake_pressure_mpa"
 #: The estimate's slot fields (SlotWriter), in order.
@@ -114,7 +113,7 @@ class BrakeEstimator(WindowedFeatureEstimator):
                 names = [self.features.names[c] for c in self._envelope_cols[bad]]
                 return "outside trained range", "outside the trained range: " + ", ".join(
                     f"{n} = {float(v):.4g} (trained {float(a):.4g}..{float(b):.4g})"
-                    for n, v, a, b in zip(names, values[bad], lo[bad], hi[bad]))
+                    for n, v, a, b in zip(names, values[bad], lo[bad], hi[bad], strict=True))
         return "", ""
 
     def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,

@@ -242,7 +242,7 @@ class WindowFeatures:
         self._win_cols = {
             stat: tuple(np.array(a, dtype=int) for a in zip(*[(i, windows.index(n), windowed.index(s))
                                                                for i, (s, k, n) in enumerate(self.layout.columns)
-                                                               if k == stat]))
+                                                               if k == stat], strict=True))
             for stat in ("mean", "std") if any(k == stat for _s, k, _n in self.layout.columns)}
         shape = (len(self.names),) if batch is None else (batch, len(self.names))
         self._out = np.zeros(shape, dtype=np.float32)

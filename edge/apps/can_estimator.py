@@ -215,7 +215,7 @@ class CanEstimator:
 
     def _can_message(self, values: tuple[float, ...], valid: bool) -> dict[str, float]:
         """The CAN mapping outputs of one publish."""
-        message = dict(zip(self.output_names, values))
+        message = dict(zip(self.output_names, values, strict=True))
         message[self.valid_output] = 1.0 if valid else 0.0
         return message
 
@@ -325,14 +325,14 @@ class CanEstimator:
     def _input_problem(self, signals: np.ndarray, stale: np.ndarray, source: Any) -> tuple[str, str]:
         """(kind, message) of what makes this cycle's inputs unusable, ("", "") when they are fine."""
         if stale.any():
-            names = [n for n, s in zip(self.signal_names, stale) if s]
-            never = [n for n, v in zip(self.signal_names, signals) if not math.isfinite(float(v))]
+            names = [n for n, s in zip(self.signal_names, stale, strict=True) if s]
+            never = [n for n, v in zip(self.signal_names, signals, strict=True) if not math.isfinite(float(v))]
             if never and len(never) == len(names):
                 return "no frame yet", "no frame yet for " + ", ".join(never)
             return "stale input", "stale input " + ", ".join(names)
         if not np.isfinite(signals).all():
             return "non-finite input", "non-finite input " + ", ".join(
-                n for n, v in zip(self.signal_names, signals) if not math.isfinite(float(v)))
+                n for n, v in zip(self.signal_names, signals, strict=True) if not math.isfinite(float(v)))
         if getattr(source, "bus_off", False):
             return "bus-off", "CAN bus-off: " + str(getattr(source, "last_error", ""))
         return self._check_inputs(signals, source)

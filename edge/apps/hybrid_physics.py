@@ -295,10 +295,10 @@ class QuarterCarLoadModel:
             r1 = start + (target - start) * ((i + 1) / n)
             rm = 0.5 * (r0 + r1)
             k1 = self._derivative(y, r0)
-            k2 = self._derivative(tuple(a + 0.5 * h * b for a, b in zip(y, k1)), rm)
-            k3 = self._derivative(tuple(a + 0.5 * h * b for a, b in zip(y, k2)), rm)
-            k4 = self._derivative(tuple(a + h * b for a, b in zip(y, k3)), r1)
-            y = tuple(a + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+            k2 = self._derivative(tuple(a + 0.5 * h * b for a, b in zip(y, k1, strict=True)), rm)
+            k3 = self._derivative(tuple(a + 0.5 * h * b for a, b in zip(y, k2, strict=True)), rm)
+            k4 = self._derivative(tuple(a + h * b for a, b in zip(y, k3, strict=True)), r1)
+            y = tuple(a + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True))
         self._z_s, self._z_u, self._v_s, self._v_u = y
         self._road = target
         return self.load_n()
@@ -310,7 +310,7 @@ def _runs(run: np.ndarray) -> list[np.ndarray]:
     run = np.asarray(run)
     starts = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
     ends = np.r_[starts[1:], len(run)]
-    return [np.arange(s, e) for s, e in zip(starts, ends)]
+    return [np.arange(s, e) for s, e in zip(starts, ends, strict=True)]
 
 
 def vehicle_physics_over_runs(constants: VehicleConstants, dt_s: float, run: np.ndarray, steer_rad: np.ndarray,

@@ -24,6 +24,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+
 def _push(text: str) -> tuple[float, float] | None:
     if text.lower() in ("none", "off", ""):
         return None

@@ -445,10 +445,10 @@ class WipRobot:
         self._friction = self._ground_friction(dt)
         y0 = self._q + self._qd + self._wheel_angle + self._world
         k1 = self._ground_derivative(y0)
-        k2 = self._ground_derivative([a + 0.5 * dt * b for a, b in zip(y0, k1)])
-        k3 = self._ground_derivative([a + 0.5 * dt * b for a, b in zip(y0, k2)])
-        k4 = self._ground_derivative([a + dt * b for a, b in zip(y0, k3)])
-        y = [a + dt / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(y0, k1, k2, k3, k4)]
+        k2 = self._ground_derivative([a + 0.5 * dt * b for a, b in zip(y0, k1, strict=True)])
+        k3 = self._ground_derivative([a + 0.5 * dt * b for a, b in zip(y0, k2, strict=True)])
+        k4 = self._ground_derivative([a + dt * b for a, b in zip(y0, k3, strict=True)])
+        y = [a + dt / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(y0, k1, k2, k3, k4, strict=True)]
         self._q, self._qd = y[0:3], y[3:6]
         self._wheel_angle, self._world = y[6:8], y[8:10]
         self._check_fall()
@@ -533,13 +533,13 @@ class WipRobot:
             return [(motor_torque_nm(p.motor, self._voltage[i], w[i])[0] + self._friction[i]) / inertia for i in range(2)]
 
         k1 = deriv(omega)
-        k2 = deriv([w + 0.5 * dt * k for w, k in zip(omega, k1)])
-        k3 = deriv([w + 0.5 * dt * k for w, k in zip(omega, k2)])
-        k4 = deriv([w + dt * k for w, k in zip(omega, k3)])
-        new = [w + dt / 6.0 * (a + 2 * b + 2 * c + d) for w, a, b, c, d in zip(omega, k1, k2, k3, k4)]
+        k2 = deriv([w + 0.5 * dt * k for w, k in zip(omega, k1, strict=True)])
+        k3 = deriv([w + 0.5 * dt * k for w, k in zip(omega, k2, strict=True)])
+        k4 = deriv([w + dt * k for w, k in zip(omega, k3, strict=True)])
+        new = [w + dt / 6.0 * (a + 2 * b + 2 * c + d) for w, a, b, c, d in zip(omega, k1, k2, k3, k4, strict=True)]
         # angles: exact for the cubic-in-time speed RK4 implies; Simpson's rule on the rate is enough
-        mid = [w + 0.5 * dt * k for w, k in zip(omega, k2)]
-        self._wheel_angle = [a + dt / 6.0 * (w0 + 4 * wm + w1) for a, w0, wm, w1 in zip(self._wheel_angle, omega, mid, new)]
+        mid = [w + 0.5 * dt * k for w, k in zip(omega, k2, strict=True)]
+        self._wheel_angle = [a + dt / 6.0 * (w0 + 4 * wm + w1) for a, w0, wm, w1 in zip(self._wheel_angle, omega, mid, new, strict=True)]
         self._wheel_rate = new
 
     def _check_fall(self) -> None:

@@ -38,8 +38,16 @@ import numpy as np
 
 from edge.apps.brake_estimator import DEFAULT_BUNDLE, open_brake_estimator
 from hil_sim.plants.ev_brake import EvOnDyno, EvParams
-from hil_sim.rigs.can_rig import (CanRigResult, CanRigSpec, RigOptions, pyplot, rows_array, save_figure, shade_invalid,
-                                  valid_fraction)
+from hil_sim.rigs.can_rig import (
+    CanRigResult,
+    CanRigSpec,
+    RigOptions,
+    pyplot,
+    rows_array,
+    save_figure,
+    shade_invalid,
+    valid_fraction,
+)
 from hil_sim.scenarios.ev_cycles import DEFAULT_EV_NOISE, CycleDriver, random_speed_profiles
 
 if TYPE_CHECKING:

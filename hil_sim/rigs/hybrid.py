@@ -36,8 +36,17 @@ import numpy as np
 
 from edge.apps.hybrid_estimator import DEFAULT_BUNDLE, open_hybrid_estimator
 from edge.errors import EdgeValueError
-from hil_sim.rigs.can_rig import (CanRigResult, RigOptions, VehicleRig, or_dash, pyplot, rows_array, save_figure,
-                                  shade_invalid, valid_fraction)
+from hil_sim.rigs.can_rig import (
+    CanRigResult,
+    RigOptions,
+    VehicleRig,
+    or_dash,
+    pyplot,
+    rows_array,
+    save_figure,
+    shade_invalid,
+    valid_fraction,
+)
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.hybrid import test_manoeuvres
 from hil_sim.scenarios.manoeuvres import Manoeuvre
@@ -146,7 +155,7 @@ def plot_hybrid_sim(result: HybridSimResult, path: str | os.PathLike) -> str:
     """Truth, physics and hybrid sideslip (deg) and yaw rate (deg/s) over time; invalid cycles shaded."""
     fig, axes = pyplot().subplots(2, 1, figsize=(10, 6.5), sharex=True)
     t = result.t_s
-    for j, (ax, q, unit) in enumerate(zip(axes, QUANTITIES, ("deg", "deg/s"))):
+    for j, (ax, q, unit) in enumerate(zip(axes, QUANTITIES, ("deg", "deg/s"), strict=True)):
         ax.plot(t, np.degrees(result.truth[:, j]), color="tab:red", lw=1.4, label="plant (truth)")
         ax.plot(t, np.degrees(result.physics[:, j]), color="tab:blue", lw=1.0, label="physical model")
         ax.plot(t, np.where(result.valid, np.degrees(result.estimate[:, j]), np.nan), color="tab:green", lw=1.0,

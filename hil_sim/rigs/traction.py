@@ -38,8 +38,16 @@ from edge.apps.traction_detector import DEFAULT_BUNDLE, load_traction_models, op
 from edge.apps.traction_features import CLASSES
 from edge.errors import EdgeValueError
 from hil_sim.plants.vehicle import WHEELS
-from hil_sim.rigs.can_rig import (CanRigResult, RigOptions, VehicleRig, or_dash, pyplot, rows_array, save_figure,
-                                  shade_invalid)
+from hil_sim.rigs.can_rig import (
+    CanRigResult,
+    RigOptions,
+    VehicleRig,
+    or_dash,
+    pyplot,
+    rows_array,
+    save_figure,
+    shade_invalid,
+)
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.labels import SlipHysteresisLabeller
 from hil_sim.scenarios.manoeuvres import TRACTION_SCENARIOS, Manoeuvre

@@ -41,8 +41,17 @@ import numpy as np
 from edge.apps.tyre_load_estimator import DEFAULT_BUNDLE, open_tyre_load_estimator
 from edge.errors import EdgeValueError
 from hil_sim.plants.quarter_car import QuarterCar, QuarterCarParams
-from hil_sim.rigs.can_rig import (CanRigResult, CanRigSpec, RigOptions, or_dash, pyplot, rows_array, save_figure,
-                                  shade_invalid, valid_fraction)
+from hil_sim.rigs.can_rig import (
+    CanRigResult,
+    CanRigSpec,
+    RigOptions,
+    or_dash,
+    pyplot,
+    rows_array,
+    save_figure,
+    shade_invalid,
+    valid_fraction,
+)
 from hil_sim.scenarios.bumps import DEFAULT_BUMP_NOISE, KMH, bump_profile
 
 if TYPE_CHECKING:

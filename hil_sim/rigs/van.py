@@ -37,8 +37,17 @@ import numpy as np
 
 from edge.apps.van_estimator import DEFAULT_BUNDLE, open_van_estimator
 from hil_sim.plants.vehicle import VAN
-from hil_sim.rigs.can_rig import (CanRigResult, RigOptions, VehicleRig, or_dash, pyplot, rows_array, save_figure,
-                                  shade_invalid, valid_fraction)
+from hil_sim.rigs.can_rig import (
+    CanRigResult,
+    RigOptions,
+    VehicleRig,
+    or_dash,
+    pyplot,
+    rows_array,
+    save_figure,
+    shade_invalid,
+    valid_fraction,
+)
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.manoeuvres import Manoeuvre
 from hil_sim.scenarios.van import angle_error_metrics, evaluation_manoeuvres
@@ -137,7 +146,7 @@ def plot_van_sim(result: VanSimResult, path: str | os.PathLike) -> str:
     """True vs estimated roll and sideslip (degrees) over time; invalid cycles shaded."""
     fig, axes = pyplot().subplots(2, 1, figsize=(10, 6.5), sharex=True)
     t = result.t_s
-    for j, (ax, name) in enumerate(zip(axes, ("roll", "sideslip"))):
+    for j, (ax, name) in enumerate(zip(axes, ("roll", "sideslip"), strict=True)):
         est = np.where(result.valid, np.degrees(result.estimate[:, j]), np.nan)
         ax.plot(t, np.degrees(result.truth[:, j]), color="black", lw=1.4, label="plant (truth)")
         ax.plot(t, est, color="tab:orange", lw=1.0, ls="--", label=f"estimate ({result.backend} {result.artifact})")

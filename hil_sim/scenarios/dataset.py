@@ -29,7 +29,7 @@ import numpy as np
 
 from edge.errors import EdgeValueError
 from hil_sim.plants.vehicle import WHEELS, VehicleModel
-from hil_sim.scenarios.labels import max_wheel_slip, slip_hysteresis_labels
+from hil_sim.scenarios.labels import slip_hysteresis_labels
 from hil_sim.scenarios.manoeuvres import Manoeuvre
 
 #: Standard deviations of the sensor noise (units of each channel).

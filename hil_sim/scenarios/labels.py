@@ -83,6 +83,6 @@ def slip_hysteresis_labels(
     prep_mask = np.zeros(slips.shape, dtype=bool) if prep is None else np.asarray(prep, dtype=bool)
     width = max(len(event), len(GRIP), len(PREP))
     out = np.empty(slips.shape, dtype=f"<U{width}")
-    for k, (slip, is_prep) in enumerate(zip(slips, prep_mask)):
+    for k, (slip, is_prep) in enumerate(zip(slips, prep_mask, strict=True)):
         out[k] = labeller.update(slip, prep=bool(is_prep))
     return out

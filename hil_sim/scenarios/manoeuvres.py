@@ -111,7 +111,7 @@ def double_lane_change(
     sign = _direction(g["direction"])
     entry, change, hold, back, exit_ = lengths_m
     x1 = run_in_m + entry
-    x2, x3, x4 = x1 + change, x1 + change + hold, x1 + change + hold + back
+    _x2, x3, x4 = x1 + change, x1 + change + hold, x1 + change + hold + back
 
     def path_y(x: np.ndarray) -> np.ndarray:
         up = np.clip((x - x1) / change, 0.0, 1.0)
@@ -170,7 +170,8 @@ def sine_steer(
     omega = 2 * np.pi * g["frequency_hz"]
     v0, v1 = speed_from_kmh * KMH, speed_to_kmh * KMH
     steer = OpenLoopSteer(lambda t: amplitude * np.sin(omega * t))
-    target = lambda t: v0 + (v1 - v0) * min(t / duration_s, 1.0)
+    def target(t):
+        return v0 + (v1 - v0) * min(t / duration_s, 1.0)
     return Manoeuvre(
         name="sine_steer", vehicle=vehicle, duration_s=duration_s, initial_speed_mps=np.full(amplitude.size, v0),
         road=Road(mu=g["mu"]), driver=Driver(steer, SpeedHold(target)),
@@ -324,7 +325,8 @@ def power_oversteer(
     g = grid(mu=mu, throttle=throttle)
     speed = _corner_limit_speed(vehicle, g["mu"], radius_m, corner_fraction)
     pedal = g["throttle"]
-    pulse = lambda t: pedal * (smooth_step(t, throttle_at_s, 0.1) - smooth_step(t, throttle_at_s + pulse_s, 0.2))
+    def pulse(t):
+        return pedal * (smooth_step(t, throttle_at_s, 0.1) - smooth_step(t, throttle_at_s + pulse_s, 0.2))
     pedals = SpeedThenPedals(lambda t: speed, throttle_at_s, ScriptedPedals(throttle=pulse))
     return Manoeuvre(
         name="powerover", vehicle=vehicle, duration_s=duration_s, initial_speed_mps=speed, road=Road(mu=g["mu"]),

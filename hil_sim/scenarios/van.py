@@ -39,8 +39,8 @@ import numpy as np
 
 from edge.errors import EdgeValueError
 from hil_sim.plants.vehicle import VAN, Road, VehicleParams
-from hil_sim.scenarios.drivers import Driver, OpenLoopSteer, SpeedHold, smooth_step
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE, concatenate, run_manoeuvre
+from hil_sim.scenarios.drivers import Driver, OpenLoopSteer, SpeedHold, smooth_step
 from hil_sim.scenarios.manoeuvres import KMH, Manoeuvre, double_lane_change, sine_steer, step_steer
 
 #: Table 1 of seed 000 (speeds in km/h, steering-wheel amplitudes in degrees).
@@ -107,7 +107,7 @@ def training_manoeuvres(
         c = m.conditions
         listed = [
             float(s) in dlc[float(mu)] and float(s) not in missing.get(("left" if d > 0 else "right", float(mu)), ())
-            for s, mu, d in zip(c["speed_kmh"], c["mu"], c["direction"])
+            for s, mu, d in zip(c["speed_kmh"], c["mu"], c["direction"], strict=True)
         ]
         c["in_table"] = np.array(listed, dtype=float)
         out.append(m)

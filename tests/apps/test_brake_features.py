@@ -9,7 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from edge.apps.brake_features import FeatureLayout, RunningWindowStats, TrainedRange, WindowFeatures, window_feature_name
+from edge.apps.brake_features import (
+    FeatureLayout,
+    RunningWindowStats,
+    TrainedRange,
+    WindowFeatures,
+    window_feature_name,
+)
 from edge.bundle import Normalisation, TensorSpec
 from edge.errors import EdgeValueError
 

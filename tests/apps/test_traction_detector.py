@@ -14,8 +14,13 @@ pytest.importorskip("can")
 pytest.importorskip("cantools")
 
 import edge.runtime  # noqa: E402
-from edge.apps.traction_detector import (SLOT_FIELDS, STATES, TractionDetector, TractionStateMachine,  # noqa: E402
-                                         open_traction_detector)
+from edge.apps.traction_detector import (  # noqa: E402
+    SLOT_FIELDS,
+    STATES,
+    TractionDetector,
+    TractionStateMachine,
+    open_traction_detector,
+)
 from edge.apps.traction_features import CLASSES, features_of_run  # noqa: E402
 from edge.errors import EdgeValueError  # noqa: E402
 from hil_sim.faults import Fault, FaultSchedule  # noqa: E402

@@ -8,8 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from edge.apps.traction_features import (CLASSES, FEATURES, N_FEATURES, RAW_CHANNELS, TractionFeatures,
-                                         features_of_run)
+from edge.apps.traction_features import CLASSES, FEATURES, N_FEATURES, RAW_CHANNELS, TractionFeatures, features_of_run
 from edge.errors import EdgeValueError
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

@@ -18,9 +18,9 @@ def test_can_quantiser_matches_a_cantools_round_trip():
     x = np.stack([rng.uniform(-1, 13, 200), rng.uniform(-100, 4000, 200), rng.uniform(-60, 150, 200),
                   rng.uniform(290, 360, 200), rng.uniform(-50, 130, 200), rng.uniform(-5, 105, 200)], axis=1)
     q = can_quantiser()(x)
-    for row, qrow in zip(x, q):
+    for row, qrow in zip(x, q, strict=True):
         frames: dict[str, dict[str, float]] = {}
-        for name, v in zip(SIGNALS, row):
+        for name, v in zip(SIGNALS, row, strict=True):
             msg, _, sig = mapping.features[name].partition(".")
             signal = db.get_message_by_name(msg).get_signal_by_name(sig)
             frames.setdefault(msg, {})[sig] = float(np.clip(v, signal.minimum, signal.maximum))
@@ -28,7 +28,7 @@ def test_can_quantiser_matches_a_cantools_round_trip():
         for msg, values in frames.items():
             m = db.get_message_by_name(msg)
             full = {s.name: values.get(s.name, 0.0) for s in m.signals}
-            decoded |= {f"{msg}.{k}": v for k, v in m.decode(m.encode(full, scaling=True, strict=False)).items()}
+            decoded |= {f"{msg}.{k}": v for k, v in m.decode(m.encode(full, scaling=True, strict=True)).items()}
         np.testing.assert_allclose(qrow, [decoded[mapping.features[n]] for n in SIGNALS], rtol=0, atol=1e-9)
 
 

@@ -18,8 +18,17 @@ import numpy as np
 import pytest
 
 from export.recipes import camera_angle as recipe_mod
-from export.recipes.camera_angle import (GUARD_SCENE_BASE, TEST_SCENE_BASE, TRAIN_SCENE_BASE, VAL_SCENE_BASE, Recipe,
-                                         angle_metrics, device_preprocessor, render_frames, to_model_input)
+from export.recipes.camera_angle import (
+    GUARD_SCENE_BASE,
+    TEST_SCENE_BASE,
+    TRAIN_SCENE_BASE,
+    VAL_SCENE_BASE,
+    Recipe,
+    angle_metrics,
+    device_preprocessor,
+    render_frames,
+    to_model_input,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 # Bounds on the shipped bundles' INT8 MAE (degrees) on 200 frames of never-used rooms, leans uniform in

@@ -7,8 +7,17 @@ import numpy as np
 import pytest
 
 from edge.apps.brake_features import WindowFeatures
-from export.recipes.roll_sideslip import (FEATURES, Datasets, RecipeConfig, build, calibration_rows, feature_names,
-                                          results_table, torch_predict, train)
+from export.recipes.roll_sideslip import (
+    FEATURES,
+    Datasets,
+    RecipeConfig,
+    build,
+    calibration_rows,
+    feature_names,
+    results_table,
+    torch_predict,
+    train,
+)
 
 MODEL_FILES = ("model.onnx", "model_int8.onnx", "model_fp32.tflite", "model_int8.tflite")
 
@@ -38,7 +47,7 @@ def test_training_is_deterministic_and_keeps_the_best_epoch():
     cfg = RecipeConfig(epochs=3, batch_size=64, lr=3e-3)
     data = small_datasets()
     a, b = train(cfg, data), train(cfg, data)
-    for (ka, va), (kb, vb) in zip(a.module.state_dict().items(), b.module.state_dict().items()):
+    for (ka, va), (kb, vb) in zip(a.module.state_dict().items(), b.module.state_dict().items(), strict=True):
         assert ka == kb and bool((va == vb).all()), ka
     assert a.best_epoch == int(np.argmin(a.history["val_loss"]))
     assert np.array_equal(torch_predict(a, data.x_val), torch_predict(b, data.x_val))

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from hil_sim.devices.camera import Augment, VirtualCamera, render
 from hil_sim.clock import SimClock
+from hil_sim.devices.camera import Augment, VirtualCamera, render
 
 
 def test_render_is_pure_and_seeds_make_different_rooms():
@@ -54,7 +54,8 @@ def test_augmentations_change_the_image_deterministically():
     a = render(0.2, 96, scene_seed=5, augment=aug)
     assert np.array_equal(a, render(0.2, 96, scene_seed=5, augment=aug))
     assert a.mean() < 0.7 * clean.mean()  # darker exposure
-    lap = lambda im: cv2.Laplacian(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), cv2.CV_64F).var()
+    def lap(im):
+        return cv2.Laplacian(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), cv2.CV_64F).var()
     assert lap(render(0.2, 96, scene_seed=5, augment=Augment(blur_sigma_px=2.0))) < 0.5 * lap(clean)
     rng = np.random.default_rng(0)
     randoms = [Augment.random(rng) for _ in range(20)]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from edge.errors import EdgeValueError
-from hil_sim.plants.ev_brake import EvOnDyno, EvParams, HydraulicBrakeParams, wheel_cylinder_pressure_step
+from hil_sim.plants.ev_brake import EvOnDyno, HydraulicBrakeParams, wheel_cylinder_pressure_step
 from hil_sim.plants.quarter_car import QuarterCar, QuarterCarParams
 from hil_sim.scenarios.bumps import bump_profile, run_bump_track
 from hil_sim.scenarios.ev_cycles import random_speed_profiles, run_ev_cycles

@@ -7,7 +7,14 @@ import pytest
 
 from edge.errors import EdgeValueError
 from hil_sim.plants.vehicle import FORMULA_STUDENT, VAN
-from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE, concatenate, control_rate_hz, load_npz, run_manoeuvre, save_npz
+from hil_sim.scenarios.dataset import (
+    DEFAULT_SENSOR_NOISE,
+    concatenate,
+    control_rate_hz,
+    load_npz,
+    run_manoeuvre,
+    save_npz,
+)
 from hil_sim.scenarios.labels import GRIP, PREP, SlipHysteresisLabeller, max_wheel_slip, slip_hysteresis_labels
 from hil_sim.scenarios.manoeuvres import (
     braking_lockup,
@@ -19,7 +26,6 @@ from hil_sim.scenarios.manoeuvres import (
     standstill_launch,
     step_steer,
 )
-
 
 # -- labels ---------------------------------------------------------------------------------------
 
@@ -53,7 +59,7 @@ def test_prep_resets_the_machine_and_magnitudes_count():
 
 def test_grid_is_a_cartesian_product():
     g = grid(a=[1, 2, 3], b=["x", "y"])
-    assert len(g["a"]) == 6 and set(zip(g["a"], g["b"])) == {(a, b) for a in (1, 2, 3) for b in "xy"}
+    assert len(g["a"]) == 6 and set(zip(g["a"], g["b"], strict=True)) == {(a, b) for a in (1, 2, 3) for b in "xy"}
     with pytest.raises(EdgeValueError):
         grid(a=[])
 
