@@ -6,7 +6,11 @@ chip's register protocol from a plant's true specific force and angular rate, wi
 map (:mod:`hil_sim.devices.mpu6050_regmap`, not the driver's):
 
 - WHO_AM_I 0x68; PWR_MGMT_1 reset value 0x40 (asleep): while SLEEP is set the data registers hold
-  their last values; DEVICE_RESET restores every register's reset value; SIGNAL_PATH_RESET zeroes data.
+  their last values; DEVICE_RESET restores every register's reset value; SIGNAL_PATH_RESET leaves the
+  data registers as they are (the register map says so), USER_CTRL.SIG_COND_RESET clears them.
+- INT_STATUS: every bit (DATA_RDY, FIFO_OFLOW) clears when the register is read.
+- A transfer touching an address above 0x7F (no register there) is not acknowledged: ``OSError``
+  EREMOTEIO, as for a missing device (:func:`i2c_nack`), with no effect on the chip.
 - Full-scale bits of GYRO_CONFIG/ACCEL_CONFIG give the datasheet sensitivities; values clip at int16.
 - Data registers update at the sample rate (gyro output rate / (1 + SMPLRT_DIV)); a read returns the
   latest sample, so reading faster than the rate repeats it, as the chip does.
@@ -14,7 +18,7 @@ map (:mod:`hil_sim.devices.mpu6050_regmap`, not the driver's):
   ``t - delay``) and sets the noise bandwidth (noise std = density × √bandwidth).
 - Burst reads auto-increment and come from one sample (the chip's shadow registers); reads of
   FIFO_R_W do not increment and pop FIFO bytes; the FIFO holds 1024 bytes, overwrites its oldest data
-  when full and sets INT_STATUS.FIFO_OFLOW, cleared by reading INT_STATUS.
+  when full and sets INT_STATUS.FIFO_OFLOW.
 
 Not modelled: the DMP, self-test, motion interrupts, the auxiliary I2C master, cycle mode, clock
 source differences, and the DLPF's amplitude response (only its delay).
@@ -46,6 +50,12 @@ Truth = Callable[[float], "tuple[np.ndarray, np.ndarray]"]
 #: datasheet noise densities: accel 400 µg/√Hz, gyro 0.005 °/s/√Hz
 ACCEL_NOISE_DENSITY_MPS2 = 400e-6 * reg.STANDARD_GRAVITY_MPS2
 GYRO_NOISE_DENSITY_RADS = math.radians(0.005)
+
+
+def i2c_nack() -> OSError:
+    """The error ``smbus2`` raises when a transfer is not acknowledged: the Pi's I2C controller
+    (i2c-bcm2835) reports a NACK in any phase (address, register or data byte) as EREMOTEIO."""
+    return OSError(errno.EREMOTEIO, os.strerror(errno.EREMOTEIO))
 
 
 STANDARD_GRAVITY_WORLD_MPS2 = np.array([0.0, 0.0, -reg.STANDARD_GRAVITY_MPS2])  # z up
@@ -151,38 +161,55 @@ class VirtualMPU6050:
             self._ticker = None
 
     # ---- the wire --------------------------------------------------------------------------
+    @staticmethod
+    def _check_registers(address: int, last: int) -> None:
+        """NACK a transfer that touches a register the chip does not have (above 0x7F), before any effect."""
+        if not 0 <= address <= last < reg.REGISTER_COUNT:
+            raise i2c_nack()
+
+    def _clear_int_status(self) -> None:
+        self.regs[reg.INT_STATUS] &= ~reg.INT_STATUS_CLEARED_BY_READ & 0xFF
+
     def read_register(self, address: int) -> int:
+        self._check_registers(address, address)
         self._update()
         if address == reg.FIFO_R_W:
             return self._pop_fifo()
-        value = self.regs[address & 0x7F]
+        value = self.regs[address]
         if address == reg.INT_STATUS:
-            self.regs[reg.INT_STATUS] &= ~reg.INT_STATUS_FIFO_OFLOW & 0xFF  # cleared by the read
+            self._clear_int_status()
         return value
 
     def read_block(self, address: int, length: int) -> list[int]:
-        self._update()
-        if address == reg.FIFO_R_W:
+        if address == reg.FIFO_R_W:  # FIFO reads do not auto-increment
+            self._check_registers(address, address)
+            self._update()
             return [self._pop_fifo() for _ in range(length)]
-        out = []
-        for i in range(length):  # one snapshot: no _update() between bytes of a burst
-            a = (address + i) & 0x7F
-            out.append(self.regs[a])
-            if a == reg.INT_STATUS:
-                self.regs[a] &= ~reg.INT_STATUS_FIFO_OFLOW & 0xFF
+        self._check_registers(address, address + max(length, 1) - 1)
+        self._update()
+        out = list(self.regs[address : address + length])  # one snapshot: no _update() between bytes of a burst
+        if address <= reg.INT_STATUS < address + length:
+            self._clear_int_status()
         return out
 
     def write_register(self, address: int, value: int) -> None:
+        self._check_registers(address, address)
         self._update()
         value &= 0xFF
         if address == reg.PWR_MGMT_1 and value & reg.PWR_MGMT_1_DEVICE_RESET:
             self._reset_registers()
             return
-        if address == reg.USER_CTRL and value & reg.USER_CTRL_FIFO_RESET:
-            self.fifo.clear()
-            value &= ~reg.USER_CTRL_FIFO_RESET & 0xFF  # self-clearing
+        if address == reg.USER_CTRL:
+            if value & reg.USER_CTRL_FIFO_RESET:
+                self.fifo.clear()
+            if value & reg.USER_CTRL_SIG_COND_RESET:  # Register 106: this one does clear the sensor registers
+                self.regs[reg.ACCEL_XOUT_H : reg.ACCEL_XOUT_H + reg.DATA_BYTES] = bytes(reg.DATA_BYTES)
+            value &= ~(reg.USER_CTRL_FIFO_RESET | reg.USER_CTRL_SIG_COND_RESET) & 0xFF  # both self-clearing
         if address == reg.SIGNAL_PATH_RESET:
-            self.regs[reg.ACCEL_XOUT_H : reg.ACCEL_XOUT_H + reg.DATA_BYTES] = bytes(reg.DATA_BYTES)
+            # Register 104: "This register is used to reset the analog and digital signal paths of the
+            # gyroscope, accelerometer, and temperature sensors. [...] Note: This register does not clear
+            # the sensor registers." The model's signal path has no state to reset (its DLPF is a pure
+            # delay), so the data registers keep their values; the register is write-only (reads 0).
             return
         if address == reg.FIFO_R_W:
             return
@@ -194,14 +221,15 @@ class VirtualMPU6050:
             self._last_sample_s = self.clock.now()  # sampling starts at wake-up
 
     def write_block(self, address: int, values: list[int]) -> None:
+        self._check_registers(address, address + max(len(values), 1) - 1)  # refused whole, as a NACK stops the write
         for i, v in enumerate(values):
-            self.write_register((address + i) & 0x7F, v)
+            self.write_register(address + i, v)
 
     def check_transfer(self) -> None:
         """Raise the OSError a faulty chip or wire would give for this transfer, if any."""
         t_s = self.clock.now()
         if self.faults.is_active("sensor_off", t_s, self.name):
-            raise OSError(errno.EREMOTEIO, os.strerror(errno.EREMOTEIO))
+            raise i2c_nack()
         if self.faults.chance("i2c_error_rate", t_s, self.name):
             raise OSError(errno.EIO, os.strerror(errno.EIO))
 
@@ -326,7 +354,7 @@ class VirtualSMBus:
         self.transfers += 1
         dev = self.devices.get(i2c_addr)
         if dev is None:
-            raise OSError(errno.EREMOTEIO, os.strerror(errno.EREMOTEIO))
+            raise i2c_nack()
         dev.check_transfer()
         return dev
 

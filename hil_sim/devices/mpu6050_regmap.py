@@ -21,7 +21,7 @@ ACCEL_XOUT_H = 0x3B  # Registers 59-64: ACCEL_XOUT_H .. ACCEL_ZOUT_L
 TEMP_OUT_H = 0x41  # Registers 65-66
 GYRO_XOUT_H = 0x43  # Registers 67-72: GYRO_XOUT_H .. GYRO_ZOUT_L
 GYRO_ZOUT_L = 0x48
-SIGNAL_PATH_RESET = 0x68  # Register 104
+SIGNAL_PATH_RESET = 0x68  # Register 104: resets the signal paths only (see the chip's write_register)
 USER_CTRL = 0x6A  # Register 106
 PWR_MGMT_1 = 0x6B  # Register 107
 FIFO_COUNTH = 0x72  # Registers 114-115: FIFO_COUNT[15:8], FIFO_COUNT[7:0]
@@ -29,7 +29,7 @@ FIFO_COUNTL = 0x73
 FIFO_R_W = 0x74  # Register 116
 WHO_AM_I = 0x75  # Register 117
 
-REGISTER_COUNT = 0x80  # addresses 0x00..0x7F
+REGISTER_COUNT = 0x80  # addresses 0x00..0x7F: section 3 lists nothing above WHO_AM_I (117, 0x75)
 DATA_BYTES = GYRO_ZOUT_L - ACCEL_XOUT_H + 1  # 14: the sensor data registers
 WHO_AM_I_VALUE = 0x68
 #: section 3: "The reset value is 0x00 for all registers other than ... Register 107: 0x40. Register 117: 0x68."
@@ -41,8 +41,11 @@ PWR_MGMT_1_DEVICE_RESET = 0x80  # Register 107 bit 7: restores every reset value
 PWR_MGMT_1_SLEEP = 0x40  # bit 6
 USER_CTRL_FIFO_EN = 0x40  # Register 106 bit 6
 USER_CTRL_FIFO_RESET = 0x04  # bit 2, self-clearing
+USER_CTRL_SIG_COND_RESET = 0x01  # bit 0, self-clearing: resets the signal paths and clears the sensor registers
 INT_STATUS_FIFO_OFLOW = 0x10  # Register 58 bit 4
 INT_STATUS_DATA_RDY = 0x01  # bit 0
+#: Register 58: "Each bit will clear after the register is read." (with INT_PIN_CFG.INT_RD_CLEAR at its reset 0)
+INT_STATUS_CLEARED_BY_READ = 0xFF
 DLPF_CFG_MASK = 0x07
 FS_SEL_SHIFT = 3  # FS_SEL / AFS_SEL: bits 4:3 of GYRO_CONFIG / ACCEL_CONFIG
 FS_SEL_MASK = 0x03

@@ -56,6 +56,61 @@ def test_fifo_overflow_flag_is_cleared_by_reading_int_status():
     assert not bus.read_byte_data(0x68, 0x3A) & 0x10
 
 
+def awake_chip_bus():
+    bus, chip, clock = chip_bus()
+    bus.write_byte_data(0x68, 0x6B, 0x01)
+    clock.sleep(0.01)
+    return bus, chip, clock
+
+
+def test_signal_path_reset_keeps_the_data_registers():
+    # Register 104: "Note: This register does not clear the sensor registers."
+    bus, chip, _ = awake_chip_bus()
+    before = bytes(bus.read_i2c_block_data(0x68, 0x3B, 14))
+    assert before[4:6] != bytes(2)  # +1 g on z
+    bus.write_byte_data(0x68, 0x68, 0x07)  # GYRO_RESET | ACCEL_RESET | TEMP_RESET
+    assert bytes(bus.read_i2c_block_data(0x68, 0x3B, 14)) == before
+
+
+def test_user_ctrl_sig_cond_reset_clears_the_data_registers():
+    # Register 106 SIG_COND_RESET: resets the signal paths "and also clears the sensor registers"; self-clearing.
+    bus, chip, _ = awake_chip_bus()
+    bus.write_byte_data(0x68, 0x6A, 0x01)
+    assert bytes(bus.read_i2c_block_data(0x68, 0x3B, 14)) == bytes(14)
+    assert bus.read_byte_data(0x68, 0x6A) & 0x01 == 0
+
+
+@pytest.mark.parametrize("burst", [False, True])
+def test_int_status_data_ready_clears_on_read(burst):
+    # Register 58: "Each bit will clear after the register is read."
+    bus, chip, clock = awake_chip_bus()
+
+    def int_status():
+        return bus.read_i2c_block_data(0x68, 0x3A, 3)[0] if burst else bus.read_byte_data(0x68, 0x3A)
+
+    assert int_status() & 0x01
+    assert not int_status() & 0x01  # no new sample since the read: cleared
+    clock.sleep(0.002)  # 1 kHz: new samples
+    assert int_status() & 0x01
+
+
+@pytest.mark.parametrize("transfer", [
+    lambda bus: bus.write_byte_data(0x68, 0x80, 0x01),
+    lambda bus: bus.write_byte_data(0x68, 0xFF, 0x01),
+    lambda bus: bus.read_byte_data(0x68, 0x80),
+    lambda bus: bus.read_i2c_block_data(0x68, 0x90, 4),
+    lambda bus: bus.read_i2c_block_data(0x68, 0x7C, 8),  # runs past 0x7F
+    lambda bus: bus.write_i2c_block_data(0x68, 0x7E, [0, 0, 0]),
+], ids=["write-0x80", "write-0xff", "read-0x80", "block-read-0x90", "block-read-past-0x7f", "block-write-past-0x7f"])
+def test_a_register_that_does_not_exist_nacks_like_the_bus(transfer):
+    bus, chip, _ = awake_chip_bus()
+    regs_before = bytes(chip.regs)
+    with pytest.raises(OSError) as info:
+        transfer(bus)
+    assert info.value.errno == errno.EREMOTEIO  # the Pi's I2C controller reports every NACK so
+    assert bytes(chip.regs) == regs_before  # refused whole: no partial write
+
+
 @pytest.fixture
 def root():
     r = tempfile.mkdtemp(prefix="es", dir="/tmp")
