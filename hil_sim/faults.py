@@ -14,6 +14,8 @@ stuck             I2C: data registers stop updating                            M
 noise_burst       I2C: sensor noise × magnitude                                passed on (valid); saturation flagged if it clips
 bias_drift        I2C: gyro bias grows by magnitude rad/s per second           passed on; ``calibrate_gyro()`` at rest removes it
 i2c_error_rate    I2C: each transfer fails with probability magnitude (EIO)    retried; counted in ``stats.retries``/``failures``
+brown_out         I2C: at onset the chip resets to its power-on state (asleep,  MPU6050 finds the reset (zero data, config read
+                  config 0, data 0) with no transfer failing; an event: once    back), marks samples ``reset``, re-initialises
 can_frame_loss    CAN: each frame dropped with probability magnitude           CanSource flags the signals stale
 can_delay         CAN: frames held back magnitude seconds                      values arrive late; their age shows it
 bus_off           CAN: error frame BUSOFF at onset, RESTARTED at the end,      CanSource reports ``bus_off``, holds sends, counts the
@@ -46,6 +48,7 @@ FAULT_KINDS = (
     "noise_burst",
     "bias_drift",
     "i2c_error_rate",
+    "brown_out",
     "can_frame_loss",
     "can_delay",
     "bus_off",
@@ -103,6 +106,13 @@ class FaultSchedule:
     def active(self, kind: str, t_s: float, target: str | tuple[str, ...] | None = None) -> list[Fault]:
         """The faults of ``kind`` active at ``t_s`` for ``target`` (a name or a tuple of names)."""
         return [f for f in self.faults if f.kind == kind and f.active(t_s) and f.matches(target)]
+
+    def onsets_between(
+        self, kind: str, after_s: float, until_s: float, target: str | tuple[str, ...] | None = None
+    ) -> list[Fault]:
+        """The faults of ``kind`` whose onset lies in (``after_s``, ``until_s``]: for event faults
+        (``brown_out``) that act once at their onset, whatever their duration."""
+        return [f for f in self.faults if f.kind == kind and after_s < f.onset_s <= until_s and f.matches(target)]
 
     def is_active(self, kind: str, t_s: float, target: str | tuple[str, ...] | None = None) -> bool:
         return bool(self.active(kind, t_s, target))

@@ -118,6 +118,7 @@ class VirtualMPU6050:
         self.regs = bytearray(reg.REGISTER_COUNT)
         self.fifo = bytearray()
         self.samples_taken = 0
+        self._events_until_s = clock.now()  # event faults (brown_out) up to here have been applied
         self._reset_registers()
         # A stateful plant answers only for "now": on a clock with tickers the chip records the truth
         # every record_period_s and samples that history (linear interpolation) at t - DLPF delay.
@@ -252,9 +253,12 @@ class VirtualMPU6050:
 
     def _update(self) -> None:
         """Bring the data registers (and the FIFO) up to the current time."""
+        t_now = self.clock.now()
+        if self.faults.onsets_between("brown_out", self._events_until_s, t_now, self.name):
+            self._reset_registers()  # the supply dipped: power-on state, and no transfer notices
+        self._events_until_s = max(self._events_until_s, t_now)
         if self.asleep:
             return
-        t_now = self.clock.now()
         rate = self.sample_rate_hz
         # Samples fall on the grid k / rate; those after the last one taken and not after now are due.
         first = math.floor(self._last_sample_s * rate + 1e-6) + 1

@@ -43,3 +43,11 @@ def test_unknown_kind_and_negative_duration_are_refused():
         Fault("stuck", 0.0, duration_s=-1)
     assert set(FAULT_KINDS) >= {"sensor_off", "stuck", "noise_burst", "bias_drift", "i2c_error_rate",
                                 "can_frame_loss", "can_delay", "bus_off", "camera_freeze", "black_frames"}
+
+
+def test_event_faults_are_reported_once_by_onset():
+    s = FaultSchedule([Fault("brown_out", 0.5, duration_s=0.0, target="imu"), Fault("brown_out", 0.8, target="other")])
+    assert s.onsets_between("brown_out", 0.0, 0.49, "imu") == []
+    assert [f.onset_s for f in s.onsets_between("brown_out", 0.49, 0.5, "imu")] == [0.5]  # (after, until]
+    assert s.onsets_between("brown_out", 0.5, 0.9, "imu") == []  # already past: not again
+    assert [f.onset_s for f in s.onsets_between("brown_out", 0.0, 1.0)] == [0.5, 0.8]

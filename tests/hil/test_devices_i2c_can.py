@@ -194,3 +194,24 @@ def test_specific_force_of_a_pitched_body_at_rest_and_in_free_fall():
     np.testing.assert_allclose(specific_force([0, 0, 0], np.eye(3)), [0, 0, 9.80665])
     np.testing.assert_allclose(specific_force([0, 0, 0], body_from_world), 9.80665 * np.array([-math.sin(theta), 0, math.cos(theta)]))
     np.testing.assert_allclose(specific_force([0, 0, -9.80665], body_from_world), 0, atol=1e-12)  # free fall reads zero
+
+
+def test_brown_out_resets_the_chip_silently_once():
+    from hil_sim.faults import Fault, FaultSchedule
+
+    clock = SimClock()
+    faults = FaultSchedule([Fault("brown_out", onset_s=0.5, duration_s=0.0, target="imu")])
+    chip = VirtualMPU6050(lambda t: (np.array([0.0, 0.0, 9.81]), np.zeros(3)), clock, faults=faults, name="imu")
+    bus = VirtualSMBus({0x68: chip})
+    for register, value in ((0x6B, 0x01), (0x1C, 0x10), (0x19, 4)):
+        bus.write_byte_data(0x68, register, value)
+    clock.sleep_until(0.49)
+    assert bytes(bus.read_i2c_block_data(0x68, 0x3B, 6)) != bytes(6)
+    clock.sleep_until(0.51)
+    assert bus.read_byte_data(0x68, 0x6B) == 0x40  # no transfer failed, the chip is simply back at reset
+    assert bus.read_byte_data(0x68, 0x1C) == 0 and bus.read_byte_data(0x68, 0x19) == 0
+    assert bytes(bus.read_i2c_block_data(0x68, 0x3B, 14)) == bytes(14)
+    bus.write_byte_data(0x68, 0x6B, 0x01)
+    clock.sleep(0.01)
+    assert bus.read_byte_data(0x68, 0x6B) == 0x01  # once: woken again, it stays awake
+    assert bytes(bus.read_i2c_block_data(0x68, 0x3B, 6)) != bytes(6)
