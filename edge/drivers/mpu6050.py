@@ -17,6 +17,25 @@ Safety: a bus error (``OSError`` EIO/EREMOTEIO...) is retried ``retries`` times,
 invalid (the chip may have browned out and reset, so the driver re-verifies its configuration
 before trusting data again). A burst that repeats bit for bit ``stuck_after`` times is marked stuck.
 
+Reset detection: a brown-out can reset the chip without any transfer failing; it then sleeps at its
+reset values (PWR_MGMT_1 0x40, configuration 0, data registers 0) and its zeros would decode as
+"free fall". The driver catches it two ways, both in :meth:`MPU6050.read`:
+
+- a burst whose accelerometer reads exactly 0 on all three axes (a powered chip's noise makes that
+  practically impossible, even in free fall) triggers an immediate read-back of the configuration;
+  every power-on reset zeroes the data registers, so it is found by the first read after it;
+- every ``config_check_every`` samples (default 100) the configuration is read back anyway, which
+  finds a register changed while the data stayed plausible (a glitch, a partial reset).
+
+Cost: the read-back is two transfers, PWR_MGMT_1 (1 byte) and SMPLRT_DIV..ACCEL_CONFIG (one 4-byte
+burst), about 100 bit-times: 0.25 ms at 400 kHz, 1 ms at the Pi's default 100 kHz (a sample's burst is
+160 bit-times); once per 100 samples that is 2.5 µs (10 µs) per sample, under 1 % more bus time. On a
+mismatch the sample is ``valid=False, status="reset"`` (NaN values, the register in ``error``), the
+set-up runs again (``stats.resets_detected``, ``stats.reinits``) and samples are ``settling`` until the
+chip's first sample under the restored settings (one sample period, within the set-up's 10 ms PLL wait
+at 100 Hz and above), then valid at their scale. Zero data with the configuration intact is ``no_data``.
+All three are invalid, so a controller's failsafe acts. :meth:`MPU6050.read_fifo` runs no such check.
+
 Example::
 
     from smbus2 import SMBus
@@ -29,16 +48,15 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from edge.clock import Clock, MonotonicClock
-from edge.errors import EdgeValueError, InitialisationError, OperationError
-
 from edge.drivers import mpu6050_regs as reg
+from edge.drivers.mpu6050_samples import FifoBatch, ImuSample, ImuStats
 from edge.drivers.orientation import orientation_matrix
+from edge.errors import EdgeValueError, InitialisationError, OperationError
 
 # The driver's FIFO set-up: accel + gyro, 12 bytes per sample, no temperature.
 FIFO_EN_ACCEL_GYRO = reg.FIFO_EN_XG | reg.FIFO_EN_YG | reg.FIFO_EN_ZG | reg.FIFO_EN_ACCEL
@@ -46,53 +64,14 @@ FIFO_PACKET_BYTES = 12
 SMBUS_BLOCK_MAX = 32  # smbus2's limit on one block transfer
 
 _BURST = struct.Struct(">7h")
+_ZERO_ACCEL = bytes(6)  # ACCEL_XOUT_H..ACCEL_ZOUT_L all zero: the reset value, never a powered chip's reading
+_NO_MEASUREMENT = frozenset({"reset", "no_data", "settling"})  # statuses whose bytes are not a measurement: values NaN
+# SMPLRT_DIV, CONFIG, GYRO_CONFIG, ACCEL_CONFIG: adjacent, so written one by one and read back in one burst
+_CONFIG_BLOCK = (reg.SMPLRT_DIV, reg.CONFIG, reg.GYRO_CONFIG, reg.ACCEL_CONFIG)
 _FIFO_PACKET = struct.Struct(">6h")
 
 
-@dataclass
-class ImuSample:
-    """One decoded reading. ``valid`` is False for anything a controller must not use.
-
-    ``status``: ``ok``; ``saturated`` (valid, but an axis sits at full scale); ``recovering`` (first
-    sample after a bus error); ``stuck`` (the burst repeated bit for bit); ``bus_error`` (no data).
-    """
-
-    t_s: float
-    accel_mps2: np.ndarray
-    gyro_rads: np.ndarray
-    temp_c: float
-    valid: bool
-    status: str = "ok"
-    seq: int = 0
-    error: str = ""
-
-
-@dataclass
-class FifoBatch:
-    """Samples drained from the FIFO, oldest first: ``accel_mps2`` and ``gyro_rads`` are (n, 3),
-    ``t_s`` (n,) is back-dated from the read time by the sample period. ``overflowed`` means samples
-    were lost (the FIFO was reset and this batch is empty)."""
-
-    t_s: np.ndarray
-    accel_mps2: np.ndarray
-    gyro_rads: np.ndarray
-    overflowed: bool
-
-
-@dataclass
-class ImuStats:
-    """Counters since construction."""
-
-    reads: int = 0
-    retries: int = 0
-    failures: int = 0
-    invalid: int = 0
-    reinits: int = 0
-    fifo_overflows: int = 0
-    extra: dict[str, int] = field(default_factory=dict)
-
-
-def _check_settings(accel_range_g: int, gyro_range_dps: int, dlpf_cfg: int, retries: int) -> None:
+def _check_settings(accel_range_g: int, gyro_range_dps: int, dlpf_cfg: int, retries: int, config_check_every: int) -> None:
     if accel_range_g not in reg.ACCEL_RANGES:
         raise EdgeValueError(f"accel_range_g must be one of {sorted(reg.ACCEL_RANGES)}, got {accel_range_g}")
     if gyro_range_dps not in reg.GYRO_RANGES:
@@ -101,6 +80,11 @@ def _check_settings(accel_range_g: int, gyro_range_dps: int, dlpf_cfg: int, retr
         raise EdgeValueError(f"dlpf_cfg must be 0..6, got {dlpf_cfg}")
     if retries < 0:
         raise EdgeValueError(f"retries must be >= 0, got {retries}")
+    if not isinstance(config_check_every, int) or config_check_every < 0:
+        raise EdgeValueError(
+            f"config_check_every must be a whole number of samples >= 0 (0 disables the periodic check), "
+            f"got {config_check_every!r}"
+        )
 
 
 def _sample_rate_divider(dlpf_cfg: int, sample_rate_hz: float) -> tuple[int, float]:
@@ -124,7 +108,9 @@ class MPU6050:
     ``sample_rate_hz`` sets SMPLRT_DIV (rate = gyro output rate / (1 + div)); ``orientation`` maps
     sensor to body axes (:func:`~edge.drivers.orientation.orientation_matrix`); ``retries`` bounded
     retries per bus transfer; ``stuck_after`` identical bursts before a sample is marked stuck (0
-    disables); ``bus_name`` only names the bus in error messages.
+    disables); ``config_check_every`` samples between read-backs of the configuration (0 disables
+    the periodic one; an all-zero burst still triggers one: see the module's "Reset detection");
+    ``bus_name`` only names the bus in error messages.
     """
 
     def __init__(
@@ -139,17 +125,21 @@ class MPU6050:
         orientation: Any = None,
         retries: int = 3,
         stuck_after: int = 25,
+        config_check_every: int = 100,
         clock: Clock | None = None,
         bus_name: str = "/dev/i2c-1",
     ):
         self._bus = None
-        _check_settings(accel_range_g, gyro_range_dps, dlpf_cfg, retries)
+        _check_settings(accel_range_g, gyro_range_dps, dlpf_cfg, retries, config_check_every)
         self.smplrt_div, self.sample_rate_hz = _sample_rate_divider(dlpf_cfg, sample_rate_hz)
         self.address = int(address)
         self.bus_name = bus_name
         self.clock = clock if clock is not None else MonotonicClock()
         self.retries = int(retries)
         self.stuck_after = int(stuck_after)
+        self.config_check_every = config_check_every
+        self._since_check = 0  # samples read since the last configuration read-back
+        self._fresh_data_from_s = -math.inf  # set by _configure(): when the first sample under it is due
         self.accel_range_g = accel_range_g
         self.gyro_range_dps = gyro_range_dps
         self.dlpf_cfg = dlpf_cfg
@@ -258,27 +248,55 @@ class MPU6050:
         self._configure()
 
     def _configure(self) -> None:
-        # Wake with the PLL on the X gyro as clock: more stable than the internal 8 MHz oscillator.
-        self._write_reg(reg.PWR_MGMT_1, reg.CLKSEL_PLL_XGYRO)
-        self.clock.sleep(0.010)
-        for register in (reg.SMPLRT_DIV, reg.CONFIG, reg.GYRO_CONFIG, reg.ACCEL_CONFIG):
+        # Rate, filter and ranges first: after a reset the chip sleeps (its registers take writes), so it
+        # never takes a sample at the reset values' ±2 g / ±250 °/s, which the driver would misread.
+        for register in _CONFIG_BLOCK:
             self._write_reg(register, self._expected_config[register])
-        self._verify_config(raise_on_mismatch=True)
+        # Then wake with the PLL on the X gyro as clock: more stable than the internal 8 MHz oscillator.
+        self._write_reg(reg.PWR_MGMT_1, reg.CLKSEL_PLL_XGYRO)
+        # A chip that was awake (disturbed, not reset) may hold a sample taken under the old settings
+        # until its next sample: data before then is not trusted.
+        self._fresh_data_from_s = self.clock.now() + 1.0 / self.sample_rate_hz
+        self.clock.sleep(0.010)
+        mismatch = self._config_mismatch()
+        if mismatch is not None:
+            register, got, expected = mismatch
+            raise InitialisationError(
+                f"MPU-6050 at 0x{self.address:02x} on {self.bus_name}: register 0x{register:02x} reads "
+                f"0x{got:02x} after writing 0x{expected:02x}; the chip is not accepting writes "
+                "(check power and bus noise)"
+            )
         if self._fifo_enabled:
             self.enable_fifo()
 
-    def _verify_config(self, raise_on_mismatch: bool) -> bool:
+    def _config_mismatch(self) -> tuple[int, int, int] | None:
+        """(register, value read, value expected) of the first configuration register that is not what
+        the driver wrote, or None. Two transfers: PWR_MGMT_1, then SMPLRT_DIV..ACCEL_CONFIG in one burst."""
+        got = {reg.PWR_MGMT_1: self._read_reg(reg.PWR_MGMT_1)}
+        got.update(zip(_CONFIG_BLOCK, self._read_block(_CONFIG_BLOCK[0], len(_CONFIG_BLOCK)), strict=True))
         for register, expected in self._expected_config.items():
-            got = self._read_reg(register)
-            if got != expected:
-                if raise_on_mismatch:
-                    raise InitialisationError(
-                        f"MPU-6050 at 0x{self.address:02x} on {self.bus_name}: register 0x{register:02x} reads "
-                        f"0x{got:02x} after writing 0x{expected:02x}; the chip is not accepting writes "
-                        "(check power and bus noise)"
-                    )
-                return False
-        return True
+            if got[register] != expected:
+                return register, got[register], expected
+        return None
+
+    def _reinitialise(self, mismatch: tuple[int, int, int]) -> str:
+        """Run the set-up again after ``mismatch`` (see :meth:`_config_mismatch`); returns what was
+        found, for the sample's ``error``. A chip that refuses the set-up raises OperationError (so
+        :meth:`try_read` keeps its loop) and the next read verifies again."""
+        register, got, expected = mismatch
+        self.stats.resets_detected += 1
+        self.stats.reinits += 1
+        try:
+            self._configure()
+        except InitialisationError as exc:
+            self._recovering = True
+            raise OperationError(f"{exc}; re-initialising after a reset failed, retrying at the next read") from exc
+        self._last_raw, self._repeat_count = None, 0
+        return (
+            f"MPU-6050 at 0x{self.address:02x} on {self.bus_name} was reset or disturbed behind the driver "
+            f"(register 0x{register:02x} read 0x{got:02x}, expected 0x{expected:02x}; a brown-out?) and has been "
+            "re-initialised; check the supply, its decoupling and the wiring if this repeats"
+        )
 
     # ---- reading ----------------------------------------------------------------------------
     def read(self) -> ImuSample:
@@ -291,18 +309,38 @@ class MPU6050:
         t_s = self.clock.now()
         self.stats.reads += 1
         self._seq += 1
-        status = "ok"
+        status, error = self._judge(raw, t_s)
+        self._last_raw = raw
+        return self._decode(raw, t_s, status, error)
+
+    def _judge(self, raw: bytes, t_s: float) -> tuple[str, str]:
+        """The status of a fresh burst before decoding, and why for an invalid one: recovery, the reset
+        checks of the module's "Reset detection", then the stuck test."""
         if self._recovering:
-            status = "recovering"
             self._recovering = False
-        elif self.stuck_after and raw == self._last_raw:
+            return "recovering", ""
+        self._since_check += 1
+        zero_accel = raw[:6] == _ZERO_ACCEL
+        if zero_accel or (self.config_check_every and self._since_check >= self.config_check_every):
+            self.stats.config_checks += 1
+            self._since_check = 0
+            mismatch = self._config_mismatch()
+            if mismatch is not None:
+                return "reset", self._reinitialise(mismatch)
+            if zero_accel:
+                return "no_data", (
+                    "the accelerometer reads exactly 0 on every axis with the configuration intact: the chip "
+                    "is not sampling (just woken or re-initialised); wait one sample period"
+                )
+        if t_s < self._fresh_data_from_s:
+            return "settling", "within one sample period of (re)configuring: the data may predate the settings"
+        if self.stuck_after and raw == self._last_raw:
             self._repeat_count += 1
             if self._repeat_count >= self.stuck_after:
-                status = "stuck"
+                return "stuck", f"the burst repeated bit for bit {self._repeat_count} times: the chip stopped sampling"
         else:
             self._repeat_count = 0
-        self._last_raw = raw
-        return self._decode(raw, t_s, status)
+        return "ok", ""
 
     def try_read(self) -> ImuSample:
         """Like :meth:`read` but a bus failure returns an invalid sample (``status="bus_error"``,
@@ -326,7 +364,11 @@ class MPU6050:
         self._decode_offset[3] = reg.TEMP_OFFSET_C
         self._decode_offset[4:7] = -self._gyro_bias_rads
 
-    def _decode(self, raw: bytes, t_s: float, status: str) -> ImuSample:
+    def _decode(self, raw: bytes, t_s: float, status: str, error: str = "") -> ImuSample:
+        if status in _NO_MEASUREMENT:
+            self.stats.invalid += 1
+            nan3 = np.full(3, np.nan)
+            return ImuSample(t_s, nan3, nan3.copy(), math.nan, False, status, self._seq, error)
         counts = _BURST.unpack(raw)
         if status == "ok" and (32767 in counts or -32768 in counts):  # cheap test first, then without temp
             axes = counts[:3] + counts[4:]
@@ -337,14 +379,14 @@ class MPU6050:
         valid = status in ("ok", "saturated")
         if not valid:
             self.stats.invalid += 1
-        return ImuSample(t_s, accel, gyro, temp_c, valid, status, self._seq)
+        return ImuSample(t_s, accel, gyro, temp_c, valid, status, self._seq, error)
 
     def _recover(self) -> None:
         # After a failure the chip may have reset (brown-out): it then sleeps with default ranges
         # and its data would be zeros or wrong-scaled. Verify, and re-initialise if needed.
-        if not self._verify_config(raise_on_mismatch=False):
-            self.stats.reinits += 1
-            self._configure()
+        mismatch = self._config_mismatch()
+        if mismatch is not None:
+            self._reinitialise(mismatch)
 
     def calibrate_gyro(self, n_samples: int = 200, max_std_rads: float = 0.01) -> np.ndarray:
         """Measure the gyro bias at rest (the robot must be still) and subtract it from then on.
@@ -390,9 +432,14 @@ class MPU6050:
         self._fifo_enabled = True
 
     def read_fifo(self, max_samples: int | None = None) -> FifoBatch:
-        """Drain whole packets from the FIFO. On overflow (INT_STATUS.FIFO_OFLOW) the FIFO's packet
-        alignment is lost (1024 is not a multiple of 12), so it is reset and an empty batch with
-        ``overflowed=True`` is returned: samples were lost and the caller must know."""
+        """Drain whole packets from the FIFO, at most ``max_samples`` (the rest wait for the next call;
+        they still count toward the age of those read: see :class:`FifoBatch`). On overflow
+        (INT_STATUS.FIFO_OFLOW) the FIFO's packet alignment is lost (1024 is not a multiple of 12), so it
+        is reset and an empty batch with ``overflowed=True`` is returned: samples were lost and the
+        caller must know."""
+        if max_samples is not None and (isinstance(max_samples, bool) or not isinstance(max_samples, int)
+                                        or max_samples < 0):
+            raise EdgeValueError(f"max_samples must be None or a whole number >= 0, got {max_samples!r}")
         if not self._fifo_enabled:
             raise OperationError("read_fifo() needs enable_fifo() first")
         status = self._read_reg(reg.INT_STATUS)
@@ -404,9 +451,8 @@ class MPU6050:
             self._write_reg(reg.USER_CTRL, reg.USER_CTRL_FIFO_RESET | reg.USER_CTRL_FIFO_EN)
             empty = np.zeros((0, 3))
             return FifoBatch(np.zeros(0), empty, empty.copy(), True)
-        n = count // FIFO_PACKET_BYTES
-        if max_samples is not None:
-            n = min(n, max_samples)
+        waiting = count // FIFO_PACKET_BYTES
+        n = waiting if max_samples is None else min(waiting, max_samples)
         data = bytearray()
         remaining = n * FIFO_PACKET_BYTES
         while remaining:
@@ -416,7 +462,9 @@ class MPU6050:
         counts = np.array([_FIFO_PACKET.unpack_from(data, i * FIFO_PACKET_BYTES) for i in range(n)], dtype=float).reshape(n, 6)
         accel = counts[:, 0:3] @ self._accel_scale.T
         gyro = counts[:, 3:6] @ self._gyro_scale.T - self.gyro_bias_rads
-        times = t_s - (n - 1 - np.arange(n)) / self.sample_rate_hz
+        # Sample i of this batch has (waiting - 1 - i) newer ones behind it in the FIFO, the leftovers of a
+        # partial drain included; the newest waiting one is dated at the read (it is 0..1 period old).
+        times = t_s - (waiting - 1 - np.arange(n)) / self.sample_rate_hz
         self.stats.reads += n
         return FifoBatch(times, accel, gyro, False)
 

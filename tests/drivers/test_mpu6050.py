@@ -217,6 +217,77 @@ def test_chip_reset_during_an_outage_is_detected_and_reconfigured():
     assert s.valid and s.accel_mps2[2] == pytest.approx(G, abs=0.01)
 
 
+def read_at(imu, clock, period_s, until_s):
+    """try_read() every period_s, half a period off the grid (so no read falls on a fault's onset), to until_s."""
+    samples = []
+    k = math.floor(clock.now() / period_s) + 1
+    while (k + 0.5) * period_s < until_s:
+        clock.sleep_until((k + 0.5) * period_s)
+        samples.append(imu.try_read())
+        k += 1
+    return samples
+
+
+def test_a_silent_brown_out_is_detected_and_the_chip_reinitialised():
+    """The chip resets (asleep, ±2 g, data zero) without a failed transfer: the zero samples must not pass
+    as valid, the driver re-initialises at the first such sample, and valid data resumes at its scale."""
+    clock = SimClock()
+    faults = FaultSchedule([Fault("brown_out", onset_s=0.5, duration_s=0.0, target="imu")])
+    imu, chip, _, _ = make(tilt_truth(0, 0), clock=clock, chip_kwargs={"faults": faults}, accel_range_g=8,
+                           sample_rate_hz=200)
+    samples = read_at(imu, clock, 0.005, 1.0)
+    after = [s for s in samples if s.t_s > 0.5]
+    assert all(s.valid for s in samples if s.t_s < 0.5)
+    for s in samples:  # a zero burst (what a reset chip answers) is never passed on
+        assert not (s.valid and np.all(s.accel_mps2 == 0)), s
+    assert not after[0].valid and after[0].status == "reset" and "re-initialised" in after[0].error
+    assert np.isnan(after[0].accel_mps2).all()  # no measurement: nothing a controller could mistake for one
+    assert imu.stats.resets_detected == 1 and imu.stats.reinits == 1
+    assert chip.regs[0x1C] == 2 << 3 and chip.regs[0x6B] == 0x01  # configured again: ±8 g, PLL, awake
+    first_valid = next(i for i, s in enumerate(after) if s.valid)
+    assert first_valid <= 2  # the documented bound: the read that sees the zeros, then the chip's first sample
+    good = [s for s in after[first_valid:] if s.valid]
+    assert len(good) >= len(after) - first_valid - 1
+    for s in good:  # the driver's ±8 g scale matches the chip's again (a ±2 g chip decoded at ±8 g reads 4 g)
+        assert s.accel_mps2[2] == pytest.approx(G, abs=0.15)
+
+
+def test_a_config_register_changed_behind_the_driver_is_found_by_the_periodic_check():
+    """A glitch that leaves the data non-zero (here ACCEL_CONFIG back to ±2 g) is found by the read-back
+    every ``config_check_every`` samples, not by the zero-data test."""
+    imu, chip, bus, clock = make(tilt_truth(0, 0), accel_range_g=8, sample_rate_hz=200, config_check_every=20)
+    read_at(imu, clock, 0.005, 0.2)
+    bus.write_byte_data(0x68, 0x1C, 0x00)  # ±2 g: data four times larger than the driver decodes
+    after = read_at(imu, clock, 0.005, 0.4)
+    detected = next(i for i, s in enumerate(after) if s.status == "reset")
+    assert detected < 20 and imu.stats.resets_detected == 1
+    assert "0x1c" in after[detected].error  # the register that was wrong
+    assert chip.regs[0x1C] == 2 << 3
+    assert all(s.valid and s.accel_mps2[2] == pytest.approx(G, abs=0.15) for s in after[detected + 2:])
+
+
+def test_config_check_interval_is_validated_and_can_be_disabled():
+    with pytest.raises(EdgeValueError, match="config_check_every"):
+        make(tilt_truth(0, 0), config_check_every=-1)
+    imu, _, bus, clock = make(tilt_truth(0, 0), sample_rate_hz=200, config_check_every=0)
+    clock.sleep(0.01)
+    before = bus.transfers
+    for _ in range(300):
+        clock.sleep(0.005)
+        imu.read()
+    assert bus.transfers - before == 300 and imu.stats.config_checks == 0  # one burst per sample, nothing else
+
+
+def test_the_periodic_check_costs_two_transfers_every_n_samples():
+    imu, _, bus, clock = make(tilt_truth(0, 0), sample_rate_hz=200, config_check_every=50)
+    clock.sleep(0.01)
+    before = bus.transfers
+    for _ in range(300):
+        clock.sleep(0.005)
+        imu.read()
+    assert bus.transfers - before == 300 + 2 * 6 and imu.stats.config_checks == 6
+
+
 def test_i2c_error_rate_is_absorbed_by_retries_and_never_yields_a_bad_good_sample():
     clock = SimClock()
     faults = FaultSchedule([Fault("i2c_error_rate", onset_s=0.2, duration_s=1.0, magnitude=0.3)], seed=11)
@@ -303,6 +374,43 @@ def test_fifo_returns_every_sample_in_order_and_detects_overflow():
     assert not again.overflowed and len(again.t_s) >= 9
 
 
+@pytest.mark.parametrize("max_samples", [4, 1, None])
+def test_fifo_stamps_each_sample_by_its_place_in_the_fifo(max_samples):
+    """A partial drain (10 waiting, 4 read) must date the 4 by their place among all 10: the leftovers
+    are newer. The chip samples on the grid k / 200 Hz; the gyro ramp gz = t (delayed by the DLPF) tells
+    each sample's true time, independently of the driver's stamps."""
+    period_s, delay_s = 1 / 200, 0.0019  # DLPF_CFG 1: gyro delay 1.9 ms
+
+    def ramp(t):
+        return np.array([0.0, 0.0, G]), np.array([0.0, 0.0, t])
+
+    imu, chip, bus, clock = make(ramp, chip_kwargs={"noise": 0.0}, sample_rate_hz=200, dlpf_cfg=1)
+    clock.sleep_until(1.0 + 0.1 * period_s)
+    imu.enable_fifo()
+    clock.sleep_until(1.0 + 10.1 * period_s)  # 10 samples waiting, the newest 0.1 period old
+    count_h, count_l = bus.read_i2c_block_data(0x68, 0x72, 2)
+    assert (count_h << 8 | count_l) == 10 * 12
+    drained = []
+    while len(drained) < 10:
+        batch = imu.read_fifo(max_samples=max_samples)
+        assert len(batch.t_s) == (10 if max_samples is None else min(max_samples, 10 - len(drained)))
+        drained += zip(batch.t_s, batch.gyro_rads[:, 2] + delay_s, strict=True)
+    stamps, truths = np.array(drained).T
+    lsb_s = math.radians(250 / 32768)  # one gyro LSB of the ramp, in seconds
+    np.testing.assert_allclose(np.diff(truths), period_s, atol=2 * lsb_s)  # the reference is sound
+    np.testing.assert_allclose(stamps, truths, atol=0.2 * period_s)
+
+
+@pytest.mark.parametrize("bad", [-1, 2.5, "4"])
+def test_fifo_max_samples_must_be_a_count(bad):
+    imu, _, bus, _ = make(tilt_truth(0, 0))
+    imu.enable_fifo()
+    before = bus.transfers
+    with pytest.raises(EdgeValueError, match="max_samples"):
+        imu.read_fifo(max_samples=bad)
+    assert bus.transfers == before
+
+
 def test_close_puts_the_chip_to_sleep_and_is_safe_twice():
     imu, chip, _, _ = make(tilt_truth(0, 0))
     with imu:
@@ -345,3 +453,4 @@ def test_contract_at_rest_reads_one_g_and_small_rates(imu_backend):
         assert norm == pytest.approx(G, rel=0.1)  # a real part at rest reads about 1 g
         assert np.abs(np.mean([s.gyro_rads for s in samples], axis=0)).max() < 0.2
         assert -40 < samples[0].temp_c < 85
+
