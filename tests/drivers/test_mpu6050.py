@@ -8,9 +8,11 @@ import os
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from edge.drivers.mpu6050 import MPU6050, orientation_matrix
-from edge.errors import EdgeValueError, InitialisationError, OperationError
+from edge.errors import EdgeError, EdgeValueError, InitialisationError, OperationError
 from hil_sim.clock import SimClock
 from hil_sim.devices.i2c import VirtualMPU6050, VirtualSMBus
 from hil_sim.faults import Fault, FaultSchedule
@@ -135,7 +137,9 @@ def test_orientation_must_be_a_proper_rotation():
 @pytest.mark.parametrize("dlpf_cfg, delay_s", [(1, 0.0019), (3, 0.0048), (6, 0.0186)])
 def test_dlpf_delays_the_gyro_by_the_datasheet_value(dlpf_cfg, delay_s):
     freq_hz, amp = 2.0, 1.0
-    truth = lambda t: (np.array([0, 0, G]), np.array([0.0, 0.0, amp * math.sin(2 * math.pi * freq_hz * t)]))
+    def truth(t):
+        return np.array([0, 0, G]), np.array([0.0, 0.0, amp * math.sin(2 * math.pi * freq_hz * t)])
+
     imu, _, _, clock = make(truth, chip_kwargs={"noise": 0.0}, dlpf_cfg=dlpf_cfg, sample_rate_hz=1000)
     errs = []
     for k in range(1, 200):
@@ -147,7 +151,9 @@ def test_dlpf_delays_the_gyro_by_the_datasheet_value(dlpf_cfg, delay_s):
 
 
 def test_sleep_bit_freezes_the_data_registers_and_wake_resumes():
-    ramp = lambda t: (np.array([0.0, 0.0, G]), np.array([0.0, 0.0, 0.5 * t]))
+    def ramp(t):
+        return np.array([0.0, 0.0, G]), np.array([0.0, 0.0, 0.5 * t])
+
     imu, chip, bus, clock = make(ramp, chip_kwargs={"noise": 0.0})
     clock.sleep(0.1)
     bus.write_byte_data(0x68, 0x6B, 0x41)  # SLEEP | PLL
@@ -160,7 +166,9 @@ def test_sleep_bit_freezes_the_data_registers_and_wake_resumes():
 
 
 def test_sample_rate_divider_sets_how_often_registers_change():
-    ramp = lambda t: (np.array([0.0, 0.0, G]), np.array([0.0, 0.0, 2.0 * t]))
+    def ramp(t):
+        return np.array([0.0, 0.0, G]), np.array([0.0, 0.0, 2.0 * t])
+
     imu, _, _, clock = make(ramp, chip_kwargs={"noise": 0.0}, sample_rate_hz=100)
     values = []
     for _ in range(100):  # read at 1 kHz for 0.1 s
@@ -266,26 +274,64 @@ def test_a_config_register_changed_behind_the_driver_is_found_by_the_periodic_ch
     assert all(s.valid and s.accel_mps2[2] == pytest.approx(G, abs=0.15) for s in after[detected + 2:])
 
 
-def test_config_check_interval_is_validated_and_can_be_disabled():
+def test_config_check_interval_must_be_a_count():
     with pytest.raises(EdgeValueError, match="config_check_every"):
         make(tilt_truth(0, 0), config_check_every=-1)
-    imu, _, bus, clock = make(tilt_truth(0, 0), sample_rate_hz=200, config_check_every=0)
+
+
+@pytest.mark.parametrize("every, checks", [(0, 0), (50, 6), (100, 3)])
+def test_the_periodic_check_costs_two_transfers_every_n_samples(every, checks):
+    imu, _, bus, clock = make(tilt_truth(0, 0), sample_rate_hz=200, config_check_every=every)
     clock.sleep(0.01)
     before = bus.transfers
     for _ in range(300):
         clock.sleep(0.005)
-        imu.read()
-    assert bus.transfers - before == 300 and imu.stats.config_checks == 0  # one burst per sample, nothing else
+        assert imu.read().valid
+    assert imu.stats.config_checks == checks
+    assert bus.transfers - before == 300 + 2 * checks  # one burst per sample, two per read-back (0: disabled)
 
 
-def test_the_periodic_check_costs_two_transfers_every_n_samples():
-    imu, _, bus, clock = make(tilt_truth(0, 0), sample_rate_hz=200, config_check_every=50)
-    clock.sleep(0.01)
-    before = bus.transfers
-    for _ in range(300):
-        clock.sleep(0.005)
-        imu.read()
-    assert bus.transfers - before == 300 + 2 * 6 and imu.stats.config_checks == 6
+#: deep runs: EDGE_HYPOTHESIS_EXAMPLES=2000 pytest ...
+HYPOTHESIS_EXAMPLES = int(os.environ.get("EDGE_HYPOTHESIS_EXAMPLES", "30"))
+CHECK_EVERY = 20
+#: what a glitch or a partial reset may write behind the driver: its configuration, the power register
+#: (DEVICE_RESET and SLEEP included), the signal-path resets, the FIFO and interrupt set-up
+_DISTURBED = [0x19, 0x1A, 0x1B, 0x1C, 0x23, 0x38, 0x68, 0x6A, 0x6B]
+_disturbances = st.lists(st.tuples(st.integers(0, 39), st.sampled_from(_DISTURBED), st.integers(0, 0xFF)),
+                         max_size=6)
+
+
+@settings(max_examples=HYPOTHESIS_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(disturbances=_disturbances, brown_out_read=st.none() | st.integers(0, 39))
+def test_a_disturbed_chip_never_yields_a_false_valid_sample_and_recovers(disturbances, brown_out_read):
+    """Whatever is written behind the driver (and a brown-out), try_read() returns a sample, read() raises
+    only the project's errors, no valid sample is all-zero or non-finite, and within the documented bound
+    after the last disturbance (CHECK_EVERY reads, plus one to settle) every sample is valid at its scale."""
+    period_s = 0.005
+    clock = SimClock()
+    faults = FaultSchedule()
+    if brown_out_read is not None:
+        faults.add(Fault("brown_out", onset_s=0.2 + (brown_out_read + 0.25) * period_s, duration_s=0.0, target="imu"))
+    imu, chip, bus, _ = make(tilt_truth(0, 0), clock=clock, chip_kwargs={"faults": faults}, accel_range_g=8,
+                             sample_rate_hz=200, config_check_every=CHECK_EVERY)
+    clock.sleep_until(0.2)
+    samples = []
+    for k in range(40 + CHECK_EVERY + 10):
+        for _, register, value in (d for d in disturbances if d[0] == k):
+            bus.write_byte_data(0x68, register, value)
+        clock.sleep_until(max(clock.now(), 0.2 + (k + 0.5) * period_s))
+        try:
+            samples.append(imu.read() if k % 2 else imu.try_read())
+        except EdgeError:
+            samples.append(None)
+    for s in samples:
+        if s is not None and s.valid:
+            assert np.isfinite(s.accel_mps2).all() and np.isfinite(s.gyro_rads).all()
+            assert not np.all(s.accel_mps2 == 0)
+    last = max([d[0] for d in disturbances] + ([brown_out_read] if brown_out_read is not None else []), default=-1)
+    for s in samples[last + CHECK_EVERY + 2:]:
+        assert s is not None and s.valid, s
+        assert s.accel_mps2 == pytest.approx([0.0, 0.0, G], abs=0.2)
 
 
 def test_i2c_error_rate_is_absorbed_by_retries_and_never_yields_a_bad_good_sample():
@@ -349,7 +395,9 @@ def test_bias_drift_shows_up_and_recalibration_removes_it():
 
 
 def test_calibration_refuses_a_moving_sensor_and_keeps_the_old_bias():
-    wobble = lambda t: (np.array([0, 0, G]), np.array([0.0, 0.5 * math.sin(20 * t), 0.0]))
+    def wobble(t):
+        return np.array([0, 0, G]), np.array([0.0, 0.5 * math.sin(20 * t), 0.0])
+
     imu, _, _, _ = make(wobble, sample_rate_hz=200)
     with pytest.raises(EdgeValueError, match="at rest"):
         imu.calibrate_gyro(n_samples=100)
@@ -358,7 +406,9 @@ def test_calibration_refuses_a_moving_sensor_and_keeps_the_old_bias():
 
 # ---- FIFO -------------------------------------------------------------------------------
 def test_fifo_returns_every_sample_in_order_and_detects_overflow():
-    ramp = lambda t: (np.array([0.0, 0.0, G]), np.array([0.0, 0.0, t]))
+    def ramp(t):
+        return np.array([0.0, 0.0, G]), np.array([0.0, 0.0, t])
+
     imu, chip, _, clock = make(ramp, chip_kwargs={"noise": 0.0}, sample_rate_hz=200, dlpf_cfg=1)
     imu.enable_fifo()
     clock.sleep(0.1)

@@ -10,6 +10,8 @@ import tempfile
 import can
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from hil_sim.clock import SimClock
 from hil_sim.devices.can_bus import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, EdgeSimBus
@@ -109,6 +111,57 @@ def test_a_register_that_does_not_exist_nacks_like_the_bus(transfer):
         transfer(bus)
     assert info.value.errno == errno.EREMOTEIO  # the Pi's I2C controller reports every NACK so
     assert bytes(chip.regs) == regs_before  # refused whole: no partial write
+
+
+#: deep runs: EDGE_HYPOTHESIS_EXAMPLES=5000 pytest ...
+HYPOTHESIS_EXAMPLES = int(os.environ.get("EDGE_HYPOTHESIS_EXAMPLES", "50"))
+
+_bus_ops = st.lists(st.tuples(
+    st.sampled_from(["read_byte", "write_byte", "read_block", "write_block", "read_word"]),
+    st.integers(-2, 0x100),  # register: the map's 0x00..0x7F, and beyond
+    st.integers(0, 0xFF),  # value
+    st.integers(0, 40),  # block length (smbus2 caps it at 32)
+    st.floats(0.0, 0.05),  # sim seconds before the transfer
+), max_size=60)
+
+
+@settings(max_examples=HYPOTHESIS_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ops=_bus_ops)
+def test_any_transfer_sequence_gets_an_answer_or_the_bus_errors_only(ops):
+    """The virtual chip answers whatever a driver sends with data, OSError (a NACK) or smbus2's own
+    ValueError (block over 32 bytes): never IndexError, never a hang, and its memory stays bounded."""
+    bus, chip, clock = chip_bus()
+    for op, register, value, length, dt_s in ops:
+        clock.sleep(dt_s)
+        too_long = op in ("read_block", "write_block") and length > 32
+        nack = not too_long and _leaves_the_map(op, register, length)
+        try:
+            if op == "read_byte":
+                assert 0 <= bus.read_byte_data(0x68, register) <= 0xFF
+            elif op == "write_byte":
+                bus.write_byte_data(0x68, register, value)
+            elif op == "read_block":
+                assert len(bus.read_i2c_block_data(0x68, register, length)) == length
+            elif op == "write_block":
+                bus.write_i2c_block_data(0x68, register, [value] * length)
+            else:
+                assert 0 <= bus.read_word_data(0x68, register) <= 0xFFFF
+            assert not nack and not too_long, "expected the transfer to be refused"
+        except OSError as exc:
+            assert nack and exc.errno == errno.EREMOTEIO
+        except ValueError as exc:
+            assert too_long and "32" in str(exc)
+        assert len(chip.regs) == 0x80 and len(chip.fifo) <= 1024
+        assert chip.regs[0x75] == 0x68
+
+
+def _leaves_the_map(op: str, register: int, length: int) -> bool:
+    """True when a transfer touches an address outside 0x00..0x7F (FIFO_R_W reads do not increment)."""
+    if op in ("read_byte", "write_byte") or (op == "read_block" and register == 0x74):
+        last = register
+    else:
+        last = register + max(2 if op == "read_word" else length, 1) - 1
+    return register < 0 or last > 0x7F
 
 
 @pytest.fixture
