@@ -14,8 +14,8 @@ stuck             I2C: data registers stop updating                            M
 noise_burst       I2C: sensor noise × magnitude                                passed on (valid); saturation flagged if it clips
 bias_drift        I2C: gyro bias grows by magnitude rad/s per second           passed on; ``calibrate_gyro()`` at rest removes it
 i2c_error_rate    I2C: each transfer fails with probability magnitude (EIO)    retried; counted in ``stats.retries``/``failures``
-brown_out         I2C: at onset the chip resets to its power-on state (asleep,  MPU6050 finds the reset (zero data, config read
-                  config 0, data 0) with no transfer failing; an event: once    back), marks samples ``reset``, re-initialises
+brown_out         I2C: at onset the chip resets to power-on state (asleep,     MPU6050 finds it (zero data, config read back),
+                  config 0, data 0), no transfer failing; acts once            marks the sample ``reset``, re-initialises
 can_frame_loss    CAN: each frame dropped with probability magnitude           CanSource flags the signals stale
 can_delay         CAN: frames held back magnitude seconds                      values arrive late; their age shows it
 bus_off           CAN: error frame BUSOFF at onset, RESTARTED at the end,      CanSource reports ``bus_off``, holds sends, counts the
