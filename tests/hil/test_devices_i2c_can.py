@@ -10,6 +10,8 @@ import tempfile
 import can
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from hil_sim.clock import SimClock
 from hil_sim.devices.can_bus import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, EdgeSimBus
@@ -54,6 +56,112 @@ def test_fifo_overflow_flag_is_cleared_by_reading_int_status():
     assert (bus.read_i2c_block_data(0x68, 0x72, 2)[0] << 8 | bus.read_i2c_block_data(0x68, 0x72, 2)[1]) == 1024
     assert bus.read_byte_data(0x68, 0x3A) & 0x10
     assert not bus.read_byte_data(0x68, 0x3A) & 0x10
+
+
+def awake_chip_bus():
+    bus, chip, clock = chip_bus()
+    bus.write_byte_data(0x68, 0x6B, 0x01)
+    clock.sleep(0.01)
+    return bus, chip, clock
+
+
+def test_signal_path_reset_keeps_the_data_registers():
+    # Register 104: "Note: This register does not clear the sensor registers."
+    bus, chip, _ = awake_chip_bus()
+    before = bytes(bus.read_i2c_block_data(0x68, 0x3B, 14))
+    assert before[4:6] != bytes(2)  # +1 g on z
+    bus.write_byte_data(0x68, 0x68, 0x07)  # GYRO_RESET | ACCEL_RESET | TEMP_RESET
+    assert bytes(bus.read_i2c_block_data(0x68, 0x3B, 14)) == before
+
+
+def test_user_ctrl_sig_cond_reset_clears_the_data_registers():
+    # Register 106 SIG_COND_RESET: resets the signal paths "and also clears the sensor registers"; self-clearing.
+    bus, chip, _ = awake_chip_bus()
+    bus.write_byte_data(0x68, 0x6A, 0x01)
+    assert bytes(bus.read_i2c_block_data(0x68, 0x3B, 14)) == bytes(14)
+    assert bus.read_byte_data(0x68, 0x6A) & 0x01 == 0
+
+
+@pytest.mark.parametrize("burst", [False, True])
+def test_int_status_data_ready_clears_on_read(burst):
+    # Register 58: "Each bit will clear after the register is read."
+    bus, chip, clock = awake_chip_bus()
+
+    def int_status():
+        return bus.read_i2c_block_data(0x68, 0x3A, 3)[0] if burst else bus.read_byte_data(0x68, 0x3A)
+
+    assert int_status() & 0x01
+    assert not int_status() & 0x01  # no new sample since the read: cleared
+    clock.sleep(0.002)  # 1 kHz: new samples
+    assert int_status() & 0x01
+
+
+@pytest.mark.parametrize("transfer", [
+    lambda bus: bus.write_byte_data(0x68, 0x80, 0x01),
+    lambda bus: bus.write_byte_data(0x68, 0xFF, 0x01),
+    lambda bus: bus.read_byte_data(0x68, 0x80),
+    lambda bus: bus.read_i2c_block_data(0x68, 0x90, 4),
+    lambda bus: bus.read_i2c_block_data(0x68, 0x7C, 8),  # runs past 0x7F
+    lambda bus: bus.write_i2c_block_data(0x68, 0x7E, [0, 0, 0]),
+], ids=["write-0x80", "write-0xff", "read-0x80", "block-read-0x90", "block-read-past-0x7f", "block-write-past-0x7f"])
+def test_a_register_that_does_not_exist_nacks_like_the_bus(transfer):
+    bus, chip, _ = awake_chip_bus()
+    regs_before = bytes(chip.regs)
+    with pytest.raises(OSError) as info:
+        transfer(bus)
+    assert info.value.errno == errno.EREMOTEIO  # the Pi's I2C controller reports every NACK so
+    assert bytes(chip.regs) == regs_before  # refused whole: no partial write
+
+
+#: deep runs: EDGE_HYPOTHESIS_EXAMPLES=5000 pytest ...
+HYPOTHESIS_EXAMPLES = int(os.environ.get("EDGE_HYPOTHESIS_EXAMPLES", "50"))
+
+_bus_ops = st.lists(st.tuples(
+    st.sampled_from(["read_byte", "write_byte", "read_block", "write_block", "read_word"]),
+    st.integers(-2, 0x100),  # register: the map's 0x00..0x7F, and beyond
+    st.integers(0, 0xFF),  # value
+    st.integers(0, 40),  # block length (smbus2 caps it at 32)
+    st.floats(0.0, 0.05),  # sim seconds before the transfer
+), max_size=60)
+
+
+@settings(max_examples=HYPOTHESIS_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ops=_bus_ops)
+def test_any_transfer_sequence_gets_an_answer_or_the_bus_errors_only(ops):
+    """The virtual chip answers whatever a driver sends with data, OSError (a NACK) or smbus2's own
+    ValueError (block over 32 bytes): never IndexError, never a hang, and its memory stays bounded."""
+    bus, chip, clock = chip_bus()
+    for op, register, value, length, dt_s in ops:
+        clock.sleep(dt_s)
+        too_long = op in ("read_block", "write_block") and length > 32
+        nack = not too_long and _leaves_the_map(op, register, length)
+        try:
+            if op == "read_byte":
+                assert 0 <= bus.read_byte_data(0x68, register) <= 0xFF
+            elif op == "write_byte":
+                bus.write_byte_data(0x68, register, value)
+            elif op == "read_block":
+                assert len(bus.read_i2c_block_data(0x68, register, length)) == length
+            elif op == "write_block":
+                bus.write_i2c_block_data(0x68, register, [value] * length)
+            else:
+                assert 0 <= bus.read_word_data(0x68, register) <= 0xFFFF
+            assert not nack and not too_long, "expected the transfer to be refused"
+        except OSError as exc:
+            assert nack and exc.errno == errno.EREMOTEIO
+        except ValueError as exc:
+            assert too_long and "32" in str(exc)
+        assert len(chip.regs) == 0x80 and len(chip.fifo) <= 1024
+        assert chip.regs[0x75] == 0x68
+
+
+def _leaves_the_map(op: str, register: int, length: int) -> bool:
+    """True when a transfer touches an address outside 0x00..0x7F (FIFO_R_W reads do not increment)."""
+    if op in ("read_byte", "write_byte") or (op == "read_block" and register == 0x74):
+        last = register
+    else:
+        last = register + max(2 if op == "read_word" else length, 1) - 1
+    return register < 0 or last > 0x7F
 
 
 @pytest.fixture
@@ -139,3 +247,24 @@ def test_specific_force_of_a_pitched_body_at_rest_and_in_free_fall():
     np.testing.assert_allclose(specific_force([0, 0, 0], np.eye(3)), [0, 0, 9.80665])
     np.testing.assert_allclose(specific_force([0, 0, 0], body_from_world), 9.80665 * np.array([-math.sin(theta), 0, math.cos(theta)]))
     np.testing.assert_allclose(specific_force([0, 0, -9.80665], body_from_world), 0, atol=1e-12)  # free fall reads zero
+
+
+def test_brown_out_resets_the_chip_silently_once():
+    from hil_sim.faults import Fault, FaultSchedule
+
+    clock = SimClock()
+    faults = FaultSchedule([Fault("brown_out", onset_s=0.5, duration_s=0.0, target="imu")])
+    chip = VirtualMPU6050(lambda t: (np.array([0.0, 0.0, 9.81]), np.zeros(3)), clock, faults=faults, name="imu")
+    bus = VirtualSMBus({0x68: chip})
+    for register, value in ((0x6B, 0x01), (0x1C, 0x10), (0x19, 4)):
+        bus.write_byte_data(0x68, register, value)
+    clock.sleep_until(0.49)
+    assert bytes(bus.read_i2c_block_data(0x68, 0x3B, 6)) != bytes(6)
+    clock.sleep_until(0.51)
+    assert bus.read_byte_data(0x68, 0x6B) == 0x40  # no transfer failed, the chip is simply back at reset
+    assert bus.read_byte_data(0x68, 0x1C) == 0 and bus.read_byte_data(0x68, 0x19) == 0
+    assert bytes(bus.read_i2c_block_data(0x68, 0x3B, 14)) == bytes(14)
+    bus.write_byte_data(0x68, 0x6B, 0x01)
+    clock.sleep(0.01)
+    assert bus.read_byte_data(0x68, 0x6B) == 0x01  # once: woken again, it stays awake
+    assert bytes(bus.read_i2c_block_data(0x68, 0x3B, 6)) != bytes(6)
