@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import copy
 import io
+import json
 import os
 import tempfile
 import time
@@ -44,6 +45,7 @@ from export.spec import ExportSpec, Gates, denormalise, normalise
 from export.stages import measured_on, onnx_quantisation_record, quantize_onnx
 
 Progress = Callable[[str], None]
+Evaluate = Callable[[Mapping[str, Any]], Mapping[str, Any]]
 FP32_ONNX = "model.onnx"
 INT8_ONNX = "model_int8.onnx"
 #: The unchanged artifact whose recorded parity proves the regenerated evaluation set is the export's.
@@ -70,9 +72,13 @@ def spec_from_manifest(manifest: Manifest | Mapping[str, Any]) -> ExportSpec:
 
 def requantize_bundle(path: str | os.PathLike, calibration: SampleSet, evaluation: SampleSet,
                       out: str | os.PathLike | None = None, *, progress: Progress | None = None,
-                      per_channel: bool | None = None) -> Path:
+                      per_channel: bool | None = None, evaluate: Evaluate | None = None) -> Path:
     """Rebuild ``path``'s INT8 ONNX artifact with the current scheme (see the module docstring) and
     write the bundle to ``out`` (default: in place, atomically). Returns the path written.
+
+    ``evaluate`` is the recipe's task evaluation (errors against ground truth): given
+    ``{"model_int8.onnx": model}`` it returns the entries of the manifest's ``training.evaluation`` to
+    replace; without it those entries keep the old artifact's figures and say so.
 
     Raises :class:`~export.errors.SpecError` when the bundle cannot be re-quantised (no INT8 ONNX,
     16-bit activations, a signed bundle), :class:`~export.errors.StageError` when the evaluation set
@@ -108,6 +114,7 @@ def requantize_bundle(path: str | os.PathLike, calibration: SampleSet, evaluatio
         _entry(manifest, INT8_ONNX)["parity"] = per_output
         manifest["parity"]["artifacts"][INT8_ONNX] = per_output
         manifest["parity"]["measured_on"] = measured_on()
+        _task_metrics(manifest, model, evaluate, say)
         files["probe.npz"] = _probe_with(bundle, spec, model)
         final = write_bundle(tmp / out.name, manifest, files)
         _self_test(final, spec)
@@ -123,6 +130,20 @@ def _carries_signature(path: Path) -> bool:
 
     with tarfile.open(path, mode="r:") as tar:
         return SIGNATURE_NAME in tar.getnames()
+
+
+def _task_metrics(manifest: dict[str, Any], model, evaluate: Evaluate | None, say: Progress) -> None:
+    training = manifest.setdefault("training", {})
+    if evaluate is None:
+        if training.get("evaluation"):
+            training["evaluation_note"] = (f"{INT8_ONNX} was re-quantised without re-running the task evaluation: "
+                                           "its entries here are the previous artifact's")
+        return
+    result = evaluate({INT8_ONNX: model})
+    if not isinstance(result, Mapping):
+        raise SpecError(f"evaluate() must return a dict of training.evaluation entries, got {type(result).__name__}")
+    training["evaluation"] = {**dict(training.get("evaluation") or {}), **json.loads(json.dumps(result))}
+    say(f"[requantize] task metrics of {INT8_ONNX} re-measured: {sorted(result)}")
 
 
 def _int8_onnx_entry(raw: Mapping[str, Any], signed: bool) -> dict[str, Any]:

@@ -426,7 +426,8 @@ def export_samples(recipe: Recipe, data: Mapping[str, FrameSet]) -> tuple[np.nda
 def requantize(path: str | Path, *, cache_dir: str | Path | None = None, progress: Progress | None = None) -> Path:
     """Rebuild ``path``'s INT8 ONNX artifact with the current scheme from its own FP32 ONNX
     (:mod:`export.requantize`), over the export's calibration and parity frames, rendered again from
-    the recipe recorded in the bundle (no training; every other artifact is kept)."""
+    the recipe recorded in the bundle (no training; every other artifact is kept), and its test-scene
+    metrics measured again on the same test frames."""
     from edge.bundle import read_bundle
 
     from export.data import SampleSet
@@ -434,10 +435,11 @@ def requantize(path: str | Path, *, cache_dir: str | Path | None = None, progres
 
     recorded = read_bundle(path).manifest.raw["training"]["recipe"]
     recipe = Recipe(**recorded)
-    data = make_datasets(recipe, cache_dir, progress, splits=("train", "val"))
+    data = make_datasets(recipe, cache_dir, progress)
     calibration, parity = export_samples(recipe, data)
     return requantize_bundle(path, SampleSet({"image": calibration}, None, "<calibration arrays>"),
-                             SampleSet({"image": parity}, None, "<evaluation arrays>"), progress=progress)
+                             SampleSet({"image": parity}, None, "<evaluation arrays>"), progress=progress,
+                             evaluate=lambda models: evaluate_models(models, data["test"], progress))
 
 
 def build(recipe: Recipe, out: str | Path, *, cache_dir: str | Path | None = None, command: str | None = None,
