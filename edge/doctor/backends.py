@@ -12,7 +12,7 @@ import re
 import sys
 from typing import Callable, Iterable, Iterator
 
-from edge.doctor.base import FAIL, OK, WARN, Check, DoctorBase, _major, _try_import, _version
+from edge.doctor.base import FAIL, OK, WARN, Check, DoctorBase, _release, _try_import, _version
 
 CORAL_USB_BOOT = ("1a6e", "089a")  # Global Unichip: the Coral USB Accelerator before its firmware is loaded
 CORAL_USB_READY = ("18d1", "9302")  # Google: after the runtime has loaded the firmware (it re-enumerates)
@@ -72,9 +72,9 @@ class InferenceChecks(DoctorBase):
         if legacy is None:
             return Check(s, "tflite-runtime", OK,
                          "not installed (not needed with ai-edge-litert; it needs numpy < 2 and Python <= 3.11)")
-        numpy_major = _major(_version("numpy"))
+        numpy_release = _release(_version("numpy"))
         err = _try_import("tflite_runtime.interpreter")
-        if numpy_major is not None and numpy_major >= 2 and _major(legacy) is not None and legacy < "2.15":
+        if numpy_release >= (2,) and () < _release(legacy) < (2, 15):
             return Check(s, "tflite-runtime", FAIL if litert is None else WARN,
                          f"tflite-runtime {legacy} was built against numpy 1.x, but numpy {_version('numpy')} is "
                          "installed" + (f" ({err})" if err else ""),

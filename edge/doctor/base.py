@@ -50,9 +50,12 @@ def _first_version(*dists: str) -> tuple[str | None, str | None]:
     return None, None
 
 
-def _major(version: str | None) -> int | None:
-    m = re.match(r"(\d+)", version or "")
-    return int(m.group(1)) if m else None
+def _release(version: str | None) -> tuple[int, ...]:
+    """The release numbers at the front of a version, compared as numbers: ``"2.14.0rc1"`` -> ``(2, 14, 0)``,
+    ``()`` when there are none. Enough for the doctor's "older than" checks, and it needs no ``packaging``,
+    which a device install (numpy only) does not have."""
+    m = re.match(r"\d+(\.\d+)*", version or "")
+    return tuple(int(part) for part in m.group(0).split(".")) if m else ()
 
 
 def _try_import(module: str) -> str | None:

@@ -218,3 +218,28 @@ def test_plugdev_membership_from_the_group_file(pi_tree, monkeypatch):
     monkeypatch.setattr(Doctor, "_user", lambda self: ("bob", 1001, 1001))
     got = _by_name(Doctor(pi_tree, probe=False).run(["edgetpu"]))
     assert got[("edgetpu", "plugdev")].status == FAIL and "usermod -aG plugdev bob" in got[("edgetpu", "plugdev")].fix
+
+
+@pytest.mark.parametrize("legacy, numpy, status", [
+    ("2.9.0", "2.1.3", FAIL),      # as strings "2.9.0" < "2.15" is False: this once passed as fine
+    ("2.5.0.post1", "2.0.0", FAIL),
+    ("2.14.0", "2.0.0rc1", FAIL),
+    ("2.15.0", "2.1.3", OK),       # (no such release yet; a numpy-2 build would be)
+    ("2.9.0", "1.26.4", OK),
+])
+def test_tflite_runtime_before_2_15_needs_numpy_1_by_number_not_by_string(tmp_path, monkeypatch, legacy, numpy, status):
+    import edge.doctor.backends as backends
+
+    versions = {"tflite-runtime": legacy, "numpy": numpy}
+    monkeypatch.setattr(backends, "_version", versions.get)
+    monkeypatch.setattr(backends, "_try_import", lambda module: None)
+    got = _by_name(Doctor(tmp_path, probe=False).run(["backends"]))[("backends", "tflite-runtime")]
+    assert got.status == status, got
+    assert ("built against numpy 1.x" in got.detail) == (status == FAIL)
+
+
+def test_release_numbers_are_read_as_numbers():
+    from edge.doctor.base import _release
+
+    assert _release("2.9.0") < _release("2.15") and _release("2.14.0rc1") == (2, 14, 0)
+    assert _release("1.26.4") < (2,) <= _release("2.0.0") and _release("garbage") == () and _release(None) == ()
