@@ -69,11 +69,12 @@ class LocalEndpoint:
         return self.target.install(io.BytesIO(data), len(data), sha256, meta)
 
 
-def open_target(target: str | os.PathLike, *, identity: str | os.PathLike | None = None, port: int | None = None,
-                ssh_options: Sequence[str] = (), transport: str = "ssh", remote_python: str = "python3",
-                connect_timeout_s: float = 10.0) -> "LocalEndpoint | SshTarget":
-    """A local directory or ``[user@]host[:dir]`` (see :func:`edge.deploy.remote.parse_target`)."""
-    spec = parse_target(target)
+def open_target(target: str | os.PathLike, *, create: bool = False, identity: str | os.PathLike | None = None,
+                port: int | None = None, ssh_options: Sequence[str] = (), transport: str = "ssh",
+                remote_python: str = "python3", connect_timeout_s: float = 10.0) -> "LocalEndpoint | SshTarget":
+    """A local directory or ``[user@]host[:dir]`` (see :func:`edge.deploy.remote.parse_target`: a string names
+    an existing directory unless ``create``; a :class:`~pathlib.Path` is made on the first install)."""
+    spec = parse_target(target, create=create)
     if isinstance(spec, SshSpec):
         return SshTarget(spec, identity=identity, port=port, ssh_options=ssh_options, transport=transport,
                          remote_python=remote_python, connect_timeout_s=connect_timeout_s)
@@ -147,18 +148,19 @@ class FlashReport:
         return dict(self.__dict__)
 
     def __str__(self) -> str:
-        head = (f"{self.model} {self.version} (sha256 {self.sha256[:12]}, {self.size_bytes / 1024:.1f} KiB; "
+        head = (f"{printable(self.model)} {printable(self.version)} (sha256 {self.sha256[:12]}, {self.size_bytes / 1024:.1f} KiB; "
                 f"{self.signature})")
         if self.dry_run:
             return f"verified {head}; dry run: nothing copied to {self.target}"
         if self.already_current:
-            return f"{head} is already the current version on {self.target} ({self.installed['id']}); nothing changed"
-        lines = [f"installed {head}", f"  on {self.target} as {self.installed['id']} in {self.seconds:.2f} s"]
-        lines.append(f"  replaces {self.previous['id']} (edge flash --rollback goes back to it)" if self.previous
-                     else "  first version on this target")
+            return (f"{head} is already the current version on {self.target} ({printable(self.installed['id'])}); "
+                    "nothing changed")
+        lines = [f"installed {head}", f"  on {self.target} as {printable(self.installed['id'])} in {self.seconds:.2f} s"]
+        lines.append(f"  replaces {printable(self.previous['id'])} (edge flash --rollback goes back to it)"
+                     if self.previous else "  first version on this target")
         if self.pruned:
-            lines.append(f"  removed old versions: {', '.join(self.pruned)}")
-        lines += [f"  warning: {w}" for w in self.warnings]
+            lines.append(f"  removed old versions: {', '.join(printable(v) for v in self.pruned)}")
+        lines += [f"  warning: {printable(w)}" for w in self.warnings]
         return "\n".join(lines)
 
 
@@ -232,6 +234,15 @@ def _print(args: argparse.Namespace, payload: Any, text: str) -> None:
     print(json.dumps(payload, indent=2, default=str) if args.json else text)
 
 
+def printable(value: Any) -> str:
+    """``value`` as one line of terminal text: what is not printable (newlines, ANSI escapes, bidi controls)
+    escaped as ``repr`` writes it (``\\n``, ``\\x1b``, ``\\u202e``), and ``\\`` doubled so that no name
+    can pose as an escape. A model name comes from a bundle, an install.json from the target: neither may
+    forge a line of the listing."""
+    return "".join(ch if ch.isprintable() and ch != "\\" else "\\\\" if ch == "\\" else repr(ch)[1:-1]
+                   for ch in str(value))
+
+
 def _listing_text(listing: dict[str, Any], label: str) -> str:
     rows = listing.get("versions", [])
     if not rows:
@@ -239,8 +250,9 @@ def _listing_text(listing: dict[str, Any], label: str) -> str:
     lines = [f"{label}:"]
     for v in rows:
         mark = "*" if v["id"] == listing.get("current") else " "
-        signed = f"signed {v['signed_by']}" if v.get("signed_by") else "unsigned"
-        lines.append(f" {mark} {v['id']}  {v.get('name')} {v.get('version')}  {v.get('installed_at')}  {signed}")
+        signed = f"signed {printable(v['signed_by'])}" if v.get("signed_by") else "unsigned"
+        fields = (v["id"], v.get("name"), v.get("version"), v.get("installed_at"))
+        lines.append(" {} {}  {} {}  {}  {}".format(mark, *map(printable, fields), signed))
     lines.append("(* = current)")
     return "\n".join(lines)
 
@@ -255,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
         raise EdgeValueError("expected a bundle to flash (or --rollback, --list, --init)")
     if not args.init and (args.require_signature or args.keep is not None):
         raise EdgeValueError("--require-signature and --keep configure a target: use them with --init")
-    endpoint = open_target(args.target, **options)
+    endpoint = open_target(args.target, create=args.init, **options)
     if args.init:
         keys = [k.hex() for k in load_trusted_keys(args.trusted_key)] if args.trusted_key else []
         config = TargetConfig(args.require_signature, keys,
@@ -271,7 +283,8 @@ def run(args: argparse.Namespace) -> int:
     if args.rollback:
         result = endpoint.rollback()
         _print(args, result,
-               f"{endpoint.label}: rolled back from {result['previous']['id']} to {result['installed']['id']}")
+               f"{endpoint.label}: rolled back from {printable(result['previous']['id'])} to "
+               f"{printable(result['installed']['id'])}")
         return 0
     report = flash(args.bundle, endpoint, trusted_keys=args.trusted_key, dry_run=args.dry_run)
     _print(args, report.to_json(), str(report))

@@ -17,8 +17,12 @@ Transports (``transport=``):
 
 Target syntax: ``[user@]host[:dir]``, ``[user@][ipv6]:dir`` or ``ssh://[user@]host[:port][/dir]``
 (as git reads it: ``/dir`` absolute, ``/~/dir`` in the home); ``dir`` defaults to ``edge-models`` in
-the remote user's home. A string with a ``/`` before any
-``:`` (or no ``@`` and no ``:``) is a local directory.
+the remote user's home. A string with a ``/`` before any ``:`` (or no ``@`` and no ``:``) is a local
+directory, and it must exist (``edge flash --init`` makes a new one). What is valid (:func:`parse_target`):
+``user`` a POSIX user name (portable filename characters, not starting with ``-``, at most 32), ``host`` an
+RFC 1123 host name (labels of letters, digits and inner ``-``; so an ssh_config alias with ``_`` is
+refused), a dotted IPv4 address or an IPv6 address in brackets; no target and no ``dir`` starts with
+``-``, and ssh, scp and rsync get ``--`` before the host, so nothing in a target is read as an option.
 
 Example::
 
@@ -30,8 +34,10 @@ Example::
 from __future__ import annotations
 
 import base64
+import ipaddress
 import json
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -72,59 +78,115 @@ class SshSpec:
         return f"{self.destination}:{self.directory}{port}"
 
 
-def parse_target(text: str | os.PathLike) -> "SshSpec | Path":
-    """A local directory (a :class:`Path`) or a remote :class:`SshSpec`, by scp's rules (module docstring)."""
+# A user name as POSIX defines it (the portable filename characters, not starting with '-'), at most 32 long
+# (useradd's limit); a host name label as RFC 1123 defines it (letters, digits, '-' inside, 1-63 long).
+_USER_RE = re.compile(r"[A-Za-z0-9._][A-Za-z0-9._-]{0,31}")
+_LABEL_RE = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?")
+TARGET_FORMS = ("an existing directory on this machine (make a new one with `edge flash --init --target DIR`), or a "
+                "robot as [user@]host[:dir] or ssh://[user@]host[:port][/dir]: user a POSIX user name, host an RFC 1123 "
+                "host name, an IPv4 address or an IPv6 address in brackets, dir not starting with '-'")
+
+
+def _refused(text: str, why: str) -> EdgeValueError:
+    return EdgeValueError(f"--target {text!r}: {why}; expected {TARGET_FORMS}")
+
+
+def parse_target(text: str | os.PathLike, *, create: bool = False) -> "SshSpec | Path":
+    """A local directory (a :class:`Path`) or a remote :class:`SshSpec`, by scp's rules (module docstring).
+
+    A string is local only when it names an existing directory, or, with ``create`` (``edge flash --init``),
+    a directory to make; an ``os.PathLike`` is always local. Anything else must be a valid remote
+    (:data:`TARGET_FORMS`): nothing that starts with ``-`` ever reaches ssh, and a typo is refused rather
+    than made into a directory tree here."""
     if isinstance(text, os.PathLike):
         return Path(text)
     text = str(text)
     if not text:
-        raise EdgeValueError("--target: expected a directory or user@host[:dir], got an empty string")
+        raise _refused(text, "got an empty string")
+    if text.startswith("-"):
+        raise _refused(text, "a target must not start with '-' (ssh would read it as an option)")
     if text.startswith("ssh://"):
-        rest = text[len("ssh://"):]
-        hostpart, slash, path = rest.partition("/")
-        user, _, hostport = hostpart.rpartition("@")
-        port = None
-        if hostport.startswith("["):
-            host, _, tail = hostport[1:].partition("]")
-            if tail.startswith(":"):
-                port = tail[1:]
-        else:
-            host, _, port = hostport.partition(":")
-        if not host:
-            raise EdgeValueError(f"--target {text!r}: expected ssh://[user@]host[:port][/dir]")
+        return _parse_ssh_url(text)
+    colon, slash = text.find(":"), text.find("/")
+    if colon > 0 and (slash == -1 or colon < slash) or text.startswith("[") or ("@" in text and slash == -1):
         try:
-            port_n = int(port) if port else None
-        except ValueError:
-            raise EdgeValueError(f"--target {text!r}: port must be a number, got {port!r}") from None
-        # As git reads ssh:// URLs: /abs/dir is absolute, /~/dir is in the remote user's home.
-        directory = (path if path.startswith("~") else "/" + path) if slash and path else DEFAULT_REMOTE_DIR
-        return SshSpec(host, user or None, port_n, directory)
-    colon = text.find(":")
-    slash = text.find("/")
-    if colon > 0 and (slash == -1 or colon < slash) or text.startswith("["):
-        hostpart, directory = _split_host(text)
-        user, _, host = hostpart.rpartition("@")
-        if not host:
-            raise EdgeValueError(f"--target {text!r}: expected user@host[:dir]")
-        return SshSpec(host, user or None, None, directory or DEFAULT_REMOTE_DIR)
-    if "@" in text and slash == -1:
-        user, _, host = text.rpartition("@")
-        return SshSpec(host, user or None, None, DEFAULT_REMOTE_DIR)
-    return Path(text)
+            return _parse_scp_like(text)
+        except EdgeValueError:
+            if os.path.isdir(text):  # scp would call it a host; a directory of that name is what was meant
+                return Path(text)
+            raise
+    if os.path.isdir(text) or create:
+        return Path(text)
+    raise _refused(text, "no such directory here, and not user@host[:dir] either")
 
 
-def _split_host(text: str) -> tuple[str, str]:
+def _parse_ssh_url(text: str) -> SshSpec:
+    hostpart, slash, path = text[len("ssh://"):].partition("/")
+    user, at, hostport = hostpart.rpartition("@")
+    port = None
+    bracketed = hostport.startswith("[")
+    if bracketed:
+        host, _, tail = hostport[1:].partition("]")
+        if tail.startswith(":"):
+            port = tail[1:]
+    else:
+        host, _, port = hostport.partition(":")
+    if not port:
+        port_n = None
+    elif port.isdigit() and 0 < int(port) < 65536:
+        port_n = int(port)
+    else:
+        raise _refused(text, f"the port must be a number in 1..65535, got {port!r}")
+    # As git reads ssh:// URLs: /abs/dir is absolute, /~/dir is in the remote user's home.
+    directory = (path if path.startswith("~") else "/" + path) if slash and path else DEFAULT_REMOTE_DIR
+    return _checked(text, user if at else None, host, bracketed, directory, port_n)
+
+
+def _parse_scp_like(text: str) -> SshSpec:
     at = text.rfind("@", 0, text.find("[") if "[" in text else len(text))
     start = at + 1
-    if text[start:start + 1] == "[":
+    bracketed = text[start:start + 1] == "["
+    if bracketed:
         end = text.find("]", start)
         if end < 0:
-            raise EdgeValueError(f"--target {text!r}: unclosed '[' around an IPv6 address")
-        host = text[start + 1:end]
-        rest = text[end + 1:]
-        return text[:start] + host, rest[1:] if rest.startswith(":") else ""
-    host, _, directory = text[start:].partition(":")
-    return text[:start] + host, directory
+            raise _refused(text, "unclosed '[' around an IPv6 address")
+        host, rest = text[start + 1:end], text[end + 1:]
+        if rest and not rest.startswith(":"):
+            raise _refused(text, f"expected ':' or nothing after the ']', got {rest!r}")
+        directory = rest[1:]
+    else:
+        host, _, directory = text[start:].partition(":")
+    return _checked(text, text[:at] if at >= 0 else None, host, bracketed, directory or DEFAULT_REMOTE_DIR)
+
+
+def _checked(text: str, user: str | None, host: str, bracketed: bool, directory: str,
+             port: int | None = None) -> SshSpec:
+    """The spec, once user, host and directory are what ``TARGET_FORMS`` allows."""
+    if user is not None and not _USER_RE.fullmatch(user):
+        raise _refused(text, f"{user!r} is not a POSIX user name")
+    if not _valid_host(host, bracketed):
+        raise _refused(text, f"{host!r} is not a host name or an IP address")
+    if directory.startswith("-"):
+        raise _refused(text, f"the remote directory {directory!r} must not start with '-' (write ./{directory})")
+    return SshSpec(host, user, port, directory)
+
+
+def _valid_host(host: str, bracketed: bool) -> bool:
+    """RFC 1123 host name (a trailing dot allowed), dotted IPv4, or (in brackets) IPv6 with an optional zone."""
+    if bracketed:
+        try:
+            ipaddress.IPv6Address(host)
+        except ValueError:
+            return False
+        return True
+    if re.fullmatch(r"[0-9.]+", host):  # RFC 1123 2.1: an all-numeric name must be a dotted IPv4 address
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            return False
+        return True
+    name = host[:-1] if host.endswith(".") else host
+    return 0 < len(name) <= 253 and all(_LABEL_RE.fullmatch(label) for label in name.split("."))
 
 
 AGENT_PACKAGE = "edge_target_agent"  # the target package's name on the robot, apart from any installed edge
@@ -215,7 +277,11 @@ class SshTarget:
         return opts
 
     def ssh_argv(self, remote_command: str) -> list[str]:
-        return [self.ssh, *self._options("-p"), self.spec.destination, remote_command]
+        return [self.ssh, *self._options("-p"), "--", self.spec.destination, remote_command]
+
+    def _agent_args(self, command: str, *options: str) -> list[str]:
+        """The agent's command line: the directory after ``--``, so that it is never read as an option."""
+        return [command, *options, "--", self.spec.directory]
 
     def _agent_argv(self, *args: str) -> list[str]:
         command = " ".join([shlex.quote(self.remote_python), "-c", shlex.quote(agent_program()),
@@ -282,7 +348,7 @@ class SshTarget:
     # -- the target API ---------------------------------------------------------------------------
 
     def status(self, prepare_upload: bool = False) -> dict[str, Any]:
-        args = ["status", self.spec.directory] + (["--prepare-upload"] if prepare_upload else [])
+        args = self._agent_args("status", *(["--prepare-upload"] if prepare_upload else []))
         status = self._run_agent(args, what="reading the target's status")
         self._remote_dir = status["directory"]
         return status
@@ -291,28 +357,28 @@ class SshTarget:
         return TargetConfig.from_dict(self.status()["config"], f"{self.label}/edge-target.json")
 
     def listing(self) -> dict[str, Any]:
-        return self._run_agent(["list", self.spec.directory], what="listing versions")
+        return self._run_agent(self._agent_args("list"), what="listing versions")
 
     def write_config(self, config: TargetConfig) -> dict[str, Any]:
-        return self._run_agent(["init", self.spec.directory, "--config", json.dumps(config.to_dict())],
+        return self._run_agent(self._agent_args("init", "--config", json.dumps(config.to_dict())),
                                what="writing edge-target.json")
 
     def rollback(self) -> dict[str, Any]:
-        return self._run_agent(["rollback", self.spec.directory], what="rollback")
+        return self._run_agent(self._agent_args("rollback"), what="rollback")
 
     def install_bytes(self, data: bytes, sha256: str, meta: dict[str, Any],
                       source_path: str | os.PathLike | None = None) -> dict[str, Any]:
         """Install ``data`` (the verified bundle's bytes, hashing to ``sha256``) on the robot."""
         meta_json = json.dumps(meta)
         if self.transport == "ssh":
-            return self._run_agent(["install", self.spec.directory, "--size", str(len(data)), "--sha256", sha256,
-                                    "--meta", meta_json], payload=data, what="install")
+            return self._run_agent(self._agent_args("install", "--size", str(len(data)), "--sha256", sha256,
+                                                    "--meta", meta_json), payload=data, what="install")
         upload = f"{sha256}.edgebundle"
         self.status(prepare_upload=True)  # creates DIR/.uploads and learns DIR's absolute path
         remote_path = f"{self._remote_dir}/.uploads/{upload}"
         self._copy(data, source_path, remote_path)
-        return self._run_agent(["install", self.spec.directory, "--upload", upload, "--sha256", sha256,
-                                "--meta", meta_json], what="install")
+        return self._run_agent(self._agent_args("install", "--upload", upload, "--sha256", sha256, "--meta", meta_json),
+                               what="install")
 
     def _copy(self, data: bytes, source_path: str | os.PathLike | None, remote_path: str) -> None:
         import tempfile
@@ -328,9 +394,9 @@ class SshTarget:
             dest = f"{self.spec.copy_host}:{remote_path}"
             if tool == "rsync":
                 ssh_cmd = " ".join(shlex.quote(a) for a in [self.ssh, *self._options("-p")])
-                argv = ["rsync", "--partial", "--protect-args", "-e", ssh_cmd, str(local), dest]
+                argv = ["rsync", "--partial", "--protect-args", "-e", ssh_cmd, "--", str(local), dest]
             else:
-                argv = ["scp", "-q", *self._options("-P"), str(local), dest]
+                argv = ["scp", "-q", *self._options("-P"), "--", str(local), dest]
             proc = subprocess.run(argv, stdin=subprocess.DEVNULL, capture_output=True)
         if proc.returncode != 0:
             tail = proc.stderr.decode(errors="replace").strip().splitlines()[-3:]

@@ -53,7 +53,7 @@ def _running(target: Target, mlps) -> str:
 @pytest.mark.parametrize("stage", ["verified", *STAGES])
 def test_a_flash_killed_at_any_stage_leaves_a_working_model(stage, tmp_path, bundles, mlps):
     target = Target(tmp_path / "dev")
-    flash(bundles["v1"], target.directory)
+    flash(bundles["v1"], tmp_path / "dev")
     assert _killed_at(stage, ["flash", str(bundles["v2"]), "--target", target.directory], tmp_path) == stage
     # Before the rename over `current` the old version runs; after it the new one, complete.
     expected = "v2" if stage == "switched" else "v1"
@@ -73,7 +73,7 @@ def test_a_flash_killed_at_any_stage_leaves_a_working_model(stage, tmp_path, bun
 @pytest.mark.parametrize("stage", ["locked", "linked", "switched"])
 def test_a_rollback_killed_at_any_stage_leaves_a_working_model(stage, tmp_path, bundles, mlps):
     target = Target(tmp_path / "dev")
-    flash(bundles["v1"], target.directory)
+    flash(bundles["v1"], tmp_path / "dev")
     flash(bundles["v2"], target.directory)
     _killed_at(stage, ["flash", "--rollback", "--target", target.directory], tmp_path)
     assert _running(target, mlps) == ("v1" if stage == "switched" else "v2")

@@ -28,7 +28,7 @@ def _running(target: Target, mlps) -> str:
 
 def test_flash_installs_switches_and_rolls_back(tmp_path, bundles, mlps):
     t = Target(tmp_path / "dev")
-    first = flash(bundles["v1"], t.directory)
+    first = flash(bundles["v1"], tmp_path / "dev")
     assert first.previous is None and first.installed["id"].startswith("0001-test_mlp-1.0.0-")
     assert os.readlink(t.current_link) == f"versions/{first.installed['id']}"
     assert _running(t, mlps) == "v1"
@@ -52,7 +52,7 @@ def test_flash_installs_switches_and_rolls_back(tmp_path, bundles, mlps):
 def test_keep_versions_prunes_all_but_the_chain_of_the_last_n(tmp_path, bundles, mlps):
     t = Target(tmp_path / "dev")
     t.write_config(TargetConfig(keep_versions=2))
-    ids = [flash(bundles[v], t.directory).installed["id"] for v in ("v1", "v2", "v3")]
+    ids = [flash(bundles[v], tmp_path / "dev").installed["id"] for v in ("v1", "v2", "v3")]
     assert [v.id for v in t.versions()] == ids[1:]
     assert t.rollback()["installed"]["id"] == ids[1]
     with pytest.raises(OperationError, match=r"no longer kept \(keep_versions=2"):
@@ -62,7 +62,7 @@ def test_keep_versions_prunes_all_but_the_chain_of_the_last_n(tmp_path, bundles,
 
 def test_flashing_the_current_bundle_again_changes_nothing(tmp_path, bundles):
     t = Target(tmp_path / "dev")
-    flash(bundles["v1"], t.directory)
+    flash(bundles["v1"], tmp_path / "dev")
     before = tree(tmp_path / "dev")
     again = flash(bundles["v1"], t.directory)
     assert again.already_current and "nothing changed" in str(again)
@@ -86,7 +86,7 @@ def _tamper(src, dst, member: str, flip_at: int = 200) -> None:
 
 def test_tampered_bundle_is_rejected_before_anything_is_copied(tmp_path, bundles, mlps):
     t = Target(tmp_path / "dev")
-    flash(bundles["v1"], t.directory)
+    flash(bundles["v1"], tmp_path / "dev")
     before = tree(tmp_path / "dev")
     bad = tmp_path / "tampered.edgebundle"
     _tamper(bundles["v2"], bad, "model.onnx")
@@ -104,7 +104,7 @@ def test_signature_required_by_the_target(tmp_path, bundles, signed_bundles, key
     t.write_config(TargetConfig(require_signature=True, trusted_keys=[keys["trusted_hex"]]))
     before = tree(tmp_path / "dev")
     with pytest.raises(SignatureError, match="requires bundles signed.*unsigned"):
-        flash(bundles["v1"], t.directory)
+        flash(bundles["v1"], tmp_path / "dev")
     with pytest.raises(SignatureError, match="does not verify"):
         flash(signed_bundles["stranger"], t.directory)
     tampered = tmp_path / "tampered-signed.edgebundle"
@@ -120,15 +120,15 @@ def test_signature_required_by_the_target(tmp_path, bundles, signed_bundles, key
 def test_a_target_without_signature_policy_still_honours_a_local_trusted_key(tmp_path, bundles, signed_bundles, keys):
     t = Target(tmp_path / "dev")
     with pytest.raises(SignatureError):
-        flash(bundles["v1"], t.directory, trusted_keys=[keys["trusted_hex"]])
+        flash(bundles["v1"], tmp_path / "dev", trusted_keys=[keys["trusted_hex"]])
     assert t.current() is None
-    assert flash(signed_bundles["trusted"], t.directory, trusted_keys=[keys["trusted_hex"]]).installed["signed_by"]
+    assert flash(signed_bundles["trusted"], tmp_path / "dev", trusted_keys=[keys["trusted_hex"]]).installed["signed_by"]
 
 
 def test_full_disk_while_copying_leaves_the_previous_model(tmp_path, bundles, mlps, monkeypatch):
     """ENOSPC from the file system halfway through the bundle (a real os.write refusing, in-process)."""
     t = Target(tmp_path / "dev")
-    flash(bundles["v1"], t.directory)
+    flash(bundles["v1"], tmp_path / "dev")
     staging = os.path.join(t.directory, ".staging")
     real_write = os.write
     budget = {"bytes": 1000}
@@ -159,7 +159,7 @@ def test_a_short_or_long_stream_is_refused(tmp_path, bundles, mlps):
     import hashlib
 
     t = Target(tmp_path / "dev")
-    flash(bundles["v1"], t.directory)
+    flash(bundles["v1"], tmp_path / "dev")
     data = bundles["v2"].read_bytes()
     sha = hashlib.sha256(data).hexdigest()
     with pytest.raises(IntegrityError, match="received 100 bytes, expected .*cut short"):
@@ -171,7 +171,7 @@ def test_a_short_or_long_stream_is_refused(tmp_path, bundles, mlps):
 
 def test_too_little_free_space_is_reported_before_writing(tmp_path, bundles, monkeypatch):
     t = Target(tmp_path / "dev")
-    flash(bundles["v1"], t.directory)
+    flash(bundles["v1"], tmp_path / "dev")
     monkeypatch.setattr(target_module, "_free_bytes", lambda path: 4096)
     with pytest.raises(OperationError, match=r"not enough space for the bundle \(\d+ bytes needed, 4096 free\).*unchanged"):
         flash(bundles["v2"], t.directory)
@@ -180,7 +180,7 @@ def test_too_little_free_space_is_reported_before_writing(tmp_path, bundles, mon
 
 def test_permission_denied_is_explained(tmp_path, bundles, monkeypatch):
     t = Target(tmp_path / "dev")
-    flash(bundles["v1"], t.directory)
+    flash(bundles["v1"], tmp_path / "dev")
     real_mkdir = os.mkdir
 
     def mkdir(path, *a, **k):  # what a directory owned by another user answers
@@ -207,22 +207,25 @@ def test_read_only_directory_for_real(tmp_path, bundles):
 
 def test_a_second_flash_waits_its_turn(tmp_path, bundles):
     t = Target(tmp_path / "dev")
-    flash(bundles["v1"], t.directory)
+    flash(bundles["v1"], tmp_path / "dev")
     holder = Target(t.directory)
     holder._lock()
     try:
         with pytest.raises(OperationError, match=r"another edge flash is installing here \(pid \d+"):
             flash(bundles["v2"], t.directory)
+        assert t.current().version == "1.0.0" and len(t.versions()) == 1  # the refused flash changed nothing
     finally:
         holder._unlock()
-    flash(bundles["v2"], t.directory)
+    second = flash(bundles["v2"], t.directory)
+    assert t.current_id() == second.installed["id"] and t.current().version == "2.0.0"
+    assert second.previous["version"] == "1.0.0"
 
 
 def test_a_dangling_current_link_is_repaired_by_the_next_flash(tmp_path, bundles, mlps):
     import shutil
 
     t = Target(tmp_path / "dev")
-    flash(bundles["v1"], t.directory)
+    flash(bundles["v1"], tmp_path / "dev")
     shutil.rmtree(t.current().path)  # someone deleted the version by hand
     with pytest.raises(OperationError, match="missing"):
         t.current()
@@ -273,4 +276,6 @@ def test_target_strings():
     spec = parse_target("ssh://pi@robot:2222/opt/models")
     assert (spec.user, spec.host, spec.port, spec.directory) == ("pi", "robot", 2222, "/opt/models")
     assert parse_target("pi@[fe80::1]:m").copy_host == "pi@[fe80::1]"
-    assert isinstance(parse_target("./models:old"), Path) and isinstance(parse_target("/srv/m"), Path)
+    # By scp's rule these are directories; being new, they are accepted only where one may be made (--init).
+    assert isinstance(parse_target("./models:old", create=True), Path)
+    assert isinstance(parse_target("/srv/m", create=True), Path)

@@ -41,6 +41,13 @@ PAUSE_ENV = "EDGE_FLASH_TEST_PAUSE_AT"
 PAUSE_FILE_ENV = "EDGE_FLASH_TEST_PAUSE_FILE"
 CHUNK_BYTES = 1 << 20
 UPLOAD_MAX_AGE_S = 24 * 3600.0  # uploads older than this are debris from an abandoned rsync/scp flash
+# The modes of what an install creates, whatever the umask: the app that loads the model may run as another
+# user than the one who flashes (a service account), so the target, versions/ and each version are readable
+# by all (a bundle is verified, not secret); only the installer itself uses .staging/ and .uploads/ (half
+# written bundles), so they are private. An existing target directory keeps the mode its owner gave it.
+DIR_MODE = 0o755
+PRIVATE_DIR_MODE = 0o700
+FILE_MODE = 0o644
 
 _ID_RE = re.compile(r"^(\d{4,})-[A-Za-z0-9_.\-]+$")
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.\-]+")
@@ -74,6 +81,30 @@ def _fsync_dir(path: str) -> None:
         os.close(fd)
 
 
+def _make_dir(path: str, mode: int, exist_ok: bool = True) -> bool:
+    """Create the directory ``path`` with exactly ``mode`` (mkdir's mode is masked by the umask, so it is set
+    again after); an existing directory is left as it is. Returns whether it was created."""
+    try:
+        os.mkdir(path, mode)
+    except FileExistsError:
+        if exist_ok and os.path.isdir(path):
+            return False
+        raise
+    os.chmod(path, mode)
+    return True
+
+
+def _create_file(path: str, flags: int = os.O_WRONLY) -> int:
+    """A new file (never an existing one) with mode :data:`FILE_MODE` whatever the umask; returns its fd."""
+    fd = os.open(path, flags | os.O_CREAT | os.O_EXCL, FILE_MODE)
+    try:
+        os.fchmod(fd, FILE_MODE)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
 def _write_all(fd: int, data) -> None:
     view = memoryview(data)
     while view:
@@ -82,7 +113,7 @@ def _write_all(fd: int, data) -> None:
 
 
 def _write_file_durably(path: str, data: bytes) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    fd = _create_file(path)
     try:
         _write_all(fd, data)
         os.fsync(fd)

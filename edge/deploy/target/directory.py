@@ -14,19 +14,23 @@ import sys
 import time
 
 from .base import (
+    _ID_RE,
     CONFIG_NAME,
     CURRENT_LINK,
+    DIR_MODE,
     INSTALL_FILE,
     LOCK_NAME,
+    PRIVATE_DIR_MODE,
     STAGING_DIR,
-    UPLOADS_DIR,
     UPLOAD_MAX_AGE_S,
+    UPLOADS_DIR,
     VERSIONS_DIR,
-    _ID_RE,
     EdgeValueError,
     OperationError,
+    _create_file,
     _free_bytes,
     _fsync_dir,
+    _make_dir,
     _who,
     _write_json_atomically,
     checkpoint,
@@ -167,9 +171,19 @@ class TargetDirectory:
     # -- locking and housekeeping -----------------------------------------------------------------
 
     def _ensure_dirs(self) -> None:
+        """Make the target directory (only it: its parent must exist) and its subdirectories, modes as in
+        :mod:`~edge.deploy.target.base`."""
         try:
-            for d in (self.directory, self._p(VERSIONS_DIR), self._p(STAGING_DIR), self._p(UPLOADS_DIR)):
-                os.makedirs(d, exist_ok=True)
+            _make_dir(self.directory, DIR_MODE)
+        except FileNotFoundError as exc:
+            raise OperationError("%s: its parent directory does not exist; edge makes only the target directory "
+                                 "itself. Check the path, or create the parent first (mkdir -p %s)"
+                                 % (self.directory, os.path.dirname(self.directory))) from exc
+        except OSError as exc:
+            raise self._os_error(exc, "creating the target directory") from exc
+        try:
+            for d, mode in ((VERSIONS_DIR, DIR_MODE), (STAGING_DIR, PRIVATE_DIR_MODE), (UPLOADS_DIR, PRIVATE_DIR_MODE)):
+                _make_dir(self._p(d), mode)
         except OSError as exc:
             raise self._os_error(exc, "creating the target directory") from exc
 
@@ -179,7 +193,10 @@ class TargetDirectory:
         self._ensure_dirs()
         path = self._p(LOCK_NAME)
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fd = _create_file(path, os.O_RDWR)
+            except FileExistsError:
+                fd = os.open(path, os.O_RDWR)
         except OSError as exc:
             raise self._os_error(exc, "opening the lock file") from exc
         try:

@@ -12,19 +12,22 @@ import shutil
 import time
 
 from .base import (
+    _SHA_RE,
     BUNDLE_FILE,
     CHUNK_BYTES,
     CONFIG_NAME,
+    DIR_MODE,
     INSTALL_FILE,
     STAGING_DIR,
     UPLOADS_DIR,
     VERSIONS_DIR,
-    _SHA_RE,
     EdgeValueError,
     IntegrityError,
     OperationError,
+    _create_file,
     _free_bytes,
     _fsync_dir,
+    _make_dir,
     _safe,
     _who,
     _write_all,
@@ -125,7 +128,7 @@ class Target(TargetDirectory):
         final_dir = self._p(VERSIONS_DIR, vid)
         doing = "writing the bundle into " + STAGING_DIR
         try:
-            os.mkdir(stage_dir, 0o755)
+            _make_dir(stage_dir, DIR_MODE, exist_ok=False)
             self._receive(stream, os.path.join(stage_dir, BUNDLE_FILE), size_bytes, sha256)
             info = {
                 "id": vid, "seq": seq, "name": meta.get("name"), "version": meta.get("version"),
@@ -166,7 +169,7 @@ class Target(TargetDirectory):
         digest = hashlib.sha256()
         written = 0
         halfway = size_bytes // 2
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        fd = _create_file(path)
         try:
             paused = False
             while written < size_bytes:
