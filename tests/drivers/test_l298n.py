@@ -146,7 +146,9 @@ def test_stop_all_stops_every_open_motor(factory):
     a.drive(0.5)
     b.drive(-0.5)
     stop_all()
-    assert a.mode == b.mode == "coast" and factory.pin("GPIO13").state == 0.0
+    assert a.mode == b.mode == "coast"
+    pins = {p: factory.pin(p).state for p in (IN1, IN2, ENA, "GPIO20", "GPIO21", "GPIO13")}
+    assert pins == dict.fromkeys(pins, 0)  # both bridges off: every input low, every enable at duty 0
     a.close()
     b.close()
 
@@ -174,6 +176,7 @@ def test_motor_pair_trims_each_side_and_stops_both_on_failure(factory):
         with pytest.raises(EdgeValueError):
             pair.drive(0.5, float("nan"))
         assert left.mode == right.mode == "coast"
+        assert factory.pin(ENA).state == factory.pin("GPIO13").state == 0.0
         pair.brake()
         assert left.mode == right.mode == "brake"
     assert left.mode == right.mode == "coast"
