@@ -2,7 +2,8 @@
 
 ::
 
-    edge flash models/roll.edgebundle --target /home/pi/edge-models        # a directory on this machine
+    edge flash --init --target /home/pi/edge-models                        # make a new directory target here
+    edge flash models/roll.edgebundle --target /home/pi/edge-models        # an existing directory on this machine
     edge flash models/roll.edgebundle --target pi@robot.local              # ~/edge-models on the robot
     edge flash --rollback --target pi@robot.local                          # back one version
     edge flash --list --target pi@robot.local
@@ -205,7 +206,8 @@ def rollback(target: str | os.PathLike | LocalEndpoint | SshTarget, **target_opt
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("bundle", nargs="?", help="the .edgebundle to install (not with --rollback/--list/--init)")
     p.add_argument("--target", required=True, metavar="DIR|[user@]host[:dir]",
-                   help="a directory here, or a robot over ssh (dir defaults to ~/edge-models there)")
+                   help="an existing directory here (--init makes a new one), or a robot over ssh as user@host[:dir] "
+                   "(dir defaults to ~/edge-models there)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--rollback", action="store_true", help="switch current back to the version it replaced")
     mode.add_argument("--list", action="store_true", help="list the versions kept on the target")

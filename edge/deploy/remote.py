@@ -173,15 +173,10 @@ def _checked(text: str, user: str | None, host: str, bracketed: bool, directory:
 
 def _valid_host(host: str, bracketed: bool) -> bool:
     """RFC 1123 host name (a trailing dot allowed), dotted IPv4, or (in brackets) IPv6 with an optional zone."""
-    if bracketed:
+    # RFC 1123 2.1: an all-numeric name must be a dotted IPv4 address.
+    if bracketed or re.fullmatch(r"[0-9.]+", host):
         try:
-            ipaddress.IPv6Address(host)
-        except ValueError:
-            return False
-        return True
-    if re.fullmatch(r"[0-9.]+", host):  # RFC 1123 2.1: an all-numeric name must be a dotted IPv4 address
-        try:
-            ipaddress.IPv4Address(host)
+            (ipaddress.IPv6Address if bracketed else ipaddress.IPv4Address)(host)
         except ValueError:
             return False
         return True
