@@ -67,10 +67,11 @@ if [ ! -d "$SITE" ]; then
     PLATFORMS=(--platform manylinux2014_aarch64 --platform linux_aarch64)
     for v in $(seq 17 36); do PLATFORMS+=(--platform "manylinux_2_${v}_aarch64"); done
     rm -rf "$SITE.tmp"
-    "$HOST_PY" -m pip install -q --target "$SITE.tmp" "${PLATFORMS[@]}" --only-binary=:all: --python-version 3.11 \
+    "$HOST_PY" -m pip install -q --disable-pip-version-check --target "$SITE.tmp" "${PLATFORMS[@]}" --only-binary=:all: --python-version 3.11 \
         --implementation cp -c "$FREEZE" \
         numpy onnxruntime ai-edge-litert onnx cryptography smbus2 python-can cantools gpiozero \
-        opencv-python-headless matplotlib pytest pytest-timeout hypothesis scipy simple-pid filterpy psutil packaging
+        opencv-python-headless matplotlib pytest pytest-timeout hypothesis scipy simple-pid filterpy psutil packaging \
+        2> >(grep -v "^WARNING: Location" >&2)
     mv "$SITE.tmp" "$SITE"
 fi
 # The project's own metadata (the edge_sim python-can entry point); its code is the checkout, first on the path.
@@ -88,7 +89,8 @@ export EDGE_TEST_TFLITE_CACHE=${EDGE_TEST_TFLITE_CACHE:-$CACHE/test-tflite}
 if [ -z "$(ls -A "$EDGE_TEST_TFLITE_CACHE" 2>/dev/null)" ]; then
     say "building the tests' TFLite models on the host ($EDGE_TEST_TFLITE_CACHE)"
     # shellcheck disable=SC2086
-    "$HOST_PY" -m pytest -q -m "not slow" -p no:cacheprovider $TESTS >/dev/null
+    "$HOST_PY" -m pytest -q -m "not slow" -p no:cacheprovider $TESTS > "$CACHE/host-tests.log" 2>&1 \
+        || say "some host tests failed (the x86 suite reports them; log: $CACHE/host-tests.log)"
 fi
 say "$(ls "$EDGE_TEST_TFLITE_CACHE" | wc -l) TFLite test models cached"
 
