@@ -6,6 +6,7 @@ Every message says what was expected, what came, and what to do. Roles (as in py
 - :class:`UnavailableError` — a backend, library or device is not present (an ``ImportError``).
 - :class:`InitialisationError` — present, but could not be set up (an ``OSError``).
 - :class:`OperationError` — set up, but an operation failed (an ``OSError``).
+- :class:`AccessDeniedError` — present, but this user may not open it (a ``PermissionError``).
 
 Value errors (bad bundle, bad input) are ``ValueError``; deadline errors are ``TimeoutError``.
 """
@@ -27,6 +28,11 @@ class InitialisationError(EdgeError, OSError):
 
 class OperationError(EdgeError, OSError):
     """An operation on an initialised backend or device failed (bus error, invoke failure...)."""
+
+
+class AccessDeniedError(InitialisationError, PermissionError):
+    """A device or shared-memory segment exists but this user may not open it; the message names its
+    owner and what to do (run as that user, join the group, fix the mode)."""
 
 
 class EdgeValueError(EdgeError, ValueError):

@@ -34,7 +34,6 @@ def stress_writer(name_queue, n_updates: int, start_event, release_event, checks
 
 def stress_reader(name: str, n_updates: int, result_queue, start_event) -> None:
     from edge.control.handoff import SlotReader
-
     from edge.control.handoff.segment import SEQ
 
     r = SlotReader(name, fields=STRESS_FIELDS)
@@ -104,3 +103,40 @@ if __name__ == "__main__":
         r = SlotReader(sys.argv[2])
         print(r.read().values[0], flush=True)
         os._exit(0) if sys.argv[3] == "hard" else None
+    elif sys.argv[1] == "attach-then-read":
+        # Attach a reader, wait for a line on stdin (the test truncates the segment meanwhile), read twice;
+        # the last line printed says what came: "ok", or the project's error class and message.
+        from edge.control.handoff import FrameRingReader, SlotReader
+        from edge.errors import EdgeError
+
+        reader_class = SlotReader if sys.argv[2] == "slot" else FrameRingReader
+        try:
+            r = reader_class(sys.argv[3])
+            print("attached", flush=True)
+            sys.stdin.readline()
+            for _ in range(2):
+                r.read() if sys.argv[2] == "slot" else r.latest()
+            print("ok", flush=True)
+        except EdgeError as exc:
+            print(f"{type(exc).__name__}: {exc}", flush=True)
+    elif sys.argv[1] == "truncate-then-write":
+        # A writer whose segment another process cut short: its next write must refuse, not die of SIGBUS.
+        import numpy as np
+
+        from edge.control.handoff import FrameRingWriter, SlotWriter
+        from edge.errors import EdgeError
+
+        if sys.argv[2] == "slot":
+            w = SlotWriter(("a",))
+            write = lambda: w.write_values((1.0,))  # noqa: E731
+        else:
+            w = FrameRingWriter((64, 64, 3), np.uint8)
+            write = lambda: w.write(np.zeros((64, 64, 3), np.uint8))  # noqa: E731
+        write()
+        os.truncate(f"/dev/shm/{w.name}", 0)
+        try:
+            write()
+            print("ok", flush=True)
+        except EdgeError as exc:
+            print(f"{type(exc).__name__}: {exc}", flush=True)
+        w.close()

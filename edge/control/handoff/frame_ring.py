@@ -9,6 +9,7 @@ of :mod:`edge.control.handoff.segment`.
 from __future__ import annotations
 
 import math
+import re
 import zlib
 from typing import Sequence
 
@@ -22,17 +23,40 @@ from edge.control.handoff.segment import (
     KIND_RING,
     SEQ,
     STAMP,
+    Header,
     Segment,
     align64,
+    attach_segment,
     cells_offset,
     check_name,
     create_segment,
-    read_header,
+    layout_error,
 )
 from edge.control.handoff.slot import ReaderStats, checksum_wanted, read_cell
-from edge.errors import EdgeValueError, InitialisationError, OperationError
+from edge.errors import EdgeValueError, OperationError
 
 __all__ = ["Frame", "FrameRingWriter", "FrameRingReader"]
+
+# numpy's dtype.str of a plain number (what a writer records): bool, signed, unsigned, float, complex
+_DTYPE_RE = re.compile(r"^[<>|=]?[biufc][0-9]{1,2}$")
+
+
+def _frame_layout(header: Header, name: str) -> tuple[tuple[int, ...], np.dtype]:
+    """The frame shape and dtype a ring's description records, checked against its payload size."""
+    shape, dtype = header.meta.get("shape"), header.meta.get("dtype")
+    if (not isinstance(shape, list) or not shape or len(shape) > 32
+            or not all(type(d) is int and d > 0 for d in shape)):
+        raise layout_error(name, f"its description's 'shape' must be a list of positive ints, got {shape!r:.80}")
+    if not isinstance(dtype, str) or not _DTYPE_RE.match(dtype):
+        raise layout_error(name, f"its description's 'dtype' must name a number type like '<f4' or '|u1', "
+                                 f"got {dtype!r:.80}")
+    dt = np.dtype(dtype)
+    if math.prod(shape) * dt.itemsize != header.payload:
+        raise layout_error(name, f"its frames of shape {shape} {dt} need {math.prod(shape) * dt.itemsize} bytes, "
+                                 f"its payload is {header.payload}")
+    if header.n_cells < 2:
+        raise layout_error(name, f"a frame ring has at least 2 cells, its header counts {header.n_cells}")
+    return tuple(shape), dt
 
 
 class Frame:
@@ -86,6 +110,7 @@ class FrameRingWriter:
         self.name = self._seg.name
         self._cells_at = cells_offset(meta)
         self._stride = align64(CELL_HEAD + self._nbytes)
+        self._need = self._cells_at + self.cells * self._stride
         self._seq = 0
 
     @property
@@ -103,6 +128,8 @@ class FrameRingWriter:
         stamp = self._clock.now() if stamp_s is None else float(stamp_s)
         seq = self._seq + 1
         off = self._cells_at + ((seq - 1) % self.cells) * self._stride
+        if self._seg.file_size() < self._need:  # a truncated segment: writing would be a SIGBUS
+            raise self._seg.truncated(self._need)
         buf = self._seg.buf
         seq_bytes = SEQ.pack(2 * seq)
         stamp_bytes = STAMP.pack(stamp)
@@ -143,25 +170,21 @@ class FrameRingReader:
         self._clock = clock if clock is not None else MonotonicClock()
         self.max_retries = int(max_retries)
         self.stats = ReaderStats()
+        seg, header = attach_segment(self.name, KIND_RING, f"no frame ring named {name!r}; start the camera "
+                                                           "process first")
         try:
-            seg = Segment.attach(self.name)
-        except FileNotFoundError:
-            raise InitialisationError(f"no frame ring named {name!r}; start the camera process first") from None
-        try:
-            kind, self.writer_pid, nbytes, n_cells, stride, meta, _token, flags = read_header(seg.buf, name)
-            if kind != KIND_RING:
-                raise InitialisationError(f"shared memory {name!r} is a value slot, not a frame ring; use SlotReader")
+            self.shape, self.dtype = _frame_layout(header, name)
         except BaseException:
             seg.close()
             raise
         self._seg = seg
-        self.checksum = bool(flags & FLAG_CRC)
-        self.shape = tuple(meta["shape"])
-        self.dtype = np.dtype(meta["dtype"])
-        self.cells = n_cells
-        self._nbytes = nbytes
-        self._stride = stride
-        self._cells_at = cells_offset(meta)
+        self.writer_pid = header.writer_pid
+        self.checksum = bool(header.flags & FLAG_CRC)
+        self.cells = header.n_cells
+        self._nbytes = header.payload
+        self._stride = header.stride
+        self._cells_at = header.cells_at
+        self._need = header.size
         self._last = Frame(0, -math.inf, math.inf, None)
 
     def latest(self) -> Frame:
@@ -169,6 +192,8 @@ class FrameRingReader:
         seg = self._seg
         if seg is None or seg.buf is None:
             raise OperationError(f"frame ring reader {self.name!r} is closed")
+        if seg.file_size() < self._need:  # a truncated segment: reading would be a SIGBUS
+            raise seg.truncated(self._need)
         buf = seg.buf
         # The newest cell has the highest sequence; peek all (cheap: one 8-byte copy each).
         best_seq, best_off = 0, -1

@@ -11,20 +11,41 @@ destroys the writer's segment. A writer dying mid-write leaves ``seq`` odd: read
 last good sample, its age growing. Names are random by default; a fixed name held by a dead writer is
 reclaimed, one held by a live writer is refused.
 
+Trust: a reader checks everything the header claims before it relies on it (:func:`read_header`):
+magic, version, kind, that the description is a UTF-8 JSON object inside the segment, that the cells
+fit their stride and end inside the segment; the slot and ring modules check their own description
+(fields, shape, dtype) against the payload size. Anything else raises :class:`InitialisationError`
+saying what is wrong. Segments are 0600: a reader running as another user gets
+:class:`~edge.errors.AccessDeniedError` (a ``PermissionError``) naming the owner.
+
+Truncation: a segment cut short while mapped (``ftruncate`` by some other process of the same user;
+edge itself never shrinks one) makes any access past the new end a SIGBUS, which kills the process:
+Python cannot catch it. So the segment's file size is checked against the layout on attach and before
+every read and write (:meth:`Segment.file_size`, one ``lseek``), which turns a truncated segment into
+an :class:`~edge.errors.OperationError`. Measured (timeit, 2-core development VM, 3 fields): the
+``lseek`` costs about 0.8 µs (``fstat``: 2.7 µs), so a slot read of an unchanged value goes from 0.5 to
+1.3 µs and a slot write from 1.2 to 2.1 µs; next to a frame copy it is noise. It is on by default
+because a control process killed by SIGBUS cannot run its failsafe; ``check_size=False`` on the slot's
+writer and reader drops it where every microsecond counts (the ring always checks). A truncation landing between the check and the copy (a window of a
+microsecond) still raises SIGBUS: the check catches a segment that *is* truncated, not the race.
+
 Everything here is shared by the slot and the frame ring modules; the package exports only
 :data:`NAME_PREFIX` and :func:`sweep_stale_segments`.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
 import secrets
+import stat
 import struct
 import sys
+from typing import NamedTuple
 
-from edge.errors import EdgeValueError, InitialisationError
+from edge.errors import AccessDeniedError, EdgeValueError, InitialisationError, OperationError
 
 NAME_PREFIX = "edge_"
 KIND_SLOT = 1
@@ -43,6 +64,7 @@ _HEADER_BYTES = 64
 _WRITER_PID_AT = 16
 _META_MAX = 4096 - _HEADER_BYTES
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,120}$")
+KIND_NAMES = {KIND_SLOT: "value slot", KIND_RING: "frame ring"}
 
 
 def align64(n: int) -> int:
@@ -67,7 +89,29 @@ class Segment:
         self.owner = False
         self._shm = None  # multiprocessing.shared_memory.SharedMemory (created or attached on >= 3.13)
         self._mmap = None  # mmap.mmap for an untracked attach on < 3.13
-        self._fd = -1
+        self._fd = -1  # the shm descriptor of an untracked attach, kept open to check the file's size
+
+    @property
+    def fd(self) -> int:
+        """The segment's descriptor (for :meth:`file_size`); -1 once closed."""
+        if self._shm is not None:
+            return self._shm._fd
+        return self._fd
+
+    def file_size(self) -> int:
+        """The segment file's size now, in bytes: one ``lseek`` (about 1 µs; see the module docstring)."""
+        return os.lseek(self.fd, 0, os.SEEK_END)
+
+    def truncated(self, needed: int) -> OperationError:
+        """The error for a segment cut below the ``needed`` bytes its layout occupies."""
+        try:
+            now = f"{self.file_size()} bytes"
+        except OSError:
+            now = "unknown size"
+        return OperationError(
+            f"shared memory {self.name!r} was truncated to {now} while mapped; its layout needs {needed} bytes. "
+            "Some other process cut it short (edge never shrinks a segment): stop it, then restart the writer "
+            "and reconnect")
 
     @classmethod
     def create(cls, name: str, size: int) -> "Segment":
@@ -93,6 +137,9 @@ class Segment:
                 seg.buf = seg._shm.buf
             else:
                 seg._map_untracked(name)
+        except PermissionError as exc:
+            seg.close()
+            raise _access_denied(name) from exc
         except BaseException:
             seg.close()
             raise
@@ -102,17 +149,14 @@ class Segment:
         # Before 3.13 SharedMemory(name) registers the segment with this process's resource
         # tracker, which then unlinks the *writer's* segment when this reader exits (and
         # unregistering afterwards corrupts a tracker shared with the writer). Map it directly.
-        import mmap
-
         import _posixshmem  # CPython's own shm_open binding, used by multiprocessing.shared_memory
+        import mmap
 
         self._fd = _posixshmem.shm_open("/" + name, os.O_RDWR, mode=0o600)
         size = os.fstat(self._fd).st_size
         if size <= 0:
             raise FileNotFoundError(f"shared memory segment {name!r} is empty (being created?)")
-        self._mmap = mmap.mmap(self._fd, size)
-        os.close(self._fd)  # mmap keeps its own duplicate of the descriptor
-        self._fd = -1
+        self._mmap = mmap.mmap(self._fd, size)  # the descriptor stays open: file_size() checks it
         self.buf = memoryview(self._mmap)
 
     def close(self) -> None:
@@ -173,6 +217,26 @@ def _shm_unlink(name: str) -> None:
         pass
 
 
+def _access_denied(name: str) -> AccessDeniedError:
+    """The error for a segment this user may not open, naming its owner (from ``/dev/shm``, where there is one)."""
+    try:
+        info = os.stat(f"/dev/shm/{name}")
+        try:
+            import pwd
+
+            user = repr(pwd.getpwuid(info.st_uid).pw_name)
+        except (ImportError, KeyError):
+            user = "an unnamed user"
+        owner = f"{user} (uid {info.st_uid}, mode {stat.S_IMODE(info.st_mode):04o})"
+    except OSError:
+        owner = "another user"
+    return AccessDeniedError(
+        errno.EACCES,
+        f"shared memory {name!r} belongs to {owner} and this process (uid {os.geteuid()}) may not open it. "
+        "Edge segments are private to their writer's user (mode 0600): run the reader as the same user as the "
+        "writer")
+
+
 def pid_alive(pid: int) -> bool:
     if pid <= 0:
         return False
@@ -204,10 +268,35 @@ def _new_name(label: str) -> str:
     return f"{NAME_PREFIX}{label}_{os.getpid()}_{secrets.token_hex(4)}"
 
 
-def read_header(buf: memoryview, name: str) -> tuple[int, int, int, int, int, dict, int, int]:
-    """(kind, writer pid, payload bytes, cells, cell stride, description, incarnation token, flags)."""
+class Header(NamedTuple):
+    """A segment's header as checked by :func:`read_header`; ``size`` is the bytes its layout occupies."""
+
+    kind: int
+    writer_pid: int
+    payload: int  # bytes of one cell's payload
+    n_cells: int
+    stride: int  # bytes from one cell to the next
+    meta: dict  # the writer's description (slot fields, or frame shape and dtype)
+    token: int  # tells a re-created segment of the same name from the old one
+    flags: int
+    cells_at: int  # offset of the first cell
+    size: int  # cells_at + n_cells * stride
+
+
+def layout_error(name: str, what: str) -> InitialisationError:
+    """The error for a segment whose header or description does not hold together."""
+    return InitialisationError(
+        f"shared memory {name!r} is not a usable edge handoff segment: {what}. It is damaged, truncated or "
+        "written by something else: check the name the writer printed, or restart the writer")
+
+
+def read_header(buf: memoryview, name: str) -> Header:
+    """The header of the segment mapped at ``buf``, every claim checked against the mapping's size: the
+    project's :class:`InitialisationError` saying what is wrong, never a parse or index error."""
     if len(buf) < _HEADER_BYTES:
-        raise InitialisationError(f"shared memory {name!r} is {len(buf)} bytes, too small for an edge slot")
+        raise InitialisationError(
+            f"shared memory {name!r} is {len(buf)} bytes, too small for an edge handoff segment "
+            f"(its header alone is {_HEADER_BYTES}); check the name the writer printed")
     magic, version, kind, pid, payload, n_cells, meta_len, stride, token, flags = _HEADER.unpack_from(buf, 0)
     if magic != _MAGIC:
         raise InitialisationError(
@@ -219,8 +308,60 @@ def read_header(buf: memoryview, name: str) -> tuple[int, int, int, int, int, di
             f"shared memory {name!r} has layout version {version}, this edge reads {_VERSION}; "
             "run the same edge version in writer and reader"
         )
-    meta = json.loads(bytes(buf[_HEADER_BYTES:_HEADER_BYTES + meta_len]).decode("utf-8"))
-    return kind, pid, payload, n_cells, stride, meta, token, flags
+    if kind not in KIND_NAMES:
+        raise layout_error(name, f"unknown kind {kind} (expected {KIND_SLOT} for a slot, {KIND_RING} for a ring)")
+    meta = _read_meta(buf, name, meta_len)
+    if n_cells < 1:
+        raise layout_error(name, "its header counts no cell")
+    if stride % 64 or stride < CELL_HEAD + payload:
+        raise layout_error(name, f"cell stride {stride} bytes: expected a multiple of 64 holding a "
+                                 f"{CELL_HEAD}-byte cell head and the {payload}-byte payload")
+    cells_at = align64(_HEADER_BYTES + meta_len)
+    size = cells_at + n_cells * stride
+    if size > len(buf):
+        raise layout_error(name, f"its {n_cells} cell(s) of {stride} bytes end at byte {size}, past the end of "
+                                 f"the segment ({len(buf)} bytes)")
+    return Header(kind, pid, payload, n_cells, stride, meta, token, flags, cells_at, size)
+
+
+def _read_meta(buf: memoryview, name: str, meta_len: int) -> dict:
+    if meta_len > _META_MAX:
+        raise layout_error(name, f"its description is {meta_len} bytes, at most {_META_MAX}")
+    if _HEADER_BYTES + meta_len > len(buf):
+        raise layout_error(name, f"its {meta_len}-byte description runs past the end of the segment "
+                                 f"({len(buf)} bytes)")
+    raw = bytes(buf[_HEADER_BYTES:_HEADER_BYTES + meta_len])
+    try:
+        meta = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise layout_error(name, f"its description is not UTF-8 JSON ({type(exc).__name__}: {exc}; "
+                                 f"starts {raw[:40]!r})") from None
+    if not isinstance(meta, dict):
+        raise layout_error(name, f"its description is not a JSON object but {type(meta).__name__}")
+    return meta
+
+
+def attach_segment(name: str, kind: int, missing: str | None) -> tuple[Segment, Header]:
+    """Attach ``name`` as a segment of ``kind`` (its header checked, its file size at least its layout's).
+    ``missing``: the error message when no segment has that name (None: the FileNotFoundError itself)."""
+    try:
+        seg = Segment.attach(name)
+    except FileNotFoundError:
+        if missing is None:
+            raise
+        raise InitialisationError(missing) from None
+    try:
+        header = read_header(seg.buf, name)
+        if header.kind != kind:
+            other = "SlotReader" if header.kind == KIND_SLOT else "FrameRingReader"
+            raise InitialisationError(f"shared memory {name!r} is a {KIND_NAMES[header.kind]}, not a "
+                                      f"{KIND_NAMES[kind]}; use {other}")
+        if seg.file_size() < header.size:
+            raise seg.truncated(header.size)
+    except BaseException:
+        seg.close()
+        raise
+    return seg, header
 
 
 def create_segment(name: str | None, label: str, kind: int, payload: int, n_cells: int, meta: dict,
@@ -265,7 +406,7 @@ def _reclaim_or_refuse(name: str) -> None:
         return  # vanished meanwhile: just retry
     try:
         try:
-            _, pid, *_ = read_header(seg.buf, name)
+            pid = read_header(seg.buf, name).writer_pid
         except InitialisationError as exc:
             raise InitialisationError(
                 f"cannot create shared memory {name!r}: a segment of that name exists and {exc}. "
@@ -301,7 +442,7 @@ def sweep_stale_segments(prefix: str = NAME_PREFIX, shm_dir: str = "/dev/shm") -
         except (OSError, ValueError):
             continue
         try:
-            _, pid, *_ = read_header(seg.buf, entry)
+            pid = read_header(seg.buf, entry).writer_pid
         except (InitialisationError, ValueError):
             continue
         finally:

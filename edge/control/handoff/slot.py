@@ -42,6 +42,7 @@ for nothing. The writer records its choice in the segment header, and readers fo
 from __future__ import annotations
 
 import math
+import os
 import re
 import struct
 import warnings
@@ -54,12 +55,14 @@ from edge.control.handoff.segment import (
     FLAG_CRC,
     KIND_SLOT,
     SEQ,
+    Header,
     Segment,
+    attach_segment,
     cells_offset,
     check_name,
     create_segment,
+    layout_error,
     pid_alive,
-    read_header,
 )
 from edge.errors import EdgeValueError, InitialisationError, OperationError
 
@@ -71,6 +74,7 @@ _peek_seq = SEQ.unpack_from  # a load only (unlike pack_into, which zero-fills b
 _new_sample = object.__new__
 _crc32 = zlib.crc32
 _FIELD_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_lseek, _SEEK_END = os.lseek, os.SEEK_END  # the truncation check (segment module docstring)
 
 
 def checksum_wanted(checksum: bool | None) -> bool:
@@ -190,6 +194,18 @@ def _check_fields(fields: Iterable[str]) -> tuple[str, ...]:
     return names
 
 
+def _slot_fields(header: Header, name: str) -> tuple[str, ...]:
+    """The field names a slot's description records, checked against its payload size."""
+    fields = header.meta.get("fields")
+    if (not isinstance(fields, list) or not fields or len(set(map(str, fields))) != len(fields)
+            or not all(isinstance(f, str) and _FIELD_RE.match(f) for f in fields)):
+        raise layout_error(name, f"its description's 'fields' must be a list of unique identifiers, got {fields!r:.80}")
+    if header.payload != 8 * len(fields):
+        raise layout_error(name, f"its payload of {header.payload} bytes does not hold its {len(fields)} "
+                                 f"float64 fields ({8 * len(fields)} bytes)")
+    return tuple(fields)
+
+
 class SlotWriter:
     """The single writer of a latest-value slot holding named float64 ``fields``.
 
@@ -199,7 +215,8 @@ class SlotWriter:
     device, so other processes can age it); pass the capture time of the data it was computed from
     to make ``age_s`` the age of the measurement, not of the inference result. ``checksum``: write a
     CRC-32 with every value (None: only on CPUs that are not total-store-ordered, see the module
-    docstring; True forces it, e.g. to test the ARM path on x86).
+    docstring; True forces it, e.g. to test the ARM path on x86). ``check_size``: check before each
+    write that no other process truncated the segment (about 1 µs; see the segment module's docstring).
 
     Example::
 
@@ -208,8 +225,7 @@ class SlotWriter:
     """
 
     def __init__(self, fields: Sequence[str], name: str | None = None, *, clock: Clock | None = None,
-                 label: str = "slot",
-                 checksum: bool | None = None):
+                 label: str = "slot", checksum: bool | None = None, check_size: bool = True):
         self._seg: Segment | None = None
         self.fields = _check_fields(fields)
         self._index = {f: i for i, f in enumerate(self.fields)}
@@ -221,6 +237,8 @@ class SlotWriter:
         flags = FLAG_CRC if self.checksum else 0
         self._seg = create_segment(name, label, KIND_SLOT, 8 * len(self.fields), 1, meta, flags)
         self._buf: memoryview | None = self._seg.buf  # None once closed; the hot path's one check
+        self._fd = self._seg.fd if check_size else -1  # -1: no truncation check
+        self._need = len(self._buf)
         self._now = self._clock.now
         self._pack_body = self._body.pack
         self.name = self._seg.name
@@ -262,6 +280,8 @@ class SlotWriter:
         buf = self._buf
         if buf is None:
             raise OperationError(f"slot writer {getattr(self, 'name', '?')!r} is closed; create a new SlotWriter")
+        if self._fd >= 0 and _lseek(self._fd, 0, _SEEK_END) < self._need:
+            raise self._seg.truncated(self._need)
         # Packed to bytes before the first store: a bad value raises with shared memory untouched.
         body = self._pack_body(self._now() if stamp_s is None else stamp_s, *values)
         seq = self._seq + 1
@@ -311,6 +331,8 @@ class SlotReader:
     ``fields``, if given, must match the writer's (a guard against wiring the wrong slot).
     ``max_retries`` bounds the work of one read when it keeps overlapping writes; after that the
     previous sample is returned again (its ``age_s`` growing), counted in ``stats.fallbacks``.
+    ``check_size``: check before each read that no other process truncated the segment, which would
+    otherwise kill this process with SIGBUS (about 1 µs; see the segment module's docstring).
 
     Example::
 
@@ -320,7 +342,7 @@ class SlotReader:
     """
 
     def __init__(self, name: str, *, clock: Clock | None = None, fields: Sequence[str] | None = None,
-                 max_retries: int = 32):
+                 max_retries: int = 32, check_size: bool = True):
         self._seg: Segment | None = None
         self.name = check_name(name)
         self._clock = clock if clock is not None else MonotonicClock()
@@ -328,37 +350,37 @@ class SlotReader:
             raise EdgeValueError(f"max_retries must be >= 0, got {max_retries}")
         self.max_retries = int(max_retries)
         self.stats = ReaderStats()
+        self._check_size = check_size
+        seg, header = attach_segment(self.name, KIND_SLOT, f"no shared-memory slot named {name!r}; start the "
+                                                           "writer first and pass the name it reports")
         try:
-            seg = Segment.attach(self.name)
-        except FileNotFoundError:
-            raise InitialisationError(
-                f"no shared-memory slot named {name!r}; start the writer first and pass the name it reports"
-            ) from None
-        try:
-            kind, self.writer_pid, payload, _n, _stride, meta, self._token, flags = read_header(seg.buf, name)
-            if kind != KIND_SLOT:
-                raise InitialisationError(
-                    f"shared memory {name!r} is a frame ring, not a value slot; use FrameRingReader")
-            self.fields = tuple(meta["fields"])
+            self.fields = _slot_fields(header, name)
             if fields is not None and tuple(_check_fields(fields)) != self.fields:
                 raise InitialisationError(f"slot {name!r} has fields {list(self.fields)}, expected {list(fields)}")
         except BaseException:
             seg.close()
             raise
-        self._seg = seg
-        self._buf: memoryview | None = seg.buf  # None once closed
         self._now = self._clock.now
-        self.checksum = bool(flags & FLAG_CRC)  # the writer's choice (see the module docstring)
         self._index = {f: i for i, f in enumerate(self.fields)}
         self._body = struct.Struct(f"<d{len(self.fields)}d")
         self._body_len = 8 + self._body.size  # crc + pad + stamp + payload
-        self._off = cells_offset(meta)
-        self._body_slice = slice(self._off + 8, self._off + 8 + self._body_len)
+        self._adopt(seg, header)
         nan = (math.nan,) * len(self.fields)
         self._last_raw = 0  # the raw (even) sequence number of the value accepted last; 0: none yet
         self._last_seq = 0
         self._last_stamp = -math.inf
         self._last_values: tuple = nan
+
+    def _adopt(self, seg: Segment, header: Header) -> None:
+        """Read from ``seg`` (just attached, its header checked) from now on."""
+        self._seg = seg
+        self._buf: memoryview | None = seg.buf  # None once closed
+        self.writer_pid, self._token = header.writer_pid, header.token
+        self.checksum = bool(header.flags & FLAG_CRC)  # the writer's choice (see the module docstring)
+        self._off = header.cells_at
+        self._body_slice = slice(self._off + 8, self._off + 8 + self._body_len)
+        self._fd = seg.fd if self._check_size else -1  # -1: no truncation check
+        self._need = header.size
 
     def read(self) -> Sample:
         """The newest consistent value and its age. Before the first write: ``seq == 0``, values NaN,
@@ -367,6 +389,8 @@ class SlotReader:
         buf = self._buf
         if buf is None:
             raise OperationError(f"slot reader {self.name!r} is closed; attach a new SlotReader")
+        if self._fd >= 0 and _lseek(self._fd, 0, _SEEK_END) < self._need:
+            raise self._seg.truncated(self._need)
         off = self._off
         stats = self.stats
         seq1 = _peek_seq(buf, off)[0]
@@ -417,6 +441,8 @@ class SlotReader:
         buf = self._buf
         if buf is None:
             raise OperationError(f"slot reader {self.name!r} is closed; attach a new SlotReader")
+        if self._fd >= 0 and _lseek(self._fd, 0, _SEEK_END) < self._need:
+            raise self._seg.truncated(self._need)
         raw = _peek_seq(buf, self._off)[0]
         if raw >> 1 <= after_seq:  # nothing newer published (an odd value is still being written)
             return None
@@ -437,25 +463,23 @@ class SlotReader:
         if self._seg is None:
             raise OperationError(f"slot reader {self.name!r} is closed; attach a new SlotReader")
         try:
-            seg = Segment.attach(self.name)
+            seg, header = attach_segment(self.name, KIND_SLOT, None)
         except (FileNotFoundError, ValueError):
             return False
         try:
-            kind, pid, _payload, _n, _stride, meta, token, flags = read_header(seg.buf, self.name)
-            if token == self._token:
+            if header.token == self._token:
                 seg.close()
                 return False
-            if kind != KIND_SLOT or tuple(meta["fields"]) != self.fields:
+            fields = _slot_fields(header, self.name)
+            if fields != self.fields:
                 raise InitialisationError(
-                    f"slot {self.name!r} was re-created with fields {meta.get('fields')}, expected {list(self.fields)}"
-                )
+                    f"slot {self.name!r} was re-created with fields {list(fields)}, expected {list(self.fields)}")
         except InitialisationError:
             seg.close()
             raise
-        old, self._seg, self._buf = self._seg, seg, seg.buf
+        old = self._seg
+        self._adopt(seg, header)
         old.close()
-        self.writer_pid, self._token = pid, token
-        self.checksum = bool(flags & FLAG_CRC)
         self._last_raw = 0  # the new writer counts from 1 again
         return True
 
