@@ -22,7 +22,7 @@ def stress_writer(name_queue, n_updates: int, start_event, release_event, checks
 
     w = SlotWriter(STRESS_FIELDS, label="stress", checksum=checksum)
     name_queue.put(w.name)
-    start_event.wait(60)
+    start_event.wait(60)  # a Barrier: passed once every reader is attached and about to read
     write = w.write_values
     t0 = time.perf_counter()
     for i in range(1, n_updates + 1):
@@ -66,6 +66,68 @@ def stress_reader(name: str, n_updates: int, result_queue, start_event) -> None:
         last_seq = s.seq
     result_queue.put({"reads": reads, "torn": torn, "distinct": distinct, "last_seq": last_seq,
                       "non_monotonic": non_monotonic, "raw_regressions": raw_regressions, **{f"stats_{k}": v for k, v in r.stats.as_dict().items()}})
+    r.close()
+
+
+RING_SHAPE = (64, 256)  # 16 KiB frames: a copy long enough for writes to overlap it often
+
+
+def ring_frame(i: int, base):
+    """Frame ``i`` of the ring stress: a fixed pattern shifted by ``i`` (mod 256), so a frame mixing two
+    writes never matches the pattern of its own sequence number."""
+    import numpy as np
+
+    return base + np.uint8(i % 256)
+
+
+def ring_base():
+    import numpy as np
+
+    return (np.arange(RING_SHAPE[0] * RING_SHAPE[1]) % 251).astype(np.uint8).reshape(RING_SHAPE)
+
+
+def ring_stress_writer(name_queue, n_frames: int, start_event, release_event, checksum: bool | None = None) -> None:
+    import numpy as np
+
+    from edge.control.handoff import FrameRingWriter
+
+    base = ring_base()
+    frames = [ring_frame(i, base) for i in range(256)]
+    w = FrameRingWriter(RING_SHAPE, np.uint8, cells=2, label="ringstress", checksum=checksum)
+    name_queue.put(w.name)
+    start_event.wait(60)  # a Barrier: passed once every reader is attached and about to read
+    t0 = time.perf_counter()
+    for i in range(1, n_frames + 1):
+        w.write(frames[i % 256], stamp_s=float(i))  # the stamp says which frame it is, too
+    name_queue.put(("done", w.seq, time.perf_counter() - t0))
+    release_event.wait(120)
+    w.close()
+
+
+def ring_stress_reader(name: str, n_frames: int, result_queue, start_event) -> None:
+    import numpy as np
+
+    from edge.control.handoff import FrameRingReader
+
+    base = ring_base()
+    r = FrameRingReader(name)
+    start_event.wait(60)  # a Barrier shared with the writer
+    torn = reads = distinct = non_monotonic = 0
+    last_seq = 0
+    deadline = time.monotonic() + 300  # a guard against a hang only: the writer bounds the run
+    while last_seq < n_frames and time.monotonic() < deadline:
+        f = r.latest()
+        reads += 1
+        if f.seq == last_seq:
+            continue
+        if f.seq < last_seq:
+            non_monotonic += 1
+        distinct += 1
+        if f.stamp_s != float(f.seq) or not np.array_equal(f.data, ring_frame(f.seq, base)):
+            torn += 1
+        last_seq = f.seq
+    result_queue.put({"reads": reads, "torn": torn, "distinct": distinct, "last_seq": last_seq,
+                      "non_monotonic": non_monotonic, **{f"stats_{k}": v for k, v in r.stats.as_dict().items()}})
     r.close()
 
 

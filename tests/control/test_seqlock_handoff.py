@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.control import _handoff_procs as procs
 from edge.control.failsafe import Failsafe
 from edge.control.handoff import (
     FrameRingReader,
@@ -27,6 +26,7 @@ from edge.control.handoff import (
 from edge.control.handoff.segment import SEQ
 from edge.control.handoff.slot import read_cell
 from edge.errors import EdgeValueError, InitialisationError, OperationError
+from tests.control import _handoff_procs as procs
 
 ROOT = Path(__file__).resolve().parents[2]
 PROCS = Path(procs.__file__).resolve()
@@ -265,26 +265,20 @@ def test_killed_writer_trips_the_failsafe_and_a_restarted_writer_recovers_it():
         writer.wait()
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("checksum", [False, True], ids=["sequence-only", "with-crc"])
-def test_torn_read_stress_one_million_updates_across_processes(checksum):
-    """Writer and two readers in separate processes; every payload carries its own checksum field.
-    Both protocols: the sequence check alone (the default on x86) and with the CRC (ARM's default)."""
-    n_updates = 1_000_000
-    n_readers = 2
+def _run_stress(writer_body, reader_body, n_updates: int, n_readers: int, checksum) -> tuple[int, list[dict]]:
+    """Writer and readers in separate (spawned) processes, starting together at a barrier (so a loaded
+    machine cannot let the writer finish before a reader has begun); returns (values written, reports)."""
     ctx = mp.get_context("spawn")
     names, results = ctx.Queue(), ctx.Queue()
-    start, release = ctx.Event(), ctx.Event()
-    writer = ctx.Process(target=procs.stress_writer, args=(names, n_updates, start, release, checksum))
+    start, release = ctx.Barrier(n_readers + 1), ctx.Event()
+    writer = ctx.Process(target=writer_body, args=(names, n_updates, start, release, checksum))
     writer.start()
     readers = []
     try:
         name = names.get(timeout=60)
-        readers = [ctx.Process(target=procs.stress_reader, args=(name, n_updates, results, start)) for _ in range(n_readers)]
+        readers = [ctx.Process(target=reader_body, args=(name, n_updates, results, start)) for _ in range(n_readers)]
         for p in readers:
             p.start()
-        time.sleep(0.5)  # let the readers attach
-        start.set()
         _, written, write_s = names.get(timeout=300)
         reports = [results.get(timeout=300) for _ in readers]
     finally:
@@ -293,6 +287,17 @@ def test_torn_read_stress_one_million_updates_across_processes(checksum):
             p.join(30)
             if p.is_alive():
                 p.kill()
+    print(f"\n{written} updates in {write_s:.2f} s; readers: {reports}")
+    return written, reports
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("checksum", [False, True], ids=["sequence-only", "with-crc"])
+def test_torn_read_stress_one_million_updates_across_processes(checksum):
+    """Writer and two readers in separate processes; every payload carries its own checksum field.
+    Both protocols: the sequence check alone (the default on x86) and with the CRC (ARM's default)."""
+    n_updates = 1_000_000
+    written, reports = _run_stress(procs.stress_writer, procs.stress_reader, n_updates, 2, checksum)
     assert written == n_updates
     for rep in reports:
         assert rep["torn"] == 0, rep
@@ -302,7 +307,114 @@ def test_torn_read_stress_one_million_updates_across_processes(checksum):
         # ...and really ran concurrently with the writer (a loaded 2-core machine saw 384 distinct values)
         assert rep["distinct"] > 100, rep
         assert rep["stats_crc_rejects"] == 0, rep  # x86: the sequence check alone already excludes tearing
-    print(f"\n{n_updates} updates in {write_s:.2f} s; readers: {reports}")
+
+
+@pytest.mark.parametrize("n_frames", [pytest.param(30_000, id="short"),
+                                      pytest.param(300_000, id="long", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("checksum", [False, True], ids=["sequence-only", "with-crc"])
+def test_frame_ring_torn_read_stress_across_processes(checksum, n_frames):
+    """The slot's stress on the ring: a writer cycling 16 KiB frames through 2 cells as fast as it can,
+    two readers checking every frame they get against the pattern (and stamp) of its own number. Without
+    the before/after sequence compare of read_cell the short run already returns torn frames."""
+    written, reports = _run_stress(procs.ring_stress_writer, procs.ring_stress_reader, n_frames, 2, checksum)
+    assert written == n_frames
+    for rep in reports:
+        assert rep["torn"] == 0 and rep["non_monotonic"] == 0, rep
+        assert rep["last_seq"] == n_frames, rep
+        assert rep["distinct"] > 10, rep  # the readers really ran alongside the writer
+        if n_frames >= 100_000:  # ...and, in the long run, writes really overlapped their copies
+            assert rep["distinct"] > 100 and rep["stats_retries"] > 0, rep
+        assert rep["stats_crc_rejects"] == 0, rep  # x86: the sequence check alone already excludes tearing
+
+
+def test_frame_ring_with_a_writer_dead_mid_write_gives_the_previous_frame():
+    """A writer killed between its two sequence stores leaves the cell it was writing odd forever: the
+    reader keeps returning the last complete frame, its age growing, and never the half-written one."""
+    clock = FakeClock()
+    with FrameRingWriter((4, 4), np.uint8, cells=3, clock=clock) as w, FrameRingReader(w.name, clock=clock) as r:
+        for i in range(1, 4):
+            w.write(np.full((4, 4), i, np.uint8))
+        buf, off = w._seg.buf, w._cells_at  # frame 4 goes to cell 0, over frame 1
+        buf[off:off + 8] = SEQ.pack(2 * 4 - 1)  # odd: frame 4 in progress...
+        buf[off + 24:off + 24 + 16] = bytes([44] * 16)  # ...its payload half written, then the writer died
+        clock.t += 0.25
+        got = r.latest()
+        assert got.seq == 3 and (got.data == 3).all() and got.age_s == pytest.approx(0.25)
+        assert r.stats.fallbacks == 0 and r.read_new(3) is None
+        clock.t += 0.25
+        assert r.latest().age_s == pytest.approx(0.5)  # the dead writer shows as a growing age
+        # The odd cell handed to the seqlock read itself (as a write starting between scan and copy would):
+        got = read_cell(buf, off, slice(off + 8, off + 24 + 16), 3, r.stats, r.checksum, SEQ.unpack_from(buf, off)[0])
+        assert got is None and r.stats.retries == 4 and r.stats.fallbacks == 1
+
+
+def test_frame_ring_crc_rejects_a_corrupt_frame_even_with_matching_sequence():
+    with FrameRingWriter((4, 4), np.uint8, cells=3, checksum=True) as w, FrameRingReader(w.name, max_retries=3) as r:
+        assert r.checksum  # the reader follows the writer's header flag
+        w.write(np.full((4, 4), 1, np.uint8))
+        assert (r.latest().data == 1).all()
+        w.write(np.full((4, 4), 2, np.uint8))
+        # Flip one payload byte behind the protocol's back: what a reordered (ARM) store could expose.
+        w._seg.buf[w._cells_at + w._stride + 24 + 5] ^= 0xFF
+        got = r.latest()
+        assert got.seq == 1 and (got.data == 1).all()
+        assert r.stats.crc_rejects == 4 and r.stats.fallbacks == 1
+        # ...and the stamp is inside the CRC too
+        w.write(np.full((4, 4), 3, np.uint8), stamp_s=5.0)
+        w._seg.buf[w._cells_at + 2 * w._stride + 16] ^= 0x01
+        assert r.latest().seq == 1 and r.stats.crc_rejects == 8
+
+
+class _WriteDuringCopy(bytearray):
+    """A segment's bytes (``before``) on which a whole write (giving ``after``) lands while the reader
+    copies a cell: that copy gets the old first half and the new second half, and the sequence word
+    has moved on. Only the before/after sequence compare can tell; deterministic, unlike a stress."""
+
+    def __init__(self, before: bytes, after: bytes):
+        super().__init__(before)
+        self.after, self.fired = after, False
+
+    def __getitem__(self, key):
+        if isinstance(key, slice) and not self.fired and len(range(*key.indices(len(self)))) > 8:
+            self.fired = True
+            old, new = bytes(bytearray.__getitem__(self, key)), self.after[key]
+            self[:] = self.after
+            return memoryview(old[:len(old) // 2] + new[len(old) // 2:])
+        item = bytearray.__getitem__(self, key)
+        return memoryview(item) if isinstance(key, slice) else item  # as a mapped segment's memoryview does
+
+
+@pytest.mark.parametrize("path", ["read_cell", "SlotReader.read", "FrameRingReader.latest"])
+def test_a_write_landing_during_the_copy_is_retried_not_returned(path):
+    if path == "FrameRingReader.latest":
+        with FrameRingWriter((8, 8), np.uint8, cells=2, checksum=False) as w, FrameRingReader(w.name) as r:
+            for i in (1, 2):
+                w.write(np.full((8, 8), i, np.uint8))
+            before = bytes(w._seg.buf)
+            for i in (3, 4):  # frame 4 lands in frame 2's cell, the one the reader copies
+                w.write(np.full((8, 8), i, np.uint8))
+            mapped, r._seg.buf = r._seg.buf, _WriteDuringCopy(before, bytes(w._seg.buf))
+            try:
+                got = r.latest()
+            finally:
+                r._seg.buf = mapped  # the segment unmaps its own buffer on close
+            assert got.seq == 4 and (got.data == 4).all() and r.stats.retries == 1
+        return
+    with SlotWriter(("a", "b", "c", "d"), checksum=False) as w, SlotReader(w.name) as r:
+        w.write_values((1.0, 1.0, 1.0, 1.0), stamp_s=1.0)
+        before = bytes(w._seg.buf)
+        w.write_values((2.0, 2.0, 2.0, 2.0), stamp_s=2.0)
+        buf = _WriteDuringCopy(before, bytes(w._seg.buf))
+        if path == "SlotReader.read":
+            r._buf = buf
+            s = r.read()
+            got = (s.seq, s.stamp_s, s.values)
+        else:
+            raw, cell = read_cell(buf, r._off, r._body_slice, r.max_retries, r.stats, False,
+                                  SEQ.unpack_from(buf, r._off)[0])
+            unpacked = r._body.unpack_from(cell, 8)
+            got = (raw >> 1, unpacked[0], unpacked[1:])
+        assert got == (2, 2.0, (2.0,) * 4) and r.stats.retries == 1
 
 
 def test_checksum_default_follows_the_cpus_memory_order(monkeypatch):
