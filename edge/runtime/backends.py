@@ -23,7 +23,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from edge.errors import InitialisationError, OperationError, UnavailableError, BundleError, missing_extra
+from edge.errors import (
+    BundleError,
+    EdgeValueError,
+    InitialisationError,
+    OperationError,
+    UnavailableError,
+    missing_extra,
+)
 
 
 @dataclass
@@ -329,7 +336,12 @@ def available_backends() -> dict[str, str]:
 def env_threads() -> int | None:
     """``EDGE_NUM_THREADS`` if set (lets a device pin inference to one core without code changes)."""
     value = os.environ.get("EDGE_NUM_THREADS")
-    return int(value) if value else None
+    if not value:
+        return None
+    if not (value.strip().isdecimal() and len(value) <= 6) or int(value) < 1:
+        raise EdgeValueError(f"EDGE_NUM_THREADS: expected a positive whole number of inference threads (e.g. 1), "
+                             f"got {value!r}; set it to a number or unset it for the backend's default")
+    return int(value)
 
 
 __all__ = ["Backend", "NativeTensor", "OnnxBackend", "TFLiteBackend", "BACKENDS", "available_backends",

@@ -27,6 +27,7 @@ from edge.bundle import Artifact, Bundle, read_bundle
 from edge.errors import BundleError, EdgeError, InitialisationError, UnavailableError
 from edge.runtime.backends import ARTIFACT_FORMAT, BACKENDS, env_threads
 from edge.runtime.model import Model, Selection, native_specs
+from edge.runtime.range_guard import check_options
 
 log = logging.getLogger("edge.runtime")  # the package's logger: what users and tests listen to
 
@@ -111,16 +112,21 @@ def load(
     trusted_keys: Iterable[Any] | None = None,
     allow_cpu_fallback: bool = False,
     delegate_loader: Callable[[], Any] | None = None,
+    range_guard: str = "off",
+    range_margin: float = 0.1,
 ) -> Model:
     """Load a model for inference. See the module docstring for how ``backend`` picks the artifact.
 
     ``trusted_keys``: when given, the bundle must be signed by one of them. ``num_threads`` defaults to
     ``EDGE_NUM_THREADS`` or the backend's default. ``delegate_loader`` replaces the EdgeTPU delegate
-    loader (tests inject one). Raises :class:`~edge.errors.BundleError` for a bad file,
+    loader (tests inject one). ``range_guard`` (``"off"``, ``"flag"``, ``"warn"``, ``"raise"``) and
+    ``range_margin`` flag inputs outside the range the model was trained on (see
+    :mod:`edge.runtime.range_guard`). Raises :class:`~edge.errors.BundleError` for a bad file,
     :class:`~edge.errors.UnavailableError` when the backend library is missing,
     :class:`~edge.errors.InitialisationError` when the delegate or session cannot be set up.
     """
     t0 = time.perf_counter()
+    guard = dict(zip(("range_guard", "range_margin"), check_options(range_guard, range_margin), strict=True))
     backend, precision = split_backend(backend, precision)
     if num_threads is None:
         num_threads = env_threads()
@@ -130,10 +136,10 @@ def load(
         p = Path(path)
         suffix = p.suffix.lower()
         if suffix in (".onnx", ".tflite"):
-            return _load_bare(p, backend, num_threads, delegate_loader, allow_cpu_fallback, t0)
+            return _load_bare(p, backend, num_threads, delegate_loader, allow_cpu_fallback, t0, guard)
         bundle = read_bundle(p, trusted_keys=trusted_keys)
     plan = _plan_with_fallback(bundle, backend, precision, artifact, allow_cpu_fallback)
-    return _load_first(bundle, plan, backend, num_threads, allow_cpu_fallback, delegate_loader, t0)
+    return _load_first(bundle, plan, backend, num_threads, allow_cpu_fallback, delegate_loader, t0, guard)
 
 
 def _plan_with_fallback(bundle: Bundle, backend: str, precision: str | None, artifact: str | None,
@@ -151,7 +157,8 @@ def _plan_with_fallback(bundle: Bundle, backend: str, precision: str | None, art
 
 
 def _load_first(bundle: Bundle, plan: list[tuple[str, Artifact, str]], backend: str, num_threads: int | None,
-                allow_cpu_fallback: bool, delegate_loader: Callable[[], Any] | None, t0: float) -> Model:
+                allow_cpu_fallback: bool, delegate_loader: Callable[[], Any] | None, t0: float,
+                guard: dict[str, Any]) -> Model:
     """The model of the first candidate of ``plan`` whose backend opens; the others' errors go into its
     selection's reason, or (none opened, or no fallback wanted) into the error raised."""
     skipped: list[str] = []
@@ -174,14 +181,19 @@ def _load_first(bundle: Bundle, plan: list[tuple[str, Artifact, str]], backend: 
             continue
         why = reason + (f"; skipped {'; '.join(skipped)}" if skipped else "")
         selection = Selection(name, art.file, art.precision, why + f" [{native.description}]")
-        model = Model(native, bundle.manifest.inputs, bundle.manifest.outputs, bundle.manifest, art, selection,
-                      str(bundle.path), load_time_s=time.perf_counter() - t0)
+        try:
+            model = Model(native, bundle.manifest.inputs, bundle.manifest.outputs, bundle.manifest, art, selection,
+                          str(bundle.path), load_time_s=time.perf_counter() - t0, **guard)
+        except BaseException:
+            native.close()
+            raise
         model.bundle = bundle
         return model
     raise last_error or BundleError(f"{bundle.path}: nothing to load")  # pragma: no cover - the loop returns or raises
 
 
-def _load_bare(path: Path, backend: str, num_threads, delegate_loader, allow_cpu_fallback: bool, t0: float) -> Model:
+def _load_bare(path: Path, backend: str, num_threads, delegate_loader, allow_cpu_fallback: bool, t0: float,
+               guard: dict[str, Any]) -> Model:
     try:
         blob = path.read_bytes()
     except FileNotFoundError:
@@ -201,6 +213,10 @@ def _load_bare(path: Path, backend: str, num_threads, delegate_loader, allow_cpu
         name = "tflite"
         native = BACKENDS[name](blob, num_threads, str(path))
     selection = Selection(name, path.name, None, f"bare .{kind} file (no normalisation) [{native.description}]")
-    return Model(native, native_specs(native.inputs), native_specs(native.outputs), None, None, selection, str(path),
-                 load_time_s=time.perf_counter() - t0)
+    try:
+        return Model(native, native_specs(native.inputs), native_specs(native.outputs), None, None, selection,
+                     str(path), load_time_s=time.perf_counter() - t0, **guard)
+    except BaseException:
+        native.close()
+        raise
 
