@@ -125,23 +125,18 @@ RING_DAMAGE = {
 }
 
 
-@pytest.mark.parametrize("case", list(SLOT_DAMAGE))
-def test_a_damaged_slot_layout_is_refused_saying_what_is_wrong(case):
-    damage, words = SLOT_DAMAGE[case]
-    with _Planted(damage(_image("slot"))) as seg:
+DAMAGE = {("slot", case): how for case, how in SLOT_DAMAGE.items()} | {("ring", case): how for case, how in RING_DAMAGE.items()}
+
+
+@pytest.mark.parametrize("kind,case", list(DAMAGE), ids=[f"{k}: {c}" for k, c in DAMAGE])
+def test_a_damaged_layout_is_refused_saying_what_is_wrong(kind, case):
+    damage, words = DAMAGE[kind, case]
+    with _Planted(damage(_image(kind))) as seg:
         with pytest.raises(InitialisationError) as info:
-            SlotReader(seg.name).read()
+            reader = _reader_for(kind)(seg.name)
+            reader.read() if kind == "slot" else reader.latest()
     assert words in str(info.value), str(info.value)
     assert type(info.value.__cause__) not in (UnicodeDecodeError, json.JSONDecodeError, KeyError)
-
-
-@pytest.mark.parametrize("case", list(RING_DAMAGE))
-def test_a_damaged_ring_layout_is_refused_saying_what_is_wrong(case):
-    damage, words = RING_DAMAGE[case]
-    with _Planted(damage(_image("ring"))) as seg:
-        with pytest.raises(InitialisationError) as info:
-            FrameRingReader(seg.name).latest()
-    assert words in str(info.value), str(info.value)
 
 
 def test_the_undamaged_images_attach_and_read():

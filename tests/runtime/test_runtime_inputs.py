@@ -165,7 +165,8 @@ def test_the_range_guard_options_are_checked(mlp_bundle, tmp_path):
 
 # -- stays fixed: any input gives an answer or an InputError ------------------------------------------
 
-_scalars = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**500, 10**500), st.text(max_size=3),
+_scalars = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**500, 10**500),
+                     st.text(max_size=3),
                      st.none(), st.booleans(), st.complex_numbers(max_magnitude=1e3), st.binary(max_size=3))
 _inputs = st.one_of(
     _scalars,

@@ -26,8 +26,9 @@ an :class:`~edge.errors.OperationError`. Measured (timeit, 2-core development VM
 ``lseek`` costs about 0.8 µs (``fstat``: 2.7 µs), so a slot read of an unchanged value goes from 0.5 to
 1.3 µs and a slot write from 1.2 to 2.1 µs; next to a frame copy it is noise. It is on by default
 because a control process killed by SIGBUS cannot run its failsafe; ``check_size=False`` on the slot's
-writer and reader drops it where every microsecond counts (the ring always checks). A truncation landing between the check and the copy (a window of a
-microsecond) still raises SIGBUS: the check catches a segment that *is* truncated, not the race.
+writer and reader drops it where every microsecond counts (the ring always checks). A truncation
+landing between the check and the copy (a window of a microsecond) still raises SIGBUS: the check
+catches a segment that *is* truncated, not the race.
 
 Everything here is shared by the slot and the frame ring modules; the package exports only
 :data:`NAME_PREFIX` and :func:`sweep_stale_segments`.
