@@ -125,7 +125,8 @@ RING_DAMAGE = {
 }
 
 
-DAMAGE = {("slot", case): how for case, how in SLOT_DAMAGE.items()} | {("ring", case): how for case, how in RING_DAMAGE.items()}
+DAMAGE = {(kind, case): how for kind, table in (("slot", SLOT_DAMAGE), ("ring", RING_DAMAGE))
+          for case, how in table.items()}
 
 
 @pytest.mark.parametrize("kind,case", list(DAMAGE), ids=[f"{k}: {c}" for k, c in DAMAGE])
