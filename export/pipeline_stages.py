@@ -260,6 +260,8 @@ def manifest_skeleton(run: ExportRun) -> None:
         run.artifacts.append({"file": "edgetpu_compiler.log", "role": "log", "format": "text"})
     run.artifacts.append({"file": "edgetpu_report.json", "role": "data", "format": "json"})
     run.base = dict(spec.manifest_part)
+    run.base["inputs"] = [{**t, "training_range": _training_range(calib.inputs[t["name"]])}
+                          for t in run.base["inputs"]]
     run.provenance = export_provenance(run.model_ref, run.weights, calib, run.evalset, options, run.extra_provenance)
 
 
@@ -361,6 +363,14 @@ def _check_close(stage: str, what: str, got: list[np.ndarray], ref: list[np.ndar
                                     f"{tol:.3g}. The converted graph does not compute what the module computes: check "
                                     "module_layout in the spec and that forward() is deterministic in eval().")
     return out
+
+
+def _training_range(samples: np.ndarray) -> dict[str, Any]:
+    """Per feature of the last axis: the calibration set's min and max in physical units, the range the
+    device's range guard (:mod:`edge.runtime.range_guard`) holds inputs to."""
+    flat = np.asarray(samples, dtype=np.float64).reshape(-1, samples.shape[-1])
+    return {"min": [float(v) for v in flat.min(axis=0)], "max": [float(v) for v in flat.max(axis=0)],
+            "source": "calibration set (drawn from the training data)"}
 
 
 def _cpu_models(artifacts: list[dict[str, Any]]) -> list[dict[str, Any]]:
