@@ -13,15 +13,21 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[dev,export,sim,drivers,onnx,tflite,signing]'
 	touch $@
 
-setup: $(VENV)/.installed
+# python-can's own back-to-back suite for the installed python-can, from its sdist into the git-ignored
+# .cache/peer-tests/ (tests/peer/ runs it against edge_sim; it skips, saying why, when the fetch failed).
+# A no-op once fetched, so it also reaches a venv made before it existed.
+peer-tests: $(VENV)/.installed
+	.ci/fetch_peer_tests.sh $(PY)
 
-test: $(VENV)/.installed
+setup: $(VENV)/.installed peer-tests
+
+test: $(VENV)/.installed peer-tests
 	$(PY) -m pytest -q
 
-test-fast: $(VENV)/.installed
+test-fast: $(VENV)/.installed peer-tests
 	$(PY) -m pytest -q -m "not slow"
 
 demo: $(VENV)/.installed
 	$(VENV)/bin/edge run balancer --sim
 
-.PHONY: setup test test-fast demo
+.PHONY: setup peer-tests test test-fast demo

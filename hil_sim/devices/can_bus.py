@@ -10,10 +10,11 @@ Linux caps a Unix datagram queue at ``net.unix.max_dgram_qlen`` (10 by default) 
 buffers by bytes (a few hundred frames per sender, about what a SocketCAN socket's receive buffer
 holds).
 
-Frames carry id, flags (extended, remote, error, FD, BRS, ESI), DLC and data. Error frames are the
-wire's way of saying bus-off (error class CAN_ERR_BUSOFF) and restart (CAN_ERR_RESTARTED), as
-SocketCAN delivers them: a bus object that receives them also moves its :attr:`state` to
-``BusState.ERROR`` / ``ACTIVE``, and its ``send`` raises ``CanOperationError`` while in bus-off.
+Frames carry id, flags (extended, remote, error, FD, BRS, ESI), DLC and data (a remote frame: its DLC,
+no data). Error frames are the wire's way of saying bus-off (error class CAN_ERR_BUSOFF) and restart
+(CAN_ERR_RESTARTED), as SocketCAN delivers them: a bus object that receives them also moves its
+:attr:`state` to ``BusState.ERROR`` / ``ACTIVE``, and its ``send`` raises ``CanOperationError`` while
+in bus-off. python-can's own back-to-back suite passes on it (tests/peer/).
 
 Not modelled: arbitration, bit timing and bus load (frames are delivered in send order, instantly),
 acknowledgement, error counters and error-passive. Frames from one sender arrive in order; frames
@@ -48,7 +49,9 @@ from can import BusABC, BusState, CanOperationError, Message
 CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_RESTARTED = 0x00000100
 
-_HEADER = struct.Struct("<dIBBxx")  # timestamp, arbitration id, flags, dlc, padding
+# timestamp, arbitration id, flags, DLC, data length, padding. DLC and length apart: a remote frame asks
+# for DLC bytes and carries none (python-can's dlc is the byte count, up to 64 for CAN FD).
+_HEADER = struct.Struct("<dIBBBx")
 RECORD_SIZE = _HEADER.size + 64  # fixed-size records keep the stream aligned without a length prefix
 _F_EXT, _F_RTR, _F_ERR, _F_FD, _F_BRS, _F_ESI = 1, 2, 4, 8, 16, 32
 _counter = itertools.count()
@@ -67,12 +70,13 @@ def encode_frame(msg: Message) -> bytes:
         | (_F_BRS if msg.bitrate_switch else 0)
         | (_F_ESI if msg.error_state_indicator else 0)
     )
-    data = bytes(msg.data or b"")
-    return _HEADER.pack(msg.timestamp or time.time(), msg.arbitration_id, flags, len(data)) + data.ljust(64, b"\0")
+    data = bytes(msg.data or b"")[:64]
+    dlc = len(data) if msg.dlc is None else min(int(msg.dlc), 64)
+    return _HEADER.pack(msg.timestamp or time.time(), msg.arbitration_id, flags, dlc, len(data)) + data.ljust(64, b"\0")
 
 
 def decode_frame(raw: bytes, channel: str) -> Message:
-    ts, arb_id, flags, length = _HEADER.unpack_from(raw)
+    _, arb_id, flags, dlc, length = _HEADER.unpack_from(raw)
     return Message(
         timestamp=time.time(),  # receive time, as SocketCAN stamps frames
         arbitration_id=arb_id,
@@ -82,7 +86,7 @@ def decode_frame(raw: bytes, channel: str) -> Message:
         is_fd=bool(flags & _F_FD),
         bitrate_switch=bool(flags & _F_BRS),
         error_state_indicator=bool(flags & _F_ESI),
-        dlc=length,
+        dlc=dlc,
         data=raw[_HEADER.size : _HEADER.size + length],
         channel=channel,
         is_rx=True,

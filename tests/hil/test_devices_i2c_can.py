@@ -80,6 +80,26 @@ def test_edge_sim_broadcasts_to_every_peer_and_optionally_to_itself(root):
     assert os.listdir(os.path.join(root, "c")) == []
 
 
+def test_remote_frames_keep_their_dlc_and_data_frames_their_bytes(root):
+    """A remote frame has no data but asks for `dlc` bytes: the DLC must cross the wire (python-can's
+    back-to-back suite checks it); a data frame whose DLC differs from its length keeps both."""
+    a = can.Bus(interface="edge_sim", channel="r", root=root)
+    b = can.Bus(interface="edge_sim", channel="r", root=root)
+    try:
+        a.send(can.Message(arbitration_id=0x200, is_extended_id=False, is_remote_frame=True, dlc=4))
+        m = b.recv(1.0)
+        assert m.is_remote_frame and m.dlc == 4 and bytes(m.data) == b""
+        a.send(can.Message(arbitration_id=0x201, is_extended_id=False, data=b"\x01\x02\x03", dlc=8, check=False))
+        m = b.recv(1.0)
+        assert m.dlc == 8 and bytes(m.data) == b"\x01\x02\x03"
+        a.send(can.Message(arbitration_id=0x202, is_fd=True, data=bytes(range(48))))
+        m = b.recv(1.0)
+        assert m.is_fd and m.dlc == 48 and bytes(m.data) == bytes(range(48))
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 def test_error_frames_move_the_receiver_to_bus_off_and_back(root):
     ecu = can.Bus(interface="edge_sim", channel="e", root=root)
     dev = can.Bus(interface="edge_sim", channel="e", root=root)
