@@ -5,7 +5,13 @@ order), training target (``targets``) and published output (``outputs``), the ``
 the vehicle's DBC, so a user brings their own DBC and a mapping, not code. :func:`load_database`
 reads the DBC with cantools; :func:`find_signal` and :func:`find_message` resolve names in it with
 errors that list what the database has; :func:`clip_to_signal_range` clips a value to a signal's DBC
-[minimum, maximum] before encoding (a receiver drops values outside it).
+[minimum, maximum] before encoding (a receiver drops values outside it) and :func:`encodable_values`
+checks and clips a whole frame's values, refusing what is not a finite number.
+
+Multiplexed messages: a signal of a multiplexed message is named like any other (``"MESSAGE.Signal"``;
+DBC signal names are unique within a message). It is carried only by the frames whose multiplexer
+value lists it (:func:`carried_signals`), so it arrives once per rotation through the multiplexer's
+values (:func:`pages_per_rotation`).
 
 The live side (draining the bus, the latest-value table, sending) is :mod:`edge.drivers.can_source`;
 the virtual ECU of the HIL (``hil_sim.devices.can_node``) encodes with the same helpers.
@@ -20,6 +26,7 @@ Example::
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -120,3 +127,74 @@ def clip_to_signal_range(signal: Any, value: float) -> float:
     if signal.maximum is not None:
         value = min(value, float(signal.maximum))
     return value
+
+
+def carried_signals(message: Any, values: Mapping[str, Any]) -> list[Any]:
+    """The signals a frame of ``message`` carries when its multiplexers take the values in ``values``:
+    all of them for a plain message; for a multiplexed one, those outside any multiplexer and those
+    whose multiplexer's value lists them (nested multiplexers follow the same rule)."""
+    by_name = {s.name: s for s in message.signals}
+
+    def carried(signal: Any) -> bool:
+        if signal.multiplexer_signal is None:
+            return True
+        mux = by_name[signal.multiplexer_signal]
+        if not carried(mux):
+            return False
+        if mux.name not in values:
+            raise EdgeValueError(
+                f"message {message.name} is multiplexed: give its multiplexer {mux.name} a value (one of "
+                f"{sorted(_mux_values(message, mux.name))}) to say which signals the frame carries; "
+                f"got {', '.join(values) or 'no signals'}"
+            )
+        try:
+            return int(values[mux.name]) in signal.multiplexer_ids
+        except (TypeError, ValueError, OverflowError):
+            raise EdgeValueError(
+                f"multiplexer {message.name}.{mux.name} must be an integer, got {values[mux.name]!r}"
+            ) from None
+
+    return [s for s in message.signals if carried(s)]
+
+
+def encodable_values(message: Any, values: Mapping[str, Any]) -> dict[str, float]:
+    """The values of the signals a frame of ``message`` carries (:func:`carried_signals`), each a
+    finite number clipped to its DBC range. A missing signal, or a value that is not a finite number
+    (NaN, ±inf, a string, None), is refused with an :class:`EdgeValueError` naming the signal and the
+    value: nothing is sent rather than a number the sender did not mean."""
+    out = {}
+    for signal in carried_signals(message, values):
+        if signal.name not in values:
+            raise EdgeValueError(
+                f"message {message.name} needs signal {signal.name}; got {', '.join(values) or 'no signals'}"
+            )
+        number = _finite_number(values[signal.name])
+        if number is None:
+            raise EdgeValueError(
+                f"CAN signal {message.name}.{signal.name} must be a finite number, got {values[signal.name]!r}; "
+                "nothing was sent (send a value in the DBC range, or stop sending until there is one)"
+            )
+        out[signal.name] = clip_to_signal_range(signal, number)
+    return out
+
+
+def _finite_number(value: Any) -> float | None:
+    if isinstance(value, (str, bytes)):  # float("1.5") would take a string: a signal's value is a number
+        return None
+    try:
+        number = float(value)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return number if math.isfinite(number) else None
+
+
+def pages_per_rotation(message: Any, signal: Any) -> int:
+    """How many frames of ``message`` a sender rotating through its multiplexer's values sends per
+    frame that carries ``signal`` (1 for a signal outside any multiplexer)."""
+    if signal.multiplexer_signal is None:
+        return 1
+    return max(1, len(_mux_values(message, signal.multiplexer_signal)))
+
+
+def _mux_values(message: Any, mux_name: str) -> set[int]:
+    return {i for s in message.signals if s.multiplexer_signal == mux_name for i in (s.multiplexer_ids or ())}

@@ -11,6 +11,11 @@ Timestamps are the injected clock's time at the :meth:`CanSource.poll` that deco
 each control period bounds the error by that period), so one clock ages CAN values, IMU samples and
 camera frames alike.
 
+A signal of a multiplexed DBC message is updated only by the frames whose multiplexer value carries
+it. A :meth:`CanSource.poll` is bounded by frames and by time (``max_poll_s`` of the source's clock,
+2 ms by default), so a backlog drains over several control periods instead of overrunning one. Sending
+clips values to the DBC range and refuses one that is not a finite number (nothing is sent).
+
 Robustness: unknown ids are dropped with one dict miss; a frame whose length differs from the DBC's
 is counted (``bad_dlc``) and dropped; a decoded value outside the DBC's [min, max] is counted
 (``out_of_range``) and dropped (the signal keeps its previous value and ages); error frames are
@@ -38,7 +43,14 @@ from typing import Any, Callable, Iterable, Mapping
 import numpy as np
 
 from edge.clock import Clock, MonotonicClock
-from edge.drivers.can_mapping import SignalMapping, clip_to_signal_range, find_message, find_signal, load_mapping
+from edge.drivers.can_mapping import (
+    SignalMapping,
+    encodable_values,
+    find_message,
+    find_signal,
+    load_mapping,
+    pages_per_rotation,
+)
 from edge.drivers.can_mapping import load_database as load_database  # "X as X": re-exported, callers import it here
 from edge.errors import EdgeValueError, OperationError, missing_extra
 
@@ -84,7 +96,9 @@ class SignalValue:
 @dataclass
 class CanStats:
     """Counters since construction. ``unknown_id`` counts frames whose id carries no tracked signal
-    (dropped after one dict miss)."""
+    (dropped after one dict miss); ``deferred_polls`` the polls that stopped at their time budget or
+    frame cap (frames may still wait on the bus for the next); ``refused_sends`` the periodic frames
+    not sent because a value was not a finite number."""
 
     frames: int = 0
     decoded: int = 0
@@ -97,6 +111,8 @@ class CanStats:
     sent: int = 0
     send_errors: int = 0
     held_sends: int = 0
+    refused_sends: int = 0
+    deferred_polls: int = 0
     bus_off_events: int = 0
     recoveries: int = 0
 
@@ -125,9 +141,14 @@ class CanSource:
 
     ``mapping`` (a :class:`SignalMapping` or a path) names the tracked signals; ``signals`` adds more
     ``"MESSAGE.Signal"`` names. A signal is stale when older than ``stale_after_s`` (default
-    ``stale_cycles`` × its message's DBC cycle time, or 0.1 s without one). ``restart(bus)`` is called
-    during bus-off every ``restart_after_s`` and may return a new bus.
+    ``stale_cycles`` × its message's DBC cycle time, times the number of multiplexer values for a
+    multiplexed signal, or 0.1 s without a cycle time). ``restart(bus)`` is called during bus-off every
+    ``restart_after_s`` and may return a new bus. ``max_poll_s`` bounds the time one :meth:`poll`
+    spends decoding (default :attr:`DEFAULT_MAX_POLL_S`).
     """
+
+    #: A poll's decoding budget by default: a fifth of a 10 ms control period (about 140 frames on a Pi 4).
+    DEFAULT_MAX_POLL_S = 0.002
 
     def __init__(
         self,
@@ -142,6 +163,7 @@ class CanSource:
         restart: Callable[[Any], Any] | None = None,
         restart_after_s: float = 0.5,
         send_timeout_s: float | None = 0.0,
+        max_poll_s: float | None = None,
     ):
         self._bus = None
         if isinstance(mapping, (str, os.PathLike)):
@@ -153,6 +175,9 @@ class CanSource:
         self.restart = restart
         self.restart_after_s = float(restart_after_s)
         self.send_timeout_s = send_timeout_s
+        self.max_poll_s = self.DEFAULT_MAX_POLL_S if max_poll_s is None else float(max_poll_s)
+        if not self.max_poll_s > 0:
+            raise EdgeValueError(f"max_poll_s must be > 0 s (a poll's decoding budget), got {max_poll_s!r}")
         self.bus_off = False
         self.last_error: str = ""
         self._bus_off_since_s = 0.0
@@ -191,7 +216,7 @@ class CanSource:
             lo = -math.inf if signal.minimum is None else float(signal.minimum)
             hi = math.inf if signal.maximum is None else float(signal.maximum)
             by_frame.setdefault(key, []).append((signal.name, i, lo, hi))
-            cycle_s = (message.cycle_time or 0) / 1000.0
+            cycle_s = (message.cycle_time or 0) / 1000.0 * pages_per_rotation(message, signal)
             stale.append(limit if limit is not None else (stale_cycles * cycle_s if cycle_s > 0 else 0.1))
         for feature, qualified in list(self.mapping.features.items()) + list(self.mapping.targets.items()):
             self._index.setdefault(feature, self._index[qualified])
@@ -222,14 +247,25 @@ class CanSource:
         self.close()
 
     # ---- receiving ---------------------------------------------------------------------------
-    def poll(self, timeout_s: float = 0.0, max_frames: int = 1000) -> int:
-        """Decode every frame waiting on the bus (waiting up to ``timeout_s`` for the first), then send
-        the periodic messages that are due. Returns the number of frames read."""
+    def poll(self, timeout_s: float = 0.0, max_frames: int = 1000, max_poll_s: float | None = None) -> int:
+        """Decode the frames waiting on the bus (waiting up to ``timeout_s`` for the first), then send
+        the periodic messages that are due. Returns the number of frames read.
+
+        Decoding stops after ``max_frames`` frames or once ``max_poll_s`` (default: the source's
+        ``max_poll_s``) of the source's clock has passed since the first frame; the rest wait on the bus
+        for the next poll and the stop is counted in ``stats.deferred_polls``. At least one frame is
+        decoded per poll, and the periodic sends go out either way."""
         if self._bus is None:
             raise OperationError("CanSource is closed; create a new one")
+        budget_s = self.max_poll_s if max_poll_s is None else max_poll_s
+        clock = self.clock
         n = 0
         timeout = timeout_s
-        while n < max_frames:
+        started_s = 0.0
+        while True:
+            if n >= max_frames or (n and clock.now() - started_s >= budget_s):
+                self.stats.deferred_polls += 1
+                break
             try:
                 msg = self._bus.recv(timeout)
             except self._can.CanError as exc:
@@ -238,6 +274,8 @@ class CanSource:
                 break
             if msg is None:
                 break
+            if n == 0:
+                started_s = clock.now()  # the budget is for decoding: the wait for the first frame is not work
             timeout = 0.0
             n += 1
             self.handle(msg)
@@ -272,7 +310,9 @@ class CanSource:
         t_s = self.clock.now()
         values, times = self.values, self.times_s
         for name, i, lo, hi in decoders:
-            v = decoded[name]
+            v = decoded.get(name)
+            if v is None:  # a multiplexed signal this frame's multiplexer value does not carry
+                continue
             if lo <= v <= hi:
                 values[i] = v
                 times[i] = t_s
@@ -343,29 +383,37 @@ class CanSource:
     # ---- sending -------------------------------------------------------------------------
     def send(self, message_name: str, values: Mapping[str, float]) -> bool:
         """Encode ``values`` (DBC signal names) as ``message_name`` and send it. Values outside the
-        DBC range are clipped (the receiver would drop them). Returns False when the frame was not
-        sent (bus-off, or a send error, counted and kept in ``last_error``)."""
+        DBC range are clipped (the receiver would drop them); a value that is not a finite number (NaN,
+        ±inf, a string, None) raises :class:`EdgeValueError` naming the signal and the value, and
+        nothing is sent. A multiplexed message needs its multiplexer's value and the signals that value
+        carries. Returns False when the frame was not sent (bus-off, or a send error, counted and kept
+        in ``last_error``)."""
         message = find_message(self.db, message_name)
         data = self._encode(message, values)
         return self._send_frame(message, data)
 
     def publish(self, outputs: Mapping[str, float]) -> bool:
         """Send model outputs by their mapping names (``mapping.outputs``), grouping signals into their
-        messages; signals not given keep the value last published (0 at first)."""
-        grouped: dict[str, dict[str, float]] = {}
+        messages; signals not given keep the value last published (0 at first). Values are checked as
+        in :meth:`send`, all before the first frame goes out: a refused value sends nothing and is not
+        kept."""
+        grouped: dict[str, dict[str, Any]] = {}
         for name, value in outputs.items():
             qualified = self.mapping.outputs.get(name)
             if qualified is None:
                 raise EdgeValueError(f"output {name!r} is not in the mapping's outputs ({', '.join(self.mapping.outputs)})")
             msg_name, _, sig_name = qualified.partition(".")
-            grouped.setdefault(msg_name, {})[sig_name] = float(value)
-        ok = True
+            grouped.setdefault(msg_name, {})[sig_name] = value
+        frames = []
         for msg_name, sigs in grouped.items():
-            previous = self._published.get(msg_name)
-            if previous is None:
-                previous = self._published[msg_name] = {s.name: 0.0 for s in find_message(self.db, msg_name).signals}
-            previous.update(sigs)
-            ok = self.send(msg_name, previous) and ok
+            message = find_message(self.db, msg_name)
+            previous = self._published.get(msg_name) or {s.name: 0.0 for s in message.signals}
+            frames.append((message, {**previous, **sigs}))
+        encoded = [(message, values, self._encode(message, values)) for message, values in frames]
+        ok = True
+        for message, values, data in encoded:
+            self._published[message.name] = values
+            ok = self._send_frame(message, data) and ok
         return ok
 
     def start_periodic(self, message_name: str, values: Mapping[str, float] | Callable[[], Mapping[str, float]], period_s: float | None = None) -> PeriodicSend:
@@ -391,7 +439,13 @@ class CanSource:
                 continue
             if now + 1e-9 >= task.next_s:
                 values = task.values() if callable(task.values) else task.values
-                self._send_frame(task.message, self._encode(task.message, values))
+                try:
+                    data = self._encode(task.message, values)
+                except EdgeValueError as exc:  # a bad estimate must not stop the receiving side of poll()
+                    self.stats.refused_sends += 1
+                    self.last_error = f"periodic send refused: {exc}"
+                else:
+                    self._send_frame(task.message, data)
                 task.next_s += task.period_s
                 if task.next_s < now:  # fell far behind: do not burst, resume the cadence from now
                     task.next_s = now + task.period_s
@@ -407,13 +461,8 @@ class CanSource:
         self._probe = True
 
     @staticmethod
-    def _encode(message: Any, values: Mapping[str, float]) -> bytes:
-        clipped = {}
-        for signal in message.signals:
-            if signal.name not in values:
-                raise EdgeValueError(f"message {message.name} needs signal {signal.name}; got {', '.join(values)}")
-            clipped[signal.name] = clip_to_signal_range(signal, float(values[signal.name]))
-        return message.encode(clipped, scaling=True, strict=False)
+    def _encode(message: Any, values: Mapping[str, Any]) -> bytes:
+        return message.encode(encodable_values(message, values), scaling=True, strict=False)
 
     def _send_frame(self, message: Any, data: bytes) -> bool:
         if self._bus is None:

@@ -124,17 +124,27 @@ def test_frame_loss_makes_only_that_message_stale_and_it_recovers(buses, db):
 
 
 def test_delay_shows_in_the_age_of_the_values(buses, db):
+    """A constant 45 ms delay on every frame: stale until the first late frame arrives, then fresh (the
+    frames keep their cadence), and the data's own age (its send time, in ax) shows the delay."""
     clock = SimClock()
     mapping = vehicle_mapping("van")
     faults = FaultSchedule([Fault("can_delay", onset_s=0.0, magnitude=0.045)])
-    node = VirtualCanNode(buses(), db, lambda t: {**plant_signals(mapping)(t), "ax_mps2": t}, clock, messages=SENT["van"], signal_map=mapping, faults=faults)
+    VirtualCanNode(buses(), db, lambda t: {**plant_signals(mapping)(t), "ax_mps2": t}, clock, messages=SENT["van"], signal_map=mapping, faults=faults)
     src = CanSource(buses(), db, mapping, clock=clock)
+    seen = []
     for _ in range(50):
         clock.sleep(0.01)
         src.poll()
-    # ax carries its send time: it lags the clock by the delay plus up to one cycle
-    lag = clock.now() - src.value("ax_mps2").value
-    assert 0.045 <= lag <= 0.045 + 0.02 + 1e-3
+        seen.append((clock.now(), src.value("ax_mps2")))
+    # The first frame is sent at 20 ms and arrives at 65 ms: until then ax was never received.
+    before = [v for t, v in seen if t < 0.065]
+    assert len(before) == 6 and all(v.stale and v.age_s == math.inf and math.isnan(v.value) for v in before)
+    after = [(t, v) for t, v in seen if t > 0.065]
+    for t, v in after:
+        # the receiver stamps a frame on arrival: the value is fresh, received at the poll after it arrived...
+        assert not v.stale and 0.0 <= v.age_s <= 0.02 + 1e-9 and v.t_s == pytest.approx(t - v.age_s)
+        # ...while its content (ax carries its send time) lags the clock by the delay plus up to one cycle
+        assert 0.045 - 1e-3 <= t - v.value <= 0.045 + 0.02 + 1e-3
 
 
 def test_bus_off_is_reported_sends_held_and_recovery_counted(buses, db):
@@ -294,3 +304,180 @@ def test_health_names_the_stale_features(buses, db):
     src = CanSource(buses(), db, vehicle_mapping("van"), clock=clock)
     h = src.health()
     assert h["stale_features"] == list(vehicle_mapping("van").features) and not h["bus_off"]
+
+
+# ---- multiplexed messages (issue 13 item 6) ----------------------------------------------------------
+MUX_DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: ECU
+
+BO_ 256 MUXED: 8 ECU
+ SG_ Page M : 0|8@1+ (1,0) [0|255] "" ECU
+ SG_ Speed m0 : 8|16@1+ (0.01,0) [0|300] "m/s" ECU
+ SG_ Temp m1 : 8|16@1+ (0.1,-40) [-40|200] "degC" ECU
+ SG_ Always : 24|8@1+ (1,0) [0|255] "" ECU
+
+BA_DEF_ BO_ "GenMsgCycleTime" INT 0 10000;
+BA_DEF_DEF_ "GenMsgCycleTime" 0;
+BA_ "GenMsgCycleTime" BO_ 256 10;
+"""
+
+
+@pytest.fixture(scope="module")
+def mux_db():
+    import cantools
+
+    return cantools.database.load_string(MUX_DBC, database_format="dbc")
+
+
+MUX_MAPPING = SignalMapping({"speed_mps": "MUXED.Speed", "temp_c": "MUXED.Temp", "always": "MUXED.Always"})
+
+
+def test_a_multiplexed_signal_is_updated_only_by_frames_of_its_mux_value(mux_db):
+    clock = SimClock()
+    message = mux_db.get_message_by_name("MUXED")
+    with can.Bus(interface="virtual", channel="mux1") as tx, can.Bus(interface="virtual", channel="mux1") as rx:
+        src = CanSource(rx, mux_db, MUX_MAPPING, clock=clock)
+        tx.send(can.Message(arbitration_id=256, is_extended_id=False, data=message.encode({"Page": 0, "Speed": 12.5, "Always": 3}, strict=False)))
+        assert src.poll() == 1
+        assert src.value("speed_mps").value == pytest.approx(12.5) and src.value("always").value == 3
+        assert math.isnan(src.value("temp_c").value) and src.value("temp_c").stale  # page 1 never came
+        clock.sleep(0.005)
+        tx.send(can.Message(arbitration_id=256, is_extended_id=False, data=message.encode({"Page": 1, "Temp": 25.0, "Always": 4}, strict=False)))
+        assert src.poll() == 1
+        assert src.value("temp_c").value == pytest.approx(25.0) and src.value("temp_c").t_s == pytest.approx(0.005)
+        # the page-1 frame carries no Speed: it neither changes nor refreshes it
+        assert src.value("speed_mps").value == pytest.approx(12.5) and src.value("speed_mps").t_s == 0.0
+        assert src.value("always").value == 4 and src.value("always").t_s == pytest.approx(0.005)
+        tx.send(can.Message(arbitration_id=256, is_extended_id=False, data=bytes([7]) + bytes(7)))  # no page 7
+        assert src.poll() == 1 and src.stats.decode_errors == 1 and src.stats.decoded == 2
+
+
+def test_a_multiplexed_signal_goes_stale_after_its_pages_rotation_not_the_frame_period(mux_db):
+    with can.Bus(interface="virtual", channel="mux2") as bus:
+        src = CanSource(bus, mux_db, MUX_MAPPING, clock=SimClock())
+    # 3 cycles of 10 ms; a page-carried signal arrives once per rotation through the 2 pages
+    assert dict(zip(src.feature_names, src.stale_after_s, strict=True)) == {"speed_mps": 0.06, "temp_c": 0.06, "always": pytest.approx(0.03)}
+
+
+def test_a_mapping_naming_a_missing_multiplexed_signal_fails_at_start_up(mux_db):
+    with can.Bus(interface="virtual", channel="mux3") as bus, pytest.raises(EdgeValueError) as info:
+        CanSource(bus, mux_db, SignalMapping({"x": "MUXED.Pressure"}))
+    assert "no signal 'Pressure'" in str(info.value) and "Speed" in str(info.value) and "Temp" in str(info.value)
+
+
+def test_sending_a_multiplexed_message_needs_only_its_pages_signals(mux_db):
+    with can.Bus(interface="virtual", channel="mux4") as tx, can.Bus(interface="virtual", channel="mux4") as rx:
+        src = CanSource(tx, mux_db, clock=SimClock())
+        assert src.send("MUXED", {"Page": 1, "Temp": 20.0, "Always": 1})
+        assert mux_db.decode_message(256, rx.recv(1.0).data, decode_choices=False) == {"Page": 1, "Temp": 20.0, "Always": 1}
+        with pytest.raises(EdgeValueError) as info:
+            src.send("MUXED", {"Temp": 20.0, "Always": 1})
+        assert "multiplexer" in str(info.value) and "Page" in str(info.value)
+        with pytest.raises(EdgeValueError) as info:
+            src.send("MUXED", {"Page": 0, "Temp": 20.0, "Always": 1})  # page 0 carries Speed, not Temp
+        assert "Speed" in str(info.value)
+
+
+# ---- values that cannot be sent (item 7) ------------------------------------------------------------
+@pytest.mark.parametrize("bad", [float("nan"), "fast", float("inf"), None])
+def test_send_and_publish_refuse_a_value_that_is_not_a_finite_number(bad, db):
+    with can.Bus(interface="virtual", channel="nan") as tx, can.Bus(interface="virtual", channel="nan") as rx:
+        src = CanSource(tx, db, vehicle_mapping("van"), clock=SimClock())
+        with pytest.raises(EdgeValueError) as info:
+            src.send("VAN_ESTIMATE", {"RollAngle": bad, "SideslipAngle": 0.0, "EstimateValid": 1})
+        assert "VAN_ESTIMATE.RollAngle" in str(info.value) and repr(bad) in str(info.value)
+        with pytest.raises(EdgeValueError) as info:
+            src.publish({"roll_rad": 0.1, "sideslip_rad": bad})
+        assert "VAN_ESTIMATE.SideslipAngle" in str(info.value) and repr(bad) in str(info.value)
+        assert rx.recv(0.01) is None  # nothing half-sent
+        assert src.send("VAN_ESTIMATE", {"RollAngle": 5.0, "SideslipAngle": -5.0, "EstimateValid": 1})  # finite: clipped
+        decoded = db.decode_message(800, rx.recv(1.0).data, decode_choices=False)
+        assert decoded["RollAngle"] == pytest.approx(1.0) and decoded["SideslipAngle"] == pytest.approx(-1.0)
+
+
+def test_a_periodic_send_of_a_bad_value_is_counted_and_poll_goes_on(db):
+    clock = SimClock()
+    with can.Bus(interface="virtual", channel="nanp") as tx, can.Bus(interface="virtual", channel="nanp") as rx:
+        src = CanSource(tx, db, vehicle_mapping("van"), clock=clock)
+        estimate = {"RollAngle": float("nan"), "SideslipAngle": 0.0, "EstimateValid": 1}
+        src.start_periodic("VAN_ESTIMATE", lambda: estimate, period_s=0.01)
+        src.poll()
+        assert src.stats.refused_sends == 1 and "RollAngle" in src.last_error and rx.recv(0.01) is None
+        estimate["RollAngle"] = 0.25
+        clock.sleep(0.01)
+        src.poll()
+        assert src.stats.sent == 1 and db.decode_message(800, rx.recv(1.0).data)["RollAngle"] == pytest.approx(0.25)
+
+
+# ---- a backlog bounded by time (item 8) -------------------------------------------------------------
+class SlowBus:
+    """A bus whose every received frame costs ``cost_s`` of the (simulated) clock: a backlog at a
+    known price per frame, no wall clock involved."""
+
+    def __init__(self, bus, clock, cost_s):
+        self.bus, self.clock, self.cost_s = bus, clock, cost_s
+
+    def recv(self, timeout=None):
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            self.clock.spend(self.cost_s)
+        return msg
+
+    def send(self, msg, timeout=None):
+        self.bus.send(msg, timeout)
+
+
+def test_a_backlog_is_drained_within_the_time_budget_per_poll_and_deferrals_counted(db):
+    clock = SimClock()
+    imu = db.get_message_by_name("VAN_IMU")
+    data = imu.encode({"AccelX": 1.0, "AccelY": 2.0, "RollRate": 0.1, "YawRate": 0.2})
+    with can.Bus(interface="virtual", channel="backlog") as tx, can.Bus(interface="virtual", channel="backlog") as rx:
+        src = CanSource(SlowBus(rx, clock, 0.0007), db, vehicle_mapping("van"), clock=clock, max_poll_s=0.002)
+        for _ in range(498):
+            tx.send(can.Message(arbitration_id=imu.frame_id, data=data, is_extended_id=False))
+        counts = []
+        while (n := src.poll()) > 0:
+            counts.append(n)
+        # 0.7 ms a frame from the first, 2 ms a poll: the 4th frame crosses the budget (2.1 ms) and ends it
+        assert counts == [4] * 124 + [2] and src.stats.decoded == 498
+        assert src.stats.deferred_polls == 124  # every poll but the last (498 = 4 × 124 + 2) left frames waiting
+    assert CanSource.DEFAULT_MAX_POLL_S <= 0.003  # well under a 10 ms control period
+
+
+def test_the_frame_cap_also_defers_and_periodic_sends_still_go_out(db):
+    clock = SimClock()
+    imu = db.get_message_by_name("VAN_IMU")
+    data = imu.encode({"AccelX": 1.0, "AccelY": 2.0, "RollRate": 0.1, "YawRate": 0.2})
+    with can.Bus(interface="virtual", channel="cap") as tx, can.Bus(interface="virtual", channel="cap") as rx:
+        src = CanSource(SlowBus(rx, clock, 0.001), db, vehicle_mapping("van"), clock=clock, max_poll_s=0.002)
+        src.start_periodic("VAN_ESTIMATE", {"RollAngle": 0.0, "SideslipAngle": 0.0, "EstimateValid": 1}, period_s=0.01)
+        for _ in range(20):
+            tx.send(can.Message(arbitration_id=imu.frame_id, data=data, is_extended_id=False))
+        assert src.poll(max_frames=2) == 2 and src.stats.deferred_polls == 1
+        assert src.stats.sent == 1  # the periodic estimate is not starved by the backlog
+        assert src.poll() == 3 and src.stats.deferred_polls == 2  # 1 ms a frame: the budget stops it
+
+
+# ---- the stale mask's threshold (item 20) -----------------------------------------------------------
+def test_the_features_stale_mask_flips_exactly_at_each_signals_limit(db):
+    clock = SimClock()
+    imu, fs_accel = db.get_message_by_name("VAN_IMU"), db.get_message_by_name("FS_IMU_ACCEL")
+    mapping = SignalMapping({"van_ax": "VAN_IMU.AccelX", "fs_ax": "FS_IMU_ACCEL.AccelX", "van_ay": "VAN_IMU.AccelY"})
+    with can.Bus(interface="virtual", channel="mask") as tx, can.Bus(interface="virtual", channel="mask") as rx:
+        src = CanSource(rx, db, mapping, clock=clock)
+        tx.send(can.Message(arbitration_id=imu.frame_id, data=imu.encode({"AccelX": 1.0, "AccelY": 2.0, "RollRate": 0.1, "YawRate": 0.2}), is_extended_id=False))
+        tx.send(can.Message(arbitration_id=fs_accel.frame_id, data=fs_accel.encode({"AccelX": 1.0, "AccelY": 2.0, "AccelZ": 9.8}), is_extended_id=False))
+        src.poll()
+        limits = [0.06, 0.03, 0.06]  # 3 cycles of VAN_IMU (20 ms) and FS_IMU_ACCEL (10 ms)
+        for age_s in sorted({lim * k for lim in limits for k in (0.999, 1.001, 1.5)}):
+            clock.advance_to(age_s)
+            _, stale = src.features()
+            expected = [age_s > limit for limit in limits]
+            assert list(stale) == expected, f"age {age_s * 1e3:.2f} ms"
+            assert [src.value(f).stale for f in src.feature_names] == expected
+            assert src.fresh() == (not any(expected))
