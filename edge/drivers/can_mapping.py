@@ -48,25 +48,37 @@ class SignalMapping:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], base_dir: str | None = None) -> "SignalMapping":
+        """The mapping a parsed JSON object describes; anything else is an :class:`EdgeValueError`
+        saying which key is wrong."""
         if not isinstance(data, Mapping) or not isinstance(data.get("features"), Mapping):
             raise EdgeValueError(
                 "a CAN mapping must be a JSON object with a 'features' object mapping feature names to "
-                f"'MESSAGE.Signal'; got keys {sorted(data) if isinstance(data, Mapping) else type(data).__name__}"
+                f"'MESSAGE.Signal'; got {sorted(map(str, data)) if isinstance(data, Mapping) else type(data).__name__}"
             )
-        dbc = data.get("dbc")
-        if dbc and base_dir and not os.path.isabs(dbc):
-            dbc = os.path.join(base_dir, dbc)
+        sections = {}
         for section in ("features", "outputs", "targets"):
-            for feat, sig in dict(data.get(section, {})).items():
+            entries = data.get(section, {})
+            if not isinstance(entries, Mapping):
+                raise EdgeValueError(
+                    f"mapping {section!r} must be an object of name: 'MESSAGE.Signal', got {type(entries).__name__}"
+                )
+            for feat, sig in entries.items():
                 if not isinstance(sig, str) or sig.count(".") != 1:
                     raise EdgeValueError(f"mapping {section}[{feat!r}] must be 'MESSAGE.Signal', got {sig!r}")
-        return cls(
-            features=dict(data["features"]),
-            outputs=dict(data.get("outputs", {})),
-            targets=dict(data.get("targets", {})),
-            dbc=dbc,
-            stale_after_s=data.get("stale_after_s"),
-        )
+            sections[section] = dict(entries)
+        dbc = data.get("dbc")
+        if dbc is not None and not isinstance(dbc, str):
+            raise EdgeValueError(f"mapping 'dbc' must be the DBC file's path, got {dbc!r}")
+        if dbc and base_dir and not os.path.isabs(dbc):
+            dbc = os.path.join(base_dir, dbc)
+        stale_after_s = data.get("stale_after_s")
+        if stale_after_s is not None and (
+            isinstance(stale_after_s, bool)
+            or not isinstance(stale_after_s, (int, float))
+            or not 0 < stale_after_s < math.inf
+        ):
+            raise EdgeValueError(f"mapping 'stale_after_s' must be a number of seconds > 0, got {stale_after_s!r}")
+        return cls(**sections, dbc=dbc, stale_after_s=None if stale_after_s is None else float(stale_after_s))
 
 
 def load_mapping(path: str) -> SignalMapping:
@@ -74,8 +86,11 @@ def load_mapping(path: str) -> SignalMapping:
     try:
         with open(path, encoding="utf-8") as fh:
             data = json.load(fh)
-    except (OSError, json.JSONDecodeError) as exc:
-        raise EdgeValueError(f"cannot read CAN mapping {path!r}: {exc}; expected a JSON file with 'features'") from exc
+    except (OSError, ValueError, RecursionError) as exc:  # ValueError: bad JSON or not UTF-8
+        raise EdgeValueError(
+            f"cannot read CAN mapping {path!r}: {type(exc).__name__}: {str(exc)[:200]}; "
+            "expected a UTF-8 JSON file with 'features'"
+        ) from exc
     return SignalMapping.from_dict(data, base_dir=os.path.dirname(os.path.abspath(path)))
 
 
