@@ -432,14 +432,19 @@ class SlowBus:
         self.bus.send(msg, timeout)
 
 
-def test_a_backlog_is_drained_within_the_time_budget_per_poll_and_deferrals_counted(db):
-    clock = SimClock()
+def send_imu_frames(tx, db, n):
+    """``n`` VAN_IMU frames on ``tx``: a backlog for the receiver."""
     imu = db.get_message_by_name("VAN_IMU")
     data = imu.encode({"AccelX": 1.0, "AccelY": 2.0, "RollRate": 0.1, "YawRate": 0.2})
+    for _ in range(n):
+        tx.send(can.Message(arbitration_id=imu.frame_id, data=data, is_extended_id=False))
+
+
+def test_a_backlog_is_drained_within_the_time_budget_per_poll_and_deferrals_counted(db):
+    clock = SimClock()
     with can.Bus(interface="virtual", channel="backlog") as tx, can.Bus(interface="virtual", channel="backlog") as rx:
         src = CanSource(SlowBus(rx, clock, 0.0007), db, vehicle_mapping("van"), clock=clock, max_poll_s=0.002)
-        for _ in range(498):
-            tx.send(can.Message(arbitration_id=imu.frame_id, data=data, is_extended_id=False))
+        send_imu_frames(tx, db, 498)
         counts = []
         while (n := src.poll()) > 0:
             counts.append(n)
@@ -451,13 +456,10 @@ def test_a_backlog_is_drained_within_the_time_budget_per_poll_and_deferrals_coun
 
 def test_the_frame_cap_also_defers_and_periodic_sends_still_go_out(db):
     clock = SimClock()
-    imu = db.get_message_by_name("VAN_IMU")
-    data = imu.encode({"AccelX": 1.0, "AccelY": 2.0, "RollRate": 0.1, "YawRate": 0.2})
     with can.Bus(interface="virtual", channel="cap") as tx, can.Bus(interface="virtual", channel="cap") as rx:
         src = CanSource(SlowBus(rx, clock, 0.001), db, vehicle_mapping("van"), clock=clock, max_poll_s=0.002)
         src.start_periodic("VAN_ESTIMATE", {"RollAngle": 0.0, "SideslipAngle": 0.0, "EstimateValid": 1}, period_s=0.01)
-        for _ in range(20):
-            tx.send(can.Message(arbitration_id=imu.frame_id, data=data, is_extended_id=False))
+        send_imu_frames(tx, db, 20)
         assert src.poll(max_frames=2) == 2 and src.stats.deferred_polls == 1
         assert src.stats.sent == 1  # the periodic estimate is not starved by the backlog
         assert src.poll() == 3 and src.stats.deferred_polls == 2  # 1 ms a frame: the budget stops it
