@@ -154,20 +154,7 @@ def carried_signals(message: Any, values: Mapping[str, Any]) -> list[Any]:
         if signal.multiplexer_signal is None:
             return True
         mux = by_name[signal.multiplexer_signal]
-        if not carried(mux):
-            return False
-        if mux.name not in values:
-            raise EdgeValueError(
-                f"message {message.name} is multiplexed: give its multiplexer {mux.name} a value (one of "
-                f"{sorted(_mux_values(message, mux.name))}) to say which signals the frame carries; "
-                f"got {', '.join(values) or 'no signals'}"
-            )
-        try:
-            return int(values[mux.name]) in signal.multiplexer_ids
-        except (TypeError, ValueError, OverflowError):
-            raise EdgeValueError(
-                f"multiplexer {message.name}.{mux.name} must be an integer, got {values[mux.name]!r}"
-            ) from None
+        return carried(mux) and _multiplexer_value(message, mux.name, values) in signal.multiplexer_ids
 
     return [s for s in message.signals if carried(s)]
 
@@ -209,6 +196,20 @@ def pages_per_rotation(message: Any, signal: Any) -> int:
     if signal.multiplexer_signal is None:
         return 1
     return max(1, len(_mux_values(message, signal.multiplexer_signal)))
+
+
+def _multiplexer_value(message: Any, mux_name: str, values: Mapping[str, Any]) -> int:
+    """The multiplexer's value in ``values``: one the DBC defines, or an :class:`EdgeValueError` (a
+    frame with another would carry none of the pages, and clipping it could pick a page unasked)."""
+    defined = sorted(_mux_values(message, mux_name))
+    value = values.get(mux_name)
+    number = _finite_number(value)
+    if number is None or number not in defined:
+        raise EdgeValueError(
+            f"message {message.name} is multiplexed: its multiplexer {mux_name} must be one of {defined} "
+            f"(it says which signals the frame carries), got {'no value' if mux_name not in values else repr(value)}"
+        )
+    return int(number)
 
 
 def _mux_values(message: Any, mux_name: str) -> set[int]:

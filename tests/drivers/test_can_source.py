@@ -378,6 +378,10 @@ def test_sending_a_multiplexed_message_needs_only_its_pages_signals(mux_db):
         with pytest.raises(EdgeValueError) as info:
             src.send("MUXED", {"Temp": 20.0, "Always": 1})
         assert "multiplexer" in str(info.value) and "Page" in str(info.value)
+        for page in (2, -1, 0.5, "0"):  # pages the DBC does not define (-1 would clip to page 0 unasked)
+            with pytest.raises(EdgeValueError) as info:
+                src.send("MUXED", {"Page": page, "Speed": 1.0, "Temp": 20.0, "Always": 1})
+            assert "must be one of [0, 1]" in str(info.value) and repr(page) in str(info.value)
         with pytest.raises(EdgeValueError) as info:
             src.send("MUXED", {"Page": 0, "Temp": 20.0, "Always": 1})  # page 0 carries Speed, not Temp
         assert "Speed" in str(info.value)
