@@ -20,8 +20,15 @@ MANIFEST_NAME = "manifest.json"
 SIGNATURE_NAME = "manifest.sig"
 BUNDLE_SUFFIX = ".edgebundle"
 
-DEFAULT_MEMBER_LIMIT_BYTES = 256 * 1024 * 1024
+# Limits the reader enforces from the tar headers, before any member's data is read. A bundle is held in
+# memory while it is checked, so the whole file is capped too: with sparse members refused (the only way
+# a tar's members can expand beyond the file), that bounds everything the reader allocates.
+DEFAULT_MEMBER_LIMIT_BYTES = 256 * 1024 * 1024  # one file of the bundle
+DEFAULT_TOTAL_LIMIT_BYTES = 512 * 1024 * 1024  # the bundle file (shipped bundles: 0.1-5 MB)
 MANIFEST_LIMIT_BYTES = 4 * 1024 * 1024
+SIGNATURE_LIMIT_BYTES = 64 * 1024  # manifest.sig is a ~200-byte JSON object
+MEMBER_COUNT_LIMIT = 256  # members of one bundle (shipped bundles: 7-9)
+MANIFEST_DEPTH_LIMIT = 64  # nesting of manifest.json's objects and lists (shipped manifests: 6)
 SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")  # a member / artifact file name: flat, plain
 
 TASKS = ("regression", "classification", "detection", "other")

@@ -14,6 +14,7 @@ from edge.bundle.manifest import (
     DTYPES,
     FORMAT_NAME,
     FORMATS,
+    MANIFEST_DEPTH_LIMIT,
     MANIFEST_NAME,
     NORMALISATION_KINDS,
     PRECISIONS,
@@ -51,6 +52,36 @@ class _Problems:
 
 
 _MISSING = object()
+_MAX_DIM = 2**31 - 1  # ONNX and TFLite store dimensions as 32-bit ints
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _finite_float(value: Any) -> float | None:
+    """``value`` as a finite float, or None (not a number, a bool, NaN, infinite, or an integer too large
+    for a float: JSON allows 400-digit integers)."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return None
+    try:
+        f = float(value)
+    except OverflowError:
+        return None
+    return f if f == f and abs(f) != float("inf") else None
+
+
+def _check_depth(data: Any) -> None:
+    """Refuse objects nested deeper than :data:`MANIFEST_DEPTH_LIMIT` before anything recurses into them
+    (copying, printing, comparing): a walk with its own stack, so the check itself cannot overflow."""
+    stack = [(data, 1)]
+    while stack:
+        value, depth = stack.pop()
+        children = value.values() if isinstance(value, dict) else value if isinstance(value, list) else ()
+        if children and depth >= MANIFEST_DEPTH_LIMIT:
+            raise BundleError(f"manifest: nested deeper than {MANIFEST_DEPTH_LIMIT} levels of objects and lists; "
+                              "expected a manifest as `edge export` writes it (under 10)")
+        stack.extend((child, depth + 1) for child in children)
 
 
 def _get(obj: Mapping[str, Any], key: str, path: str, problems: _Problems, kind: type | tuple, expected: str,
@@ -90,8 +121,8 @@ def _float_list(value: Any, path: str, problems: _Problems, length: int | None) 
     if length is not None and len(value) not in (1, length):
         problems.add(path, f"1 or {length} numbers (per feature of the last axis)", f"{len(value)} numbers")
         return None
-    floats = tuple(float(v) for v in value)
-    if not all(v == v and abs(v) != float("inf") for v in floats):
+    floats = tuple(_finite_float(v) for v in value)
+    if None in floats:
         problems.add(path, "finite numbers", value)
         return None
     return floats
@@ -119,10 +150,10 @@ def _validate_normalisation(value: Any, path: str, problems: _Problems,
         hi = _float_list(value.get("max"), f"{path}.max", problems, width)
         if lo is None or hi is None:
             return None
-        if len(lo) != len(hi) or any(h <= l for l, h in zip(lo, hi)):
+        if len(lo) != len(hi) or any(h <= low for low, h in zip(lo, hi)):
             problems.add(f"{path}.max", "max > min for every feature", list(hi))
             return None
-        return Normalisation("minmax", lo, tuple(h - l for l, h in zip(lo, hi)))
+        return Normalisation("minmax", lo, tuple(h - low for low, h in zip(lo, hi)))
     problems.add(f"{path}.kind", f"one of {NORMALISATION_KINDS}", kind)
     return None
 
@@ -133,9 +164,8 @@ def _validate_tensor(value: Any, path: str, problems: _Problems) -> TensorSpec |
         return None
     name = _get(value, "name", path, problems, str, "a tensor name")
     shape = _get(value, "shape", path, problems, list, "a list of positive ints (static shape)")
-    if shape is not None and (not shape or not all(isinstance(d, int) and not isinstance(d, bool) and d > 0
-                                                   for d in shape)):
-        problems.add(f"{path}.shape", "a non-empty list of positive ints (static shape)", shape)
+    if shape is not None and (not shape or not all(_is_int(d) and 0 < d <= _MAX_DIM for d in shape)):
+        problems.add(f"{path}.shape", f"a non-empty list of positive ints up to {_MAX_DIM} (static shape)", shape)
         shape = None
     dtype = _get(value, "dtype", path, problems, str, f"one of {DTYPES}", required=False, default="float32")
     if dtype not in DTYPES:
@@ -182,7 +212,8 @@ def _validate_bindings(value: Any, path: str, problems: _Problems,
             continue
         if perm is not None:
             rank = len(known[name].shape) if name in known else None
-            if not isinstance(perm, list) or sorted(perm) != list(range(rank or len(perm))):
+            if (not isinstance(perm, list) or not all(_is_int(i) for i in perm)
+                    or sorted(perm) != list(range(rank or len(perm)))):
                 problems.add(f"{p}.perm", f"a permutation of 0..{(rank or 1) - 1}", perm)
                 continue
             perm = tuple(perm)
@@ -208,9 +239,12 @@ def _validate_header(data: dict, problems: _Problems) -> tuple[str | None, str |
     if task not in TASKS:
         problems.add("manifest.model.task", f"one of {TASKS}", task)
     rate = _get(data, "rate_hz", "manifest", problems, (int, float), "a positive rate in Hz", required=False)
-    if rate is not None and not rate > 0:
-        problems.add("manifest.rate_hz", "a positive rate in Hz", rate)
-    return name, mversion, task, float(rate) if rate is not None else None
+    if rate is not None:
+        rate = _finite_float(rate)
+        if rate is None or not rate > 0:
+            problems.add("manifest.rate_hz", "a positive, finite rate in Hz", data["rate_hz"])
+            rate = None
+    return name, mversion, task, rate
 
 
 def _validate_tensors(data: dict, key: str, problems: _Problems) -> tuple[TensorSpec, ...]:
@@ -235,6 +269,9 @@ def _validate_artifact(a: dict, p: str, file: str | None, problems: _Problems,
     if fmt is not None and fmt not in FORMATS:
         problems.add(f"{p}.format", f"one of {FORMATS}", fmt)
     size = _get(a, "size_bytes", p, problems, int, "the file size in bytes")
+    if size is not None and size < 0:
+        problems.add(f"{p}.size_bytes", "the file size in bytes (not negative)", size)
+        size = None
     sha = _get(a, "sha256", p, problems, str, "a hex sha256")
     if sha is not None and not re.fullmatch(r"[0-9a-f]{64}", sha):
         problems.add(f"{p}.sha256", "64 lowercase hex digits", sha)
@@ -283,6 +320,7 @@ def validate_manifest(data: Any) -> Manifest:
     problems = _Problems()
     if not isinstance(data, dict):
         raise BundleError(f"manifest: expected a JSON object, got {type(data).__name__}")
+    _check_depth(data)
     name, mversion, task, rate_hz = _validate_header(data, problems)
     specs = {key: _validate_tensors(data, key, problems) for key in ("inputs", "outputs")}
     for i, spec in enumerate(specs["outputs"]):
@@ -292,7 +330,7 @@ def validate_manifest(data: Any) -> Manifest:
     probe = data.get("probe")
     if probe is not None:
         pf = probe.get("file") if isinstance(probe, dict) else None
-        if pf not in seen_files:
+        if not isinstance(pf, str) or pf not in seen_files:
             problems.add("manifest.probe.file", f"one of the listed artifacts {sorted(f for f in seen_files if f)}", pf)
     for key in ("parity", "training", "provenance"):
         if data.get(key) is not None and not isinstance(data[key], dict):

@@ -3,6 +3,10 @@
 A bundle's ``manifest.sig`` signs the exact bytes of ``manifest.json``; since the manifest records every
 file's size and sha256, that signs the whole bundle. The ``cryptography`` package (the ``signing`` extra)
 is imported only when a key or a signature is handled.
+
+Key files: the private key is PEM (PKCS8, unencrypted, mode 0600); :func:`generate_signing_key` writes the
+public key as 64 hex digits, the form a target's ``edge-target.json`` stores and every edge version reads.
+Trusted public keys are also accepted as PEM (``openssl pkey -pubout``) and OpenSSH (``ssh-ed25519 AAAA...``).
 """
 
 from __future__ import annotations
@@ -13,32 +17,65 @@ import json
 import os
 import re
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
+from edge.bundle.files import read_regular
 from edge.bundle.manifest import SIGNATURE_NAME
-from edge.errors import SignatureError, missing_extra
+from edge.errors import EdgeValueError, OperationError, SignatureError, missing_extra
+
+KEY_FILE_LIMIT_BYTES = 64 * 1024  # a public key file is under 1 KB in every accepted form
+KEY_FORMS = ("64 hex digits, a PEM public key (`openssl pkey -pubout`) or an OpenSSH line (`ssh-ed25519 AAAA...`)"
+             ", or a file holding one")
+_HEX_KEY = re.compile(rb"[0-9a-fA-F]{64}")
 
 
 def _ed25519():
     try:
         from cryptography.exceptions import InvalidSignature
-        from cryptography.hazmat.primitives.asymmetric import ed25519
         from cryptography.hazmat.primitives import serialization
+        from cryptography.hazmat.primitives.asymmetric import ed25519
     except ImportError as exc:  # pragma: no cover - exercised only without the extra
         raise missing_extra("Bundle signing (the cryptography package)", "signing", exc) from exc
     return ed25519, serialization, InvalidSignature
 
 
-def generate_signing_key(private_path: str | os.PathLike, public_path: str | os.PathLike) -> None:
-    """Write a new Ed25519 key pair: PEM private key (mode 0600) and raw-hex public key."""
+def generate_signing_key(private_path: str | os.PathLike, public_path: str | os.PathLike) -> str:
+    """Write a new Ed25519 key pair: the PEM (PKCS8) private key, mode 0600, and the public key as 64 hex
+    digits; returns the public key's hex. Refuses (:class:`EdgeValueError`) to overwrite either file: a
+    private key that is overwritten cannot be recovered, nor can bundles signed with it be re-signed."""
+    private_path, public_path = Path(private_path), Path(public_path)
+    for path in (private_path, public_path):
+        if os.path.lexists(path):
+            raise EdgeValueError(f"{path} already exists; refusing to overwrite a key. Choose another name, or "
+                                 "move the old key away first if you really mean to replace it")
     ed25519, serialization, _ = _ed25519()
     key = ed25519.Ed25519PrivateKey.generate()
     pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                             serialization.NoEncryption())
-    fd = os.open(os.fspath(private_path), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    public_hex = public_key_hex(key)
+    try:
+        _write_new(private_path, pem, 0o600)
+        try:
+            _write_new(public_path, (public_hex + "\n").encode(), 0o644)
+        except BaseException:
+            private_path.unlink()  # half a pair is no use; leave the name free for a second try
+            raise
+    except FileExistsError as exc:  # created by someone else since the check
+        raise EdgeValueError(f"{exc.filename} already exists; refusing to overwrite a key") from None
+    except OSError as exc:
+        raise OperationError(f"could not write the key pair ({exc}); check the directory and its permissions"
+                             ) from exc
+    return public_hex
+
+
+def _write_new(path: Path, data: bytes, mode: int) -> None:
+    """Create ``path`` (never an existing file) with exactly ``mode`` whatever the umask, and fsync it."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), mode)
     with os.fdopen(fd, "wb") as fh:
-        fh.write(pem)
-    Path(public_path).write_text(public_key_hex(key) + "\n")
+        os.fchmod(fh.fileno(), mode)
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def load_signing_key(path_or_pem: str | os.PathLike | bytes):
@@ -62,22 +99,70 @@ def key_id(public_raw: bytes) -> str:
     return hashlib.sha256(public_raw).hexdigest()[:16]
 
 
-def load_trusted_keys(items: Iterable[str | bytes | os.PathLike]) -> list[bytes]:
-    """Normalise trusted public keys given as raw 32 bytes, 64-char hex strings, or files holding hex."""
-    keys = []
-    for item in items:
-        if isinstance(item, bytes) and len(item) == 32:
-            keys.append(item)
-            continue
-        text = item.decode() if isinstance(item, bytes) else os.fspath(item)
-        if not re.fullmatch(r"[0-9a-fA-F]{64}", text.strip()):
-            text = Path(text).read_text()
-        text = text.strip()
-        if not re.fullmatch(r"[0-9a-fA-F]{64}", text):
-            raise SignatureError(
-                f"trusted key: expected 64 hex digits (an Ed25519 public key), got {text[:20]!r}...")
-        keys.append(bytes.fromhex(text))
-    return keys
+def load_trusted_keys(items: Iterable[str | bytes | os.PathLike] | str | bytes | os.PathLike) -> list[bytes]:
+    """The raw 32 bytes of each trusted Ed25519 public key. Each item is raw 32 bytes, or the key as text
+    (str or bytes): 64 hex digits, PEM (``openssl pkey -pubout``) or OpenSSH (``ssh-ed25519 AAAA...``), or
+    the path of a regular file holding one. A single item may be given bare. Raises :class:`SignatureError`
+    saying which item is wrong and why."""
+    if isinstance(items, (str, bytes, bytearray, os.PathLike)):
+        items = [items]
+    return [_load_trusted_key(item) for item in items]
+
+
+def _load_trusted_key(item: Any) -> bytes:
+    if isinstance(item, (bytes, bytearray)):
+        if len(item) == 32:
+            return bytes(item)
+        raw = _parse_public_key(bytes(item), "given as bytes")
+        if raw is not None:
+            return raw
+        item = os.fsdecode(bytes(item))  # a path given as bytes
+    if isinstance(item, str):
+        raw = _parse_public_key(item.encode("utf-8", "surrogateescape"), "given as text")
+        if raw is not None:
+            return raw
+    if not isinstance(item, (str, os.PathLike)):
+        raise SignatureError(f"trusted key: expected {KEY_FORMS}; got {type(item).__name__} {item!r:.40}")
+    try:
+        data = read_regular(item, "trusted key", KEY_FILE_LIMIT_BYTES, SignatureError)
+    except SignatureError as exc:
+        raise SignatureError(f"trusted key: {exc}. A trusted key is {KEY_FORMS}") from None
+    shown = os.fsdecode(item)
+    raw = _parse_public_key(data, f"in {shown}")
+    if raw is None:
+        raise SignatureError(f"trusted key file {shown} holds {data[:24]!r}...; expected {KEY_FORMS}")
+    return raw
+
+
+def _parse_public_key(data: bytes, where: str) -> bytes | None:
+    """The raw key in ``data`` (hex, PEM or OpenSSH), None when ``data`` is none of these forms at all."""
+    text = data.strip()
+    if _HEX_KEY.fullmatch(text):
+        return bytes.fromhex(text.decode())
+    if text.startswith(b"-----BEGIN"):
+        if b"PRIVATE KEY-----" in text.split(b"\n", 1)[0]:
+            raise SignatureError(f"trusted key {where} is a private key; give its public half (the .pub file "
+                                 "`edge keygen` wrote, or `openssl pkey -in KEY -pubout`), and keep the private "
+                                 "key off the device")
+        return _raw_public_key(text, where, "load_pem_public_key")
+    if text.startswith(b"ssh-"):
+        return _raw_public_key(text, where, "load_ssh_public_key")
+    return None
+
+
+def _raw_public_key(text: bytes, where: str, loader: str) -> bytes:
+    ed25519, serialization, _ = _ed25519()
+    from cryptography.exceptions import UnsupportedAlgorithm
+
+    try:
+        key = getattr(serialization, loader)(text)
+    except (ValueError, TypeError, UnsupportedAlgorithm) as exc:
+        raise SignatureError(f"trusted key {where} is not a readable public key ({exc}); expected {KEY_FORMS}"
+                             ) from None
+    if not isinstance(key, ed25519.Ed25519PublicKey):
+        raise SignatureError(f"trusted key {where} is not an Ed25519 key ({type(key).__name__.lstrip('_')}); "
+                             "bundles are signed with Ed25519: make a key pair with `edge keygen`")
+    return key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
 
 
 def sign_manifest(manifest_bytes: bytes, private_key) -> bytes:
@@ -103,8 +188,9 @@ def verify_signature(manifest_bytes: bytes, sig_bytes: bytes | None, trusted_key
         sig = json.loads(sig_bytes)
         signature = base64.b64decode(sig["signature"], validate=True)
         algorithm = sig["algorithm"]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise SignatureError(f"{source}: {SIGNATURE_NAME} is malformed ({exc})") from exc
+    except (ValueError, KeyError, TypeError, RecursionError) as exc:
+        raise SignatureError(f"{source}: {SIGNATURE_NAME} is malformed ({exc!r:.200}); expected the JSON "
+                             "`edge export --sign` writes; sign the bundle again") from exc
     if algorithm != "ed25519":
         raise SignatureError(f"{source}: expected an ed25519 signature, got {algorithm!r}")
     ed25519, _, InvalidSignature = _ed25519()

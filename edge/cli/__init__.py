@@ -14,6 +14,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "export": ("export.cli", "export a trained torch module to a checked bundle (ONNX, INT8 ONNX, INT8 TFLite)"),
     "flash": ("edge.deploy.flash", "install a bundle on a device (DIR or user@host) atomically; --rollback, --list, --init"),
     "doctor": ("edge.doctor", "check this device: platform, backends, Coral, I2C/IMU, CAN, camera, GPIO, real-time"),
+    "keygen": ("edge.cli.keygen_cmd", "make an Ed25519 key pair for signing bundles (OUT: private, OUT.pub: public)"),
     "run": ("edge.cli.run_cmd", "run an app: balancer, van, ev-brake, hybrid, traction (--sim: on the HIL simulator)"),
 }
 

@@ -13,7 +13,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("bundle", help="an .edgebundle file")
     p.add_argument("--json", action="store_true", help="print the manifest as JSON")
     p.add_argument("--trusted-key", action="append", default=None, metavar="KEY",
-                   help="require a signature from this public key (hex or a file); repeatable")
+                   help="require a signature from this Ed25519 public key (64 hex digits, PEM or OpenSSH, "
+                        "or a file holding one, e.g. the .pub of `edge keygen`); repeatable")
 
 
 def _norm(spec: TensorSpec, i: int) -> str:
@@ -55,6 +56,17 @@ def _flat(d: Any, prefix: str = "") -> list[tuple[str, str]]:
     return [(prefix, json.dumps(d) if isinstance(d, list) else str(d))]
 
 
+def _op_count(ops: Any) -> str:
+    """The total of an artifact's ``ops`` (operator type -> count), "-" when absent, "?" when it is not
+    counts: the field is informational and unvalidated, so the display must not trust it."""
+    if not isinstance(ops, dict):
+        return "-"
+    counts = list(ops.values())
+    if not all(isinstance(n, int) and not isinstance(n, bool) for n in counts):
+        return "?"
+    return str(sum(counts))
+
+
 def format_manifest(m: Manifest, signed_by: str | None = None) -> str:
     raw = m.raw
     lines = [f"{m.name} {m.version} ({m.task})" + (f" — {raw['model']['description']}" if raw["model"].get("description") else "")]
@@ -65,8 +77,7 @@ def format_manifest(m: Manifest, signed_by: str | None = None) -> str:
     lines.append("  artifacts:")
     rows = [("file", "role", "format", "precision", "size", "sha256", "ops", "MACs")]
     for a in m.artifacts:
-        ops = a.raw.get("ops")
-        n_ops = str(sum(ops.values())) if isinstance(ops, dict) else "-"
+        n_ops = _op_count(a.raw.get("ops"))
         macs = a.raw.get("macs")
         rows.append((a.file, a.role, a.format, a.precision or "-", f"{a.size_bytes / 1024:.1f} KiB", a.sha256[:12],
                      n_ops, f"{macs:,}" if isinstance(macs, int) else "-"))
