@@ -96,8 +96,7 @@ def read_bundle(
                 _check_listing(manifest, members, source)
                 blobs = {name: _read_data(tar, member, source) for name, member in members.items()}
             except (tarfile.TarError, EOFError, OSError) as exc:
-                raise BundleError(f"{source}: archive is corrupt or truncated ({exc}); "
-                                  "expected a complete tar; copy the bundle again") from exc
+                raise _corrupt(source, exc) from exc
     _check_hashes(manifest, blobs, source)
     return Bundle(path, manifest, blobs, signed_by)
 
@@ -134,7 +133,12 @@ def _next_header(tar: tarfile.TarFile, source: str) -> tarfile.TarInfo | None:
     try:
         return tar.next()
     except _TAR_ERRORS as exc:
-        raise BundleError(f"{source}: archive is corrupt ({exc}); expected a tar as `edge export` writes it") from exc
+        raise _corrupt(source, exc) from exc
+
+
+def _corrupt(source: str, exc: BaseException) -> BundleError:
+    return BundleError(f"{source}: archive is corrupt or truncated ({exc}); expected a complete tar as "
+                       "`edge export` writes it; copy the bundle again")
 
 
 def _read_and_verify_manifest(tar: tarfile.TarFile, members: dict[str, tarfile.TarInfo], keys: list[bytes] | None,

@@ -230,7 +230,9 @@ def test_an_unsigned_model_is_refused_where_the_target_requires_signatures(insta
         target.install(io.BytesIO(data), len(data), hashlib.sha256(data).hexdigest(), {"name": "x", "version": "2"})
         first.update()
         _wait(lambda: first.last_rejection is not None, "the verdict")
-        assert first.last_rejection.step == "verify" and "unsigned" in first.last_rejection.message
+        # the message's own words: the tmp path in it contains the test's name, "unsigned" included
+        assert first.last_rejection.step == "verify"
+        assert "bundle is unsigned, but this device requires a signature" in first.last_rejection.message
         assert which_version(first.model, mlps) == "v1"
 
 

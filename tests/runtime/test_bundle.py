@@ -1,4 +1,7 @@
-"""Bundle round trip, tamper detection, signatures, unsafe archives, schema errors by field."""
+"""Bundle round trip, tamper detection, signatures, unsafe archives, schema errors by field.
+
+Errors are matched on the message's own words (phrases with spaces), never on a single word: pytest's tmp
+dir names contain the test's name, and the messages contain the bundle's path."""
 
 from __future__ import annotations
 
@@ -9,12 +12,13 @@ import tarfile
 import pytest
 
 from edge.bundle import (
+    MANIFEST_LIMIT_BYTES,
     Manifest,
+    generate_signing_key,
+    load_signing_key,
     public_key_hex,
     read_bundle,
     write_bundle,
-    generate_signing_key,
-    load_signing_key,
 )
 from edge.errors import BundleError, IntegrityError, SignatureError
 
@@ -88,7 +92,7 @@ def test_raw_byte_flip_in_file_is_detected(tmp_path):
 def test_truncated_bundle_is_reported(tmp_path):
     path = write_bundle(tmp_path / "m.edgebundle", small_manifest(), {"model.onnx": b"A" * 5000})
     path.write_bytes(path.read_bytes()[:3000])
-    with pytest.raises(BundleError, match="truncated|corrupt"):
+    with pytest.raises(BundleError, match="archive is corrupt or truncated"):
         read_bundle(path)
 
 
@@ -122,7 +126,7 @@ def test_signed_bundle_verifies_and_tamper_or_wrong_key_fails(tmp_path, signing_
 
 def test_unsigned_bundle_refused_when_keys_are_required(tmp_path, signing_key):
     path = write_bundle(tmp_path / "u.edgebundle", small_manifest(), {"model.onnx": b"x"})
-    with pytest.raises(SignatureError, match="unsigned"):
+    with pytest.raises(SignatureError, match="bundle is unsigned, but"):
         read_bundle(path, trusted_keys=[public_key_hex(signing_key)])
     with pytest.raises(SignatureError, match="no trusted keys"):
         read_bundle(path, trusted_keys=[])
@@ -150,7 +154,7 @@ def _evil_tar(path, members):
 def test_unsafe_member_names_rejected(tmp_path, name):
     path = tmp_path / "evil.edgebundle"
     _evil_tar(path, [(tarfile.TarInfo(name), b"x")])
-    with pytest.raises(BundleError, match="unsafe"):
+    with pytest.raises(BundleError, match=r"is unsafe \(absolute"):
         read_bundle(path)
 
 
@@ -160,12 +164,12 @@ def test_links_and_directories_rejected(tmp_path):
     link.linkname = "/etc/passwd"
     path = tmp_path / "link.edgebundle"
     _evil_tar(path, [(link, None)])
-    with pytest.raises(BundleError, match="link"):
+    with pytest.raises(BundleError, match="is a link; bundles hold only"):
         read_bundle(path)
     d = tarfile.TarInfo("dir")
     d.type = tarfile.DIRTYPE
     _evil_tar(path, [(d, None)])
-    with pytest.raises(BundleError, match="directory"):
+    with pytest.raises(BundleError, match="is a directory; bundles hold only"):
         read_bundle(path)
 
 
@@ -177,6 +181,21 @@ def test_duplicate_and_oversized_members_rejected(tmp_path):
     big = write_bundle(tmp_path / "big.edgebundle", small_manifest(), {"model.onnx": b"z" * 4096})
     with pytest.raises(BundleError, match="limit"):
         read_bundle(big, member_limit_bytes=1024)
+
+
+def test_a_manifest_over_its_cap_is_refused_unread(tmp_path):
+    """Valid JSON one byte over the cap (the real manifest padded with spaces): only the cap refuses it."""
+    path = write_bundle(tmp_path / "m.edgebundle", small_manifest(), {"model.onnx": b"x"})
+
+    def pad(name, data, size):
+        return data + b" " * (size - len(data)) if name == "manifest.json" else data
+
+    _rewrite(path, lambda n, d: pad(n, d, MANIFEST_LIMIT_BYTES))
+    assert read_bundle(path).manifest.name == "unit"  # at the cap: read
+    _rewrite(path, lambda n, d: pad(n, d, MANIFEST_LIMIT_BYTES + 1))
+    with pytest.raises(BundleError, match=f"'manifest.json' is {MANIFEST_LIMIT_BYTES + 1} bytes, over the "
+                                          f"{MANIFEST_LIMIT_BYTES}-byte limit"):
+        read_bundle(path)
 
 
 def test_unlisted_member_rejected(tmp_path):
