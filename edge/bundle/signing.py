@@ -40,14 +40,10 @@ def _ed25519():
 
 
 def generate_signing_key(private_path: str | os.PathLike, public_path: str | os.PathLike) -> str:
-    """Write a new Ed25519 key pair: the PEM (PKCS8) private key, mode 0600, and the public key as 64 hex
-    digits; returns the public key's hex. Refuses (:class:`EdgeValueError`) to overwrite either file: a
-    private key that is overwritten cannot be recovered, nor can bundles signed with it be re-signed."""
+    """Write a new Ed25519 key pair: the PEM (PKCS8) private key, mode 0600 (never more, whatever the
+    umask), and the public key as 64 hex digits; returns the public key's hex. Refuses
+    (:class:`EdgeValueError`) to overwrite either file: an overwritten private key cannot be recovered."""
     private_path, public_path = Path(private_path), Path(public_path)
-    for path in (private_path, public_path):
-        if os.path.lexists(path):
-            raise EdgeValueError(f"{path} already exists; refusing to overwrite a key. Choose another name, or "
-                                 "move the old key away first if you really mean to replace it")
     ed25519, serialization, _ = _ed25519()
     key = ed25519.Ed25519PrivateKey.generate()
     pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
@@ -60,8 +56,9 @@ def generate_signing_key(private_path: str | os.PathLike, public_path: str | os.
         except BaseException:
             private_path.unlink()  # half a pair is no use; leave the name free for a second try
             raise
-    except FileExistsError as exc:  # created by someone else since the check
-        raise EdgeValueError(f"{exc.filename} already exists; refusing to overwrite a key") from None
+    except FileExistsError as exc:
+        raise EdgeValueError(f"{exc.filename} already exists; refusing to overwrite a key. Choose another name, "
+                             "or move the old key away first if you really mean to replace it") from None
     except OSError as exc:
         raise OperationError(f"could not write the key pair ({exc}); check the directory and its permissions"
                              ) from exc
@@ -69,10 +66,9 @@ def generate_signing_key(private_path: str | os.PathLike, public_path: str | os.
 
 
 def _write_new(path: Path, data: bytes, mode: int) -> None:
-    """Create ``path`` (never an existing file) with exactly ``mode`` whatever the umask, and fsync it."""
+    """Create ``path`` (never an existing file: O_EXCL) with at most ``mode`` (less under a umask), fsynced."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), mode)
     with os.fdopen(fd, "wb") as fh:
-        os.fchmod(fh.fileno(), mode)
         fh.write(data)
         fh.flush()
         os.fsync(fh.fileno())

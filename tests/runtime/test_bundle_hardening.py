@@ -153,7 +153,7 @@ HOSTILE_MANIFESTS = {
         lambda m: m["artifacts"][0]["tensor_map"]["inputs"][0].__setitem__("perm", [0.0, 1.0])),
     "perm of lists": _real_manifest_text(
         lambda m: m["artifacts"][0]["tensor_map"]["inputs"][0].__setitem__("perm", [[0], [1]])),
-    "a 400-digit dimension": _real_manifest_text(lambda m: m["outputs"][0].__setitem__("shape", [1, 10 ** 400])),
+    "a 400-digit dimension": _real_manifest_text(lambda m: m["outputs"][0].__setitem__("shape", [10 ** 400, 1])),
     "not UTF-8": b"\xff\xfe{}",
 }
 
@@ -206,14 +206,43 @@ def _unblock(fifo: Path) -> None:
         pass
 
 
-def test_a_fifo_is_refused_without_hanging(tmp_path):
+def test_a_fifo_is_refused_without_hanging_or_being_opened(tmp_path, monkeypatch):
     fifo = tmp_path / "pipe.edgebundle"
     os.mkfifo(fifo)
+    opened: list[str] = []
+    real_open = os.open
+    monkeypatch.setattr(os, "open", lambda path, *a, **k: opened.append(os.fspath(path)) or real_open(path, *a, **k))
     hung, exc = _run_with_timeout(lambda: read_bundle(fifo))
     if hung:
         _unblock(fifo)
         pytest.fail("read_bundle hung on a FIFO")
     assert isinstance(exc, BundleError) and "is a FIFO, not a regular file" in str(exc), exc
+    assert str(fifo) not in opened  # refused by os.stat alone
+
+
+def test_a_fifo_swapped_in_after_the_stat_is_refused_without_hanging(tmp_path, monkeypatch):
+    """Between os.stat and open the path may change: the open is non-blocking and fstat checks again."""
+    fifo = tmp_path / "pipe.edgebundle"
+    os.mkfifo(fifo)
+    real_stat = os.stat
+    monkeypatch.setattr(os, "stat", lambda path, *a, **k: real_stat(REAL_BUNDLE if os.fspath(path) == str(fifo)
+                                                                     else path, *a, **k))
+    hung, exc = _run_with_timeout(lambda: read_bundle(fifo))
+    if hung:
+        _unblock(fifo)
+        pytest.fail("read_bundle hung on a FIFO")
+    assert isinstance(exc, BundleError) and "is a FIFO, not a regular file" in str(exc), exc
+
+
+def test_a_header_tarfile_cannot_parse_is_a_bundle_error(tmp_path):
+    """tarfile raises a bare ValueError for a PAX sparse map that is not numbers."""
+    info = tarfile.TarInfo("model.onnx")
+    info.size = 0
+    info.pax_headers = {"GNU.sparse.map": "x,y", "GNU.sparse.size": "10"}
+    path = tmp_path / "pax.edgebundle"
+    path.write_bytes(regular_member("manifest.json", b"{}") + info.tobuf(tarfile.PAX_FORMAT) + b"\0" * 1024)
+    with pytest.raises(BundleError, match="archive is corrupt or truncated"):
+        read_bundle(path)
 
 
 @pytest.mark.parametrize("kind", ["missing", "directory"])
