@@ -60,15 +60,18 @@ def test_sparse_members_are_refused_from_their_headers(tmp_path, signing_key, ex
     assert extracted == []  # not even the manifest: the headers alone condemn it
 
 
+@pytest.mark.skipif(not os.path.exists("/proc/self/status"), reason="reads the peak RSS from /proc (Linux)")
 def test_edge_info_on_the_sparse_bomb_refuses_it_in_bounded_memory(tmp_path, signing_key):
     """The adversarial review's figure: 3.4 GB peak RSS before refusing this bundle. Now it is refused from
     its headers; the subprocess's peak RSS (interpreter, edge, cryptography) stays far below one member."""
     bomb = sparse_bomb(tmp_path / "bomb.edgebundle")
+    # VmHWM, this process's own peak: ru_maxrss would include the forking pytest process's RSS on Linux
     script = (
-        "import json, resource, sys\n"
+        "import json, re, sys\n"
         "from edge.cli import main\n"
         "rc = main(['info', '--trusted-key', sys.argv[1], sys.argv[2]])\n"
-        "print(json.dumps({'rc': rc, 'maxrss_kib': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))\n"
+        "peak = int(re.search(r'VmHWM:\\s+(\\d+) kB', open('/proc/self/status').read()).group(1))\n"
+        "print(json.dumps({'rc': rc, 'maxrss_kib': peak}))\n"
     )
     env = dict(os.environ, PYTHONPATH=str(REPO))
     done = subprocess.run([sys.executable, "-c", script, public_key_hex(signing_key), str(bomb)],
