@@ -6,8 +6,10 @@ checks live there); the runtime, the exporter and the reader share these frozen 
 
 from __future__ import annotations
 
+import array
 import copy
 import hashlib
+import itertools
 import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -37,6 +39,20 @@ ROLES = ("model", "probe", "log", "data")
 FORMATS = ("onnx", "tflite", "npz", "json", "text")
 PRECISIONS = ("fp32", "fp16", "int8", "int16x8", "mixed")
 NORMALISATION_KINDS = ("standard", "minmax")
+
+
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
+_BRACKET_STEPS = bytes.maketrans(b"[{]}", b"\x01\x01\xff\xff")  # as signed bytes: +1 opens, -1 closes
+_NOT_BRACKETS = bytes(sorted(set(range(256)) - set(b"[]{}")))
+
+
+def json_depth_exceeds(text: bytes, limit: int) -> bool:
+    """Whether JSON ``text`` nests objects and lists deeper than ``limit`` (brackets inside strings do not
+    count). json.loads recurses on the C stack: under a raised recursion limit (onnx2tf, imported by the
+    exporter, sets it to 2**31 - 1) a deep document crashes the process instead of raising RecursionError.
+    Linear and in C but for the running sum: a 4 MiB manifest takes well under a second."""
+    steps = array.array("b", _JSON_STRING.sub(b"", text).translate(_BRACKET_STEPS, _NOT_BRACKETS))
+    return max(itertools.accumulate(steps), default=0) > limit
 
 
 def sha256_hex(data: bytes) -> str:

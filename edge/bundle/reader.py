@@ -24,6 +24,7 @@ from edge.bundle.files import open_regular
 from edge.bundle.manifest import (
     DEFAULT_MEMBER_LIMIT_BYTES,
     DEFAULT_TOTAL_LIMIT_BYTES,
+    MANIFEST_DEPTH_LIMIT,
     MANIFEST_LIMIT_BYTES,
     MANIFEST_NAME,
     MEMBER_COUNT_LIMIT,
@@ -31,6 +32,7 @@ from edge.bundle.manifest import (
     SIGNATURE_LIMIT_BYTES,
     SIGNATURE_NAME,
     Manifest,
+    json_depth_exceeds,
     sha256_hex,
 )
 from edge.bundle.schema import validate_manifest
@@ -156,11 +158,11 @@ def _read_and_verify_manifest(tar: tarfile.TarFile, members: dict[str, tarfile.T
 
 
 def _parse_manifest(manifest_bytes: bytes, source: str) -> Manifest:
+    if json_depth_exceeds(manifest_bytes, MANIFEST_DEPTH_LIMIT):
+        raise BundleError(f"{source}: {MANIFEST_NAME} is nested deeper than {MANIFEST_DEPTH_LIMIT} levels; "
+                          "expected a manifest as `edge export` writes it (under 10)")
     try:
         data = json.loads(manifest_bytes)
-    except RecursionError:
-        raise BundleError(f"{source}: {MANIFEST_NAME} is nested too deeply to parse; expected a manifest as "
-                          "`edge export` writes it") from None
     except ValueError as exc:
         raise BundleError(f"{source}: {MANIFEST_NAME} is not valid JSON ({exc}); expected UTF-8 JSON as "
                           "`edge export` writes it") from exc

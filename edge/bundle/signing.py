@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from edge.bundle.files import read_regular
-from edge.bundle.manifest import SIGNATURE_NAME
+from edge.bundle.manifest import SIGNATURE_NAME, json_depth_exceeds
 from edge.errors import EdgeValueError, OperationError, SignatureError, missing_extra
 
 KEY_FILE_LIMIT_BYTES = 64 * 1024  # a public key file is under 1 KB in every accepted form
@@ -180,6 +180,9 @@ def verify_signature(manifest_bytes: bytes, sig_bytes: bytes | None, trusted_key
             f"{source}: bundle is unsigned, but this device requires a signature from one of "
             f"{len(trusted_keys)} trusted key(s); sign it with `edge export --sign KEY` or remove the requirement"
         )
+    if json_depth_exceeds(sig_bytes, 4):
+        raise SignatureError(f"{source}: {SIGNATURE_NAME} is nested too deeply; expected the flat JSON object "
+                             "`edge export --sign` writes; sign the bundle again")
     try:
         sig = json.loads(sig_bytes)
         signature = base64.b64decode(sig["signature"], validate=True)

@@ -170,6 +170,32 @@ def test_hostile_manifests_are_bundle_errors(tmp_path, case):
     assert "expected" in str(info.value)
 
 
+def test_deep_json_is_refused_even_under_an_unlimited_recursion_limit(tmp_path, signing_key):
+    """onnx2tf (imported with the exporter) sets the recursion limit to 2**31 - 1: json.loads then
+    recurses until the C stack overflows and the process dies (SIGSEGV). Run in a subprocess so a crash is
+    a failure, not the end of the test run."""
+    deep_manifest = with_manifest(tmp_path / "m.edgebundle", '{"parity": ' + _deep(1_000_000) + "}")
+    members = [(n, d) for n, d in real_members()]
+    deep_sig = rebuilt(tmp_path / "s.edgebundle", members[:1] + [("manifest.sig", _deep(30_000).encode())]
+                       + members[1:])
+    script = (
+        "import sys\n"
+        "sys.setrecursionlimit(2**31 - 1)\n"
+        "from edge.bundle import read_bundle\n"
+        "from edge.errors import BundleError\n"
+        "for path, keys in ((sys.argv[2], None), (sys.argv[3], [sys.argv[1]])):\n"
+        "    try:\n"
+        "        read_bundle(path, trusted_keys=keys)\n"
+        "    except BundleError as exc:\n"
+        "        print(type(exc).__name__, 'nested' in str(exc))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script, public_key_hex(signing_key), str(deep_manifest),
+                           str(deep_sig)], capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=str(REPO)))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split("\n")[:2] == ["BundleError True", "SignatureError True"], done.stdout
+
+
 def test_the_validator_refuses_nesting_itself():
     """Manifest.from_dict is public: a deep Python object gets the same refusal as a deep manifest.json."""
     m = real_manifest()
