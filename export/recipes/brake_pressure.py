@@ -44,8 +44,16 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from edge.apps.brake_features import WindowFeatures, window_feature_name
-from export.recipes.shared import (SplitData, calibration_picks, export_trained, parity_samples, recipe_options,
-                                    recipe_provenance, train_regression)
+from export.recipes.shared import (
+    SplitData,
+    config_from_record,
+    export_trained,
+    recipe_options,
+    recipe_provenance,
+    requantize_recipe,
+    split_export_sets,
+    train_regression,
+)
 from export.train import Trained
 
 #: The raw CAN signals (the ev_dyno mapping's feature names, ``hil_sim/data/ev_dyno.mapping.json``).
@@ -107,6 +115,11 @@ class RecipeConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> "RecipeConfig":
+        """The config whose :meth:`to_dict` is ``record`` (a bundle's ``provenance.recipe.config``)."""
+        return config_from_record(cls, record)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -300,10 +313,19 @@ def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, 
     }
 
 
-def calibration_rows(cfg: RecipeConfig, data: Datasets) -> np.ndarray:
-    """Random training rows plus every feature's and the target's extreme rows."""
-    return calibration_picks(np.random.default_rng(cfg.split_seed + 1), len(data.x_train), cfg.calibration_samples,
-                             (data.x_train, data.y_train))
+def export_sets(cfg: RecipeConfig, data: Datasets) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(calibration, parity) inputs of the export: random training rows plus every feature's and the
+    target's extreme rows, and parity rows the calibration did not see, from the validation runs and
+    the other training rows (:func:`~export.recipes.shared.split_export_sets`)."""
+    return split_export_sets(cfg, data, "features")
+
+
+def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m: None) -> Path:
+    """Rebuild ``path``'s INT8 ONNX artifact with the current scheme from its own FP32 ONNX over the
+    :func:`export_sets` of the cycles simulated again from the config the bundle records (no training;
+    :func:`export.recipes.shared.requantize_recipe`)."""
+    return requantize_recipe(path, "export.recipes.brake_pressure", RecipeConfig.from_record,
+                             lambda cfg: export_sets(cfg, build_datasets(cfg, progress)), progress=progress)
 
 
 def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
@@ -317,11 +339,7 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
     revision = git_revision()
     data = build_datasets(cfg, progress)
     trained = train(cfg, data, progress)
-    rng = np.random.default_rng(cfg.split_seed + 2)
-    rows = calibration_rows(cfg, data)
-    calib = data.x_train[rows].astype(np.float32)
-    parity = parity_samples(rng, data.x_val, np.delete(data.x_train, rows, axis=0), cfg.parity_samples,
-                            cfg.parity_from_validation)
+    calib, parity = export_sets(cfg, data)
     provenance = recipe_provenance(
         "export.recipes.brake_pressure", command or f"python -m export.recipes.brake_pressure --out {out}",
         cfg.to_dict(),
@@ -329,8 +347,8 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
         data.info["sha256"], revision)
     evaluate = make_evaluator(trained, data)
     result = export_trained(trained.module, "brake_pressure.safetensors", spec_dict(cfg, trained, data),
-                            {"features": calib}, {"features": parity.astype(np.float32)}, out, keep=keep,
-                            options=recipe_options(len(calib), len(parity)), progress=progress,
+                            calib, parity, out, keep=keep,
+                            options=recipe_options(len(calib["features"]), len(parity["features"])), progress=progress,
                             provenance=provenance, evaluate=lambda models: _with_seed(evaluate(models), cfg.eval_seed))
     progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
     return result
@@ -367,7 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     return single_bundle_main(argv, module="export.recipes.brake_pressure", doc=__doc__, default_out="models/brake_pressure.edgebundle",
                               tiny_help="four short cycles and two epochs (tests, smoke runs)", config_class=RecipeConfig, build=build,
-                              results_table=results_table)
+                              results_table=results_table, requantize=requantize)
 
 
 if __name__ == "__main__":

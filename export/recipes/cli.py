@@ -1,8 +1,10 @@
 """The command line the single-bundle recipes share (``python -m export.recipes.<name>``).
 
 :func:`single_bundle_main` parses ``--out``, ``--tiny``, ``--epochs``, ``--threads``, ``--keep DIR``
-(the trained weights as safetensors), ``--table BUNDLE``, ``--json`` and ``--quiet``, builds the
-recipe's bundle and records the command line it was run with in the manifest's provenance.
+(the trained weights as safetensors), ``--table BUNDLE``, ``--requantize BUNDLE...``, ``--json`` and
+``--quiet``, builds the recipe's bundle and records the command line it was run with in the
+manifest's provenance. :func:`add_requantize_flag` and :func:`requantize_each` are the
+``--requantize`` flag of every recipe with its own command line.
 :func:`progress_printer` is the recipes' progress sink (stderr, flushed; nothing with ``quiet``).
 
 Example (a recipe module's ``main``)::
@@ -10,7 +12,7 @@ Example (a recipe module's ``main``)::
     def main(argv=None):
         return single_bundle_main(argv, module=__name__, doc=__doc__, default_out="models/x.edgebundle",
                                   tiny_help="a tiny grid", config_class=RecipeConfig, build=build,
-                                  results_table=results_table)
+                                  results_table=results_table, requantize=requantize)
 """
 
 from __future__ import annotations
@@ -27,11 +29,38 @@ def progress_printer(quiet: bool) -> Callable[[str], None]:
     return (lambda _m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
 
 
+def add_requantize_flag(parser: argparse.ArgumentParser) -> None:
+    """``--requantize BUNDLE [BUNDLE...]``: the recipe's ``requantize`` on each bundle instead of a build."""
+    parser.add_argument("--requantize", nargs="+", metavar="BUNDLE",
+                        help="rebuild these bundles' INT8 ONNX artifact with the current quantisation scheme from "
+                             "their own FP32 ONNX, over the export's calibration and parity sets regenerated from the "
+                             "config the bundle records (no training; every other artifact kept); in place")
+
+
+def requantize_each(bundles: Sequence[str], requantize: Callable[..., Any], quiet: bool) -> int:
+    """``requantize(bundle, progress=)`` on each bundle in turn (the ``--requantize`` flag). A bundle
+    that cannot be re-quantised (its data or gates refuse it; nothing is written) is reported on
+    stderr and the others still run. Returns 0, or 1 when any was refused."""
+    from edge.errors import EdgeError
+
+    say = progress_printer(quiet)
+    refused = 0
+    for bundle in bundles:
+        try:
+            requantize(bundle, progress=say)
+        except EdgeError as exc:
+            refused += 1
+            print(f"[requantize] {bundle}: not re-quantised, left as it was: {exc}", file=sys.stderr, flush=True)
+    return 1 if refused else 0
+
+
 def single_bundle_main(argv: Sequence[str] | None, *, module: str, doc: str, default_out: str, tiny_help: str,
-                       config_class: Any, build: Callable[..., Any], results_table: Callable[[Any], str]) -> int:
+                       config_class: Any, build: Callable[..., Any], results_table: Callable[[Any], str],
+                       requantize: Callable[..., Any] | None = None) -> int:
     """Run a recipe that builds one bundle: ``config_class()`` (``.tiny()`` with ``--tiny``) given to
     ``build(cfg, out, progress=, command=, keep=)``; prints ``results_table(manifest)`` or the export
-    summary as JSON. Returns the exit code 0."""
+    summary as JSON. With ``requantize`` (``requantize(bundle, progress=)``), ``--requantize BUNDLE...``
+    runs it on those bundles instead. Returns the exit code 0."""
     parser = argparse.ArgumentParser(prog=f"python -m {module}", description=doc.split("\n\n")[0])
     parser.add_argument("--out", default=default_out, help="bundle to write")
     parser.add_argument("--tiny", action="store_true", help=tiny_help)
@@ -39,9 +68,13 @@ def single_bundle_main(argv: Sequence[str] | None, *, module: str, doc: str, def
     parser.add_argument("--threads", type=int, help="torch threads (default 1)")
     parser.add_argument("--keep", metavar="DIR", help="keep the trained weights (safetensors) here")
     parser.add_argument("--table", metavar="BUNDLE", help="print the results table of an existing bundle and exit")
+    if requantize is not None:
+        add_requantize_flag(parser)
     parser.add_argument("--json", action="store_true", help="print the export summary as JSON on stdout")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
+    if getattr(args, "requantize", None):
+        return requantize_each(args.requantize, requantize, args.quiet)
     if args.table:
         from edge.bundle import read_bundle
 

@@ -54,8 +54,16 @@ from edge.apps.hybrid_physics import (
     vehicle_physics_over_runs,
 )
 from edge.errors import EdgeValueError
-from export.recipes.shared import (SplitData, calibration_picks, export_trained, recipe_options, recipe_provenance,
-                                    train_regression)
+from export.recipes.shared import (
+    SplitData,
+    calibration_picks,
+    config_from_record,
+    export_trained,
+    recipe_options,
+    recipe_provenance,
+    requantize_recipe,
+    train_regression,
+)
 from export.train import Trained
 from hil_sim.scenarios.bumps import DEFAULT_BUMP_NOISE
 
@@ -123,6 +131,11 @@ class RecipeConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> "RecipeConfig":
+        """The config whose :meth:`to_dict` is ``record`` (a bundle's ``provenance.recipe.config``)."""
+        return config_from_record(cls, record)
 
 
 def task_layout(task: str) -> dict[str, Any]:
@@ -393,6 +406,26 @@ def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, 
     }
 
 
+def export_sets(cfg: RecipeConfig, data: Datasets) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(calibration, parity) windows of the export, one random stream (seed ``split_seed + 1``):
+    random training windows plus, with ``calibration_extremes``, those holding the extremes of each
+    feature at the window's last step and of each target; then parity windows drawn from the
+    validation runs (never calibrated on)."""
+    rng = np.random.default_rng(cfg.split_seed + 1)
+    extremes = (data.x_train[:, -1, :], data.y_train) if cfg.calibration_extremes else ()
+    calib = data.x_train[calibration_picks(rng, len(data.x_train), cfg.calibration_samples, extremes)]
+    parity = data.x_val[np.sort(rng.choice(len(data.x_val), min(cfg.parity_samples, len(data.x_val)), replace=False))]
+    return {"window": calib.astype(np.float32)}, {"window": parity.astype(np.float32)}
+
+
+def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m: None) -> Path:
+    """Rebuild ``path``'s INT8 ONNX artifact with the current scheme from its own FP32 ONNX over the
+    :func:`export_sets` of the runs simulated again from the config (and task) the bundle records (no
+    training; :func:`export.recipes.shared.requantize_recipe`)."""
+    return requantize_recipe(path, "export.recipes.hybrid_estimator", RecipeConfig.from_record,
+                             lambda cfg: export_sets(cfg, build_datasets(cfg, progress)), progress=progress)
+
+
 def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
           command: str | None = None):
     """Data → training → export → metrics; returns the :class:`export.ExportResult`."""
@@ -405,12 +438,7 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
     revision = git_revision()
     data = build_datasets(cfg, progress)
     trained = train(cfg, data, progress)
-    rng = np.random.default_rng(cfg.split_seed + 1)
-    # the extremes of each window's last step and of the targets
-    extremes = (data.x_train[:, -1, :], data.y_train) if cfg.calibration_extremes else ()
-    calib = data.x_train[calibration_picks(rng, len(data.x_train), cfg.calibration_samples, extremes)]
-    calib = calib.astype(np.float32)
-    parity = data.x_val[np.sort(rng.choice(len(data.x_val), min(cfg.parity_samples, len(data.x_val)), replace=False))]
+    calib, parity = export_sets(cfg, data)
     gates = Gates(int8_rmse_rel=cfg.int8_rmse_rel, int8_max_abs_rel=cfg.int8_max_abs_rel)
     provenance = recipe_provenance(
         "export.recipes.hybrid_estimator",
@@ -418,9 +446,9 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
         {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
          "torch": cfg.torch_seed},
         data.info["sha256_inputs_targets"], revision)
-    result = export_trained(trained.module, "hybrid.safetensors", spec_dict(cfg, trained, data), {"window": calib},
-                            {"window": parity.astype(np.float32)}, out,
-                            options=recipe_options(len(calib), len(parity), gates), progress=progress,
+    result = export_trained(trained.module, "hybrid.safetensors", spec_dict(cfg, trained, data), calib, parity, out,
+                            options=recipe_options(len(calib["window"]), len(parity["window"]), gates),
+                            progress=progress,
                             provenance=provenance, evaluate=make_evaluator(cfg, trained, data))
     progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
     return result
@@ -448,7 +476,7 @@ def results_table(manifest: Mapping[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from export.recipes.cli import progress_printer
+    from export.recipes.cli import add_requantize_flag, progress_printer, requantize_each
 
     parser = argparse.ArgumentParser(prog="python -m export.recipes.hybrid_estimator", description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="vehicle", choices=("vehicle", "tyre_load"))
@@ -457,8 +485,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--tiny", action="store_true", help="a tiny grid and model (tests, smoke runs)")
     parser.add_argument("--epochs", type=int)
     parser.add_argument("--table", metavar="BUNDLE", help="print the results table of an existing bundle and exit")
+    add_requantize_flag(parser)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
+    if args.requantize:
+        return requantize_each(args.requantize, requantize, args.quiet)
     if args.table:
         from edge.bundle import read_bundle
 

@@ -50,8 +50,18 @@ import numpy as np
 
 from edge.apps.brake_features import WindowFeatures, window_feature_name
 from edge.errors import EdgeValueError
-from export.recipes.shared import (SplitData, calibration_picks, export_trained, jsonable, parity_samples,
-                                    recipe_options, recipe_provenance, train_regression)
+from export.recipes.shared import (
+    SplitData,
+    calibration_rows,  # noqa: F401  (the recipe's calibration rows, public here)
+    config_from_record,
+    export_trained,
+    jsonable,
+    recipe_options,
+    recipe_provenance,
+    requantize_recipe,
+    split_export_sets,
+    train_regression,
+)
 from export.train import Trained
 
 #: Model inputs, in order: the van mapping's feature names (``hil_sim/data/van.mapping.json``), so the
@@ -132,6 +142,18 @@ class RecipeConfig:
         out["table"] = jsonable({**TABLE1, **(self.table or {})})
         out["table_is_seed_table1"] = self.table is None
         return out
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> "RecipeConfig":
+        """The config whose :meth:`to_dict` is ``record`` (a bundle's ``provenance.recipe.config``): the
+        grid's JSON keys back to numbers and (side, μ) pairs, or ``None`` for seed 000's Table 1."""
+        table = None
+        if not record.get("table_is_seed_table1", record.get("table") is None):
+            table = dict(record["table"])
+            table["dlc"] = {float(mu): tuple(v) for mu, v in table["dlc"].items()}
+            table["dlc_missing"] = {(k.split("/")[0], float(k.split("/")[1])): tuple(v)
+                                    for k, v in table.get("dlc_missing", {}).items()}
+        return config_from_record(cls, record, table=table)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -341,11 +363,20 @@ def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, 
     }
 
 
-def calibration_rows(cfg: RecipeConfig, data: Datasets) -> np.ndarray:
-    """Random training rows plus every feature's and target's extreme rows (INT8 clips outside the
-    calibration range, so the extremes must be in it)."""
-    return calibration_picks(np.random.default_rng(cfg.split_seed + 1), len(data.x_train), cfg.calibration_samples,
-                             (data.x_train, data.y_train))
+def export_sets(cfg: RecipeConfig, data: Datasets) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(calibration, parity) inputs of the export: the :func:`~export.recipes.shared.calibration_rows`
+    (random training rows and every feature's and target's extremes), and parity (artifact vs torch)
+    rows the calibration did not see, from the validation runs and the other training rows
+    (:func:`~export.recipes.shared.split_export_sets`)."""
+    return split_export_sets(cfg, data, "features")
+
+
+def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m: None) -> Path:
+    """Rebuild ``path``'s INT8 ONNX artifact with the current scheme from its own FP32 ONNX over the
+    :func:`export_sets` of the data simulated again from the config the bundle records (no training;
+    :func:`export.recipes.shared.requantize_recipe`)."""
+    return requantize_recipe(path, "export.recipes.roll_sideslip", RecipeConfig.from_record,
+                             lambda cfg: export_sets(cfg, build_datasets(cfg, progress)), progress=progress)
 
 
 def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
@@ -361,13 +392,7 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
     revision = git_revision()  # now, before this run's own output makes the work tree look dirty
     data = build_datasets(cfg, progress)
     trained = train(cfg, data, progress)
-    rng = np.random.default_rng(cfg.split_seed + 2)
-    rows = calibration_rows(cfg, data)
-    calib = data.x_train[rows].astype(np.float32)
-    # Parity (artifact vs torch) needs samples the calibration did not see: the validation runs and
-    # the training rows outside the calibration set, drawn evenly from both.
-    parity = parity_samples(rng, data.x_val, np.delete(data.x_train, rows, axis=0), cfg.parity_samples,
-                            cfg.parity_from_validation)
+    calib, parity = export_sets(cfg, data)
     gates = Gates(int8_rmse_rel=cfg.int8_rmse_rel, int8_max_abs_rel=cfg.int8_max_abs_rel)
     provenance = recipe_provenance(
         "export.recipes.roll_sideslip", command or f"python -m export.recipes.roll_sideslip --out {out}", cfg.to_dict(),
@@ -375,8 +400,9 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
          "torch": cfg.torch_seed},
         data.info["sha256_inputs_targets"], revision)
     result = export_trained(trained.module, "roll_sideslip.safetensors", spec_dict(cfg, trained, data),
-                            {"features": calib}, {"features": parity.astype(np.float32)}, out, keep=keep,
-                            options=recipe_options(len(calib), len(parity), gates), progress=progress,
+                            calib, parity, out, keep=keep,
+                            options=recipe_options(len(calib["features"]), len(parity["features"]), gates),
+                            progress=progress,
                             provenance=provenance, evaluate=make_evaluator(trained, data))
     progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
     return result
@@ -424,7 +450,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     return single_bundle_main(argv, module="export.recipes.roll_sideslip", doc=__doc__, default_out="models/roll_sideslip.edgebundle",
                               tiny_help="a four-run grid and a few epochs (tests, smoke runs)", config_class=RecipeConfig, build=build,
-                              results_table=results_table)
+                              results_table=results_table, requantize=requantize)
 
 
 if __name__ == "__main__":

@@ -9,8 +9,13 @@
   inputs and targets (:func:`export.train.fit`), returned as an :class:`export.train.Trained`.
 - :func:`calibration_picks`, :func:`parity_samples` — which rows calibrate the INT8 artifacts and
   which ones (never calibrated on) measure their parity.
+- :func:`calibration_rows`, :func:`split_export_sets` — the calibration and parity sets of the
+  recipes that split runs into training and validation arrays the same way (van, EV brake).
 - :func:`recipe_provenance`, :func:`recipe_options`, :func:`export_trained` — the provenance block,
   the export options sized to the sets, and the export itself with the trained weights as safetensors.
+- :func:`config_from_record`, :func:`requantize_recipe` — a recipe's configuration read back from a
+  bundle's provenance, and a bundle's INT8 ONNX artifact rebuilt over the export's own sets,
+  regenerated from that configuration without training (:mod:`export.requantize`).
 
 Example::
 
@@ -22,6 +27,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import json
 import tempfile
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -103,6 +109,26 @@ def parity_samples(rng: np.random.Generator, x_val: np.ndarray, rest: np.ndarray
     ])
 
 
+def calibration_rows(cfg: Any, data: SplitData) -> np.ndarray:
+    """The training rows that calibrate the INT8 artifacts: ``cfg.calibration_samples`` random rows
+    (seed ``cfg.split_seed + 1``) plus every feature's and target's extreme rows (INT8 clips outside
+    the calibration range, so the extremes must be in it)."""
+    return calibration_picks(np.random.default_rng(cfg.split_seed + 1), len(data.x_train), cfg.calibration_samples,
+                             (data.x_train, data.y_train))
+
+
+def split_export_sets(cfg: Any, data: SplitData,
+                      input_name: str) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(calibration, parity) float32 inputs by input name: the :func:`calibration_rows`, and
+    ``cfg.parity_samples`` rows the calibration did not see (:func:`parity_samples`, seed
+    ``cfg.split_seed + 2``): validation rows and the training rows outside the calibration set."""
+    rows = calibration_rows(cfg, data)
+    rest = np.delete(data.x_train, rows, axis=0)
+    parity = parity_samples(np.random.default_rng(cfg.split_seed + 2), data.x_val, rest, cfg.parity_samples,
+                            cfg.parity_from_validation)
+    return {input_name: data.x_train[rows].astype(np.float32)}, {input_name: parity.astype(np.float32)}
+
+
 def recipe_provenance(module: str, command: str, config: Mapping[str, Any], seeds: Mapping[str, int],
                       dataset_sha256: str, git_revision: str | None) -> dict[str, Any]:
     """The recipe's part of the manifest's provenance: how to rebuild the bundle."""
@@ -134,3 +160,58 @@ def export_trained(module: Any, weights_name: str, spec: Mapping[str, Any], cali
         weights = wdir / weights_name
         save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(weights))
         return export_bundle(module, spec, calibration, out, weights=weights, evaluation=evaluation, **export_kwargs)
+
+
+def config_from_record(config_class: Any, record: Mapping[str, Any], **fields: Any) -> Any:
+    """``config_class`` (a recipe's config dataclass) from the JSON its ``to_dict`` wrote into a bundle's
+    provenance: lists back to tuples where the field is a tuple, entries that are no field (derived
+    ones) dropped, ``fields`` (the recipe's own inverse of what it wrote out differently) taking
+    precedence. A field the record lacks (added after the export) keeps its default."""
+    known = {f.name: f for f in dataclasses.fields(config_class)}
+    kwargs = {}
+    for name, value in record.items():
+        if name in known:
+            is_tuple = str(known[name].type).startswith("tuple") and isinstance(value, list)
+            kwargs[name] = tuple(value) if is_tuple else value
+    return config_class(**{**kwargs, **fields})
+
+
+def requantize_recipe(path: str | Path, module: str, config_of: Callable[[Mapping[str, Any]], Any],
+                      export_sets: Callable[[Any], tuple[Mapping[str, np.ndarray], Mapping[str, np.ndarray]]], *,
+                      progress: Callable[[str], None] = lambda _m: None) -> Path:
+    """Rebuild ``path``'s INT8 ONNX artifact with the current quantisation scheme from its own FP32 ONNX
+    (:func:`export.requantize.requantize_bundle`, which also checks the evaluation set is the export's),
+    over ``export_sets(cfg)``: the recipe's (calibration, evaluation) arrays by input name (``labels``
+    with them for a classifier), as its build passes them to the export, regenerated without training.
+    ``cfg = config_of(recorded)`` from the config the bundle's provenance records for ``module``; it must
+    write that record back (:func:`jsonable` of ``cfg.to_dict()``) and give the recorded number of
+    calibration samples, else nothing is written. Returns the path written (in place)."""
+    from edge.bundle import read_bundle
+    from export.data import load_samples
+    from export.errors import SpecError, StageError
+    from export.requantize import INT8_ONNX, requantize_bundle, spec_from_manifest
+
+    manifest = read_bundle(path).manifest
+    recipe = manifest.raw.get("provenance", {}).get("recipe")
+    if not isinstance(recipe, Mapping) or recipe.get("module") != module:
+        raise SpecError(f"{path} was not built by {module}: its provenance records the recipe {recipe!r:.120}")
+    recorded = recipe["config"]
+    cfg = config_of(recorded)
+    rebuilt = json.loads(json.dumps(jsonable(cfg.to_dict())))
+    differ = sorted(k for k in recorded if rebuilt.get(k) != recorded[k])
+    if differ:
+        raise SpecError(f"{path}: the recorded config does not read back into {type(cfg).__name__} "
+                        f"(entries {differ} differ): cannot regenerate the export's data")
+    added = sorted(set(rebuilt) - set(recorded))
+    if added:
+        progress(f"[requantize] {Path(path).name}: not recorded at export, taken at their defaults: "
+                 + ", ".join(f"{k}={rebuilt[k]!r}" for k in added))
+    calibration, evaluation = export_sets(cfg)
+    spec = spec_from_manifest(manifest)
+    calib, evalset = load_samples(calibration, spec, "calibration"), load_samples(evaluation, spec, "evaluation")
+    entry = next((a for a in manifest.raw.get("artifacts", []) if a.get("file") == INT8_ONNX), {})
+    want = entry.get("quantisation", {}).get("calibration_samples")
+    if want is not None and want != len(calib):
+        raise StageError("requantize", f"the regenerated calibration set has {len(calib)} samples, the export's had "
+                                       f"{want}: it is not the export's data")
+    return requantize_bundle(path, calib, evalset, progress=progress)

@@ -40,7 +40,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import hashlib
+import json
 import shlex
 import time
 from pathlib import Path
@@ -50,13 +52,22 @@ import numpy as np
 
 from edge.apps.traction_features import FEATURE_UNITS, FEATURES
 from edge.errors import EdgeValueError
-from export.recipes.shared import export_trained, jsonable, recipe_options, recipe_provenance
+from export.recipes.shared import (
+    config_from_record,
+    export_trained,
+    jsonable,
+    recipe_options,
+    recipe_provenance,
+    requantize_recipe,
+)
 
 #: Seed 001's figures for the GRU, controls omitted (§4.1, §4.2).
 SEED_FIGURES = {"accuracy": 0.9544, "macro_f1": 0.904, "mean_ttd_s": -0.264, "two_stage_fn_reduction": 0.20}
 
 BUNDLES = {"single": "traction_gru.edgebundle", "stage1": "traction_stage1.edgebundle",
            "stage2": "traction_stage2.edgebundle"}
+#: Each bundle's role by its model name (the bundle's file stem).
+ROLES = {Path(file).stem: role for role, file in BUNDLES.items()}
 STAGE1_CLASSES = ("GRIP", "EVENT")
 INPUT_NAME = "sequence"
 OUTPUT_NAME = "logits"
@@ -99,6 +110,16 @@ class RecipeConfig:
         out["held_out"] = jsonable(self.held_out or HELD_OUT_GRID)
         out["thresholds"] = [float(t) for t in self.thresholds]
         return out
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> "RecipeConfig":
+        """The config whose :meth:`to_dict` is ``record`` (a bundle's ``provenance.recipe.config``): the
+        default grids (written out in full) back to ``None``."""
+        from hil_sim.scenarios.traction import HELD_OUT_GRID, TRAINING_GRID
+
+        grids = {name: None if record[name] == jsonable(default) else record[name]
+                 for name, default in (("grid", TRAINING_GRID), ("held_out", HELD_OUT_GRID))}
+        return config_from_record(cls, record, **grids)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -346,25 +367,67 @@ def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets, description: 
     }
 
 
-def _calibration_and_parity(cfg: RecipeConfig, x: np.ndarray, y: np.ndarray, x_val: np.ndarray, y_val: np.ndarray,
-                            seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Calibration: random training windows. Not the extremes: the INT8 input is quantised per
+def role_split(data: Datasets, role: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(x_train, y_train, x_val, y_val) of the model with ``role`` (:data:`BUNDLES`): ``single``, every
+    window and class id; ``stage1``, every window, GRIP (0) or EVENT (1); ``stage2``, the event windows
+    only, their event index (class id − 1)."""
+    if role == "single":
+        return data.x_train, data.y_train, data.x_val, data.y_val
+    if role == "stage1":
+        return data.x_train, (data.y_train != 0).astype(np.int64), data.x_val, (data.y_val != 0).astype(np.int64)
+    if role == "stage2":
+        ev_tr, ev_val = data.y_train != 0, data.y_val != 0
+        return data.x_train[ev_tr], data.y_train[ev_tr] - 1, data.x_val[ev_val], data.y_val[ev_val] - 1
+    raise EdgeValueError(f"role must be one of {sorted(BUNDLES)}, got {role!r}")
+
+
+#: Each role's calibration and parity draw: seed ``split_seed + offset``.
+_SET_SEED_OFFSET = {"single": 1, "stage1": 2, "stage2": 3}
+
+
+def export_sets(cfg: RecipeConfig, data: Datasets, role: str) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(calibration, parity) sets of the export of ``role``'s model, over its :func:`role_split`.
+    Calibration: random training windows. Not the extremes: the INT8 input is quantised per
     tensor over all 29 normalised features, and the heavy tails (yaw gain, axle ratio, roll rate
     reach 40–60 σ) would stretch the one scale so far that ordinary values get a few levels; a
     classifier loses nothing when a 60 σ value saturates at the calibrated range instead.
-    Parity: validation windows (never calibrated on), with their labels."""
-    rng = np.random.default_rng(seed)
+    Parity: validation windows (never calibrated on), with their labels (the F1 check's truth)."""
+    x, _, x_val, y_val = role_split(data, role)
+    rng = np.random.default_rng(cfg.split_seed + _SET_SEED_OFFSET[role])
     calib = x[np.sort(rng.choice(len(x), min(cfg.calibration_samples, len(x)), replace=False))]
     sel = np.sort(rng.choice(len(x_val), min(cfg.parity_samples, len(x_val)), replace=False))
-    return calib, {INPUT_NAME: x_val[sel], "labels": y_val[sel]}
+    return {INPUT_NAME: calib}, {INPUT_NAME: x_val[sel], "labels": y_val[sel]}
+
+
+def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
+               datasets: dict[str, Datasets] | None = None) -> Path:
+    """Rebuild ``path``'s INT8 ONNX artifact (any of the three bundles, by its model name) with the current
+    scheme from its own FP32 ONNX over its :func:`export_sets`, the data simulated again from the config
+    the bundle records (no training; :func:`export.recipes.shared.requantize_recipe`). ``datasets``: a
+    cache of the simulated data by config, so the three bundles of one build simulate once."""
+    from edge.bundle import read_bundle
+    from export.errors import SpecError
+
+    name = read_bundle(path).manifest.raw["model"]["name"]
+    if name not in ROLES:
+        raise SpecError(f"{path} holds {name!r}, not one of the traction models {sorted(ROLES)}")
+    cache = {} if datasets is None else datasets
+
+    def sets(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        key = json.dumps(jsonable(cfg.to_dict()), sort_keys=True)
+        if key not in cache:
+            cache[key] = build_datasets(cfg, progress)
+        return export_sets(cfg, cache[key], ROLES[name])
+
+    return requantize_recipe(path, "export.recipes.traction_loss", RecipeConfig.from_record, sets, progress=progress)
 
 
 def _export(trained: Trained, out: Path, spec: dict[str, Any], calib, parity, evaluate, provenance: dict[str, Any],
             progress) -> Any:
     from export import Gates
 
-    options = recipe_options(len(calib), len(parity["labels"]), Gates(int8_min_agreement=0.93))
-    return export_trained(trained.module, f"{trained.name}.safetensors", spec, {INPUT_NAME: calib}, parity, out,
+    options = recipe_options(len(calib[INPUT_NAME]), len(parity["labels"]), Gates(int8_min_agreement=0.93))
+    return export_trained(trained.module, f"{trained.name}.safetensors", spec, calib, parity, out,
                           options=options, progress=progress, provenance=provenance, evaluate=evaluate)
 
 
@@ -420,8 +483,7 @@ def _build_single(b: _Build) -> dict[str, Any]:
     from hil_sim.scenarios.traction import CLASSES
 
     cfg, data = b.cfg, b.data
-    single = train_classifier("traction_gru", cfg, data.x_train, data.y_train, data.x_val, data.y_val, CLASSES, b.norm,
-                              b.progress)
+    single = train_classifier("traction_gru", cfg, *role_split(data, "single"), CLASSES, b.norm, b.progress)
 
     def evaluate_single(models: Mapping[str, Any]) -> dict[str, Any]:
         b.single_preds["torch_fp32"] = torch_logits(single, data.x_test).argmax(1)
@@ -433,7 +495,7 @@ def _build_single(b: _Build) -> dict[str, Any]:
                            for k, p in b.single_preds.items()},
                 "seed_figures": SEED_FIGURES}
 
-    calib, parity = _calibration_and_parity(cfg, data.x_train, data.y_train, data.x_val, data.y_val, cfg.split_seed + 1)
+    calib, parity = export_sets(cfg, data, "single")
     spec = spec_dict(cfg, single, data, "traction-loss detector (seed 001): GRU over 20 x 29 features at 20 Hz, "
                      "GRIP + 5 event types", {})
     return _export(single, b.paths["single"], spec, calib, parity, evaluate_single, b.provenance, b.progress).manifest
@@ -442,9 +504,8 @@ def _build_single(b: _Build) -> dict[str, Any]:
 def _build_stage1(b: _Build) -> tuple[Trained, float, dict[str, Any]]:
     """Stage 1, event or not, and its P(EVENT) threshold tuned on validation: (model, threshold, manifest)."""
     cfg, data = b.cfg, b.data
-    y1_train, y1_val = (data.y_train != 0).astype(np.int64), (data.y_val != 0).astype(np.int64)
-    stage1 = train_classifier("traction_stage1", cfg, data.x_train, y1_train, data.x_val, y1_val, STAGE1_CLASSES,
-                              b.norm, b.progress)
+    x1, y1, x1_val, y1_val = role_split(data, "stage1")
+    stage1 = train_classifier("traction_stage1", cfg, x1, y1, x1_val, y1_val, STAGE1_CLASSES, b.norm, b.progress)
     p_val = softmax(torch_logits(stage1, data.x_val))[:, 1]
     threshold, sweep = tune_threshold(p_val, y1_val.astype(bool), cfg.thresholds)
     b.progress(f"[two-stage] threshold {threshold:.2f} (validation score detection − 2·FP)")
@@ -458,7 +519,7 @@ def _build_stage1(b: _Build) -> tuple[Trained, float, dict[str, Any]]:
                 "models": {k: classification_report((p >= threshold).astype(np.int64), y1_test, STAGE1_CLASSES)
                            for k, p in per.items()}}
 
-    calib1, parity1 = _calibration_and_parity(cfg, data.x_train, y1_train, data.x_val, y1_val, cfg.split_seed + 2)
+    calib1, parity1 = export_sets(cfg, data, "stage1")
     spec1 = spec_dict(cfg, stage1, data, "traction-loss detector, two-stage GRU, stage 1: GRIP or EVENT",
                       {"two_stage": {"role": "stage1", "threshold": threshold, "threshold_on": "softmax P(EVENT)",
                                      "stage2_bundle": BUNDLES["stage2"], "validation_sweep": sweep}})
@@ -472,9 +533,7 @@ def _build_stage2(b: _Build, stage1: Trained, threshold: float) -> dict[str, Any
     from hil_sim.scenarios.traction import CLASSES, EVENT_CLASSES
 
     cfg, data = b.cfg, b.data
-    ev_tr, ev_val = data.y_train != 0, data.y_val != 0
-    stage2 = train_classifier("traction_stage2", cfg, data.x_train[ev_tr], data.y_train[ev_tr] - 1,
-                              data.x_val[ev_val], data.y_val[ev_val] - 1, EVENT_CLASSES, b.norm, b.progress)
+    stage2 = train_classifier("traction_stage2", cfg, *role_split(data, "stage2"), EVENT_CLASSES, b.norm, b.progress)
 
     def evaluate_stage2(models: Mapping[str, Any]) -> dict[str, Any]:
         ev_te = data.y_test != 0
@@ -499,8 +558,7 @@ def _build_stage2(b: _Build, stage1: Trained, threshold: float) -> dict[str, Any
         return {"set": "held-out scenarios; two-stage pipeline = stage1 bundle (same artifact file) + this bundle",
                 "threshold": threshold, "classes": list(CLASSES), "models": per, "seed_figures": SEED_FIGURES}
 
-    calib2, parity2 = _calibration_and_parity(cfg, data.x_train[ev_tr], data.y_train[ev_tr] - 1, data.x_val[ev_val],
-                                              data.y_val[ev_val] - 1, cfg.split_seed + 3)
+    calib2, parity2 = export_sets(cfg, data, "stage2")
     spec2 = spec_dict(cfg, stage2, data, "traction-loss detector, two-stage GRU, stage 2: which event",
                       {"two_stage": {"role": "stage2", "stage1_bundle": BUNDLES["stage1"], "threshold": threshold}})
     return _export(stage2, b.paths["stage2"], spec2, calib2, parity2, evaluate_stage2, b.provenance,
@@ -537,15 +595,18 @@ def results_table(manifests: Mapping[str, Mapping[str, Any]]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from export.recipes.cli import progress_printer
+    from export.recipes.cli import add_requantize_flag, progress_printer, requantize_each
 
     parser = argparse.ArgumentParser(prog="python -m export.recipes.traction_loss", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out-dir", default="models", help="directory for the three bundles")
     parser.add_argument("--tiny", action="store_true", help="one run per scenario, a tiny GRU (tests, smoke runs)")
     parser.add_argument("--epochs", type=int, help="override the number of epochs")
     parser.add_argument("--table", metavar="DIR", help="print the results table of existing bundles in DIR and exit")
+    add_requantize_flag(parser)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
+    if args.requantize:  # one simulation for the bundles of one config
+        return requantize_each(args.requantize, functools.partial(requantize, datasets={}), args.quiet)
     if args.table:
         from edge.bundle import read_bundle
 
