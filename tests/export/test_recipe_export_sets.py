@@ -165,3 +165,36 @@ def test_requantize_refuses_another_recipes_bundle_or_a_config_that_does_not_rea
         requantize_recipe(bundle, "export.recipes.brake_pressure", other_seed,
                           lambda cfg: pytest.fail("no data from a config that is not the recorded one"))
     assert Path(bundle).read_bytes() == before
+
+
+@pytest.mark.slow
+def test_tiny_van_bundle_requantizes_from_its_recorded_config(tmp_path):
+    """The whole path on a tiny grid: the recorded config (a non-default table) reads back, the data
+    simulated again is the export's (the data check passes) and the rebuilt artifact meets the gates."""
+    pytest.importorskip("onnx2tf")
+    from edge.bundle import read_bundle
+
+    out = tmp_path / "van.edgebundle"
+    roll_sideslip.build(roll_sideslip.RecipeConfig.tiny(), out)
+    before = read_bundle(out)
+    roll_sideslip.requantize(out)
+    after = read_bundle(out)
+    assert after.manifest.raw["provenance"]["requantised"]["previous_sha256"] == before.manifest.artifact(
+        "model_int8.onnx").sha256
+    for name in before.files:
+        if name not in ("model_int8.onnx", "probe.npz"):
+            assert after.file(name) == before.file(name), name
+
+
+@pytest.mark.slow
+def test_tiny_traction_bundles_requantize_with_labels(tmp_path):
+    pytest.importorskip("onnx2tf")
+    from edge.bundle import read_bundle
+
+    result = traction_loss.build(traction_loss.RecipeConfig.tiny(), tmp_path)
+    cache: dict = {}
+    for path in result.bundles.values():
+        traction_loss.requantize(path, datasets=cache)
+        parity = read_bundle(path).manifest.raw["parity"]["artifacts"]["model_int8.onnx"]["logits"]
+        assert parity["f1_against"] == "labels"
+    assert len(cache) == 1
