@@ -27,7 +27,12 @@ REPO=$PWD
 HOST_PY=${HOST_PY:-$REPO/.venv/bin/python}
 CACHE=${EDGE_AARCH64_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/edge-aarch64}
 CPUS=${EDGE_AARCH64_CPUS:-"cortex-a72 cortex-a76"}
-TESTS=${EDGE_AARCH64_TESTS:-"tests/runtime tests/control tests/drivers tests/hil tests/apps tests/deploy/test_reload.py"}
+# The whole device-side set on the Pi 4's core; on the Pi 5's, whose INT8 kernels differ (the dot product),
+# the runtime, control and driver tests (emulation is ~4x slower than native: both full sets would not fit CI).
+TESTS_FULL="tests/runtime tests/control tests/drivers tests/hil tests/apps tests/deploy/test_reload.py"
+TESTS_cortex_a72=${EDGE_AARCH64_TESTS:-$TESTS_FULL}
+TESTS_cortex_a76=${EDGE_AARCH64_TESTS:-"tests/runtime tests/control tests/drivers"}
+TESTS=$TESTS_FULL
 ROOTFS=$CACHE/rootfs
 mkdir -p "$CACHE"
 say() { echo "[aarch64] $*"; }
@@ -115,9 +120,10 @@ for cpu in $CPUS; do
     say "$cpu: $("$GUEST_PY" -c 'import platform; from edge.runtime.cpu import kernel_class; print(platform.machine(), "-", kernel_class())')"
     say "$cpu: edge probe models/*.edgebundle"
     "$GUEST_PY" -m edge probe models/*.edgebundle 2>/dev/null || status=1
-    say "$cpu: pytest $TESTS (not slow)"
+    tests_var="TESTS_${cpu//-/_}"
+    say "$cpu: pytest ${!tests_var} (not slow)"
     # shellcheck disable=SC2086
-    "$GUEST_PY" -m pytest -q -m "not slow" -p no:cacheprovider $TESTS || status=1
+    "$GUEST_PY" -m pytest -q -m "not slow" -p no:cacheprovider ${!tests_var} || status=1
     unset QEMU_LD_PREFIX QEMU_CPU
 done
 exit $status

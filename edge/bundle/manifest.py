@@ -74,7 +74,7 @@ class Normalisation:
         return {
             "kind": "minmax",
             "min": list(self.offset),
-            "max": [o + s for o, s in zip(self.offset, self.scale)],
+            "max": [o + s for o, s in zip(self.offset, self.scale, strict=True)],
         }
 
 

@@ -150,10 +150,10 @@ def _validate_normalisation(value: Any, path: str, problems: _Problems,
         hi = _float_list(value.get("max"), f"{path}.max", problems, width)
         if lo is None or hi is None:
             return None
-        if len(lo) != len(hi) or any(h <= low for low, h in zip(lo, hi)):
+        if len(lo) != len(hi) or any(h <= low for low, h in zip(lo, hi, strict=True)):
             problems.add(f"{path}.max", "max > min for every feature", list(hi))
             return None
-        return Normalisation("minmax", lo, tuple(h - low for low, h in zip(lo, hi)))
+        return Normalisation("minmax", lo, tuple(h - low for low, h in zip(lo, hi, strict=True)))
     problems.add(f"{path}.kind", f"one of {NORMALISATION_KINDS}", kind)
     return None
 

@@ -49,7 +49,7 @@ class ModelInterface:
             if names != [n.name for n in needs]:
                 found.append(f"{kind}s: the app needs {[n.name for n in needs]} in this order, the model has {names}")
                 continue
-            for need, spec in zip(needs, specs):
+            for need, spec in zip(needs, specs, strict=True):
                 if tuple(spec.shape) != need.shape:
                     found.append(f"{kind} {need.name!r}: shape {list(need.shape)} needed, the model has "
                                  f"{list(spec.shape)}")

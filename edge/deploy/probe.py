@@ -78,7 +78,7 @@ def probe_check(model: Any, probe: dict[str, np.ndarray] | None = None) -> Probe
     for i in range(count):
         got = model(*[x[i] for x in inputs])
         got = got if isinstance(got, tuple) else (got,)
-        for spec, g, exp in zip(model.outputs, got, expected):
+        for spec, g, exp in zip(model.outputs, got, expected, strict=True):
             err = float(np.max(np.abs(np.asarray(g, np.float64) - exp[i])))
             errors[spec.name] = max(errors[spec.name], err if np.isfinite(err) else float("inf"))
     tolerance = {}

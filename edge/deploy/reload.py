@@ -58,6 +58,7 @@ from edge.deploy.interface import ModelInterface, TensorNeed
 from edge.deploy.probe import ProbeResult, probe_check
 from edge.deploy.target import BUNDLE_FILE, CURRENT_LINK, VERSIONS_DIR, Target
 from edge.errors import EdgeValueError, OperationError
+from edge.lifecycle import Closing
 
 # The candidate's steps, ModelInterface and probe_check live in edge.deploy.candidate / .interface / .probe;
 # their old home keeps them importable from here.
@@ -88,7 +89,7 @@ class ReloadEvent:
 # --------------------------------------------------------------------------------------------------
 
 
-class ModelReloader:
+class ModelReloader(Closing):
     """Keeps the newest model that passes every check, swapping it in between control cycles.
 
     ``watch``: a target directory (``edge flash --target DIR``) or a bundle file. ``model``: the model
@@ -414,12 +415,6 @@ class ModelReloader:
                 m.close()
             except Exception:  # pragma: no cover
                 log.exception("edge.deploy: closing a model failed")
-
-    def __enter__(self) -> "ModelReloader":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"<ModelReloader {self.watch} running {self.version} ({self.state}, {self.swaps} swaps)>"

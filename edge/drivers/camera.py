@@ -36,6 +36,7 @@ from edge.drivers.camera_sources import OpenCVSource as OpenCVSource
 from edge.drivers.camera_sources import Picamera2Source as Picamera2Source
 from edge.drivers.camera_sources import open_camera as open_camera
 from edge.errors import EdgeTimeoutError, EdgeValueError, OperationError
+from edge.lifecycle import Closing
 
 
 @dataclass
@@ -65,7 +66,7 @@ class CameraStats:
     extra: dict[str, int] = field(default_factory=dict)
 
 
-class Camera:
+class Camera(Closing):
     """Latest-frame reader with health checks over a :class:`FrameSource`.
 
     ``period_s`` is the expected frame period; a frame is ``frozen`` when nothing new arrived for
@@ -204,12 +205,6 @@ class Camera:
         source, self._source = self._source, None
         if source is not None:
             source.close()
-
-    def __enter__(self) -> "Camera":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class Preprocessor:

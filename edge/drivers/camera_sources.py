@@ -25,6 +25,7 @@ import numpy as np
 
 from edge.clock import Clock, MonotonicClock
 from edge.errors import EdgeValueError, InitialisationError, OperationError, UnavailableError, missing_extra
+from edge.lifecycle import Closing
 
 _IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff")
 
@@ -38,7 +39,7 @@ def import_cv2() -> Any:
     return cv2
 
 
-class FrameSource:
+class FrameSource(Closing):
     """Base of frame sources. Subclasses implement ``_capture(timeout_s)`` returning ``(image, t_s)``
     of the newest frame (the same pair again when nothing new arrived) or ``None``."""
 
@@ -52,12 +53,6 @@ class FrameSource:
 
     def close(self) -> None:
         pass
-
-    def __enter__(self) -> "FrameSource":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class Picamera2Source(FrameSource):

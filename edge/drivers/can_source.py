@@ -53,6 +53,7 @@ from edge.drivers.can_mapping import (
 )
 from edge.drivers.can_mapping import load_database as load_database  # "X as X": re-exported, callers import it here
 from edge.errors import EdgeValueError, OperationError, missing_extra
+from edge.lifecycle import Closing
 
 # linux/can/error.h: error classes carried in an error frame's id.
 CAN_ERR_BUSOFF = 0x00000040
@@ -136,7 +137,7 @@ class PeriodicSend:
         self.active = False
 
 
-class CanSource:
+class CanSource(Closing):
     """Latest-value CAN reader and sender over a ``can.BusABC`` and a ``cantools`` database.
 
     ``mapping`` (a :class:`SignalMapping` or a path) names the tracked signals; ``signals`` adds more
@@ -239,12 +240,6 @@ class CanSource:
             task.stop()
         self._periodic.clear()
         self._bus = None
-
-    def __enter__(self) -> "CanSource":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # ---- receiving ---------------------------------------------------------------------------
     def poll(self, timeout_s: float = 0.0, max_frames: int = 1000, max_poll_s: float | None = None) -> int:
@@ -371,7 +366,7 @@ class CanSource:
         return {
             "bus_off": self.bus_off,
             "last_error": self.last_error,
-            "stale_features": [f for f, s in zip(self.mapping.features, stale) if s],
+            "stale_features": [f for f, s in zip(self.mapping.features, stale, strict=True) if s],
             "frames": self.stats.frames,
             "dropped": self.stats.unknown_id + self.stats.bad_dlc + self.stats.out_of_range + self.stats.decode_errors,
         }
@@ -462,7 +457,7 @@ class CanSource:
 
     @staticmethod
     def _encode(message: Any, values: Mapping[str, Any]) -> bytes:
-        return message.encode(encodable_values(message, values), scaling=True, strict=False)
+        return message.encode(encodable_values(message, values), scaling=True, strict=True)
 
     def _send_frame(self, message: Any, data: bytes) -> bool:
         if self._bus is None:

@@ -36,7 +36,7 @@ from typing import Any, Iterator
 
 from edge.clock import Clock, MonotonicClock
 from edge.errors import EdgeValueError, InitialisationError, missing_extra
-from edge.lifecycle import close_quietly
+from edge.lifecycle import Closing, close_quietly
 
 _OPEN_MOTORS: "weakref.WeakSet[L298N]" = weakref.WeakSet()
 
@@ -61,7 +61,7 @@ def _gpiozero() -> Any:
     return gpiozero
 
 
-class L298N:
+class L298N(Closing):
     """One L298N channel on gpiozero pins ``in1``, ``in2``, ``ena`` (BCM numbers or names).
 
     ``pwm_frequency_hz`` is ENA's PWM frequency; ``deadband`` the break-away duty in [0, 1);
@@ -193,12 +193,6 @@ class L298N:
             close_quietly(*pins)
             _OPEN_MOTORS.discard(self)
 
-    def __enter__(self) -> "L298N":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     def __del__(self) -> None:
         # At most warn (gpiozero releases the pins itself); never raise, even at interpreter shutdown.
         if getattr(self, "_ena", None) is not None:
@@ -211,7 +205,7 @@ class L298N:
         return f"L298N({self.name}, mode={self.mode}, command={self.command:+.3f})"
 
 
-class MotorPair:
+class MotorPair(Closing):
     """Two L298N channels driven together, with a per-side trim (multiplier on the command) to
     equalise mismatched motors. ``close()`` closes both; any exception in the ``with`` block stops both."""
 
@@ -252,12 +246,6 @@ class MotorPair:
         finally:
             self.right.close()
 
-    def __enter__(self) -> "MotorPair":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
 
 @contextlib.contextmanager
 def stop_on_signals(*motors: Any, signals: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)) -> Iterator[None]:
@@ -290,7 +278,7 @@ def stop_on_signals(*motors: Any, signals: tuple[int, ...] = (signal.SIGINT, sig
             signal.signal(s, previous if previous is not None else signal.SIG_DFL)
 
 
-class WheelEncoder:
+class WheelEncoder(Closing):
     """A quadrature wheel encoder read by gpiozero's ``RotaryEncoder`` (one step per full A/B cycle).
 
     ``ppr`` is full cycles per wheel revolution (1050 for the robot: 3 ppr hall sensor × 350:1 gear).
@@ -335,8 +323,3 @@ class WheelEncoder:
             self._last_steps = int(enc.steps)
             enc.close()
 
-    def __enter__(self) -> "WheelEncoder":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

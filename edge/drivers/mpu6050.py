@@ -57,6 +57,7 @@ from edge.drivers import mpu6050_regs as reg
 from edge.drivers.mpu6050_samples import FifoBatch, ImuSample, ImuStats
 from edge.drivers.orientation import orientation_matrix
 from edge.errors import EdgeValueError, InitialisationError, OperationError
+from edge.lifecycle import Closing
 
 # The driver's FIFO set-up: accel + gyro, 12 bytes per sample, no temperature.
 FIFO_EN_ACCEL_GYRO = reg.FIFO_EN_XG | reg.FIFO_EN_YG | reg.FIFO_EN_ZG | reg.FIFO_EN_ACCEL
@@ -99,7 +100,7 @@ def _sample_rate_divider(dlpf_cfg: int, sample_rate_hz: float) -> tuple[int, flo
     return divider, gyro_rate_hz / (1 + divider)
 
 
-class MPU6050:
+class MPU6050(Closing):
     """MPU-6050 driver over an ``smbus2.SMBus``-like bus (``read_byte_data``, ``write_byte_data``,
     ``read_i2c_block_data``).
 
@@ -190,12 +191,6 @@ class MPU6050:
                 bus.write_byte_data(self.address, reg.PWR_MGMT_1, reg.PWR_MGMT_1_SLEEP)
             except OSError:
                 pass  # closing after a dead bus must not raise
-
-    def __enter__(self) -> "MPU6050":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # ---- bus access with bounded retries -----------------------------------------------------
     def _transfer(self, what: str, method: str, *args):

@@ -128,9 +128,9 @@ class OnnxBackend(Backend):
         self.input_buffers = [np.zeros(t.shape, t.dtype) for t in self.inputs]
         self.output_buffers = [np.zeros(t.shape, t.dtype) for t in self.outputs]
         self._binding = self._session.io_binding()
-        for t, buf in zip(self.inputs, self.input_buffers):
+        for t, buf in zip(self.inputs, self.input_buffers, strict=True):
             self._binding.bind_input(t.name, "cpu", 0, buf.dtype, list(buf.shape), buf.ctypes.data)
-        for t, buf in zip(self.outputs, self.output_buffers):
+        for t, buf in zip(self.outputs, self.output_buffers, strict=True):
             self._binding.bind_output(t.name, "cpu", 0, buf.dtype, list(buf.shape), buf.ctypes.data)
         threads = opts.intra_op_num_threads or "default"
         self.description = f"onnxruntime {ort.__version__} CPUExecutionProvider, io-binding, threads={threads}"
@@ -260,7 +260,7 @@ class TFLiteBackend(Backend):
         self.input_buffers = [np.zeros(t.shape, t.dtype) for t in self.inputs]
         self._set = interp.set_tensor
         self._invoke = interp.invoke
-        self._inputs = [(d["index"], buf) for d, buf in zip(in_details, self.input_buffers)]
+        self._inputs = [(d["index"], buf) for d, buf in zip(in_details, self.input_buffers, strict=True)]
         self._out_views = [interp.tensor(d["index"]) for d in out_details]
         threads = num_threads if num_threads is not None else "default"
         where = "EdgeTPU delegate" if delegate is not None else "CPU (XNNPACK)"

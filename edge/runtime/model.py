@@ -39,6 +39,7 @@ import numpy as np
 
 from edge.bundle import Artifact, Manifest, TensorBinding, TensorSpec
 from edge.errors import BundleError, InputError, OperationError
+from edge.lifecycle import Closing
 from edge.runtime.backends import Backend, NativeTensor
 from edge.runtime.range_guard import Guard, InputRange, RangeGuard, RangeStats, check_options, input_range
 
@@ -215,7 +216,7 @@ class Selection:
         return f"{self.backend} on {self.artifact} ({self.precision or 'native'}): {self.reason}"
 
 
-class Model:
+class Model(Closing):
     """A loaded model. Call it with float arrays in physical units (positional in manifest order, or by
     name); it returns one float32 array (or a tuple, one per output) in output units. Safe to share
     between threads (module docstring). ``range_guard``/``range_margin``: see
@@ -240,8 +241,8 @@ class Model:
         out_b = artifact.output_bindings if artifact is not None else ()
         in_index = _match(self.inputs, backend.inputs, in_b, "input", source)
         out_index = _match(self.outputs, backend.outputs, out_b, "output", source)
-        self._in = [_InputPath(s, backend.inputs[j], backend.input_buffers[j], p, source) for s, (j, p) in zip(self.inputs, in_index)]
-        self._out = [_OutputPath(s, backend.outputs[j], partial(backend.output, j), p, source) for s, (j, p) in zip(self.outputs, out_index)]
+        self._in = [_InputPath(s, backend.inputs[j], backend.input_buffers[j], p, source) for s, (j, p) in zip(self.inputs, in_index, strict=True)]
+        self._out = [_OutputPath(s, backend.outputs[j], partial(backend.output, j), p, source) for s, (j, p) in zip(self.outputs, out_index, strict=True)]
         self._names = [s.name for s in self.inputs]
         self._single_out = len(self._out) == 1
         self._n_in = len(self._in)
@@ -326,12 +327,6 @@ class Model:
             backend, self.backend = self.backend, None
         if backend is not None:
             backend.close()
-
-    def __enter__(self) -> "Model":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         name = self.manifest.name if self.manifest else self.source

@@ -42,6 +42,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from edge.drivers.orientation import orientation_matrix
+from edge.lifecycle import Closing
 from hil_sim.devices import mpu6050_regmap as reg
 from hil_sim.faults import FaultSchedule
 
@@ -333,7 +334,7 @@ class VirtualMPU6050:
         self.regs[reg.FIFO_COUNTL] = n & 0xFF
 
 
-class VirtualSMBus:
+class VirtualSMBus(Closing):
     """The ``smbus2.SMBus`` methods a driver uses, routed to virtual devices by 7-bit address.
 
     ``devices`` maps address → an object with ``read_register``, ``read_block``, ``write_register``,
@@ -384,12 +385,6 @@ class VirtualSMBus:
 
     def close(self) -> None:
         self.fd = None
-
-    def __enter__(self) -> "VirtualSMBus":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"VirtualSMBus({self.bus_number}, devices={[hex(a) for a in self.devices]})"

@@ -72,7 +72,7 @@ def test_pi_closed_loop_removes_the_offset():
 def test_open_loop_terms_match_analytic_ramp_and_filtered_derivative():
     kp, ki, kd, dt = 2.0, 3.0, 0.5, 0.01
     pid = PID(kp, ki, kd, setpoint=1.0)
-    for k in range(1, 51):  # constant error 1: P constant, I a ramp
+    for _ in range(1, 51):  # constant error 1: P constant, I a ramp
         pid.update(0.0, dt)
     assert pid.terms.p == pytest.approx(kp) and pid.terms.i == pytest.approx(ki * 50 * dt)
     # Measurement ramp y = rate*t through a derivative low-pass of cutoff fc (backward Euler):
@@ -145,7 +145,7 @@ def test_bumpless_manual_to_auto_transfer():
     for k in range(20):
         pid.update(0.1 * k, 0.01, setpoint=1.0)
     pid.set_manual(0.7)
-    for k in range(20, 40):
+    for _ in range(20, 40):
         assert pid.update(0.1 * 20, 0.01) == 0.7 and pid.terms.manual
     d_before = pid.terms.d  # the filtered derivative of the earlier motion is still decaying
     pid.set_auto()

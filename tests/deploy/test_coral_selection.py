@@ -21,7 +21,6 @@ from edge.bundle import write_bundle
 from edge.deploy.reload import ModelReloader, probe_check
 from edge.errors import BundleError
 from edge.runtime.backends import load_edgetpu_delegate
-
 from tests.model_factory import make_mlp, mlp_manifest, mlp_tflite
 
 DATA = Path(__file__).parent / "data"

@@ -16,7 +16,6 @@ import pytest
 import edge.runtime as rt
 from edge.deploy.flash import flash
 from edge.deploy.target import PAUSE_ENV, PAUSE_FILE_ENV, STAGES, Target
-
 from tests.deploy.conftest import which_version
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -17,7 +17,6 @@ from edge.deploy.flash import flash
 from edge.deploy.target import Target, TargetConfig
 from edge.deploy.target import install as target_module  # the install checks free space through it
 from edge.errors import BundleError, EdgeValueError, IntegrityError, OperationError, SignatureError
-
 from tests.deploy.conftest import tree, which_version
 
 

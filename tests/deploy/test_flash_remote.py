@@ -22,7 +22,6 @@ from edge.cli import main
 from edge.deploy.flash import flash, open_target
 from edge.deploy.target import PAUSE_ENV, PAUSE_FILE_ENV, Target, TargetConfig
 from edge.errors import IntegrityError, OperationError, SignatureError
-
 from tests.deploy.conftest import tree, which_version
 
 ROOT = Path(__file__).resolve().parents[2]

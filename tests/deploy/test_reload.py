@@ -23,7 +23,6 @@ from edge.deploy.reload import CandidateRejected, ModelInterface, ModelReloader,
 from edge.deploy.target import Target, TargetConfig
 from edge.errors import OperationError
 from hil_sim.clock import SimClock
-
 from tests.deploy.conftest import make_bundle, physical, which_version
 
 PERIOD_S = 0.01  # 100 Hz

@@ -60,7 +60,7 @@ def plant_signals(mapping: SignalMapping, rng_seed: int = 0):
 
     def signals(t: float) -> dict[str, float]:
         out = {}
-        for name, ph in zip(names, phases):
+        for name, ph in zip(names, phases, strict=True):
             centre, amp = (20.0, 5.0) if ("speed" in name or "vx" in name or "voltage" in name or "rpm" in name or "soc" in name) else (0.0, 0.5)
             if name in ("throttle", "brake"):
                 centre, amp = 0.5, 0.3  # pedal fractions
@@ -342,12 +342,12 @@ def test_a_multiplexed_signal_is_updated_only_by_frames_of_its_mux_value(mux_db)
     message = mux_db.get_message_by_name("MUXED")
     with can.Bus(interface="virtual", channel="mux1") as tx, can.Bus(interface="virtual", channel="mux1") as rx:
         src = CanSource(rx, mux_db, MUX_MAPPING, clock=clock)
-        tx.send(can.Message(arbitration_id=256, is_extended_id=False, data=message.encode({"Page": 0, "Speed": 12.5, "Always": 3}, strict=False)))
+        tx.send(can.Message(arbitration_id=256, is_extended_id=False, data=message.encode({"Page": 0, "Speed": 12.5, "Always": 3}, strict=True)))
         assert src.poll() == 1
         assert src.value("speed_mps").value == pytest.approx(12.5) and src.value("always").value == 3
         assert math.isnan(src.value("temp_c").value) and src.value("temp_c").stale  # page 1 never came
         clock.sleep(0.005)
-        tx.send(can.Message(arbitration_id=256, is_extended_id=False, data=message.encode({"Page": 1, "Temp": 25.0, "Always": 4}, strict=False)))
+        tx.send(can.Message(arbitration_id=256, is_extended_id=False, data=message.encode({"Page": 1, "Temp": 25.0, "Always": 4}, strict=True)))
         assert src.poll() == 1
         assert src.value("temp_c").value == pytest.approx(25.0) and src.value("temp_c").t_s == pytest.approx(0.005)
         # the page-1 frame carries no Speed: it neither changes nor refreshes it

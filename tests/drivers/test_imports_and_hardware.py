@@ -28,7 +28,7 @@ def test_lazy_exports_resolve():
 
     assert d.MPU6050.__name__ == "MPU6050" and d.CanSource.__name__ == "CanSource"
     with pytest.raises(AttributeError):
-        d.NoSuchDriver
+        _ = d.NoSuchDriver
 
 
 @pytest.mark.hardware

@@ -362,9 +362,9 @@ def test_stuck_registers_are_marked_after_stuck_after_reads():
         clock.sleep(0.005)
         statuses.append(imu.read().status)
         t.append(clock.now())
-    before = [s for s, ti in zip(statuses, t) if ti < 0.3]
-    during = [s for s, ti in zip(statuses, t) if 0.4 < ti < 0.8]
-    after = [s for s, ti in zip(statuses, t) if ti > 0.81]
+    before = [s for s, ti in zip(statuses, t, strict=True) if ti < 0.3]
+    during = [s for s, ti in zip(statuses, t, strict=True) if 0.4 < ti < 0.8]
+    after = [s for s, ti in zip(statuses, t, strict=True) if ti > 0.81]
     assert set(before) == {"ok"} and set(during) == {"stuck"} and set(after) == {"ok"}
 
 

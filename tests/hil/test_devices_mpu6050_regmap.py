@@ -27,9 +27,9 @@ def test_every_driver_constant_has_the_chips_value(name):
 
 def test_full_scale_ranges_and_sensitivities_agree():
     chip_accel = {g: (code, lsb) for code, (g, lsb) in
-                  enumerate(zip(mpu6050_regmap.ACCEL_FULL_SCALE_G, mpu6050_regmap.ACCEL_LSB_PER_G))}
+                  enumerate(zip(mpu6050_regmap.ACCEL_FULL_SCALE_G, mpu6050_regmap.ACCEL_LSB_PER_G, strict=True))}
     chip_gyro = {dps: (code, lsb) for code, (dps, lsb) in
-                 enumerate(zip(mpu6050_regmap.GYRO_FULL_SCALE_DPS, mpu6050_regmap.GYRO_LSB_PER_DPS))}
+                 enumerate(zip(mpu6050_regmap.GYRO_FULL_SCALE_DPS, mpu6050_regmap.GYRO_LSB_PER_DPS, strict=True))}
     assert mpu6050_regs.ACCEL_RANGES == chip_accel
     assert mpu6050_regs.GYRO_RANGES == chip_gyro
 

@@ -187,7 +187,6 @@ def test_invoke_failure_becomes_operation_error(mlp_bundle):
 
 def test_layout_permutation_for_image_inputs(tmp_path, rng):
     """An NCHW ONNX model fed NHWC frames through tensor_map perms, in and out."""
-    import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     gain = np.array([2.0, -3.0], np.float32).reshape(1, 2, 1, 1)

@@ -34,6 +34,7 @@ from edge.control.handoff.segment import (
 )
 from edge.control.handoff.slot import ReaderStats, checksum_wanted, read_cell
 from edge.errors import EdgeValueError, OperationError
+from edge.lifecycle import Closing
 
 __all__ = ["Frame", "FrameRingWriter", "FrameRingReader"]
 
@@ -77,7 +78,7 @@ class Frame:
         return f"Frame(seq={self.seq}, age_s={self.age_s:.6f}, shape={shape})"
 
 
-class FrameRingWriter:
+class FrameRingWriter(Closing):
     """Single writer of a ring of ``cells`` frames of one ``shape``/``dtype`` (camera → inference).
 
     Each write goes to the next cell, so a reader copying the newest frame is not overwritten by the
@@ -149,18 +150,12 @@ class FrameRingWriter:
         if seg is not None:
             seg.release(unlink)
 
-    def __enter__(self) -> "FrameRingWriter":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def __del__(self) -> None:
         if getattr(self, "_seg", None) is not None:
             self.close()
 
 
-class FrameRingReader:
+class FrameRingReader(Closing):
     """Reader of a :class:`FrameRingWriter` ring: :meth:`latest` returns the newest consistent frame,
     never blocking; :meth:`read_new` returns it only if it is newer than the last one returned."""
 
@@ -228,8 +223,3 @@ class FrameRingReader:
         if seg is not None:
             seg.close()
 
-    def __enter__(self) -> "FrameRingReader":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()

@@ -65,6 +65,7 @@ from edge.control.handoff.segment import (
     pid_alive,
 )
 from edge.errors import EdgeValueError, InitialisationError, OperationError
+from edge.lifecycle import Closing
 
 __all__ = ["Sample", "ReaderStats", "SlotWriter", "SlotReader", "read_cell", "checksum_wanted"]
 
@@ -121,10 +122,10 @@ class Sample:
             raise KeyError(f"no field {field!r} in this slot; fields are {list(self._index)}") from None
 
     def as_dict(self) -> dict[str, float]:
-        return dict(zip(self._index, self.values))
+        return dict(zip(self._index, self.values, strict=True))
 
     def __repr__(self) -> str:
-        vals = ", ".join(f"{k}={v:.6g}" for k, v in zip(self._index, self.values))
+        vals = ", ".join(f"{k}={v:.6g}" for k, v in zip(self._index, self.values, strict=True))
         return f"Sample(seq={self.seq}, age_s={self.age_s:.6f}, {vals})"
 
 
@@ -206,7 +207,7 @@ def _slot_fields(header: Header, name: str) -> tuple[str, ...]:
     return tuple(fields)
 
 
-class SlotWriter:
+class SlotWriter(Closing):
     """The single writer of a latest-value slot holding named float64 ``fields``.
 
     ``name=None`` draws a collision-free name (``writer.name``: hand it to the readers). The writer
@@ -310,12 +311,6 @@ class SlotWriter:
         if seg is not None:
             seg.release(unlink)
 
-    def __enter__(self) -> "SlotWriter":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
     def __del__(self) -> None:
         if getattr(self, "_seg", None) is not None:
             warnings.warn(f"SlotWriter {self.name!r} was not closed; closing it", ResourceWarning, stacklevel=1)
@@ -325,7 +320,7 @@ class SlotWriter:
         return f"SlotWriter(name={self.name!r}, fields={self.fields}, seq={self._seq})"
 
 
-class SlotReader:
+class SlotReader(Closing):
     """A reader of a latest-value slot, in any process. :meth:`read` never blocks.
 
     ``fields``, if given, must match the writer's (a guard against wiring the wrong slot).
@@ -488,12 +483,6 @@ class SlotReader:
         seg, self._seg, self._buf = self._seg, None, None
         if seg is not None:
             seg.close()
-
-    def __enter__(self) -> "SlotReader":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         return f"SlotReader(name={self.name!r}, fields={self.fields})"
