@@ -20,10 +20,12 @@ that wiring and the run once:
   loop and records, each cycle, what the rig asks for plus the app's answer frame as the ECU decodes
   it off the wire and the slot as the reader reads it;
 - :class:`CanRigResult`: the per-cycle records and figures every rig returns (each rig's result
-  adds its own truth and estimates);
+  adds its own truth and estimates); :class:`ManoeuvreResult` (a named manoeuvre's run) and
+  :class:`CascadeResult` (a cascaded hybrid app's physics estimates and restarts) the parts rigs share;
 - :func:`frame_loss_faults` and :func:`print_report`: the ``edge run X --sim`` command line's
   ``--frame-loss ONSET:DURATION[:P]`` and its printing; :func:`pyplot`, :func:`shade_invalid`,
-  :func:`save_figure` and :func:`or_dash` the plots' common steps.
+  :func:`save_figure` and :func:`or_dash` the plots' common steps; :func:`report_head` the report's
+  first line and :func:`rmse` the figure the hybrid rigs report.
 
 Not modelled here: see each rig (no transport latency, arbitration or bus load).
 
@@ -104,6 +106,32 @@ class CanRigResult:
                 "can": self.can_stats, "loop": str(self.loop), "plot": self.plot_path}
 
 
+@dataclass(kw_only=True)
+class ManoeuvreResult(CanRigResult):
+    """A :class:`VehicleRig`'s result through one manoeuvre (the van and hybrid rigs): ``manoeuvre`` the
+    name it was asked by, first in the summary."""
+
+    manoeuvre: str
+
+    def _summary_head(self) -> dict[str, Any]:
+        return {"manoeuvre": self.manoeuvre}
+
+
+@dataclass(kw_only=True)
+class CascadeResult(CanRigResult):
+    """The result of a cascaded hybrid app (a physical model feeding the network; the hybrid and
+    tyre-load rigs): ``physics`` the physical model's estimates, ``sensors`` (N, F) the decoded CAN
+    features, ``physics_resets`` how often the physical model restarted (after the app's counters in
+    the summary)."""
+
+    physics: np.ndarray
+    sensors: np.ndarray
+    physics_resets: int = 0
+
+    def _summary_extra(self) -> dict[str, Any]:
+        return {"physics_resets": self.physics_resets}
+
+
 def noise_table(noise: Any, default: Mapping[str, float]) -> dict[str, float]:
     """Sensor-noise standard deviations (signal name → std, in the signal's units): ``None`` for none,
     ``"default"`` for ``default`` (the training set's), or a mapping."""
@@ -158,6 +186,14 @@ def frame_loss_faults(spec: str | None, target: str, seed: int = 7) -> FaultSche
             raise EdgeValueError(f"--frame-loss: expected ONSET:DURATION[:P] in seconds, got {spec!r}") from None
         faults.add(Fault("can_frame_loss", onset, duration, target=target, magnitude=probability))
     return faults
+
+
+def report_head(command: str, what: str, result: CanRigResult, rate_hz: int, model_kind: str = "") -> str:
+    """``edge run COMMAND --sim``'s first line: ``what`` ran (the manoeuvre, cycle, track…), the
+    cycles at ``rate_hz`` and how many were valid, and the model (``model_kind``, its backend and
+    artifact)."""
+    return (f"edge run {command} --sim: {what}, {len(result.t_s)} cycles at {rate_hz} Hz, "
+            f"{int(result.valid.sum())} valid; {model_kind}{result.backend} {result.artifact}")
 
 
 def print_report(result: Any, as_json: bool, lines: Callable[[], Iterable[str]]) -> int:
@@ -335,6 +371,8 @@ class CanRigSpec:
     default_noise: ClassVar[Mapping[str, float]] = {}
     #: Whether the bundle may be a flash target directory (the app then hot-reloads from it).
     hot_reload: ClassVar[bool] = True
+    #: The default :meth:`open_app`'s ``open_X(model, bus, mapping, *, db, clock, ...)`` (a staticmethod).
+    app_opener: ClassVar[Callable[..., Any]]
     #: ``before_step(app, t_s)``, called before each app cycle, or None.
     before_step: Callable[[Any, float], Any] | None = None
     #: The run's length when :meth:`run` is given none, simulated seconds.
@@ -355,8 +393,11 @@ class CanRigSpec:
         return model, (loaded,) if loaded is not None else ()
 
     def open_app(self, model: Any, rig: CanRig, *, backend: str, reload_options: dict[str, Any]) -> Any:
-        """The device app on ``rig.app_bus`` (``rig.mapping``, ``rig.db``, ``rig.clock``)."""
-        raise NotImplementedError
+        """The device app on ``rig.app_bus`` (``rig.mapping``, ``rig.db``, ``rig.clock``). Default:
+        :attr:`app_opener`'s, handed the backend and the reload options too when the rig hot-reloads
+        (the app then loads what is flashed itself)."""
+        reload = {"backend": backend, "reload_options": reload_options} if self.hot_reload else {}
+        return self.app_opener(model, rig.app_bus, rig.mapping, db=rig.db, clock=rig.clock, **reload)
 
     def record(self, out: Any, tick: Any) -> Mapping[str, Any]:
         """One cycle's fields from the app's output and the plant: ``t``, ``valid``, ``reason`` and the rig's own."""
@@ -459,6 +500,11 @@ def rows_array(rows: Mapping[str, list], key: str, columns: int | None = None, d
     if columns is None:
         return values
     return values.reshape(len(rows[key]), -1) if columns == -1 else values.reshape(-1, columns)
+
+
+def rmse(estimate: np.ndarray, truth: np.ndarray) -> float | None:
+    """The root-mean-square error of ``estimate`` against ``truth`` (None when there are no samples)."""
+    return float(np.sqrt(np.mean((estimate - truth) ** 2))) if len(estimate) else None
 
 
 def valid_fraction(valid: np.ndarray) -> float:

@@ -38,24 +38,12 @@ import numpy as np
 
 from edge.apps.brake_estimator import DEFAULT_BUNDLE, open_brake_estimator
 from hil_sim.plants.ev_brake import EvOnDyno, EvParams
-from hil_sim.rigs.can_rig import (
-    CanRigResult,
-    CanRigSpec,
-    RigOptions,
-    pyplot,
-    rows_array,
-    save_figure,
-    shade_invalid,
-    valid_fraction,
-)
+from hil_sim.rigs import can_rig
 from hil_sim.scenarios.ev_cycles import DEFAULT_EV_NOISE, CycleDriver, random_speed_profiles
 
 if TYPE_CHECKING:
     from typing_extensions import Unpack  # typing's own from Python 3.11
 
-ECU_MESSAGES = ("EV_DRIVE", "EV_BATTERY")
-ESTIMATE_MESSAGE = "EV_BRAKE_ESTIMATE"
-WIRE_SIGNALS = ("BrakePressure", "EstimateValid")
 #: The recipe's held-out cycles (export.recipes.brake_pressure.RecipeConfig.eval_seed / soc_eval).
 HELD_OUT_SEED = 1011
 HELD_OUT_SOC = (0.3, 0.95)
@@ -118,7 +106,7 @@ RIG_NOISE = {("vehicle_speed_mps" if k == "vehicle_speed_kmh" else k): (v / 3.6 
 
 
 @dataclass(kw_only=True)
-class EvBrakeSimResult(CanRigResult):
+class EvBrakeSimResult(can_rig.CanRigResult):
     """The EV brake rig's run (:class:`~hil_sim.rigs.can_rig.CanRigResult` plus): ``seed`` the
     cycle's; ``truth``/``estimate`` (N,) MPa; ``signals`` (N, 6) the app's decoded raw inputs
     (``signal_names``); ``wire`` (N, 2) ``EV_BRAKE_ESTIMATE`` (pressure, EstimateValid); ``slot`` (N, 2).
@@ -144,13 +132,13 @@ def pressure_metrics(estimate: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
             "r2": float(1 - np.sum(err**2) / ss_tot) if ss_tot > 0 else None, "samples": int(len(truth))}
 
 
-class EvBrakeRig(CanRigSpec):
+class EvBrakeRig(can_rig.CanRigSpec):
     """The EV brake rig (see the module docstring): the EV on the dyno along cycle ``cycle_seed`` for
     ``duration_s``, from ``soc0``; ``step_hook(app, plant, t_s)`` called before each app cycle."""
 
-    messages, mapping, node_name, channel_prefix = ECU_MESSAGES, "ev_dyno", "ev_ecu", "evb"
-    answer_message, answer_signals, lost_message = ESTIMATE_MESSAGE, WIRE_SIGNALS, "EV_DRIVE"
-    default_noise = RIG_NOISE
+    messages, mapping, node_name, channel_prefix = ("EV_DRIVE", "EV_BATTERY"), "ev_dyno", "ev_ecu", "evb"
+    answer_message, answer_signals = "EV_BRAKE_ESTIMATE", ("BrakePressure", "EstimateValid")
+    lost_message, default_noise, app_opener = "EV_DRIVE", RIG_NOISE, staticmethod(open_brake_estimator)
 
     def __init__(self, cycle_seed: int = HELD_OUT_SEED, duration_s: float = 120.0, *,
                  soc0: float | tuple[float, float] = HELD_OUT_SOC, step_hook: Any = None):
@@ -165,29 +153,24 @@ class EvBrakeRig(CanRigSpec):
     def signals_at(self, t_s: float) -> dict[str, float]:
         return self.plant.signals(t_s)
 
-    def open_app(self, model: Any, rig: Any, *, backend: str, reload_options: dict[str, Any]) -> Any:
-        return open_brake_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=rig.clock, backend=backend,
-                                    reload_options=reload_options)
-
     def record(self, est: Any, tick: Any) -> dict[str, Any]:
         return {"t": est.t_s, "truth": self.plant.signals(tick.start_s)["true_brake_pressure_mpa"],
                 "est": est.pressure_mpa, "valid": est.valid, "reason": est.reason, "x": est.signals}
 
     def result(self, app: Any, rows: dict[str, list], common: dict[str, Any]) -> EvBrakeSimResult:
         valid = common["valid"]
-        truth, est = rows_array(rows, "truth"), rows_array(rows, "est")
+        truth, est = can_rig.rows_array(rows, "truth"), can_rig.rows_array(rows, "est")
         metrics = pressure_metrics(est[valid], truth[valid])
-        metrics["valid_fraction"] = valid_fraction(valid)
+        metrics["valid_fraction"] = can_rig.valid_fraction(valid)
         return EvBrakeSimResult(**common, metrics=metrics, seed=self.cycle_seed, truth=truth, estimate=est,
-                                signals=rows_array(rows, "x", -1), signal_names=app.signal_names)
+                                signals=can_rig.rows_array(rows, "x", -1), signal_names=app.signal_names)
 
     def plot(self, result: EvBrakeSimResult, path: str | os.PathLike) -> str:
         return plot_ev_brake_sim(result, path)
 
     def report_lines(self, result: EvBrakeSimResult) -> Iterable[str]:
-        m, summary = result.metrics, result.summary()
-        yield (f"edge run ev-brake --sim: cycle seed {result.seed}, {summary['cycles']} cycles at 100 Hz, "
-               f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+        m = result.metrics
+        yield can_rig.report_head("ev-brake", f"cycle seed {result.seed}", result, 100)
         if m["rmse_mpa"] is not None:
             yield f"  brake pressure RMSE {m['rmse_mpa']:.4f} MPa  R² {m['r2']:.4f}  max {m['max_abs_mpa']:.3f} MPa"
         yield f"  estimator: {result.app_stats}"
@@ -200,7 +183,7 @@ class EvBrakeRig(CanRigSpec):
 
 def run_ev_brake_sim(bundle: Any = DEFAULT_BUNDLE, *, cycle_seed: int = HELD_OUT_SEED, duration_s: float = 120.0,
                      step_hook: Any = None, soc0: float | tuple[float, float] = HELD_OUT_SOC,
-                     **options: Unpack[RigOptions]) -> EvBrakeSimResult:
+                     **options: Unpack[can_rig.RigOptions]) -> EvBrakeSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path, a
     loaded ``edge.runtime`` model or a flash target directory (hot reload). ``soc0``: the battery's
     initial charge (0..1) or the range it is drawn from as the recipe's held-out cycles.
@@ -212,13 +195,14 @@ def run_ev_brake_sim(bundle: Any = DEFAULT_BUNDLE, *, cycle_seed: int = HELD_OUT
 
 def plot_ev_brake_sim(result: EvBrakeSimResult, path: str | os.PathLike) -> str:
     """True vs estimated wheel-cylinder pressure and vehicle speed over time; invalid cycles shaded."""
-    fig, (ax, ax_v) = pyplot().subplots(2, 1, figsize=(11, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    fig, (ax, ax_v) = can_rig.pyplot().subplots(2, 1, figsize=(11, 6), sharex=True,
+                                                gridspec_kw={"height_ratios": [2, 1]})
     t = result.t_s
     ax.plot(t, result.truth, color="black", lw=1.3, label="plant wheel-cylinder pressure (truth)")
     ax.plot(t, np.where(result.valid, result.estimate, np.nan), color="tab:orange", lw=1.0, ls="--",
             label=f"estimate ({result.backend} {result.artifact})")
     for a in (ax, ax_v):
-        shade_invalid(a, t, result.valid, color="tab:red", label="estimate invalid" if a is ax else None)
+        can_rig.shade_invalid(a, t, result.valid, color="tab:red", label="estimate invalid" if a is ax else None)
     m = result.metrics
     title = "no valid cycles" if m["rmse_mpa"] is None else \
         f"RMSE {m['rmse_mpa']:.4f} MPa, R² {m['r2']:.4f}, max error {m['max_abs_mpa']:.3f} MPa over valid cycles"
@@ -232,7 +216,7 @@ def plot_ev_brake_sim(result: EvBrakeSimResult, path: str | os.PathLike) -> str:
     ax_v.set_xlabel("time [s]")
     ax_v.grid(alpha=0.3)
     fig.suptitle(f"EV brake-pressure estimator, lockstep HIL over edge_sim CAN: cycle seed {result.seed}", fontsize=11)
-    return save_figure(fig, path)
+    return can_rig.save_figure(fig, path)
 
 
 #: ``edge run ev-brake --sim``: the rig with the command line's options, its figures printed.

@@ -36,17 +36,7 @@ import numpy as np
 
 from edge.apps.hybrid_estimator import DEFAULT_BUNDLE, open_hybrid_estimator
 from edge.errors import EdgeValueError
-from hil_sim.rigs.can_rig import (
-    CanRigResult,
-    RigOptions,
-    VehicleRig,
-    or_dash,
-    pyplot,
-    rows_array,
-    save_figure,
-    shade_invalid,
-    valid_fraction,
-)
+from hil_sim.rigs import can_rig
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.hybrid import test_manoeuvres
 from hil_sim.scenarios.manoeuvres import Manoeuvre
@@ -54,44 +44,28 @@ from hil_sim.scenarios.manoeuvres import Manoeuvre
 if TYPE_CHECKING:
     from typing_extensions import Unpack  # typing's own from Python 3.11
 
-ECU_MESSAGES = ("HYBRID_IMU", "HYBRID_CHASSIS")
-ESTIMATE_MESSAGE = "HYBRID_ESTIMATE"
-WIRE_SIGNALS = ("SideslipAngle", "YawRate", "EstimateValid")
 QUANTITIES = ("sideslip", "yaw_rate")
 
 
 @dataclass(kw_only=True)
-class HybridSimResult(CanRigResult):
-    """The hybrid rig's run (:class:`~hil_sim.rigs.can_rig.CanRigResult` plus): ``truth``,
-    ``estimate`` (hybrid; the held value when invalid), ``physics`` (N, 2) sideslip rad / yaw rate
-    rad/s; ``sensors`` (N, F) the decoded CAN features; ``wire`` (N, 3) ``HYBRID_ESTIMATE``; ``slot``
-    (N, 5). ``metrics``: per quantity, RMSE of the physics and of the hybrid over the valid cycles."""
+class HybridSimResult(can_rig.ManoeuvreResult, can_rig.CascadeResult):
+    """The hybrid rig's run (:class:`~hil_sim.rigs.can_rig.ManoeuvreResult` and
+    :class:`~hil_sim.rigs.can_rig.CascadeResult` plus): ``truth``, ``estimate`` (hybrid; the held
+    value when invalid), ``physics`` (N, 2) sideslip rad / yaw rate rad/s; ``wire`` (N, 3)
+    ``HYBRID_ESTIMATE``; ``slot`` (N, 5). ``metrics``: per quantity, RMSE of the physics and of the
+    hybrid over the valid cycles."""
 
-    manoeuvre: str
     truth: np.ndarray
     estimate: np.ndarray
-    physics: np.ndarray
-    sensors: np.ndarray
-    physics_resets: int = 0
-
-    def _summary_head(self) -> dict[str, Any]:
-        return {"manoeuvre": self.manoeuvre}
-
-    def _summary_extra(self) -> dict[str, Any]:
-        return {"physics_resets": self.physics_resets}
 
 
-def _rmse(a: np.ndarray, b: np.ndarray) -> float | None:
-    return float(np.sqrt(np.mean((a - b) ** 2))) if len(a) else None
-
-
-class HybridRig(VehicleRig):
+class HybridRig(can_rig.VehicleRig):
     """The hybrid rig (see the module docstring): ``manoeuvre`` a name of
     :func:`~hil_sim.scenarios.hybrid.test_manoeuvres` or a Manoeuvre of batch 1. No hot reload."""
 
-    messages, mapping, node_name, channel_prefix = ECU_MESSAGES, "hybrid", "van_ecu", "hybrid"
-    answer_message, answer_signals, lost_message = ESTIMATE_MESSAGE, WIRE_SIGNALS, "HYBRID_IMU"
-    default_noise = DEFAULT_SENSOR_NOISE
+    messages, mapping, node_name, channel_prefix = ("HYBRID_IMU", "HYBRID_CHASSIS"), "hybrid", "van_ecu", "hybrid"
+    answer_message, answer_signals = "HYBRID_ESTIMATE", ("SideslipAngle", "YawRate", "EstimateValid")
+    lost_message, default_noise, app_opener = "HYBRID_IMU", DEFAULT_SENSOR_NOISE, staticmethod(open_hybrid_estimator)
     hot_reload = False
 
     def __init__(self, manoeuvre: str | Manoeuvre = "iso_dlc_90kmh"):
@@ -103,9 +77,6 @@ class HybridRig(VehicleRig):
         else:
             super().__init__(manoeuvre)
 
-    def open_app(self, model: Any, rig: Any, *, backend: str, reload_options: dict[str, Any]) -> Any:
-        return open_hybrid_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=rig.clock)
-
     def record(self, est: Any, tick: Any) -> dict[str, Any]:
         truth = self.plant.signals(tick.start_s)
         return {"t": est.t_s, "truth": (truth["true_sideslip_rad"], truth["true_yaw_rate_rads"]),
@@ -114,23 +85,21 @@ class HybridRig(VehicleRig):
 
     def result(self, app: Any, rows: dict[str, list], common: dict[str, Any]) -> HybridSimResult:
         valid = common["valid"]
-        truth, est, pm = (rows_array(rows, k, 2) for k in ("truth", "est", "pm"))
+        truth, est, pm = (can_rig.rows_array(rows, k, 2) for k in ("truth", "est", "pm"))
         metrics: dict[str, Any] = {}
         for j, q in enumerate(QUANTITIES):
-            metrics[q] = {"physics_rmse": _rmse(pm[valid, j], truth[valid, j]),
-                          "hybrid_rmse": _rmse(est[valid, j], truth[valid, j]),
+            metrics[q] = {"physics_rmse": can_rig.rmse(pm[valid, j], truth[valid, j]),
+                          "hybrid_rmse": can_rig.rmse(est[valid, j], truth[valid, j]),
                           "units": "rad" if q == "sideslip" else "rad/s"}
-        metrics["valid_fraction"] = valid_fraction(valid)
+        metrics["valid_fraction"] = can_rig.valid_fraction(valid)
         return HybridSimResult(**common, metrics=metrics, manoeuvre=self.manoeuvre_name, truth=truth, estimate=est,
-                               physics=pm, sensors=rows_array(rows, "x", -1), physics_resets=app.physics_resets)
+                               physics=pm, sensors=can_rig.rows_array(rows, "x", -1), physics_resets=app.physics_resets)
 
     def plot(self, result: HybridSimResult, path: str | os.PathLike) -> str:
         return plot_hybrid_sim(result, path)
 
     def report_lines(self, result: HybridSimResult) -> Iterable[str]:
-        summary = result.summary()
-        yield (f"edge run hybrid --sim: {result.manoeuvre}, {summary['cycles']} cycles at 100 Hz, "
-               f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+        yield can_rig.report_head("hybrid", result.manoeuvre, result, 100)
         for q in QUANTITIES:
             m = result.metrics[q]
             if m["hybrid_rmse"] is not None:
@@ -143,7 +112,7 @@ class HybridRig(VehicleRig):
 
 
 def run_hybrid_sim(bundle: Any = DEFAULT_BUNDLE, manoeuvre: str | Manoeuvre = "iso_dlc_90kmh", *,
-                   duration_s: float | None = None, **options: Unpack[RigOptions]) -> HybridSimResult:
+                   duration_s: float | None = None, **options: Unpack[can_rig.RigOptions]) -> HybridSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path or a
     loaded model. ``manoeuvre``: a name of :func:`~hil_sim.scenarios.hybrid.test_manoeuvres` or a
     Manoeuvre of batch 1; ``duration_s`` defaults to its own. ``options`` (noise, seed, faults,
@@ -153,24 +122,24 @@ def run_hybrid_sim(bundle: Any = DEFAULT_BUNDLE, manoeuvre: str | Manoeuvre = "i
 
 def plot_hybrid_sim(result: HybridSimResult, path: str | os.PathLike) -> str:
     """Truth, physics and hybrid sideslip (deg) and yaw rate (deg/s) over time; invalid cycles shaded."""
-    fig, axes = pyplot().subplots(2, 1, figsize=(10, 6.5), sharex=True)
+    fig, axes = can_rig.pyplot().subplots(2, 1, figsize=(10, 6.5), sharex=True)
     t = result.t_s
     for j, (ax, q, unit) in enumerate(zip(axes, QUANTITIES, ("deg", "deg/s"), strict=True)):
         ax.plot(t, np.degrees(result.truth[:, j]), color="tab:red", lw=1.4, label="plant (truth)")
         ax.plot(t, np.degrees(result.physics[:, j]), color="tab:blue", lw=1.0, label="physical model")
         ax.plot(t, np.where(result.valid, np.degrees(result.estimate[:, j]), np.nan), color="tab:green", lw=1.0,
                 ls="--", label=f"hybrid ({result.backend} {result.artifact})")
-        shade_invalid(ax, t, result.valid)
+        can_rig.shade_invalid(ax, t, result.valid)
         m = result.metrics[q]
         ax.set_ylabel(f"{q.replace('_', ' ')} [{unit}]")
-        ax.set_title(f"{q.replace('_', ' ')}: RMSE physics {or_dash(m['physics_rmse'])}, "
-                     f"hybrid {or_dash(m['hybrid_rmse'])} "
+        ax.set_title(f"{q.replace('_', ' ')}: RMSE physics {can_rig.or_dash(m['physics_rmse'])}, "
+                     f"hybrid {can_rig.or_dash(m['hybrid_rmse'])} "
                      f"{m['units']} over valid cycles", fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time [s]")
     fig.suptitle(f"cascaded hybrid estimator, lockstep HIL over edge_sim CAN: {result.manoeuvre}", fontsize=11)
-    return save_figure(fig, path)
+    return can_rig.save_figure(fig, path)
 
 
 #: ``edge run hybrid --sim``: the rig with the command line's options, its figures printed.

@@ -38,16 +38,7 @@ from edge.apps.traction_detector import DEFAULT_BUNDLE, load_traction_models, op
 from edge.apps.traction_features import CLASSES
 from edge.errors import EdgeValueError
 from hil_sim.plants.vehicle import WHEELS
-from hil_sim.rigs.can_rig import (
-    CanRigResult,
-    RigOptions,
-    VehicleRig,
-    or_dash,
-    pyplot,
-    rows_array,
-    save_figure,
-    shade_invalid,
-)
+from hil_sim.rigs import can_rig
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.labels import SlipHysteresisLabeller
 from hil_sim.scenarios.manoeuvres import TRACTION_SCENARIOS, Manoeuvre
@@ -56,8 +47,6 @@ from hil_sim.scenarios.traction import time_to_detect
 if TYPE_CHECKING:
     from typing_extensions import Unpack  # typing's own from Python 3.11
 
-ECU_MESSAGES = ("FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN")
-STATE_MESSAGE = "FS_TRACTION_STATE"
 WIRE_SIGNALS = ("State", "StateValid", "ProbGrip", "ProbStandstill", "ProbLockup", "ProbPowerover", "ProbLiftoff",
                 "ProbUndersteer", "AliveCounter")
 #: One run per event, at held-out conditions (:data:`hil_sim.scenarios.traction.HELD_OUT_GRID`).
@@ -71,7 +60,7 @@ SIM_SCENARIOS: dict[str, dict[str, Any]] = {
 
 
 @dataclass(kw_only=True)
-class TractionSimResult(CanRigResult):
+class TractionSimResult(can_rig.CanRigResult):
     """The traction rig's run (:class:`~hil_sim.rigs.can_rig.CanRigResult` plus): ``scenario`` and
     its ``conditions``; ``two_stage``; ``truth`` (N,) class ids from the plant's slips;
     ``max_slip_mps`` (N,); ``state`` (N,) the app's state codes (0 UNKNOWN, 1 + class id otherwise);
@@ -121,12 +110,13 @@ def live_metrics(truth: np.ndarray, state: np.ndarray, valid: np.ndarray, rate_h
     }
 
 
-class TractionRig(VehicleRig):
+class TractionRig(can_rig.VehicleRig):
     """The traction rig (see the module docstring): ``scenario`` a name of :data:`SIM_SCENARIOS` or a
     traction Manoeuvre of batch 1; ``stage2``/``threshold`` as the app's. No hot reload."""
 
-    messages, mapping, node_name, channel_prefix = ECU_MESSAGES, "formula_student", "fs_ecu", "fs"
-    answer_message, answer_signals, lost_message = STATE_MESSAGE, WIRE_SIGNALS, "FS_WHEEL_SPEEDS"
+    messages = ("FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN")
+    mapping, node_name, channel_prefix = "formula_student", "fs_ecu", "fs"
+    answer_message, answer_signals, lost_message = "FS_TRACTION_STATE", WIRE_SIGNALS, "FS_WHEEL_SPEEDS"
     default_noise = DEFAULT_SENSOR_NOISE
     hot_reload = False
 
@@ -158,23 +148,23 @@ class TractionRig(VehicleRig):
                 "reason": det.reason, "raw": det.raw}
 
     def result(self, app: Any, rows: dict[str, list], common: dict[str, Any]) -> TractionSimResult:
-        truth, state = rows_array(rows, "truth", dtype=np.int64), rows_array(rows, "state", dtype=np.int64)
+        truth, state = (can_rig.rows_array(rows, k, dtype=np.int64) for k in ("truth", "state"))
         m = self.manoeuvre
         return TractionSimResult(
             **common, metrics=live_metrics(truth, state, common["valid"], app.rate_hz), scenario=m.name,
             conditions={k: float(np.ravel(v)[0]) for k, v in m.conditions.items()}, two_stage=app.two_stage,
-            truth=truth, max_slip_mps=np.array(rows["slip"]), state=state, probabilities=rows_array(rows, "p", -1),
-            raw_class=rows_array(rows, "cls", dtype=np.int64), raw=rows_array(rows, "raw", -1))
+            truth=truth, max_slip_mps=np.array(rows["slip"]), state=state,
+            probabilities=can_rig.rows_array(rows, "p", -1), raw_class=can_rig.rows_array(rows, "cls", dtype=np.int64),
+            raw=can_rig.rows_array(rows, "raw", -1))
 
     def plot(self, result: TractionSimResult, path: str | os.PathLike) -> str:
         return plot_traction_sim(result, path)
 
     def report_lines(self, result: TractionSimResult) -> Iterable[str]:
-        m, summary = result.metrics, result.summary()
-        acc, ttd = or_dash(m["state_accuracy"], ".3f"), or_dash(m["time_to_detect_s"], "+.2f", " s")
-        yield (f"edge run traction --sim: {result.scenario} {result.conditions}, {summary['cycles']} cycles at 20 Hz, "
-               f"{summary['valid_cycles']} valid; {'two-stage' if result.two_stage else 'single-stage'} "
-               f"{result.backend} {result.artifact}")
+        m = result.metrics
+        acc, ttd = can_rig.or_dash(m["state_accuracy"], ".3f"), can_rig.or_dash(m["time_to_detect_s"], "+.2f", " s")
+        stages = "two-stage " if result.two_stage else "single-stage "
+        yield can_rig.report_head("traction", f"{result.scenario} {result.conditions}", result, 20, stages)
         yield (f"  state accuracy {acc}, events detected {m['events_detected']}/{m['events']}, time to detect {ttd}, "
                f"GRIP false-alarm cycles {m['grip_false_alarm_cycles']}")
         yield f"  detector: {result.app_stats}"
@@ -186,7 +176,7 @@ class TractionRig(VehicleRig):
 
 def run_traction_sim(bundle: Any = DEFAULT_BUNDLE, scenario: str | Manoeuvre = "powerover", *, stage2: Any = None,
                      threshold: float | None = None, duration_s: float | None = None,
-                     **options: Unpack[RigOptions]) -> TractionSimResult:
+                     **options: Unpack[can_rig.RigOptions]) -> TractionSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``/``stage2``:
     paths or loaded ``edge.runtime`` models (a stage-1 path brings its stage 2). ``scenario``: a name
     of :data:`SIM_SCENARIOS` or a traction Manoeuvre of batch 1; ``duration_s`` defaults to its own.
@@ -197,7 +187,7 @@ def run_traction_sim(bundle: Any = DEFAULT_BUNDLE, scenario: str | Manoeuvre = "
 
 def plot_traction_sim(result: TractionSimResult, path: str | os.PathLike) -> str:
     """Max wheel slip, truth vs detected state, and the class probabilities over time."""
-    fig, axes = pyplot().subplots(3, 1, figsize=(10, 7.5), sharex=True)
+    fig, axes = can_rig.pyplot().subplots(3, 1, figsize=(10, 7.5), sharex=True)
     t = result.t_s
     axes[0].plot(t, result.max_slip_mps, color="black", lw=1.2)
     axes[0].set_ylabel("max |slip| [m/s]")
@@ -213,12 +203,12 @@ def plot_traction_sim(result: TractionSimResult, path: str | os.PathLike) -> str
     axes[2].legend(loc="upper right", fontsize=7, ncol=3)
     for ax in axes:
         ax.grid(alpha=0.3)
-        shade_invalid(ax, t, result.valid, color="tab:red", alpha=0.12, step="post", label=None)
+        can_rig.shade_invalid(ax, t, result.valid, color="tab:red", alpha=0.12, step="post", label=None)
     m = result.metrics
-    acc, ttd = or_dash(m["state_accuracy"], ".3f"), or_dash(m["time_to_detect_s"], "+.2f", " s")
+    acc, ttd = can_rig.or_dash(m["state_accuracy"], ".3f"), can_rig.or_dash(m["time_to_detect_s"], "+.2f", " s")
     fig.suptitle(f"traction detector ({'two-stage' if result.two_stage else 'single-stage'} {result.backend}), "
                  f"lockstep HIL: {result.scenario}; state accuracy {acc}, TTD {ttd}", fontsize=10)
-    return save_figure(fig, path)
+    return can_rig.save_figure(fig, path)
 
 
 #: ``edge run traction --sim``: the rig with the command line's options, its figures printed.

@@ -41,25 +41,12 @@ import numpy as np
 from edge.apps.tyre_load_estimator import DEFAULT_BUNDLE, open_tyre_load_estimator
 from edge.errors import EdgeValueError
 from hil_sim.plants.quarter_car import QuarterCar, QuarterCarParams
-from hil_sim.rigs.can_rig import (
-    CanRigResult,
-    CanRigSpec,
-    RigOptions,
-    or_dash,
-    pyplot,
-    rows_array,
-    save_figure,
-    shade_invalid,
-    valid_fraction,
-)
+from hil_sim.rigs import can_rig
 from hil_sim.scenarios.bumps import DEFAULT_BUMP_NOISE, KMH, bump_profile
 
 if TYPE_CHECKING:
     from typing_extensions import Unpack  # typing's own from Python 3.11
 
-ECU_MESSAGES = ("CORNER_FL_SUSPENSION", "CORNER_FL_WHEEL")
-ESTIMATE_MESSAGE = "TYRE_LOAD_ESTIMATE"
-WIRE_SIGNALS = ("TyreLoad", "EstimateValid")
 #: Seed 003's test track: 6 km/h over bumps of 1, 7 and 5 cm.
 TEST_SPEED_KMH = 6.0
 TEST_BUMPS_M = (0.01, 0.07, 0.05)
@@ -108,39 +95,34 @@ class BumpTrackPlant:
 
 
 @dataclass(kw_only=True)
-class TyreLoadSimResult(CanRigResult):
-    """The tyre-load rig's run (:class:`~hil_sim.rigs.can_rig.CanRigResult` plus): the track
+class TyreLoadSimResult(can_rig.CascadeResult):
+    """The tyre-load rig's run (:class:`~hil_sim.rigs.can_rig.CascadeResult` plus): the track
     (``speed_kmh``, ``bumps_m``); ``truth``, ``estimate`` (hybrid; the held value when invalid) and
-    ``physics`` (N,) in N; ``sensors`` (N, F) the decoded CAN features; ``wire`` (N, 2)
-    ``TYRE_LOAD_ESTIMATE``; ``slot`` (N, 3). ``metrics``: RMSE of the quarter car and of the hybrid
-    over the valid cycles, kN."""
+    ``physics`` (N,) in N; ``wire`` (N, 2) ``TYRE_LOAD_ESTIMATE``; ``slot`` (N, 3). ``metrics``: RMSE
+    of the quarter car and of the hybrid over the valid cycles, kN."""
 
     speed_kmh: float
     bumps_m: tuple[float, ...]
     truth: np.ndarray
     estimate: np.ndarray
-    physics: np.ndarray
-    sensors: np.ndarray
-    physics_resets: int = 0
 
     def _summary_head(self) -> dict[str, Any]:
         return {"speed_kmh": self.speed_kmh, "bumps_m": list(self.bumps_m)}
 
-    def _summary_extra(self) -> dict[str, Any]:
-        return {"physics_resets": self.physics_resets}
-
 
 def _rmse_kn(a: np.ndarray, b: np.ndarray) -> float | None:
-    return float(np.sqrt(np.mean((a - b) ** 2))) / 1e3 if len(a) else None
+    rmse_n = can_rig.rmse(a, b)
+    return None if rmse_n is None else rmse_n / 1e3
 
 
-class TyreLoadRig(CanRigSpec):
+class TyreLoadRig(can_rig.CanRigSpec):
     """The tyre-load rig (see the module docstring): the corner at ``speed_kmh`` over ``bumps_m``,
     by default until 6 m past the last bump. The plant advances on demand (no ticker of its own)."""
 
-    messages, mapping, node_name, channel_prefix = ECU_MESSAGES, "tyre_load", "corner_ecu", "tyre"
-    answer_message, answer_signals, lost_message = ESTIMATE_MESSAGE, WIRE_SIGNALS, "CORNER_FL_SUSPENSION"
-    default_noise = DEFAULT_BUMP_NOISE
+    messages, mapping = ("CORNER_FL_SUSPENSION", "CORNER_FL_WHEEL"), "tyre_load"
+    node_name, channel_prefix, answer_message = "corner_ecu", "tyre", "TYRE_LOAD_ESTIMATE"
+    answer_signals, lost_message = ("TyreLoad", "EstimateValid"), "CORNER_FL_SUSPENSION"
+    default_noise, app_opener = DEFAULT_BUMP_NOISE, staticmethod(open_tyre_load_estimator)
 
     def __init__(self, speed_kmh: float = TEST_SPEED_KMH, bumps_m: Sequence[float] = TEST_BUMPS_M):
         self.plant = BumpTrackPlant(speed_kmh, bumps_m)
@@ -150,10 +132,6 @@ class TyreLoadRig(CanRigSpec):
     def signals_at(self, t_s: float) -> dict[str, float]:
         return self.plant.signals(t_s)
 
-    def open_app(self, model: Any, rig: Any, *, backend: str, reload_options: dict[str, Any]) -> Any:
-        return open_tyre_load_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=rig.clock, backend=backend,
-                                        reload_options=reload_options)
-
     def record(self, est: Any, tick: Any) -> dict[str, Any]:
         self.plant.advance_to(tick.start_s)
         truth = float(self.plant.car.signals()["true_tyre_load_n"][0])
@@ -162,24 +140,23 @@ class TyreLoadRig(CanRigSpec):
 
     def result(self, app: Any, rows: dict[str, list], common: dict[str, Any]) -> TyreLoadSimResult:
         valid = common["valid"]
-        truth, est, pm = (rows_array(rows, k) for k in ("truth", "est", "pm"))
+        truth, est, pm = (can_rig.rows_array(rows, k) for k in ("truth", "est", "pm"))
         metrics = {"physics_rmse_kn": _rmse_kn(pm[valid], truth[valid]),
                    "hybrid_rmse_kn": _rmse_kn(est[valid], truth[valid]),
                    "truth_std_kn": float(np.std(truth[valid])) / 1e3 if valid.any() else None,
-                   "valid_fraction": valid_fraction(valid),
+                   "valid_fraction": can_rig.valid_fraction(valid),
                    "seed_rmse": SEED_FIGURES}
         return TyreLoadSimResult(**common, metrics=metrics, speed_kmh=self.speed_kmh, bumps_m=self.bumps_m, truth=truth,
-                                 estimate=est, physics=pm, sensors=rows_array(rows, "x", -1),
+                                 estimate=est, physics=pm, sensors=can_rig.rows_array(rows, "x", -1),
                                  physics_resets=app.physics_resets)
 
     def plot(self, result: TyreLoadSimResult, path: str | os.PathLike) -> str:
         return plot_tyre_load_sim(result, path)
 
     def report_lines(self, result: TyreLoadSimResult) -> Iterable[str]:
-        m, summary = result.metrics, result.summary()
+        m = result.metrics
         bumps = ", ".join(f"{h * 100:g}" for h in result.bumps_m)
-        yield (f"edge run tyre-load --sim: {result.speed_kmh:g} km/h over {bumps} cm bumps, {summary['cycles']} cycles "
-               f"at 100 Hz, {summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+        yield can_rig.report_head("tyre-load", f"{result.speed_kmh:g} km/h over {bumps} cm bumps", result, 100)
         if m["hybrid_rmse_kn"] is not None:
             yield (f"  tyre load RMSE quarter car {m['physics_rmse_kn']:.4f}  hybrid {m['hybrid_rmse_kn']:.4f} kN "
                    f"(truth std {m['truth_std_kn']:.4f} kN; seed 003: {SEED_FIGURES['physics']} -> "
@@ -193,7 +170,7 @@ class TyreLoadRig(CanRigSpec):
 
 def run_tyre_load_sim(bundle: Any = DEFAULT_BUNDLE, speed_kmh: float = TEST_SPEED_KMH,
                       bumps_m: Sequence[float] = TEST_BUMPS_M, *, duration_s: float | None = None,
-                      **options: Unpack[RigOptions]) -> TyreLoadSimResult:
+                      **options: Unpack[can_rig.RigOptions]) -> TyreLoadSimResult:
     """Run the app against the corner in lockstep (see the module docstring). ``bundle``: a path, a
     loaded model or a flash target directory (hot reload). ``duration_s``: default until 6 m past the
     last bump. ``options`` (noise, seed, faults, backend, plot, channel, can_root, at,
@@ -203,15 +180,16 @@ def run_tyre_load_sim(bundle: Any = DEFAULT_BUNDLE, speed_kmh: float = TEST_SPEE
 
 def plot_tyre_load_sim(result: TyreLoadSimResult, path: str | os.PathLike) -> str:
     """Truth, quarter-car and hybrid tyre load (kN) over time; invalid cycles shaded."""
-    fig, ax = pyplot().subplots(1, 1, figsize=(10, 4.5))
+    fig, ax = can_rig.pyplot().subplots(1, 1, figsize=(10, 4.5))
     t = result.t_s
     ax.plot(t, result.truth / 1e3, color="tab:red", lw=1.4, label="plant (truth)")
     ax.plot(t, result.physics / 1e3, color="tab:blue", lw=0.8, alpha=0.8, label="quarter-car model")
     ax.plot(t, np.where(result.valid, result.estimate / 1e3, np.nan), color="tab:green", lw=1.0, ls="--",
             label=f"hybrid ({result.backend} {result.artifact})")
-    shade_invalid(ax, t, result.valid)
+    can_rig.shade_invalid(ax, t, result.valid)
     m = result.metrics
-    ax.set_title(f"tyre load: RMSE quarter car {or_dash(m['physics_rmse_kn'])}, hybrid {or_dash(m['hybrid_rmse_kn'])} "
+    ax.set_title(f"tyre load: RMSE quarter car {can_rig.or_dash(m['physics_rmse_kn'])}, "
+                 f"hybrid {can_rig.or_dash(m['hybrid_rmse_kn'])} "
                  f"kN over valid cycles", fontsize=10)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("front-left tyre load [kN]")
@@ -220,7 +198,7 @@ def plot_tyre_load_sim(result: TyreLoadSimResult, path: str | os.PathLike) -> st
     bumps = ", ".join(f"{h * 100:g}" for h in result.bumps_m)
     fig.suptitle(f"cascaded hybrid tyre-load estimator, lockstep HIL over edge_sim CAN: {result.speed_kmh:g} km/h over "
                  f"{bumps} cm bumps", fontsize=11)
-    return save_figure(fig, path)
+    return can_rig.save_figure(fig, path)
 
 
 def parse_bumps_cm(text: str) -> tuple[float, ...]:

@@ -37,17 +37,7 @@ import numpy as np
 
 from edge.apps.van_estimator import DEFAULT_BUNDLE, open_van_estimator
 from hil_sim.plants.vehicle import VAN
-from hil_sim.rigs.can_rig import (
-    CanRigResult,
-    RigOptions,
-    VehicleRig,
-    or_dash,
-    pyplot,
-    rows_array,
-    save_figure,
-    shade_invalid,
-    valid_fraction,
-)
+from hil_sim.rigs import can_rig
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.manoeuvres import Manoeuvre
 from hil_sim.scenarios.van import angle_error_metrics, evaluation_manoeuvres
@@ -55,14 +45,9 @@ from hil_sim.scenarios.van import angle_error_metrics, evaluation_manoeuvres
 if TYPE_CHECKING:
     from typing_extensions import Unpack  # typing's own from Python 3.11
 
-ECU_MESSAGES = ("VAN_IMU", "VAN_CHASSIS")
-ESTIMATE_MESSAGE = "VAN_ESTIMATE"
-WIRE_SIGNALS = ("RollAngle", "SideslipAngle", "EstimateValid")
-
-
 @dataclass(kw_only=True)
-class VanSimResult(CanRigResult):
-    """The van rig's run (:class:`~hil_sim.rigs.can_rig.CanRigResult` plus): ``truth``/``estimate``
+class VanSimResult(can_rig.ManoeuvreResult):
+    """The van rig's run (:class:`~hil_sim.rigs.can_rig.ManoeuvreResult` plus): ``truth``/``estimate``
     (N, 2) rad, roll and sideslip; ``features`` (N, 6) the app's decoded signals
     (``feature_names``); ``model_inputs`` (N, F) the row the model was fed (the signals and their
     window statistics in the bundle's order; NaN when none); ``wire`` (N, 3) ``VAN_ESTIMATE`` (roll,
@@ -70,34 +55,26 @@ class VanSimResult(CanRigResult):
     degrees over the valid cycles (:func:`~hil_sim.scenarios.van.angle_error_metrics`).
     """
 
-    manoeuvre: str
     truth: np.ndarray
     estimate: np.ndarray
     features: np.ndarray
     feature_names: tuple[str, ...] = ()
     model_inputs: np.ndarray | None = None
 
-    def _summary_head(self) -> dict[str, Any]:
-        return {"manoeuvre": self.manoeuvre}
 
-
-class VanRig(VehicleRig):
+class VanRig(can_rig.VehicleRig):
     """The van rig (see the module docstring): ``manoeuvre`` a name from
     :func:`~hil_sim.scenarios.van.evaluation_manoeuvres` or a Manoeuvre of batch 1."""
 
-    messages, mapping, node_name, channel_prefix = ECU_MESSAGES, "van", "van_ecu", "van"
-    answer_message, answer_signals, lost_message = ESTIMATE_MESSAGE, WIRE_SIGNALS, "VAN_IMU"
-    default_noise = DEFAULT_SENSOR_NOISE
+    messages, mapping, node_name, channel_prefix = ("VAN_IMU", "VAN_CHASSIS"), "van", "van_ecu", "van"
+    answer_message, answer_signals = "VAN_ESTIMATE", ("RollAngle", "SideslipAngle", "EstimateValid")
+    lost_message, default_noise, app_opener = "VAN_IMU", DEFAULT_SENSOR_NOISE, staticmethod(open_van_estimator)
 
     def __init__(self, manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85"):
         if isinstance(manoeuvre, str):
             super().__init__(evaluation_manoeuvres(VAN, [manoeuvre])[manoeuvre], manoeuvre)
         else:
             super().__init__(manoeuvre)
-
-    def open_app(self, model: Any, rig: Any, *, backend: str, reload_options: dict[str, Any]) -> Any:
-        return open_van_estimator(model, rig.app_bus, rig.mapping, db=rig.db, clock=rig.clock, backend=backend,
-                                  reload_options=reload_options)
 
     def record(self, est: Any, tick: Any) -> dict[str, Any]:
         truth = self.plant.signals(tick.start_s)
@@ -107,20 +84,19 @@ class VanRig(VehicleRig):
 
     def result(self, app: Any, rows: dict[str, list], common: dict[str, Any]) -> VanSimResult:
         valid = common["valid"]
-        truth, est = rows_array(rows, "truth", 2), rows_array(rows, "est", 2)
+        truth, est = can_rig.rows_array(rows, "truth", 2), can_rig.rows_array(rows, "est", 2)
         metrics = angle_error_metrics(est[valid], truth[valid])
-        metrics["valid_fraction"] = valid_fraction(valid)
+        metrics["valid_fraction"] = can_rig.valid_fraction(valid)
         return VanSimResult(**common, metrics=metrics, manoeuvre=self.manoeuvre_name, truth=truth, estimate=est,
-                            features=rows_array(rows, "x", -1), feature_names=app.feature_names,
-                            model_inputs=rows_array(rows, "xin", -1))
+                            features=can_rig.rows_array(rows, "x", -1), feature_names=app.feature_names,
+                            model_inputs=can_rig.rows_array(rows, "xin", -1))
 
     def plot(self, result: VanSimResult, path: str | os.PathLike) -> str:
         return plot_van_sim(result, path)
 
     def report_lines(self, result: VanSimResult) -> Iterable[str]:
-        m, summary = result.metrics, result.summary()
-        yield (f"edge run van --sim: {result.manoeuvre}, {summary['cycles']} cycles at 50 Hz, "
-               f"{summary['valid_cycles']} valid; {result.backend} {result.artifact}")
+        m = result.metrics
+        yield can_rig.report_head("van", result.manoeuvre, result, 50)
         for name in ("roll", "sideslip"):
             if m[name]["rmse_deg"] is not None:
                 yield (f"  {name:8s} RMSE {m[name]['rmse_deg']:.4f} deg  max {m[name]['max_abs_deg']:.4f} deg  "
@@ -133,7 +109,7 @@ class VanRig(VehicleRig):
 
 
 def run_van_sim(bundle: Any = DEFAULT_BUNDLE, manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85", *,
-                duration_s: float | None = None, **options: Unpack[RigOptions]) -> VanSimResult:
+                duration_s: float | None = None, **options: Unpack[can_rig.RigOptions]) -> VanSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path, a
     loaded ``edge.runtime`` model or a flash target directory (hot reload). ``manoeuvre``: a name from
     :func:`~hil_sim.scenarios.van.evaluation_manoeuvres` or a Manoeuvre of batch 1; ``duration_s``
@@ -144,22 +120,22 @@ def run_van_sim(bundle: Any = DEFAULT_BUNDLE, manoeuvre: str | Manoeuvre = "sine
 
 def plot_van_sim(result: VanSimResult, path: str | os.PathLike) -> str:
     """True vs estimated roll and sideslip (degrees) over time; invalid cycles shaded."""
-    fig, axes = pyplot().subplots(2, 1, figsize=(10, 6.5), sharex=True)
+    fig, axes = can_rig.pyplot().subplots(2, 1, figsize=(10, 6.5), sharex=True)
     t = result.t_s
     for j, (ax, name) in enumerate(zip(axes, ("roll", "sideslip"), strict=True)):
         est = np.where(result.valid, np.degrees(result.estimate[:, j]), np.nan)
         ax.plot(t, np.degrees(result.truth[:, j]), color="black", lw=1.4, label="plant (truth)")
         ax.plot(t, est, color="tab:orange", lw=1.0, ls="--", label=f"estimate ({result.backend} {result.artifact})")
-        shade_invalid(ax, t, result.valid, color="tab:red")
+        can_rig.shade_invalid(ax, t, result.valid, color="tab:red")
         m = result.metrics[name]
         ax.set_ylabel(f"{name} angle [deg]")
-        ax.set_title(f"{name}: RMSE {or_dash(m['rmse_deg'], '.3f', '°')}, max error "
-                     f"{or_dash(m['max_abs_deg'], '.3f', '°')} over valid cycles", fontsize=10)
+        ax.set_title(f"{name}: RMSE {can_rig.or_dash(m['rmse_deg'], '.3f', '°')}, max error "
+                     f"{can_rig.or_dash(m['max_abs_deg'], '.3f', '°')} over valid cycles", fontsize=10)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time [s]")
     fig.suptitle(f"van roll + sideslip estimator, lockstep HIL over edge_sim CAN: {result.manoeuvre}", fontsize=11)
-    return save_figure(fig, path)
+    return can_rig.save_figure(fig, path)
 
 
 #: ``edge run van --sim``: the rig with the command line's options, its figures printed.
