@@ -1,16 +1,17 @@
 """Fixtures the app tests share: a short ``edge_sim`` CAN root, the module's shipped bundle loaded
 through INT8 TFLite, a model wrapper that records what reaches the model, a CAN source that injects
-NaN into one decoded feature, and the check that an app module imports only numpy and the standard
-library."""
+NaN into one decoded feature, the check that an app module imports only numpy and the standard
+library, and ``edge run APP --sim`` run through the command line (more scaffolds: ``_can_app.py``)."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
 import sys
 import tempfile
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import pytest
@@ -97,3 +98,23 @@ def heavy_imports() -> Callable[..., list[str]]:
         return [m for m in out.stdout.strip().split(",") if m]
 
     return check
+
+
+@pytest.fixture
+def sim_command(tmp_path, can_root, monkeypatch, capsys) -> Callable[..., dict[str, Any]]:
+    """``sim_command("van", BUNDLE, "--duration", "2")``: ``edge run van BUNDLE --sim --duration 2
+    --plot PNG --json`` through the command line on the fresh :func:`can_root`; asserts it exits 0
+    and writes the plot (over 10 kB), and returns the printed JSON summary."""
+    pytest.importorskip("matplotlib")
+    from edge.cli import main
+
+    monkeypatch.setenv("EDGE_SIM_CAN_DIR", can_root)
+
+    def run(app: str, bundle: str, *options: str) -> dict[str, Any]:
+        png = tmp_path / f"{app}.png"
+        assert main(["run", app, bundle, "--sim", *options, "--plot", str(png), "--json"]) == 0
+        summary = json.loads(capsys.readouterr().out)
+        assert png.stat().st_size > 10_000
+        return summary
+
+    return run

@@ -4,8 +4,6 @@ signals, and its failsafe under CAN faults, NaN inputs and signals outside the t
 
 from __future__ import annotations
 
-import json
-import math
 import os
 
 import numpy as np
@@ -19,6 +17,7 @@ from edge.apps.brake_estimator import SLOT_FIELDS, BrakeEstimator, open_brake_es
 from edge.apps.brake_features import WindowFeatures  # noqa: E402
 from edge.errors import EdgeValueError  # noqa: E402
 from hil_sim.faults import Fault, FaultSchedule  # noqa: E402
+from tests.apps import _can_app  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 BUNDLE = os.path.join(REPO, "models", "brake_pressure.edgebundle")
@@ -168,39 +167,21 @@ def test_bus_off_flags_invalid_and_recovers_after_the_windows_refill(model, can_
 
 
 def test_app_refuses_a_mapping_without_the_models_signals_and_a_foreign_rate(model):
-    import can
-
-    from edge.drivers.can_source import CanSource, SignalMapping
+    from edge.drivers.can_source import CanSource
     from hil_sim.devices.can_node import load_vehicle_db, vehicle_mapping
 
     full = vehicle_mapping("ev_dyno")
-    partial = SignalMapping(features={k: v for k, v in full.features.items() if k != "soc_pct"}, outputs=full.outputs)
-    bus = can.Bus(interface="virtual", channel="evb-refuse")
-    try:
-        with pytest.raises(EdgeValueError, match="soc_pct"):
-            BrakeEstimator(model, CanSource(bus, load_vehicle_db(), partial))
-        no_valid = SignalMapping(features=full.features, outputs={k: v for k, v in full.outputs.items() if k != "estimate_valid"})
-        with pytest.raises(EdgeValueError, match="estimate_valid"):
-            BrakeEstimator(model, CanSource(bus, load_vehicle_db(), no_valid))
+    with _can_app.silent_bus("evb-refuse") as bus:
+        _can_app.assert_refuses_mappings_lacking(BrakeEstimator, model, bus, full, feature="soc_pct",
+                                                 output="estimate_valid")
         with pytest.raises(EdgeValueError, match="running windows"):
             BrakeEstimator(model, CanSource(bus, load_vehicle_db(), full), rate_hz=50.0)
         with open_brake_estimator(model, bus, full, db=load_vehicle_db()) as app:
-            assert app.writer.fields == SLOT_FIELDS and app.rate_hz == 100.0
-            est = app.step()  # nothing on the bus yet
-            assert not est.valid and math.isnan(est.pressure_mpa) and est.reason.startswith("no frame yet")
+            _can_app.assert_waits_for_the_first_frame(app, SLOT_FIELDS, 100.0, "pressure_mpa")
         app.close()  # safe twice
-    finally:
-        bus.shutdown()
 
 
-def test_edge_run_ev_brake_sim_command(tmp_path, can_root, monkeypatch, capsys):
-    pytest.importorskip("matplotlib")
-    from edge.cli import main
-
-    monkeypatch.setenv("EDGE_SIM_CAN_DIR", can_root)
-    png = tmp_path / "ev_brake.png"
-    assert main(["run", "ev-brake", BUNDLE, "--sim", "--duration", "3", "--plot", str(png), "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)
+def test_edge_run_ev_brake_sim_command(sim_command):
+    summary = sim_command("ev-brake", BUNDLE, "--duration", "3")
     assert summary["cycles"] == 300 and summary["valid_cycles"] == 300 - WARM_UP
     assert summary["metrics_over_valid_cycles"]["rmse_mpa"] < RMSE_BOUND_MPA
-    assert png.stat().st_size > 10_000

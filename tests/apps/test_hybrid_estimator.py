@@ -131,6 +131,7 @@ can = pytest.importorskip("can")
 pytest.importorskip("cantools")
 
 from edge.apps.hybrid_estimator import SLOT_FIELDS, HybridEstimator, open_hybrid_estimator  # noqa: E402
+from tests.apps import _can_app  # noqa: E402
 
 DBC_STEP = 1e-4  # HYBRID_ESTIMATE's SideslipAngle / YawRate resolution
 
@@ -217,26 +218,14 @@ def test_frame_loss_invalidates_reinitialises_physics_and_refills_the_window(mod
 def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model, recording, nan_source):
     from edge.drivers.can_source import CanSource
     from hil_sim.clock import SimClock
-    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
-    from hil_sim.rigs.hybrid import ECU_MESSAGES
 
-    db, mapping = load_vehicle_db(), vehicle_mapping("hybrid")
     clock = SimClock()
-    signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "roll_rate_rads": 0.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
-    node_bus = can.Bus(interface="virtual", channel="hybrid-nan")
-    app_bus = can.Bus(interface="virtual", channel="hybrid-nan")
-    node = VirtualCanNode(node_bus, db, lambda t: dict(signals), clock, messages=ECU_MESSAGES, signal_map=mapping,
-                          name="van_ecu")
-    source = nan_source(CanSource(app_bus, db, mapping, clock=clock, stale_after_s=0.025), "ay_mps2")
     recorder = recording(model)
     window = model.inputs[0].shape[1]
-    try:
-        app = HybridEstimator(recorder, source, clock=clock)
-        results = []
-        for k in range(80):
-            source.inject = 30 <= k < 40
-            clock.advance_to(k * DT)
-            results.append(app.step())
+    with (_steady_turn_ecu(clock, "hybrid-nan") as ecu,
+          HybridEstimator(recorder, nan_source(CanSource(ecu.app_bus, ecu.db, ecu.mapping, clock=clock,
+                                                         stale_after_s=0.025), "ay_mps2"), clock=clock) as app):
+        results = _can_app.step_with_nan(app, app.source, clock, DT, 80, range(30, 40))
         valid = np.array([e.valid for e in results])
         nan_cycles = [e for e in results[30:40]]
         assert all(e.reason.startswith("non-finite input ay_mps2") for e in nan_cycles)
@@ -248,11 +237,6 @@ def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model, record
         restart = results[40]
         gain = app.physics.constants.ay_sensor_gain
         assert abs(restart.yaw_rate_pm_rads - 2.0 / gain / 20.0) < 0.01
-    finally:
-        node.close()
-        app.close()
-        node_bus.shutdown()
-        app_bus.shutdown()
 
 
 def test_bus_off_flags_invalid_and_recovers(model, can_root):
@@ -268,36 +252,22 @@ def test_bus_off_flags_invalid_and_recovers(model, can_root):
 
 
 def test_app_refuses_a_mapping_without_the_physics_inputs(model):
-    from edge.drivers.can_source import CanSource, SignalMapping
     from hil_sim.devices.can_node import load_vehicle_db, vehicle_mapping
 
     full = vehicle_mapping("hybrid")
-    partial = SignalMapping(features={k: v for k, v in full.features.items() if k != "road_wheel_angle_rad"},
-                            outputs=full.outputs)
-    bus = can.Bus(interface="virtual", channel="hybrid-refuse")
-    try:
-        with pytest.raises(EdgeValueError, match="road_wheel_angle_rad"):
-            HybridEstimator(model, CanSource(bus, load_vehicle_db(), partial))
+    with _can_app.silent_bus("hybrid-refuse") as bus:
+        _can_app.assert_refuses_mappings_lacking(HybridEstimator, model, bus, full, feature="road_wheel_angle_rad")
         with open_hybrid_estimator(model, bus, full, db=load_vehicle_db()) as app:
-            assert app.writer.fields == SLOT_FIELDS and app.rate_hz == 100.0
-            est = app.step()
-            assert not est.valid and math.isnan(est.sideslip_rad) and est.reason.startswith("no frame yet")
-    finally:
-        bus.shutdown()
+            _can_app.assert_waits_for_the_first_frame(app, SLOT_FIELDS, 100.0, "sideslip_rad")
 
 
-def test_edge_run_hybrid_sim_command(tmp_path, can_root, monkeypatch, capsys):
-    pytest.importorskip("matplotlib")
+def test_edge_run_hybrid_sim_command(sim_command, capsys):
     from edge.cli import main
 
-    monkeypatch.setenv("EDGE_SIM_CAN_DIR", can_root)
-    png = tmp_path / "hybrid.png"
-    assert main(["run", "hybrid", BUNDLE, "--sim", "--duration", "1.5", "--plot", str(png), "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)
+    summary = sim_command("hybrid", BUNDLE, "--duration", "1.5")
     assert summary["cycles"] == 150 and summary["valid_cycles"] == 150 - 20
     m = summary["metrics_over_valid_cycles"]
     assert m["yaw_rate"]["hybrid_rmse"] < m["yaw_rate"]["physics_rmse"]
-    assert png.stat().st_size > 10_000
     # --precision reaches any artifact of the bundle: FP32 TFLite, the accurate one for this LSTM
     assert main(["run", "hybrid", BUNDLE, "--sim", "--duration", "1.5", "--backend", "tflite", "--precision", "fp32",
                  "--json"]) == 0
@@ -325,8 +295,6 @@ def test_hot_reload_from_a_flash_target_swaps_between_cycles_and_restarts_physic
     pytest.importorskip("ai_edge_litert")
     from edge.deploy.flash import flash
     from hil_sim.clock import SimClock
-    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
-    from hil_sim.rigs.hybrid import ECU_MESSAGES
     from tests.model_factory import reversioned_bundle, wait_until_settled
 
     target = tmp_path / "van-ecu"
@@ -338,17 +306,10 @@ def test_hot_reload_from_a_flash_target_swaps_between_cycles_and_restarts_physic
         manifest["training"]["physics"]["vehicle"]["mass_kg"] = 1.2 * mass
 
     v3 = reversioned_bundle(BUNDLE, tmp_path / "hybrid_v3.edgebundle", "9.9.9", edit=heavier)
-    db, mapping = load_vehicle_db(), vehicle_mapping("hybrid")
     clock = SimClock()
-    signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "roll_rate_rads": 0.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
-    node_bus = can.Bus(interface="virtual", channel="hybrid-reload")
-    app_bus = can.Bus(interface="virtual", channel="hybrid-reload")
-    node = VirtualCanNode(node_bus, db, lambda t: dict(signals), clock, messages=ECU_MESSAGES, signal_map=mapping,
-                          name="van_ecu")
-    app = None
-    try:
-        app = open_hybrid_estimator(str(target), app_bus, mapping, db=db, clock=clock, backend="tflite",
-                                    reload_options={"poll_interval_s": 0.05, "warmup_calls": 3})
+    with (_steady_turn_ecu(clock, "hybrid-reload") as ecu,
+          open_hybrid_estimator(str(target), ecu.app_bus, ecu.mapping, db=ecu.db, clock=clock, backend="tflite",
+                                reload_options={"poll_interval_s": 0.05, "warmup_calls": 3}) as app):
         assert app.reloader is not None and app.physics.constants.mass_kg == mass
         results, versions = [], []
         for k in range(160):
@@ -373,12 +334,16 @@ def test_hot_reload_from_a_flash_target_swaps_between_cycles_and_restarts_physic
         assert app.physics_resets == 2 and app.physics.constants.mass_kg == pytest.approx(1.2 * mass)
         assert results[swaps[1]].reason == f"window filling (1/{window} rows)"
         assert not valid[swaps[1]:swaps[1] + window - 1].any() and valid[swaps[1] + window - 1:].all()
-    finally:
-        node.close()
-        if app is not None:
-            app.close()
-        node_bus.shutdown()
-        app_bus.shutdown()
+
+
+def _steady_turn_ecu(clock, channel: str):
+    """The van's ECU (:class:`~hil_sim.rigs.hybrid.HybridRig`'s frames) sending a steady 2 m/s² turn
+    at 20 m/s, and the app's bus, on a python-can ``virtual`` channel."""
+    from hil_sim.rigs.hybrid import HybridRig
+
+    signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "roll_rate_rads": 0.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
+    return _can_app.virtual_ecu("hybrid", lambda t: dict(signals), clock, HybridRig.messages, channel=channel,
+                       node_name="van_ecu")
 
 
 def _manifest_text(bundle) -> str:

@@ -24,6 +24,7 @@ from edge.apps.traction_detector import (  # noqa: E402
 from edge.apps.traction_features import CLASSES, features_of_run  # noqa: E402
 from edge.errors import EdgeValueError  # noqa: E402
 from hil_sim.faults import Fault, FaultSchedule  # noqa: E402
+from tests.apps._can_app import virtual_ecu  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 MODELS = os.path.join(REPO, "models")
@@ -196,26 +197,14 @@ class NanInjectingSource:
 
 @pytest.mark.slow
 def test_nan_input_resets_the_window_and_no_detection_is_claimed(models, can_root, recording):
-    import can
-
     from edge.drivers.can_source import CanSource
     from hil_sim.clock import SimClock
-    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
-    from hil_sim.plants.vehicle import VehiclePlant
-    from hil_sim.rigs.traction import ECU_MESSAGES, sim_manoeuvre
 
-    m = sim_manoeuvre("powerover")
     clock = SimClock()
-    plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(m.initial_speed_mps[0]), driver=m.driver)
-    plant.attach(clock)
-    db, mapping = load_vehicle_db(), vehicle_mapping("formula_student")
-    node_bus = can.Bus(interface="edge_sim", channel="nan", root=can_root)
-    app_bus = can.Bus(interface="edge_sim", channel="nan", root=can_root)
     recorder = recording(models["single"])
-    node = VirtualCanNode(node_bus, db, lambda t: (plant.advance_to(t), plant.signals(t))[1], clock,
-                          messages=ECU_MESSAGES, signal_map=mapping)
-    source = NanInjectingSource(CanSource(app_bus, db, mapping, clock=clock, stale_after_s=0.125), "yaw_rate_rads", {30})
-    try:
+    with _powerover_ecu(clock, "nan", can_root) as ecu:
+        can_source = CanSource(ecu.app_bus, ecu.db, ecu.mapping, clock=clock, stale_after_s=0.125)
+        source = NanInjectingSource(can_source, "yaw_rate_rads", {30})
         app = TractionDetector(recorder, source, clock=clock)
         results = []
         for _ in range(60):
@@ -229,10 +218,20 @@ def test_nan_input_resets_the_window_and_no_detection_is_claimed(models, can_roo
         assert app.stats.reasons["non-finite input"] == 1
         app.close()
         app.close()   # safe twice
-    finally:
-        node.close()
-        node_bus.shutdown()
-        app_bus.shutdown()
+
+
+def _powerover_ecu(clock, channel: str, can_root: str):
+    """The car's ECU (:class:`~hil_sim.rigs.traction.TractionRig`'s frames) sending the FS plant
+    driven through the rig's powerover run on ``clock``, and the app's bus, on an ``edge_sim``
+    channel under ``can_root``."""
+    from hil_sim.plants.vehicle import VehiclePlant
+    from hil_sim.rigs.traction import TractionRig, sim_manoeuvre
+
+    m = sim_manoeuvre("powerover")
+    plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(m.initial_speed_mps[0]), driver=m.driver)
+    plant.attach(clock)
+    return virtual_ecu("formula_student", lambda t: (plant.advance_to(t), plant.signals(t))[1], clock,
+                       TractionRig.messages, channel=channel, can_root=can_root)
 
 
 @pytest.mark.slow
@@ -321,13 +320,8 @@ WINDOW_CYCLES = 20   # the first frame arrives in cycle 1; the 20-sample window 
 def test_hot_reload_of_stage_1_from_a_flash_target_takes_over_between_cycles_with_its_threshold(models, can_root, tmp_path):
     """`edge run traction DIR --stage2 B`: a stage 1 flashed mid-run takes over without an invalid
     cycle, and its tuned threshold becomes the detector's and the state machine's entry threshold."""
-    import can
-
     from edge.deploy.flash import flash
     from hil_sim.clock import SimClock
-    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
-    from hil_sim.plants.vehicle import VehiclePlant
-    from hil_sim.rigs.traction import ECU_MESSAGES, sim_manoeuvre
     from tests.model_factory import wait_until_settled
 
     target = tmp_path / "fs-ecu"
@@ -335,42 +329,32 @@ def test_hot_reload_of_stage_1_from_a_flash_target_takes_over_between_cycles_wit
     old = models["stage1"].manifest.raw["training"]["two_stage"]["threshold"]
     new = round(0.8 * old, 4)
     v2 = _restamped_stage1(STAGE1, tmp_path / "traction_stage1_v2.edgebundle", "9.9.9", new)
-    m = sim_manoeuvre("powerover")
     clock = SimClock()
-    plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(m.initial_speed_mps[0]), driver=m.driver)
-    plant.attach(clock)
-    db, mapping = load_vehicle_db(), vehicle_mapping("formula_student")
-    node_bus = can.Bus(interface="edge_sim", channel="reload", root=can_root)
-    app_bus = can.Bus(interface="edge_sim", channel="reload", root=can_root)
-    node = VirtualCanNode(node_bus, db, lambda t: (plant.advance_to(t), plant.signals(t))[1], clock,
-                          messages=ECU_MESSAGES, signal_map=mapping)
     app = None
-    try:
-        with pytest.raises(EdgeValueError, match="stage 2"):  # a stage 1 alone cannot detect
-            open_traction_detector(str(target), app_bus, mapping, db=db, clock=clock, backend="tflite")
-        app = open_traction_detector(str(target), app_bus, mapping, stage2=STAGE2, db=db, clock=clock, backend="tflite",
-                                     reload_options={"poll_interval_s": 0.05, "warmup_calls": 3})
-        assert app.two_stage and app.threshold == old and app.state_machine.enter_threshold == old
-        results, versions = [], []
-        for k in range(60):
-            if k == 30:
-                flash(v2, target)
-            results.append(app.step())
-            versions.append(app.reloader.version)
-            if app.reloader.state == "loading":
-                wait_until_settled(app.reloader)
-            clock.sleep(0.05)
-        swaps = [k for k in range(1, len(versions)) if versions[k] != versions[k - 1]]
-        assert len(swaps) == 1 and "9.9.9" in versions[swaps[0]] and 30 <= swaps[0] < 35, sorted(set(versions))
-        assert app.stats.model_swaps == 1 and app.stats.as_dict()["model_swaps"] == 1
-        assert app.threshold == new and app.state_machine.enter_threshold == new
-        valid = np.array([d.valid for d in results])
-        assert valid[WINDOW_CYCLES:].all() and not valid[:WINDOW_CYCLES].any()   # the swap cost no detection
-    finally:
-        if app is not None:
-            app.close()
-            app.close()
-        node.close()
-        node_bus.shutdown()
-        app_bus.shutdown()
+    with _powerover_ecu(clock, "reload", can_root) as ecu:
+        try:
+            with pytest.raises(EdgeValueError, match="stage 2"):  # a stage 1 alone cannot detect
+                open_traction_detector(str(target), ecu.app_bus, ecu.mapping, db=ecu.db, clock=clock, backend="tflite")
+            app = open_traction_detector(str(target), ecu.app_bus, ecu.mapping, stage2=STAGE2, db=ecu.db, clock=clock,
+                                         backend="tflite", reload_options={"poll_interval_s": 0.05, "warmup_calls": 3})
+            assert app.two_stage and app.threshold == old and app.state_machine.enter_threshold == old
+            results, versions = [], []
+            for k in range(60):
+                if k == 30:
+                    flash(v2, target)
+                results.append(app.step())
+                versions.append(app.reloader.version)
+                if app.reloader.state == "loading":
+                    wait_until_settled(app.reloader)
+                clock.sleep(0.05)
+            swaps = [k for k in range(1, len(versions)) if versions[k] != versions[k - 1]]
+            assert len(swaps) == 1 and "9.9.9" in versions[swaps[0]] and 30 <= swaps[0] < 35, sorted(set(versions))
+            assert app.stats.model_swaps == 1 and app.stats.as_dict()["model_swaps"] == 1
+            assert app.threshold == new and app.state_machine.enter_threshold == new
+            valid = np.array([d.valid for d in results])
+            assert valid[WINDOW_CYCLES:].all() and not valid[:WINDOW_CYCLES].any()   # the swap cost no detection
+        finally:
+            if app is not None:
+                app.close()
+                app.close()
 

@@ -4,7 +4,7 @@ the trained envelope."""
 
 from __future__ import annotations
 
-import json
+import contextlib
 import math
 import os
 
@@ -28,6 +28,7 @@ can = pytest.importorskip("can")
 pytest.importorskip("cantools")
 
 from edge.apps.tyre_load_estimator import SLOT_FIELDS, TyreLoadEstimator, open_tyre_load_estimator  # noqa: E402
+from tests.apps import _can_app  # noqa: E402
 
 
 def constants(model) -> QuarterCarConstants:
@@ -106,41 +107,26 @@ class CornerSignals:
                 "road_height_m": 0.0, "speed_mps": self.speed_mps}
 
 
+@contextlib.contextmanager
 def _virtual_corner(channel: str, speed_mps: float, wrap=lambda source: source):
+    """(the clock, the app's CanSource, ``wrap``-ped) with the corner's ECU sending
+    :class:`CornerSignals` on a python-can ``virtual`` channel."""
     from edge.drivers.can_source import CanSource
     from hil_sim.clock import SimClock
-    from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
-    from hil_sim.rigs.tyre_load import ECU_MESSAGES
+    from hil_sim.rigs.tyre_load import TyreLoadRig
 
-    db, mapping = load_vehicle_db(), vehicle_mapping("tyre_load")
     clock = SimClock()
-    node_bus = can.Bus(interface="virtual", channel=channel)
-    app_bus = can.Bus(interface="virtual", channel=channel)
-    node = VirtualCanNode(node_bus, db, CornerSignals(speed_mps), clock, messages=ECU_MESSAGES,
-                          signal_map=mapping, name="corner_ecu")
-    source = wrap(CanSource(app_bus, db, mapping, clock=clock, stale_after_s=0.025))
-    return clock, source, (node, node_bus, app_bus)
-
-
-def _close(app, parts):
-    node, node_bus, app_bus = parts
-    node.close()
-    app.close()
-    node_bus.shutdown()
-    app_bus.shutdown()
+    with _can_app.virtual_ecu("tyre_load", CornerSignals(speed_mps), clock, TyreLoadRig.messages, channel=channel,
+                     node_name="corner_ecu") as ecu:
+        yield clock, wrap(CanSource(ecu.app_bus, ecu.db, ecu.mapping, clock=clock, stale_after_s=0.025))
 
 
 def test_nan_road_height_is_never_fed_to_the_model_and_the_quarter_car_restarts(model, recording, nan_source):
     recorder = recording(model)
     window = model.inputs[0].shape[1]
-    clock, source, parts = _virtual_corner("tyre-nan", 6 / 3.6, lambda s: nan_source(s, "road_height_m"))
-    app = TyreLoadEstimator(recorder, source, clock=clock)
-    try:
-        results = []
-        for k in range(80):
-            source.inject = 30 <= k < 40
-            clock.advance_to(k * DT)
-            results.append(app.step())
+    with (_virtual_corner("tyre-nan", 6 / 3.6, lambda s: nan_source(s, "road_height_m")) as (clock, source),
+          TyreLoadEstimator(recorder, source, clock=clock) as app):
+        results = _can_app.step_with_nan(app, source, clock, DT, 80, range(30, 40))
         valid = np.array([e.valid for e in results])
         assert all(e.reason.startswith("non-finite input road_height_m") for e in results[30:40])
         assert all(math.isnan(e.tyre_load_pm_n) for e in results[30:40])
@@ -151,16 +137,13 @@ def test_nan_road_height_is_never_fed_to_the_model_and_the_quarter_car_restarts(
         assert results[40].tyre_load_pm_n == pytest.approx(constants(model).static_load_n, abs=1e-6)
         # standing on a flat road the estimate is the corner's weight
         assert results[-1].tyre_load_n == pytest.approx(constants(model).static_load_n, rel=0.03)
-    finally:
-        _close(app, parts)
 
 
 @pytest.mark.parametrize("speed_kmh", [2.0, 30.0])
 def test_speeds_outside_the_trained_envelope_give_no_estimate(model, recording, speed_kmh):
     recorder = recording(model)
-    clock, source, parts = _virtual_corner(f"tyre-speed-{speed_kmh:g}", speed_kmh / 3.6)
-    app = TyreLoadEstimator(recorder, source, clock=clock)
-    try:
+    with (_virtual_corner(f"tyre-speed-{speed_kmh:g}", speed_kmh / 3.6) as (clock, source),
+          TyreLoadEstimator(recorder, source, clock=clock) as app):
         results = []
         for k in range(40):
             clock.advance_to(k * DT)
@@ -169,21 +152,15 @@ def test_speeds_outside_the_trained_envelope_give_no_estimate(model, recording, 
         assert results[-1].reason.startswith(f"speed {speed_kmh / 3.6:.2f} m/s outside the trained range")
         # the quarter car keeps running outside the envelope, so estimates resume at once inside it
         assert math.isfinite(results[-1].tyre_load_pm_n)
-    finally:
-        _close(app, parts)
 
 
 def test_app_refuses_a_mapping_without_the_road_height_and_a_bundle_without_quarter_car_constants(model):
-    from edge.drivers.can_source import CanSource, SignalMapping
+    from edge.drivers.can_source import CanSource
     from hil_sim.devices.can_node import load_vehicle_db, vehicle_mapping
 
     full = vehicle_mapping("tyre_load")
-    partial = SignalMapping(features={k: v for k, v in full.features.items() if k != "road_height_m"},
-                            outputs=full.outputs)
-    bus = can.Bus(interface="virtual", channel="tyre-refuse")
-    try:
-        with pytest.raises(EdgeValueError, match="road_height_m"):
-            TyreLoadEstimator(model, CanSource(bus, load_vehicle_db(), partial))
+    with _can_app.silent_bus("tyre-refuse") as bus:
+        _can_app.assert_refuses_mappings_lacking(TyreLoadEstimator, model, bus, full, feature="road_height_m")
 
         class NoPhysics:
             def __init__(self, inner):
@@ -193,27 +170,18 @@ def test_app_refuses_a_mapping_without_the_road_height_and_a_bundle_without_quar
         with pytest.raises(EdgeValueError, match="training.physics.quarter_car"):
             TyreLoadEstimator(NoPhysics(model), CanSource(bus, load_vehicle_db(), full))
         with open_tyre_load_estimator(model, bus, full, db=load_vehicle_db()) as app:
-            assert app.writer.fields == SLOT_FIELDS and app.rate_hz == 100.0 and app.window == model.inputs[0].shape[1]
-            est = app.step()
-            assert not est.valid and math.isnan(est.tyre_load_n) and est.reason.startswith("no frame yet")
-    finally:
-        bus.shutdown()
+            assert app.window == model.inputs[0].shape[1]
+            _can_app.assert_waits_for_the_first_frame(app, SLOT_FIELDS, 100.0, "tyre_load_n")
 
 
-def test_edge_run_tyre_load_sim_command(tmp_path, can_root, monkeypatch, capsys):
-    pytest.importorskip("matplotlib")
+def test_edge_run_tyre_load_sim_command(sim_command, capsys):
     from edge.cli import main
 
-    monkeypatch.setenv("EDGE_SIM_CAN_DIR", can_root)
-    png = tmp_path / "tyre.png"
-    assert main(["run", "tyre-load", BUNDLE, "--sim", "--speed-kmh", "9", "--bumps-cm", "6,2,4", "--duration", "6",
-                 "--plot", str(png), "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)
+    summary = sim_command("tyre-load", BUNDLE, "--speed-kmh", "9", "--bumps-cm", "6,2,4", "--duration", "6")
     assert summary["cycles"] == 600 and summary["valid_cycles"] == 600 - 20
     assert summary["speed_kmh"] == 9 and summary["bumps_m"] == [0.06, 0.02, 0.04]
     m = summary["metrics_over_valid_cycles"]
     assert m["hybrid_rmse_kn"] < m["physics_rmse_kn"]
-    assert png.stat().st_size > 10_000
     assert main(["run", "tyre-load", BUNDLE, "--sim", "--bumps-cm", "a,b"]) != 0
     assert "--bumps-cm: expected comma-separated heights in cm, got 'a,b'" in capsys.readouterr().err
 

@@ -3,8 +3,6 @@ lockstep HIL over edge_sim against the model run offline, and its failsafe under
 
 from __future__ import annotations
 
-import json
-import math
 import os
 
 import numpy as np
@@ -16,8 +14,8 @@ pytest.importorskip("cantools")
 import edge.runtime  # noqa: E402
 from edge.apps.brake_features import WindowFeatures  # noqa: E402
 from edge.apps.van_estimator import SLOT_FIELDS, VanEstimator, open_van_estimator  # noqa: E402
-from edge.errors import EdgeValueError  # noqa: E402
 from hil_sim.faults import Fault, FaultSchedule  # noqa: E402
+from tests.apps import _can_app  # noqa: E402
 from tests.model_factory import reversioned_bundle, wait_until_settled  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -138,39 +136,20 @@ def test_bus_off_holds_sends_flags_invalid_and_recovers(model, can_root):
 
 
 def test_app_refuses_a_mapping_without_the_models_features(model):
-    import can
-
-    from edge.drivers.can_source import CanSource, SignalMapping
     from hil_sim.devices.can_node import load_vehicle_db, vehicle_mapping
 
     full = vehicle_mapping("van")
-    partial = SignalMapping(features={k: v for k, v in full.features.items() if k != "yaw_rate_rads"}, outputs=full.outputs)
-    bus = can.Bus(interface="virtual", channel="van-refuse")
-    try:
-        with pytest.raises(EdgeValueError, match="yaw_rate_rads"):
-            VanEstimator(model, CanSource(bus, load_vehicle_db(), partial))
-        no_valid = SignalMapping(features=full.features, outputs={k: v for k, v in full.outputs.items() if k != "estimate_valid"})
-        with pytest.raises(EdgeValueError, match="estimate_valid"):
-            VanEstimator(model, CanSource(bus, load_vehicle_db(), no_valid))
+    with _can_app.silent_bus("van-refuse") as bus:
+        _can_app.assert_refuses_mappings_lacking(VanEstimator, model, bus, full, feature="yaw_rate_rads",
+                                                 output="estimate_valid")
         with open_van_estimator(model, bus, full, db=load_vehicle_db()) as app:
-            assert app.writer.fields == SLOT_FIELDS and app.rate_hz == 50.0
-            est = app.step()  # nothing on the bus yet
-            assert not est.valid and math.isnan(est.roll_rad) and est.reason.startswith("no frame yet")
-    finally:
-        bus.shutdown()
+            _can_app.assert_waits_for_the_first_frame(app, SLOT_FIELDS, 50.0, "roll_rad")
 
 
-def test_edge_van_sim_command(tmp_path, can_root, monkeypatch, capsys):
-    pytest.importorskip("matplotlib")
-    from edge.cli import main
-
-    monkeypatch.setenv("EDGE_SIM_CAN_DIR", can_root)
-    png = tmp_path / "van.png"
-    assert main(["run", "van", BUNDLE, "--sim", "--manoeuvre", HELD_OUT, "--duration", "2", "--plot", str(png), "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)
+def test_edge_van_sim_command(sim_command):
+    summary = sim_command("van", BUNDLE, "--manoeuvre", HELD_OUT, "--duration", "2")
     assert summary["cycles"] == 100 and summary["valid_cycles"] == 100 - WARM_UP
     assert summary["metrics_over_valid_cycles"]["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG
-    assert png.stat().st_size > 10_000
 
 
 @pytest.mark.slow
