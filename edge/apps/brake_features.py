@@ -136,18 +136,7 @@ class RunningWindowStats:
                 s *= d
                 m2 += s
             else:                         # full: replace the sample w back by x
-                old = self._buffer[(self._pos - w) % cap]
-                old_mean[...] = mean
-                np.subtract(x, old, out=d)
-                np.divide(d, w, out=s)
-                mean += s
-                # M2' = M2 + (x − old)·(x − mean' + old − mean)
-                np.subtract(x, mean, out=s)
-                s += old
-                s -= old_mean
-                s *= d
-                m2 += s
-                np.maximum(m2, 0.0, out=m2)   # rounding may leave −1e-17 on a constant signal
+                _replace_oldest(x, self._buffer[(self._pos - w) % cap], mean, m2, w, d, s, old_mean)
             np.divide(m2, min(self.count + 1, w), out=self.std[k])
             np.sqrt(self.std[k], out=self.std[k])
         self._buffer[self._pos] = x
@@ -160,20 +149,29 @@ class RunningWindowStats:
         cap, d, s, old, old_mean = self.capacity, self._all_d, self._all_s, self._all_old, self._all_old_mean
         mean, m2, w = self.mean, self._m2, self._window_len
         np.take(self._buffer, [(self._pos - n) % cap for n in self.windows], axis=0, out=old)
-        old_mean[...] = mean
-        np.subtract(x, old, out=d)
-        np.divide(d, w, out=s)
-        mean += s
-        np.subtract(x, mean, out=s)
-        s += old
-        s -= old_mean
-        s *= d
-        m2 += s
-        np.maximum(m2, 0.0, out=m2)
+        _replace_oldest(x, old, mean, m2, w, d, s, old_mean)
         np.divide(m2, w, out=self.std)
         np.sqrt(self.std, out=self.std)
         self._buffer[self._pos] = x
         self._pos = (self._pos + 1) % cap
+
+
+def _replace_oldest(x: np.ndarray, old: np.ndarray, mean: np.ndarray, m2: np.ndarray, w: Any, d: np.ndarray,
+                    s: np.ndarray, old_mean: np.ndarray) -> None:
+    """Welford's sliding update, in place: full windows of ``w`` samples with running ``mean`` and sum
+    of squared deviations ``m2`` get ``x`` in place of their oldest sample ``old``. ``d``, ``s`` and
+    ``old_mean`` are scratch arrays of the same shape (no allocation per sample)."""
+    old_mean[...] = mean
+    np.subtract(x, old, out=d)
+    np.divide(d, w, out=s)
+    mean += s
+    # M2' = M2 + (x − old)·(x − mean' + old − mean)
+    np.subtract(x, mean, out=s)
+    s += old
+    s -= old_mean
+    s *= d
+    m2 += s
+    np.maximum(m2, 0.0, out=m2)   # rounding may leave −1e-17 on a constant signal
 
 
 @dataclass(frozen=True)
