@@ -13,6 +13,8 @@ Value errors (bad bundle, bad input) are ``ValueError``; deadline errors are ``T
 
 from __future__ import annotations
 
+from typing import Any
+
 
 class EdgeError(Exception):
     """Base of every error raised by edge."""
@@ -68,3 +70,14 @@ def missing_extra(what: str, extra: str, cause: BaseException | None = None) -> 
     if cause is not None:
         err.__cause__ = cause
     return err
+
+
+def import_optional(module: str, what: str, extra: str) -> Any:
+    """``module`` imported, or the :func:`missing_extra` error naming ``what`` and the pip extra that
+    installs it: the one way edge imports a library it does not require."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise missing_extra(what, extra, exc) from exc

@@ -278,7 +278,7 @@ def stage_parity(run: ExportRun) -> None:
         for art in _cpu_models(run.artifacts):
             model = _runtime_model(provisional, art)
             run.runners[art["file"]] = model
-            preds = _run_user(model, spec, evalset)
+            preds = run_on_samples(model, spec, evalset)
             per_output = {}
             for plan, pred, ref in zip(spec.outputs, preds, run.reference_user, strict=True):
                 if spec.is_classification:
@@ -400,7 +400,7 @@ def _add_probe(run: ExportRun) -> tuple[int, dict[str, dict[str, float]]]:
     details = {d["name"]: d for d in TfliteRaw(run.tfl.int8).outputs}
     steps = {b["name"]: float(details[b["tensor"]]["quantization"][0]) for b in run.int8_map["outputs"]}
     for file, model in run.runners.items():
-        preds = _run_user(model, spec, probe_set)
+        preds = run_on_samples(model, spec, probe_set)
         precision = next(a["precision"] for a in run.artifacts if a["file"] == file)
         tolerance[file] = {}
         for plan, pred in zip(spec.outputs, preds, strict=True):
@@ -453,7 +453,8 @@ def _runtime_model(bundle_path: Path, artifact: Mapping[str, Any]):
     return load(bundle_path, artifact=artifact["file"], num_threads=1)
 
 
-def _run_user(run, spec: ExportSpec, samples: SampleSet) -> list[np.ndarray]:
+def run_on_samples(run, spec: ExportSpec, samples: SampleSet) -> list[np.ndarray]:
+    """``run`` (a runtime model) over ``samples`` one at a time, as the device calls it; outputs stacked."""
     rows = []
     for i in range(len(samples)):
         out = run(*[samples.inputs[t.name][i:i + 1] for t in spec.inputs])
@@ -480,7 +481,7 @@ def _self_test(path: Path, bundle, spec: ExportSpec, artifacts: list[dict[str, A
     k = bundle.manifest.raw["probe"]["samples"]
     inputs = SampleSet({t.name: probe[f"inputs/{t.name}"] for t in spec.inputs}, None, "probe")
     for art in _cpu_models(artifacts):
-        preds = _run_user(_runtime_model(path, art), spec, inputs)
+        preds = run_on_samples(_runtime_model(path, art), spec, inputs)
         for plan, pred in zip(spec.outputs, preds, strict=True):
             want = probe[f"outputs/{art['file']}/{plan.name}"]
             err = _max_err(pred, want)

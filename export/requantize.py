@@ -41,6 +41,7 @@ from export.data import SampleSet
 from export.errors import ParityGateError, SpecError, StageError
 from export.evaluators import OnnxRaw
 from export.parity import check_gates, classification_metrics, parity_line, regression_metrics
+from export.pipeline_stages import run_on_samples
 from export.spec import ExportSpec, Gates, denormalise, normalise
 from export.stages import measured_on, onnx_quantisation_record, quantize_onnx
 
@@ -230,18 +231,10 @@ def _runtime(bundle_path: Path):
     return load(bundle_path, artifact=INT8_ONNX, num_threads=1)
 
 
-def _run(model, spec: ExportSpec, samples: SampleSet) -> list[np.ndarray]:
-    rows = []
-    for i in range(len(samples)):
-        out = model(*[samples.inputs[t.name][i:i + 1] for t in spec.inputs])
-        rows.append(tuple(np.array(o, dtype=np.float32) for o in (out if isinstance(out, tuple) else (out,))))
-    return [np.concatenate([r[j] for r in rows]) for j in range(len(spec.outputs))]
-
-
 def _parity(spec: ExportSpec, model, evaluation: SampleSet, reference: list[np.ndarray],
             gates: Gates | None) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     per_output, failures = {}, []
-    for plan, pred, ref in zip(spec.outputs, _run(model, spec, evaluation), reference, strict=True):
+    for plan, pred, ref in zip(spec.outputs, run_on_samples(model, spec, evaluation), reference, strict=True):
         if spec.is_classification:
             m = classification_metrics(pred, ref, evaluation.labels)
         else:
@@ -258,7 +251,7 @@ def _probe_with(bundle, spec: ExportSpec, model) -> bytes:
     recorded: two steps of the quantised output, the rule the export uses for every INT8 artifact."""
     probe = dict(bundle.probe() or {})
     inputs = SampleSet({t.name: probe[f"inputs/{t.name}"] for t in spec.inputs}, None, "probe")
-    for plan, pred in zip(spec.outputs, _run(model, spec, inputs), strict=True):
+    for plan, pred in zip(spec.outputs, run_on_samples(model, spec, inputs), strict=True):
         probe[f"outputs/{INT8_ONNX}/{plan.name}"] = pred
     buf = io.BytesIO()
     np.savez(buf, **probe)

@@ -24,7 +24,14 @@ from typing import Any, Sequence
 import numpy as np
 
 from edge.clock import Clock, MonotonicClock
-from edge.errors import EdgeValueError, InitialisationError, OperationError, UnavailableError, missing_extra
+from edge.errors import (
+    EdgeValueError,
+    InitialisationError,
+    OperationError,
+    UnavailableError,
+    import_optional,
+    missing_extra,
+)
 from edge.lifecycle import Closing
 
 _IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff")
@@ -32,11 +39,7 @@ _IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".
 
 def import_cv2() -> Any:
     """OpenCV, or the error naming the extra that installs it."""
-    try:
-        import cv2
-    except ImportError as exc:
-        raise missing_extra("OpenCV (opencv-python-headless)", "drivers", exc) from exc
-    return cv2
+    return import_optional("cv2", "OpenCV (opencv-python-headless)", "drivers")
 
 
 class FrameSource(Closing):

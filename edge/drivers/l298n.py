@@ -35,7 +35,7 @@ import weakref
 from typing import Any, Iterator
 
 from edge.clock import Clock, MonotonicClock
-from edge.errors import EdgeValueError, InitialisationError, missing_extra
+from edge.errors import EdgeValueError, InitialisationError, import_optional
 from edge.lifecycle import Closing, close_quietly
 
 _OPEN_MOTORS: "weakref.WeakSet[L298N]" = weakref.WeakSet()
@@ -54,11 +54,7 @@ atexit.register(stop_all)
 
 
 def _gpiozero() -> Any:
-    try:
-        import gpiozero
-    except ImportError as exc:
-        raise missing_extra("gpiozero", "drivers", exc) from exc
-    return gpiozero
+    return import_optional("gpiozero", "gpiozero", "drivers")
 
 
 class L298N(Closing):
