@@ -264,8 +264,9 @@ ROWS = [
 ]
 
 
-def format_table(results: Sequence[BenchResult]) -> str:
-    """The side-by-side table ``edge bench`` prints; with several results a ratio row against the first."""
+def format_table(results: Sequence[BenchResult], extra_rows: Sequence[Sequence[str]] = ()) -> str:
+    """The side-by-side table ``edge bench`` prints; with several results a ratio row against the first.
+    ``extra_rows``: more rows, a label and a cell per result (``--target-isa``'s guest counts)."""
     headers = ["", *(r.name for r in results)]
     rows: list[list[str]] = []
     for label, key in ROWS:
@@ -278,6 +279,7 @@ def format_table(results: Sequence[BenchResult]) -> str:
         base = results[0]
         rows.append([f"p50 / {base.name}", *(f"{r.p50_ms / base.p50_ms:.2f}x" for r in results)])
         rows.append([f"p99 / {base.name}", *(f"{r.p99_ms / base.p99_ms:.2f}x" for r in results)])
+    rows.extend(list(row) for row in extra_rows)
     widths = [max(len(str(row[i])) for row in [headers, *rows]) for i in range(len(headers))]
     lines = ["  ".join(h.ljust(w) if i == 0 else h.rjust(w) for i, (h, w) in enumerate(zip(headers, widths)))]
     lines.append("  ".join("-" * w for w in widths))
@@ -376,6 +378,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", dest="plot_path", default=None, help="write a latency histogram/CDF PNG")
     p.add_argument("--fail-over-budget", action="store_true", help="exit 3 when any p99 exceeds the period")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--target-isa", default=None, metavar="CPUS",
+                   help="also count guest instructions per call on emulated Pi CPUs, e.g. cortex-a72,cortex-a76 "
+                        "(QEMU user mode, see edge.runtime.target_isa)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -412,13 +417,16 @@ def run(args: argparse.Namespace) -> int:
         if show:
             sys.stderr.write("\r" + " " * 70 + "\r")
         results.append(result)
+    isa_rows, isa_counts = _target_isa(args, models)
     print()
-    print(format_table(results))
+    print(format_table(results, isa_rows))
     print()
     for r in results:
         print(f"{r.name}: {r.verdict()}")
     if args.json_path:
         payload = {"bundle": str(args.bundle), "environment": environment(), "results": [r.to_json() for r in results]}
+        if isa_counts:
+            payload["target_isa"] = isa_counts
         Path(args.json_path).write_text(json.dumps(payload, indent=1))
         print(f"wrote {args.json_path}")
     if args.plot_path:
@@ -428,3 +436,14 @@ def run(args: argparse.Namespace) -> int:
     if args.fail_over_budget and not all(r.fits for r in results):
         return 3
     return 0
+
+
+def _target_isa(args: argparse.Namespace, models: list) -> tuple[list[list[str]], dict]:
+    """``--target-isa``: the table's guest-instruction rows and the counts (nothing without the option)."""
+    if not getattr(args, "target_isa", None):
+        return [], {}
+    from edge.runtime.target_isa import bench_rows
+
+    print(f"  counting guest instructions on {args.target_isa} (emulated, one thread)")
+    artifacts = [model.artifact.file if model.artifact is not None else "" for _, model in models]
+    return bench_rows(args.bundle, artifacts, args.target_isa.split(","))
