@@ -25,13 +25,21 @@ import argparse
 import json
 import sys
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from edge.runtime.target_isa import (  # noqa: E402
-    ARTIFACTS, CPUS, Guest, build_plugin, count_bundle, default_rootfs, format_count, int8_ratios,
+    ARTIFACTS,
+    CPUS,
+    Guest,
+    build_plugin,
+    count_bundle,
+    default_rootfs,
+    format_count,
+    int8_ratios,
 )
 
 
@@ -52,6 +60,10 @@ def count_all(bundles: list[Path], cpus: list[str], artifacts: list[str], calls:
         return list(pool.map(one, tasks))
 
 
+def _cell(artifacts: dict, name: str) -> str:
+    return format_count(artifacts[name]["edge_insns_per_call"]) if name in artifacts else "-"
+
+
 def markdown(rows: list[dict]) -> str:
     lines = ["| CPU | bundle | artifact | edge call | raw invoke | runtime share |", "|---|---|---|---:|---:|---:|"]
     for row in rows:
@@ -62,10 +74,7 @@ def markdown(rows: list[dict]) -> str:
               "|---|---|---:|---:|---:|---:|---:|---:|"]
     for row in rows:
         a, r = row["artifacts"], row["int8_over_fp32"]
-
-        def cell(name):
-            return format_count(a[name]["edge_insns_per_call"]) if name in a else "-"
-
+        cell = partial(_cell, a)
         lines.append(f"| {row['cpu']} | {row['bundle']} | {cell('model_int8.tflite')} | {cell('model_fp32.tflite')} | "
                      f"{r.get('tflite', float('nan')):.2f} | {cell('model_int8.onnx')} | {cell('model.onnx')} | "
                      f"{r.get('onnx', float('nan')):.2f} |")
@@ -85,17 +94,18 @@ def guest_breakdown(argv: list[str]) -> int:
     p.add_argument("--calls", type=int, default=10)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--no-xnnpack", action="store_true")
+    p.add_argument("--latest-features", action="store_true")
     args = p.parse_args(argv)
-    from functools import partial
-
     import edge.runtime as rt
     from edge.runtime.bench import bench_inputs
     from edge.runtime.target_isa import count_calls
 
+    module = rt.import_tflite()
     if args.no_xnnpack:  # every TFLite interpreter edge makes gets the builtin kernels only
-        module = rt.import_tflite()
         module.Interpreter = partial(module.Interpreter, experimental_op_resolver_type=(
             module.OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES))
+    if args.latest_features:  # XNNPACK with its newest operators and flags (TFLite's own switch)
+        module.Interpreter = partial(module.Interpreter, experimental_default_delegate_latest_features=True)
     model = rt.load(args.bundle, artifact=args.artifact, num_threads=1)
     call = partial(model, *bench_inputs(model, count=1)[0])
     for _ in range(args.warmup):
@@ -178,12 +188,13 @@ def kernel_family(library: str, symbol: str) -> str:
 
 
 def breakdown(bundle: Path, cpu: str, artifact: str, guest: Guest, calls: int, warmup: int, xnnpack: bool,
-              top: int) -> dict:
+              top: int, latest_features: bool = False) -> dict:
     """Count ``artifact``'s edge calls per translation block on ``cpu``; print and return the breakdown."""
     from edge.runtime.target_isa import run_guest
 
     argv = [str(Path(__file__).resolve()), "guest-breakdown", str(bundle.resolve()), artifact,
             "--calls", str(calls), "--warmup", str(warmup)] + ([] if xnnpack else ["--no-xnnpack"])
+    argv += ["--latest-features"] if latest_features else []
     regions, stdout = run_guest(guest, cpu, argv, tbs=True)
     info = json.loads(stdout.strip().splitlines()[-1])
     totals = attribute(regions[0]["tbs"], info["maps"], Path(guest.rootfs))
@@ -191,7 +202,8 @@ def breakdown(bundle: Path, cpu: str, artifact: str, guest: Guest, calls: int, w
     families: dict[str, int] = {}
     for (lib, sym), n in totals.items():
         families[kernel_family(lib, sym)] = families.get(kernel_family(lib, sym), 0) + n
-    print(f"{bundle.name} {artifact} on {cpu}, XNNPACK {'on' if xnnpack else 'off'}: "
+    print(f"{bundle.name} {artifact} on {cpu}, XNNPACK {'on' if xnnpack else 'off'}"
+          + (" with its latest features" if latest_features else "") + ": "
           f"{format_count(per_call)} instructions per edge call ({info['selection']})")
     print("\n| kernel family | per call | share |\n|---|---:|---:|")
     for fam, n in sorted(families.items(), key=lambda kv: -kv[1])[:top]:
@@ -218,6 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--breakdown", default=None, metavar="ARTIFACT",
                    help="per library and symbol for this artifact (one bundle, the first CPU)")
     p.add_argument("--no-xnnpack", action="store_true", help="with --breakdown: TFLite builtin kernels only")
+    p.add_argument("--latest-features", action="store_true",
+                   help="with --breakdown: TFLite's experimental_default_delegate_latest_features=True")
     p.add_argument("--top", type=int, default=25, help="with --breakdown: symbols listed")
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["guest-breakdown"]:
@@ -231,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     cpus = args.cpus.split(",")
     if args.breakdown:
         result = breakdown(bundles[0], cpus[0], args.breakdown, guest, calls=args.calls, warmup=args.warmup,
-                           xnnpack=not args.no_xnnpack, top=args.top)
+                           xnnpack=not args.no_xnnpack, top=args.top, latest_features=args.latest_features)
         if args.json:
             args.json.write_text(json.dumps(result, indent=1))
         return 0

@@ -51,6 +51,23 @@ PLUGIN_SOURCE = REPO_ROOT / "benchmarks" / "qemu_insn_plugin.c"
 _CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "edge-aarch64"
 
 
+# What a Pi's /proc/cpuinfo says per emulated CPU (Features, CPU variant, CPU part, Model), as in .ci/aarch64.sh.
+# QEMU passes the host's x86 file through, on which onnxruntime segfaults; XNNPACK and MLAS read the part
+# number to choose among micro-kernels tuned per core, so each CPU gets its own.
+PI_CPUINFO = {
+    "cortex-a72": ("fp asimd evtstrm crc32 cpuid", "0x0", "0xd08", "Raspberry Pi 4 Model B"),
+    "cortex-a76": ("fp asimd evtstrm crc32 atomics fphp asimdhp cpuid asimdrdm lrcpc dcpop asimddp", "0x4", "0xd0b",
+                   "Raspberry Pi 5 Model B"),
+}
+
+
+def pi_cpuinfo(cpu: str) -> str:
+    features, variant, part, model = PI_CPUINFO[cpu]
+    core = ("processor\t: {n}\nBogoMIPS\t: 108.00\nFeatures\t: {f}\nCPU implementer\t: 0x41\nCPU architecture: 8\n"
+            "CPU variant\t: {v}\nCPU part\t: {p}\nCPU revision\t: 1\n\n")
+    return "".join(core.format(n=n, f=features, v=variant, p=part) for n in range(4)) + f"Model\t\t: {model}\n"
+
+
 def default_rootfs() -> Path:
     """``$EDGE_AARCH64_ROOTFS``, else the rootfs ``.ci/aarch64.sh`` builds, else /work/cache/arm64-rootfs."""
     if os.environ.get("EDGE_AARCH64_ROOTFS"):
@@ -71,6 +88,29 @@ class Guest:
     cache_dir: Path = _CACHE / "plugin"
     pythonpath: Path = REPO_ROOT  # this checkout's edge comes first in the guest
 
+    def prefix(self, cpu: str) -> Path:
+        """QEMU_LD_PREFIX for ``cpu``: the rootfs seen through symlinks, with that Pi's own /proc/cpuinfo
+        (the shared rootfs's file is left alone: other processes may be reading it); the rootfs itself
+        for a CPU without a known cpuinfo."""
+        if cpu not in PI_CPUINFO:
+            return Path(self.rootfs)
+        rootfs = Path(self.rootfs).resolve()
+        prefix = Path(self.cache_dir) / f"prefix-{hashlib.sha256(str(rootfs).encode()).hexdigest()[:8]}-{cpu}"
+        (prefix / "proc").mkdir(parents=True, exist_ok=True)
+        for entry in rootfs.iterdir():
+            link = prefix / entry.name
+            if entry.name != "proc" and not link.is_symlink():
+                try:
+                    link.symlink_to(entry)
+                except FileExistsError:  # another worker made it meanwhile
+                    pass
+        cpuinfo = prefix / "proc" / "cpuinfo"
+        if not cpuinfo.exists() or cpuinfo.read_text() != pi_cpuinfo(cpu):
+            tmp = cpuinfo.with_suffix(f".{os.getpid()}-{threading.get_ident()}")
+            tmp.write_text(pi_cpuinfo(cpu))
+            tmp.replace(cpuinfo)
+        return prefix
+
     def missing(self) -> str | None:
         """Why the guest cannot run here (None when it can)."""
         if shutil.which(self.qemu) is None:
@@ -78,7 +118,8 @@ class Guest:
         if shutil.which(self.gcc) is None:
             return f"{self.gcc} is not installed (it builds the QEMU plugin)"
         if not (Path(self.rootfs) / self.python).exists():
-            return f"no arm64 Python at {Path(self.rootfs) / self.python} (.ci/aarch64.sh builds one; or set EDGE_AARCH64_ROOTFS)"
+            return (f"no arm64 Python at {Path(self.rootfs) / self.python} "
+                    "(.ci/aarch64.sh builds one; or set EDGE_AARCH64_ROOTFS)")
         if not Path(self.plugin_source).exists():
             return f"the plugin source {self.plugin_source} is missing (it is in the repository's benchmarks/)"
         return None
@@ -117,7 +158,7 @@ def run_guest(guest: Guest, cpu: str, argv: Sequence[str], tbs: bool = False,
         out = Path(tmp) / "regions.txt"
         plugin_arg = f"{plugin},out={out}" + (",tbs=1" if tbs else "")
         env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "QEMU_", "EDGE_NUM_THREADS"))}
-        env.update(QEMU_LD_PREFIX=str(guest.rootfs), QEMU_CPU=cpu, PYTHONHASHSEED="0",
+        env.update(QEMU_LD_PREFIX=str(guest.prefix(cpu)), QEMU_CPU=cpu, PYTHONHASHSEED="0",
                    PYTHONPATH=str(guest.pythonpath), PYTHONDONTWRITEBYTECODE="1")
         cmd = [guest.qemu, "-plugin", plugin_arg, str(Path(guest.rootfs) / guest.python), *argv]
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout_s)
@@ -139,14 +180,15 @@ def count_bundle(bundle: str | os.PathLike, cpu: str, artifacts: Sequence[str] =
     labels = json.loads(stdout.strip().splitlines()[-1])
     if len(labels["regions"]) != len(regions):
         raise RuntimeError(f"the guest marked {len(labels['regions'])} regions, the plugin counted {len(regions)}")
-    per_call = {(r["artifact"], r["what"]): region["insns"] / calls for r, region in zip(labels["regions"], regions)}
+    per_call = {(r["artifact"], r["what"]): region["insns"] / calls
+                for r, region in zip(labels["regions"], regions, strict=True)}
     loop = per_call.pop(("", "loop"))
     result = {}
     for name in artifacts:
         edge_n, raw_n = per_call[(name, "edge")], per_call[(name, "raw")]
         result[name] = {"cpu": cpu, "calls": calls, "edge_insns_per_call": edge_n, "raw_insns_per_call": raw_n,
                         "runtime_share": 1.0 - raw_n / edge_n, "loop_insns_per_call": loop,
-                        "selection": labels["selections"][name]}
+                        "selection": labels["selections"][name], "kernel_class": labels["kernel_class"]}
     return result
 
 
@@ -181,8 +223,9 @@ def bench_rows(bundle: str | os.PathLike, artifacts: Sequence[str], cpus: Sequen
     counts = {cpu: count_bundle(bundle, cpu, unique, calls=calls, guest=guest) for cpu in cpus}
     rows = []
     for cpu in cpus:
-        rows.append([f"guest insns/call {cpu}", *(format_count(counts[cpu][a]["edge_insns_per_call"]) for a in artifacts)])
-        rows.append([f"  raw invoke {cpu}", *(format_count(counts[cpu][a]["raw_insns_per_call"]) for a in artifacts)])
+        for label, key in ((f"guest insns/call {cpu}", "edge_insns_per_call"),
+                           (f"  raw invoke {cpu}", "raw_insns_per_call")):
+            rows.append([label, *(format_count(counts[cpu][a][key]) for a in artifacts)])
     return rows, counts
 
 
@@ -219,6 +262,7 @@ def raw_invoke(model) -> Callable[[], None]:
 def _guest_main(args: argparse.Namespace) -> int:
     import edge.runtime as rt
     from edge.runtime.bench import bench_inputs
+    from edge.runtime.cpu import kernel_class
 
     regions = [{"artifact": "", "what": "loop"}]
     count_calls(lambda: None, args.calls)
@@ -234,13 +278,13 @@ def _guest_main(args: argparse.Namespace) -> int:
             count_calls(fn, args.calls)
             regions.append({"artifact": name, "what": what})
         model.close()
-    print(json.dumps({"regions": regions, "selections": selections}))
+    print(json.dumps({"regions": regions, "selections": selections, "kernel_class": kernel_class()}))
     return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m edge.runtime.target_isa",
-                                description="guest side of the target-ISA counts (run under qemu-aarch64 with the plugin)")
+                                description="guest side of the target-ISA counts (under qemu-aarch64 with the plugin)")
     sub = p.add_subparsers(dest="command", required=True)
     g = sub.add_parser("guest", help="count each artifact's calls between marks")
     g.add_argument("bundle")
