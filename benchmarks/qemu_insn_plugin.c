@@ -9,8 +9,10 @@
  * to the guest's loaded libraries and their symbols.
  *
  * Debian ships neither a plugin nor qemu-plugin.h, so the few API declarations are here, as in QEMU 7.2's
- * include/qemu/qemu-plugin.h. The counter is a plain inline add (not atomic): counts are exact for a guest
- * that runs one thread inside the region, which is why the callers pin inference to one thread.
+ * include/qemu/qemu-plugin.h. Only the guest thread (vCPU) that set the start mark is counted: a thread left
+ * over from an earlier session, or a pool's spinning worker, would otherwise add a run-to-run varying amount.
+ * That costs a callback per executed block instead of an inline add; the callers still pin inference to one
+ * thread, since work a pool does on other threads would not be counted.
  * Build: gcc -shared -fPIC -O2 -o libinsn.so qemu_insn_plugin.c
  */
 #include <inttypes.h>
@@ -21,15 +23,16 @@
 
 typedef uint64_t qemu_plugin_id_t;
 struct qemu_plugin_tb;
-enum qemu_plugin_op { QEMU_PLUGIN_INLINE_ADD_U64 };
+enum qemu_plugin_cb_flags { QEMU_PLUGIN_CB_NO_REGS, QEMU_PLUGIN_CB_R_REGS, QEMU_PLUGIN_CB_RW_REGS };
+typedef void (*qemu_plugin_vcpu_udata_cb_t)(unsigned int vcpu_index, void *userdata);
 typedef void (*qemu_plugin_udata_cb_t)(qemu_plugin_id_t id, void *userdata);
 typedef void (*qemu_plugin_vcpu_tb_trans_cb_t)(qemu_plugin_id_t id, struct qemu_plugin_tb *tb);
 typedef void (*qemu_plugin_vcpu_syscall_cb_t)(qemu_plugin_id_t id, unsigned int vcpu_index, int64_t num,
                                               uint64_t a1, uint64_t a2, uint64_t a3, uint64_t a4,
                                               uint64_t a5, uint64_t a6, uint64_t a7, uint64_t a8);
 void qemu_plugin_register_vcpu_tb_trans_cb(qemu_plugin_id_t id, qemu_plugin_vcpu_tb_trans_cb_t cb);
-void qemu_plugin_register_vcpu_tb_exec_inline(struct qemu_plugin_tb *tb, enum qemu_plugin_op op, void *ptr,
-                                              uint64_t imm);
+void qemu_plugin_register_vcpu_tb_exec_cb(struct qemu_plugin_tb *tb, qemu_plugin_vcpu_udata_cb_t cb,
+                                          enum qemu_plugin_cb_flags flags, void *userdata);
 size_t qemu_plugin_tb_n_insns(const struct qemu_plugin_tb *tb);
 uint64_t qemu_plugin_tb_vaddr(const struct qemu_plugin_tb *tb);
 void qemu_plugin_register_vcpu_syscall_cb(qemu_plugin_id_t id, qemu_plugin_vcpu_syscall_cb_t cb);
@@ -46,19 +49,24 @@ __attribute__((visibility("default"))) int qemu_plugin_version = 1;
 struct tb_count { uint64_t vaddr, n_insns, execs; };
 struct tb_block { struct tb_block *next; size_t used; struct tb_count entry[BLOCK]; };
 
-static uint64_t insns;            /* every executed instruction, from the start of the process */
-static uint64_t insns_at_start;
+static uint64_t insns;            /* instructions of the marked vCPU since the start mark */
+static int64_t marked_vcpu = -1;  /* the vCPU inside a region, or -1 */
 static int count_tbs;
 static FILE *out;
 static struct tb_block *blocks;   /* one entry per translation (never moved: the inline adds point into it) */
 static pthread_mutex_t lock = PTHREAD_MUTEX_INITIALIZER;
 
+static void tb_exec(unsigned int vcpu, void *userdata)
+{
+    struct tb_count *c = userdata;
+    if ((int64_t)vcpu != marked_vcpu)
+        return;
+    insns += c->n_insns;
+    c->execs++;
+}
+
 static void tb_trans(qemu_plugin_id_t id, struct qemu_plugin_tb *tb)
 {
-    size_t n = qemu_plugin_tb_n_insns(tb);
-    qemu_plugin_register_vcpu_tb_exec_inline(tb, QEMU_PLUGIN_INLINE_ADD_U64, &insns, n);
-    if (!count_tbs)
-        return;
     pthread_mutex_lock(&lock);
     if (!blocks || blocks->used == BLOCK) {
         struct tb_block *b = calloc(1, sizeof *b);
@@ -68,8 +76,8 @@ static void tb_trans(qemu_plugin_id_t id, struct qemu_plugin_tb *tb)
     struct tb_count *c = &blocks->entry[blocks->used++];
     pthread_mutex_unlock(&lock);
     c->vaddr = qemu_plugin_tb_vaddr(tb);
-    c->n_insns = n;
-    qemu_plugin_register_vcpu_tb_exec_inline(tb, QEMU_PLUGIN_INLINE_ADD_U64, &c->execs, 1);
+    c->n_insns = qemu_plugin_tb_n_insns(tb);
+    qemu_plugin_register_vcpu_tb_exec_cb(tb, tb_exec, QEMU_PLUGIN_CB_NO_REGS, c);
 }
 
 static void syscall_cb(qemu_plugin_id_t id, unsigned int vcpu, int64_t num, uint64_t a1, uint64_t a2,
@@ -81,12 +89,15 @@ static void syscall_cb(qemu_plugin_id_t id, unsigned int vcpu, int64_t num, uint
         for (struct tb_block *b = blocks; b; b = b->next)
             for (size_t i = 0; i < b->used; i++)
                 b->entry[i].execs = 0;
-        insns_at_start = insns;
+        insns = 0;
+        marked_vcpu = vcpu;
         return;
     }
-    uint64_t region = insns - insns_at_start;
-    fprintf(out, "region %" PRIu64 "\n", region);
-    for (struct tb_block *b = blocks; b; b = b->next)
+    if ((int64_t)vcpu != marked_vcpu)
+        return;
+    marked_vcpu = -1;
+    fprintf(out, "region %" PRIu64 "\n", insns);
+    for (struct tb_block *b = blocks; b && count_tbs; b = b->next)
         for (size_t i = 0; i < b->used; i++)
             if (b->entry[i].execs)
                 fprintf(out, "tb %" PRIx64 " %" PRIu64 " %" PRIu64 "\n", b->entry[i].vaddr, b->entry[i].n_insns,

@@ -17,8 +17,11 @@ Two halves, both in this module:
   ``calls`` raw backend invokes on the same inputs (TFLite's ``interpreter.invoke()`` with the tensors
   already set, onnxruntime's ``run_with_iobinding``): the difference is the runtime's own share.
 
-The counts include Python's loop around the call (``loop_insns_per_call``, a few hundred). Python's
-hash seed is pinned (``PYTHONHASHSEED=0``): with a random seed the same loop differs by ~3 % between runs.
+The counts include Python's loop around the call (``loop_insns_per_call``, a few hundred). They repeat
+exactly from run to run because three sources of variation are removed: Python's hash seed is pinned
+(``PYTHONHASHSEED=0``; with a random seed the same loop differs by ~3 %), address randomisation is off
+(``setarch -R``: numpy and memcpy take alignment-dependent paths) and only the thread that set the start
+mark is counted (a leftover thread's instructions otherwise land in a region now and then).
 
 Example::
 
@@ -32,6 +35,7 @@ import argparse
 import hashlib
 import json
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -161,6 +165,8 @@ def run_guest(guest: Guest, cpu: str, argv: Sequence[str], tbs: bool = False,
         env.update(QEMU_LD_PREFIX=str(guest.prefix(cpu)), QEMU_CPU=cpu, PYTHONHASHSEED="0",
                    PYTHONPATH=str(guest.pythonpath), PYTHONDONTWRITEBYTECODE="1")
         cmd = [guest.qemu, "-plugin", plugin_arg, str(Path(guest.rootfs) / guest.python), *argv]
+        if shutil.which("setarch"):  # no address randomisation: alignment-dependent paths then repeat exactly
+            cmd = ["setarch", platform.machine(), "-R", *cmd]
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout_s)
         if proc.returncode != 0:
             tail = "\n".join(proc.stderr.strip().splitlines()[-15:])
