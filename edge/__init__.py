@@ -14,7 +14,7 @@ __version__ = "0.1.0"
 
 from edge.errors import (  # noqa: F401  (re-exported: one place for the error roles)
     EdgeError,
-    UnavailableError,
     InitialisationError,
     OperationError,
+    UnavailableError,
 )

@@ -25,7 +25,6 @@ from typing import Any, Mapping
 import numpy as np
 
 from edge.errors import missing_extra
-
 from export.errors import CalibrationError
 from export.spec import ExportSpec
 

@@ -56,11 +56,21 @@ import numpy as np
 
 from edge.bundle import BUNDLE_SUFFIX
 from edge.errors import missing_extra
-
 from export.data import SampleSet, load_samples
 from export.errors import CalibrationError, SpecError
-from export.pipeline_stages import (Evaluate, ExportRun, Progress, manifest_skeleton, stage_bundle, stage_edgetpu,
-                                    stage_onnx, stage_onnx_int8, stage_parity, stage_task_metrics, stage_tflite)
+from export.pipeline_stages import (
+    Evaluate,
+    ExportRun,
+    Progress,
+    manifest_skeleton,
+    stage_bundle,
+    stage_edgetpu,
+    stage_onnx,
+    stage_onnx_int8,
+    stage_parity,
+    stage_task_metrics,
+    stage_tflite,
+)
 from export.provenance import file_sha256
 from export.spec import ExportSpec, Gates
 from export.stages import StageRecord

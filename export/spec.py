@@ -31,7 +31,6 @@ import numpy as np
 
 from edge.bundle import Manifest, Normalisation
 from edge.errors import BundleError
-
 from export.errors import SpecError
 
 _TENSOR_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,63}$")
