@@ -24,6 +24,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from edge.cli.arguments import BACKEND_HELP, backend_name, positive_hz, positive_seconds
+
 
 def _push(text: str) -> tuple[float, float] | None:
     if text.lower() in ("none", "off", ""):
@@ -57,15 +59,15 @@ def _latency(text: str) -> float | str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sim", action="store_true", help="run on the HIL simulator (virtual robot, camera, pins) instead of hardware")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=positive_seconds, default=None, metavar="S",
                    help="seconds to run (default 30 with --sim, until Ctrl-C on a device)")
     p.add_argument("--estimator", choices=("camera", "imu", "fusion"), default="camera",
                    help="camera: the CNN alone (default); imu: complementary filter on the MPU-6050; fusion: gyro + camera Kalman filter")
     p.add_argument("--bundle", default=None, metavar="PATH", help="camera-angle bundle (default models/camera_angle_64.edgebundle), or a flash target "
                         "directory: a model flashed there later takes over between frames (hot reload)")
-    p.add_argument("--backend", default="auto", choices=("auto", "tflite", "onnx", "edgetpu"), help="inference backend (default auto)")
+    p.add_argument("--backend", default="auto", type=backend_name, help=BACKEND_HELP)
     p.add_argument("--precision", default=None, choices=("int8", "fp32"), help="model precision (default: INT8 where the backend has it)")
-    p.add_argument("--fps", type=float, default=100.0, help="camera frame rate (default 100)")
+    p.add_argument("--fps", type=positive_hz, default=100.0, help="camera frame rate (default 100)")
     p.add_argument("--max-age-ms", type=float, default=None, help="failsafe: an estimate older than this stops the motors (default 35)")
     p.add_argument("--tilt-limit-deg", type=float, default=20.0, help="failsafe: a lean beyond this is a fall (default 20)")
     p.add_argument("--phase-ms", type=float, default=None, metavar="MS",

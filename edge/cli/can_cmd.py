@@ -23,6 +23,7 @@ import sys
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from edge.cli.arguments import BACKEND_HELP, backend_name, positive_seconds
 from edge.errors import EdgeValueError
 
 #: An option of one app: (its flags, ``add_argument``'s keywords).
@@ -67,11 +68,10 @@ class CanCommand:
         parser.add_argument("--dbc", help="DBC file (default: the one the mapping names)")
         parser.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
         parser.add_argument("--channel", default="can0", help="CAN channel (default can0)")
-        parser.add_argument("--backend", default="auto",
-                            help="auto | onnx | tflite | edgetpu (default auto: INT8 TFLite when available)")
+        parser.add_argument("--backend", default="auto", type=backend_name, help=BACKEND_HELP)
         parser.add_argument("--precision", choices=("fp32", "int8"), default=None,
                             help="the artifact's precision (default: per backend, INT8 for tflite, FP32 for onnx)")
-        parser.add_argument("--duration", type=float, default=None,
+        parser.add_argument("--duration", type=positive_seconds, default=None,
                             help="seconds to run (default: until Ctrl-C; --sim: the scenario)")
         parser.add_argument("--slot", default=None,
                             help="shared-memory slot name for the estimate (default: a fresh name, printed)")

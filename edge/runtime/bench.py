@@ -360,14 +360,16 @@ def parse_variant(text: str) -> tuple[str, str | None]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from edge.cli.arguments import BACKEND_HELP, backend_name, positive_hz, positive_seconds
+
     p.add_argument("bundle", help="an .edgebundle (or a bare .onnx/.tflite)")
-    p.add_argument("--backend", default="auto", help="auto | onnx | tflite | edgetpu (default auto)")
+    p.add_argument("--backend", default="auto", type=backend_name, help=BACKEND_HELP)
     p.add_argument("--precision", choices=("fp32", "int8"), default=None, help="artifact precision (default: per backend)")
-    p.add_argument("--rate", type=float, default=None, help="rate budget in Hz (default: the bundle's rate, else 100)")
+    p.add_argument("--rate", type=positive_hz, default=None, help="rate budget in Hz (default: the bundle's rate, else 100)")
     p.add_argument("--mode", choices=("back-to-back", "paced"), default="back-to-back",
                    help="back-to-back calls, or one call per period as a control loop makes them")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--duration", type=float, default=None, help="seconds of measuring per configuration (default 5)")
+    g.add_argument("--duration", type=positive_seconds, default=None, help="seconds of measuring per configuration (default 5)")
     g.add_argument("--runs", type=int, default=None, help="number of measured calls per configuration")
     p.add_argument("--warmup", type=int, default=20, help="warm-up calls before measuring (default 20)")
     p.add_argument("--threads", type=int, default=None, help="inference threads (default: backend's)")
@@ -389,7 +391,7 @@ def run(args: argparse.Namespace) -> int:
         if backend == "auto":
             label = f"auto:{label}"
         models.append((label, model))
-    rate = args.rate or models[0][1].rate_hz or 100.0
+    rate = args.rate if args.rate is not None else (models[0][1].rate_hz or 100.0)
     duration = args.duration if (args.duration is not None or args.runs is not None) else 5.0
     show = not args.quiet and sys.stderr.isatty()
 

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from edge.bundle import Artifact, Bundle, read_bundle
-from edge.errors import BundleError, EdgeError, InitialisationError, UnavailableError
+from edge.errors import BundleError, EdgeError, EdgeValueError, InitialisationError, UnavailableError
 from edge.runtime.backends import ARTIFACT_FORMAT, BACKENDS, env_threads
 from edge.runtime.model import Model, Selection, native_specs
 
@@ -35,15 +35,17 @@ BACKEND_CHOICES = ("auto", "onnx", "tflite", "edgetpu")
 
 def split_backend(backend: str, precision: str | None = None) -> tuple[str, str | None]:
     """(backend, precision) from ``"tflite-fp32"``-style names; a plain backend keeps ``precision``.
-    A precision in both places must agree."""
-    name, _, suffix = str(backend).strip().partition("-")
-    if not suffix:
+    A precision in both places must agree. The one check of a backend's name: every command's
+    ``--backend`` (:func:`edge.cli.arguments.backend_name`) and :func:`load` go through it."""
+    name, sep, suffix = str(backend).strip().partition("-")
+    if name not in BACKEND_CHOICES or (sep and suffix not in ("fp32", "int8")):
+        raise EdgeValueError(f"backend: expected one of {', '.join(BACKEND_CHOICES)}, optionally with -fp32 or "
+                             f"-int8 (e.g. tflite-fp32), got {backend!r}")
+    if not sep:
         return name, precision
-    if name not in BACKEND_CHOICES or suffix not in ("fp32", "int8"):
-        raise ValueError(f"backend: expected one of {BACKEND_CHOICES}, optionally with -fp32 or -int8 "
-                         f"(e.g. tflite-fp32), got {backend!r}")
     if precision is not None and precision != suffix:
-        raise ValueError(f"backend {backend!r} names precision {suffix!r} but precision={precision!r} was passed")
+        raise EdgeValueError(f"backend {backend!r} names precision {suffix!r} but precision={precision!r} was "
+                             "passed: give the precision once")
     return name, suffix
 
 

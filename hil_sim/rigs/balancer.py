@@ -378,8 +378,13 @@ class BalancerRig:
     def run(self, duration_s: float, *, progress_every_s: float | None = None,
             on_progress: Callable[[str], Any] = print) -> "BalancerRun":
         """Release the robot and run the closed loop for ``duration_s`` of simulated time."""
-        if not 0 < duration_s <= self.max_duration_s:
-            raise EdgeValueError(f"duration_s must be in (0, {self.max_duration_s}] s (max_duration_s), got {duration_s}")
+        if not (math.isfinite(duration_s) and duration_s > 0):
+            raise EdgeValueError(f"duration_s: expected a finite number of simulated seconds > 0, got {duration_s}")
+        if duration_s > self.max_duration_s:
+            raise EdgeValueError(
+                f"duration_s {duration_s:g} s is longer than this rig's recording buffers hold: it was built with "
+                f"max_duration_s={self.max_duration_s:g} s (telemetry and plant records are preallocated for it); "
+                "build the rig with a larger max_duration_s")
         cfg = self.config
         t_start = self.clock.now()
         self.plant.release()
