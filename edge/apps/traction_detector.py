@@ -67,7 +67,15 @@ PROB_OUTPUTS = tuple(f"p_{c.lower()}" for c in CLASSES)
 STATE_OUTPUT, VALID_OUTPUT, COUNTER_OUTPUT = "traction_state", "state_valid", "alive_counter"
 #: The slot's fields, in order.
 SLOT_FIELDS = ("state",) + PROB_OUTPUTS + ("valid",)
-DEFAULT_BUNDLE = os.path.join("models", "traction_stage1.edgebundle")
+#: ``edge run traction``'s bundle: the single-stage GRU, which misses fewer events than the two-stage pair
+#: (``traction_stage1`` + ``traction_stage2``) on the held-out runs; see :data:`DEFAULT_BUNDLE_WHY`.
+DEFAULT_BUNDLE = os.path.join("models", "traction_gru.edgebundle")
+#: Why :data:`DEFAULT_BUNDLE` is the single stage, in the figures that decided it (models/README.md,
+#: held-out table, INT8 TFLite): what ``edge run traction --help`` says.
+DEFAULT_BUNDLE_WHY = ("the single-stage GRU: on the held-out runs it misses fewer event windows than the two-stage "
+                      "pair (INT8 TFLite: 41 vs 112 false negatives, macro F1 0.925 vs 0.887, events detected 46/46 "
+                      "vs 43/46; models/README.md); the pair raises fewer false alarms (GRIP false-alarm rate "
+                      "0.4 % vs 2.7 % in FP32): pass models/traction_stage1.edgebundle to run it")
 WINDOW = 20
 
 

@@ -55,12 +55,16 @@ class CanCommand:
         return f"edge run {self.name}"
 
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
-        """The options every CAN app's command has, then the app's own."""
-        default_bundle = importlib.import_module(self.app).DEFAULT_BUNDLE
+        """The options every CAN app's command has, then the app's own. The bundle's help says why
+        the default is the one it is when the app's module says (``DEFAULT_BUNDLE_WHY``)."""
+        app = importlib.import_module(self.app)
+        default_bundle, why = app.DEFAULT_BUNDLE, getattr(app, "DEFAULT_BUNDLE_WHY", "")
         rig = f"{self.rig}: {self.rig_note}" if self.rig_note else self.rig
         parser.add_argument("bundle", nargs="?", default=default_bundle,
-                            help=f"the estimator bundle (default {default_bundle}), or a flash target directory: "
-                                 "then a newly flashed model takes over between cycles (hot reload)")
+                            help=f"the estimator bundle (default {default_bundle}"
+                                 + (f": {why}".replace("%", "%%") if why else "")   # argparse expands % in help
+                                 + "), or a flash target directory: then a newly flashed model takes over between "
+                                   "cycles (hot reload)")
         parser.add_argument("--sim", action="store_true",
                             help=f"run against the HIL ({rig}): plant, virtual ECU, edge_sim CAN")
         parser.add_argument("--mapping", help="CAN mapping JSON (features, outputs, dbc); --sim uses the shipped "
@@ -149,10 +153,11 @@ TYRE_LOAD = CanCommand(
 TRACTION = CanCommand(
     "traction", "edge.apps.traction_detector", "open_traction_detector", "hil_sim.rigs.traction", "formula_student",
     "FS_WHEEL_SPEEDS", "the slip, the state and the probabilities", rig_note="FS plant",
-    options=((("--stage2",), {"default": None, "help": "stage-2 bundle (default: the one the stage-1 bundle names, "
-                              "beside it; required with a flash target directory of a stage 1)"}),
+    options=((("--stage2",), {"default": None, "help": "two-stage only: the stage-2 bundle (default: the one the "
+                              "stage-1 bundle names, beside it; required with a flash target directory of a stage 1)"}),
              (("--threshold",), {"type": float, "default": None,
-                                 "help": "stage-1 P(EVENT) threshold (default: the bundle's tuned one)"}),
+                                 "help": "two-stage only: stage 1's P(EVENT) threshold (default: the bundle's tuned "
+                                         "one)"}),
              (("--scenario",), {"default": "powerover",
                                 "help": "--sim: standstill | lockup | powerover | liftoff | understeer"})),
     opener_options=("stage2", "threshold"))
