@@ -569,7 +569,7 @@ class BalancerRun:
             + (f" ({rig.control.fall_reason})" if rig.control.fall_reason else ""),
         ]
         if est != "imu":
-            note = "simulated: inference latency modelled" if self.mode == "lockstep" else "wall clock"
+            note = "simulated clock (lockstep): modelled, not measured" if self.mode == "lockstep" else "wall clock"
             lines += ["", "latency budget (per frame the controller used)",
                       format_latency_table(m["latency"], rig.config.control_period_s, clock_note=note)]
         return "\n".join(lines)

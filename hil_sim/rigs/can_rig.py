@@ -43,6 +43,7 @@ import json
 import math
 import os
 import sys
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar, Iterable, Mapping, Sequence, TypedDict
 
@@ -66,7 +67,9 @@ class CanRigResult:
     cycle (NaN when none); ``slot`` what a SlotReader read; ``metrics`` the rig's figures; ``loop``
     the loop's stats; ``app_stats`` / ``can_stats`` the app's and the CAN side's counters;
     ``versions`` the installed version each cycle ran ("" without hot reload); ``reload_events``
-    the reloader's events, oldest first; ``plot_path`` the PNG written, if any.
+    the reloader's events, oldest first; ``plot_path`` the PNG written, if any. ``step_wall_s``: the
+    wall-clock time each app step took on this CPU (``time.perf_counter``): the loop's own figures
+    are on the simulated clock, where a step takes no time.
     """
 
     backend: str
@@ -83,6 +86,7 @@ class CanRigResult:
     plot_path: str | None = None
     versions: list[str] = field(default_factory=list)
     reload_events: list[str] = field(default_factory=list)
+    step_wall_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     #: The summary's names for :attr:`metrics` and :attr:`app_stats`.
     metrics_key: ClassVar[str] = "metrics_over_valid_cycles"
@@ -101,7 +105,17 @@ class CanRigResult:
         return {**self._summary_head(), "backend": self.backend, "artifact": self.artifact,
                 "cycles": int(len(self.t_s)), "valid_cycles": int(self.valid.sum()),
                 self.metrics_key: self.metrics, self.stats_key: self.app_stats, **self._summary_extra(),
-                "can": self.can_stats, "loop": str(self.loop), "plot": self.plot_path}
+                "can": self.can_stats, "loop": str(self.loop),
+                "wall_clock_exec_us": wall_clock_exec_us(self.step_wall_s), "plot": self.plot_path}
+
+
+def wall_clock_exec_us(step_wall_s: np.ndarray) -> dict[str, float | int]:
+    """The app steps' wall-clock execution time: mean, p50, p99 and max in µs, and the step count."""
+    us = np.asarray(step_wall_s, dtype=np.float64) * 1e6
+    if us.size == 0:
+        return {"steps": 0, "mean": math.nan, "p50": math.nan, "p99": math.nan, "max": math.nan}
+    return {"steps": int(us.size), "mean": float(us.mean()), "p50": float(np.percentile(us, 50)),
+            "p99": float(np.percentile(us, 99)), "max": float(us.max())}
 
 
 def noise_table(noise: Any, default: Mapping[str, float]) -> dict[str, float]:
@@ -162,13 +176,17 @@ def frame_loss_faults(spec: str | None, target: str, seed: int = 7) -> FaultSche
 
 def print_report(result: Any, as_json: bool, lines: Callable[[], Iterable[str]]) -> int:
     """Print a rig result for ``edge run X --sim``: its summary as JSON, or ``lines()`` then the loop's
-    figures and the plot's path. Returns the exit code 0."""
+    figures (on the simulated clock: period error and exec are 0 by construction), the app step's
+    wall-clock execution time and the plot's path. Returns the exit code 0."""
     if as_json:
         print(json.dumps(result.summary(), indent=2))
     else:
         for line in lines():
             print(line)
-        print(f"  loop: {result.loop}")
+        print(f"  loop (simulated clock): {result.loop}")
+        wall = wall_clock_exec_us(result.step_wall_s)
+        print(f"  wall-clock exec (the app's step on this CPU): mean {wall['mean']:.1f} us p50 {wall['p50']:.1f} us "
+              f"p99 {wall['p99']:.1f} us max {wall['max']:.1f} us over {wall['steps']} steps")
         if result.plot_path:
             print(f"  plot: {result.plot_path}")
     sys.stdout.flush()
@@ -230,8 +248,9 @@ class CanRig:
         """Run the app's loop for ``duration_s`` simulated seconds. Each cycle: the ``at`` actions due
         (``(t_s, callable)`` pairs, each called once with the app when the simulated time reaches
         ``t_s``), ``before_step(app, t_s)``, the app's step, then ``record(output, tick)``'s fields,
-        the cycle's ``wire`` (see :meth:`wire`), ``slot`` and ``version`` (the installed version the
-        app ran, "" without hot reload) are appended to the rows. Returns (the loop's stats, rows:
+        the cycle's ``wire`` (see :meth:`wire`), ``slot``, ``version`` (the installed version the
+        app ran, "" without hot reload) and ``step_wall_s`` (the app step's wall-clock time) are
+        appended to the rows. Returns (the loop's stats, rows:
         field name → list over the cycles)."""
         app, reader = self.app, self.reader
         self._wire_width = len(wire_signals)
@@ -243,8 +262,11 @@ class CanRig:
                 pending.pop(0)[1](app)
             if before_step is not None:
                 before_step(app, tick.start_s)
+            started_s = time.perf_counter()
             out = app.step(tick)
+            step_wall_s = time.perf_counter() - started_s
             fields = dict(record(out, tick))
+            fields["step_wall_s"] = step_wall_s
             fields["wire"] = self.wire(wire_message, wire_signals)
             fields["slot"] = reader.read().values
             reloader = getattr(app, "reloader", None)
@@ -265,7 +287,8 @@ class CanRig:
                 "wire": np.array(rows["wire"], dtype=np.float64).reshape(-1, self._wire_width),
                 "slot": np.array(rows["slot"], dtype=np.float64).reshape(-1, len(self.reader.fields)),
                 "loop": loop_stats, "app_stats": self.app.stats.as_dict(), "can_stats": self.can_stats(),
-                "versions": list(rows["version"]), "reload_events": self.reload_events()}
+                "versions": list(rows["version"]), "reload_events": self.reload_events(),
+                "step_wall_s": np.array(rows["step_wall_s"], dtype=np.float64)}
 
     def reload_events(self) -> list[str]:
         """The app's model reloader's events, oldest first (none without hot reload)."""

@@ -42,12 +42,14 @@ def latency_budget(telemetry: Telemetry) -> list[dict[str, Any]]:
 
 
 def format_latency_table(rows: list[dict[str, Any]], period_s: float, clock_note: str = "") -> str:
-    """The budget as a text table against the control period."""
+    """The budget as a text table against the control period. The ``cpu`` stages are each stage's
+    wall-clock execution time (``time.perf_counter``) on this CPU; the ``clock`` stages are read off
+    the run's clock, which ``clock_note`` names (in lockstep a simulated one)."""
     width = max(len(r["stage"]) for r in rows)
     lines = [f"{'stage'.ljust(width)}  {'p50 ms':>8}  {'p99 ms':>8}  {'p99 / period':>12}  measured on",
              f"{'-' * width}  {'-' * 8}  {'-' * 8}  {'-' * 12}  -----------"]
     for r in rows:
-        kind = "CPU time" if r["kind"] == "cpu" else ("clock" + (f" ({clock_note})" if clock_note else ""))
+        kind = "wall-clock exec (this CPU)" if r["kind"] == "cpu" else (clock_note or "clock")
         share = f"{100 * r['p99_s'] / period_s:11.1f}%" if math.isfinite(r["p99_s"]) else f"{'-':>12}"
         lines.append(f"{r['stage'].ljust(width)}  {1e3 * r['p50_s']:8.3f}  {1e3 * r['p99_s']:8.3f}  {share}  {kind}")
     lines.append(f"(control period {1e3 * period_s:.1f} ms)")
