@@ -7,6 +7,7 @@ import json
 from typing import Any
 
 from edge.bundle import Manifest, TensorSpec, read_bundle
+from edge.runtime.parity_table import parity_lines
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -72,7 +73,9 @@ def format_manifest(m: Manifest, signed_by: str | None = None) -> str:
                      n_ops, f"{macs:,}" if isinstance(macs, int) else "-"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines += ["    " + "  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
-    for key in ("parity", "training", "provenance"):
+    if raw.get("parity"):
+        lines += parity_lines(raw["parity"])
+    for key in ("training", "provenance"):
         if raw.get(key):
             lines.append(f"  {key}:")
             lines += [f"    {k}: {v}" for k, v in _flat(raw[key])]
