@@ -562,7 +562,7 @@ class BalancerRun:
             "then (delay included)",
             f"  travel             max {m['max_travel_m']:.3f} m from the start",
             f"  control loop       {m['loop']['cycles']} cycles at {1 / rig.config.control_period_s:.0f} Hz, overruns "
-            f"{m['loop']['overruns']}; control step CPU p50 {m['loop']['step_cpu_p50_us']:.0f} µs p99 "
+            f"{m['loop']['overruns']}; control step wall-clock exec p50 {m['loop']['step_cpu_p50_us']:.0f} µs p99 "
             f"{m['loop']['step_cpu_p99_us']:.0f} µs"
             + (f"; period error p99 {m['loop']['period_error_p99_us']:.0f} µs" if self.mode != "lockstep" else ""),
             "  failsafe           " + ", ".join(f"{k} {v}" for k, v in m["failsafe"].items()) + f"; falls detected {m['falls_detected']}"
