@@ -378,8 +378,13 @@ class BalancerRig:
     def run(self, duration_s: float, *, progress_every_s: float | None = None,
             on_progress: Callable[[str], Any] = print) -> "BalancerRun":
         """Release the robot and run the closed loop for ``duration_s`` of simulated time."""
-        if not 0 < duration_s <= self.max_duration_s:
-            raise EdgeValueError(f"duration_s must be in (0, {self.max_duration_s}] s (max_duration_s), got {duration_s}")
+        if not (math.isfinite(duration_s) and duration_s > 0):
+            raise EdgeValueError(f"duration_s: expected a finite number of simulated seconds > 0, got {duration_s}")
+        if duration_s > self.max_duration_s:
+            raise EdgeValueError(
+                f"duration_s {duration_s:g} s is longer than this rig's recording buffers hold: it was built with "
+                f"max_duration_s={self.max_duration_s:g} s (telemetry and plant records are preallocated for it); "
+                "build the rig with a larger max_duration_s")
         cfg = self.config
         t_start = self.clock.now()
         self.plant.release()
@@ -557,14 +562,14 @@ class BalancerRun:
             "then (delay included)",
             f"  travel             max {m['max_travel_m']:.3f} m from the start",
             f"  control loop       {m['loop']['cycles']} cycles at {1 / rig.config.control_period_s:.0f} Hz, overruns "
-            f"{m['loop']['overruns']}; control step CPU p50 {m['loop']['step_cpu_p50_us']:.0f} µs p99 "
+            f"{m['loop']['overruns']}; control step wall-clock exec p50 {m['loop']['step_cpu_p50_us']:.0f} µs p99 "
             f"{m['loop']['step_cpu_p99_us']:.0f} µs"
             + (f"; period error p99 {m['loop']['period_error_p99_us']:.0f} µs" if self.mode != "lockstep" else ""),
             "  failsafe           " + ", ".join(f"{k} {v}" for k, v in m["failsafe"].items()) + f"; falls detected {m['falls_detected']}"
             + (f" ({rig.control.fall_reason})" if rig.control.fall_reason else ""),
         ]
         if est != "imu":
-            note = "simulated: inference latency modelled" if self.mode == "lockstep" else "wall clock"
+            note = "simulated clock (lockstep): modelled, not measured" if self.mode == "lockstep" else "wall clock"
             lines += ["", "latency budget (per frame the controller used)",
                       format_latency_table(m["latency"], rig.config.control_period_s, clock_note=note)]
         return "\n".join(lines)
