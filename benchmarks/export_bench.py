@@ -79,15 +79,9 @@ def lstm_case(rng):
 
 
 def cnn_case(rng, size=64):
-    from export.models.cnn import mobilenet_v2_angle
+    from export.models.cnn import mobilenet_v2_angle, tilted_bar_frames
 
-    n = 400
-    angle = rng.uniform(-0.4, 0.4, n).astype(np.float32)
-    yy, xx = np.mgrid[0:size, 0:size] / size - 0.5
-    frames = np.empty((n, size, size, 3), np.float32)
-    for i, a in enumerate(angle):
-        d = np.abs(np.cos(a) * xx - np.sin(a) * yy)
-        frames[i] = 255 * np.exp(-(d / 0.06) ** 2)[..., None] * np.array([1.0, 0.8, 0.6]) + rng.normal(0, 5, (size, size, 3))
+    frames, angle = tilted_bar_frames(rng, 400, size, bar_width=0.06)
     nx, ny = fit_normalisation(frames), fit_normalisation(angle[:, None])
     model = mobilenet_v2_angle(input_size=size, width_mult=0.35)
     fit(model, apply_normalisation(frames, nx), apply_normalisation(angle[:, None], ny), epochs=6, lr=2e-3,

@@ -77,24 +77,33 @@ def _pacer(writer_mode: str):
     return compute_until
 
 
+def _released(ready, go) -> float:
+    """Say this end is ready, wait (at most 60 s) for the start, and return the start's perf_counter (s)."""
+    ready.set()
+    go.wait(60)
+    return time.perf_counter()
+
+
 def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int | None, fifo: int | None,
             writer_mode: str = "sleep", interval_s: tuple[float, float] = (0.0005, 0.0015)) -> None:
     _pin(cpu, fifo)
     rng = random.Random(seed)
     lo_s, hi_s = interval_s
     wait_until = _pacer(writer_mode)
+
+    def pause() -> None:  # before each paced write: a random interval in [lo_s, hi_s]
+        wait_until(time.monotonic() + rng.uniform(lo_s, hi_s))
+
     if kind in ("slot", "inline"):
         from edge.control.handoff import SlotWriter
 
         w = SlotWriter(("value",), label="bench", checksum=None if kind == "slot" else False)
         chan.put(w.name)
         buf, seq_sl, body_sl, body, seq_word = w._seg.buf, w._seq_slice, w._body_slice, w._body, struct.Struct("<Q")
-        ready.set()
-        go.wait(60)
-        t0 = time.perf_counter()
+        t0 = _released(ready, go)
         for i in range(1, n + 1):
             if paced:
-                wait_until(time.monotonic() + rng.uniform(lo_s, hi_s))
+                pause()
             if kind == "slot":
                 w.write_values((float(i),), stamp_s=time.monotonic())
             else:  # the same three stores with no method call or checks: this design's floor in CPython
@@ -108,12 +117,10 @@ def _writer(kind: str, chan, ready, go, n: int, paced: bool, seed: int, cpu: int
         w.close()
         return
     send = chan.put if kind == "queue" else chan.send
-    ready.set()
-    go.wait(60)
-    t0 = time.perf_counter()
+    t0 = _released(ready, go)
     for i in range(1, n + 1):
         if paced:
-            wait_until(time.monotonic() + rng.uniform(lo_s, hi_s))
+            pause()
         send((i, time.monotonic()))
     if kind == "queue":
         chan.put(("elapsed", time.perf_counter() - t0))

@@ -12,12 +12,14 @@ Example::
 
     model = mobilenet_v2_angle(input_size=64, width_mult=0.35)
     angle = model(torch.zeros(1, 3, 64, 64))     # (1, 1), normalised angle
+    frames, angle_rad = tilted_bar_frames(np.random.default_rng(0), n=160, size=32, bar_width=0.08)
 """
 
 from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -127,3 +129,18 @@ def tiny_cnn(width_mult: float = 0.25, last_channels: int = 64) -> MobileNetV2Re
     """A three-stage MobileNetV2-style net for tests and examples (downsamples by 8)."""
     settings = ((1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 1, 2))
     return MobileNetV2Regressor(1, width_mult=width_mult, settings=settings, last_channels=last_channels)
+
+
+def tilted_bar_frames(rng: np.random.Generator, n: int, size: int, bar_width: float) -> tuple[np.ndarray, np.ndarray]:
+    """A synthetic task for the angle CNN (tests, benchmarks): ``n`` NHWC float32 frames (0..255, noise
+    σ 5) of a bright bar through the centre, tilted by an angle drawn uniformly in ±0.4 rad, and those
+    angles (rad, shape ``(n,)``). ``bar_width``: the bar's Gaussian half-width as a fraction of the
+    frame. Draws the angles first, then each frame's noise, from ``rng``."""
+    angle_rad = rng.uniform(-0.4, 0.4, n).astype(np.float32)
+    yy, xx = np.mgrid[0:size, 0:size] / size - 0.5
+    frames = np.empty((n, size, size, 3), np.float32)
+    for i, a in enumerate(angle_rad):
+        distance = np.abs(np.cos(a) * xx - np.sin(a) * yy)
+        frames[i] = (255 * np.exp(-(distance / bar_width) ** 2)[..., None] * np.array([1.0, 0.8, 0.6])
+                     + rng.normal(0, 5, (size, size, 3)))
+    return frames, angle_rad

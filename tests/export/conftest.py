@@ -68,15 +68,9 @@ def gru_task(n: int = 240, window: int = 8, features: int = 6, seed: int = 0) ->
 
 def cnn_task(n: int = 160, size: int = 32, seed: int = 0, epochs: int = 20) -> Task:
     """Camera-like regression: NHWC frames (0..255) of a tilted bar -> its angle (rad)."""
-    from export.models.cnn import tiny_cnn
+    from export.models.cnn import tilted_bar_frames, tiny_cnn
 
-    rng = np.random.default_rng(seed)
-    angle = rng.uniform(-0.4, 0.4, n).astype(np.float32)
-    yy, xx = np.mgrid[0:size, 0:size] / size - 0.5
-    frames = np.empty((n, size, size, 3), np.float32)
-    for i, a in enumerate(angle):
-        d = np.abs(np.cos(a) * xx - np.sin(a) * yy)
-        frames[i] = 255 * np.exp(-(d / 0.08) ** 2)[..., None] * np.array([1.0, 0.8, 0.6]) + rng.normal(0, 5, (size, size, 3))
+    frames, angle = tilted_bar_frames(np.random.default_rng(seed), n, size, bar_width=0.08)
     nx, ny = fit_normalisation(frames), fit_normalisation(angle[:, None])
     torch.manual_seed(seed)
     model = tiny_cnn()

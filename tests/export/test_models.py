@@ -25,25 +25,26 @@ def _randomise(module: torch.nn.Module, seed: int) -> None:
             p.copy_(torch.randn(p.shape, generator=gen) * 0.4)
 
 
-@pytest.mark.parametrize("layers", [1, 2])
-def test_unrolled_gru_matches_torch_gru(layers):
-    model = GRUClassifier(n_features=5, window=12, hidden=7, n_classes=3, layers=layers).eval()
-    _randomise(model, 1)
-    x = torch.randn(16, 12, 5, generator=torch.Generator().manual_seed(2)) * 2
+def _assert_export_form_matches(model, weight_seed: int, x_shape: tuple[int, int, int], x_seed: int) -> None:
+    """The export form (unrolled cells) gives the torch module's outputs on random weights and inputs."""
+    model = model.eval()
+    _randomise(model, weight_seed)
+    x = torch.randn(*x_shape, generator=torch.Generator().manual_seed(x_seed)) * 2
     with torch.no_grad():
         ref = model(x)
         got = model.export_form()(x)
     assert torch.max(torch.abs(got - ref)).item() < 1e-5
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_unrolled_gru_matches_torch_gru(layers):
+    _assert_export_form_matches(GRUClassifier(n_features=5, window=12, hidden=7, n_classes=3, layers=layers), 1,
+                                (16, 12, 5), 2)
 
 
 def test_unrolled_lstm_matches_torch_lstm():
-    model = LSTMRegressor(n_features=4, window=15, hidden=6, layers=2, fc=5, n_outputs=2, dropout_p=0.3).eval()
-    _randomise(model, 3)
-    x = torch.randn(16, 15, 4, generator=torch.Generator().manual_seed(4)) * 2
-    with torch.no_grad():
-        ref = model(x)
-        got = model.export_form()(x)
-    assert torch.max(torch.abs(got - ref)).item() < 1e-5
+    _assert_export_form_matches(LSTMRegressor(n_features=4, window=15, hidden=6, layers=2, fc=5, n_outputs=2,
+                                              dropout_p=0.3), 3, (16, 15, 4), 4)
 
 
 def test_export_form_is_a_copy_of_the_trained_weights():

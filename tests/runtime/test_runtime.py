@@ -211,14 +211,18 @@ def test_layout_permutation_for_image_inputs(tmp_path, rng):
     np.testing.assert_allclose(got, frame * np.array([2.0, -3.0], np.float32), rtol=1e-6)
 
 
+def _printed_by(code: str) -> str:
+    """What a fresh interpreter prints running ``code`` (so what it imports is measured alone), stripped."""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+
+
 def test_importing_the_runtime_loads_no_backend_or_training_library():
     code = (
         "import sys, edge, edge.runtime, edge.bundle, edge.runtime.bench\n"
         "heavy = [m for m in ('onnxruntime', 'ai_edge_litert', 'tflite_runtime', 'torch', 'tensorflow', 'cv2', 'matplotlib') if m in sys.modules]\n"
         "print(heavy)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    assert _printed_by(code) == "[]"
 
 
 def test_cli_help_imports_nothing_heavy():
@@ -227,5 +231,4 @@ def test_cli_help_imports_nothing_heavy():
         "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
         "print([m for m in ('numpy', 'onnxruntime', 'torch', 'tensorflow') if m in sys.modules])\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip().splitlines()[-1] == "[]"
+    assert _printed_by(code).splitlines()[-1] == "[]"
