@@ -83,7 +83,7 @@ def format_manifest(m: Manifest, signed_by: str | None = None) -> str:
         rows.append((a.file, a.role, a.format, a.precision or "-", f"{a.size_bytes / 1024:.1f} KiB", a.sha256[:12],
                      n_ops, f"{macs:,}" if isinstance(macs, int) else "-"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    lines += ["    " + "  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+    lines += ["    " + "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
     if raw.get("parity"):
         lines += parity_lines(raw["parity"])
     for key in ("training", "provenance"):

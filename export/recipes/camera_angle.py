@@ -302,7 +302,7 @@ def recompute_batchnorm(module, frames_u8: np.ndarray, batch: int = 128) -> None
     with torch.no_grad():
         for s in range(0, len(frames_u8), batch):
             module(_network_input(torch, frames_u8[s:s + batch]).contiguous(memory_format=torch.channels_last))
-    for m, momentum in zip(norms, saved):
+    for m, momentum in zip(norms, saved, strict=True):
         m.momentum = momentum
 
 
@@ -429,7 +429,6 @@ def requantize(path: str | Path, *, cache_dir: str | Path | None = None, progres
     the recipe recorded in the bundle (no training; every other artifact is kept), and its test-scene
     metrics measured again on the same test frames."""
     from edge.bundle import read_bundle
-
     from export.data import SampleSet
     from export.requantize import requantize_bundle
 

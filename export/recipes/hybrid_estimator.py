@@ -217,7 +217,7 @@ def windows(data: Mapping[str, np.ndarray], features: Sequence[str], targets: Se
     run = np.asarray(data["run"])
     starts = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
     ends = np.r_[starts[1:], len(run)]
-    last = np.concatenate([np.arange(s + window - 1, e, stride) for s, e in zip(starts, ends) if e - s >= window])
+    last = np.concatenate([np.arange(s + window - 1, e, stride) for s, e in zip(starts, ends, strict=True) if e - s >= window])
     idx = last[:, None] - np.arange(window - 1, -1, -1)[None, :]
     return x_all[idx], y_all[last], last
 
@@ -329,7 +329,7 @@ def compare(task: str, x: np.ndarray, y: np.ndarray, hybrid: Mapping[str, np.nda
     hybrid prediction, in the report units; the yaw rate also offset-corrected, as the seed did."""
     layout = task_layout(task)
     out: dict[str, Any] = {}
-    for j, (short, col) in enumerate(zip(layout["short"], layout["physics_columns"])):
+    for j, (short, col) in enumerate(zip(layout["short"], layout["physics_columns"], strict=True)):
         scale = layout["report_scale"][j]
         physics = x[:, -1, col]
         entry: dict[str, Any] = {"units": layout["report_units"][j], "physics": rmse(physics, y[:, j]) * scale}

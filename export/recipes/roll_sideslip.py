@@ -190,7 +190,7 @@ def model_rows(names: Sequence[str], raw: np.ndarray, run: np.ndarray) -> tuple[
     ready = np.zeros(len(raw), dtype=bool)
     run = np.asarray(run)
     starts = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
-    for a, b in zip(starts, np.r_[starts[1:], len(run)]):
+    for a, b in zip(starts, np.r_[starts[1:], len(run)], strict=True):
         x, ok = feats.compute(raw[None, a:b])
         rows[a:b], ready[a:b] = x[0], ok[0]
     return rows, ready
