@@ -244,9 +244,13 @@ def test_python_can_virtual_interface_works_too(db):
         assert src.fresh() and node.sent == 10
 
 
+# Wall-clock deadlines of the two-process test, scaled where everything runs slower (the emulated Pi
+# lane sets EDGE_TEST_DEADLINE_SCALE): the bounds are for a hang, not a speed check.
+DEADLINE_SCALE = float(os.environ.get("EDGE_TEST_DEADLINE_SCALE", "1"))
+
 CHILD = textwrap.dedent(
     """
-    import json, math, sys, time
+    import json, math, os, sys, time
     import can
     from hil_sim.clock import RealTimeClock
     from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
@@ -259,7 +263,7 @@ CHILD = textwrap.dedent(
                           signal_map=vehicle_mapping("van"), start=False)
     print("ready", flush=True)
     node.start()
-    deadline = time.monotonic() + 10.0
+    deadline = time.monotonic() + 10.0 * float(os.environ.get("EDGE_TEST_DEADLINE_SCALE", "1"))
     while time.monotonic() < deadline and "VAN_ESTIMATE" not in node.received:
         time.sleep(0.01)
         node.poll_received()
@@ -278,7 +282,7 @@ def test_round_trip_across_two_processes(can_root, db):
     try:
         assert child.stdout.readline().strip() == "ready"
         src = CanSource(bus, db, vehicle_mapping("van"), clock=clock)
-        deadline = time.monotonic() + 10.0
+        deadline = time.monotonic() + 10.0 * DEADLINE_SCALE
         while not src.fresh() and time.monotonic() < deadline:
             src.poll(timeout_s=0.05)
         assert src.fresh(), f"no frames from the child: {src.stats}"
@@ -288,7 +292,7 @@ def test_round_trip_across_two_processes(can_root, db):
         assert -0.006 <= clock.now() - src.value("vx_mps").value < 0.5  # VehicleSpeed resolves 0.01
         assert src.value("ax_mps2").value == pytest.approx(1.5)
         src.publish({"roll_rad": 0.0123, "sideslip_rad": -0.0045, "estimate_valid": 1})
-        out, err = child.communicate(timeout=15)
+        out, err = child.communicate(timeout=15 * DEADLINE_SCALE)
         assert child.returncode == 0, err
         echoed = json.loads(out.strip().splitlines()[-1])
         assert echoed == {"RollAngle": pytest.approx(0.0123), "SideslipAngle": pytest.approx(-0.0045), "EstimateValid": 1}
