@@ -27,14 +27,14 @@ REPO=$PWD
 HOST_PY=${HOST_PY:-$REPO/.venv/bin/python}
 CACHE=${EDGE_AARCH64_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/edge-aarch64}
 CPUS=${EDGE_AARCH64_CPUS:-"cortex-a72 cortex-a76"}
-# On both cores: the runtime (every backend, INT8 and FP32, the bundle reader, the shipped bundles' probes)
-# and the control core (loop, PID, filters, the handoff across processes). The drivers, HIL devices and apps
-# (EDGE_AARCH64_TESTS="$TESTS_FULL") ran once on cortex-a72: 473 passed and 5 failed in 34 min on a loaded
-# 2-core machine; 4 failures came from the checkout changing under the run, 1 is a two-process test whose 10 s
-# wall-clock deadline is too short under emulation. Too slow for every CI run as it stands.
+# The whole device-side set on the Pi 4's core (runtime, control, drivers with virtual devices, HIL devices
+# and plants, the apps in lockstep HIL, hot reload): 697 passed here, about 15 min; on the Pi 5's core, whose
+# INT8 kernels differ (the dot product), the runtime and control tests (277 passed, about 3 min).
+# Wall-clock deadlines in tests (a hang bound, never a speed check) scale by EDGE_TEST_DEADLINE_SCALE.
 TESTS_FULL="tests/runtime tests/control tests/drivers tests/hil tests/apps tests/deploy/test_reload.py"
-TESTS_cortex_a72=${EDGE_AARCH64_TESTS:-"tests/runtime tests/control"}
+TESTS_cortex_a72=${EDGE_AARCH64_TESTS:-$TESTS_FULL}
 TESTS_cortex_a76=${EDGE_AARCH64_TESTS:-"tests/runtime tests/control"}
+export EDGE_TEST_DEADLINE_SCALE=${EDGE_TEST_DEADLINE_SCALE:-5}
 TESTS=$TESTS_FULL
 ROOTFS=$CACHE/rootfs
 mkdir -p "$CACHE"
