@@ -267,6 +267,6 @@ def _self_test(path: Path, spec: ExportSpec) -> None:
     for art in bundle.manifest.models:
         if art.raw.get("target") == "edgetpu":
             continue
-        result = probe_check(load(path, artifact=art.file, num_threads=1))
+        result = probe_check(load(bundle, artifact=art.file, num_threads=1))
         if not result.passed:
             raise StageError("requantize", f"probe replay of {art.file} on the written bundle failed: {result}")

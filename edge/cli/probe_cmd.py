@@ -40,7 +40,7 @@ def probe_bundles(paths: list[str], artifacts: list[str] | None = None) -> list[
         for art in bundle.manifest.models:
             if art.raw.get("target") == "edgetpu" or (artifacts and art.file not in artifacts):
                 continue
-            model = load(path, artifact=art.file, num_threads=1)
+            model = load(bundle, artifact=art.file, num_threads=1)  # read and verified once above
             try:
                 result = probe_check(model)
             finally:
