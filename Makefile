@@ -10,7 +10,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -U pip
 	# The CPU build of torch (a plain `torch` requirement would pull a multi-GB CUDA build).
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev,export,sim,drivers,onnx,tflite,signing]'
+	$(PY) -m pip install -q -e '.[dev,export,sim,drivers,onnx,tflite,signing,record,campaign]'
 	touch $@
 
 # python-can's own back-to-back suite for the installed python-can, from its sdist into the git-ignored
