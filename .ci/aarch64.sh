@@ -66,7 +66,7 @@ mkdir -p "$ROOTFS/proc"
 # --- aarch64 wheels of the host venv's exact versions, keyed by them --------------------------------
 FREEZE=$CACHE/host-freeze.txt
 "$HOST_PY" -m pip freeze --exclude-editable 2>/dev/null \
-    | grep -v -i -E '^(torch|tensorflow|tf[-_]|tf_keras|keras|onnx2tf|onnxsim|onnx_graphsurgeon|sng4onnx|ruff|mutmut)' \
+    | grep -v -i -E '^(torch|tensorflow|tf[-_]|tf_keras|keras|onnx2tf|onnxsim|onnx_graphsurgeon|sng4onnx|ruff|mutmut|ray)' \
     | grep -v ' @ ' > "$FREEZE"
 KEY=$(sha256sum "$FREEZE" | cut -c1-16)
 SITE=$CACHE/site-$KEY
