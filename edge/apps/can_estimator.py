@@ -172,6 +172,11 @@ class CanEstimator:
         """The CAN mapping outputs this app publishes (the outputs and the validity flag)."""
         return (*self.output_names, self.valid_output)
 
+    @property
+    def published_values(self) -> tuple[float, ...]:
+        """The output values last published as valid (held on CAN while invalid; NaN before the first)."""
+        return self._held
+
     # ---- what a subclass provides --------------------------------------------------------------
     def _bind_outputs(self, model: Any) -> None:
         """Check the model's outputs and remember where the published values are in them (at construction)."""

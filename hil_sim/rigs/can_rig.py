@@ -368,6 +368,7 @@ class RigOptions(TypedDict, total=False):
     can_root: str | None
     at: Sequence[tuple[float, Callable[[Any], Any]]]
     reload_options: Mapping[str, Any] | None
+    record: str | os.PathLike | None
 
 
 class CanRigSpec:
@@ -448,7 +449,7 @@ class CanRigSpec:
             seed: int = 7, faults: FaultSchedule | None = None, backend: str = "auto",
             plot: str | os.PathLike | None = None, channel: str | None = None, can_root: str | None = None,
             at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
-            reload_options: Mapping[str, Any] | None = None) -> Any:
+            reload_options: Mapping[str, Any] | None = None, record: str | os.PathLike | None = None) -> Any:
         """Run the app against the plant in lockstep on a fresh SimClock for ``duration_s`` simulated
         seconds (default :attr:`duration_s`). ``bundle``: a path or a loaded ``edge.runtime`` model
         (or, with :attr:`hot_reload`, a flash target directory: the app then hot-reloads what is
@@ -457,7 +458,9 @@ class CanRigSpec:
         ECU's FaultSchedule), the fault draws. ``at``: ``(t_s, callable)`` pairs, each called once
         with the app when the simulated time reaches ``t_s`` (the clock stands still while it runs),
         e.g. a flash. ``channel``/``can_root``: the ``edge_sim`` medium (default: a fresh channel
-        under the default root). ``plot``: a PNG path. Returns the rig's :class:`CanRigResult`."""
+        under the default root). ``plot``: a PNG path. ``record``: a directory to record the run into
+        (:mod:`edge.record`: the app's CAN frames, cycles and summary, as ``edge run X --record`` does on a
+        device). Returns the rig's :class:`CanRigResult`."""
         if reload_options and not self.hot_reload:
             raise EdgeValueError(f"{type(self).__name__} has no hot reload: reload_options are for a flash target "
                                  "directory")
@@ -466,20 +469,40 @@ class CanRigSpec:
         sensors = noisy_sensors(self.signals_at, noise_table(noise, self.default_noise), np.random.default_rng(seed))
         faults = faults if faults is not None else FaultSchedule(seed=seed)
         model, loaded = self.load_models(bundle, backend)
+        recorder = None
         try:
             with CanRig(clock, sensors, messages=self.messages, mapping=self.mapping, node_name=self.node_name,
                         channel_prefix=self.channel_prefix, faults=faults, channel=channel, can_root=can_root) as rig:
+                if record is not None:
+                    recorder = self._start_recording(record, rig, bundle)
                 app = rig.attach(self.open_app(model, rig, backend=backend, reload_options=dict(reload_options or {})))
+                if recorder is not None:
+                    app.step = recorder.recording_step(app)   # the rig's loop calls app.step: now recorded
                 duration_s = self.duration_s if duration_s is None else duration_s
                 loop_stats, rows = rig.run(duration_s, self.record, self.answer_message, self.answer_signals, at=at,
                                            before_step=self.before_step)
                 result = self.result(app, rows, rig.result_fields(loop_stats, rows))
+                if recorder is not None:
+                    recorder.message("/summary", clock.now(), {"loop": str(loop_stats), **app.summary()})
         finally:
             for m in loaded:
                 m.close()
+            if recorder is not None:
+                recorder.close()
         if plot is not None:
             result.plot_path = str(self.plot(result, plot))
         return result
+
+    def _start_recording(self, directory: str | os.PathLike, rig: CanRig, bundle: Any) -> Any:
+        """A Recorder into ``directory`` carrying the rig's mapping and DBC; the app's bus becomes its tap."""
+        from edge.record import Recorder, RecordingBus, recording_attachments
+        from hil_sim.devices.can_node import MAPPINGS, VEHICLES_DBC
+
+        recorder = Recorder(directory, metadata={"app": self.channel_prefix, "source": f"hil_sim {type(self).__name__}",
+                                                 "bundle": bundle if isinstance(bundle, (str, os.PathLike)) else ""},
+                            attachments=recording_attachments(MAPPINGS[self.mapping], VEHICLES_DBC))
+        rig.app_bus = RecordingBus(rig.app_bus, recorder, rig.clock)
+        return recorder
 
     @classmethod
     def run_from_args(cls, args: Any) -> int:
@@ -488,7 +511,8 @@ class CanRigSpec:
         figures printed (``--json``: the summary). Returns the exit code 0."""
         faults = frame_loss_faults(args.frame_loss, target=cls.lost_message)
         rig = cls.from_args(args)
-        result = rig.run(args.bundle, duration_s=args.duration, faults=faults, backend=args.backend, plot=args.plot)
+        result = rig.run(args.bundle, duration_s=args.duration, faults=faults, backend=args.backend, plot=args.plot,
+                         record=getattr(args, "record", None))
         return print_report(result, args.json, lambda: rig.report_lines(result))
 
 
