@@ -16,6 +16,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "probe": ("edge.cli.probe_cmd", "replay bundles' probes on this CPU: does each artifact give its export answers?"),
     "doctor": ("edge.doctor", "check this device: platform, backends, Coral, I2C/IMU, CAN, camera, GPIO, real-time"),
     "keygen": ("edge.cli.keygen_cmd", "make an Ed25519 key pair for signing bundles (OUT: private, OUT.pub: public)"),
+    "record": ("edge.cli.record_cmd", "record a CAN bus into chunks (BLF + MCAP) that edge replay reads"),
+    "replay": ("edge.cli.replay_cmd",
+               "replay a recording or a CAN log (.log .asc .blf .trc) through an app in lockstep, with its report"),
     "run": ("edge.cli.run_cmd",
             "run an app: balancer, van, ev-brake, hybrid, tyre-load, traction (--sim: on the HIL simulator)"),
 }

@@ -84,6 +84,9 @@ class CanCommand:
                             help=f"--sim: drop {self.lost_message} frames from ONSET s for DURATION s with "
                                  "probability P (default 1)")
         parser.add_argument("--plot", default=None, help=f"--sim: write {self.plot} to this PNG")
+        parser.add_argument("--record", default=None, metavar="DIR",
+                            help="record the run into DIR (CAN frames in BLF, each cycle's estimate and loop "
+                                 "figures in MCAP; `edge replay DIR --app ...` replays it), on a device or --sim")
         for flags, keywords in self.options:
             parser.add_argument(*flags, **keywords)
 
@@ -113,20 +116,47 @@ def run_on_can(args: argparse.Namespace, opener: Callable[..., Any], command: st
     from edge.drivers.can_source import load_database, open_can_bus
 
     bus = open_can_bus(args.interface, args.channel)
+    recorder = None
     try:
         db = load_database(args.dbc) if args.dbc else None
-        with opener(args.bundle, bus, args.mapping, db=db, backend=args.backend, slot_name=args.slot) as app:
+        app_bus, clock = bus, None
+        if getattr(args, "record", None):
+            recorder, app_bus, clock = start_device_recording(args, bus, command)
+        with opener(args.bundle, app_bus, args.mapping, db=db, backend=args.backend, slot_name=args.slot,
+                    **({"clock": clock} if clock is not None else {})) as app:
             print(f"{command}: {app.model.selection.backend} {app.model.selection.artifact} at {app.rate_hz:g} Hz; "
                   f"estimate slot {app.writer.name!r}"
                   + (f"; hot reload from {args.bundle} (running {app.reloader.version})" if app.reloader is not None
                      else ""),
                   file=sys.stderr, flush=True)
-            loop_stats = app.run(duration_s=args.duration)
+            loop_stats = app.run(duration_s=args.duration,
+                                 step=recorder.recording_step(app) if recorder is not None else None)
             result = {"loop": str(loop_stats), **app.summary()}
+            if recorder is not None:
+                recorder.message("/summary", app.clock.now(), result)
     finally:
         bus.shutdown()
+        if recorder is not None:
+            recorder.close()
+    if recorder is not None:
+        result["recording"] = {"directory": args.record, **recorder.stats()}
     print(json.dumps(result, indent=2) if args.json else "\n".join(str(v) for v in result.values()))
     return 0
+
+
+def start_device_recording(args: argparse.Namespace, bus: Any, command: str) -> tuple[Any, Any, Any]:
+    """(Recorder into ``args.record``, the bus tap the app gets, the clock both use) for a device run;
+    the recording carries the mapping and the DBC so it replays on its own."""
+    from edge.clock import MonotonicClock
+    from edge.drivers.can_source import load_mapping
+    from edge.record import Recorder, RecordingBus, recording_attachments
+
+    mapping = load_mapping(args.mapping)
+    recorder = Recorder(args.record, metadata={"app": command.split()[-1], "bundle": args.bundle,
+                                               "source": f"{args.interface}:{args.channel}"},
+                        attachments=recording_attachments(args.mapping, args.dbc or mapping.dbc))
+    clock = MonotonicClock()
+    return recorder, RecordingBus(bus, recorder, clock), clock
 
 
 def _manoeuvre(default: str) -> Option:

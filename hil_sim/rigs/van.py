@@ -6,7 +6,9 @@
   seed 000's sine-sweep validation run, :func:`hil_sim.scenarios.van.evaluation_manoeuvres`);
 - a :class:`~hil_sim.devices.can_node.VirtualCanNode` (the van's ECU) that encodes the plant's sensor
   signals, with Gaussian sensor noise (the training set's, seeded) into ``VAN_IMU`` and
-  ``VAN_CHASSIS`` with the project's DBC and sends them every 20 ms on ``can.Bus(interface="edge_sim")``,
+  ``VAN_CHASSIS`` with the project's DBC and sends them every 20 ms, with the true roll and sideslip
+  in ``VAN_REFERENCE`` (a test vehicle's reference sensors: the mapping's targets, what a recording
+  trains on and a replay compares with), on ``can.Bus(interface="edge_sim")``,
   with faults from a :class:`~hil_sim.faults.FaultSchedule` (frame loss, delay, bus-off);
 - the device app, :class:`edge.apps.van_estimator.VanEstimator`, on its own ``edge_sim`` bus object,
   decoding through ``CanSource`` with the same DBC and the shipped van mapping, publishing
@@ -66,7 +68,7 @@ class VanRig(can_rig.VehicleRig):
     """The van rig (see the module docstring): ``manoeuvre`` a name from
     :func:`~hil_sim.scenarios.van.evaluation_manoeuvres` or a Manoeuvre of batch 1."""
 
-    messages, mapping, node_name, channel_prefix = ("VAN_IMU", "VAN_CHASSIS"), "van", "van_ecu", "van"
+    messages, mapping, node_name, channel_prefix = ("VAN_IMU", "VAN_CHASSIS", "VAN_REFERENCE"), "van", "van_ecu", "van"
     answer_message, answer_signals = "VAN_ESTIMATE", ("RollAngle", "SideslipAngle", "EstimateValid")
     lost_message, default_noise, app_opener = "VAN_IMU", DEFAULT_SENSOR_NOISE, staticmethod(open_van_estimator)
 
@@ -75,6 +77,12 @@ class VanRig(can_rig.VehicleRig):
             super().__init__(evaluation_manoeuvres(VAN, [manoeuvre])[manoeuvre], manoeuvre)
         else:
             super().__init__(manoeuvre)
+
+    def signals_at(self, t_s: float) -> dict[str, float]:
+        # VAN_REFERENCE carries the truth as a test vehicle's reference sensors would (the mapping's targets).
+        s = super().signals_at(t_s)
+        s["roll_rad"], s["sideslip_rad"] = s["true_roll_rad"], s["true_sideslip_rad"]
+        return s
 
     def record(self, est: Any, tick: Any) -> dict[str, Any]:
         truth = self.plant.signals(tick.start_s)
