@@ -324,6 +324,10 @@ class Recorder(Closing):
         payload = to_json(body)
         if isinstance(payload, dict):
             payload.setdefault("t_s", t_s)
+            if topic == CYCLE_TOPIC:
+                payload["frames_rx"] = frames   # what a replay hands this cycle's poll
+        elif topic == CYCLE_TOPIC:
+            payload = {"t_s": t_s, "frames_rx": frames, "out": payload}
         return payload
 
     def _finish(self, chunk: _Chunk) -> None:
