@@ -18,6 +18,7 @@ Example (a recipe module's ``main``)::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
 import sys
@@ -72,6 +73,12 @@ def single_bundle_main(argv: Sequence[str] | None, *, module: str, doc: str, def
         add_requantize_flag(parser)
     parser.add_argument("--json", action="store_true", help="print the export summary as JSON on stdout")
     parser.add_argument("--quiet", action="store_true")
+    from_logs = "from_log" in {f.name for f in dataclasses.fields(config_class)}
+    if from_logs:
+        parser.add_argument("--from-log", nargs="+", metavar="LOG", default=(),
+                            help="train on these recordings (edge record / --record) or CAN logs too, features and "
+                                 "targets through each one's mapping (export.from_log)")
+        parser.add_argument("--no-sim", action="store_true", help="with --from-log: train on the logs only")
     args = parser.parse_args(argv)
     if getattr(args, "requantize", None):
         return requantize_each(args.requantize, requantize, args.quiet)
@@ -85,7 +92,11 @@ def single_bundle_main(argv: Sequence[str] | None, *, module: str, doc: str, def
         cfg.epochs = args.epochs
     if args.threads is not None:
         cfg.threads = args.threads
+    if from_logs:
+        cfg.from_log, cfg.simulate = tuple(args.from_log), not args.no_sim
     parts = ["python", "-m", module, "--out", str(args.out)]
+    parts += (["--from-log", *args.from_log] if args.from_log else []) + (["--no-sim"] if args.no_sim else []) \
+        if from_logs else []
     parts += ["--tiny"] if args.tiny else []
     parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
     parts += ["--threads", str(args.threads)] if args.threads is not None else []

@@ -126,6 +126,8 @@ class RecipeConfig:
     windowed: tuple[str, ...] = WINDOWED          # signals with running mean/std inputs
     windows: tuple[int, ...] = WINDOWS            # their windows in samples; () = the seed's six inputs
     version: str = "2.0.0"
+    from_log: tuple[str, ...] = ()               # recordings / CAN logs to train on (export.from_log), with
+    simulate: bool = True                        # or without the simulated grid
 
     @classmethod
     def tiny(cls) -> "RecipeConfig":
@@ -200,26 +202,50 @@ def targets_of(data: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.stack([np.asarray(data[t], dtype=np.float64) for t in TARGETS], axis=1)
 
 
+def training_rows(cfg: RecipeConfig, names: Sequence[str]) -> tuple[np.ndarray, ...]:
+    """(rows, targets, run, ready, samples by manoeuvre) of the training set: the simulated grid (with
+    ``cfg.simulate``) then the recorded logs (``cfg.from_log``: the mapping's features and its targets
+    named like the outputs, :func:`export.from_log.log_signals`), each log run numbered after the grid's."""
+    if not cfg.simulate and not cfg.from_log:
+        raise EdgeValueError("nothing to train on: simulate=False needs from_log (recordings or CAN logs)")
+    parts, counts = [], {}
+    if cfg.simulate:
+        from hil_sim.plants.vehicle import VAN
+        from hil_sim.scenarios.van import add_sensor_noise, seed000_dataset, training_manoeuvres
+
+        clean = seed000_dataset(training_manoeuvres(VAN, cfg.table), cfg.rate_hz)
+        noisy = add_sensor_noise(clean, cfg.noise, seed=cfg.noise_seed)
+        x, ready = model_rows(names, features_of(noisy), clean["run"])
+        parts.append((x, targets_of(clean), np.asarray(clean["run"]), ready))
+        counts = {str(n): int(np.sum(clean["manoeuvre"] == n)) for n in np.unique(clean["manoeuvre"])}
+    if cfg.from_log:
+        from export.from_log import log_signals
+
+        logged = log_signals(cfg.from_log, FEATURES + OUTPUTS, rate_hz=cfg.rate_hz)
+        first = int(parts[0][2].max()) + 1 if parts else 0
+        x, ready = model_rows(names, features_of(logged), logged["run"])
+        parts.append((x, np.stack([logged[o] for o in OUTPUTS], axis=1), logged["run"] + first, ready))
+        counts["recorded"] = int(len(logged["run"]))
+    return (*(np.concatenate([p[i] for p in parts]) for i in range(4)), counts)
+
+
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
     """Simulate the training grid and the held-out manoeuvres (see the module docstring)."""
     from hil_sim.plants.vehicle import VAN
-    from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset, training_manoeuvres
+    from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset
 
     t0 = time.perf_counter()
     names = feature_names(cfg)
-    clean = seed000_dataset(training_manoeuvres(VAN, cfg.table), cfg.rate_hz)
-    noisy = add_sensor_noise(clean, cfg.noise, seed=cfg.noise_seed)
-    x, ready = model_rows(names, features_of(noisy), clean["run"])
-    y = targets_of(clean)
-    runs = np.unique(clean["run"])
+    x, y, run_all, ready, manoeuvre_counts = training_rows(cfg, names)
+    runs = np.unique(run_all)
     rng = np.random.default_rng(cfg.split_seed)
     n_val = max(1, int(round(cfg.val_fraction * len(runs))))
     if n_val >= len(runs):
         raise EdgeValueError(f"the grid has {len(runs)} stable runs; need more than {n_val} to hold {n_val} out for validation")
     val_runs = np.sort(rng.choice(runs, n_val, replace=False))
-    val = np.isin(clean["run"], val_runs)
-    x, y, val, run_of_row = x[ready], y[ready], val[ready], np.asarray(clean["run"])[ready]
-    progress(f"[data] training grid: {len(runs)} stable runs, {len(x)} samples at {cfg.rate_hz:g} Hz "
+    val = np.isin(run_all, val_runs)
+    x, y, val, run_of_row = x[ready], y[ready], val[ready], run_all[ready]
+    progress(f"[data] training set: {len(runs)} runs, {len(x)} samples at {cfg.rate_hz:g} Hz "
              f"({time.perf_counter() - t0:.0f} s)")
     evaluation = {}
     for i, (name, m) in enumerate(evaluation_manoeuvres(VAN, cfg.evaluation).items()):
@@ -232,12 +258,15 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
                             "stable": bool(e["run_stable"].all()),
                             "conditions": {k[5:]: float(v[0]) for k, v in e.items() if k.startswith("cond_")}}
         progress(f"[data] held out {name}: {len(e['t_s'])} samples ({time.perf_counter() - t1:.0f} s)")
-    manoeuvre_counts = {str(n): int(np.sum(clean["manoeuvre"] == n)) for n in np.unique(clean["manoeuvre"])}
     digest = hashlib.sha256()
     for a in (x, y):
         digest.update(np.ascontiguousarray(a).tobytes())
     info = {
-        "source": "hil_sim.scenarios.van.training_manoeuvres (seed 000 Table 1) on hil_sim.plants.vehicle.VAN",
+        "source": " + ".join(
+            (["hil_sim.scenarios.van.training_manoeuvres (seed 000 Table 1) on hil_sim.plants.vehicle.VAN"]
+             if cfg.simulate else [])
+            + ([f"recorded CAN logs {list(cfg.from_log)} through their mappings (targets {list(OUTPUTS)})"]
+               if cfg.from_log else [])),
         "rate_hz": cfg.rate_hz,
         "stable_runs": int(len(runs)),
         "samples": int(len(x)),
