@@ -446,6 +446,7 @@ def open_can_estimator(app_class: type, bundle: Any, bus: Any, mapping: Any, *, 
     Inputs go stale after ``stale_periods`` model periods. With ``with_slot`` a SlotWriter (named
     ``slot_name`` or a fresh name, ``app.writer.name``) is created and owned by the app.
     ``kwargs`` go to the app's constructor."""
+    from edge.drivers.can_check import start_up_check
     from edge.drivers.can_source import CanSource, SignalMapping, load_database, load_mapping
 
     clock = clock if clock is not None else MonotonicClock()
@@ -456,7 +457,7 @@ def open_can_estimator(app_class: type, bundle: Any, bus: Any, mapping: Any, *, 
     if db is None:
         if not mapping.dbc:
             raise EdgeValueError("the mapping names no 'dbc' file; pass db= (a cantools database) or add \"dbc\" to the mapping")
-        db = load_database(mapping.dbc)
+        db = load_database(mapping.dbc, strict=mapping.strict)
     reloader = None
     if isinstance(bundle, (str, os.PathLike)) and os.path.isdir(bundle):
         from edge.deploy.reload import ModelReloader
@@ -474,7 +475,9 @@ def open_can_estimator(app_class: type, bundle: Any, bus: Any, mapping: Any, *, 
         rate = kwargs.get("rate_hz") or (model.manifest.rate_hz if getattr(model, "manifest", None) is not None else None)
         if not rate:
             raise EdgeValueError("the bundle has no rate_hz; pass rate_hz=")
-        source = CanSource(bus, db, mapping, clock=clock, stale_after_s=stale_periods / float(rate))
+        stale_after_s = mapping.stale_after_s or stale_periods / float(rate)
+        units = start_up_check(mapping, db, model, float(rate), stale_after_s)
+        source = CanSource(bus, db, mapping, clock=clock, stale_after_s=stale_after_s, units=units)
         if with_slot:
             from edge.control.handoff import SlotWriter
 

@@ -29,22 +29,42 @@ import json
 import math
 import os
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
-from edge.errors import EdgeValueError, missing_extra
+from edge.drivers.can_units import SignalEntry, parse_entry
+from edge.errors import EdgeValueError, import_optional
+
+#: The sections of a mapping, each name → entry.
+SECTIONS = ("features", "outputs", "targets")
 
 
 @dataclass
 class SignalMapping:
     """Feature name → ``"MESSAGE.Signal"`` for model inputs (``features``, in model order), training
-    targets (``targets``) and published outputs (``outputs``). ``dbc`` is the DBC file the mapping was
-    written for (relative to the mapping file)."""
+    targets (``targets``) and published outputs (``outputs``); ``entries`` holds, per section, each
+    name's :class:`~edge.drivers.can_units.SignalEntry` (unit, sign bit, scale/offset, invert; made
+    from the plain names when not given). ``dbc`` is the DBC file the mapping was written for
+    (relative to the mapping file), or a list of them loaded into one database (a car's DBC plus one
+    for an added sensor and the estimates). ``strict``: load it with cantools' strict checks."""
 
     features: dict[str, str]
     outputs: dict[str, str] = field(default_factory=dict)
     targets: dict[str, str] = field(default_factory=dict)
-    dbc: str | None = None
+    dbc: str | list[str] | None = None
     stale_after_s: float | None = None
+    strict: bool = True
+    entries: dict[str, dict[str, SignalEntry]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for section in SECTIONS:
+            given = self.entries.setdefault(section, {})
+            for name, qualified in getattr(self, section).items():
+                if name not in given or given[name].signal != qualified:
+                    given[name] = SignalEntry(name, qualified)
+
+    def entry(self, section: str, name: str) -> SignalEntry:
+        """The entry of ``name`` in ``section`` (``"features"``, ``"outputs"`` or ``"targets"``)."""
+        return self.entries[section][name]
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], base_dir: str | None = None) -> "SignalMapping":
@@ -55,22 +75,23 @@ class SignalMapping:
                 "a CAN mapping must be a JSON object with a 'features' object mapping feature names to "
                 f"'MESSAGE.Signal'; got {sorted(map(str, data)) if isinstance(data, Mapping) else type(data).__name__}"
             )
-        sections = {}
-        for section in ("features", "outputs", "targets"):
-            entries = data.get(section, {})
-            if not isinstance(entries, Mapping):
+        sections, entries = {}, {}
+        for section in SECTIONS:
+            given = data.get(section, {})
+            if not isinstance(given, Mapping):
                 raise EdgeValueError(
-                    f"mapping {section!r} must be an object of name: 'MESSAGE.Signal', got {type(entries).__name__}"
+                    f"mapping {section!r} must be an object of name: 'MESSAGE.Signal', got {type(given).__name__}"
                 )
-            for feat, sig in entries.items():
-                if not isinstance(sig, str) or sig.count(".") != 1:
-                    raise EdgeValueError(f"mapping {section}[{feat!r}] must be 'MESSAGE.Signal', got {sig!r}")
-            sections[section] = dict(entries)
+            entries[section] = {name: parse_entry(section, name, entry) for name, entry in given.items()}
+            sections[section] = {name: e.signal for name, e in entries[section].items()}
         dbc = data.get("dbc")
-        if dbc is not None and not isinstance(dbc, str):
-            raise EdgeValueError(f"mapping 'dbc' must be the DBC file's path, got {dbc!r}")
-        if dbc and base_dir and not os.path.isabs(dbc):
-            dbc = os.path.join(base_dir, dbc)
+        files = [dbc] if isinstance(dbc, str) else dbc
+        if dbc is not None and (not isinstance(files, list) or not files or not all(isinstance(f, str) for f in files)):
+            raise EdgeValueError(f"mapping 'dbc' must be the DBC file's path or a list of paths, got {dbc!r}")
+        if files and base_dir:
+            files = [f if os.path.isabs(f) else os.path.join(base_dir, f) for f in files]
+        if files:
+            dbc = files[0] if isinstance(dbc, str) else files
         stale_after_s = data.get("stale_after_s")
         if stale_after_s is not None and (
             isinstance(stale_after_s, bool)
@@ -78,7 +99,11 @@ class SignalMapping:
             or not 0 < stale_after_s < math.inf
         ):
             raise EdgeValueError(f"mapping 'stale_after_s' must be a number of seconds > 0, got {stale_after_s!r}")
-        return cls(**sections, dbc=dbc, stale_after_s=None if stale_after_s is None else float(stale_after_s))
+        strict = data.get("strict", True)
+        if not isinstance(strict, bool):
+            raise EdgeValueError(f"mapping 'strict' must be true or false (cantools' strict DBC checks), got {strict!r}")
+        return cls(**sections, dbc=dbc, stale_after_s=None if stale_after_s is None else float(stale_after_s),
+                   strict=strict, entries=entries)
 
 
 def load_mapping(path: str) -> SignalMapping:
@@ -94,16 +119,86 @@ def load_mapping(path: str) -> SignalMapping:
     return SignalMapping.from_dict(data, base_dir=os.path.dirname(os.path.abspath(path)))
 
 
-def load_database(path: str) -> Any:
-    """Load a DBC (or any format cantools reads) as a ``cantools.database.Database``."""
-    try:
-        import cantools
-    except ImportError as exc:
-        raise missing_extra("cantools", "drivers", exc) from exc
-    try:
-        return cantools.database.load_file(path)
-    except Exception as exc:  # cantools raises its own parse errors and OSError
-        raise EdgeValueError(f"cannot load CAN database {path!r}: {exc}") from exc
+def load_database(path: str | os.PathLike | Sequence[str | os.PathLike], strict: bool = True) -> Any:
+    """Load a DBC (or any format cantools reads) as a ``cantools.database.Database``; a list of files
+    is loaded into one database (their frame ids and message names must not collide). ``strict``:
+    cantools' checks that signals neither overlap nor overrun their message; ``strict=False`` skips
+    them (:func:`strict_problems` lists what was skipped). A failure is an :class:`EdgeValueError`
+    saying what kind it is and what to do (:func:`explain_load_failure`)."""
+    cantools = import_optional("cantools", "cantools", "drivers")
+    paths = [path] if isinstance(path, (str, os.PathLike)) else list(path)
+    if not paths:
+        raise EdgeValueError("load_database needs at least one DBC file, got an empty list")
+    db = None
+    for one in paths:
+        try:
+            loaded = cantools.database.load_file(one, strict=strict)
+        except Exception as exc:  # cantools raises its own parse errors, ValueError and OSError
+            raise EdgeValueError(explain_load_failure(str(one), exc, strict)) from exc
+        db = loaded if db is None else _merge(db, loaded, str(one))
+    return db
+
+
+def _merge(db: Any, more: Any, path: str) -> Any:
+    names = {m.name for m in db.messages}
+    ids = {(m.frame_id, m.is_extended_frame): m.name for m in db.messages}
+    for message in more.messages:
+        clash = ids.get((message.frame_id, message.is_extended_frame))
+        if message.name in names or clash:
+            raise EdgeValueError(
+                f"DBC {path!r}: message {message.name} (id 0x{message.frame_id:x}) collides with "
+                f"{message.name if message.name in names else clash} of the files before it; expected distinct "
+                "names and ids. Rename or renumber it in the added file")
+        db.messages.append(message)
+    db.nodes.extend(n for n in more.nodes if n.name not in {k.name for k in db.nodes})
+    db.refresh()
+    return db
+
+
+#: Kinds of DBC load failure: (what cantools' message contains, what it means and what to do).
+LOAD_FAILURES: tuple[tuple[str, str], ...] = (
+    ("are overlapping", "two signals share bits (often alternatives the DBC does not mark as multiplexed). "
+     "If the signals you map are not among them, load it non-strictly: \"strict\": false in the mapping, "
+     "--no-strict on the command line, load_database(path, strict=False)"),
+    ("does not fit in message", "a signal runs past its message's length. If you do not map it, load it "
+     "non-strictly (\"strict\": false, --no-strict), or fix its start bit or the message's length in the DBC"),
+    ("more than 11 bits", "an extended (29-bit) frame id written without its flag: in a DBC an extended id "
+     "carries bit 31 (BO_ 2147483648 + the id). Add 0x80000000 to that BO_ id in the DBC; non-strict "
+     "loading does not skip this"),
+    ("more than 29 bits", "a frame id is larger than CAN allows (29 bits): fix that BO_ id in the DBC"),
+    ("unused VAL_", "the DBC has value tables (VAL_) for signals it does not define: delete those VAL_ lines "
+     "or define the signals; non-strict loading does not skip this"),
+    ("Invalid syntax", "the file is not valid DBC at the line shown (e.g. a name starting with a digit, or a "
+     "CM_ comment without its object type): fix that line; non-strict loading does not skip this"),
+)
+
+
+def explain_load_failure(path: str, exc: BaseException, strict: bool = True) -> str:
+    """The message for a DBC ``path`` cantools could not load: what it said, what kind of failure that
+    is (:data:`LOAD_FAILURES`) and what to do."""
+    said = " ".join(str(exc).split())[:300]
+    for marker, advice in LOAD_FAILURES:
+        if marker in said:
+            if not strict and "non-strictly" in advice:
+                advice = advice.split(". If")[0] + ": fix it in the DBC (this was already a non-strict load)"
+            return f"cannot load CAN database {path!r}: {said}; {advice}"
+    if isinstance(exc, OSError):
+        return f"cannot load CAN database {path!r}: {said}; expected a readable DBC file: check the path"
+    return (f"cannot load CAN database {path!r}: {type(exc).__name__}: {said}; expected a file cantools reads "
+            "(DBC, KCD, SYM, ARXML): check its format")
+
+
+def strict_problems(db: Any) -> list[str]:
+    """What cantools' strict checks say about each message of ``db`` (empty for a database that loads
+    strictly): after a non-strict load, the list of what was ignored."""
+    problems = []
+    for message in db.messages:
+        try:
+            message.refresh(strict=True)
+        except Exception as exc:  # cantools.database.errors.Error
+            problems.append(f"{message.name}: {exc}")
+            message.refresh(strict=False)
+    return problems
 
 
 def find_message(db: Any, name: str) -> Any:

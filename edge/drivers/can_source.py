@@ -52,6 +52,7 @@ from edge.drivers.can_mapping import (
     pages_per_rotation,
 )
 from edge.drivers.can_mapping import load_database as load_database  # "X as X": re-exported, callers import it here
+from edge.drivers.can_units import SignalEntry, resolve_entry
 from edge.errors import EdgeValueError, OperationError, missing_extra
 from edge.lifecycle import Closing
 
@@ -165,6 +166,7 @@ class CanSource(Closing):
         restart_after_s: float = 0.5,
         send_timeout_s: float | None = 0.0,
         max_poll_s: float | None = None,
+        units: Mapping[str, str] | None = None,
     ):
         self._bus = None
         if isinstance(mapping, (str, os.PathLike)):
@@ -188,7 +190,7 @@ class CanSource(Closing):
         self._periodic: list[PeriodicSend] = []
         self._published: dict[str, dict[str, float]] = {}
 
-        self._build_table(signals, stale_after_s, stale_cycles)
+        self._build_table(signals, stale_after_s, stale_cycles, dict(units or {}))
         try:
             import can
         except ImportError as exc:
@@ -197,17 +199,27 @@ class CanSource(Closing):
         self._bus = bus
 
     # ---- set-up -------------------------------------------------------------------------------
-    def _build_table(self, signals: Iterable[str], stale_after_s: float | None, stale_cycles: float) -> None:
+    def _build_table(self, signals: Iterable[str], stale_after_s: float | None, stale_cycles: float,
+                     units: dict[str, str]) -> None:
         """The latest-value table: one slot per tracked signal, found by its "MESSAGE.Signal" name or a
-        feature alias; per frame id, the (signal, slot, DBC min, DBC max) it decodes."""
-        names: list[str] = []
-        for section in (self.mapping.features, self.mapping.targets):
-            names += [s for s in section.values() if s not in names]
+        feature alias, holding the model's value (the entry's conversion applied); per frame id, the
+        (signal, slot, DBC min, DBC max, gain, bias, sign bit, its negative value) it decodes."""
+        entries: dict[str, SignalEntry] = {}
+        for section in ("features", "targets"):
+            for name, entry in self.mapping.entries[section].items():
+                resolved = resolve_entry(entry, section, find_signal(self.db, entry.signal)[1].unit, units.get(name))
+                known = entries.setdefault(entry.signal, resolved)
+                if (known.gain, known.bias, known.sign) != (resolved.gain, resolved.bias, resolved.sign):
+                    raise EdgeValueError(f"mapping {section}[{name!r}]: signal {entry.signal} is mapped twice with "
+                                         "different conversions; expected one: map it once")
+        self._outputs = {name: resolve_entry(e, "outputs", find_signal(self.db, e.signal)[1].unit, units.get(name))
+                         for name, e in self.mapping.entries["outputs"].items()}
+        names: list[str] = list(entries)
         names += [s for s in signals if s not in names]
         self._index: dict[str, int] = {}
         limit = stale_after_s if stale_after_s is not None else self.mapping.stale_after_s
         stale = []
-        by_frame: dict[int, list[tuple[str, int, float, float]]] = {}
+        by_frame: dict[int, list[tuple[str, int, float, float, float, float, str | None, int]]] = {}
         self._messages: dict[int, Any] = {}
         for i, qualified in enumerate(names):
             message, signal = find_signal(self.db, qualified)
@@ -216,7 +228,9 @@ class CanSource(Closing):
             self._messages[key] = message
             lo = -math.inf if signal.minimum is None else float(signal.minimum)
             hi = math.inf if signal.maximum is None else float(signal.maximum)
-            by_frame.setdefault(key, []).append((signal.name, i, lo, hi))
+            entry = entries.get(qualified) or SignalEntry(qualified, qualified)
+            by_frame.setdefault(key, []).append((signal.name, i, lo, hi, entry.gain, entry.bias, entry.sign,
+                                                 entry.negative_when))
             cycle_s = (message.cycle_time or 0) / 1000.0 * pages_per_rotation(message, signal)
             stale.append(limit if limit is not None else (stale_cycles * cycle_s if cycle_s > 0 else 0.1))
         for feature, qualified in list(self.mapping.features.items()) + list(self.mapping.targets.items()):
@@ -304,12 +318,14 @@ class CanSource(Closing):
             return
         t_s = self.clock.now()
         values, times = self.values, self.times_s
-        for name, i, lo, hi in decoders:
+        for name, i, lo, hi, gain, bias, sign, negative_when in decoders:
             v = decoded.get(name)
             if v is None:  # a multiplexed signal this frame's multiplexer value does not carry
                 continue
-            if lo <= v <= hi:
-                values[i] = v
+            if lo <= v <= hi:  # the DBC's range, in the DBC's units
+                if sign is not None and decoded.get(sign) == negative_when:
+                    v = -v
+                values[i] = v * gain + bias
                 times[i] = t_s
             else:
                 stats.out_of_range += 1
@@ -338,7 +354,8 @@ class CanSource(Closing):
 
     # ---- reading the table -------------------------------------------------------------------
     def value(self, name: str) -> SignalValue:
-        """The latest value of a feature name or ``"MESSAGE.Signal"``."""
+        """The latest value of a feature name or ``"MESSAGE.Signal"`` (in the model's units: the
+        mapping entry's conversion and sign bit applied)."""
         try:
             i = self._index[name]
         except KeyError:
@@ -394,11 +411,16 @@ class CanSource(Closing):
         kept."""
         grouped: dict[str, dict[str, Any]] = {}
         for name, value in outputs.items():
-            qualified = self.mapping.outputs.get(name)
-            if qualified is None:
+            entry = self._outputs.get(name)
+            if entry is None:
                 raise EdgeValueError(f"output {name!r} is not in the mapping's outputs ({', '.join(self.mapping.outputs)})")
-            msg_name, _, sig_name = qualified.partition(".")
-            grouped.setdefault(msg_name, {})[sig_name] = value
+            sigs = grouped.setdefault(entry.message_name, {})
+            if entry.identity or isinstance(value, (str, bytes)) or value is None:
+                sigs[entry.signal_name] = value  # as it is (encodable_values refuses what is not a number)
+                continue
+            sigs[entry.signal_name], negative = entry.to_dbc(float(value))
+            if entry.sign is not None:
+                sigs[entry.sign] = entry.negative_when if negative else 1 - entry.negative_when
         frames = []
         for msg_name, sigs in grouped.items():
             message = find_message(self.db, msg_name)
@@ -468,7 +490,8 @@ class CanSource(Closing):
                 self.stats.held_sends += 1
                 return False
         self._probe = False
-        msg = self._can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=message.is_extended_frame)
+        msg = self._can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=message.is_extended_frame,
+                                is_fd=message.is_fd)
         try:
             self._bus.send(msg, timeout=self.send_timeout_s)
         except self._can.CanError as exc:
