@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "probe": ("edge.cli.probe_cmd", "replay bundles' probes on this CPU: does each artifact give its export answers?"),
     "doctor": ("edge.doctor", "check this device: platform, backends, Coral, I2C/IMU, CAN, camera, GPIO, real-time"),
     "keygen": ("edge.cli.keygen_cmd", "make an Ed25519 key pair for signing bundles (OUT: private, OUT.pub: public)"),
+    "can": ("edge.cli.can_check_cmd", "can check MAPPING: does a CAN mapping fit its DBC and a bundle? (the table)"),
     "run": ("edge.cli.run_cmd",
             "run an app: balancer, van, ev-brake, hybrid, tyre-load, traction (--sim: on the HIL simulator)"),
 }

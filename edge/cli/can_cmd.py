@@ -68,8 +68,12 @@ class CanCommand:
         parser.add_argument("--sim", action="store_true",
                             help=f"run against the HIL ({rig}): plant, virtual ECU, edge_sim CAN")
         parser.add_argument("--mapping", help="CAN mapping JSON (features, outputs, dbc); --sim uses the shipped "
-                                              f"{self.mapping} mapping")
+                                              f"{self.mapping} mapping unless given (one of another DBC: the virtual "
+                                              "ECU sends that DBC's frames in its units)")
         parser.add_argument("--dbc", help="DBC file (default: the one the mapping names)")
+        parser.add_argument("--no-strict", action="store_true",
+                            help="load the DBC without cantools' strict checks (overlapping signals, signals past "
+                                 "the message's end) and list what that ignored; also \"strict\": false in the mapping")
         parser.add_argument("--interface", default="socketcan", help="python-can interface (default socketcan)")
         parser.add_argument("--channel", default="can0", help="CAN channel (default can0)")
         parser.add_argument("--backend", default="auto", type=backend_name, help=BACKEND_HELP)
@@ -110,12 +114,20 @@ def run_on_can(args: argparse.Namespace, opener: Callable[..., Any], command: st
     if not args.mapping:
         raise EdgeValueError(f"{command}: --mapping is required on a device (the JSON that maps your DBC's signals "
                              "to the model's features)")
-    from edge.drivers.can_source import load_database, open_can_bus
+    from edge.drivers.can_mapping import strict_problems
+    from edge.drivers.can_source import load_database, load_mapping, open_can_bus
 
+    mapping = load_mapping(args.mapping)
+    mapping.strict = mapping.strict and not getattr(args, "no_strict", False)
+    dbc = args.dbc or mapping.dbc
+    db = load_database(dbc, strict=mapping.strict) if dbc else None
+    ignored = strict_problems(db) if db is not None and not mapping.strict else []
+    if ignored:
+        print(f"{command}: the DBC was loaded non-strictly; it ignored {len(ignored)} problems:\n  "
+              + "\n  ".join(ignored), file=sys.stderr)
     bus = open_can_bus(args.interface, args.channel)
     try:
-        db = load_database(args.dbc) if args.dbc else None
-        with opener(args.bundle, bus, args.mapping, db=db, backend=args.backend, slot_name=args.slot) as app:
+        with opener(args.bundle, bus, mapping, db=db, backend=args.backend, slot_name=args.slot) as app:
             print(f"{command}: {app.model.selection.backend} {app.model.selection.artifact} at {app.rate_hz:g} Hz; "
                   f"estimate slot {app.writer.name!r}"
                   + (f"; hot reload from {args.bundle} (running {app.reloader.version})" if app.reloader is not None

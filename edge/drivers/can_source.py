@@ -16,20 +16,23 @@ it. A :meth:`CanSource.poll` is bounded by frames and by time (``max_poll_s`` of
 2 ms by default), so a backlog drains over several control periods instead of overrunning one. Sending
 clips values to the DBC range and refuses one that is not a finite number (nothing is sent).
 
+Units: the table holds the model's values: each mapping entry's unit conversion, scale, offset and
+sign bit (:mod:`edge.drivers.can_units`, resolved once against ``units``, the model's) is one
+multiply-add per decoded signal; publishing runs it backwards. Extended ids and CAN FD frames are
+decoded and sent as the DBC says.
+
 Robustness: unknown ids are dropped with one dict miss; a frame whose length differs from the DBC's
 is counted (``bad_dlc``) and dropped; a decoded value outside the DBC's [min, max] is counted
-(``out_of_range``) and dropped (the signal keeps its previous value and ages); error frames are
-counted, and bus-off (an error frame with CAN_ERR_BUSOFF, or failing sends) holds transmissions until
-the bus restarts (CAN_ERR_RESTARTED, a received data frame, a successful probe, or an optional
-``restart`` callback).
+(``out_of_range``) and dropped; error frames are counted, and bus-off (CAN_ERR_BUSOFF, or failing
+sends) holds transmissions until the bus restarts (CAN_ERR_RESTARTED, a data frame, a successful
+probe, or an optional ``restart`` callback).
 
-Wiring (Pi + MCP2515 HAT): ``dtoverlay=mcp2515-can0,oscillator=16000000,interrupt=25`` in
-``config.txt``, then ``ip link set can0 up type can bitrate 500000 restart-ms 100``.
+Wiring (Pi + MCP2515 HAT): ``dtoverlay=mcp2515-can0,oscillator=16000000,interrupt=25`` in ``config.txt``,
+then ``ip link set can0 up type can bitrate 500000 restart-ms 100``.
 
 Example::
 
-    bus = can.Bus(interface="socketcan", channel="can0")        # or interface="edge_sim" in HIL
-    src = CanSource(bus, load_database("vehicles.dbc"), load_mapping("van.mapping.json"))
+    src = CanSource(can.Bus(interface="socketcan", channel="can0"), load_database("vehicles.dbc"), "van.mapping.json")
     src.poll(); x, stale = src.features()                        # model inputs in mapping order
 """
 
@@ -52,8 +55,8 @@ from edge.drivers.can_mapping import (
     pages_per_rotation,
 )
 from edge.drivers.can_mapping import load_database as load_database  # "X as X": re-exported, callers import it here
-from edge.drivers.can_units import SignalEntry, resolve_entry
-from edge.errors import EdgeValueError, OperationError, missing_extra
+from edge.drivers.can_units import SignalEntry, resolve_mapping
+from edge.errors import EdgeValueError, InitialisationError, OperationError, UnavailableError, import_optional
 from edge.lifecycle import Closing
 
 # linux/can/error.h: error classes carried in an error frame's id.
@@ -65,28 +68,20 @@ _EXTENDED_KEY = 0x80000000
 def open_can_bus(interface: str = "socketcan", channel: str = "can0", **kwargs: Any) -> Any:
     """``can.Bus(interface=..., channel=...)`` with the failure explained (the device-side factory).
     ``interface="edge_sim"`` gives the HIL's cross-process virtual bus once hil_sim is installed."""
-    try:
-        import can
-    except ImportError as exc:
-        raise missing_extra("python-can", "drivers", exc) from exc
+    can = import_optional("can", "python-can", "drivers")
     try:
         return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanInterfaceNotImplementedError, ImportError) as exc:
-        from edge.errors import UnavailableError
-
-        raise UnavailableError(f"CAN interface {interface!r} is not available ({exc}); for SocketCAN install python-can, for edge_sim install this package with its sim extra") from exc
+        raise UnavailableError(f"CAN interface {interface!r} is not available ({exc}); for SocketCAN install "
+                               "python-can, for edge_sim install this package with its sim extra") from exc
     except (can.CanInitializationError, OSError) as exc:
-        from edge.errors import InitialisationError
-
-        raise InitialisationError(
-            f"cannot open CAN {interface}:{channel} ({exc}); for SocketCAN bring the link up: "
-            f"`sudo ip link set {channel} up type can bitrate 500000 restart-ms 100`"
-        ) from exc
+        raise InitialisationError(f"cannot open CAN {interface}:{channel} ({exc}); for SocketCAN bring the link up: "
+                                  f"`sudo ip link set {channel} up type can bitrate 500000 restart-ms 100`") from exc
 
 
 @dataclass
 class SignalValue:
-    """The latest value of one signal: ``value`` (DBC units, NaN before the first frame), ``t_s``
+    """The latest value of one signal: ``value`` (model units, NaN before the first frame), ``t_s``
     (receive time on the source's clock), ``age_s`` and ``stale`` (older than its limit)."""
 
     value: float
@@ -191,11 +186,7 @@ class CanSource(Closing):
         self._published: dict[str, dict[str, float]] = {}
 
         self._build_table(signals, stale_after_s, stale_cycles, dict(units or {}))
-        try:
-            import can
-        except ImportError as exc:
-            raise missing_extra("python-can", "drivers", exc) from exc
-        self._can = can
+        self._can = import_optional("can", "python-can", "drivers")
         self._bus = bus
 
     # ---- set-up -------------------------------------------------------------------------------
@@ -204,16 +195,7 @@ class CanSource(Closing):
         """The latest-value table: one slot per tracked signal, found by its "MESSAGE.Signal" name or a
         feature alias, holding the model's value (the entry's conversion applied); per frame id, the
         (signal, slot, DBC min, DBC max, gain, bias, sign bit, its negative value) it decodes."""
-        entries: dict[str, SignalEntry] = {}
-        for section in ("features", "targets"):
-            for name, entry in self.mapping.entries[section].items():
-                resolved = resolve_entry(entry, section, find_signal(self.db, entry.signal)[1].unit, units.get(name))
-                known = entries.setdefault(entry.signal, resolved)
-                if (known.gain, known.bias, known.sign) != (resolved.gain, resolved.bias, resolved.sign):
-                    raise EdgeValueError(f"mapping {section}[{name!r}]: signal {entry.signal} is mapped twice with "
-                                         "different conversions; expected one: map it once")
-        self._outputs = {name: resolve_entry(e, "outputs", find_signal(self.db, e.signal)[1].unit, units.get(name))
-                         for name, e in self.mapping.entries["outputs"].items()}
+        entries, self._outputs = resolve_mapping(self.mapping, self.db, units)
         names: list[str] = list(entries)
         names += [s for s in signals if s not in names]
         self._index: dict[str, int] = {}

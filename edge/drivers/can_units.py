@@ -254,3 +254,23 @@ def manifest_units(model: Any) -> dict[str, str]:
         if len(spec_units) == len(names):
             units.update({n: u for n, u in zip(names, spec_units, strict=True) if n not in units})
     return units
+
+
+def resolve_mapping(mapping: Any, db: Any, units: Mapping[str, str]) -> tuple[dict[str, SignalEntry],
+                                                                              dict[str, SignalEntry]]:
+    """(``"MESSAGE.Signal"`` → resolved entry of the features and targets, output name → resolved
+    entry) of a :class:`~edge.drivers.can_mapping.SignalMapping` against ``db`` and the model's
+    ``units``. A signal mapped twice with different conversions is an :class:`EdgeValueError`."""
+    from edge.drivers.can_mapping import find_signal
+
+    tracked: dict[str, SignalEntry] = {}
+    for section in ("features", "targets"):
+        for name, entry in mapping.entries[section].items():
+            resolved = resolve_entry(entry, section, find_signal(db, entry.signal)[1].unit, units.get(name))
+            known = tracked.setdefault(entry.signal, resolved)
+            if (known.gain, known.bias, known.sign) != (resolved.gain, resolved.bias, resolved.sign):
+                raise EdgeValueError(f"mapping {section}[{name!r}]: signal {entry.signal} is mapped twice with "
+                                     "different conversions; expected one: map it once")
+    outputs = {name: resolve_entry(e, "outputs", find_signal(db, e.signal)[1].unit, units.get(name))
+               for name, e in mapping.entries["outputs"].items()}
+    return tracked, outputs

@@ -34,8 +34,9 @@ from typing import Any, Callable, Iterable, Mapping
 import can
 import numpy as np
 
-from edge.drivers.can_mapping import SignalMapping, clip_to_signal_range, load_database, load_mapping
+from edge.drivers.can_mapping import SignalMapping, clip_to_signal_range, find_signal, load_database, load_mapping
 from edge.drivers.can_source import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
+from edge.drivers.can_units import SignalEntry, resolve_entry
 from edge.errors import EdgeValueError
 from hil_sim.faults import FaultSchedule
 
@@ -64,6 +65,23 @@ def vehicle_mapping(vehicle: str) -> SignalMapping:
     return load_mapping(MAPPINGS[vehicle])
 
 
+def _entries_by_signal(db: Any, signal_map: SignalMapping | Mapping[str, str] | None,
+                       units: Mapping[str, str] | None) -> dict[str, SignalEntry]:
+    """"MESSAGE.Signal" → the mapping entry of the plant's value sent in it: with ``units`` (the plant's
+    unit per name), resolved so that ``to_dbc`` turns the plant's value into the DBC's units and sign bit."""
+    if isinstance(signal_map, SignalMapping):
+        named = [*signal_map.entries["features"].values(), *signal_map.entries["targets"].values()]
+    else:
+        named = [SignalEntry(name, qualified) for name, qualified in (signal_map or {}).items()]
+    entries = {}
+    for entry in named:
+        if units is not None:
+            _, signal = find_signal(db, entry.signal)
+            entry = resolve_entry(entry, "features", signal.unit, units.get(entry.name))
+        entries.setdefault(entry.signal, entry)
+    return entries
+
+
 def _takes_an_argument(fn: Callable[..., Any]) -> bool:
     try:
         params = inspect.signature(fn).parameters.values()
@@ -88,6 +106,9 @@ class VirtualCanNode:
         name: str = "can",
         start: bool = True,
         batch_index: int = 0,
+        units: Mapping[str, str] | None = None,
+        cycle_times_s: Mapping[str, float] | None = None,
+        fill_missing: bool = False,
     ):
         self.bus = bus
         self.db = db
@@ -97,14 +118,18 @@ class VirtualCanNode:
         self.clock = clock
         self.faults = faults if faults is not None else FaultSchedule()
         self.name = name
-        if isinstance(signal_map, SignalMapping):
-            signal_map = {**signal_map.features, **signal_map.targets}
-        # "MESSAGE.Signal" -> the plant's key for it
-        self._alias = {qualified: feature for feature, qualified in (signal_map or {}).items()}
+        # "MESSAGE.Signal" -> the mapping entry whose conversion turns the plant's value into the DBC's
+        self._entries = _entries_by_signal(db, signal_map, units)
+        self._alias = {qualified: entry.name for qualified, entry in self._entries.items()}
+        self.fill_missing = bool(fill_missing)
         self.messages = [db.get_message_by_name(m) for m in messages]
+        self.periods_s = {}
         for m in self.messages:
-            if not m.cycle_time:
-                raise EdgeValueError(f"message {m.name} has no GenMsgCycleTime in the DBC; the node cannot schedule it")
+            period_s = (cycle_times_s or {}).get(m.name) or (m.cycle_time or 0) / 1000.0
+            if not period_s:
+                raise EdgeValueError(f"message {m.name} has no GenMsgCycleTime in the DBC; the node cannot schedule it "
+                                     "(pass cycle_times_s={name: period})")
+            self.periods_s[m.name] = float(period_s)
         self.sent = 0
         self.lost = 0
         self.received: dict[str, tuple[float, dict[str, float]]] = {}
@@ -123,7 +148,7 @@ class VirtualCanNode:
     def attach(self) -> None:
         """Register one ticker per message (and a 1 ms flush ticker for delay faults) on a SimClock."""
         for m in self.messages:
-            self._tickers.append(self.clock.add_ticker(m.cycle_time / 1000.0, lambda t, m=m: self.tick(m, t)))
+            self._tickers.append(self.clock.add_ticker(self.periods_s[m.name], lambda t, m=m: self.tick(m, t)))
         if any(f.kind == "can_delay" for f in self.faults.faults):
             self._tickers.append(self.clock.add_ticker(0.001, self._flush_held))
 
@@ -143,7 +168,7 @@ class VirtualCanNode:
             for m in self.messages:
                 if due[m.name] <= t:
                     self.tick(m, t)
-                    due[m.name] += m.cycle_time / 1000.0
+                    due[m.name] += self.periods_s[m.name]
             self._flush_held(t)
 
     def stop(self, timeout_s: float = 1.0) -> None:
@@ -168,6 +193,7 @@ class VirtualCanNode:
             arbitration_id=message.frame_id,
             data=self.encode(message, t_s),
             is_extended_id=message.is_extended_frame,
+            is_fd=message.is_fd,
             timestamp=t_s,
         )
         targets = (self.name, message.name)
@@ -185,12 +211,21 @@ class VirtualCanNode:
         if self._cache_t != t_s:
             self._cache = self.signals(t_s)
             self._cache_t = t_s
-        values = {}
+        values: dict[str, float] = {}
+        signs: dict[str, float] = {}  # sign bits the mapped signals set
         for signal in message.signals:
             qualified = f"{message.name}.{signal.name}"
             alias = self._alias.get(qualified)
-            if alias is not None and alias in self._cache:
-                v = self._cache[alias]
+            if signal.name in signs:
+                v = signs[signal.name]
+            elif alias is not None and alias in self._cache:
+                v, negative = self._entries[qualified].to_dbc(self._plant_value(self._cache[alias]))
+                if self._entries[qualified].sign is not None:
+                    sign_bit = self._entries[qualified].sign
+                    signs[sign_bit] = self._entries[qualified].negative_when if negative else \
+                        1 - self._entries[qualified].negative_when
+                    if sign_bit in values:
+                        values[sign_bit] = signs[sign_bit]
             elif qualified in self._cache:
                 v = self._cache[qualified]
             elif signal.name in self._cache:
@@ -198,18 +233,24 @@ class VirtualCanNode:
             elif signal.name.endswith("Counter"):
                 v = self._counters.get(qualified, 0)
                 self._counters[qualified] = (v + 1) % (1 << signal.length)
+            elif self.fill_missing:  # a foreign DBC's signal the plant does not make: raw 0 (no bits set)
+                values[signal.name] = float(signal.offset)
+                continue
             else:
                 raise EdgeValueError(
                     f"plant signals for {message.name} lack {signal.name!r} (also tried {qualified!r}"
                     + (f", {alias!r}" if alias else "") + f"); got {', '.join(self._cache)}"
                 )
-            if isinstance(v, np.ndarray):  # a batched plant: (B,) arrays, one run per node
-                v = v.item() if v.size == 1 else v[self.batch_index]
-            v = float(v)
+            v = self._plant_value(v)
             if math.isnan(v):
                 v = 0.0
             values[signal.name] = clip_to_signal_range(signal, v)
         return message.encode(values, scaling=True, strict=False)
+
+    def _plant_value(self, v: Any) -> float:
+        if isinstance(v, np.ndarray):  # a batched plant: (B,) arrays, one run per node
+            v = v.item() if v.size == 1 else v[self.batch_index]
+        return float(v)
 
     def _send(self, frame: can.Message) -> None:
         try:

@@ -51,6 +51,7 @@ from typing import Any, Callable, ClassVar, Iterable, Mapping, Sequence, TypedDi
 
 import numpy as np
 
+from edge.drivers.can_units import manifest_units
 from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
 from hil_sim.faults import Fault, FaultSchedule
@@ -235,29 +236,41 @@ class CanRig:
 
     ``sensors(t_s)`` gives the ECU the plant's signals (mapping names and units) at a send instant;
     ``messages`` the frames it sends; ``mapping`` the shipped mapping's name
-    (:func:`~hil_sim.devices.can_node.vehicle_mapping`); ``faults`` the ECU's FaultSchedule.
+    (:func:`~hil_sim.devices.can_node.vehicle_mapping`) or another mapping's JSON path: a mapping of
+    another DBC (a real car's, e.g. ``van_vw_pq.mapping.json``) makes the ECU send that DBC's frames
+    carrying the mapped signals instead, encoded in its units from the plant's (``units``: name → the
+    plant's unit, the bundle's), at the period of ``messages`` where the DBC has no cycle time, its
+    other signals raw 0; ``faults`` the ECU's FaultSchedule.
     ``channel``/``can_root``: the medium (default: a fresh ``<channel_prefix>-<pid>-<n>`` channel under
     the default root). A context manager; :meth:`close` is safe twice.
     """
 
     def __init__(self, clock: Any, sensors: Callable[[float], dict[str, float]], *, messages: Sequence[str],
                  mapping: str, node_name: str, channel_prefix: str, faults: FaultSchedule,
-                 channel: str | None = None, can_root: str | None = None):
+                 channel: str | None = None, can_root: str | None = None, units: Mapping[str, str] | None = None):
         import can
 
-        from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
+        from edge.drivers.can_mapping import load_database, load_mapping
+        from hil_sim.devices.can_node import MAPPINGS, VirtualCanNode, load_vehicle_db, vehicle_mapping
 
         self.node_bus = self.app_bus = self.node = self.app = self.reader = None
         self._wire_width = 0
         self.clock = clock
-        self.db = load_vehicle_db()
-        self.mapping = vehicle_mapping(mapping)
+        self.db = own_db = load_vehicle_db()
+        self.mapping = vehicle_mapping(mapping) if mapping in MAPPINGS else load_mapping(mapping)
+        node_options: dict[str, Any] = {}
+        if mapping not in MAPPINGS:  # another vehicle's DBC: its frames carry the plant's signals in its units
+            self.db = load_database(self.mapping.dbc, strict=self.mapping.strict)
+            period_s = min(own_db.get_message_by_name(m).cycle_time for m in messages) / 1000.0
+            entries = [*self.mapping.entries["features"].values(), *self.mapping.entries["targets"].values()]
+            messages = tuple(dict.fromkeys(e.message_name for e in entries))
+            node_options = {"units": units, "fill_missing": True, "cycle_times_s": dict.fromkeys(messages, period_s)}
         self.channel = channel or f"{channel_prefix}-{os.getpid()}-{next(_channels)}"
         try:
             self.node_bus = can.Bus(interface="edge_sim", channel=self.channel, root=can_root)
             self.app_bus = can.Bus(interface="edge_sim", channel=self.channel, root=can_root)
             self.node = VirtualCanNode(self.node_bus, self.db, sensors, clock, messages=tuple(messages),
-                                       signal_map=self.mapping, faults=faults, name=node_name)
+                                       signal_map=self.mapping, faults=faults, name=node_name, **node_options)
         except BaseException:
             self.close()
             raise
@@ -368,6 +381,7 @@ class RigOptions(TypedDict, total=False):
     can_root: str | None
     at: Sequence[tuple[float, Callable[[Any], Any]]]
     reload_options: Mapping[str, Any] | None
+    mapping: str | None
 
 
 class CanRigSpec:
@@ -448,7 +462,7 @@ class CanRigSpec:
             seed: int = 7, faults: FaultSchedule | None = None, backend: str = "auto",
             plot: str | os.PathLike | None = None, channel: str | None = None, can_root: str | None = None,
             at: Sequence[tuple[float, Callable[[Any], Any]]] = (),
-            reload_options: Mapping[str, Any] | None = None) -> Any:
+            reload_options: Mapping[str, Any] | None = None, mapping: str | None = None) -> Any:
         """Run the app against the plant in lockstep on a fresh SimClock for ``duration_s`` simulated
         seconds (default :attr:`duration_s`). ``bundle``: a path or a loaded ``edge.runtime`` model
         (or, with :attr:`hot_reload`, a flash target directory: the app then hot-reloads what is
@@ -457,7 +471,9 @@ class CanRigSpec:
         ECU's FaultSchedule), the fault draws. ``at``: ``(t_s, callable)`` pairs, each called once
         with the app when the simulated time reaches ``t_s`` (the clock stands still while it runs),
         e.g. a flash. ``channel``/``can_root``: the ``edge_sim`` medium (default: a fresh channel
-        under the default root). ``plot``: a PNG path. Returns the rig's :class:`CanRigResult`."""
+        under the default root). ``plot``: a PNG path. ``mapping``: another mapping's JSON path (default:
+        the rig's shipped one; :class:`CanRig` says how the ECU then encodes; the bundle must be a
+        path or a loaded model, whose units the ECU encodes from). Returns the rig's :class:`CanRigResult`."""
         if reload_options and not self.hot_reload:
             raise EdgeValueError(f"{type(self).__name__} has no hot reload: reload_options are for a flash target "
                                  "directory")
@@ -467,8 +483,10 @@ class CanRigSpec:
         faults = faults if faults is not None else FaultSchedule(seed=seed)
         model, loaded = self.load_models(bundle, backend)
         try:
-            with CanRig(clock, sensors, messages=self.messages, mapping=self.mapping, node_name=self.node_name,
-                        channel_prefix=self.channel_prefix, faults=faults, channel=channel, can_root=can_root) as rig:
+            units = manifest_units(model) if getattr(model, "manifest", None) is not None else None
+            with CanRig(clock, sensors, messages=self.messages, mapping=mapping or self.mapping,
+                        node_name=self.node_name, channel_prefix=self.channel_prefix, faults=faults,
+                        channel=channel, can_root=can_root, units=units) as rig:
                 app = rig.attach(self.open_app(model, rig, backend=backend, reload_options=dict(reload_options or {})))
                 duration_s = self.duration_s if duration_s is None else duration_s
                 loop_stats, rows = rig.run(duration_s, self.record, self.answer_message, self.answer_signals, at=at,
@@ -488,7 +506,8 @@ class CanRigSpec:
         figures printed (``--json``: the summary). Returns the exit code 0."""
         faults = frame_loss_faults(args.frame_loss, target=cls.lost_message)
         rig = cls.from_args(args)
-        result = rig.run(args.bundle, duration_s=args.duration, faults=faults, backend=args.backend, plot=args.plot)
+        result = rig.run(args.bundle, duration_s=args.duration, faults=faults, backend=args.backend, plot=args.plot,
+                         mapping=getattr(args, "mapping", None))
         return print_report(result, args.json, lambda: rig.report_lines(result))
 
 
