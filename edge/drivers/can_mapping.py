@@ -8,6 +8,11 @@ errors that list what the database has; :func:`clip_to_signal_range` clips a val
 [minimum, maximum] before encoding (a receiver drops values outside it) and :func:`encodable_values`
 checks and clips a whole frame's values, refusing what is not a finite number.
 
+An entry may also be an object with a unit, a sign bit, scale/offset and invert
+(:mod:`edge.drivers.can_units`); ``"dbc"`` may list several files (a car's DBC plus one for an added
+sensor), loaded into one database; ``"strict": false`` loads them without cantools' strict checks
+(:func:`strict_problems` lists what that skipped, :data:`LOAD_FAILURES` explains each kind of failure).
+
 Multiplexed messages: a signal of a multiplexed message is named like any other (``"MESSAGE.Signal"``;
 DBC signal names are unique within a message). It is carried only by the frames whose multiplexer
 value lists it (:func:`carried_signals`), so it arrives once per rotation through the multiplexer's
