@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "probe": ("edge.cli.probe_cmd", "replay bundles' probes on this CPU: does each artifact give its export answers?"),
     "doctor": ("edge.doctor", "check this device: platform, backends, Coral, I2C/IMU, CAN, camera, GPIO, real-time"),
     "keygen": ("edge.cli.keygen_cmd", "make an Ed25519 key pair for signing bundles (OUT: private, OUT.pub: public)"),
+    "can": ("edge.cli.can_check_cmd", "can check MAPPING: does a CAN mapping fit its DBC and a bundle? (the table)"),
     "record": ("edge.cli.record_cmd", "record a CAN bus into chunks (BLF + MCAP) that edge replay reads"),
     "replay": ("edge.cli.replay_cmd",
                "replay a recording or a CAN log (.log .asc .blf .trc) through an app in lockstep, with its report"),

@@ -16,20 +16,23 @@ it. A :meth:`CanSource.poll` is bounded by frames and by time (``max_poll_s`` of
 2 ms by default), so a backlog drains over several control periods instead of overrunning one. Sending
 clips values to the DBC range and refuses one that is not a finite number (nothing is sent).
 
+Units: the table holds the model's values: each mapping entry's unit conversion, scale, offset and
+sign bit (:mod:`edge.drivers.can_units`, resolved once against ``units``, the model's) is one
+multiply-add per decoded signal; publishing runs it backwards. Extended ids and CAN FD frames are
+decoded and sent as the DBC says.
+
 Robustness: unknown ids are dropped with one dict miss; a frame whose length differs from the DBC's
 is counted (``bad_dlc``) and dropped; a decoded value outside the DBC's [min, max] is counted
-(``out_of_range``) and dropped (the signal keeps its previous value and ages); error frames are
-counted, and bus-off (an error frame with CAN_ERR_BUSOFF, or failing sends) holds transmissions until
-the bus restarts (CAN_ERR_RESTARTED, a received data frame, a successful probe, or an optional
-``restart`` callback).
+(``out_of_range``) and dropped; error frames are counted, and bus-off (CAN_ERR_BUSOFF, or failing
+sends) holds transmissions until the bus restarts (CAN_ERR_RESTARTED, a data frame, a successful
+probe, or an optional ``restart`` callback).
 
-Wiring (Pi + MCP2515 HAT): ``dtoverlay=mcp2515-can0,oscillator=16000000,interrupt=25`` in
-``config.txt``, then ``ip link set can0 up type can bitrate 500000 restart-ms 100``.
+Wiring (Pi + MCP2515 HAT): ``dtoverlay=mcp2515-can0,oscillator=16000000,interrupt=25`` in ``config.txt``,
+then ``ip link set can0 up type can bitrate 500000 restart-ms 100``.
 
 Example::
 
-    bus = can.Bus(interface="socketcan", channel="can0")        # or interface="edge_sim" in HIL
-    src = CanSource(bus, load_database("vehicles.dbc"), load_mapping("van.mapping.json"))
+    src = CanSource(can.Bus(interface="socketcan", channel="can0"), load_database("vehicles.dbc"), "van.mapping.json")
     src.poll(); x, stale = src.features()                        # model inputs in mapping order
 """
 
@@ -52,7 +55,8 @@ from edge.drivers.can_mapping import (
     pages_per_rotation,
 )
 from edge.drivers.can_mapping import load_database as load_database  # "X as X": re-exported, callers import it here
-from edge.errors import EdgeValueError, OperationError, missing_extra
+from edge.drivers.can_units import SignalEntry, resolve_mapping
+from edge.errors import EdgeValueError, InitialisationError, OperationError, UnavailableError, import_optional
 from edge.lifecycle import Closing
 
 # linux/can/error.h: error classes carried in an error frame's id.
@@ -64,28 +68,20 @@ _EXTENDED_KEY = 0x80000000
 def open_can_bus(interface: str = "socketcan", channel: str = "can0", **kwargs: Any) -> Any:
     """``can.Bus(interface=..., channel=...)`` with the failure explained (the device-side factory).
     ``interface="edge_sim"`` gives the HIL's cross-process virtual bus once hil_sim is installed."""
-    try:
-        import can
-    except ImportError as exc:
-        raise missing_extra("python-can", "drivers", exc) from exc
+    can = import_optional("can", "python-can", "drivers")
     try:
         return can.Bus(interface=interface, channel=channel, **kwargs)
     except (can.CanInterfaceNotImplementedError, ImportError) as exc:
-        from edge.errors import UnavailableError
-
-        raise UnavailableError(f"CAN interface {interface!r} is not available ({exc}); for SocketCAN install python-can, for edge_sim install this package with its sim extra") from exc
+        raise UnavailableError(f"CAN interface {interface!r} is not available ({exc}); for SocketCAN install "
+                               "python-can, for edge_sim install this package with its sim extra") from exc
     except (can.CanInitializationError, OSError) as exc:
-        from edge.errors import InitialisationError
-
-        raise InitialisationError(
-            f"cannot open CAN {interface}:{channel} ({exc}); for SocketCAN bring the link up: "
-            f"`sudo ip link set {channel} up type can bitrate 500000 restart-ms 100`"
-        ) from exc
+        raise InitialisationError(f"cannot open CAN {interface}:{channel} ({exc}); for SocketCAN bring the link up: "
+                                  f"`sudo ip link set {channel} up type can bitrate 500000 restart-ms 100`") from exc
 
 
 @dataclass
 class SignalValue:
-    """The latest value of one signal: ``value`` (DBC units, NaN before the first frame), ``t_s``
+    """The latest value of one signal: ``value`` (model units, NaN before the first frame), ``t_s``
     (receive time on the source's clock), ``age_s`` and ``stale`` (older than its limit)."""
 
     value: float
@@ -165,6 +161,7 @@ class CanSource(Closing):
         restart_after_s: float = 0.5,
         send_timeout_s: float | None = 0.0,
         max_poll_s: float | None = None,
+        units: Mapping[str, str] | None = None,
     ):
         self._bus = None
         if isinstance(mapping, (str, os.PathLike)):
@@ -188,26 +185,23 @@ class CanSource(Closing):
         self._periodic: list[PeriodicSend] = []
         self._published: dict[str, dict[str, float]] = {}
 
-        self._build_table(signals, stale_after_s, stale_cycles)
-        try:
-            import can
-        except ImportError as exc:
-            raise missing_extra("python-can", "drivers", exc) from exc
-        self._can = can
+        self._build_table(signals, stale_after_s, stale_cycles, dict(units or {}))
+        self._can = import_optional("can", "python-can", "drivers")
         self._bus = bus
 
     # ---- set-up -------------------------------------------------------------------------------
-    def _build_table(self, signals: Iterable[str], stale_after_s: float | None, stale_cycles: float) -> None:
+    def _build_table(self, signals: Iterable[str], stale_after_s: float | None, stale_cycles: float,
+                     units: dict[str, str]) -> None:
         """The latest-value table: one slot per tracked signal, found by its "MESSAGE.Signal" name or a
-        feature alias; per frame id, the (signal, slot, DBC min, DBC max) it decodes."""
-        names: list[str] = []
-        for section in (self.mapping.features, self.mapping.targets):
-            names += [s for s in section.values() if s not in names]
+        feature alias, holding the model's value (the entry's conversion applied); per frame id, the
+        (signal, slot, DBC min, DBC max, gain, bias, sign bit, its negative value) it decodes."""
+        entries, self._outputs = resolve_mapping(self.mapping, self.db, units)
+        names: list[str] = list(entries)
         names += [s for s in signals if s not in names]
         self._index: dict[str, int] = {}
         limit = stale_after_s if stale_after_s is not None else self.mapping.stale_after_s
         stale = []
-        by_frame: dict[int, list[tuple[str, int, float, float]]] = {}
+        by_frame: dict[int, list[tuple[str, int, float, float, float, float, str | None, int]]] = {}
         self._messages: dict[int, Any] = {}
         for i, qualified in enumerate(names):
             message, signal = find_signal(self.db, qualified)
@@ -216,7 +210,9 @@ class CanSource(Closing):
             self._messages[key] = message
             lo = -math.inf if signal.minimum is None else float(signal.minimum)
             hi = math.inf if signal.maximum is None else float(signal.maximum)
-            by_frame.setdefault(key, []).append((signal.name, i, lo, hi))
+            entry = entries.get(qualified) or SignalEntry(qualified, qualified)
+            by_frame.setdefault(key, []).append((signal.name, i, lo, hi, entry.gain, entry.bias, entry.sign,
+                                                 entry.negative_when))
             cycle_s = (message.cycle_time or 0) / 1000.0 * pages_per_rotation(message, signal)
             stale.append(limit if limit is not None else (stale_cycles * cycle_s if cycle_s > 0 else 0.1))
         for feature, qualified in list(self.mapping.features.items()) + list(self.mapping.targets.items()):
@@ -304,12 +300,14 @@ class CanSource(Closing):
             return
         t_s = self.clock.now()
         values, times = self.values, self.times_s
-        for name, i, lo, hi in decoders:
+        for name, i, lo, hi, gain, bias, sign, negative_when in decoders:
             v = decoded.get(name)
             if v is None:  # a multiplexed signal this frame's multiplexer value does not carry
                 continue
-            if lo <= v <= hi:
-                values[i] = v
+            if lo <= v <= hi:  # the DBC's range, in the DBC's units
+                if sign is not None and decoded.get(sign) == negative_when:
+                    v = -v
+                values[i] = v * gain + bias
                 times[i] = t_s
             else:
                 stats.out_of_range += 1
@@ -338,7 +336,8 @@ class CanSource(Closing):
 
     # ---- reading the table -------------------------------------------------------------------
     def value(self, name: str) -> SignalValue:
-        """The latest value of a feature name or ``"MESSAGE.Signal"``."""
+        """The latest value of a feature name or ``"MESSAGE.Signal"`` (in the model's units: the
+        mapping entry's conversion and sign bit applied)."""
         try:
             i = self._index[name]
         except KeyError:
@@ -394,11 +393,16 @@ class CanSource(Closing):
         kept."""
         grouped: dict[str, dict[str, Any]] = {}
         for name, value in outputs.items():
-            qualified = self.mapping.outputs.get(name)
-            if qualified is None:
+            entry = self._outputs.get(name)
+            if entry is None:
                 raise EdgeValueError(f"output {name!r} is not in the mapping's outputs ({', '.join(self.mapping.outputs)})")
-            msg_name, _, sig_name = qualified.partition(".")
-            grouped.setdefault(msg_name, {})[sig_name] = value
+            sigs = grouped.setdefault(entry.message_name, {})
+            if entry.identity or isinstance(value, (str, bytes)) or value is None:
+                sigs[entry.signal_name] = value  # as it is (encodable_values refuses what is not a number)
+                continue
+            sigs[entry.signal_name], negative = entry.to_dbc(float(value))
+            if entry.sign is not None:
+                sigs[entry.sign] = entry.negative_when if negative else 1 - entry.negative_when
         frames = []
         for msg_name, sigs in grouped.items():
             message = find_message(self.db, msg_name)
@@ -468,7 +472,8 @@ class CanSource(Closing):
                 self.stats.held_sends += 1
                 return False
         self._probe = False
-        msg = self._can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=message.is_extended_frame)
+        msg = self._can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=message.is_extended_frame,
+                                is_fd=message.is_fd)
         try:
             self._bus.send(msg, timeout=self.send_timeout_s)
         except self._can.CanError as exc:
