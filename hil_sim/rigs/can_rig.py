@@ -478,6 +478,11 @@ class CanRigSpec:
         device). ``mapping``: another mapping's JSON path (default: the rig's shipped one; :class:`CanRig`
         says how the ECU then encodes; the bundle must be a path or a loaded model, whose units the ECU
         encodes from). Returns the rig's :class:`CanRigResult`."""
+        if record is not None and mapping is not None:
+            # A recording carries one mapping and one DBC (the rig's own) so that it replays on its own; a
+            # foreign mapping may name several DBCs, which the recording format does not carry yet.
+            raise EdgeValueError(f"{type(self).__name__}: record= with another mapping ({mapping}) is not supported: "
+                                 "record on the rig's own mapping, or record the device's bus with `edge record`")
         if reload_options and not self.hot_reload:
             raise EdgeValueError(f"{type(self).__name__} has no hot reload: reload_options are for a flash target "
                                  "directory")

@@ -143,3 +143,16 @@ def test_a_full_queue_drops_and_counts_instead_of_blocking(tmp_path):
         rec.close()
     assert rec.drops["/cycle"] > 0
     assert rec.drops["/cycle"] + len(read_recording(str(tmp_path / "drops")).cycles) == 20000
+
+
+def test_recording_a_rig_run_on_a_foreign_mapping_is_refused_before_anything_runs(tmp_path):
+    # A recording carries the rig's own mapping and DBC; a foreign mapping (several DBCs) would be recorded with
+    # the wrong attachments and replay wrong, so the rig refuses it up front and writes nothing.
+    from edge.errors import EdgeValueError
+    from hil_sim.rigs.van import VanRig
+
+    foreign = os.path.join(os.path.dirname(__file__), "..", "..", "hil_sim", "data", "van_vw_pq.mapping.json")
+    with pytest.raises(EdgeValueError, match="record= with another mapping") as err:
+        VanRig().run(DEFAULT_BUNDLE, duration_s=0.2, record=tmp_path / "rec", mapping=foreign)
+    assert "edge record" in str(err.value)
+    assert not (tmp_path / "rec").exists()
