@@ -58,6 +58,14 @@ FAULT_KINDS = (
 )
 
 
+#: The device each kind acts on (a rig's devices decide which kinds apply to its app).
+DEVICE_OF_KIND = {
+    "sensor_off": "imu", "stuck": "imu", "noise_burst": "imu", "bias_drift": "imu", "i2c_error_rate": "imu",
+    "brown_out": "imu", "can_frame_loss": "can", "can_delay": "can", "bus_off": "can",
+    "camera_freeze": "camera", "black_frames": "camera", "camera_corrupt": "camera",
+}
+
+
 @dataclass(frozen=True)
 class Fault:
     """A fault active on [onset_s, onset_s + duration_s) of simulated time.
@@ -127,3 +135,30 @@ class FaultSchedule:
         p = self.magnitude(kind, t_s, target)
         return p > 0 and (p >= 1 or self.rng.random() < p)
 
+
+
+def parse_fault(text: str, targets: dict[str, str | None]) -> Fault:
+    """The ``--fault KIND:ONSET_S:DURATION_S[:MAGNITUDE[:TARGET]]`` option of ``edge run APP --sim``.
+    ``targets``: device (:data:`DEVICE_OF_KIND`'s values, or a kind itself) → the default target
+    the app's rig gives it; a kind whose device the app does not have is refused."""
+    parts = text.split(":")
+    try:
+        kind, onset, duration = parts[0], float(parts[1]), float(parts[2])
+        magnitude = float(parts[3]) if len(parts) > 3 and parts[3] else 1.0
+    except (ValueError, IndexError):
+        raise EdgeValueError(f"--fault: expected KIND:ONSET_S:DURATION_S[:MAGNITUDE[:TARGET]] like "
+                             f"can_frame_loss:2:0.5:1, got {text!r}") from None
+    if kind not in FAULT_KINDS:
+        raise EdgeValueError(f"--fault: the kind must be one of {', '.join(FAULT_KINDS)}; got {kind!r}")
+    device = kind if kind in targets else DEVICE_OF_KIND[kind]
+    if device not in targets:
+        raise EdgeValueError(f"--fault: {kind} acts on the {DEVICE_OF_KIND[kind]}, which this app's rig does not "
+                             f"have (its devices: {', '.join(sorted(targets))}); pick a kind of those")
+    target = parts[4] if len(parts) > 4 and parts[4] else targets[device]
+    return Fault(kind, onset, duration, target=target, magnitude=magnitude)
+
+
+def fault_schedule(options: Iterable[str] | None, targets: dict[str, str | None], seed: int,
+                   extra: Iterable[Fault] = ()) -> FaultSchedule:
+    """A FaultSchedule seeded ``seed`` of the ``--fault`` options (:func:`parse_fault`) plus ``extra``."""
+    return FaultSchedule([*extra, *(parse_fault(o, targets) for o in options or ())], seed=seed)

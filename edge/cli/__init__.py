@@ -18,6 +18,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "keygen": ("edge.cli.keygen_cmd", "make an Ed25519 key pair for signing bundles (OUT: private, OUT.pub: public)"),
     "run": ("edge.cli.run_cmd",
             "run an app: balancer, van, ev-brake, hybrid, tyre-load, traction (--sim: on the HIL simulator)"),
+    "campaign": ("edge.cli.campaign_cmd",
+                 "run a HIL campaign (apps x scenarios x faults x seeds) on Ray to a Parquet table and an HTML report"),
 }
 
 

@@ -86,6 +86,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sim.add_argument("--camera-noise", type=float, default=2.0, help="camera sensor noise std, 0..255 units (default 2)")
     sim.add_argument("--scene", type=int, default=3_000_000,
                      help="scene seed of the virtual room (default 3000000: a room the shipped CNN never saw)")
+    sim.add_argument("--fault", action="append", default=None, metavar="KIND:ONSET:DURATION[:MAG[:TARGET]]",
+                     help="inject a hil_sim.faults fault (camera kinds on the camera; IMU kinds on the MPU-6050, "
+                          "--estimator imu or fusion); repeatable")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the camera's sensor noise and the faults' random "
+                                                         "draws (default 0)")
+    sim.add_argument("--mass-kg", type=float, default=None, help="the robot body's mass (default the plant's 1.10 kg)")
     sim.add_argument("--plot", default="balancer_sim.png", metavar="PNG", help="where to write the plot (default balancer_sim.png; '' for none)")
     sim.add_argument("--json", default=None, metavar="PATH", help="write every figure of the report as JSON")
     sim.add_argument("--progress-every", type=float, default=2.0, metavar="S", help="a progress line every S simulated seconds (0: none)")
@@ -116,29 +122,54 @@ def run(args: argparse.Namespace) -> int:
             print(format_latency_table(result["latency"], config.control_period_s, clock_note="wall clock"))
         return 0
 
-    from hil_sim.faults import Fault, FaultSchedule
-    from hil_sim.rigs.balancer import BalancerRig, Push, run_realtime
-
     duration = args.duration if args.duration is not None else 30.0
-    pushes_arg = args.push if args.push is not None else ([(15.0, 5.0)] if duration >= 20.0 else [])
-    pushes = [Push(t, angle_delta_rad=math.radians(deg)) for t, deg in (p for p in pushes_arg if p is not None) if t < duration]
-    every = args.progress_every if args.progress_every > 0 else None
     print(f"edge run balancer --sim: {duration:g} s, estimator {config.estimator}, "
           f"{'real time, two processes' if args.realtime else 'lockstep (simulated clock)'}", flush=True)
     if args.realtime:
+        from hil_sim.rigs.balancer import run_realtime
+
+        every = args.progress_every if args.progress_every > 0 else None
         run_ = run_realtime(config, bundle=args.bundle, backend=args.backend, precision=args.precision, duration_s=duration,
-                            theta0_rad=math.radians(args.theta0_deg), pushes=pushes, camera_noise_std=args.camera_noise,
-                            scene_seed=args.scene, kill_inference_at_s=args.kill_inference_at, progress_every_s=every,
+                            theta0_rad=math.radians(args.theta0_deg), pushes=_pushes(args, duration),
+                            camera_noise_std=args.camera_noise, scene_seed=args.scene,
+                            kill_inference_at_s=args.kill_inference_at, progress_every_s=every,
                             on_progress=lambda line: print(line, flush=True), control_phase_s=_phase(args))
-    else:
-        faults = FaultSchedule([Fault("camera_freeze", t, d, target="camera") for t, d in args.freeze])
-        with BalancerRig(config, bundle=args.bundle, backend=args.backend, precision=args.precision, theta0_rad=math.radians(args.theta0_deg),
-                         inference_latency_s=args.latency, camera_noise_std=args.camera_noise, scene_seed=args.scene,
-                         faults=faults, pushes=pushes, kill_inference_at_s=args.kill_inference_at,
-                         max_duration_s=max(duration, 1.0)) as rig:
-            run_ = rig.run(duration, progress_every_s=every, on_progress=lambda line: print(line, flush=True))
-            return _finish(run_, args)
-    return _finish(run_, args)
+        return _finish(run_, args)
+    return simulate(args, lambda _rig, run_: _finish(run_, args))
+
+
+def _pushes(args: argparse.Namespace, duration_s: float) -> list[Any]:
+    from hil_sim.rigs.balancer import Push
+
+    pushes_arg = args.push if args.push is not None else ([(15.0, 5.0)] if duration_s >= 20.0 else [])
+    return [Push(t, angle_delta_rad=math.radians(deg)) for t, deg in (p for p in pushes_arg if p is not None)
+            if t < duration_s]
+
+
+def simulate(args: argparse.Namespace, inspect: Any) -> Any:
+    """``edge run balancer --sim`` in lockstep without the printing of the report: the rig of
+    ``args`` run once, then ``inspect(rig, run)`` while the rig is still open (its pin log and
+    telemetry live); returns its answer. ``edge campaign`` judges every balancer run through this."""
+    import dataclasses
+
+    from hil_sim.faults import Fault, fault_schedule
+    from hil_sim.plants.wip_robot import WipRobotParams
+    from hil_sim.rigs.balancer import BalancerRig
+
+    config = _config(args)
+    duration = args.duration if args.duration is not None else 30.0
+    every = args.progress_every if args.progress_every > 0 else None
+    freezes = [Fault("camera_freeze", t, d, target="camera") for t, d in args.freeze]
+    faults = fault_schedule(args.fault, {"camera": "camera", "imu": "imu"} if config.estimator != "camera"
+                            else {"camera": "camera"}, args.seed, extra=freezes)
+    params = None if args.mass_kg is None else dataclasses.replace(WipRobotParams(), body_mass_kg=args.mass_kg)
+    with BalancerRig(config, bundle=args.bundle, backend=args.backend, precision=args.precision,
+                     theta0_rad=math.radians(args.theta0_deg), inference_latency_s=args.latency,
+                     camera_noise_std=args.camera_noise, scene_seed=args.scene, camera_seed=args.seed, faults=faults,
+                     pushes=_pushes(args, duration), kill_inference_at_s=args.kill_inference_at, robot_params=params,
+                     max_duration_s=max(duration, 1.0)) as rig:
+        run_ = rig.run(duration, progress_every_s=every, on_progress=lambda line: print(line, flush=True))
+        return inspect(rig, run_)
 
 
 def _phase(args: argparse.Namespace) -> float | None:

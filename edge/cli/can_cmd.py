@@ -83,6 +83,12 @@ class CanCommand:
         parser.add_argument("--frame-loss", default=None, metavar="ONSET:DURATION[:P]",
                             help=f"--sim: drop {self.lost_message} frames from ONSET s for DURATION s with "
                                  "probability P (default 1)")
+        parser.add_argument("--fault", action="append", default=None, metavar="KIND:ONSET:DURATION[:MAG[:TARGET]]",
+                            help="--sim: inject a hil_sim.faults fault on the ECU's CAN side (can_frame_loss, "
+                                 f"can_delay, bus_off; default target {self.lost_message} for the first two, the ECU "
+                                 "for bus_off); repeatable")
+        parser.add_argument("--seed", type=int, default=7,
+                            help="--sim: seed of the ECU's sensor noise and the faults' random draws (default 7)")
         parser.add_argument("--plot", default=None, help=f"--sim: write {self.plot} to this PNG")
         for flags, keywords in self.options:
             parser.add_argument(*flags, **keywords)
@@ -101,6 +107,12 @@ class CanCommand:
         if self.opener_options:
             opener = functools.partial(opener, **{name: getattr(args, name) for name in self.opener_options})
         return run_on_can(args, opener, self.command)
+
+
+    def simulate(self, args: argparse.Namespace, inspect: Callable[[Any, Any], Any]) -> Any:
+        """``edge run NAME --sim`` without the printing: the rig of ``args`` run once, then
+        ``inspect(rig, result)``'s answer (what ``edge campaign`` judges every run by)."""
+        return importlib.import_module(self.rig).simulate_from_args(args, inspect)
 
 
 def run_on_can(args: argparse.Namespace, opener: Callable[..., Any], command: str) -> int:

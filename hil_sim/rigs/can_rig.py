@@ -53,7 +53,7 @@ import numpy as np
 
 from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
-from hil_sim.faults import Fault, FaultSchedule
+from hil_sim.faults import Fault, FaultSchedule, fault_schedule
 from hil_sim.plants.vehicle import VehiclePlant
 
 _channels = itertools.count()
@@ -86,6 +86,8 @@ class CanRigResult:
     app_stats: dict[str, Any]
     can_stats: dict[str, Any]
     plot_path: str | None = None
+    stale_after_s: float = math.nan
+    period_s: float = math.nan
     versions: list[str] = field(default_factory=list)
     reload_events: list[str] = field(default_factory=list)
     step_wall_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -324,7 +326,8 @@ class CanRig:
                 "slot": np.array(rows["slot"], dtype=np.float64).reshape(-1, len(self.reader.fields)),
                 "loop": loop_stats, "app_stats": self.app.stats.as_dict(), "can_stats": self.can_stats(),
                 "versions": list(rows["version"]), "reload_events": self.reload_events(),
-                "step_wall_s": np.array(rows["step_wall_s"], dtype=np.float64)}
+                "step_wall_s": np.array(rows["step_wall_s"], dtype=np.float64),
+                "stale_after_s": float(np.max(self.app.source.stale_after_s)), "period_s": 1.0 / self.app.rate_hz}
 
     def reload_events(self) -> list[str]:
         """The app's model reloader's events, oldest first (none without hot reload)."""
@@ -486,10 +489,27 @@ class CanRigSpec:
         """``edge run X --sim``: the rig of the command line's options (:meth:`from_args`, the bundle,
         ``--duration``, ``--frame-loss`` of :attr:`lost_message`, ``--backend``, ``--plot``), its
         figures printed (``--json``: the summary). Returns the exit code 0."""
-        faults = frame_loss_faults(args.frame_loss, target=cls.lost_message)
-        rig = cls.from_args(args)
-        result = rig.run(args.bundle, duration_s=args.duration, faults=faults, backend=args.backend, plot=args.plot)
+        rig, result = cls.simulate_from_args(args, lambda rig, result: (rig, result))
         return print_report(result, args.json, lambda: rig.report_lines(result))
+
+    @classmethod
+    def simulate_from_args(cls, args: Any, inspect: Callable[[Any, Any], Any]) -> Any:
+        """The run of ``edge run X --sim`` (:meth:`run_from_args`) without the printing: the rig of the
+        options, ``--frame-loss`` and every ``--fault`` (:func:`hil_sim.faults.parse_fault`, CAN
+        kinds targeting :attr:`lost_message` or, ``bus_off``, the ECU) on one schedule seeded
+        ``--seed``; returns ``inspect(rig, result)``."""
+        seed = getattr(args, "seed", 7)
+        lost = frame_loss_faults(args.frame_loss, target=cls.lost_message, seed=seed).faults
+        faults = fault_schedule(getattr(args, "fault", None), cls.fault_targets(), seed, extra=lost)
+        rig = cls.from_args(args)
+        result = rig.run(args.bundle, duration_s=args.duration, faults=faults, backend=args.backend, plot=args.plot,
+                         seed=seed)
+        return inspect(rig, result)
+
+    @classmethod
+    def fault_targets(cls) -> dict[str, str | None]:
+        """The fault devices this rig has → the default target of their faults (``--fault``)."""
+        return {"can": cls.lost_message, "bus_off": cls.node_name}
 
 
 class VehicleRig(CanRigSpec):

@@ -221,3 +221,5 @@ def plot_ev_brake_sim(result: EvBrakeSimResult, path: str | os.PathLike) -> str:
 
 #: ``edge run ev-brake --sim``: the rig with the command line's options, its figures printed.
 run_from_args = EvBrakeRig.run_from_args
+#: ``edge campaign``'s run of ``edge run X --sim`` (the same rig and options, no printing).
+simulate_from_args = EvBrakeRig.simulate_from_args

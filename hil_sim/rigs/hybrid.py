@@ -144,3 +144,5 @@ def plot_hybrid_sim(result: HybridSimResult, path: str | os.PathLike) -> str:
 
 #: ``edge run hybrid --sim``: the rig with the command line's options, its figures printed.
 run_from_args = HybridRig.run_from_args
+#: ``edge campaign``'s run of ``edge run X --sim`` (the same rig and options, no printing).
+simulate_from_args = HybridRig.simulate_from_args

@@ -213,3 +213,5 @@ def plot_traction_sim(result: TractionSimResult, path: str | os.PathLike) -> str
 
 #: ``edge run traction --sim``: the rig with the command line's options, its figures printed.
 run_from_args = TractionRig.run_from_args
+#: ``edge campaign``'s run of ``edge run X --sim`` (the same rig and options, no printing).
+simulate_from_args = TractionRig.simulate_from_args

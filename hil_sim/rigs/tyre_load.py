@@ -214,3 +214,5 @@ def parse_bumps_cm(text: str) -> tuple[float, ...]:
 
 #: ``edge run tyre-load --sim``: the rig with the command line's options, its figures printed.
 run_from_args = TyreLoadRig.run_from_args
+#: ``edge campaign``'s run of ``edge run X --sim`` (the same rig and options, no printing).
+simulate_from_args = TyreLoadRig.simulate_from_args

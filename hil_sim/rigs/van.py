@@ -140,3 +140,5 @@ def plot_van_sim(result: VanSimResult, path: str | os.PathLike) -> str:
 
 #: ``edge run van --sim``: the rig with the command line's options, its figures printed.
 run_from_args = VanRig.run_from_args
+#: ``edge campaign``'s run of ``edge run X --sim`` (the same rig and options, no printing).
+simulate_from_args = VanRig.simulate_from_args
