@@ -93,7 +93,12 @@ def plot_errors(rows: list[dict[str, Any]], path: Path) -> str:
     fig, ax = plt.subplots(figsize=(10, 1.5 + 0.5 * max(len(groups), 1)))
     names = sorted(groups)
     if names:
-        ax.boxplot([groups[n] for n in names], vert=False, tick_labels=names)
+        data = [groups[n] for n in names]
+        try:
+            ax.boxplot(data, orientation="horizontal")      # matplotlib >= 3.10
+        except TypeError:
+            ax.boxplot(data, vert=False)
+        ax.set_yticks(range(1, len(names) + 1), names)
     ax.axvline(1.0, color="tab:red", ls="--", lw=1, label="the app's bound")
     ax.set_xlabel("error outside the fault window / bound")
     ax.tick_params(axis="y", labelsize=7)
