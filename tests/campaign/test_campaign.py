@@ -176,3 +176,14 @@ def test_smoke_campaign_on_ray_survives_a_killed_worker_and_loses_no_row(tmp_pat
     assert killed["pid"] != int(marker.read_text())                 # it ran again, in another worker
     assert [r["verdict"] for r in rows] == ["pass"] * len(rows), [(r["command"], r["failed_criteria"]) for r in rows]
     assert {json.loads(r["metrics"])["simulated_s"] for r in rows} == {3.0}
+
+
+def test_the_command_face_imports_neither_ray_nor_pyarrow_nor_hil_sim_until_it_runs():
+    import subprocess
+    import sys
+
+    code = ("import sys, edge.cli, edge.cli.campaign_cmd as c, argparse; c.add_arguments(argparse.ArgumentParser()); "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'ray', 'pyarrow', 'hil_sim', 'matplotlib'}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": str(REPO)}).stdout
+    assert out.strip() == "[]"
