@@ -22,8 +22,8 @@ the first name is the run's verdict. The criteria (names as in the table):
 - ``error_bound``: the estimate's error over the valid cycles outside the fault window is within
   the app's own figures (:data:`CAN_BOUNDS`, the bounds its tests hold the shipped bundle to);
 - ``upright`` (balancer): it did not fall, or it fell only after the failsafe stopped the motors
-  during an injected fault (a two-wheeled robot with its motors off falls: that is the designed
-  outcome of a camera loss for the camera estimator).
+  during an injected fault that :data:`MAY_FALL` lets make its estimator fall (a two-wheeled robot
+  with its motors off falls: the designed outcome of a camera loss for the camera estimator).
 """
 
 from __future__ import annotations
@@ -46,6 +46,13 @@ CAN_BOUNDS: dict[str, dict[str, tuple[float, str]]] = {
 }
 #: Fewer valid cycles than this outside the fault window: the error bound is not judged (too few to mean anything).
 MIN_JUDGED_CYCLES = 25
+#: The faults that may make the balancer fall, per estimator: those that take away the one input it
+#: balances on (its motors then stop, by design, and a two-wheeled robot with its motors off falls).
+#: The fusion estimator has the camera the camera estimator balances on alone, so a fault of the IMU
+#: alone may not make it fall; a camera fault longer than its ride-through may.
+MAY_FALL = {"camera": frozenset({"camera_freeze", "black_frames", "camera_corrupt"}),
+            "imu": frozenset({"sensor_off", "stuck", "brown_out", "i2c_error_rate"}),
+            "fusion": frozenset({"camera_freeze", "black_frames", "camera_corrupt"})}
 #: The balancer's estimator error bound, degrees of MAE per frame against the truth at capture (tests/hil).
 BALANCER_MAE_BOUND_DEG = 2.0
 _EPS = 1e-9
@@ -202,7 +209,7 @@ def judge_balancer(run: RunSpec, rig: Any, run_: Any) -> dict[str, Any]:
         back = (t >= end - _EPS) & ~not_ok
         metrics["recovery_s"] = float(t[np.argmax(back)] - end) if back.any() else math.nan
         tripped = (t >= onset - _EPS) & (t <= end + period + _EPS) & (t < fell_t) & not_ok
-        if m["fell"] and not tripped.any():
+        if m["fell"] and not (tripped.any() and f.kind in MAY_FALL[cfg.estimator]):
             failed.append("upright")
         if not m["fell"] and not (~not_ok[t >= window_end - _EPS]).all():
             failed.append("recovered")

@@ -187,3 +187,13 @@ def test_the_command_face_imports_neither_ray_nor_pyarrow_nor_hil_sim_until_it_r
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "PYTHONPATH": str(REPO)}).stdout
     assert out.strip() == "[]"
+
+
+def test_the_balancer_may_fall_only_under_a_fault_that_takes_its_input_away():
+    """A 0.5 s camera freeze makes the camera estimator stop its motors, and fall: allowed. A 30° push
+    without a fault makes it fall too: that fall is the criterion ``upright`` failing."""
+    frozen = execute(RunSpec("balancer", (), FaultSpec("camera_freeze", 1.0, 0.5, 1.0), 1, 2.5))
+    assert frozen["fell"] and frozen["verdict"] == "pass", frozen["failed_criteria"]
+    assert 0 < frozen["flag_latency_s"] <= 0.035 + 0.01                  # stale after max_estimate_age_s, same cycle
+    pushed = execute(RunSpec("balancer", (("push", "1:30"),), None, 1, 2.5))
+    assert pushed["fell"] and pushed["failed_criteria"] == "upright"
