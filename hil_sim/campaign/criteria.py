@@ -13,9 +13,9 @@ the first name is the run's verdict. The criteria (names as in the table):
   camera estimate stale or non-finite), the app's estimate is flagged invalid from the documented
   limit on: the CAN apps' CanSource stale limit (``stale_cycles`` × the frame's DBC cycle time)
   plus one app period after the onset; the balancer's ``max_estimate_age_s`` in the same cycle;
-- ``motors_stopped`` (balancer): in every cycle the failsafe condition holds (and every cycle the
-  app is lost or fallen), both motors are braked or coasting, read off the ordered gpiozero pin log:
-  so the stop comes within one control period of the condition;
+- ``motors_stopped`` (balancer): for every cycle the failsafe condition holds (and every cycle the
+  app is lost or fallen), both motors are braked or coasting within one control period of the
+  cycle's start, read off the ordered gpiozero pin log event by event;
 - ``valid_outside_fault`` / ``recovered``: outside the fault window plus the recovery allowance
   (the app's own cold start from this run, plus two periods) every cycle after the cold start is
   valid; the balancer, if upright, is back in control within two frames and two periods;
@@ -142,20 +142,32 @@ def judge_can(run: RunSpec, rig: Any, result: Any) -> dict[str, Any]:
     return {"failed": failed, "metrics": metrics}
 
 
-def motors_off_at(events: Any, pins: Any, times_s: np.ndarray) -> np.ndarray:
+def motors_off_within(events: Any, pins: Any, times_s: np.ndarray, within_s: float = 0.0) -> np.ndarray:
     """Whether every motor (``pins``: (IN1, IN2, ENA) each) is off (ENA low: coast; IN1 = IN2: brake)
-    after the ordered pin log ``events`` up to and including each of ``times_s``."""
+    on the ordered pin log ``events``, for each of ``times_s``: after the events up to it, or after
+    any one event in the ``within_s`` that follow it (a control step that takes simulated time,
+    e.g. a driver re-initialising a chip, stops the motors later than its start)."""
     names = [tuple(f"GPIO{p}" for p in m) for m in pins]
     level: dict[str, float] = {}
-    out = np.zeros(len(times_s), dtype=bool)
+
+    def off() -> bool:
+        return all(level.get(ena, 0.0) <= 0.0 or (level.get(in1, 0.0) > 0) == (level.get(in2, 0.0) > 0)
+                   for in1, in2, ena in names)
+
     events = list(events)
+    out = np.zeros(len(times_s), dtype=bool)
     i = 0
     for k, t in enumerate(times_s):
         while i < len(events) and events[i].t_s <= t + _EPS:
             level[events[i].pin] = events[i].state
             i += 1
-        out[k] = all(level.get(ena, 0.0) <= 0.0 or (level.get(in1, 0.0) > 0) == (level.get(in2, 0.0) > 0)
-                     for in1, in2, ena in names)
+        out[k] = off()
+        saved, j = dict(level), i
+        while not out[k] and j < len(events) and events[j].t_s <= t + within_s + _EPS:
+            level[events[j].pin] = events[j].state
+            out[k] = off()
+            j += 1
+        level = saved
     return out
 
 
@@ -185,7 +197,7 @@ def judge_balancer(run: RunSpec, rig: Any, run_: Any) -> dict[str, Any]:
     if not (np.isfinite(tel.cycles("command")).all() and np.isfinite(tel.cycles("volts")).all()
             and all(math.isfinite(e.state) for e in events)):
         failed.append("finite_outputs")
-    off = motors_off_at(events, (cfg.pins.left_motor, cfg.pins.right_motor), t)
+    off = motors_off_within(events, (cfg.pins.left_motor, cfg.pins.right_motor), t, within_s=period)
     not_ok = state != STATE_CODES["ok"]
     must_stop = not_ok.copy()
     if cfg.estimator == "camera":

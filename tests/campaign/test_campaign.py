@@ -117,8 +117,14 @@ def test_motors_off_reads_the_ordered_pin_log():
     pins = ((1, 2, 3),)
     events = [ev(0.0, 3, 1.0), ev(0.0, 1, 1.0), ev(0.5, 1, 0.0), ev(0.8, 2, 1.0), ev(0.9, 3, 0.0)]
     # driving from 0 to 0.5 (IN1 high), braked at 0.5 (IN1 = IN2 low), driving back at 0.8, coasting at 0.9
-    assert criteria.motors_off_at(events, pins, np.array([-0.1, 0.0, 0.4, 0.5, 0.8, 0.9])).tolist() == \
-        [True, False, False, True, False, True]
+    times = np.array([-0.1, 0.0, 0.4, 0.5, 0.8, 0.9])
+    assert criteria.motors_off_within(events, pins, times).tolist() == [True, False, False, True, False, True]
+    # within 0.15 s: the brake at 0.5 counts for 0.4, the coast at 0.9 for 0.8; nothing stops 0.0 by 0.15
+    assert criteria.motors_off_within(events, pins, times, 0.15).tolist() == [True, False, True, True, True, True]
+    # a stop and a drive at one instant: the stop counts (event by event)
+    blip = [ev(0.0, 3, 1.0), ev(0.0, 1, 1.0), ev(0.1, 1, 0.0), ev(0.1, 1, 1.0)]
+    assert criteria.motors_off_within(blip, pins, np.array([0.05]), 0.06).tolist() == [True]
+    assert criteria.motors_off_within(blip, pins, np.array([0.05]), 0.04).tolist() == [False]
 
 
 # ---- the engine, the table, the report -------------------------------------------------------------------
