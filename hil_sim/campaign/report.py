@@ -54,17 +54,23 @@ def _ratio(r: dict[str, Any]) -> float:
     return v / b if v is not None and b and math.isfinite(v) and math.isfinite(b) else math.nan
 
 
+def app_label(r: dict[str, Any]) -> str:
+    """The app, with the balancer's estimator when the run chose one (each its own column)."""
+    estimator = json.loads(r["params"]).get("estimator")
+    return f"{r['app']} ({estimator})" if estimator else r["app"]
+
+
 def plot_heat_map(rows: list[dict[str, Any]], path: Path) -> str:
     """Pass rate per fault kind (rows) × app (columns), the run counts written in the cells."""
     import numpy as np
 
-    apps = sorted({r["app"] for r in rows})
+    apps = sorted({app_label(r) for r in rows})
     kinds = sorted({r["fault_kind"] for r in rows})
     rate = np.full((len(kinds), len(apps)), np.nan)
     count = np.zeros_like(rate)
     for i, k in enumerate(kinds):
         for j, a in enumerate(apps):
-            cell = [r["verdict"] == "pass" for r in rows if r["fault_kind"] == k and r["app"] == a]
+            cell = [r["verdict"] == "pass" for r in rows if r["fault_kind"] == k and app_label(r) == a]
             if cell:
                 rate[i, j], count[i, j] = float(np.mean(cell)), len(cell)
     plt = pyplot()
