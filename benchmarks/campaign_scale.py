@@ -13,7 +13,8 @@ own). Figures:
 - speed-up = serial wall / Ray wall for the same N (the ratio is the result: both in one run);
 - overhead per task = (Ray wall × cores − the runs' own wall time) / N: the core-seconds a task
   costs beyond its run (scheduling, argument/result transfer, each worker's first model load);
-- runs per core-hour for both engines;
+- runs per core-hour for both engines, and each engine's mean run wall time (a run in a Ray worker
+  pays that worker's first imports and model load, and shares the cores with the other workers);
 - the growth: wall time against N, and the least-squares slope (s per run) and intercept (s).
 
 Absolute figures depend on the machine and its load (this one is shared): read the ratios.
@@ -87,6 +88,7 @@ def main() -> int:
                          "speedup": serial["wall_s"] / distributed["wall_s"], "overhead_per_task_s": overhead,
                          "serial_runs_per_core_hour": n / (serial["wall_s"] / 3600),
                          "ray_runs_per_core_hour": n / (distributed["wall_s"] * a.cpus / 3600),
+                         "serial_run_mean_s": serial["run_wall_s"] / n, "ray_run_mean_s": distributed["run_wall_s"] / n,
                          "passed": (serial["passed"], distributed["passed"])})
     finally:
         ray.shutdown()
@@ -96,11 +98,11 @@ def main() -> int:
     print(f"campaign scale: ev-brake runs of {a.duration:g} s simulated, Ray on {a.cpus} CPUs "
           f"(ray.init {init_s:.1f} s, a no-op task {noop_us:.0f} us round trip, 200 in flight)")
     print(f"{'runs':>5} {'serial s':>9} {'ray s':>7} {'speed-up':>8} {'overhead/task s':>15} "
-          f"{'runs/core-h serial':>18} {'ray':>6}  passed")
+          f"{'runs/core-h serial':>18} {'ray':>6} {'run mean s serial':>17} {'ray':>5}  passed")
     for r in rows:
         print(f"{r['runs']:5d} {r['serial_wall_s']:9.1f} {r['ray_wall_s']:7.1f} {r['speedup']:8.2f} "
               f"{r['overhead_per_task_s']:15.2f} {r['serial_runs_per_core_hour']:18.0f} "
-              f"{r['ray_runs_per_core_hour']:6.0f}  {r['passed']}")
+              f"{r['ray_runs_per_core_hour']:6.0f} {r['serial_run_mean_s']:17.2f} {r['ray_run_mean_s']:5.2f}  {r['passed']}")
     for k, fit in fits.items():
         if fit:
             print(f"{k}: {fit[0]:.2f} s per run + {fit[1]:.1f} s")
