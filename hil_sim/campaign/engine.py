@@ -140,15 +140,17 @@ def run_campaign(campaign: Campaign, out: str | os.PathLike, *, engine: str = "r
     started = time.perf_counter()
     batch: list[dict[str, Any]] = []
     finished = failed = 0
-    for row in ENGINES[engine](todo, campaign.name, run_function, **engine_options):
-        batch.append(row)
-        finished += 1
-        failed += row["verdict"] != "pass"
-        say(f"[{finished}/{len(todo)}] {row['verdict']:<20s} {row['wall_s']:5.1f} s  {row['command']}")
-        if len(batch) >= batch_rows:
-            write_part(out, batch)
-            batch = []
-    write_part(out, batch)
+    try:
+        for row in ENGINES[engine](todo, campaign.name, run_function, **engine_options):
+            batch.append(row)
+            finished += 1
+            failed += row["verdict"] != "pass"
+            say(f"[{finished}/{len(todo)}] {row['verdict']:<20s} {row['wall_s']:5.1f} s  {row['command']}")
+            if len(batch) >= batch_rows:
+                write_part(out, batch)
+                batch = []
+    finally:   # interrupted or a run out of retries: the rows finished so far still land (a rerun resumes)
+        write_part(out, batch)
     table = merge_table(out)
     wall = time.perf_counter() - started
     say(f"campaign {campaign.name}: {finished} runs in {wall:.1f} s, {failed} failing; table {table}")

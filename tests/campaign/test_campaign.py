@@ -203,3 +203,17 @@ def test_the_balancer_may_fall_only_under_a_fault_that_takes_its_input_away():
     assert 0 < frozen["flag_latency_s"] <= 0.035 + 0.01                  # stale after max_estimate_age_s, same cycle
     pushed = execute(RunSpec("balancer", (("push", "1:30"),), None, 1, 2.5))
     assert pushed["fell"] and pushed["failed_criteria"] == "upright"
+
+
+def test_rows_finished_before_an_interruption_are_written(tmp_path):
+    runs = tuple(RunSpec("ev-brake", (), FaultSpec("bus_off", 1.0, 0.5, 1.0), seed, 2.0) for seed in (1, 2))
+
+    def second_is_interrupted(run, name):
+        if run.seed == 2:
+            raise KeyboardInterrupt
+        return execute(run, name)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_campaign(Campaign("cut", runs), tmp_path, engine="serial", batch_rows=16, run_function=second_is_interrupted,
+                     progress=lambda line: None)
+    assert done_run_ids(tmp_path) == {runs[0].run_id}
