@@ -10,7 +10,7 @@ without replacement, seeded ``sample_seed``)::
 
     [[group]]
     apps = ["van", "ev-brake"]
-    faults = ["can_frame_loss"]      # kinds, or "all": every kind the app's rig has a device for
+    faults = ["can_frame_loss"]      # kinds (those an app's rig has no device for are skipped), or "all"
     onsets_s = [1.0, 2.0]
     durations_s = [0.5]
     magnitudes = { can_delay = [0.05] }   # per kind; default 1 (see DEFAULT_MAGNITUDES)
