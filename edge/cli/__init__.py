@@ -22,6 +22,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
                "replay a recording or a CAN log (.log .asc .blf .trc) through an app in lockstep, with its report"),
     "run": ("edge.cli.run_cmd",
             "run an app: balancer, van, ev-brake, hybrid, tyre-load, traction (--sim: on the HIL simulator)"),
+    "campaign": ("edge.cli.campaign_cmd",
+                 "run a HIL campaign (apps x scenarios x faults x seeds) on Ray to a Parquet table and an HTML report"),
 }
 
 
