@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from edge.cli.arguments import BACKEND_HELP, backend_name, positive_hz, positive_seconds
+from edge.errors import EdgeValueError
 
 
 def _push(text: str) -> tuple[float, float] | None:
@@ -35,6 +36,16 @@ def _push(text: str) -> tuple[float, float] | None:
         return float(t), float(deg)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected TIME_S:DEGREES like 15:5, got {text!r}") from None
+
+
+def _whole(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
 
 
 def _span(text: str) -> tuple[float, float]:
@@ -73,6 +84,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--phase-ms", type=float, default=None, metavar="MS",
                    help="two-process runs: start the control loop MS after a camera exposure (phase-lock; default: any phase)")
     p.add_argument("--safe-stop", choices=("brake", "coast"), default="brake", help="what 'motors off' means (default brake)")
+    p.add_argument("--record", default=None, metavar="DIR",
+                   help="record the run into DIR (frames, estimates, IMU samples, motor commands, loop figures; "
+                        "replay with `edge replay DIR --app balancer`)")
+    p.add_argument("--record-every", type=_whole, default=1, metavar="N",
+                   help="with --record: keep the pixels of every Nth frame only (default 1: all; the others replay "
+                        "from their recorded estimates)")
+    p.add_argument("--record-scale", type=_whole, default=1, metavar="K",
+                   help="with --record: keep the pixels downscaled by K (every Kth row and column; default 1: full "
+                        "size, needed to re-infer them in a replay)")
     sim = p.add_argument_group("simulation (--sim)")
     sim.add_argument("--realtime", action="store_true",
                      help="two OS processes (inference, control) on the wall clock instead of lockstep")
@@ -110,8 +130,11 @@ def run(args: argparse.Namespace) -> int:
         from edge.apps.balancer import format_latency_table, run_device
 
         result = run_device(config, bundle=args.bundle, duration_s=args.duration, backend=args.backend,
-                            precision=args.precision, control_phase_s=_phase(args))
+                            precision=args.precision, control_phase_s=_phase(args), record=args.record,
+                            record_every=args.record_every, record_scale=args.record_scale)
         print(f"failsafe {result['failsafe']}; falls {result['falls']}")
+        if args.record:
+            print(f"recording: {args.record} {result['recording']}")
         if config.estimator != "imu":
             print(format_latency_table(result["latency"], config.control_period_s, clock_note="wall clock"))
         return 0
@@ -125,6 +148,9 @@ def run(args: argparse.Namespace) -> int:
     every = args.progress_every if args.progress_every > 0 else None
     print(f"edge run balancer --sim: {duration:g} s, estimator {config.estimator}, "
           f"{'real time, two processes' if args.realtime else 'lockstep (simulated clock)'}", flush=True)
+    if args.realtime and args.record:
+        raise EdgeValueError("--record runs in lockstep here (--sim without --realtime) or on the device; the "
+                             "two-process --realtime rig does not record yet")
     if args.realtime:
         run_ = run_realtime(config, bundle=args.bundle, backend=args.backend, precision=args.precision, duration_s=duration,
                             theta0_rad=math.radians(args.theta0_deg), pushes=pushes, camera_noise_std=args.camera_noise,
@@ -135,7 +161,8 @@ def run(args: argparse.Namespace) -> int:
         with BalancerRig(config, bundle=args.bundle, backend=args.backend, precision=args.precision, theta0_rad=math.radians(args.theta0_deg),
                          inference_latency_s=args.latency, camera_noise_std=args.camera_noise, scene_seed=args.scene,
                          faults=faults, pushes=pushes, kill_inference_at_s=args.kill_inference_at,
-                         max_duration_s=max(duration, 1.0)) as rig:
+                         max_duration_s=max(duration, 1.0), record=args.record, record_every=args.record_every,
+                         record_scale=args.record_scale) as rig:
             run_ = rig.run(duration, progress_every_s=every, on_progress=lambda line: print(line, flush=True))
             return _finish(run_, args)
     return _finish(run_, args)
@@ -148,6 +175,8 @@ def _phase(args: argparse.Namespace) -> float | None:
 def _finish(run_: Any, args: argparse.Namespace) -> int:
     print()
     print(run_.format_report())
+    if getattr(args, "record", None):
+        print(f"\nrecording: {args.record} (replay: edge replay {args.record} --app balancer)")
     if args.plot:
         print(f"\nplot: {run_.plot(args.plot)}")
     if args.json:

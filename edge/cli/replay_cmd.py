@@ -3,7 +3,8 @@
 LOG is a directory from ``edge record`` / ``edge run APP --record DIR`` (it carries its mapping and
 DBC; each cycle gets exactly the frames its live poll received) or any CAN log ``can.LogReader`` reads
 (candump ``.log``, ``.asc``, ``.blf``, ``.trc``: give ``--mapping``; cycles at the model's rate from the
-log's timestamps). Prints the report ``edge run APP --sim`` prints, with the errors against the
+log's timestamps). ``--app balancer`` replays ``edge run balancer --record DIR``'s recording: its frames
+and IMU samples through the same inference and control code (:mod:`edge.record.balancer_replay`). Prints the report ``edge run APP --sim`` prints, with the errors against the
 mapping's ``targets`` where they name an output, and for a recording how many cycles replayed
 bit-identical to the live run (:mod:`edge.record.replay`).
 
@@ -12,6 +13,7 @@ Example::
     edge run van --sim --record rec/            # record a HIL run
     edge replay rec/ --app van                  # replay it: "150/150 cycles bit-identical"
     edge replay drive.asc --app van --mapping my_van.mapping.json --dbc my_car.dbc
+    edge run balancer --sim --duration 5 --record bal/ && edge replay bal/ --app balancer
 """
 
 from __future__ import annotations
@@ -45,8 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from edge.record import open_log, replay_can_app
 
     if args.app == "balancer":
-        raise EdgeValueError("edge replay --app balancer: the balancer's replay is not built yet (it needs the "
-                             "recorded IMU and camera streams fed back through its devices); replay a CAN app")
+        return _replay_balancer(args)
     command = getattr(importlib.import_module("edge.cli.can_cmd"), CAN_APPS[args.app])
     app_module = importlib.import_module(command.app)
     opener = getattr(app_module, command.opener)
@@ -61,5 +62,20 @@ def run(args: argparse.Namespace) -> int:
         print("\n".join(result.report_lines(args.app)))
         if recording.unfinished:
             print(f"  ({recording.unfinished} unfinished chunk skipped: the recording was cut off while writing it)")
+    sys.stdout.flush()
+    return 0
+
+
+def _replay_balancer(args: argparse.Namespace) -> int:
+    from edge.record.balancer_replay import replay_balancer
+
+    if args.mapping or args.dbc or args.stage2 or args.threshold is not None:
+        raise EdgeValueError("edge replay --app balancer takes a recording directory and optionally --bundle and "
+                             "--backend; --mapping, --dbc, --stage2 and --threshold are for the CAN apps")
+    result = replay_balancer(args.log, bundle=args.bundle, backend=None if args.backend == "auto" else args.backend)
+    if args.json:
+        print(json.dumps(result.summary(), indent=2))
+    else:
+        print("\n".join(result.report_lines()))
     sys.stdout.flush()
     return 0

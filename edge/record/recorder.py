@@ -233,22 +233,29 @@ class Recorder(Closing):
         """Any JSON-able payload (or dataclass) on ``topic`` (e.g. :data:`IMU_TOPIC`, :data:`SUMMARY_TOPIC`)."""
         self._put((topic, t_s, payload))
 
-    def image(self, t_s: float, frame: np.ndarray, frame_id: str = "camera") -> None:
-        """A camera frame ((H, W) mono8 or (H, W, 3) rgb8 uint8) as a foxglove.RawImage."""
-        self._put((CAMERA_TOPIC, t_s, ("image", frame_id, np.ascontiguousarray(frame))))
+    def image(self, t_s: float, frame: np.ndarray, frame_id: str = "camera", seq: int | None = None,
+              scale: int = 1) -> None:
+        """A camera frame ((H, W) mono8 or (H, W, 3) rgb8 uint8) as a foxglove.RawImage, with the
+        camera's ``seq`` and the ``scale`` it was downscaled by (1: full size) as extra fields. The
+        pixels are copied: a camera may fill the same buffer with its next frame before the writer
+        encodes this one."""
+        self._put((CAMERA_TOPIC, t_s, ("image", frame_id, np.array(frame, copy=True, order="C"), seq, scale)))
 
     def recording_step(self, app: Any, step: Callable[[Any], Any] | None = None) -> Callable[[Any], Any]:
         """``app.step`` (or ``step``) wrapped to record each cycle: the tick, the step's wall-clock
-        execution time, the app's output and, every cycle, the drops so far."""
+        execution time, the app's output and, every cycle, the drops so far. The cycle's stamp is
+        the app's clock as the step starts (what the app's own ``clock.now()`` reads first in it; on
+        a simulated clock the whole step)."""
         inner = step or app.step
-        clock = app.clock
+        now = app.clock.now
         perf = time.perf_counter
 
         def recorded(tick: Any) -> Any:
+            t_s = now()
             started = perf()
             out = inner(tick)
             exec_s = perf() - started
-            self._put((CYCLE_TOPIC, clock.now(), (tick, exec_s, out, sum(self.drops.values()))))
+            self._put((CYCLE_TOPIC, t_s, (tick, exec_s, out, sum(self.drops.values()))))
             return out
 
         return recorded
@@ -315,12 +322,13 @@ class Recorder(Closing):
         if topic == CAMERA_TOPIC and isinstance(body, tuple) and body[:1] == ("image",):
             import base64
 
-            _, frame_id, frame = body
+            _, frame_id, frame, seq, scale = body
             sec, nsec = divmod(_ns(t_s), 1_000_000_000)
             color = frame.ndim == 3
             return {"timestamp": {"sec": sec, "nsec": nsec}, "frame_id": frame_id, "width": int(frame.shape[1]),
                     "height": int(frame.shape[0]), "encoding": "rgb8" if color else "mono8",
-                    "step": int(frame.shape[1] * (3 if color else 1)), "data": base64.b64encode(frame.tobytes()).decode()}
+                    "step": int(frame.shape[1] * (3 if color else 1)), "seq": seq, "scale": scale,
+                    "data": base64.b64encode(frame.tobytes()).decode()}
         payload = to_json(body)
         if isinstance(payload, dict):
             payload.setdefault("t_s", t_s)

@@ -249,7 +249,9 @@ class BalancerRig:
     ``faults`` a :class:`~hil_sim.faults.FaultSchedule` (camera faults target ``"camera"``, IMU
     faults ``"imu"``); ``pushes`` :class:`Push` events; ``kill_inference_at_s`` stops the inference
     role for good at that time (as if its process died); ``stop_after_fall_s`` ends the run that long
-    after the robot falls (None: run the full duration).
+    after the robot falls (None: run the full duration). ``record``: a new directory to record the run
+    into (:mod:`edge.record.balancer`: frames, estimates, IMU samples, cycles, and the plant's lean as
+    the truth), every ``record_every``-th frame's pixels downscaled by ``record_scale``.
     """
 
     def __init__(
@@ -274,6 +276,9 @@ class BalancerRig:
         robot_params: WipRobotParams | None = None,
         max_duration_s: float = 600.0,
         stop_after_fall_s: float | None = 1.0,
+        record: str | os.PathLike | None = None,
+        record_every: int = 1,
+        record_scale: int = 1,
     ):
         self.config = config if config is not None else BalancerConfig()
         cfg = self.config
@@ -295,15 +300,23 @@ class BalancerRig:
         self.inference_alive = False
         self.inference_killed_at_s = math.nan
         self.estimates: list[tuple[float, float, str, float]] = []   # capture_t_s, angle_rad, status, compute_s
+        self.recorder = self.recorded_devices = None
+        self._record = (record, record_every, record_scale)
         try:
             self.plant = _PlantSide(cfg, self.clock, theta0_rad=theta0_rad, params=robot_params, faults=self.faults,
                                     imu_noise=imu_noise, gyro_bias_rads=gyro_bias_rads, capacity_s=max_duration_s + 1.0)
             if cfg.estimator in ("camera", "fusion"):
                 self._build_inference(bundle, model, backend, precision, camera_size_px, scene_seed, camera_noise_std,
                                       camera_seed)
+            devices = self.plant.devices
+            if record is not None:
+                from edge.record.balancer import recording_devices
+
+                self._start_recording()
+                devices = self.recorded_devices = recording_devices(devices, self.recorder, self.clock)
             self.telemetry = Telemetry(cycles=int(max_duration_s / cfg.control_period_s) + 16,
                                        frames=int(max_duration_s / cfg.frame_period_s) + 16)
-            self.control = ControlRole(self.reader, self.plant.devices, cfg, clock=self.clock, telemetry=self.telemetry)
+            self.control = ControlRole(self.reader, devices, cfg, clock=self.clock, telemetry=self.telemetry)
             if self.plant.devices.imu is not None:
                 self.plant.devices.imu.calibrate_gyro(n_samples=100)   # held still: the bias comes out
             self._schedule_events()
@@ -337,9 +350,27 @@ class BalancerRig:
         self.camera = Camera(vcam, period_s=cfg.frame_period_s, clock=self.clock)
         self.writer = SlotWriter(SLOT_FIELDS, clock=self.clock, label="angle")
         self.reader = SlotReader(self.writer.name, clock=self.clock, fields=SLOT_FIELDS)
-        self.inference = InferenceRole(self.camera, self.model, self.writer, clock=self.clock, reloader=self.reloader)
+        camera, writer = self.camera, self.writer
+        if self._record[0] is not None:
+            from edge.record.balancer import RecordingCamera, RecordingSlotWriter
+
+            self._start_recording()
+            camera = RecordingCamera(camera, self.recorder, self.clock, every=self._record[1], scale=self._record[2])
+            writer = RecordingSlotWriter(writer, self.recorder, self.clock)
+        self.inference = InferenceRole(camera, self.model, writer, clock=self.clock, reloader=self.reloader)
         self.inference_alive = True
         self.clock.add_ticker(_PLANT_PERIOD_S, self._inference_tick)
+
+    def _start_recording(self) -> None:
+        """The run's Recorder (once; after the model is loaded: the metadata names it)."""
+        if self.recorder is not None:
+            return
+        from edge.record import Recorder
+        from edge.record.balancer import balancer_metadata
+
+        directory, every, scale = self._record
+        self.recorder = Recorder(directory, metadata=balancer_metadata(
+            self.config, self.model, source="hil_sim BalancerRig (lockstep)", record_every=every, record_scale=scale))
 
     def at(self, t_s: float, action: Callable[[float], Any]) -> None:
         """A one-shot event at simulated time ``t_s`` (a ticker removed after it fires): ``action(t_s)``
@@ -393,11 +424,24 @@ class BalancerRig:
         watch = _RunWatch(self.plant.robot, loop, t_start, stop_after_fall_s=self.stop_after_fall_s,
                           progress_every_s=progress_every_s, progress_line=self._progress_line, on_progress=on_progress)
 
+        control_step = self.control.step
+        if self.recorder is not None:
+            from edge.record.balancer import TRUTH_TOPIC, balancer_recording_step
+
+            recorded_step = balancer_recording_step(self.control, self.recorder, self.recorded_devices)
+            robot, recorder = self.plant.robot, self.recorder
+
+            def control_step(tick) -> None:
+                recorder.message(TRUTH_TOPIC, self.clock.now(), {"pitch_rad": robot.pitch_rad})
+                recorded_step(tick)
+
         def step(tick) -> None:
-            self.control.step(tick)
+            control_step(tick)
             watch.after_step(tick.start_s)
 
         stats = loop.run(step, duration_s=duration_s)
+        if self.recorder is not None:
+            self.recorder.message("/summary", self.clock.now(), {"loop": str(stats)})
         return BalancerRun(self, stats, t_start, duration_s, watch.wall_s(), mode="lockstep")
 
     def _progress_line(self, t_rel: float, wall_s: float) -> str:
@@ -412,12 +456,15 @@ class BalancerRig:
                 f"control step {exec_us:4.0f} µs  {t_rel / max(wall_s, 1e-9):4.1f}× real time")
 
     def close(self) -> None:
-        """Release every resource (motors coast, slot unlinked). Safe to call twice."""
+        """Release every resource (motors coast, slot unlinked, the recording finished). Safe to call twice."""
         close_quietly(getattr(self, "camera", None), getattr(self, "reader", None), getattr(self, "writer", None),
                       getattr(self, "reloader", None))
         self.camera = self.reader = self.writer = self.reloader = None
         if getattr(self, "plant", None) is not None:
             self.plant.close()
+        recorder, self.recorder = getattr(self, "recorder", None), None
+        if recorder is not None:
+            recorder.close()   # last: it raises if the writer failed, after everything else is released
 
     def __enter__(self) -> "BalancerRig":
         return self

@@ -112,7 +112,9 @@ def test_a_killed_recorder_leaves_every_finished_chunk_readable(tmp_path):
         child.send_signal(signal.SIGKILL)
         child.wait()
     rec = read_recording(directory)
-    assert rec.unfinished == 1   # the chunk being written when the kill came
+    # the chunk being written when the kill came; none when it landed between a chunk's rename and
+    # the next one's mkdir (seen once on a loaded machine)
+    assert rec.unfinished <= 1
     index = [c.record["index"] for c in rec.cycles]
     assert index == list(range(len(index))) and len(index) > 10
     assert all(len(c.frames) == 1 and c.frames[0].arbitration_id == 0x120 for c in rec.cycles)

@@ -107,6 +107,8 @@ class ControlRole:
         self.rate_rads = 0.0
         self.speed_mps = 0.0
         self.command = 0.0
+        self.volts = 0.0                 # this cycle's requested terminal voltage (V)
+        self.age_s = math.inf            # this cycle's estimate age as the failsafe judged it (s)
         self.last_camera_seq = 0
 
     # -- safety ------------------------------------------------------------------------------------
@@ -210,6 +212,7 @@ class ControlRole:
     def _record(self, now: float, volts: float, age: float, new_sample: Any,
                 read_cpu_s: float, control_cpu_s: float, pwm_cpu_s: float) -> None:
         """This cycle's telemetry row, and a frame row when ``new_sample`` (the slot's new frame) is given."""
+        self.volts, self.age_s = volts, age
         tel = self.telemetry
         tel.add_cycle(t_s=now, angle_rad=self.angle_rad, rate_rads=self.rate_rads, speed_mps=self.speed_mps,
                       lean_setpoint_rad=self.controller.lean_setpoint_rad, volts=volts, command=self.command,
