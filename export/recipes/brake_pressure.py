@@ -105,6 +105,8 @@ class RecipeConfig:
     parity_samples: int = 1000
     parity_from_validation: bool = True
     version: str = "1.0.0"
+    from_log: tuple[str, ...] = ()        # recordings / CAN logs to train on too (export.from_log), with
+    simulate: bool = True                 # or without the simulated cycles (the held-out cycles stay simulated)
 
     @classmethod
     def tiny(cls) -> "RecipeConfig":
@@ -172,6 +174,49 @@ def cycle_features(runs: int, duration_s: float, seed: int, cfg: RecipeConfig, s
             "speed_kmh": np.asarray(data["vehicle_speed_kmh"])[keep]}
 
 
+def logged_features(paths: Sequence[str], rate_hz: float) -> dict[str, np.ndarray]:
+    """The recorded logs' rows as :func:`cycle_features` gives the simulated ones (``x``, ``y``,
+    ``run``, ``t_s``; ready rows only): the mapping's :data:`SIGNALS` and its ``brake_pressure_mpa``
+    target decoded by the device's CanSource (:func:`export.from_log.log_signals`), then the device's
+    :class:`~edge.apps.brake_features.WindowFeatures` streamed through each run of the logs."""
+    from export.from_log import log_signals
+
+    logged = log_signals(paths, SIGNALS + (OUTPUT,), rate_hz=rate_hz)
+    wire = np.stack([logged[s] for s in SIGNALS], axis=1)
+    parts: dict[str, list] = {"x": [], "y": [], "run": [], "t_s": []}
+    for run in np.unique(logged["run"]):
+        rows = logged["run"] == run
+        x, ready = WindowFeatures.from_names(FEATURE_NAMES, batch=1).compute(wire[rows][None])
+        keep = ready[0]
+        parts["x"].append(x[0][keep].astype(np.float32))
+        parts["y"].append(logged[OUTPUT][rows][keep])
+        parts["run"].append(np.full(int(keep.sum()), run, dtype=np.int64))
+        parts["t_s"].append(logged["t_s"][rows][keep])
+    out = {k: np.concatenate(v) for k, v in parts.items()}
+    if not len(out["y"]):
+        raise ValueError(f"no run of {list(paths)} is longer than the longest feature window ({max(WINDOWS)} "
+                         f"samples at {rate_hz:g} Hz): nothing to train on")
+    return out
+
+
+def training_rows(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray], int]:
+    """(the training rows x, y, run of the simulated cycles (``cfg.simulate``) then of the recorded logs
+    (``cfg.from_log``, each log run numbered after the cycles), how many rows came from the logs)."""
+    if not cfg.simulate and not cfg.from_log:
+        raise ValueError("nothing to train on: simulate=False needs from_log (recordings or CAN logs)")
+    parts = []
+    if cfg.simulate:
+        socs = np.random.default_rng(cfg.cycle_seed).permutation(np.linspace(*cfg.soc_train, cfg.runs))
+        parts.append(cycle_features(cfg.runs, cfg.duration_s, cfg.cycle_seed, cfg, socs))
+    logged_rows = 0
+    if cfg.from_log:
+        logged = logged_features(cfg.from_log, cfg.rate_hz)
+        logged["run"] = logged["run"] + (int(parts[0]["run"].max()) + 1 if parts else 0)
+        logged_rows = len(logged["y"])
+        parts.append(logged)
+    return {k: np.concatenate([p[k] for p in parts]) for k in ("x", "y", "run")}, logged_rows
+
+
 class Datasets(SplitData):
     """Inputs (N, 18) in :data:`FEATURE_NAMES` order (physical units), targets (N, 1) MPa; ``evaluation``:
     the held-out cycles' :func:`cycle_features` (x, y, run, t_s, speed_kmh)."""
@@ -179,18 +224,18 @@ class Datasets(SplitData):
 
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
     t0 = time.perf_counter()
-    socs = np.random.default_rng(cfg.cycle_seed).permutation(np.linspace(*cfg.soc_train, cfg.runs))
-    train = cycle_features(cfg.runs, cfg.duration_s, cfg.cycle_seed, cfg, socs)
+    train, logged_rows = training_rows(cfg)
     rng = np.random.default_rng(cfg.split_seed)
-    if not 0 < cfg.val_runs < cfg.runs:
-        raise ValueError(f"val_runs must be in 1..runs-1 ({cfg.runs - 1}), got {cfg.val_runs}")
-    val_runs = np.sort(rng.choice(cfg.runs, cfg.val_runs, replace=False))
+    runs = np.unique(train["run"])     # 0..cfg.runs-1 for the simulated cycles alone: the same draw as a count
+    if not 0 < cfg.val_runs < len(runs):
+        raise ValueError(f"val_runs must be in 1..runs-1 ({len(runs) - 1}), got {cfg.val_runs}")
+    val_runs = np.sort(rng.choice(runs, cfg.val_runs, replace=False))
     val = np.isin(train["run"], val_runs)
     stride = np.zeros(len(val), dtype=bool)
     stride[:: max(1, cfg.train_stride)] = True
     fit = ~val & stride
-    progress(f"[data] {cfg.runs} training cycles x {cfg.duration_s:g} s: {len(train['y'])} ready rows at {cfg.rate_hz:g} Hz "
-             f"({time.perf_counter() - t0:.0f} s)")
+    progress(f"[data] {len(runs)} training runs ({logged_rows} rows recorded): {len(train['y'])} ready rows at "
+             f"{cfg.rate_hz:g} Hz ({time.perf_counter() - t0:.0f} s)")
     t1 = time.perf_counter()
     evaluation = cycle_features(cfg.eval_runs, cfg.eval_duration_s, cfg.eval_seed, cfg, tuple(cfg.soc_eval))
     progress(f"[data] {cfg.eval_runs} held-out cycles (seed {cfg.eval_seed}): {len(evaluation['y'])} rows "
@@ -200,7 +245,12 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     for a in (x, y, evaluation["x"], evaluation["y"]):
         digest.update(np.ascontiguousarray(a).tobytes())
     info = {
-        "source": "hil_sim.scenarios.ev_cycles.run_ev_cycles on hil_sim.plants.ev_brake.EvOnDyno, CAN-quantised (DBC)",
+        "source": " + ".join(
+            (["hil_sim.scenarios.ev_cycles.run_ev_cycles on hil_sim.plants.ev_brake.EvOnDyno, CAN-quantised (DBC)"]
+             if cfg.simulate else [])
+            + ([f"recorded CAN logs {list(cfg.from_log)} through their mappings (target {OUTPUT})"]
+               if cfg.from_log else [])),
+        "recorded_samples": logged_rows,
         "rate_hz": cfg.rate_hz,
         "training_cycles": cfg.runs, "cycle_duration_s": cfg.duration_s,
         "validation_runs": [int(r) for r in val_runs],

@@ -136,7 +136,7 @@ class EvBrakeRig(can_rig.CanRigSpec):
     """The EV brake rig (see the module docstring): the EV on the dyno along cycle ``cycle_seed`` for
     ``duration_s``, from ``soc0``; ``step_hook(app, plant, t_s)`` called before each app cycle."""
 
-    messages, mapping, node_name, channel_prefix = ("EV_DRIVE", "EV_BATTERY"), "ev_dyno", "ev_ecu", "evb"
+    messages, mapping, node_name, channel_prefix = ("EV_DRIVE", "EV_BATTERY", "DYNO_BRAKE_MEAS"), "ev_dyno", "ev_ecu", "evb"
     answer_message, answer_signals = "EV_BRAKE_ESTIMATE", ("BrakePressure", "EstimateValid")
     lost_message, default_noise, app_opener = "EV_DRIVE", RIG_NOISE, staticmethod(open_brake_estimator)
 
@@ -151,7 +151,11 @@ class EvBrakeRig(can_rig.CanRigSpec):
         self.plant.attach(clock)
 
     def signals_at(self, t_s: float) -> dict[str, float]:
-        return self.plant.signals(t_s)
+        # DYNO_BRAKE_MEAS carries the rig's measured pressure (the mapping's target): the truth of a
+        # replay and the target of a recipe trained from a recording.
+        s = self.plant.signals(t_s)
+        s["brake_pressure_mpa"] = s["true_brake_pressure_mpa"]
+        return s
 
     def record(self, est: Any, tick: Any) -> dict[str, Any]:
         return {"t": est.t_s, "truth": self.plant.signals(tick.start_s)["true_brake_pressure_mpa"],
