@@ -20,9 +20,13 @@ fsync'ed, renamed to ``chunk-N/`` (a directory rename is atomic): every chunk wi
 complete. Chunks rotate at a cycle boundary after ``chunk_bytes`` or ``chunk_s``; a ``budget_bytes``
 deletes the oldest finished chunks.
 
-**The loop's cost.** The loop thread only puts a tuple into a bounded queue (``put_nowait``); JSON,
-compression and disk happen on the writer thread. A full queue drops the item and counts it
-(:attr:`Recorder.drops`, by topic) instead of blocking the loop.
+**The loop's cost.** The loop thread only appends a tuple to a bounded deque (no lock, no wake-up:
+``queue.Queue.put`` takes a lock and notifies the writer, whose wake-up for every item then competes
+with the loop for the GIL); JSON, compression and disk happen on the writer thread, which wakes every
+``flush_s`` and drains what piled up in one batch, releasing the GIL every ``_YIELD_EVERY`` items
+so a loop thread waking up meanwhile waits for a few items' encoding, not for the interpreter's 5 ms
+switch interval. A full deque drops the item and counts it (:attr:`Recorder.drops`, by topic)
+instead of blocking the loop.
 
 Example::
 
@@ -33,13 +37,13 @@ Example::
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import enum
 import json
 import logging
 import math
 import os
-import queue
 import shutil
 import threading
 import time
@@ -57,6 +61,8 @@ CYCLE_TOPIC, SUMMARY_TOPIC, IMU_TOPIC, CAMERA_TOPIC = "/cycle", "/summary", "/im
 CHUNK_PREFIX, PART_SUFFIX = "chunk-", ".part"
 MCAP_NAME = "data.mcap"
 CAN_FORMATS = ("blf", "asc", "log", "trc")
+#: The writer releases the GIL (``time.sleep(0)``) after this many items of a batch.
+_YIELD_EVERY = 16
 
 _JSON_SCHEMA = json.dumps({"type": "object"}).encode()
 _IMAGE_SCHEMA = json.dumps({"type": "object", "title": "foxglove.RawImage", "properties": {
@@ -179,16 +185,19 @@ class Recorder(Closing):
     ``can_format``: the CAN log's suffix (``blf`` by default; ``asc``, ``log`` = candump, ``trc``).
     ``metadata``: strings stored in every chunk (the app, bundle, rate...); ``attachments``: files
     stored in every chunk (the mapping and the DBC, so a recording replays on its own).
-    ``queue_size``: items the loop may be ahead of the writer before drops.
+    ``queue_size``: items the loop may be ahead of the writer before drops; ``flush_s``: how often
+    the writer wakes to write what is queued (what a kill loses beyond the open chunk).
     """
 
     def __init__(self, directory: str | os.PathLike, *, chunk_bytes: int = 64 << 20, chunk_s: float | None = None,
                  budget_bytes: int | None = None, can_format: str = "blf", metadata: Mapping[str, Any] | None = None,
-                 attachments: Mapping[str, bytes] | None = None, queue_size: int = 8192):
+                 attachments: Mapping[str, bytes] | None = None, queue_size: int = 8192, flush_s: float = 0.02):
         self._thread = None
         import_optional("mcap.writer", "mcap", "record")
         if can_format not in CAN_FORMATS:
             raise EdgeValueError(f"can_format must be one of {', '.join(CAN_FORMATS)}, got {can_format!r}")
+        if not flush_s > 0 or queue_size < 1:
+            raise EdgeValueError(f"flush_s must be > 0 s and queue_size >= 1, got {flush_s!r} and {queue_size!r}")
         if chunk_bytes <= 0 or (chunk_s is not None and not chunk_s > 0):
             raise EdgeValueError(f"chunk_bytes and chunk_s must be > 0, got {chunk_bytes!r} and {chunk_s!r}")
         if budget_bytes is not None and budget_bytes < chunk_bytes:
@@ -204,22 +213,26 @@ class Recorder(Closing):
         self.metadata = {k: str(v) for k, v in (metadata or {}).items()}
         self.attachments = dict(attachments or {})
         self.drops: dict[str, int] = {}
+        self._dropped = 0
         self.written = 0
         self.chunks_finished = 0
         self.chunks_deleted = 0
         self.error: BaseException | None = None
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._items: collections.deque = collections.deque()   # append/popleft are atomic: no lock
+        self._queue_size, self._flush_s = int(queue_size), float(flush_s)
+        self._stop = threading.Event()
         self._next_index = 0
         self._thread = threading.Thread(target=self._run, name="edge-recorder", daemon=True)
         self._thread.start()
 
-    # ---- the loop thread's side: one put each -----------------------------------------------
+    # ---- the loop thread's side: one append each --------------------------------------------
     def _put(self, item: tuple) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
+        if len(self._items) < self._queue_size:
+            self._items.append(item)
+        else:
             topic = item[0]
             self.drops[topic] = self.drops.get(topic, 0) + 1
+            self._dropped += 1
 
     def can_frame(self, msg: Any, t_s: float, rx: bool = True) -> None:
         """A CAN frame received (``rx``) or sent at ``t_s`` on the app's clock."""
@@ -255,7 +268,7 @@ class Recorder(Closing):
             started = perf()
             out = inner(tick)
             exec_s = perf() - started
-            self._put((CYCLE_TOPIC, t_s, (tick, exec_s, out, sum(self.drops.values()))))
+            self._put((CYCLE_TOPIC, t_s, (tick, exec_s, out, self._dropped)))
             return out
 
         return recorded
@@ -267,51 +280,57 @@ class Recorder(Closing):
         return chunk
 
     def _run(self) -> None:
+        import can
+
         chunk = None
         frames = 0
+        items, sleep = self._items, time.sleep
         try:
             chunk = self._open()
             while True:
-                item = self._queue.get()
-                if item is None:
-                    break
-                topic, t_s = item[0], item[1]
-                if topic == "can":
-                    import can
-
-                    msg, rx = item[2], item[3]
-                    chunk.can_log.on_message_received(can.Message(
-                        timestamp=t_s, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                        is_error_frame=msg.is_error_frame, is_fd=msg.is_fd, dlc=msg.dlc, data=msg.data, is_rx=rx,
-                        channel=msg.channel))
-                    frames += rx
+                stopping = self._stop.is_set()   # read before draining: what was put before close() is written
+                n = 0
+                while items:
+                    topic, t_s, *body = items.popleft()
+                    n += 1
+                    if n % _YIELD_EVERY == 0:
+                        sleep(0)   # let a loop thread that woke up take the GIL now
+                    if topic == "can":
+                        msg, rx = body
+                        chunk.can_log.on_message_received(can.Message(
+                            timestamp=t_s, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                            is_error_frame=msg.is_error_frame, is_fd=msg.is_fd, dlc=msg.dlc, data=msg.data, is_rx=rx,
+                            channel=msg.channel))
+                        frames += rx
+                        self.written += 1
+                        continue
+                    chunk.write(topic, t_s, self._payload(topic, t_s, body[0], frames))
                     self.written += 1
-                    continue
-                chunk.write(topic, t_s, self._payload(topic, t_s, item[2], frames))
-                self.written += 1
-                if topic == CYCLE_TOPIC:
-                    frames = 0
-                    chunk.cycles += 1
-                    if chunk.size() >= self.chunk_bytes or (
-                            self.chunk_s is not None and time.monotonic() - chunk.started >= self.chunk_s):
-                        self._finish(chunk)
-                        chunk = None
-                        chunk = self._open()
+                    if topic == CYCLE_TOPIC:
+                        frames = 0
+                        chunk = self._rotate(chunk)
+                if stopping:
+                    break
+                self._stop.wait(self._flush_s)
         except BaseException as exc:  # kept for close() to raise: the loop must not die of a full disk
             self.error = exc
             log.error("recorder stopped: %s", exc)
-            while True:  # keep draining so the loop's puts never block and drops are counted
-                try:
-                    if self._queue.get(timeout=0.5) is None:
-                        break
-                except queue.Empty:
-                    continue
+            # the loop keeps appending until the deque is full, then counts drops: its puts never block
         finally:
             if chunk is not None:
                 try:
                     self._finish(chunk)
                 except Exception as exc:
                     self.error = self.error or exc
+
+    def _rotate(self, chunk: _Chunk) -> _Chunk:
+        """After a cycle: ``chunk``, or a new one once it is over its size or age."""
+        chunk.cycles += 1
+        if chunk.size() >= self.chunk_bytes or (
+                self.chunk_s is not None and time.monotonic() - chunk.started >= self.chunk_s):
+            self._finish(chunk)
+            return self._open()
+        return chunk
 
     @staticmethod
     def _payload(topic: str, t_s: float, body: Any, frames: int) -> Any:
@@ -362,7 +381,7 @@ class Recorder(Closing):
         thread, self._thread = self._thread, None
         if thread is None:
             return
-        self._queue.put(None)
+        self._stop.set()
         thread.join(timeout_s)
         if thread.is_alive():
             raise OperationError(f"the recorder did not finish writing within {timeout_s} s; the open chunk stays "
