@@ -63,6 +63,8 @@ MCAP_NAME = "data.mcap"
 CAN_FORMATS = ("blf", "asc", "log", "trc")
 #: The writer releases the GIL (``time.sleep(0)``) after this many items of a batch.
 _YIELD_EVERY = 16
+#: The writer looks at the open chunk's size (to rotate) every this many cycles.
+_SIZE_EVERY = 8
 
 _JSON_SCHEMA = json.dumps({"type": "object"}).encode()
 _IMAGE_SCHEMA = json.dumps({"type": "object", "title": "foxglove.RawImage", "properties": {
@@ -73,7 +75,17 @@ _IMAGE_SCHEMA = json.dumps({"type": "object", "title": "foxglove.RawImage", "pro
 
 def to_json(obj: Any) -> Any:
     """``obj`` as JSON values: dataclasses and mappings as objects, arrays and tuples as lists, numpy
-    scalars as numbers, enums by name, NaN and ±inf as ``None`` (strict JSON)."""
+    scalars as numbers, enums by name, NaN and ±inf as ``None`` (strict JSON). The leaves come first:
+    they are most of the calls (the writer thread's main cost per item)."""
+    kind = type(obj)
+    if kind is float:
+        return obj if math.isfinite(obj) else None
+    if kind is int or kind is str or kind is bool or obj is None:
+        return obj
+    if kind is list or kind is tuple:
+        return [to_json(v) for v in obj]
+    if kind is dict:
+        return {str(k): to_json(v) for k, v in obj.items()}
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: to_json(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, Mapping):
@@ -324,8 +336,11 @@ class Recorder(Closing):
                     self.error = self.error or exc
 
     def _rotate(self, chunk: _Chunk) -> _Chunk:
-        """After a cycle: ``chunk``, or a new one once it is over its size or age."""
+        """After a cycle: ``chunk``, or a new one once it is over its size or age (looked at every
+        ``_SIZE_EVERY`` cycles: the file's position is an lseek)."""
         chunk.cycles += 1
+        if chunk.cycles % _SIZE_EVERY:
+            return chunk
         if chunk.size() >= self.chunk_bytes or (
                 self.chunk_s is not None and time.monotonic() - chunk.started >= self.chunk_s):
             self._finish(chunk)
