@@ -4,7 +4,9 @@
   budget, written off the loop thread) and :class:`RecordingBus` (the bus tap);
 - :mod:`edge.record.reading`: :func:`open_log` for a recording directory or any CAN log
   ``can.LogReader`` reads;
-- :mod:`edge.record.replay`: :func:`replay_can_app`, a recording through the same app code in lockstep.
+- :mod:`edge.record.replay`: :func:`replay_can_app`, a recording through the same app code in lockstep;
+- :mod:`edge.record.balancer` and :mod:`edge.record.balancer_replay`: the balancer's taps (camera,
+  slot, IMU, encoders, motors) and its replay through the same inference and control roles.
 
 Needs the ``record`` extra (``mcap``) to write or read MCAP; plain CAN logs need only python-can.
 """

@@ -26,7 +26,11 @@ with the loop for the GIL); JSON, compression and disk happen on the writer thre
 ``flush_s`` and drains what piled up in one batch, releasing the GIL every ``_YIELD_EVERY`` items
 so a loop thread waking up meanwhile waits for a few items' encoding, not for the interpreter's 5 ms
 switch interval. A full deque drops the item and counts it (:attr:`Recorder.drops`, by topic)
-instead of blocking the loop.
+instead of blocking the loop. Measured (``benchmarks/recorder_cost.py``: the van app stepped on a
+100 Hz wall-clock grid over a 10 s HIL recording, 3 frames a cycle, 10 ABBA blocks of 500 cycles per
+mode, x86 VM shared by 7 jobs): +24 µs p50, +25 µs mean (0.25 % of the 10 ms period), +66 µs p99,
+missed deadlines 0.2 % recording vs 0.5 % bare (the machine's own noise); with the previous
+``queue.Queue`` writer in the same benchmark, +451 µs mean and +11.3 ms p99.
 
 Example::
 
