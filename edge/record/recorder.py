@@ -20,9 +20,17 @@ fsync'ed, renamed to ``chunk-N/`` (a directory rename is atomic): every chunk wi
 complete. Chunks rotate at a cycle boundary after ``chunk_bytes`` or ``chunk_s``; a ``budget_bytes``
 deletes the oldest finished chunks.
 
-**The loop's cost.** The loop thread only puts a tuple into a bounded queue (``put_nowait``); JSON,
-compression and disk happen on the writer thread. A full queue drops the item and counts it
-(:attr:`Recorder.drops`, by topic) instead of blocking the loop.
+**The loop's cost.** The loop thread only appends a tuple to a bounded deque (no lock, no wake-up:
+``queue.Queue.put`` takes a lock and notifies the writer, whose wake-up for every item then competes
+with the loop for the GIL); JSON, compression and disk happen on the writer thread, which wakes every
+``flush_s`` and drains what piled up in one batch, releasing the GIL every ``_YIELD_EVERY`` items
+so a loop thread waking up meanwhile waits for a few items' encoding, not for the interpreter's 5 ms
+switch interval. A full deque drops the item and counts it (:attr:`Recorder.drops`, by topic)
+instead of blocking the loop. Measured (``benchmarks/recorder_cost.py``: the van app stepped on a
+100 Hz wall-clock grid over a 10 s HIL recording, 3 frames a cycle, 10 ABBA blocks of 500 cycles per
+mode, x86 VM shared by 7 jobs): +24 µs p50, +25 µs mean (0.25 % of the 10 ms period), +66 µs p99,
+missed deadlines 0.2 % recording vs 0.5 % bare (the machine's own noise); with the previous
+``queue.Queue`` writer in the same benchmark, +451 µs mean and +11.3 ms p99.
 
 Example::
 
@@ -33,13 +41,13 @@ Example::
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import enum
 import json
 import logging
 import math
 import os
-import queue
 import shutil
 import threading
 import time
@@ -57,6 +65,10 @@ CYCLE_TOPIC, SUMMARY_TOPIC, IMU_TOPIC, CAMERA_TOPIC = "/cycle", "/summary", "/im
 CHUNK_PREFIX, PART_SUFFIX = "chunk-", ".part"
 MCAP_NAME = "data.mcap"
 CAN_FORMATS = ("blf", "asc", "log", "trc")
+#: The writer releases the GIL (``time.sleep(0)``) after this many items of a batch.
+_YIELD_EVERY = 16
+#: The writer looks at the open chunk's size (to rotate) every this many cycles.
+_SIZE_EVERY = 8
 
 _JSON_SCHEMA = json.dumps({"type": "object"}).encode()
 _IMAGE_SCHEMA = json.dumps({"type": "object", "title": "foxglove.RawImage", "properties": {
@@ -67,7 +79,17 @@ _IMAGE_SCHEMA = json.dumps({"type": "object", "title": "foxglove.RawImage", "pro
 
 def to_json(obj: Any) -> Any:
     """``obj`` as JSON values: dataclasses and mappings as objects, arrays and tuples as lists, numpy
-    scalars as numbers, enums by name, NaN and ±inf as ``None`` (strict JSON)."""
+    scalars as numbers, enums by name, NaN and ±inf as ``None`` (strict JSON). The leaves come first:
+    they are most of the calls (the writer thread's main cost per item)."""
+    kind = type(obj)
+    if kind is float:
+        return obj if math.isfinite(obj) else None
+    if kind is int or kind is str or kind is bool or obj is None:
+        return obj
+    if kind is list or kind is tuple:
+        return [to_json(v) for v in obj]
+    if kind is dict:
+        return {str(k): to_json(v) for k, v in obj.items()}
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {f.name: to_json(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, Mapping):
@@ -179,16 +201,19 @@ class Recorder(Closing):
     ``can_format``: the CAN log's suffix (``blf`` by default; ``asc``, ``log`` = candump, ``trc``).
     ``metadata``: strings stored in every chunk (the app, bundle, rate...); ``attachments``: files
     stored in every chunk (the mapping and the DBC, so a recording replays on its own).
-    ``queue_size``: items the loop may be ahead of the writer before drops.
+    ``queue_size``: items the loop may be ahead of the writer before drops; ``flush_s``: how often
+    the writer wakes to write what is queued (what a kill loses beyond the open chunk).
     """
 
     def __init__(self, directory: str | os.PathLike, *, chunk_bytes: int = 64 << 20, chunk_s: float | None = None,
                  budget_bytes: int | None = None, can_format: str = "blf", metadata: Mapping[str, Any] | None = None,
-                 attachments: Mapping[str, bytes] | None = None, queue_size: int = 8192):
+                 attachments: Mapping[str, bytes] | None = None, queue_size: int = 8192, flush_s: float = 0.02):
         self._thread = None
         import_optional("mcap.writer", "mcap", "record")
         if can_format not in CAN_FORMATS:
             raise EdgeValueError(f"can_format must be one of {', '.join(CAN_FORMATS)}, got {can_format!r}")
+        if not flush_s > 0 or queue_size < 1:
+            raise EdgeValueError(f"flush_s must be > 0 s and queue_size >= 1, got {flush_s!r} and {queue_size!r}")
         if chunk_bytes <= 0 or (chunk_s is not None and not chunk_s > 0):
             raise EdgeValueError(f"chunk_bytes and chunk_s must be > 0, got {chunk_bytes!r} and {chunk_s!r}")
         if budget_bytes is not None and budget_bytes < chunk_bytes:
@@ -204,22 +229,26 @@ class Recorder(Closing):
         self.metadata = {k: str(v) for k, v in (metadata or {}).items()}
         self.attachments = dict(attachments or {})
         self.drops: dict[str, int] = {}
+        self._dropped = 0
         self.written = 0
         self.chunks_finished = 0
         self.chunks_deleted = 0
         self.error: BaseException | None = None
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._items: collections.deque = collections.deque()   # append/popleft are atomic: no lock
+        self._queue_size, self._flush_s = int(queue_size), float(flush_s)
+        self._stop = threading.Event()
         self._next_index = 0
         self._thread = threading.Thread(target=self._run, name="edge-recorder", daemon=True)
         self._thread.start()
 
-    # ---- the loop thread's side: one put each -----------------------------------------------
+    # ---- the loop thread's side: one append each --------------------------------------------
     def _put(self, item: tuple) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
+        if len(self._items) < self._queue_size:
+            self._items.append(item)
+        else:
             topic = item[0]
             self.drops[topic] = self.drops.get(topic, 0) + 1
+            self._dropped += 1
 
     def can_frame(self, msg: Any, t_s: float, rx: bool = True) -> None:
         """A CAN frame received (``rx``) or sent at ``t_s`` on the app's clock."""
@@ -233,22 +262,29 @@ class Recorder(Closing):
         """Any JSON-able payload (or dataclass) on ``topic`` (e.g. :data:`IMU_TOPIC`, :data:`SUMMARY_TOPIC`)."""
         self._put((topic, t_s, payload))
 
-    def image(self, t_s: float, frame: np.ndarray, frame_id: str = "camera") -> None:
-        """A camera frame ((H, W) mono8 or (H, W, 3) rgb8 uint8) as a foxglove.RawImage."""
-        self._put((CAMERA_TOPIC, t_s, ("image", frame_id, np.ascontiguousarray(frame))))
+    def image(self, t_s: float, frame: np.ndarray, frame_id: str = "camera", seq: int | None = None,
+              scale: int = 1) -> None:
+        """A camera frame ((H, W) mono8 or (H, W, 3) rgb8 uint8) as a foxglove.RawImage, with the
+        camera's ``seq`` and the ``scale`` it was downscaled by (1: full size) as extra fields. The
+        pixels are copied: a camera may fill the same buffer with its next frame before the writer
+        encodes this one."""
+        self._put((CAMERA_TOPIC, t_s, ("image", frame_id, np.array(frame, copy=True, order="C"), seq, scale)))
 
     def recording_step(self, app: Any, step: Callable[[Any], Any] | None = None) -> Callable[[Any], Any]:
         """``app.step`` (or ``step``) wrapped to record each cycle: the tick, the step's wall-clock
-        execution time, the app's output and, every cycle, the drops so far."""
+        execution time, the app's output and, every cycle, the drops so far. The cycle's stamp is
+        the app's clock as the step starts (what the app's own ``clock.now()`` reads first in it; on
+        a simulated clock the whole step)."""
         inner = step or app.step
-        clock = app.clock
+        now = app.clock.now
         perf = time.perf_counter
 
         def recorded(tick: Any) -> Any:
+            t_s = now()
             started = perf()
             out = inner(tick)
             exec_s = perf() - started
-            self._put((CYCLE_TOPIC, clock.now(), (tick, exec_s, out, sum(self.drops.values()))))
+            self._put((CYCLE_TOPIC, t_s, (tick, exec_s, out, self._dropped)))
             return out
 
         return recorded
@@ -260,51 +296,60 @@ class Recorder(Closing):
         return chunk
 
     def _run(self) -> None:
+        import can
+
         chunk = None
         frames = 0
+        items, sleep = self._items, time.sleep
         try:
             chunk = self._open()
             while True:
-                item = self._queue.get()
-                if item is None:
-                    break
-                topic, t_s = item[0], item[1]
-                if topic == "can":
-                    import can
-
-                    msg, rx = item[2], item[3]
-                    chunk.can_log.on_message_received(can.Message(
-                        timestamp=t_s, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-                        is_error_frame=msg.is_error_frame, is_fd=msg.is_fd, dlc=msg.dlc, data=msg.data, is_rx=rx,
-                        channel=msg.channel))
-                    frames += rx
+                stopping = self._stop.is_set()   # read before draining: what was put before close() is written
+                n = 0
+                while items:
+                    topic, t_s, *body = items.popleft()
+                    n += 1
+                    if n % _YIELD_EVERY == 0:
+                        sleep(0)   # let a loop thread that woke up take the GIL now
+                    if topic == "can":
+                        msg, rx = body
+                        chunk.can_log.on_message_received(can.Message(
+                            timestamp=t_s, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                            is_error_frame=msg.is_error_frame, is_fd=msg.is_fd, dlc=msg.dlc, data=msg.data, is_rx=rx,
+                            channel=msg.channel))
+                        frames += rx
+                        self.written += 1
+                        continue
+                    chunk.write(topic, t_s, self._payload(topic, t_s, body[0], frames))
                     self.written += 1
-                    continue
-                chunk.write(topic, t_s, self._payload(topic, t_s, item[2], frames))
-                self.written += 1
-                if topic == CYCLE_TOPIC:
-                    frames = 0
-                    chunk.cycles += 1
-                    if chunk.size() >= self.chunk_bytes or (
-                            self.chunk_s is not None and time.monotonic() - chunk.started >= self.chunk_s):
-                        self._finish(chunk)
-                        chunk = None
-                        chunk = self._open()
+                    if topic == CYCLE_TOPIC:
+                        frames = 0
+                        chunk = self._rotate(chunk)
+                if stopping:
+                    break
+                self._stop.wait(self._flush_s)
         except BaseException as exc:  # kept for close() to raise: the loop must not die of a full disk
             self.error = exc
             log.error("recorder stopped: %s", exc)
-            while True:  # keep draining so the loop's puts never block and drops are counted
-                try:
-                    if self._queue.get(timeout=0.5) is None:
-                        break
-                except queue.Empty:
-                    continue
+            # the loop keeps appending until the deque is full, then counts drops: its puts never block
         finally:
             if chunk is not None:
                 try:
                     self._finish(chunk)
                 except Exception as exc:
                     self.error = self.error or exc
+
+    def _rotate(self, chunk: _Chunk) -> _Chunk:
+        """After a cycle: ``chunk``, or a new one once it is over its size or age (looked at every
+        ``_SIZE_EVERY`` cycles: the file's position is an lseek)."""
+        chunk.cycles += 1
+        if chunk.cycles % _SIZE_EVERY:
+            return chunk
+        if chunk.size() >= self.chunk_bytes or (
+                self.chunk_s is not None and time.monotonic() - chunk.started >= self.chunk_s):
+            self._finish(chunk)
+            return self._open()
+        return chunk
 
     @staticmethod
     def _payload(topic: str, t_s: float, body: Any, frames: int) -> Any:
@@ -315,12 +360,13 @@ class Recorder(Closing):
         if topic == CAMERA_TOPIC and isinstance(body, tuple) and body[:1] == ("image",):
             import base64
 
-            _, frame_id, frame = body
+            _, frame_id, frame, seq, scale = body
             sec, nsec = divmod(_ns(t_s), 1_000_000_000)
             color = frame.ndim == 3
             return {"timestamp": {"sec": sec, "nsec": nsec}, "frame_id": frame_id, "width": int(frame.shape[1]),
                     "height": int(frame.shape[0]), "encoding": "rgb8" if color else "mono8",
-                    "step": int(frame.shape[1] * (3 if color else 1)), "data": base64.b64encode(frame.tobytes()).decode()}
+                    "step": int(frame.shape[1] * (3 if color else 1)), "seq": seq, "scale": scale,
+                    "data": base64.b64encode(frame.tobytes()).decode()}
         payload = to_json(body)
         if isinstance(payload, dict):
             payload.setdefault("t_s", t_s)
@@ -354,7 +400,7 @@ class Recorder(Closing):
         thread, self._thread = self._thread, None
         if thread is None:
             return
-        self._queue.put(None)
+        self._stop.set()
         thread.join(timeout_s)
         if thread.is_alive():
             raise OperationError(f"the recorder did not finish writing within {timeout_s} s; the open chunk stays "
