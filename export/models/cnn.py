@@ -1,4 +1,4 @@
-"""MobileNetV2-style CNN for the camera leaning-angle estimator (one output: angle in rad).
+"""MobileNetV2-style CNN for the camera leaning-angle estimator (the angle in rad, optionally its log-variance).
 
 Inverted residual blocks (1x1 expand -> 3x3 depthwise -> 1x1 linear projection, residual when the
 stride is 1 and the width is unchanged), ReLU6, a width multiplier, global average pooling and a
@@ -79,11 +79,16 @@ class MobileNetV2Regressor(nn.Module):
     ``last_channels`` is the width of the final 1x1 conv before pooling; ``zero_init_residual``
     zeroes the last BatchNorm scale of every residual block (Goyal et al. 2017), without which the
     leaning-angle regression sat for tens of thousands of frames predicting a constant.
+    ``variance_head`` adds a second linear head on the same pooled features, the log-variance of the
+    first output: ``forward`` then returns ``(value, log_variance)``, two tensors, so each is its own
+    output with its own INT8 scale (one shared tensor would quantise the angle at the log-variance's
+    much wider range).
     """
 
     def __init__(self, n_outputs: int = 1, width_mult: float = 1.0, in_channels: int = 3,
                  settings: Sequence[tuple[int, int, int, int]] = MOBILENET_V2_SETTINGS,
-                 last_channels: int = 1280, dropout_p: float = 0.2, zero_init_residual: bool = False) -> None:
+                 last_channels: int = 1280, dropout_p: float = 0.2, zero_init_residual: bool = False,
+                 variance_head: bool = False) -> None:
         super().__init__()
         c = _make_divisible(32 * width_mult)
         features: list[nn.Module] = [_conv_bn_relu6(in_channels, c, 3, 2)]
@@ -97,6 +102,7 @@ class MobileNetV2Regressor(nn.Module):
         self.features = nn.Sequential(*features)
         self.dropout = nn.Dropout(dropout_p)
         self.head = nn.Linear(last, n_outputs)
+        self.var_head = nn.Linear(last, n_outputs) if variance_head else None
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out")
@@ -107,22 +113,29 @@ class MobileNetV2Regressor(nn.Module):
             for m in self.modules():
                 if isinstance(m, InvertedResidual) and m.use_residual:
                     nn.init.zeros_(m.block[-1].weight)
+        if self.var_head is not None:  # start at log-variance 0: unit variance in normalised units
+            nn.init.zeros_(self.var_head.weight)
+            nn.init.zeros_(self.var_head.bias)
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
+    def forward(self, image: torch.Tensor):
         x = self.features(image)
-        x = x.mean(dim=(2, 3))  # global average pooling -> MEAN over H, W (EdgeTPU supports it)
-        return self.head(self.dropout(x))
+        x = self.dropout(x.mean(dim=(2, 3)))  # global average pooling -> MEAN over H, W (EdgeTPU supports it)
+        if self.var_head is None:
+            return self.head(x)
+        return self.head(x), self.var_head(x)
 
 
 def mobilenet_v2_angle(input_size: int = 64, width_mult: float = 0.35, last_channels: int = 1280,
-                       zero_init_residual: bool = False) -> MobileNetV2Regressor:
-    """Leaning-angle CNN for 64/96/128 px camera frames: one output, the angle (rad, normalised).
+                       zero_init_residual: bool = False, variance: bool = False) -> MobileNetV2Regressor:
+    """Leaning-angle CNN for 64/96/128 px camera frames: the angle (rad, normalised) and, with
+    ``variance``, its log-variance (in normalised units) as a second output.
 
     ``input_size`` is informational (the network is fully convolutional); it must be a multiple of 32.
     """
     if input_size % 32:
         raise ValueError(f"input_size must be a multiple of 32 (the network downsamples by 32), got {input_size}")
-    return MobileNetV2Regressor(1, width_mult=width_mult, last_channels=last_channels, zero_init_residual=zero_init_residual)
+    return MobileNetV2Regressor(1, width_mult=width_mult, last_channels=last_channels, zero_init_residual=zero_init_residual,
+                                variance_head=variance)
 
 
 def tiny_cnn(width_mult: float = 0.25, last_channels: int = 64) -> MobileNetV2Regressor:

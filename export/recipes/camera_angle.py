@@ -58,6 +58,11 @@ GUARD_SCENE_BASE = 3_000_000  # never used by the recipe: held out for the tests
 INPUT_MEAN = 0.5  # network units = (pixel/255 - mean) / std, inside the bundle
 INPUT_STD = 0.25
 LEAN_STD_RAD = 0.3  # the output normalisation: about the std of a lean uniform in ±30° (0.302 rad)
+# The log-variance output: ln(σ² / rad²) = LOG_VAR_STD · z + LOG_VAR_MEAN for the network's raw z, so
+# z = 0 is σ = LEAN_STD_RAD; the std 2 is about its spread (and sets its INT8 parity gate's scale).
+LOG_VAR_MEAN = 2.0 * math.log(LEAN_STD_RAD)
+LOG_VAR_STD = 2.0
+LOG_VAR_MIN = -14.0  # normalised units (σ ≥ 0.0009 × 0.3 rad) in the training loss: keeps exp(-s) finite
 BANDS_DEG: tuple[tuple[float, float], ...] = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, 30.0))
 ARTIFACTS = ("model.onnx", "model_int8.onnx", "model_fp32.tflite", "model_int8.tflite")
 
@@ -92,6 +97,14 @@ class Recipe:
     min_zoom: float = 0.95
     max_zoom: float = 1.2
     hflip: bool = True  # mirror half of each batch and negate its lean (a mirrored room is as plausible)
+    photo_frames: int = 0  # training frames cut from the TRAINING photos (export.photos), besides the rooms
+    photo_val_frames: int = 400  # validation frames cut from the held-out training-source scenes below
+    photo_val_scenes: str = "Kite,Storm,LadyBird,Wood"  # training-source scenes kept for model selection only
+    photo_max_zoom: float = 2.5  # photo crops zoom log-uniform in [1, this]: many crops per photo
+    variance: bool = False  # a second output: the lean's log-variance, trained by a Gaussian NLL
+    nll_weight: float = 0.5  # weight of the variance head's Gaussian NLL in the loss
+    init_from: str = ""  # a camera bundle whose FP32 ONNX weights start the network (fine-tuning; BatchNorm frozen)
+    frames_per_epoch: int = 0  # each epoch trains on a fresh random subset of this many frames (0: all)
     seed: int = 0
     threads: int = 1  # on the shared 2-core machine two threads ran slower than one (OpenMP contention)
 
@@ -172,10 +185,14 @@ def render_frames(n: int, size: int, scene_base: int, frames_per_scene: int, rng
     return FrameSet(frames, lean_rad, scenes.astype(np.int64))
 
 
+_NOT_DATA = ("epochs", "batch_size", "lr", "weight_decay", "hflip", "loss_beta", "bn_frames", "threads", "width_mult",
+             "last_channels", "calibration_frames", "parity_frames", "variance", "nll_weight", "init_from",
+             "frames_per_epoch")
+_PHOTO_DATA = ("photo_frames", "photo_val_frames", "photo_val_scenes", "photo_max_zoom")  # not in the rooms' keys
+
+
 def _data_key(recipe: Recipe, what: str) -> str:
-    fields = {k: v for k, v in recipe.to_dict().items() if k not in ("epochs", "batch_size", "lr", "weight_decay", "hflip", "loss_beta", "bn_frames",
-                                                                       "threads", "width_mult", "last_channels",
-                                                                       "calibration_frames", "parity_frames")}
+    fields = {k: v for k, v in recipe.to_dict().items() if k not in _NOT_DATA + (() if what.startswith("photo") else _PHOTO_DATA)}
     return hashlib.sha256(json.dumps({"what": what, "v": 1, **fields}, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -195,8 +212,10 @@ def make_datasets(recipe: Recipe, cache_dir: str | Path | None = None, progress:
         "test": dict(n=r.test_frames, scene_base=TEST_SCENE_BASE, frames_per_scene=r.eval_frames_per_scene,
                      small_lean_fraction=0.0, stream=3),
     }
+    if r.photo_frames:
+        splits = tuple(splits) + tuple(f"photo_{n}" for n in ("train", "val") if n in splits)
     out: dict[str, FrameSet] = {}
-    for name, plan in plans.items():
+    for name in ("train", "val", "test", "photo_train", "photo_val"):
         if name not in splits:
             continue
         path = Path(cache_dir) / f"camera_angle_{r.size}px_{name}_{_data_key(r, name)}.npz" if cache_dir else None
@@ -206,17 +225,47 @@ def make_datasets(recipe: Recipe, cache_dir: str | Path | None = None, progress:
             say(f"[data] {name}: {len(out[name])} frames from {path}")
             continue
         t0 = time.perf_counter()
-        rng = np.random.default_rng([r.seed, plan.pop("stream")])
-        out[name] = render_frames(plan.pop("n"), r.size, rng=rng, max_lean_deg=r.max_lean_deg, small_lean_deg=r.small_lean_deg,
-                                  augment_strength=r.augment_strength, max_offset_px=r.max_offset_px,
-                                  zoom=(r.min_zoom, r.max_zoom), progress=say, **plan)
-        say(f"[data] {name}: rendered {len(out[name])} frames in {time.perf_counter() - t0:.0f} s")
+        if name.startswith("photo_"):
+            out[name] = _photo_split(r, name, say)
+        else:
+            plan = dict(plans[name])
+            rng = np.random.default_rng([r.seed, plan.pop("stream")])
+            out[name] = render_frames(plan.pop("n"), r.size, rng=rng, max_lean_deg=r.max_lean_deg,
+                                      small_lean_deg=r.small_lean_deg, augment_strength=r.augment_strength,
+                                      max_offset_px=r.max_offset_px, zoom=(r.min_zoom, r.max_zoom), progress=say, **plan)
+        say(f"[data] {name}: made {len(out[name])} frames in {time.perf_counter() - t0:.0f} s")
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(".tmp.npz")
             np.savez(tmp, frames=out[name].frames, lean_rad=out[name].lean_rad, scene_seed=out[name].scene_seed)
             tmp.replace(path)
     return out
+
+
+def photo_split_scenes(recipe: Recipe) -> dict[str, list[str]]:
+    """The TRAINING photo source's scenes for training and for validation (never the TEST source)."""
+    from export.photos import TRAINING
+
+    held = [n for n in recipe.photo_val_scenes.split(",") if n]
+    names = [scene for _, scene, _ in TRAINING.files]
+    unknown = sorted(set(held) - set(names))
+    if unknown:
+        raise ValueError(f"photo_val_scenes names {unknown}, not scenes of the training source {TRAINING.name!r}; "
+                         f"choose from {names}")
+    return {"photo_train": [n for n in names if n not in held], "photo_val": held}
+
+
+def _photo_split(recipe: Recipe, name: str, say: Progress) -> FrameSet:
+    from export.photos import TRAINING, load
+    from export.recipes.camera_photos import photo_frames
+
+    r = recipe
+    photos = load(TRAINING, photo_split_scenes(r)[name])
+    train = name == "photo_train"
+    rng = np.random.default_rng([r.seed, 4 if train else 5])
+    return photo_frames(photos, r.photo_frames if train else r.photo_val_frames, r.size, rng, max_lean_deg=r.max_lean_deg,
+                        small_lean_deg=r.small_lean_deg, small_lean_fraction=r.small_lean_fraction if train else 0.0,
+                        max_zoom=r.photo_max_zoom, augment_strength=r.augment_strength, progress=say)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -261,8 +310,11 @@ def build_module(recipe: Recipe):
 
 
 def factory_kwargs(recipe: Recipe) -> dict[str, Any]:
-    return {"input_size": recipe.size, "width_mult": recipe.width_mult, "last_channels": recipe.last_channels,
-            "zero_init_residual": True}
+    kwargs = {"input_size": recipe.size, "width_mult": recipe.width_mult, "last_channels": recipe.last_channels,
+              "zero_init_residual": True}
+    if recipe.variance:
+        kwargs["variance"] = True
+    return kwargs
 
 
 def _network_input(torch, frames_u8: np.ndarray):
@@ -272,17 +324,35 @@ def _network_input(torch, frames_u8: np.ndarray):
     return x.permute(0, 3, 1, 2).contiguous()
 
 
-def predict_torch(module, frames_u8: np.ndarray, batch: int = 256) -> np.ndarray:
-    """The trained module's lean (rad) for stored frames."""
+def predict_torch(module, frames_u8: np.ndarray, batch: int = 256, *, with_sigma: bool = False):
+    """The trained module's lean (rad) for stored frames; ``with_sigma``: (lean, σ) in rad, σ NaN
+    for a module without a variance head."""
     import torch
 
     module.eval()
-    out = []
+    out, sigma = [], []
     with torch.no_grad():
         for s in range(0, len(frames_u8), batch):
             x = _network_input(torch, frames_u8[s:s + batch]).contiguous(memory_format=torch.channels_last)
-            out.append(module(x).numpy()[:, 0] * LEAN_STD_RAD)
-    return np.concatenate(out).astype(np.float32)
+            y = module(x)
+            mean, z = (y[0], y[1]) if isinstance(y, tuple) else (y, None)
+            out.append(mean.numpy()[:, 0] * LEAN_STD_RAD)
+            sigma.append(np.exp(0.5 * (LOG_VAR_STD * z.numpy()[:, 0] + LOG_VAR_MEAN)) if z is not None
+                         else np.full(len(x), np.nan))
+    lean = np.concatenate(out).astype(np.float32)
+    return (lean, np.concatenate(sigma).astype(np.float32)) if with_sigma else lean
+
+
+def lean_loss(F, output, y, recipe: Recipe):
+    """Smooth-L1 on the normalised lean, plus (variance head) ``nll_weight`` × the Gaussian negative
+    log-likelihood of the residual under the predicted variance. The residual is detached in the NLL,
+    so the mean is trained as without a variance and the variance head learns E[residual² | frame]."""
+    if not isinstance(output, tuple):
+        return F.smooth_l1_loss(output, y, beta=recipe.loss_beta)
+    mean, z = output
+    log_var = (LOG_VAR_STD * z).clamp(min=LOG_VAR_MIN)
+    nll = 0.5 * ((-log_var).exp() * (y - mean.detach()) ** 2 + log_var)
+    return F.smooth_l1_loss(mean, y, beta=recipe.loss_beta) + recipe.nll_weight * nll.mean()
 
 
 def recompute_batchnorm(module, frames_u8: np.ndarray, batch: int = 128) -> None:
@@ -306,11 +376,73 @@ def recompute_batchnorm(module, frames_u8: np.ndarray, batch: int = 128) -> None
         m.momentum = momentum
 
 
-def train(recipe: Recipe, train_set: FrameSet, val_set: FrameSet, progress: Progress | None = None):
+def load_folded_weights(module, bundle_path: str | Path) -> str:
+    """Start ``module`` from the FP32 ONNX of a camera bundle built by this recipe (same width).
+    The export folded each BatchNorm into its convolution, so each conv takes the folded weight and
+    its BatchNorm becomes the identity plus the folded bias (mean 0, variance 1 − eps, scale 1); the
+    BatchNorms must then stay frozen (eval) in training. Returns the bundle's sha256."""
+    import onnx
+    import torch
+    from onnx import numpy_helper
+    from torch import nn
+
+    from edge.bundle import read_bundle
+
+    raw = Path(bundle_path).read_bytes()
+    graph = onnx.load_from_string(read_bundle(bundle_path).file("model.onnx")).graph
+    init = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    convs = [n for n in graph.node if n.op_type == "Conv"]
+    pairs = [(m, b) for m, b in zip(module.modules(), list(module.modules())[1:]) if isinstance(m, nn.Conv2d)]
+    if len(convs) != len(pairs) or any(not isinstance(b, nn.BatchNorm2d) for _, b in pairs):
+        raise ValueError(f"{bundle_path}: {len(convs)} convolutions in its ONNX, {len(pairs)} conv+BatchNorm pairs in "
+                         "this recipe's network; expected the same architecture (width_mult, last_channels)")
+    with torch.no_grad():
+        for node, (conv, bn) in zip(convs, pairs, strict=True):
+            weight, bias = init[node.input[1]], init[node.input[2]]
+            if tuple(weight.shape) != tuple(conv.weight.shape):
+                raise ValueError(f"{bundle_path}: conv weight {weight.shape} where this network has {tuple(conv.weight.shape)}")
+            conv.weight.copy_(torch.from_numpy(np.array(weight)))
+            bn.weight.fill_(1.0)
+            bn.bias.copy_(torch.from_numpy(np.array(bias)))
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1.0 - bn.eps)
+        module.head.weight.copy_(torch.from_numpy(np.array(init["head.weight"])))
+        module.head.bias.copy_(torch.from_numpy(np.array(init["head.bias"])))
+    return hashlib.sha256(raw).hexdigest()
+
+
+def _freeze_batchnorm(module) -> None:
+    from torch import nn
+
+    for m in module.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.eval()
+
+
+def _validation_mae(module, val_set: FrameSet, val_photos: FrameSet | None, history: dict[str, list]) -> float:
+    """The model-selection figure: the validation rooms' MAE (°), averaged with the held-out training-source
+    photos' MAE when there are any (their MAE and 90 % coverage go in ``history`` too)."""
+    mae = float(np.degrees(np.mean(np.abs(predict_torch(module, val_set.frames) - val_set.lean_rad))))
+    if val_photos is None:
+        return mae
+    lean, sigma = predict_torch(module, val_photos.frames, with_sigma=True)
+    err = np.abs(lean - val_photos.lean_rad)
+    photo_mae = float(np.degrees(np.mean(err)))
+    history.setdefault("val_rooms_mae_deg", []).append(mae)
+    history.setdefault("val_photos_mae_deg", []).append(photo_mae)
+    if np.isfinite(sigma).all():
+        history.setdefault("val_photos_coverage90", []).append(float(np.mean(err <= 1.6448536 * sigma)))
+    return 0.5 * (mae + photo_mae)
+
+
+def train(recipe: Recipe, train_set: FrameSet, val_set: FrameSet, progress: Progress | None = None,
+          val_photos: FrameSet | None = None):
     """Train the CNN from scratch: AdamW, one-cycle learning rate, smooth-L1 on the normalised lean,
     mirrored half-batches, residual blocks starting as the identity; after each epoch the BatchNorm
     statistics are recomputed (:func:`recompute_batchnorm`) and the weights of the epoch with the
-    lowest validation MAE are kept. Returns (module, history)."""
+    lowest validation MAE are kept (:func:`_validation_mae`: rooms, and held-out training-source photos
+    when given). With ``recipe.variance`` the loss adds the Gaussian NLL (:func:`lean_loss`). Returns
+    (module, history)."""
     import torch
     import torch.nn.functional as F
 
@@ -320,19 +452,25 @@ def train(recipe: Recipe, train_set: FrameSet, val_set: FrameSet, progress: Prog
     rng = np.random.default_rng([recipe.seed, 10])
     # channels_last: PyTorch's CPU depthwise convolutions run about twice as fast in that memory
     # format; the weights (and so the export) are the same.
-    module = build_module(recipe).to(memory_format=torch.channels_last)
-    steps_per_epoch = math.ceil(len(train_set) / recipe.batch_size)
+    module = build_module(recipe)
+    history: dict[str, list] = {"epoch": [], "train_loss": [], "val_mae_deg": [], "seconds": []}
+    if recipe.init_from:
+        history["init_from_sha256"] = load_folded_weights(module, recipe.init_from)
+    module = module.to(memory_format=torch.channels_last)
+    per_epoch = min(recipe.frames_per_epoch or len(train_set), len(train_set))
+    steps_per_epoch = math.ceil(per_epoch / recipe.batch_size)
     opt = torch.optim.AdamW(module.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=recipe.lr, total_steps=recipe.epochs * steps_per_epoch,
                                                 pct_start=0.15, div_factor=20.0, final_div_factor=200.0)
     y_all = torch.from_numpy(train_set.lean_rad / LEAN_STD_RAD)
-    history: dict[str, list] = {"epoch": [], "train_loss": [], "val_mae_deg": [], "seconds": []}
     best = (math.inf, None, -1)
     t_start = time.perf_counter()
     for epoch in range(recipe.epochs):
         t0 = time.perf_counter()
         module.train()
-        order = rng.permutation(len(train_set))
+        if recipe.init_from:
+            _freeze_batchnorm(module)
+        order = rng.permutation(len(train_set))[:per_epoch]
         total, count = 0.0, 0
         for s in range(0, len(order), recipe.batch_size):
             idx = np.sort(order[s:s + recipe.batch_size])
@@ -343,16 +481,17 @@ def train(recipe: Recipe, train_set: FrameSet, val_set: FrameSet, progress: Prog
                 x[flip] = torch.flip(x[flip], dims=[3])
                 y[flip] = -y[flip]
             x = x.contiguous(memory_format=torch.channels_last)
-            loss = F.smooth_l1_loss(module(x), y, beta=recipe.loss_beta)
+            loss = lean_loss(F, module(x), y, recipe)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             sched.step()
             total += float(loss.detach()) * len(idx)
             count += len(idx)
-        bn_pick = rng.choice(len(train_set), min(recipe.bn_frames, len(train_set)), replace=False)
-        recompute_batchnorm(module, train_set.frames[np.sort(bn_pick)])
-        val_mae = float(np.degrees(np.mean(np.abs(predict_torch(module, val_set.frames) - val_set.lean_rad))))
+        if not recipe.init_from:  # frozen BatchNorms keep the folded statistics
+            bn_pick = rng.choice(len(train_set), min(recipe.bn_frames, len(train_set)), replace=False)
+            recompute_batchnorm(module, train_set.frames[np.sort(bn_pick)])
+        val_mae = _validation_mae(module, val_set, val_photos, history)
         history["epoch"].append(epoch + 1)
         history["train_loss"].append(total / count)
         history["val_mae_deg"].append(val_mae)
@@ -393,6 +532,15 @@ def spec_for(recipe: Recipe, training: Mapping[str, Any] | None = None) -> dict[
                                     "turns clockwise by θ)",
                      "normalisation": {"kind": "standard", "mean": [0.0], "std": [LEAN_STD_RAD]}}],
     }
+    if recipe.variance:
+        spec["model"]["version"] = "2.0.0"
+        spec["model"]["description"] += (" Also real photographs (export.photos.TRAINING); a second output is the "
+                                         "lean's log-variance (Gaussian NLL).")
+        spec["outputs"].append({
+            "name": "lean_log_variance", "shape": [1, 1], "feature_names": ["lean_log_variance"], "units": ["ln(rad^2)"],
+            "description": "natural log of the variance of lean_rad's error, ln(σ²/rad²): σ = exp(0.5·value) rad; "
+                           "large where the frame does not show which way is up",
+            "normalisation": {"kind": "standard", "mean": [LOG_VAR_MEAN], "std": [LOG_VAR_STD]}})
     if training is not None:
         spec["training"] = dict(training)
     return spec
@@ -402,6 +550,11 @@ def recorded_command(args: Sequence[str]) -> str:
     return shlex.join(["python", "-m", "export.recipes.camera_angle", *args])
 
 
+def _lean_of(output: Any) -> float:
+    """The lean from one model call: the only output, or the first of (lean, log-variance)."""
+    return float(np.asarray(output[0] if isinstance(output, (tuple, list)) else output).reshape(-1)[0])
+
+
 def evaluate_models(models: Mapping[str, Any], test: FrameSet, progress: Progress | None = None) -> dict[str, Any]:
     """Per artifact: :func:`angle_metrics` of its lean on ``test``, each frame fed as the device feeds it."""
     say = progress or (lambda _m: None)
@@ -409,7 +562,7 @@ def evaluate_models(models: Mapping[str, Any], test: FrameSet, progress: Progres
     out: dict[str, Any] = {}
     for file, model in models.items():
         t0 = time.perf_counter()
-        pred = np.array([float(np.asarray(model(x[i:i + 1])).reshape(-1)[0]) for i in range(len(x))], np.float32)
+        pred = np.array([_lean_of(model(x[i:i + 1])) for i in range(len(x))], np.float32)
         out[file] = angle_metrics(pred, test.lean_rad)
         say(f"[eval] {file}: MAE {out[file]['overall']['mae_deg']:.3f}° over {len(x)} test frames "
             f"({time.perf_counter() - t0:.0f} s)")
@@ -441,6 +594,27 @@ def requantize(path: str | Path, *, cache_dir: str | Path | None = None, progres
                              evaluate=lambda models: evaluate_models(models, data["test"], progress))
 
 
+def _concat(a: FrameSet, b: FrameSet) -> FrameSet:
+    return FrameSet(np.concatenate([a.frames, b.frames]), np.concatenate([a.lean_rad, b.lean_rad]),
+                    np.concatenate([a.scene_seed, b.scene_seed]))
+
+
+def _photo_record(recipe: Recipe, data: Mapping[str, FrameSet]) -> dict[str, Any]:
+    """The manifest's note of the photo frames: source, packages, licence, scenes of each split."""
+    if "photo_train" not in data:
+        return {}
+    from export.photos import TEST, TRAINING
+
+    scenes = photo_split_scenes(recipe)
+    return {"photos": {
+        "source": TRAINING.name, "apt_packages": list(TRAINING.apt_packages), "licence": TRAINING.licence,
+        "train": {"frames": len(data["photo_train"]), "scenes": scenes["photo_train"]},
+        "validation": {"frames": len(data["photo_val"]), "scenes": scenes["photo_val"]},
+        "never_used": f"the test source {TEST.name!r} ({', '.join(TEST.apt_packages)})",
+        "cut": "hil_sim.devices.camera.render_photo at 128 px (no border at any lean up to 30°), then the Preprocessor",
+    }}
+
+
 def build(recipe: Recipe, out: str | Path, *, cache_dir: str | Path | None = None, command: str | None = None,
           progress: Progress | None = None, edgetpu: str = "auto", gates: Mapping[str, Any] | None = None):
     """Render, train, export to ``out`` and measure on the test scenes. Returns the ExportResult.
@@ -454,7 +628,10 @@ def build(recipe: Recipe, out: str | Path, *, cache_dir: str | Path | None = Non
     t0 = time.perf_counter()
     data = make_datasets(recipe, cache_dir, say)
     data_seconds = time.perf_counter() - t0
-    module, history = train(recipe, data["train"], data["val"], say)
+    rooms_train = len(data["train"])
+    if "photo_train" in data:  # one training set: calibration frames then spread over rooms and photos too
+        data["train"] = _concat(data["train"], data["photo_train"])
+    module, history = train(recipe, data["train"], data["val"], say, val_photos=data.get("photo_val"))
     torch_test = angle_metrics(predict_torch(module, data["test"].frames), data["test"].lean_rad)
     say(f"[train] torch FP32 test MAE {torch_test['overall']['mae_deg']:.3f}°")
 
@@ -464,7 +641,8 @@ def build(recipe: Recipe, out: str | Path, *, cache_dir: str | Path | None = Non
         "data": {
             "renderer": "hil_sim.devices.camera.render at the camera's native size, then the device Preprocessor",
             "camera_px": CAMERA_PX,
-            "train": {"frames": len(data["train"]), "scene_seeds": [TRAIN_SCENE_BASE, int(data["train"].scene_seed.max()) + 1]},
+            "train": {"frames": rooms_train, "scene_seeds": [TRAIN_SCENE_BASE, int(data["train"].scene_seed.max()) + 1]},
+            **_photo_record(recipe, data),
             "validation": {"frames": len(data["val"]), "scene_seeds": [VAL_SCENE_BASE, int(data["val"].scene_seed.max()) + 1]},
             "test": {"frames": len(data["test"]), "scene_seeds": [TEST_SCENE_BASE, int(data["test"].scene_seed.max()) + 1],
                      "lean": f"uniform in ±{recipe.max_lean_deg:g}°"},
@@ -562,6 +740,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--report", nargs="+", metavar="BUNDLE", help="print the test-metric table stored in these bundles")
     p.add_argument("--evaluate", nargs="+", metavar="BUNDLE", help="re-measure these bundles on fresh rooms (guard seeds)")
     p.add_argument("--eval-frames", type=int, default=1000, help="frames for --evaluate")
+    p.add_argument("--evaluate-photos", nargs="+", metavar="BUNDLE",
+                   help="measure these bundles on the real photographs of the test source (export.photos.TEST)")
+    p.add_argument("--photo-angles", type=int, default=20, help="leans per test photo for --evaluate-photos")
     p.add_argument("--requantize", nargs="+", metavar="BUNDLE",
                    help="rebuild these bundles' INT8 ONNX artifact with the current quantisation scheme from their own "
                         "FP32 ONNX, on the recipe's own calibration frames (no training; other artifacts kept)")
@@ -583,6 +764,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         for b in args.evaluate:
             results[b] = evaluate_bundle(b, args.eval_frames, progress=say)
         print(json.dumps(results, indent=1))
+        return 0
+    if args.evaluate_photos:
+        from export.recipes.camera_photos import evaluate_photos, format_photo_table, format_scene_table
+
+        results = [evaluate_photos(b, args.photo_angles, progress=say) for b in args.evaluate_photos]
+        print(json.dumps(results, indent=1) if args.json else format_photo_table(results) + "\n\n"
+              + "\n\n".join(format_scene_table(r) for r in results))
         return 0
     if args.requantize:
         for b in args.requantize:

@@ -282,6 +282,46 @@ def render(
     return np.clip(img, 0, 255).astype(np.uint8) if img.dtype != np.uint8 else img
 
 
+#: The largest lean a photo frame is cut for: the crop's side is the same at every lean up to it, so
+#: neither a border nor the crop's scale tells the angle.
+PHOTO_MAX_LEAN_RAD = math.radians(30.0)
+
+
+def render_photo(
+    photo: np.ndarray,
+    angle_rad: float,
+    size: int = 128,
+    *,
+    augment: Augment | None = None,
+    zoom: float = 1.0,
+    offset: tuple[float, float] = (0.0, 0.0),
+) -> np.ndarray:
+    """The view of a real photograph ``photo`` (H×W×3 uint8 RGB, the scene behind the robot) at lean
+    ``angle_rad``: the photo turned clockwise by the lean about the crop's centre and cut to a
+    ``size``-px square that lies inside the photo at every lean up to :data:`PHOTO_MAX_LEAN_RAD`
+    (no border, no corner shows the rotation). ``zoom`` ≥ 1 cuts a smaller square; ``offset`` in
+    [-1, 1]² moves the crop's centre over the room the zoom leaves (fractions of it). Then the
+    augmentations, as :func:`render`."""
+    if not math.isfinite(angle_rad) or abs(angle_rad) > PHOTO_MAX_LEAN_RAD + 1e-9:
+        raise ValueError(f"angle_rad must be finite and within ±{PHOTO_MAX_LEAN_RAD:.4f} rad for a photo frame, "
+                         f"got {angle_rad}")
+    if zoom < 1.0:
+        raise ValueError(f"zoom must be >= 1 (a wider cut would show the photo's border), got {zoom}")
+    h, w = photo.shape[:2]
+    reach = math.cos(PHOTO_MAX_LEAN_RAD) + math.sin(PHOTO_MAX_LEAN_RAD)  # a turned square's extent / its side
+    side = min(w, h) / reach / float(zoom)
+    free_x, free_y = (w - side * reach) / 2.0, (h - side * reach) / 2.0
+    cx = w / 2.0 + float(np.clip(offset[0], -1, 1)) * free_x
+    cy = h / 2.0 + float(np.clip(offset[1], -1, 1)) * free_y
+    m = cv2.getRotationMatrix2D((cx, cy), -math.degrees(angle_rad), size / side)  # minus: clockwise, as render
+    m[0, 2] += size / 2.0 - cx
+    m[1, 2] += size / 2.0 - cy
+    img = cv2.warpAffine(photo, m, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    if augment is not None:
+        img = _augment(img, augment)
+    return np.clip(img, 0, 255).astype(np.uint8) if img.dtype != np.uint8 else img
+
+
 def _augment(img: np.ndarray, a: Augment) -> np.ndarray:
     h, w = img.shape[:2]
     if a.exposure != 1.0:
@@ -310,7 +350,10 @@ class VirtualCamera(FrameSource):
 
     ``size`` one side or (w, h) px; ``scene_seed`` the room; ``augment`` fixed conditions (its
     noise is replaced by ``noise_std`` sensor noise drawn fresh per frame from ``seed``); faults
-    ``camera_freeze`` / ``black_frames`` / ``camera_corrupt`` targeted at ``name``. On a clock with
+    ``camera_freeze`` / ``black_frames`` / ``camera_corrupt`` targeted at ``name``. ``photo`` (H×W×3
+    uint8 RGB, e.g. one of :func:`export.photos.load`) replaces the procedural room by a real
+    photograph, rendered by :func:`render_photo` (square frames; leans beyond ±30° are clipped to it,
+    and the pose's offset is ignored). On a clock with
     tickers the pose is taken when each frame falls due (``record_pose``), so a stateful plant is
     asked only about its present; otherwise ``pose(t)`` is called at read time for the frame's time.
     """
@@ -331,6 +374,7 @@ class VirtualCamera(FrameSource):
         faults: FaultSchedule | None = None,
         name: str = "camera",
         record_pose: bool = True,
+        photo: np.ndarray | None = None,
     ):
         if fps <= 0:
             raise ValueError(f"fps must be > 0, got {fps}")
@@ -339,6 +383,9 @@ class VirtualCamera(FrameSource):
         self.size = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
         self.fps = float(fps)
         self.scene_seed = scene_seed
+        if photo is not None and (photo.ndim != 3 or photo.shape[2] != 3 or self.size[0] != self.size[1]):
+            raise ValueError(f"photo must be H×W×3 RGB and the frames square; got photo {photo.shape}, size {self.size}")
+        self.photo = photo
         self.augment = augment or Augment()
         self.noise_std = float(noise_std)
         self.rng = np.random.default_rng(seed)
@@ -387,7 +434,11 @@ class VirtualCamera(FrameSource):
             p = self._pose_at(k)
             angle, offset = (float(p.get("angle_rad", 0.0)), tuple(p.get("offset_px", (0.0, 0.0)))) if isinstance(p, dict) else (float(p), (0.0, 0.0))
             aug = Augment(**{**self.augment.__dict__, "noise_std": self.noise_std, "seed": int(self.rng.integers(0, 2**31 - 1))})
-            image = render(angle, self.size, scene_seed=self.scene_seed, augment=aug, offset_px=offset)
+            if self.photo is not None:
+                lean = float(np.clip(angle, -PHOTO_MAX_LEAN_RAD, PHOTO_MAX_LEAN_RAD))
+                image = render_photo(self.photo, lean, self.size[0], augment=aug)
+            else:
+                image = render(angle, self.size, scene_seed=self.scene_seed, augment=aug, offset_px=offset)
         if self.faults.is_active("camera_corrupt", t_s, self.name):
             image = image[: h // 2]  # a truncated buffer
         self.frames_rendered += 1

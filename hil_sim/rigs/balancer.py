@@ -249,7 +249,9 @@ class BalancerRig:
     ``faults`` a :class:`~hil_sim.faults.FaultSchedule` (camera faults target ``"camera"``, IMU
     faults ``"imu"``); ``pushes`` :class:`Push` events; ``kill_inference_at_s`` stops the inference
     role for good at that time (as if its process died); ``stop_after_fall_s`` ends the run that long
-    after the robot falls (None: run the full duration).
+    after the robot falls (None: run the full duration); ``photo`` (H×W×3 uint8 RGB, e.g. from
+    :func:`export.photos.load`) puts a real photograph behind the robot instead of the procedural room
+    (:func:`hil_sim.devices.camera.render_photo`).
     """
 
     def __init__(
@@ -274,8 +276,10 @@ class BalancerRig:
         robot_params: WipRobotParams | None = None,
         max_duration_s: float = 600.0,
         stop_after_fall_s: float | None = 1.0,
+        photo: Any = None,
     ):
         self.config = config if config is not None else BalancerConfig()
+        self.photo = photo  # H×W×3 uint8 RGB: the camera sees this photograph instead of a procedural room
         cfg = self.config
         self.inference_latency = _check_latency(inference_latency_s)
         self.faults = faults if faults is not None else FaultSchedule()
@@ -333,11 +337,13 @@ class BalancerRig:
         self.model = model if model is not None else _load_model(bundle, backend, precision)
         size = camera_size_px if camera_size_px is not None else camera_size_for(self.model)
         vcam = VirtualCamera(self.plant.robot.pose, self.clock, size=size, fps=1.0 / cfg.frame_period_s,
-                             scene_seed=scene_seed, noise_std=noise_std, seed=seed, faults=self.faults, name="camera")
+                             scene_seed=scene_seed, noise_std=noise_std, seed=seed, faults=self.faults, name="camera",
+                             photo=self.photo)
         self.camera = Camera(vcam, period_s=cfg.frame_period_s, clock=self.clock)
         self.writer = SlotWriter(SLOT_FIELDS, clock=self.clock, label="angle")
         self.reader = SlotReader(self.writer.name, clock=self.clock, fields=SLOT_FIELDS)
-        self.inference = InferenceRole(self.camera, self.model, self.writer, clock=self.clock, reloader=self.reloader)
+        self.inference = InferenceRole(self.camera, self.model, self.writer, clock=self.clock, reloader=self.reloader,
+                                       default_variance_rad2=config.kalman_r_camera_rad2)
         self.inference_alive = True
         self.clock.add_ticker(_PLANT_PERIOD_S, self._inference_tick)
 

@@ -38,10 +38,11 @@ class Bench:
         self.k = 0
         self.seq = 0
 
-    def publish(self, angle_rad: float, age_s: float = 0.0) -> None:
+    def publish(self, angle_rad: float, age_s: float = 0.0, variance_rad2: float | None = None) -> None:
         self.seq += 1
         now = self.clock.now()
-        self.writer.write_values((angle_rad, self.seq, 0.0, 1e-4, 1e-3, now), stamp_s=now - age_s)
+        variance = self.config.kalman_r_camera_rad2 if variance_rad2 is None else variance_rad2
+        self.writer.write_values((angle_rad, self.seq, 0.0, 1e-4, 1e-3, now, variance), stamp_s=now - age_s)
 
     def step(self) -> None:
         self.clock.advance_to(self.k * self.config.control_period_s)
@@ -193,3 +194,17 @@ def test_app_module_imports_no_simulator_and_no_optional_library():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ, "PYTHONPATH": REPO}, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_a_camera_angle_less_sure_than_the_limit_stops_the_motors_like_a_stale_one(bench):
+    limit = bench.config.camera_max_sigma_rad
+    bench.publish(math.radians(3), variance_rad2=(0.9 * limit) ** 2)     # unsure, but inside the limit: drive
+    bench.step()
+    assert bench.control.state == "ok" and bench.modes() == ("forward", "forward")
+    bench.publish(math.radians(3), variance_rad2=(1.1 * limit) ** 2)     # the model cannot tell: no estimate
+    bench.step()
+    assert bench.control.state == "lost" and bench.modes() == ("brake", "brake")
+    assert bench.control.failsafe.stale_events == 1 and bench.control.estimator.unsure_frames == 1
+    bench.publish(math.radians(1))                                        # a sure frame again: control resumes
+    bench.step()
+    assert bench.control.state == "ok" and bench.modes() == ("forward", "forward")

@@ -17,7 +17,7 @@ ESTIMATORS = ("camera", "imu", "fusion")
 #: let the control process assemble the per-frame latency budget: ``capture_wait_s`` (exposure → frame
 #: in hand, on the shared clock), ``preprocess_s`` and ``inference_s`` (CPU time of those stages) and
 #: ``published_s`` (when the value was written, on the shared clock). The slot's stamp is the exposure time.
-SLOT_FIELDS = ("angle_rad", "frame_seq", "capture_wait_s", "preprocess_s", "inference_s", "published_s")
+SLOT_FIELDS = ("angle_rad", "frame_seq", "capture_wait_s", "preprocess_s", "inference_s", "published_s", "angle_var_rad2")
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,8 @@ class Pins:
 
 #: The configuration's times, angles and lengths that must be finite and > 0.
 _POSITIVE_FIELDS = ("control_period_s", "frame_period_s", "max_estimate_age_s", "fusion_max_camera_age_s",
-                    "tilt_limit_rad", "max_blind_s", "supply_v", "wheel_radius_m", "complementary_tau_s")
+                    "tilt_limit_rad", "max_blind_s", "supply_v", "wheel_radius_m", "complementary_tau_s",
+                    "kalman_r_camera_rad2", "camera_max_sigma_rad")
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,10 @@ class BalancerConfig:
     ``estimator``: ``camera`` (the headline: the CNN's angle alone, plus encoders for the speed loop),
     ``imu`` (complementary filter on the MPU-6050: the seed's reference), ``fusion`` (gyro + delayed
     camera angle in a Kalman filter). ``fusion_max_camera_age_s``: in fusion the gyro carries the
-    estimate through camera gaps up to this age before the failsafe trips.
+    estimate through camera gaps up to this age before the failsafe trips. Each camera angle carries
+    its variance (the model's, or ``kalman_r_camera_rad2`` for a model without one): fusion takes it
+    as the measurement variance; a camera angle whose σ exceeds ``camera_max_sigma_rad`` is no estimate
+    (camera: the failsafe's stale path; fusion: the gyro carries on, as through a missing frame).
     """
 
     estimator: str = "camera"
@@ -85,7 +89,8 @@ class BalancerConfig:
     complementary_tau_s: float = 2.0          # long: the accelerometer reads the catch accelerations as tilt
     kalman_q_angle: float = 1e-3
     kalman_q_bias: float = 3e-3
-    kalman_r_camera_rad2: float = math.radians(2.0) ** 2
+    kalman_r_camera_rad2: float = math.radians(2.0) ** 2   # the camera angle's variance when the model has none
+    camera_max_sigma_rad: float = math.radians(8.0)        # a camera angle less sure than this is no estimate
     imu_address: int = 0x68
     imu_sample_rate_hz: float = 200.0
     imu_dlpf_cfg: int = 3

@@ -5,10 +5,13 @@ failsafe to judge the age and values it returns, and only if they pass takes the
 (:meth:`Estimator.accept`). :meth:`Estimator.reset` runs when control resumes after a loss or a rearm.
 
 * :class:`CameraEstimator` — the slot's angle as it is; the rate is the filtered difference of
-  successive frames at their capture times.
+  successive frames at their capture times. An angle less sure than ``config.camera_max_sigma_rad``
+  (its variance in the slot) counts as no estimate: the failsafe's stale path.
 * :class:`ImuEstimator` — a complementary filter on the MPU-6050's gyro and accelerometer.
 * :class:`FusionEstimator` — a Kalman filter that integrates the gyro every cycle and fuses each new
-  camera angle at its capture time; the gyro carries it through camera gaps.
+  camera angle at its capture time, with the angle's own variance from the slot as the measurement
+  variance; the gyro carries it through camera gaps and through angles less sure than
+  ``config.camera_max_sigma_rad``.
 
 Example::
 
@@ -48,12 +51,23 @@ class Estimator:
         """Control resumes (after a loss or a rearm): forget what would make a jump out of the gap."""
 
 
+def usable_camera_variance(sample: Any, max_variance_rad2: float) -> float | None:
+    """The slot sample's camera variance (rad²) if its angle is finite and the variance finite and at
+    most ``max_variance_rad2``; else None (the frame is no measurement)."""
+    variance = sample["angle_var_rad2"]
+    if not (math.isfinite(sample["angle_rad"]) and math.isfinite(variance)) or variance > max_variance_rad2:
+        return None
+    return variance
+
+
 class CameraEstimator(Estimator):
     """The CNN's angle from the slot, its rate from successive frames (low-passed at the derivative
     cutoff). Needs no IMU (``imu`` is accepted for the common constructor and ignored)."""
 
     def __init__(self, config: BalancerConfig, imu: Any = None):
         self.max_age_s = config.max_estimate_age_s
+        self.max_variance_rad2 = config.camera_max_sigma_rad ** 2
+        self.unsure_frames = 0
         self._rate_filter = LowPassFilter(cutoff_hz=config.gains.derivative_cutoff_hz,
                                           sample_rate_hz=1.0 / config.control_period_s)
         self.rate_rads = 0.0
@@ -65,6 +79,11 @@ class CameraEstimator(Estimator):
     def measure(self, sample: Any, new_frame: bool, now_s: float, dt_s: float) -> tuple[float, Sequence[float]]:
         self._sample, self._new_frame = sample, new_frame
         if sample.seq == 0:            # nothing written yet
+            return math.inf, ()
+        variance = sample["angle_var_rad2"]
+        if math.isfinite(sample["angle_rad"]) and variance > self.max_variance_rad2:
+            # The model says this frame does not show which way is up: as good as no frame (stale).
+            self.unsure_frames += new_frame
             return math.inf, ()
         return sample.age_s, sample.values
 
@@ -124,26 +143,31 @@ class FusionEstimator(Estimator):
         self._kf: AngleKalmanFilter | None = None
         self._last_camera_fix_s = -math.inf
         self._gyro_rate = math.nan
+        self.max_variance_rad2 = config.camera_max_sigma_rad ** 2
+        self.unsure_frames = 0
 
     def measure(self, sample: Any, new_frame: bool, now_s: float, dt_s: float) -> tuple[float, Sequence[float]]:
         reading = self.imu.try_read()       # every cycle, the filter started or not
         gyro_rate, _ = _imu_rates(reading)
         self._gyro_rate = gyro_rate
+        variance = None if sample is None or sample.seq == 0 else usable_camera_variance(sample, self.max_variance_rad2)
         if self._kf is None:
-            if sample is None or sample.seq == 0 or not math.isfinite(sample["angle_rad"]):
+            if variance is None:
                 return math.inf, ()
-            self._start(sample, now_s)
+            self._start(sample, now_s, variance)
         kf = self._kf
         kf.predict(gyro_rate, dt_s, t_s=now_s)
-        if new_frame and math.isfinite(sample["angle_rad"]):
-            kf.update(sample["angle_rad"], t_s=sample.stamp_s)
+        if new_frame and variance is not None:
+            kf.update(sample["angle_rad"], r=variance, t_s=sample.stamp_s)
             self._last_camera_fix_s = sample.stamp_s
+        elif new_frame and math.isfinite(sample["angle_rad"]):
+            self.unsure_frames += 1
         return now_s - self._last_camera_fix_s, (kf.angle_rad, gyro_rate)
 
-    def _start(self, sample: Any, now_s: float) -> None:
+    def _start(self, sample: Any, now_s: float, variance_rad2: float) -> None:
         cfg = self.config
         self._kf = AngleKalmanFilter(cfg.kalman_q_angle, cfg.kalman_q_bias, cfg.kalman_r_camera_rad2,
-                                     angle_rad=sample["angle_rad"], initial_variance=(cfg.kalman_r_camera_rad2, 0.01),
+                                     angle_rad=sample["angle_rad"], initial_variance=(variance_rad2, 0.01),
                                      t0_s=now_s, history=64)
         self._last_camera_fix_s = sample.stamp_s
 

@@ -1,7 +1,9 @@
 """The inference role: camera frame → preprocess → model → lean angle → the shared-memory slot.
 
 Also what it needs from the model: the preprocessor its input takes, the camera size it was trained
-on, the scale of its output, and where the shipped camera-angle bundle is.
+on, the scale of its output, the output that holds the angle's variance (if the model has one), and
+where the shipped camera-angle bundle is. Each published angle carries its variance (rad²): the
+model's own, or for a model without a variance output the fixed ``default_variance_rad2``.
 """
 
 from __future__ import annotations
@@ -17,7 +19,12 @@ import numpy as np
 from edge.clock import Clock, MonotonicClock
 from edge.errors import EdgeValueError
 
-__all__ = ["AngleEstimate", "InferenceRole", "preprocessor_for", "camera_size_for", "default_bundle_path"]
+__all__ = ["AngleEstimate", "InferenceRole", "preprocessor_for", "camera_size_for", "default_bundle_path",
+           "variance_output_for"]
+
+#: The units a variance output may state: the log-variance the export recipe writes, or the variance.
+LOG_VARIANCE_UNITS = ("ln(rad^2)", "ln(rad²)")
+VARIANCE_UNITS = ("rad^2", "rad²")
 
 _perf = time.perf_counter
 
@@ -67,6 +74,20 @@ def _angle_output_scale(model: Any) -> float:
     raise EdgeValueError(f"the angle model's output {spec.name!r} is in {unit!r}; expected 'rad' or 'deg'")
 
 
+def variance_output_for(model: Any) -> tuple[int, bool] | None:
+    """(index of the output holding the angle's variance, whether it is a log-variance), from the
+    manifest's output units (``ln(rad^2)`` or ``rad^2``); None for a model with one output or none of
+    those units (its angle gets the fixed default variance)."""
+    outputs = list(getattr(model, "outputs", None) or [])
+    for i, spec in enumerate(outputs[1:], start=1):
+        unit = (spec.units[0] if spec.units else "").strip().lower().replace(" ", "")
+        if unit in LOG_VARIANCE_UNITS:
+            return i, True
+        if unit in VARIANCE_UNITS:
+            return i, False
+    return None
+
+
 def default_bundle_path(size_px: int = 64) -> Path:
     """The shipped camera-angle bundle: ``models/camera_angle_<size>.edgebundle`` in the working
     directory, else next to the installed source tree (an editable install or a checkout)."""
@@ -83,7 +104,8 @@ def default_bundle_path(size_px: int = 64) -> Path:
 class AngleEstimate:
     """One frame's result: ``angle_rad`` (NaN for an invalid frame), the frame's ``seq`` and capture
     time ``capture_t_s`` (clock seconds), its ``status``, and the stage times: ``capture_wait_s``
-    (capture → frame in hand, clock), ``preprocess_s`` and ``inference_s`` (CPU seconds)."""
+    (capture → frame in hand, clock), ``preprocess_s`` and ``inference_s`` (CPU seconds);
+    ``angle_var_rad2`` the variance of the angle's error (rad², NaN for an invalid frame)."""
 
     angle_rad: float
     frame_seq: int
@@ -92,6 +114,7 @@ class AngleEstimate:
     capture_wait_s: float
     preprocess_s: float
     inference_s: float
+    angle_var_rad2: float = math.nan
 
     @property
     def compute_s(self) -> float:
@@ -108,6 +131,8 @@ class InferenceRole:
     frame if there is one; :meth:`publish` writes a result; :meth:`run` loops both on ``clock``.
     ``reloader``: a :class:`~edge.deploy.reload.ModelReloader` whose model is ``model``; each new frame
     first asks its ``update()`` (never blocks), so a newly flashed model takes over between frames.
+    ``default_variance_rad2``: the angle's variance when the model has no variance output
+    (:func:`variance_output_for`; default ``BalancerConfig.kalman_r_camera_rad2``).
 
     Example::
 
@@ -117,7 +142,7 @@ class InferenceRole:
 
     def __init__(self, camera: Any, model: Callable[[np.ndarray], Any], writer: Any, *,
                  preprocessor: Any = None, clock: Clock | None = None, output_scale: float | None = None,
-                 reloader: Any = None):
+                 reloader: Any = None, default_variance_rad2: float | None = None):
         if reloader is not None and reloader.model is not model:
             raise EdgeValueError("InferenceRole: the reloader's current model must be the model passed in")
         self.camera = camera
@@ -128,6 +153,14 @@ class InferenceRole:
         self.clock = clock if clock is not None else getattr(camera, "clock", None) or MonotonicClock()
         self.preprocessor = preprocessor if preprocessor is not None else preprocessor_for(model)
         self.output_scale = float(output_scale) if output_scale is not None else _angle_output_scale(model)
+        if default_variance_rad2 is None:
+            from edge.apps.balancer.config import BalancerConfig
+
+            default_variance_rad2 = BalancerConfig.kalman_r_camera_rad2
+        if not (math.isfinite(default_variance_rad2) and default_variance_rad2 > 0):
+            raise EdgeValueError(f"default_variance_rad2 must be a finite variance > 0 (rad²), got {default_variance_rad2!r}")
+        self.default_variance_rad2 = float(default_variance_rad2)
+        self.variance_output = variance_output_for(model)
         self.frames = 0
         self.invalid_frames = 0
         self.published = 0
@@ -156,9 +189,21 @@ class InferenceRole:
         x = self.preprocessor(frame.image)
         t1 = _perf()
         y = self.model(x)
-        angle = float(np.asarray(y).reshape(-1)[0]) * self.output_scale
+        angle, variance = self._angle_and_variance(y)
         t2 = _perf()
-        return AngleEstimate(angle, frame.seq, frame.t_s, "ok", in_hand_s - frame.t_s, t1 - t0, t2 - t1)
+        return AngleEstimate(angle, frame.seq, frame.t_s, "ok", in_hand_s - frame.t_s, t1 - t0, t2 - t1, variance)
+
+    def _angle_and_variance(self, y: Any) -> tuple[float, float]:
+        """(angle rad, variance rad²) from one model call: the first output's first element is the angle;
+        the variance from the variance output if there is one, else the default."""
+        several = isinstance(y, (tuple, list))
+        angle = float(np.asarray(y[0] if several else y).reshape(-1)[0]) * self.output_scale
+        if self.variance_output is None or not several:
+            return angle, self.default_variance_rad2
+        index, is_log = self.variance_output
+        value = float(np.asarray(y[index]).reshape(-1)[0])
+        variance = math.exp(min(value, 700.0)) if is_log else value   # exp(700) is still a finite float
+        return angle, variance if variance >= 0 else math.nan
 
     def publish(self, estimate: AngleEstimate) -> int:
         """Write ``estimate`` into the slot, stamped with its capture time. Returns the slot's seq."""
@@ -166,7 +211,7 @@ class InferenceRole:
         return self.writer.write(
             stamp_s=estimate.capture_t_s, angle_rad=estimate.angle_rad, frame_seq=float(estimate.frame_seq),
             capture_wait_s=estimate.capture_wait_s, preprocess_s=estimate.preprocess_s,
-            inference_s=estimate.inference_s, published_s=self.clock.now(),
+            inference_s=estimate.inference_s, published_s=self.clock.now(), angle_var_rad2=estimate.angle_var_rad2,
         )
 
     def run(self, *, duration_s: float | None = None, poll_s: float = 0.001) -> None:

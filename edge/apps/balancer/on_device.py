@@ -78,7 +78,8 @@ def inference_process_main(slot_name: str, model_path: str, config: BalancerConf
         source = camera_factory(clock)
         camera = Camera(source, period_s=config.frame_period_s, clock=clock, threaded=_blocking_source(source))
         writer = SlotWriter(SLOT_FIELDS, name=slot_name, clock=clock, label="angle")
-        role = InferenceRole(camera, model, writer, clock=clock, reloader=reloader)
+        role = InferenceRole(camera, model, writer, clock=clock, reloader=reloader,
+                             default_variance_rad2=config.kalman_r_camera_rad2)
         signal.signal(signal.SIGTERM, lambda *_: role.stop())
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us with SIGTERM
         if ready is not None:
