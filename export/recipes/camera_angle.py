@@ -392,7 +392,8 @@ def load_folded_weights(module, bundle_path: str | Path) -> str:
     graph = onnx.load_from_string(read_bundle(bundle_path).file("model.onnx")).graph
     init = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
     convs = [n for n in graph.node if n.op_type == "Conv"]
-    pairs = [(m, b) for m, b in zip(module.modules(), list(module.modules())[1:]) if isinstance(m, nn.Conv2d)]
+    modules = list(module.modules())
+    pairs = [(m, b) for m, b in zip(modules[:-1], modules[1:], strict=True) if isinstance(m, nn.Conv2d)]
     if len(convs) != len(pairs) or any(not isinstance(b, nn.BatchNorm2d) for _, b in pairs):
         raise ValueError(f"{bundle_path}: {len(convs)} convolutions in its ONNX, {len(pairs)} conv+BatchNorm pairs in "
                          "this recipe's network; expected the same architecture (width_mult, last_channels)")

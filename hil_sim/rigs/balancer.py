@@ -343,7 +343,7 @@ class BalancerRig:
         self.writer = SlotWriter(SLOT_FIELDS, clock=self.clock, label="angle")
         self.reader = SlotReader(self.writer.name, clock=self.clock, fields=SLOT_FIELDS)
         self.inference = InferenceRole(self.camera, self.model, self.writer, clock=self.clock, reloader=self.reloader,
-                                       default_variance_rad2=config.kalman_r_camera_rad2)
+                                       default_variance_rad2=cfg.kalman_r_camera_rad2)
         self.inference_alive = True
         self.clock.add_ticker(_PLANT_PERIOD_S, self._inference_tick)
 
