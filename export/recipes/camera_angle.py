@@ -193,7 +193,8 @@ _PHOTO_DATA = ("photo_frames", "photo_val_frames", "photo_val_scenes", "photo_ma
 
 def _data_key(recipe: Recipe, what: str) -> str:
     fields = {k: v for k, v in recipe.to_dict().items() if k not in _NOT_DATA + (() if what.startswith("photo") else _PHOTO_DATA)}
-    return hashlib.sha256(json.dumps({"what": what, "v": 1, **fields}, sort_keys=True).encode()).hexdigest()[:16]
+    version = 2 if what.startswith("photo") else 1  # photo frames: v2 = the crop 2 px inside the photo's edge
+    return hashlib.sha256(json.dumps({"what": what, "v": version, **fields}, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def make_datasets(recipe: Recipe, cache_dir: str | Path | None = None, progress: Progress | None = None,

@@ -309,8 +309,9 @@ def render_photo(
         raise ValueError(f"zoom must be >= 1 (a wider cut would show the photo's border), got {zoom}")
     h, w = photo.shape[:2]
     reach = math.cos(PHOTO_MAX_LEAN_RAD) + math.sin(PHOTO_MAX_LEAN_RAD)  # a turned square's extent / its side
-    side = min(w, h) / reach / float(zoom)
-    free_x, free_y = (w - side * reach) / 2.0, (h - side * reach) / 2.0
+    inner_w, inner_h = w - 4.0, h - 4.0  # 2 px inside the edge: bilinear samples never blend it in
+    side = min(inner_w, inner_h) / reach / float(zoom)
+    free_x, free_y = (inner_w - side * reach) / 2.0, (inner_h - side * reach) / 2.0
     cx = w / 2.0 + float(np.clip(offset[0], -1, 1)) * free_x
     cy = h / 2.0 + float(np.clip(offset[1], -1, 1)) * free_y
     m = cv2.getRotationMatrix2D((cx, cy), -math.degrees(angle_rad), size / side)  # minus: clockwise, as render

@@ -89,3 +89,46 @@ def test_virtual_camera_without_recording_asks_the_pose_for_the_read_frame():
     clock.sleep(0.05)
     cam.capture()
     assert asked == [pytest.approx(0.04)]
+
+
+def _framed_photo(h: int = 300, w: int = 420) -> np.ndarray:
+    """Mid-grey with a one-pixel black frame: any frame that reaches past the photo shows black."""
+    photo = np.full((h, w, 3), 128, np.uint8)
+    photo[0, :] = photo[-1, :] = photo[:, 0] = photo[:, -1] = 0
+    return photo
+
+
+@pytest.mark.parametrize("lean_deg", [-30.0, -12.0, 0.0, 30.0])
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (1.0, 1.0), (-1.0, 1.0), (1.0, -1.0)])
+def test_a_photo_frame_never_shows_the_photos_border(lean_deg, offset):
+    from hil_sim.devices.camera import render_photo
+
+    for zoom in (1.0, 1.7):
+        img = render_photo(_framed_photo(), math.radians(lean_deg), 128, zoom=zoom, offset=offset)
+        assert img.shape == (128, 128, 3) and img.min() > 100
+
+
+def test_a_photo_turns_clockwise_with_a_positive_lean_as_the_rooms_do():
+    from hil_sim.devices.camera import render_photo
+
+    photo = np.zeros((300, 420, 3), np.uint8)
+    photo[:150] = 220                                  # bright sky over a dark ground: a level horizon
+    img = render_photo(photo, math.radians(10.0), 128).astype(float).mean(axis=2)
+    def horizon_row(col):
+        return int(np.argmax(img[:, col] < 110))
+    assert horizon_row(110) > horizon_row(18) + 10     # clockwise: the right side of the horizon went down
+    with pytest.raises(ValueError):
+        render_photo(photo, math.radians(31.0), 128)   # beyond the lean the crop is cut for
+    with pytest.raises(ValueError):
+        render_photo(photo, 0.0, 128, zoom=0.9)
+
+
+def test_the_virtual_camera_can_look_at_a_photo():
+    from hil_sim.clock import SimClock
+    from hil_sim.devices.camera import VirtualCamera, render_photo
+
+    photo = _framed_photo()
+    clock = SimClock()
+    cam = VirtualCamera(lambda t: math.radians(5.0), clock, size=128, fps=100, noise_std=0.0, photo=photo)
+    image, _ = cam.capture()
+    np.testing.assert_allclose(image.astype(float), render_photo(photo, math.radians(5.0), 128).astype(float), atol=1)
