@@ -5,6 +5,7 @@ alternative), one call is what the balancer does per camera frame::
 
     x = Preprocessor((size, size))(frame)      # 128x128 RGB uint8 -> (1, size, size, 3) float 0..1
     lean_rad = float(model(x)[0, 0])           # edge.runtime model: normalise, quantise, invoke, dequantise
+    # (a bundle with a variance output returns (lean, log-variance): both are read, as the app does)
 
 The frames are rendered beforehand by the virtual camera (rendering is the simulator's cost, not the
 device's). The configurations run in alternating blocks in one process pinned to one core, so machine
@@ -95,12 +96,15 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = perf()
                 x = pre(frame)
                 t1 = perf()
-                lean_rad = float(model(x)[0, 0])
+                y = model(x)
+                lean_rad = float(y[0][0, 0]) if isinstance(y, tuple) else float(y[0, 0])
+                log_var = float(y[1][0, 0]) if isinstance(y, tuple) else 0.0
                 t2 = perf()
                 tot.append(t2 - t0)
                 prep.append(t1 - t0)
                 inf.append(t2 - t1)
             c["last_lean_rad"] = lean_rad
+            c["last_log_var"] = log_var
 
     results = []
     for c in configs:

@@ -596,6 +596,20 @@ def requantize(path: str | Path, *, cache_dir: str | Path | None = None, progres
                              evaluate=lambda models: evaluate_models(models, data["test"], progress))
 
 
+def calibrate_sigma(module, val_set: FrameSet, coverage: float = 0.9) -> float:
+    """Scale the variance head so that ±Z90·σ covers ``coverage`` of ``val_set``'s errors (the
+    training source's held-out scenes: the residuals of frames it trained on are smaller than those of
+    scenes it never saw). Folds ln(scale²) into the head's bias; returns the σ scale."""
+    import torch
+
+    lean, sigma = predict_torch(module, val_set.frames, with_sigma=True)
+    ratio = np.abs(lean - val_set.lean_rad) / sigma
+    scale = float(np.quantile(ratio, coverage) / 1.6448536269514722)
+    with torch.no_grad():
+        module.var_head.bias += 2.0 * math.log(scale) / LOG_VAR_STD
+    return scale
+
+
 def _concat(a: FrameSet, b: FrameSet) -> FrameSet:
     return FrameSet(np.concatenate([a.frames, b.frames]), np.concatenate([a.lean_rad, b.lean_rad]),
                     np.concatenate([a.scene_seed, b.scene_seed]))
@@ -634,6 +648,9 @@ def build(recipe: Recipe, out: str | Path, *, cache_dir: str | Path | None = Non
     if "photo_train" in data:  # one training set: calibration frames then spread over rooms and photos too
         data["train"] = _concat(data["train"], data["photo_train"])
     module, history = train(recipe, data["train"], data["val"], say, val_photos=data.get("photo_val"))
+    if recipe.variance:
+        history["sigma_scale"] = calibrate_sigma(module, data.get("photo_val") or data["val"])
+        say(f"[train] σ scaled by {history['sigma_scale']:.3f} for 90 % coverage on the validation frames")
     torch_test = angle_metrics(predict_torch(module, data["test"].frames), data["test"].lean_rad)
     say(f"[train] torch FP32 test MAE {torch_test['overall']['mae_deg']:.3f}°")
 

@@ -157,7 +157,7 @@ def test_shipped_bundle_holds_its_accuracy_on_unseen_rooms(size):
     pred = np.empty(n)
     for i in range(n):
         frame = render(float(true[i]), 128, scene_seed=GUARD_SCENE_BASE + i // 2, augment=Augment.random(rng))
-        pred[i] = float(model(pre(frame))[0, 0])
+        pred[i] = recipe_mod._lean_of(model(pre(frame)))   # one output, or (lean, log-variance)
     m = angle_metrics(pred, true)
     assert m["overall"]["mae_deg"] < SHIPPED_MAE_BOUND_DEG[size], m["overall"]
     assert abs(m["overall"]["bias_deg"]) < 0.5, m["overall"]

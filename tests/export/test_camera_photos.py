@@ -121,3 +121,18 @@ def test_fine_tuning_starts_from_the_bundles_own_function():
     assert np.isfinite(sigma).all()
     with pytest.raises(ValueError):
         recipe_mod.load_folded_weights(recipe_mod.build_module(recipe_mod.Recipe(size=64, width_mult=0.25)), base)
+
+
+def test_sigma_calibration_makes_the_90_percent_interval_cover_90_percent_of_the_validation_errors():
+    r = recipe_mod.Recipe(size=64, width_mult=0.25, last_channels=32, variance=True)
+    module = recipe_mod.build_module(r)
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 256, (200, 64, 64, 3), dtype=np.uint8)
+    val = recipe_mod.FrameSet(frames, np.radians(rng.uniform(-30, 30, 200)).astype(np.float32), np.zeros(200, np.int64))
+    def coverage():
+        lean, sigma = recipe_mod.predict_torch(module, frames, with_sigma=True)
+        return np.mean(np.abs(lean - val.lean_rad) <= Z90 * sigma)
+    before = coverage()
+    scale = recipe_mod.calibrate_sigma(module, val)
+    assert coverage() == pytest.approx(0.9, abs=0.02)
+    assert (scale > 1) == (before < 0.9)

@@ -210,3 +210,26 @@ def test_a_model_flashed_mid_run_takes_over_between_frames_and_a_wrong_one_is_re
         assert rejection is not None and "camera_angle_96" in rejection.version and rejection.step == "interface"
     assert not m["fell"] and m["failsafe"]["lost_events"] == 0
     assert m["estimator_mae_deg"] < 2.0
+
+
+def _test_photo(scene: str):
+    from export import photos
+
+    if not photos.available(photos.TEST):
+        pytest.skip(photos.TEST.apt_line)
+    return photos.load(photos.TEST, scenes=[scene])[0].image
+
+
+# An outdoor and an indoor scene of the test source (export.photos.TEST), chosen before the model was
+# run on them; the model never trained or was selected on that source.
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", ["aitzgorri", "Wine"])
+@pytest.mark.parametrize("estimator", ["camera", "fusion"])
+def test_balances_60_s_with_a_5_degree_push_in_front_of_a_real_photograph(model, estimator, scene):
+    cfg = BalancerConfig(estimator=estimator)
+    run, m, _ = run_rig(model, 60.0, config=cfg, photo=_test_photo(scene), theta0_rad=math.radians(2.0),
+                        pushes=[Push(20.0, angle_delta_rad=math.radians(5.0))])
+    assert not m["fell"] and m["balanced_s"] == pytest.approx(60.0), m
+    assert m["falls_detected"] == 0
+    after = np.abs(run.telemetry.cycles("angle_rad")[2000:2100])
+    assert np.max(after) > math.radians(3.0)          # the push did tilt it
