@@ -9,6 +9,20 @@ translation and zoom. Each frame then goes through the device's own preprocessin
 :class:`edge.drivers.camera.Preprocessor` ``((size, size))`` with its defaults (area resize, no crop,
 ``pixel / 255``, NHWC float32), so training and the device see the same pixels.
 
+Real photographs (``--photo-frames N``): N more training frames cut from the TRAINING photos of
+:mod:`export.photos` (Debian's plasma and mate wallpapers) by
+:func:`hil_sim.devices.camera.render_photo`: the photo turned by the lean and cut so that no border
+shows it, random zoom (many crops per photo), crop centre and camera conditions, then the same
+Preprocessor. ``photo_val_scenes`` of that source are held out for model selection (the epoch with
+the lowest mean of the validation rooms' and photos' MAE). The TEST photos (another package, other
+photographers) are never read here; ``--evaluate-photos`` measures a bundle on them
+(:mod:`export.recipes.camera_photos`).
+
+Variance (``--variance true``): a second head gives the lean's log-variance, trained by the Gaussian
+negative log-likelihood of the (detached) residual beside the smooth-L1 on the lean, then its scale
+calibrated on the held-out validation photos (:func:`calibrate_sigma`). ``--init-from BUNDLE`` starts
+from that bundle's FP32 ONNX weights (BatchNorm folded, so kept frozen) and fine-tunes.
+
 The bundle:
 
 - input ``image``: ``(1, size, size, 3)`` NHWC float32, RGB in 0..1 (exactly what
@@ -16,6 +30,7 @@ The bundle:
   units, ``(x - 0.5) / 0.25``, is inside the bundle.
 - output ``lean_rad``: ``(1, 1)`` the lean θ in rad, the plant's sign (positive leaning forward;
   :meth:`hil_sim.plants.wip_robot.WipRobot.pose` ``angle_rad`` is what the virtual camera renders).
+- with ``--variance``, output ``lean_log_variance``: ``(1, 1)`` ln(σ²/rad²) of the lean's error.
 
 Scene seeds: training ``[0, n)``, validation from 1 000 000, test from 2 000 000; seeds from
 3 000 000 (:data:`GUARD_SCENE_BASE`) are never used here and are left to the tests that guard the
