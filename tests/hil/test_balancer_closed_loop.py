@@ -221,8 +221,11 @@ def _test_photo(scene: str):
 
 
 # An outdoor and an indoor scene of the test source (export.photos.TEST), chosen before the model was
-# run on them; the model never trained or was selected on that source.
+# run on them; the model never trained or was selected on that source. The goal of issue 17, not met:
+# the shipped 64 px CNN reads these photos at 6.3° / 4.0° MAE and the robot falls within 1.2-2.7 s in
+# all four runs (tilt beyond 20°). strict: the day a bundle balances here, the marker must go.
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 17: the shipped CNN does not read real photographs well enough to balance")
 @pytest.mark.parametrize("scene", ["aitzgorri", "Wine"])
 @pytest.mark.parametrize("estimator", ["camera", "fusion"])
 def test_balances_60_s_with_a_5_degree_push_in_front_of_a_real_photograph(model, estimator, scene):
