@@ -12,4 +12,5 @@ regression training, calibration and parity picks, provenance, the weights-and-e
 - :mod:`export.recipes.camera_angle` — the camera leaning-angle CNN (seed 004), 64 and 96 px::
 
       python -m export.recipes.camera_angle --size 64 --out models/camera_angle_64.edgebundle --train-frames 30000 --epochs 8
+      python -m export.recipes.camera_angle --evaluate-photos models/camera_angle_64.edgebundle   # on real photos
 """

@@ -162,3 +162,32 @@ def test_shipped_bundle_holds_its_accuracy_on_unseen_rooms(size):
     assert m["overall"]["mae_deg"] < SHIPPED_MAE_BOUND_DEG[size], m["overall"]
     assert abs(m["overall"]["bias_deg"]) < 0.5, m["overall"]
     assert np.corrcoef(pred, true)[0, 1] > 0.99  # the plant's sign: positive lean, positive output
+
+
+@pytest.mark.slow
+def test_recipe_with_photos_and_a_variance_exports_two_int8_outputs(tmp_path):
+    pytest.importorskip("onnx2tf")
+    from export import photos
+
+    if not photos.available(photos.TRAINING):
+        pytest.skip(photos.TRAINING.apt_line)
+    import edge.runtime
+    from edge.apps.balancer.inference import variance_output_for
+    from edge.bundle import read_bundle
+
+    r = Recipe(size=64, width_mult=0.25, last_channels=64, train_frames=160, val_frames=64, test_frames=64,
+               calibration_frames=64, parity_frames=48, epochs=1, batch_size=32, photo_frames=96, photo_val_frames=32,
+               variance=True)
+    out = tmp_path / "camera_angle_var.edgebundle"
+    recipe_mod.build(r, out, cache_dir=tmp_path / "cache", command="python -m export.recipes.camera_angle (tiny variance)",
+                     edgetpu="off", gates={"int8_rmse_rel": 0.5})
+    bundle = read_bundle(out)
+    manifest = bundle.manifest.raw
+    assert [o["name"] for o in manifest["outputs"]] == ["lean_rad", "lean_log_variance"]
+    assert manifest["training"]["data"]["photos"]["train"]["frames"] == 96
+    assert "sigma_scale" in manifest["training"]["history"]
+    assert _int8_io(bundle.file("model_int8.tflite")) == [np.int8, np.int8, np.int8]   # full-integer, both outputs
+    model = edge.runtime.load(out, num_threads=1)
+    assert variance_output_for(model) == (1, True)
+    lean, log_var = model(np.full((1, 64, 64, 3), 0.5, np.float32))
+    assert np.isfinite(float(lean[0, 0])) and np.isfinite(float(log_var[0, 0]))
