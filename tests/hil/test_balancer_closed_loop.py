@@ -60,7 +60,7 @@ def test_camera_estimator_alone_balances_for_60_s(model):
     assert m["rms_tilt_deg"] < 2.0
     assert m["max_travel_m"] < 1.0
     assert m["estimator_frames"] > 5900
-    assert m["estimator_mae_deg"] < 2.0         # better than the seed's 64 px figure (2.01°)
+    assert m["estimator_mae_deg"] < 2.0         # on a rendered room (the seed's 2.01° is on photographs)
     # every angle the controller used was at least one frame old: the delay is real
     ages = run.telemetry.cycles("age_s")
     assert np.min(ages[np.isfinite(ages)][1:]) >= BalancerConfig().frame_period_s - 1e-9
