@@ -136,3 +136,17 @@ def test_sigma_calibration_makes_the_90_percent_interval_cover_90_percent_of_the
     scale = recipe_mod.calibrate_sigma(module, val)
     assert coverage() == pytest.approx(0.9, abs=0.02)
     assert (scale > 1) == (before < 0.9)
+
+
+@needs_test_photos
+def test_the_real_photo_figures_in_models_readme_are_what_the_command_measures():
+    from export.recipes.camera_photos import evaluate_photos
+
+    result = evaluate_photos(str(ROOT / "models" / "camera_angle_64.edgebundle"), artifacts=["model_int8.tflite"])
+    m = result["artifacts"]["model_int8.tflite"]
+    assert result["frames"] == 300 and m["up"]["n"] == 260 and m["up"]["scenes"] == 13
+    # models/README.md, "Accuracy on real photographs": 11.78 / 17.02 / +0.12, min slope -0.90
+    assert m["up"]["mae_deg"] == pytest.approx(11.78, abs=0.01)
+    assert m["up"]["rmse_deg"] == pytest.approx(17.02, abs=0.01)
+    assert m["up"]["min_scene_slope"] == pytest.approx(-0.90, abs=0.01)
+    assert sum(s.get("slope", 0) >= 0.8 for s in m["scenes"].values() if s["shows_up"]) == 5
