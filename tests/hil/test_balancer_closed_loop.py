@@ -60,7 +60,7 @@ def test_camera_estimator_alone_balances_for_60_s(model):
     assert m["rms_tilt_deg"] < 2.0
     assert m["max_travel_m"] < 1.0
     assert m["estimator_frames"] > 5900
-    assert m["estimator_mae_deg"] < 2.0         # better than the seed's 64 px figure (2.01°)
+    assert m["estimator_mae_deg"] < 2.0         # on a rendered room (the seed's 2.01° is on photographs)
     # every angle the controller used was at least one frame old: the delay is real
     ages = run.telemetry.cycles("age_s")
     assert np.min(ages[np.isfinite(ages)][1:]) >= BalancerConfig().frame_period_s - 1e-9
@@ -210,3 +210,29 @@ def test_a_model_flashed_mid_run_takes_over_between_frames_and_a_wrong_one_is_re
         assert rejection is not None and "camera_angle_96" in rejection.version and rejection.step == "interface"
     assert not m["fell"] and m["failsafe"]["lost_events"] == 0
     assert m["estimator_mae_deg"] < 2.0
+
+
+def _test_photo(scene: str):
+    from export import photos
+
+    if not photos.available(photos.TEST):
+        pytest.skip(photos.TEST.apt_line)
+    return photos.load(photos.TEST, scenes=[scene])[0].image
+
+
+# An outdoor and an indoor scene of the test source (export.photos.TEST), chosen before the model was
+# run on them; the model never trained or was selected on that source. The goal of issue 17, not met:
+# the shipped 64 px CNN reads these photos at 6.3° / 4.0° MAE and the robot falls within 1.2-2.7 s in
+# all four runs (tilt beyond 20°). strict: the day a bundle balances here, the marker must go.
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 17: the shipped CNN does not read real photographs well enough to balance")
+@pytest.mark.parametrize("scene", ["aitzgorri", "Wine"])
+@pytest.mark.parametrize("estimator", ["camera", "fusion"])
+def test_balances_60_s_with_a_5_degree_push_in_front_of_a_real_photograph(model, estimator, scene):
+    cfg = BalancerConfig(estimator=estimator)
+    run, m, _ = run_rig(model, 60.0, config=cfg, photo=_test_photo(scene), theta0_rad=math.radians(2.0),
+                        pushes=[Push(20.0, angle_delta_rad=math.radians(5.0))])
+    assert not m["fell"] and m["balanced_s"] == pytest.approx(60.0), m
+    assert m["falls_detected"] == 0
+    after = np.abs(run.telemetry.cycles("angle_rad")[2000:2100])
+    assert np.max(after) > math.radians(3.0)          # the push did tilt it

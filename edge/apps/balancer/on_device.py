@@ -95,7 +95,8 @@ def inference_process_main(slot_name: str, model_path: str, config: BalancerConf
                 config, model, source="device inference process", record_every=every, record_scale=scale))
             role_camera = RecordingCamera(camera, recorder, clock, every=every, scale=scale)
             role_writer = RecordingSlotWriter(writer, recorder, clock)
-        role = InferenceRole(role_camera, model, role_writer, clock=clock, reloader=reloader)
+        role = InferenceRole(role_camera, model, role_writer, clock=clock, reloader=reloader,
+                             default_variance_rad2=config.kalman_r_camera_rad2)
         signal.signal(signal.SIGTERM, lambda *_: role.stop())
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us with SIGTERM
         if ready is not None:
