@@ -383,10 +383,78 @@ def corner_understeer(
     )
 
 
+def lockup_brake_pedal(vehicle: VehicleParams, mu: np.ndarray) -> np.ndarray:
+    """The brake pedal (fraction of full) at which the first axle reaches its peak braking force in a
+    straight-line stop on road friction ``mu``: quasi-static, with the longitudinal load transfer
+    m·a·h/L and the deceleration the brakes alone give (drag, rolling resistance and the tyres' load
+    sensitivity ignored). Above it that axle's wheels lock; the normal-driving braking runs stay under it."""
+    p = vehicle
+    grip = np.asarray(mu, dtype=float) * p.tyre.peak_friction
+    # the plant gives each wheel max_brake_torque·(its axle's share) at full pedal (VehicleModel._brake_torques),
+    # so the four wheels together get twice max_brake_torque_nm
+    wheel_force_per_pedal = 2.0 * p.max_brake_torque_nm / p.wheel_radius_m    # N at full pedal, all wheels
+    decel_per_pedal = wheel_force_per_pedal / p.mass_kg
+    weight, h, length = p.mass_kg * p.gravity_mps2, p.cg_height_m, p.wheelbase_m
+    rear_grip = grip * p.rear_grip_factor
+    # axle force at pedal x: share·x·F; axle grip: μ·(static ± m·a(x)·h/L), a(x) = x·F/m
+    front_need = wheel_force_per_pedal * p.brake_front_share - grip * p.mass_kg * decel_per_pedal * h / length
+    rear_need = wheel_force_per_pedal * (1 - p.brake_front_share) + rear_grip * p.mass_kg * decel_per_pedal * h / length
+    front = np.where(front_need > 0, grip * weight * p.cg_to_rear_m / length / np.maximum(front_need, 1e-9), np.inf)
+    rear = rear_grip * weight * p.cg_to_front_m / length / rear_need
+    return np.minimum(front, rear)
+
+
+def hard_braking(
+    vehicle: VehicleParams = FORMULA_STUDENT,
+    speeds_kmh: Sequence[float] = (50, 80),
+    lockup_fraction: Sequence[float] = (0.7, 0.85, 0.95),
+    mu: Sequence[float] = (0.4, 0.7, 1.0),
+    brake_at_s: float = 1.5,
+    duration_s: float = 5.0,
+    threshold_mps: float = 3.0,
+) -> Manoeuvre:
+    """Normal driving: a hard stop with the pedal at ``lockup_fraction`` of :func:`lockup_brake_pedal`,
+    just under lock-up (the brake false alarms of the foreign car). Labelled like the lock-up runs (same
+    T), so a wheel that does slip past T is still a LOCKUP, never called GRIP by fiat."""
+    g = grid(speed_kmh=speeds_kmh, lockup_fraction=lockup_fraction, mu=mu)
+    speed = g["speed_kmh"] * KMH
+    pedal = np.clip(g["lockup_fraction"] * lockup_brake_pedal(vehicle, g["mu"]), 0.0, 1.0)
+    pedals = SpeedThenPedals(lambda t: speed, brake_at_s, ScriptedPedals(brake=lambda t: pedal * smooth_step(t, brake_at_s, 0.3)))
+    return Manoeuvre(
+        name="braking", vehicle=vehicle, duration_s=duration_s, initial_speed_mps=speed,
+        road=Road(mu=g["mu"]), driver=Driver(PathFollower(lambda x: 0.0 * x), pedals),
+        conditions={"speed_kmh": g["speed_kmh"], "lockup_fraction": g["lockup_fraction"], "brake": pedal, "mu": g["mu"]},
+        traction_event=TractionEvent("LOCKUP", threshold_mps, 0.5, event_s=brake_at_s),
+    )
+
+
+def steady_cornering(
+    vehicle: VehicleParams = FORMULA_STUDENT,
+    mu: Sequence[float] = (0.4, 0.7, 1.0),
+    corner_fraction: Sequence[float] = (0.5, 0.7, 0.85),
+    radius_m: float = 20.0,
+    duration_s: float = 7.0,
+    threshold_mps: float = 0.75,
+) -> Manoeuvre:
+    """Normal driving: a circle of ``radius_m`` at ``corner_fraction`` of the limit speed, held with
+    the throttle, no lift and no pulse (the lift-off false alarms of the foreign car). Labelled with
+    the understeer runs' T, so a car that does run wide is an UNDERSTEER, not GRIP by fiat."""
+    g = grid(mu=mu, corner_fraction=corner_fraction)
+    speed = _corner_limit_speed(vehicle, g["mu"], radius_m, g["corner_fraction"])
+    return Manoeuvre(
+        name="cornering", vehicle=vehicle, duration_s=duration_s, initial_speed_mps=speed, road=Road(mu=g["mu"]),
+        driver=Driver(CircleFollower(radius_m, 1.0), SpeedHold(lambda t: speed)),
+        conditions={"mu": g["mu"], "corner_fraction": g["corner_fraction"], "speed_kmh": speed / KMH},
+        traction_event=TractionEvent("UNDERSTEER", threshold_mps, 0.5, event_s=None),
+    )
+
+
 TRACTION_SCENARIOS = {
     "standstill": standstill_launch,
     "lockup": braking_lockup,
     "powerover": power_oversteer,
     "liftoff": liftoff_oversteer,
     "understeer": corner_understeer,
+    "braking": hard_braking,
+    "cornering": steady_cornering,
 }

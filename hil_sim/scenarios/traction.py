@@ -33,13 +33,18 @@ import numpy as np
 
 from edge.apps.traction_features import CLASSES, EVENT_CLASSES, FEATURES, RAW_CHANNELS, features_of_run
 from edge.errors import EdgeValueError
+from hil_sim.plants.vehicle import FORMULA_STUDENT, VehicleParams
 from hil_sim.scenarios.dataset import run_manoeuvre
 from hil_sim.scenarios.manoeuvres import TRACTION_SCENARIOS
 
 RATE_HZ = 20.0
 WINDOW = 20
 
-CLASS_OF_SCENARIO = {"standstill": 1, "lockup": 2, "powerover": 3, "liftoff": 4, "understeer": 5}
+#: The class a scenario's slip-labelled stretches get. The two normal-driving scenarios (hard braking just
+#: under lock-up, steady cornering) are mostly GRIP; where their slip does pass T they are labelled like
+#: the event they border on.
+CLASS_OF_SCENARIO = {"standstill": 1, "lockup": 2, "powerover": 3, "liftoff": 4, "understeer": 5,
+                     "braking": 2, "cornering": 5}
 
 #: Training conditions, per scenario: keyword arguments of the TRACTION_SCENARIOS factory.
 TRAINING_GRID: dict[str, Any] = {
@@ -51,6 +56,10 @@ TRAINING_GRID: dict[str, Any] = {
                 {"mu": (0.3, 0.5, 0.7, 0.9, 1.0), "corner_fraction": (0.85, 0.9, 0.95), "radius_m": 30.0}],
     "understeer": [{"mu": (0.3, 0.5, 0.7, 0.9, 1.0), "overspeed": (1.2, 1.4, 1.6, 1.8, 2.0)},
                    {"mu": (0.3, 0.5, 0.7, 0.9, 1.0), "overspeed": (1.35, 1.55, 1.75, 2.1), "radius_m": 25.0}],
+    # normal driving, GRIP unless the slip says otherwise: what made the foreign car's false alarms
+    "braking": {"speeds_kmh": (45, 70, 95), "lockup_fraction": (0.6, 0.8, 0.9), "mu": (0.3, 0.6, 1.0)},
+    "cornering": [{"mu": (0.3, 0.6, 1.0), "corner_fraction": (0.5, 0.7, 0.85)},
+                  {"mu": (0.3, 0.6, 1.0), "corner_fraction": (0.6, 0.8), "radius_m": 35.0}],
 }
 
 #: Evaluation conditions: none of these μ / pedal / speed values is in TRAINING_GRID (radii: the defaults).
@@ -60,6 +69,8 @@ HELD_OUT_GRID: dict[str, Any] = {
     "powerover": {"mu": (0.4, 0.6, 0.85), "throttle": (0.4, 0.6, 0.9)},
     "liftoff": {"mu": (0.4, 0.6, 0.85), "corner_fraction": (0.83, 0.88, 0.93)},
     "understeer": {"mu": (0.4, 0.6, 0.85), "overspeed": (1.3, 1.5, 1.7, 1.9)},
+    "braking": {"speeds_kmh": (55, 85), "lockup_fraction": (0.75, 0.85, 0.95), "mu": (0.4, 0.85)},
+    "cornering": {"mu": (0.4, 0.85), "corner_fraction": (0.6, 0.75, 0.9), "radius_m": 25.0},
 }
 
 #: A grid for tests: one or two runs per scenario.
@@ -75,7 +86,7 @@ TINY_GRID: dict[str, Any] = {
 @dataclasses.dataclass
 class TractionRun:
     """One simulated run: ``raw`` (T, 12) in RAW_CHANNELS order (with sensor noise), ``features``
-    (T, 29), ``labels`` (T,) class ids, ``t_s`` (T,), the scenario and its conditions."""
+    (T, 29), ``labels`` (T,) class ids, ``t_s`` (T,), the scenario, its conditions and the vehicle's name."""
 
     scenario: str
     conditions: dict[str, float]
@@ -84,19 +95,21 @@ class TractionRun:
     features: np.ndarray
     labels: np.ndarray
     max_slip_mps: np.ndarray
+    vehicle: str = FORMULA_STUDENT.name
 
 
 def simulate_runs(grid: Mapping[str, Mapping[str, Any]], noise: str | Mapping[str, float] | None = "default",
-                  noise_seed: int = 1, rate_hz: float = RATE_HZ) -> list[TractionRun]:
+                  noise_seed: int = 1, rate_hz: float = RATE_HZ,
+                  vehicle: VehicleParams = FORMULA_STUDENT) -> list[TractionRun]:
     """Simulate every scenario of ``grid`` (scenario name → factory kwargs, or a list of them for
-    several batches, e.g. two corner radii) and split it into runs."""
+    several batches, e.g. two corner radii) on ``vehicle`` and split it into runs (each run keeps the vehicle's name)."""
     runs: list[TractionRun] = []
     batches = [(scenario, kw) for scenario, value in grid.items()
                for kw in (value if isinstance(value, (list, tuple)) else [value])]
     for i, (scenario, kwargs) in enumerate(batches):
         if scenario not in TRACTION_SCENARIOS:
             raise EdgeValueError(f"unknown traction scenario {scenario!r}; known: {sorted(TRACTION_SCENARIOS)}")
-        manoeuvre = TRACTION_SCENARIOS[scenario](**dict(kwargs))
+        manoeuvre = TRACTION_SCENARIOS[scenario](vehicle=vehicle, **dict(kwargs))
         data = run_manoeuvre(manoeuvre, rate_hz, noise=noise, seed=noise_seed + 7919 * i)
         event_class = CLASS_OF_SCENARIO[scenario]
         for r in np.unique(data["run"]):
@@ -105,7 +118,7 @@ def simulate_runs(grid: Mapping[str, Mapping[str, Any]], noise: str | Mapping[st
             labels = np.where(data["is_event"][rows], event_class, 0).astype(np.int64)
             conditions = {k[5:]: float(v[rows][0]) for k, v in data.items() if k.startswith("cond_")}
             runs.append(TractionRun(scenario, conditions, data["t_s"][rows], raw, features_of_run(raw), labels,
-                                    data["max_slip_mps"][rows]))
+                                    data["max_slip_mps"][rows], vehicle.name))
     return runs
 
 
@@ -165,10 +178,35 @@ def time_to_detect(pred: np.ndarray, labels: np.ndarray, rate_hz: float = RATE_H
     return ttd, missed
 
 
+#: Seed of the in-family cars of the cross-car test (the recipe's training draws use another: RecipeConfig).
+CROSS_CAR_FAMILY_SEED = 1616
+
+
+def family_cars(count: int, seed: int) -> list[VehicleParams]:
+    """``count`` cars drawn from :data:`~hil_sim.scenarios.vehicle_family.TRACTION_FAMILY` with ``seed``."""
+    from hil_sim.scenarios.vehicle_family import TRACTION_FAMILY
+
+    return TRACTION_FAMILY.draw_many(count, np.random.default_rng(seed))
+
+
+def cross_car_set(in_family: int = 2) -> dict[str, tuple[VehicleParams, str]]:
+    """The cross-car test's cars, name → (VehicleParams, role): the Formula-Student car (``nominal``, the
+    original training car), ``in_family`` draws of the traction family on a seed no training uses
+    (``in-family``), and the held-out cars outside it (``held-out``)."""
+    from hil_sim.scenarios.vehicle_family import TRACTION_HELD_OUT_CARS
+
+    cars = {FORMULA_STUDENT.name: (FORMULA_STUDENT, "nominal")}
+    for i, car in enumerate(family_cars(in_family, CROSS_CAR_FAMILY_SEED)):
+        car = dataclasses.replace(car, name=f"family_test_{i}")
+        cars[car.name] = (car, "in-family")
+    cars.update({name: (car, "held-out") for name, car in TRACTION_HELD_OUT_CARS.items()})
+    return cars
+
+
 def class_counts(labels: np.ndarray) -> dict[str, int]:
     return {c: int(np.sum(labels == i)) for i, c in enumerate(CLASSES)}
 
 
-__all__ = ["CLASSES", "EVENT_CLASSES", "FEATURES", "HELD_OUT_GRID", "RATE_HZ", "TINY_GRID", "TRAINING_GRID",
+__all__ = ["CLASSES", "CROSS_CAR_FAMILY_SEED", "cross_car_set", "family_cars", "EVENT_CLASSES", "FEATURES", "HELD_OUT_GRID", "RATE_HZ", "TINY_GRID", "TRAINING_GRID",
            "TractionRun", "WINDOW", "class_counts", "event_segments", "run_windows", "simulate_runs",
            "time_to_detect", "windows"]

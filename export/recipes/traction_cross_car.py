@@ -1,0 +1,144 @@
+"""The traction-loss detector on other cars: per-car GRIP false alarms, event recall and time-to-detect.
+
+``python -m export.recipes.traction_loss --cross-car models`` (the bundles in ``models``).
+
+For every car of :func:`cross_car_set` — in-family draws of the training family and held-out cars
+outside it — the held-out scenarios (:data:`hil_sim.scenarios.traction.HELD_OUT_GRID`: the five events
+plus normal driving, i.e. hard braking just under lock-up and steady cornering, which made the false
+alarms on the foreign car of issue 16) are simulated on that car with their own noise draw, windowed
+by the device's feature code, and run through ``edge.runtime`` one window at a time, for the FP32
+ONNX and the INT8 TFLite artifact of the single-stage and the two-stage detector. Per car and
+artifact:
+
+- ``grip_fp_rate`` — the share of GRIP windows called an event (goal ≤ 2 %), also per scenario
+  (``grip_fp_rate_by_scenario``: the braking and cornering runs are where false alarms came from);
+- ``event_recall`` — the share of event windows called an event (any event class);
+- ``time_to_detect`` — seed 001's TTD over the labelled events (detected / events, mean, median s);
+- ``out_of_envelope`` — the share of windows outside the bundle's training envelope, when the bundle
+  records one (such windows are not called events by the app: see :mod:`edge.apps.traction_detector`).
+
+Example::
+
+    report = evaluate_cars("models", cross_car_set())      # hil_sim.scenarios.traction.cross_car_set
+    print(cross_car_table(report))
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+ARTIFACTS = {"FP32": "model.onnx", "INT8": "model_int8.tflite"}
+#: Scenarios whose GRIP windows are normal driving next to an event's limit.
+NORMAL_DRIVING = ("braking", "cornering")
+
+
+def per_car_report(pred: np.ndarray, labels: np.ndarray, runs: np.ndarray, scenario_of_run: Sequence[str],
+                   flagged: np.ndarray | None = None) -> dict[str, Any]:
+    """GRIP FP rate (overall and per scenario), window event recall, TTD, from class-id predictions."""
+    from hil_sim.scenarios.traction import time_to_detect
+
+    grip = labels == 0
+    event = ~grip
+    scenario = np.asarray(scenario_of_run)[runs]
+    by_scenario = {}
+    for name in sorted(set(scenario_of_run)):
+        sel = grip & (scenario == name)
+        if sel.any():
+            by_scenario[name] = {"grip_windows": int(sel.sum()), "grip_fp_rate": float(np.mean(pred[sel] != 0))}
+    ttd: list[float] = []
+    missed = 0
+    for r in np.unique(runs):
+        sel = runs == r
+        t, m = time_to_detect(pred[sel], labels[sel])
+        ttd += t
+        missed += m
+    out = {
+        "windows": int(len(labels)), "grip_windows": int(grip.sum()), "event_windows": int(event.sum()),
+        "grip_fp_rate": float(np.mean(pred[grip] != 0)) if grip.any() else 0.0,
+        "event_recall": float(np.mean(pred[event] != 0)) if event.any() else None,
+        "class_accuracy_on_events": float(np.mean(pred[event] == labels[event])) if event.any() else None,
+        "grip_fp_rate_by_scenario": by_scenario,
+        "time_to_detect": {"events": len(ttd) + missed, "detected": len(ttd),
+                           "mean_s": float(np.mean(ttd)) if ttd else None,
+                           "median_s": float(np.median(ttd)) if ttd else None},
+    }
+    if flagged is not None:
+        out["out_of_envelope"] = float(np.mean(flagged))
+    return out
+
+
+def _car_windows(car: Any, grid: Mapping[str, Any], noise_seed: int):
+    from hil_sim.scenarios.traction import simulate_runs, windows
+
+    runs = simulate_runs(grid, noise_seed=noise_seed, vehicle=car)
+    x, y, run_of = windows(runs)
+    return x, y, run_of, [r.scenario for r in runs]
+
+
+def _predictions(models_dir: Path, x: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
+    """Detector (single / two-stage) → precision → class ids, every window through edge.runtime."""
+    from edge.bundle import read_bundle
+    from edge.runtime import load
+    from export.recipes.traction_loss import BUNDLES, runtime_logits, two_stage_predict
+
+    threshold = read_bundle(models_dir / BUNDLES["stage1"]).manifest.raw["training"]["two_stage"]["threshold"]
+    out: dict[str, dict[str, np.ndarray]] = {"single": {}, "two_stage": {}}
+    for precision, artifact in ARTIFACTS.items():
+        logits = {}
+        for role in ("single", "stage1", "stage2"):
+            with load(models_dir / BUNDLES[role], artifact=artifact) as model:
+                logits[role] = runtime_logits(model, x)
+        out["single"][precision] = logits["single"].argmax(1)
+        out["two_stage"][precision] = two_stage_predict(logits["stage1"], logits["stage2"], threshold)
+    return out
+
+
+def evaluate_cars(models_dir: str | Path, cars: Mapping[str, tuple[Any, str]], grid: Mapping[str, Any] | None = None,
+                  noise_seed: int = 11, progress: Callable[[str], None] = lambda _m: None) -> dict[str, Any]:
+    """Every car of ``cars`` (name → (VehicleParams, role)) on ``grid`` (default HELD_OUT_GRID), both
+    detectors, FP32 and INT8; a noise seed no recipe trains or validates on (the recipe uses 1 and 2)."""
+    from hil_sim.scenarios.traction import HELD_OUT_GRID
+
+    models_dir = Path(models_dir)
+    envelope = None
+    report: dict[str, Any] = {"set": "HELD_OUT_GRID (five events + hard braking under lock-up + steady cornering) "
+                                     f"per car, noise seed {noise_seed}", "cars": {}}
+    for name, (car, role) in cars.items():
+        x, y, run_of, scenarios = _car_windows(car, grid or HELD_OUT_GRID, noise_seed)
+        flagged = None if envelope is None else ~envelope.inside(x)
+        preds = _predictions(models_dir, x)
+        per: dict[str, Any] = {"role": role, "detectors": {}}
+        for detector, by_precision in preds.items():
+            per["detectors"][detector] = {}
+            for precision, pred in by_precision.items():
+                if flagged is not None:
+                    pred = np.where(flagged, 0, pred)      # the app does not call an out-of-envelope window
+                per["detectors"][detector][precision] = per_car_report(pred, y, run_of, scenarios, flagged)
+        report["cars"][name] = per
+        s = per["detectors"]["single"]["INT8"]
+        progress(f"[cross-car] {name} ({role}): single INT8 GRIP FP {s['grip_fp_rate']:.1%}, "
+                 f"recall {s['event_recall']:.3f}")
+    return report
+
+
+def cross_car_table(report: Mapping[str, Any]) -> str:
+    """Markdown, one row per car × detector × precision."""
+    rows = ["| car | role | detector | precision | GRIP FP | FP braking | FP cornering | event recall | "
+            "events detected | mean TTD s | out of envelope |",
+            "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, per in report["cars"].items():
+        for detector, by_precision in per["detectors"].items():
+            for precision, m in by_precision.items():
+                fp = m["grip_fp_rate_by_scenario"]
+                cells = [f"{fp[s]['grip_fp_rate']:.1%}" if s in fp else "-" for s in NORMAL_DRIVING]
+                ttd = m["time_to_detect"]
+                mean = "-" if ttd["mean_s"] is None else f"{ttd['mean_s']:+.3f}"
+                recall = "-" if m["event_recall"] is None else f"{m['event_recall']:.3f}"
+                ood = f"{m['out_of_envelope']:.1%}" if "out_of_envelope" in m else "-"
+                rows.append(f"| {name} | {per['role']} | {detector.replace('_', '-')} | {precision} | "
+                            f"{m['grip_fp_rate']:.1%} | {cells[0]} | {cells[1]} | {recall} | "
+                            f"{ttd['detected']}/{ttd['events']} | {mean} | {ood} |")
+    return "\n".join(rows)
