@@ -41,7 +41,7 @@ from typing import Any, Iterator, Mapping, Sequence, TypeVar
 import numpy as np
 
 from edge.errors import EdgeValueError
-from hil_sim.plants.vehicle import GRAVITY_MPS2, VAN, VehicleParams
+from hil_sim.plants.vehicle import FORMULA_STUDENT, GRAVITY_MPS2, VAN, VehicleParams
 
 #: Drawn axes with their units (the key names say the unit; these say what they mean).
 AXES: dict[str, str] = {
@@ -249,3 +249,68 @@ def leave_one_out(items: Sequence[T]) -> Iterator[tuple[T, list[T]]]:
         raise EdgeValueError(f"leave-one-out needs at least 2 vehicles, got {len(items)}")
     for i, held in enumerate(items):
         yield held, [x for j, x in enumerate(items) if j != i]
+
+
+# -- the traction-loss detector's cars (issue 16, item 6) -------------------------------------------
+
+#: Cars from the Formula-Student car (:data:`~hil_sim.plants.vehicle.FORMULA_STUDENT`, the base: its
+#: motorcycle engine map, gearbox and brake balance) toward light passenger cars: mass, wheel radius,
+#: drive torque per kg (power), drivetrain and tyre are the axes the detector's signals scale with.
+#: Rear- and all-wheel drive; front-wheel drive is held out.
+TRACTION_FAMILY = VehicleFamily(
+    name="traction_cars",
+    axes={
+        "curb_mass_kg": (200.0, 1000.0),
+        "payload_kg": (60.0, 160.0),
+        "unsprung_fraction": (0.09, 0.15),
+        "wheelbase_m": (1.53, 2.55),
+        "front_weight_share": (0.42, 0.58),
+        "track_m": (1.20, 1.52),
+        "cg_height_m": (0.27, 0.50),
+        "roll_axis_height_m": (0.04, 0.12),
+        "roll_gradient_deg_per_g": (0.7, 4.0),
+        "roll_damping_ratio": (0.20, 0.45),
+        "roll_gyration_m": (0.25, 0.55),
+        "yaw_inertia_factor": (0.60, 1.00),
+        "tyre_b_lat": (8.5, 12.5),
+        "tyre_c_lat": (1.30, 1.45),
+        "tyre_e_lat": (-1.6, -0.8),
+        "tyre_b_long": (11.0, 15.0),
+        "tyre_peak_friction": (1.00, 1.50),
+        "rear_cornering_factor": (1.00, 1.20),
+        "rear_grip_factor": (1.00, 1.15),
+        "steering_ratio": (5.0, 15.0),
+        "wheel_radius_m": (0.25, 0.31),
+        "engine_torque_per_kg": (0.12, 0.25),
+    },
+    drivetrains=("rwd", "awd"),
+    base=FORMULA_STUDENT,
+)
+
+#: The traction family's centre, rear-wheel drive.
+TRACTION_NOMINAL_POINT: dict[str, Any] = {**{a: 0.5 * (lo + hi) for a, (lo, hi) in TRACTION_FAMILY.axes.items()},
+                                          "drivetrain": "rwd"}
+
+#: Cars outside :data:`TRACTION_FAMILY` on several axes each (never trained on).
+TRACTION_HELD_OUT_POINTS: dict[str, dict[str, Any]] = {
+    # issue 16's foreign car: a light rear-driven saloon scaled toward Formula-Student power — heavier,
+    # longer, higher and softer in roll than the family, bigger wheels, road tyres.
+    "light_rwd_saloon": {**TRACTION_NOMINAL_POINT, "curb_mass_kg": 1150.0, "payload_kg": 160.0, "wheelbase_m": 2.65,
+                         "track_m": 1.55, "cg_height_m": 0.53, "roll_gradient_deg_per_g": 4.6, "wheel_radius_m": 0.32,
+                         "tyre_peak_friction": 0.95, "steering_ratio": 16.0, "engine_torque_per_kg": 0.22,
+                         "drivetrain": "rwd"},
+    # a front-driven hatchback: the drivetrain the family never has, nose-heavy, weaker engine
+    "fwd_hatch": {**TRACTION_NOMINAL_POINT, "curb_mass_kg": 1050.0, "payload_kg": 100.0, "front_weight_share": 0.62,
+                  "wheelbase_m": 2.50, "track_m": 1.48, "cg_height_m": 0.52, "roll_gradient_deg_per_g": 4.3,
+                  "tyre_peak_friction": 0.95, "engine_torque_per_kg": 0.11, "steering_ratio": 15.5, "drivetrain": "fwd"},
+    # lighter and smaller than the Formula-Student car, on small wheels with a strong engine for its mass
+    "light_kart_car": {**TRACTION_NOMINAL_POINT, "curb_mass_kg": 170.0, "payload_kg": 60.0, "wheelbase_m": 1.45,
+                       "track_m": 1.15, "cg_height_m": 0.25, "roll_axis_height_m": 0.03, "roll_gradient_deg_per_g": 0.6,
+                       "wheel_radius_m": 0.23, "engine_torque_per_kg": 0.28, "steering_ratio": 4.5,
+                       "tyre_peak_friction": 1.55, "drivetrain": "rwd"},
+}
+
+#: The traction held-out cars as VehicleParams, by name.
+TRACTION_HELD_OUT_CARS: dict[str, VehicleParams] = {
+    name: TRACTION_FAMILY.build(point, name) for name, point in TRACTION_HELD_OUT_POINTS.items()
+}
