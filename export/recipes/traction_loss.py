@@ -81,12 +81,15 @@ class RecipeConfig:
     held_out: dict[str, dict[str, Any]] | None = None    # None: HELD_OUT_GRID
     noise_seed: int = 1
     eval_noise_seed: int = 2
+    family_cars: int = 3                # draws of TRACTION_FAMILY trained on, next to FORMULA_STUDENT
+    family_seed: int = 16
+    train_window_cap: int | None = 20000    # training windows after GRIP undersampling (epoch time)
     split_seed: int = 0
     torch_seed: int = 0
     val_fraction: float = 0.2
     grip_ratio: float = 1.0
     hidden: int = 64
-    epochs: int = 20
+    epochs: int = 16
     batch_size: int = 128
     lr: float = 3e-3
     threads: int = 1
@@ -99,7 +102,7 @@ class RecipeConfig:
     def tiny(cls) -> "RecipeConfig":
         from hil_sim.scenarios.traction import TINY_GRID
 
-        return cls(grid=dict(TINY_GRID), held_out=dict(TINY_GRID), hidden=8, epochs=2, val_fraction=0.5,
+        return cls(grid=dict(TINY_GRID), held_out=dict(TINY_GRID), family_cars=1, hidden=8, epochs=2, val_fraction=0.5,
                    calibration_samples=64, parity_samples=64, version="0.0.1-tiny")
 
     def to_dict(self) -> dict[str, Any]:
@@ -141,11 +144,29 @@ class Datasets:
     info: dict[str, Any]
 
 
+def training_cars(cfg: RecipeConfig) -> list[Any]:
+    """FORMULA_STUDENT and ``cfg.family_cars`` draws of the traction family (seed ``cfg.family_seed``)."""
+    from hil_sim.plants.vehicle import FORMULA_STUDENT
+    from hil_sim.scenarios.traction import family_cars
+
+    return [FORMULA_STUDENT, *family_cars(cfg.family_cars, cfg.family_seed)]
+
+
+def _cap_windows(rng: np.random.Generator, keep: np.ndarray, cap: int | None) -> np.ndarray:
+    """At most ``cap`` of the kept training windows, drawn uniformly (the class mix stays as it is)."""
+    if cap is None or len(keep) <= cap:
+        return keep
+    return np.sort(rng.choice(keep, cap, replace=False))
+
+
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
     from hil_sim.scenarios.traction import HELD_OUT_GRID, TRAINING_GRID, class_counts, simulate_runs, windows
+    from hil_sim.scenarios.vehicle_family import TRACTION_FAMILY
 
     t0 = time.perf_counter()
-    runs = simulate_runs(cfg.grid or TRAINING_GRID, noise_seed=cfg.noise_seed)
+    cars = training_cars(cfg)
+    runs = [run for i, car in enumerate(cars)
+            for run in simulate_runs(cfg.grid or TRAINING_GRID, noise_seed=cfg.noise_seed + 104729 * i, vehicle=car)]
     held = simulate_runs(cfg.held_out or HELD_OUT_GRID, noise_seed=cfg.eval_noise_seed)
     rng = np.random.default_rng(cfg.split_seed)
     val_ids: list[int] = []
@@ -167,13 +188,17 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     events = np.flatnonzero(y_tr != 0)
     keep_grip = min(len(grip), int(round(cfg.grip_ratio * len(events)))) if len(events) else len(grip)
     keep = np.sort(np.concatenate([rng.choice(grip, keep_grip, replace=False), events]))
+    keep = _cap_windows(rng, keep, cfg.train_window_cap)
     x_tr, y_tr = x_tr[keep], y_tr[keep]
     digest = hashlib.sha256()
     for a in (x_tr, y_tr, x_te, y_te):
         digest.update(np.ascontiguousarray(a).tobytes())
     info = {
-        "source": "hil_sim.scenarios.traction (seed 001 events) on hil_sim.plants.vehicle.FORMULA_STUDENT, 20 Hz, "
-                  "DEFAULT_SENSOR_NOISE; features edge.apps.traction_features",
+        "source": "hil_sim.scenarios.traction (seed 001 events + normal driving) on hil_sim.plants.vehicle."
+                  "FORMULA_STUDENT and draws of hil_sim.scenarios.vehicle_family.TRACTION_FAMILY, 20 Hz, "
+                  "DEFAULT_SENSOR_NOISE; features edge.apps.traction_features; held out: FORMULA_STUDENT",
+        "vehicles": [car.name for car in cars],
+        "vehicle_family": TRACTION_FAMILY.ranges(),
         "runs": {"train": len(train_runs), "validation": len(val_runs), "held_out": len(held)},
         "windows": {"train": int(len(y_tr)), "validation": int(len(y_val)), "held_out": int(len(y_te))},
         "train_classes_before_undersampling": natural,
@@ -594,6 +619,21 @@ def results_table(manifests: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(rows)
 
 
+def _cross_car(models_dir: str, json_path: str | None, say: Callable[[str], None]) -> int:
+    from export.recipes.traction_cross_car import cross_car_table, evaluate_cars
+    from hil_sim.scenarios.traction import cross_car_set
+
+    missing = [v for v in BUNDLES.values() if not (Path(models_dir) / v).exists()]
+    if missing:
+        raise EdgeValueError(f"--cross-car needs the three traction bundles in {models_dir}; missing {missing}: "
+                             "build them first (--out-dir)")
+    report = evaluate_cars(models_dir, cross_car_set(), progress=say)
+    if json_path:
+        Path(json_path).write_text(json.dumps(jsonable(report), indent=1, sort_keys=True))
+    print(cross_car_table(report))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from export.recipes.cli import add_requantize_flag, progress_printer, requantize_each
 
@@ -602,11 +642,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--tiny", action="store_true", help="one run per scenario, a tiny GRU (tests, smoke runs)")
     parser.add_argument("--epochs", type=int, help="override the number of epochs")
     parser.add_argument("--table", metavar="DIR", help="print the results table of existing bundles in DIR and exit")
+    parser.add_argument("--cross-car", metavar="DIR",
+                        help="evaluate the bundles in DIR on other cars (in-family and held-out), print the table, exit")
+    parser.add_argument("--json", metavar="PATH", help="with --cross-car: also write the full report here")
     add_requantize_flag(parser)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if args.requantize:  # one simulation for the bundles of one config
         return requantize_each(args.requantize, functools.partial(requantize, datasets={}), args.quiet)
+    if args.cross_car:
+        return _cross_car(args.cross_car, args.json, progress_printer(args.quiet))
     if args.table:
         from edge.bundle import read_bundle
 
