@@ -14,6 +14,8 @@ artifact:
   (``grip_fp_rate_by_scenario``: the braking and cornering runs are where false alarms came from);
 - ``event_recall`` — the share of event windows called an event (any event class);
 - ``time_to_detect`` — seed 001's TTD over the labelled events (detected / events, mean, median s);
+- ``published_state`` — the same figures for the app's debounced state (its state machine, defaults,
+  over each run's windows): what the device puts on CAN;
 - ``out_of_envelope`` — the share of windows outside the bundle's training envelope, when the bundle
   records one (such windows are not called events by the app: see :mod:`edge.apps.traction_detector`).
 
@@ -25,6 +27,7 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -78,22 +81,72 @@ def _car_windows(car: Any, grid: Mapping[str, Any], noise_seed: int):
     return x, y, run_of, [r.scenario for r in runs]
 
 
-def _predictions(models_dir: Path, x: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
-    """Detector (single / two-stage) → precision → class ids, every window through edge.runtime."""
+@dataclasses.dataclass
+class Detector:
+    """One detector's outputs over the windows: P over CLASSES (N, 6), its class decision (N,) and the
+    state machine's entry threshold the app uses with it."""
+
+    probabilities: np.ndarray
+    classes: np.ndarray
+    enter_threshold: float
+
+
+def _predictions(models_dir: Path, x: np.ndarray) -> dict[str, dict[str, Detector]]:
+    """Detector (single / two-stage) → precision → :class:`Detector`, every window through edge.runtime.
+    The probabilities are the app's (:meth:`edge.apps.traction_detector.TractionDetector._infer`)."""
     from edge.bundle import read_bundle
     from edge.runtime import load
-    from export.recipes.traction_loss import BUNDLES, runtime_logits, two_stage_predict
+    from export.recipes.traction_loss import BUNDLES, runtime_logits, softmax, two_stage_predict
 
     threshold = read_bundle(models_dir / BUNDLES["stage1"]).manifest.raw["training"]["two_stage"]["threshold"]
-    out: dict[str, dict[str, np.ndarray]] = {"single": {}, "two_stage": {}}
+    out: dict[str, dict[str, Detector]] = {"single": {}, "two_stage": {}}
     for precision, artifact in ARTIFACTS.items():
         logits = {}
         for role in ("single", "stage1", "stage2"):
             with load(models_dir / BUNDLES[role], artifact=artifact) as model:
                 logits[role] = runtime_logits(model, x)
-        out["single"][precision] = logits["single"].argmax(1)
-        out["two_stage"][precision] = two_stage_predict(logits["stage1"], logits["stage2"], threshold)
+        p_single = softmax(logits["single"])
+        out["single"][precision] = Detector(p_single, p_single.argmax(1), 0.5)
+        p_event = softmax(logits["stage1"])[:, 1:]
+        p_two = np.concatenate([1.0 - p_event, p_event * softmax(logits["stage2"])], axis=1)
+        out["two_stage"][precision] = Detector(p_two, two_stage_predict(logits["stage1"], logits["stage2"], threshold),
+                                               threshold)
     return out
+
+
+def published_states(det: Detector, runs: np.ndarray, flagged: np.ndarray | None) -> np.ndarray:
+    """What the app publishes per window, as class ids (−1: UNKNOWN): the debounced
+    :class:`~edge.apps.traction_detector.TractionStateMachine` with the app's defaults, fresh per run and
+    after every out-of-envelope window (the app's invalid cycle; it resets the machine on resuming)."""
+    from edge.apps.traction_detector import TractionStateMachine
+
+    out = np.empty(len(runs), np.int64)
+    machine = TractionStateMachine(det.enter_threshold)
+    previous_run, invalid = None, True
+    for k in range(len(runs)):
+        if flagged is not None and flagged[k]:
+            out[k], invalid = -1, True
+            continue
+        if invalid or runs[k] != previous_run:
+            machine.reset()
+        previous_run, invalid = runs[k], False
+        out[k] = machine.update(det.probabilities[k]) - 1        # state code GRIP = 1 → class id 0
+    return out
+
+
+def out_of_envelope(models_dir: Path, x: np.ndarray, role: str) -> np.ndarray | None:
+    """Per window, whether the training envelope of ``role``'s bundle (:mod:`edge.runtime.envelope`; the
+    check the app's :class:`~edge.apps.can_estimator.CanEstimator` makes on the model it runs first —
+    the single stage, or stage 1) rejects it; None for a bundle without an envelope."""
+    from edge.runtime import load
+    from edge.runtime.envelope import envelope_of
+    from export.recipes.traction_loss import BUNDLES
+
+    with load(models_dir / BUNDLES[role], artifact=ARTIFACTS["FP32"]) as model:
+        envelope = envelope_of(model)
+    if envelope is None:
+        return None
+    return np.array([not envelope.inside(x[i:i + 1]) for i in range(len(x))])
 
 
 def evaluate_cars(models_dir: str | Path, cars: Mapping[str, tuple[Any, str]], grid: Mapping[str, Any] | None = None,
@@ -103,20 +156,21 @@ def evaluate_cars(models_dir: str | Path, cars: Mapping[str, tuple[Any, str]], g
     from hil_sim.scenarios.traction import HELD_OUT_GRID
 
     models_dir = Path(models_dir)
-    envelope = None
     report: dict[str, Any] = {"set": "HELD_OUT_GRID (five events + hard braking under lock-up + steady cornering) "
                                      f"per car, noise seed {noise_seed}", "cars": {}}
     for name, (car, role) in cars.items():
         x, y, run_of, scenarios = _car_windows(car, grid or HELD_OUT_GRID, noise_seed)
-        flagged = None if envelope is None else ~envelope.inside(x)
         preds = _predictions(models_dir, x)
         per: dict[str, Any] = {"role": role, "detectors": {}}
         for detector, by_precision in preds.items():
             per["detectors"][detector] = {}
-            for precision, pred in by_precision.items():
-                if flagged is not None:
-                    pred = np.where(flagged, 0, pred)      # the app does not call an out-of-envelope window
-                per["detectors"][detector][precision] = per_car_report(pred, y, run_of, scenarios, flagged)
+            flagged = out_of_envelope(models_dir, x, "single" if detector == "single" else "stage1")
+            for precision, det in by_precision.items():
+                pred = det.classes if flagged is None else np.where(flagged, 0, det.classes)  # not called: UNKNOWN
+                m = per_car_report(pred, y, run_of, scenarios, flagged)
+                state = published_states(det, run_of, flagged)
+                m["published_state"] = per_car_report(np.maximum(state, 0), y, run_of, scenarios)
+                per["detectors"][detector][precision] = m
         report["cars"][name] = per
         s = per["detectors"]["single"]["INT8"]
         progress(f"[cross-car] {name} ({role}): single INT8 GRIP FP {s['grip_fp_rate']:.1%}, "
@@ -127,8 +181,8 @@ def evaluate_cars(models_dir: str | Path, cars: Mapping[str, tuple[Any, str]], g
 def cross_car_table(report: Mapping[str, Any]) -> str:
     """Markdown, one row per car × detector × precision."""
     rows = ["| car | role | detector | precision | GRIP FP | FP braking | FP cornering | event recall | "
-            "events detected | mean TTD s | out of envelope |",
-            "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+            "events detected | mean TTD s | published-state GRIP FP / recall | out of envelope |",
+            "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, per in report["cars"].items():
         for detector, by_precision in per["detectors"].items():
             for precision, m in by_precision.items():
@@ -138,7 +192,10 @@ def cross_car_table(report: Mapping[str, Any]) -> str:
                 mean = "-" if ttd["mean_s"] is None else f"{ttd['mean_s']:+.3f}"
                 recall = "-" if m["event_recall"] is None else f"{m['event_recall']:.3f}"
                 ood = f"{m['out_of_envelope']:.1%}" if "out_of_envelope" in m else "-"
+                state = m["published_state"]
+                state_recall = "-" if state["event_recall"] is None else f"{state['event_recall']:.3f}"
                 rows.append(f"| {name} | {per['role']} | {detector.replace('_', '-')} | {precision} | "
                             f"{m['grip_fp_rate']:.1%} | {cells[0]} | {cells[1]} | {recall} | "
-                            f"{ttd['detected']}/{ttd['events']} | {mean} | {ood} |")
+                            f"{ttd['detected']}/{ttd['events']} | {mean} | {state['grip_fp_rate']:.1%} / "
+                            f"{state_recall} | {ood} |")
     return "\n".join(rows)

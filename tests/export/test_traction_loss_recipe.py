@@ -54,6 +54,59 @@ def test_tiny_recipe_builds_three_bundles_with_the_threshold_and_evaluation(tmp_
     assert "false_negative_change" in ev["model_int8.tflite"] and "single_stage_false_negatives" in ev["model.onnx"]
     assert manifests["single"]["inputs"][0]["shape"] == [1, 20, 29]
     assert "two-stage GRU" in results_table(manifests)
+    assert manifests["single"]["training"]["dataset"]["vehicle_family"]["family"] == "traction_cars"
+    assert len(manifests["single"]["training"]["dataset"]["vehicles"]) == 2     # FORMULA_STUDENT + 1 draw
+
+    from export.recipes.traction_cross_car import cross_car_table, evaluate_cars
+    from hil_sim.plants.vehicle import FORMULA_STUDENT
+    from hil_sim.scenarios.traction import TINY_GRID
+    from hil_sim.scenarios.vehicle_family import TRACTION_HELD_OUT_CARS
+
+    cars = {"fs": (FORMULA_STUDENT, "nominal"), "saloon": (TRACTION_HELD_OUT_CARS["light_rwd_saloon"], "held-out")}
+    report = evaluate_cars(tmp_path, cars, grid={"lockup": TINY_GRID["lockup"]})
+    for name in cars:
+        for detector in ("single", "two_stage"):
+            for precision in ("FP32", "INT8"):
+                m = report["cars"][name]["detectors"][detector][precision]
+                assert 0 <= m["grip_fp_rate"] <= 1 and m["time_to_detect"]["events"] >= 1
+                assert 0 <= m["published_state"]["grip_fp_rate"] <= 1
+    assert report["cars"]["fs"]["detectors"]["single"]["FP32"]["windows"] == 101
+    assert "| saloon | held-out | two-stage | INT8 |" in cross_car_table(report)
+
+
+def test_per_car_report_counts_grip_false_alarms_per_scenario_recall_and_ttd():
+    from export.recipes.traction_cross_car import per_car_report
+
+    # run 0 (braking): 4 GRIP windows, one called LOCKUP; run 1 (lockup): GRIP, then 3 LOCKUP windows, 2 called
+    labels = np.array([0, 0, 0, 0, 0, 2, 2, 2])
+    pred = np.array([0, 2, 0, 0, 0, 0, 2, 3])
+    runs = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    r = per_car_report(pred, labels, runs, ["braking", "lockup"], flagged=np.array([0, 0, 0, 0, 0, 0, 1, 0], bool))
+    assert r["grip_fp_rate"] == pytest.approx(1 / 5)
+    assert r["grip_fp_rate_by_scenario"] == {"braking": {"grip_windows": 4, "grip_fp_rate": pytest.approx(0.25)},
+                                             "lockup": {"grip_windows": 1, "grip_fp_rate": 0.0}}
+    assert r["event_recall"] == pytest.approx(2 / 3)          # any event class counts as called
+    assert r["class_accuracy_on_events"] == pytest.approx(1 / 3)
+    assert r["time_to_detect"] == {"events": 1, "detected": 1, "mean_s": pytest.approx(0.05),
+                                   "median_s": pytest.approx(0.05)}
+    assert r["out_of_envelope"] == pytest.approx(1 / 8)
+
+
+def test_published_states_debounce_like_the_app_and_restart_after_an_out_of_envelope_window():
+    from export.recipes.traction_cross_car import Detector, published_states
+
+    grip, lockup = np.eye(6)[0], np.eye(6)[2]
+    # one lone event window (no state), two in a row (LOCKUP from the second), then three calm ones to leave
+    p = np.array([grip, lockup, grip, lockup, lockup, lockup, grip, grip, grip, grip])
+    det = Detector(p, p.argmax(1), 0.5)
+    runs = np.zeros(10, int)
+    assert published_states(det, runs, None).tolist() == [0, 0, 0, 0, 2, 2, 2, 2, 0, 0]
+    # an out-of-envelope window is UNKNOWN (−1) and the machine starts afresh after it
+    flagged = np.zeros(10, bool)
+    flagged[4] = True
+    assert published_states(det, runs, flagged).tolist() == [0, 0, 0, 0, -1, 0, 0, 0, 0, 0]
+    # a new run starts afresh too
+    assert published_states(det, np.array([0] * 4 + [1] * 6), None)[4] == 0
 
 
 def test_train_classifier_scales_the_inverse_frequency_class_weights():
