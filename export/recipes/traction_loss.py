@@ -3,12 +3,17 @@
 ``python -m export.recipes.traction_loss --out-dir models``
 
 1. **Data** — :mod:`hil_sim.scenarios.traction`: the five events (standstill launch, braking lock-up,
-   power oversteer, lift-off oversteer, understeer) over :data:`~hil_sim.scenarios.traction.TRAINING_GRID`
-   on the FORMULA_STUDENT plant at 20 Hz with sensor noise, labelled by slip hysteresis; the 29
-   features by :mod:`edge.apps.traction_features` (the device's code); 20-step windows, stride 1,
-   label of the last step. A fifth of the runs per scenario (run-wise, never window-wise) is the
-   validation set. The training set's GRIP windows are undersampled to ``grip_ratio`` × the event
-   windows (seed 001: 1.0); validation and held-out keep their natural distribution.
+   power oversteer, lift-off oversteer, understeer) and normal driving next to their limits (hard
+   braking just under the lock-up pedal, steady cornering) over
+   :data:`~hil_sim.scenarios.traction.TRAINING_GRID`, on FORMULA_STUDENT and ``family_cars`` draws of
+   :data:`hil_sim.scenarios.vehicle_family.TRACTION_FAMILY` (the Formula-Student car toward light
+   passenger cars: mass, wheel radius, drive torque, drivetrain, tyre; the family's ranges go into the
+   manifest), at 20 Hz with sensor noise, labelled by slip hysteresis; the 29 features by
+   :mod:`edge.apps.traction_features` (the device's code); 20-step windows, stride 1, label of the
+   last step. A fifth of the runs per scenario (run-wise, never window-wise) is the validation set.
+   The training set's GRIP windows are undersampled to ``grip_ratio`` × the event windows (seed 001:
+   1.0), then at most ``train_window_cap`` windows are kept (drawn uniformly); validation and held-out
+   keep their natural distribution.
 2. **Models** (:func:`export.models.recurrent.traction_gru`, one GRU layer of ``hidden`` units, last
    hidden state → linear head; class-weighted cross-entropy, Adam; the epoch with the best
    validation macro F1 is kept):
@@ -22,11 +27,14 @@
 3. **Export** — :func:`export.export_bundle` per model: the GRU's unrolled export form → FP32 ONNX,
    INT8 ONNX, FP32 and full-INT8 TFLite, parity gates through the device runtime.
 4. **Metrics** on the held-out scenarios (:data:`~hil_sim.scenarios.traction.HELD_OUT_GRID`, conditions
-   absent from training, their own noise draw), for torch and every artifact through
+   absent from training, their own noise draw, on FORMULA_STUDENT), for torch and every artifact through
    ``edge.runtime``: accuracy, macro F1, per-class F1, confusion matrix, false negatives (event windows
    called GRIP), GRIP false-positive rate, time-to-detect (:func:`~hil_sim.scenarios.traction.time_to_detect`);
    stage 2's bundle carries the two-stage pipeline's figures and its false-negative change against
    the single-stage model of the same precision.
+
+Other cars: ``--cross-car DIR`` (:mod:`export.recipes.traction_cross_car`) runs the built bundles on
+in-family draws and held-out cars outside the family, per car.
 
 Seeded throughout; torch single-threaded.
 
@@ -122,7 +130,9 @@ class RecipeConfig:
 
         grids = {name: None if record[name] == jsonable(default) else record[name]
                  for name, default in (("grid", TRAINING_GRID), ("held_out", HELD_OUT_GRID))}
-        return config_from_record(cls, record, **grids)
+        # a record from before the car family trained on FORMULA_STUDENT alone, uncapped
+        before_family = {"family_cars": 0, "train_window_cap": None} if "family_cars" not in record else {}
+        return config_from_record(cls, record, **grids, **before_family)
 
 
 # --------------------------------------------------------------------------------------------------
