@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping
 import numpy as np
 
 from edge.bundle import BUNDLE_SUFFIX, read_bundle, write_bundle
+from edge.runtime.envelope import fit_envelope
 from export import edgetpu
 from export.data import SampleSet
 from export.errors import ParityGateError, SpecError, StageError
@@ -260,8 +261,8 @@ def manifest_skeleton(run: ExportRun) -> None:
         run.artifacts.append({"file": "edgetpu_compiler.log", "role": "log", "format": "text"})
     run.artifacts.append({"file": "edgetpu_report.json", "role": "data", "format": "json"})
     run.base = dict(spec.manifest_part)
-    run.base["inputs"] = [{**t, "training_range": _training_range(calib.inputs[t["name"]])}
-                          for t in run.base["inputs"]]
+    run.base["inputs"] = [{**t, "training_range": _training_range(calib.inputs[t["name"]]),
+                           **_envelope(t, calib.inputs[t["name"]])} for t in run.base["inputs"]]
     run.provenance = export_provenance(run.model_ref, run.weights, calib, run.evalset, options, run.extra_provenance)
 
 
@@ -371,6 +372,21 @@ def _training_range(samples: np.ndarray) -> dict[str, Any]:
     flat = np.asarray(samples, dtype=np.float64).reshape(-1, samples.shape[-1])
     return {"min": [float(v) for v in flat.min(axis=0)], "max": [float(v) for v in flat.max(axis=0)],
             "source": "calibration set (drawn from the training data)"}
+
+
+#: Inputs wider than this get no envelope (a k x k whitening matrix in the manifest; images are not windows).
+ENVELOPE_MAX_FEATURES = 128
+
+
+def _envelope(entry: Mapping[str, Any], samples: np.ndarray) -> dict[str, Any]:
+    """``{"envelope": ...}`` for an input of layout NC or NTC whose rows are up to :data:`ENVELOPE_MAX_FEATURES`
+    wide: the Mahalanobis envelope of the calibration set's rows (:func:`edge.runtime.envelope.fit_envelope`),
+    which the device checks input windows against; ``{}`` for other inputs (images)."""
+    shape = entry.get("shape") or []
+    rank_layout = {2: "NC", 3: "NTC"}.get(len(shape))
+    if rank_layout is None or entry.get("layout", rank_layout) != rank_layout or not 1 <= int(shape[-1]) <= ENVELOPE_MAX_FEATURES:
+        return {}
+    return {"envelope": fit_envelope(samples, source="calibration set (drawn from the training data)")}
 
 
 def _cpu_models(artifacts: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -49,6 +49,7 @@ import numpy as np
 
 from edge.clock import Clock, MonotonicClock
 from edge.errors import EdgeError, EdgeValueError
+from edge.runtime.envelope import envelope_of
 
 log = logging.getLogger("edge.apps")
 
@@ -61,7 +62,8 @@ class EstimatorStats:
     """Counters since construction: ``cycles``, ``estimates`` (model runs), ``invalid_cycles``,
     ``invalid_events`` (valid → invalid transitions, the first wait included), ``recoveries``
     (invalid → valid after having been valid), ``published`` / ``publish_failures`` (CAN sends),
-    ``model_errors``, ``model_swaps`` (hot reloads taken over) and the invalid cycles by reason."""
+    ``model_errors``, ``model_swaps`` (hot reloads taken over), ``out_of_envelope`` (windows outside the
+    bundle's training envelope, :mod:`edge.runtime.envelope`) and the invalid cycles by reason."""
 
     cycles: int = 0
     estimates: int = 0
@@ -72,6 +74,7 @@ class EstimatorStats:
     publish_failures: int = 0
     model_errors: int = 0
     model_swaps: int = 0
+    out_of_envelope: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -164,6 +167,7 @@ class CanEstimator:
         self._own_writer = own_writer
         self._own_reloader = own_reloader
         self.stats = EstimatorStats()
+        self.envelope = envelope_of(model)  # None for a bundle exported without one: no envelope check
         self.last: Any = None
         self._source, self._writer, self._reloader = source, writer, reloader
 
@@ -273,6 +277,7 @@ class CanEstimator:
             if model is not self.model:
                 self.model = model
                 self.stats.model_swaps += 1
+                self.envelope = envelope_of(model)
                 log.info("%s: now running %s", self.app_name, self._reloader.version)
                 self._on_model_swap()
         source.poll()
@@ -288,6 +293,9 @@ class CanEstimator:
             self._on_gap()
         else:
             kind, reason, x = self._model_input(signals)
+        if not kind and self.envelope is not None and not self.envelope.inside(x):
+            self.stats.out_of_envelope += 1  # the model is not run on a window unlike its training data
+            kind, reason = "out of envelope", self.envelope.reason()
         if not kind:
             try:
                 values = self._infer(x)

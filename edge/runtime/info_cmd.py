@@ -68,6 +68,24 @@ def _op_count(ops: Any) -> str:
     return str(sum(counts))
 
 
+def _envelope_lines(m: Manifest) -> list[str]:
+    """The input envelope (:mod:`edge.runtime.envelope`) per input, or that the bundle has none."""
+    from edge.errors import BundleError
+    from edge.runtime.envelope import envelope_from_entry
+
+    entries = {e.get("name"): e for e in m.raw.get("inputs", []) if isinstance(e, dict)}
+    lines = []
+    for spec in m.inputs:
+        try:
+            env = envelope_from_entry(entries.get(spec.name, {}), spec, "manifest")
+        except BundleError as exc:
+            lines.append(f"  envelope {spec.name}: malformed ({exc})")
+            continue
+        lines.append(f"  envelope {env.summary()}" if env is not None else
+                     f"  envelope {spec.name}: none recorded (exported before the envelope): no out-of-envelope check")
+    return lines
+
+
 def format_manifest(m: Manifest, signed_by: str | None = None) -> str:
     raw = m.raw
     lines = [f"{m.name} {m.version} ({m.task})" + (f" — {raw['model']['description']}" if raw["model"].get("description") else "")]
@@ -75,6 +93,7 @@ def format_manifest(m: Manifest, signed_by: str | None = None) -> str:
     lines.append(f"  signature: {'verified, key ' + signed_by if signed_by else 'not checked (pass --trusted-key)'}")
     lines += _tensor_lines("input", m.inputs)
     lines += _tensor_lines("output", m.outputs)
+    lines += _envelope_lines(m)
     lines.append("  artifacts:")
     rows = [("file", "role", "format", "precision", "size", "sha256", "ops", "MACs")]
     for a in m.artifacts:

@@ -182,3 +182,92 @@ def test_a_model_flashed_mid_run_takes_over_between_cycles_and_a_wrong_one_is_re
     first_valid = int(np.argmax(result.valid))
     assert result.valid[first_valid:].all(), [r for r in result.reasons if r]
     assert result.metrics["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG
+
+
+# ---- the training envelope (issue 16) ------------------------------------------------------------------
+
+#: A small slice of seed 000's training grid: the in-family windows the test's envelope is fitted on.
+ENVELOPE_TABLE = {"dlc": {0.5: (60,), 1.0: (80,)}, "dlc_missing": {}, "jturn_speeds_kmh": (70, 90),
+                  "jturn_amplitudes_deg": (60, 90), "jturn_mu": (0.5, 1.0), "sine_amplitudes_deg": ()}
+
+
+def _windows(names, data):
+    raw = np.stack([data[f] for f in FEATURES], axis=1)
+    run = np.asarray(data["run"])
+    out = []
+    for r in np.unique(run):
+        rows, ready = WindowFeatures.from_names(names, batch=1).compute(raw[None, run == r])
+        out.append(rows[0][ready[0]])
+    return np.concatenate(out)
+
+
+@pytest.fixture(scope="module")
+def enveloped_bundle(tmp_path_factory):
+    """The shipped van bundle with an envelope fitted as the export fits it (fit_envelope) on noisy
+    windows of a slice of the training grid, plus a fresh noisy replay of the held-out J-turn."""
+    from edge.runtime.envelope import fit_envelope
+    from hil_sim.plants.vehicle import VAN
+    from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset, training_manoeuvres
+
+    names = list(edge.runtime.load(BUNDLE, backend="onnx").inputs[0].feature_names)
+    train = add_sensor_noise(seed000_dataset(training_manoeuvres(VAN, ENVELOPE_TABLE), 50.0), seed=4321)
+    record = fit_envelope(_windows(names, train), source="test: a slice of the training grid")
+
+    def add(manifest):
+        manifest["inputs"][0]["envelope"] = record
+    path = reversioned_bundle(BUNDLE, tmp_path_factory.mktemp("env") / "van.edgebundle", "9.9.9", edit=add)
+    replay = add_sensor_noise(seed000_dataset(evaluation_manoeuvres(VAN, [HELD_OUT]).values(), 50.0,
+                                              stable_only=False), seed=98765)
+    return path, replay
+
+
+def test_a_21_sigma_roll_rate_window_is_flagged_out_of_envelope_on_the_wire_and_counted(enveloped_bundle, can_root):
+    import can
+
+    from edge.drivers.can_source import CanSource
+    from hil_sim.clock import SimClock
+
+    path, replay = enveloped_bundle
+    model = edge.runtime.load(path, backend="tflite", num_threads=1)
+    norm = model.inputs[0].normalisation
+    names = list(model.inputs[0].feature_names)
+    roll_window = [i for i, n in enumerate(names) if n.startswith("roll_rate_rads.")]
+    injected = range(150, 200)
+    clock = SimClock()
+
+    def sensors(t_s):
+        k = min(int(round(t_s * 50)), len(replay["t_s"]) - 1)
+        values = {f: float(replay[f][k]) for f in FEATURES}
+        if k in injected:  # a roll-rate oscillation of ±0.15 rad/s no vehicle of the training set shows
+            values["roll_rate_rads"] += 0.15 * (-1) ** k
+        return values
+
+    with (_can_app.virtual_ecu("van", sensors, clock, ("VAN_IMU", "VAN_CHASSIS"), channel="van-envelope",
+                               node_name="van_ecu") as ecu,
+          can.Bus(interface="virtual", channel="van-envelope") as listener,
+          VanEstimator(model, CanSource(ecu.app_bus, ecu.db, ecu.mapping, clock=clock, stale_after_s=0.05),
+                       clock=clock) as app):
+        assert app.envelope is not None
+        results, wire = [], []
+        for k in range(len(replay["t_s"])):
+            clock.advance_to(k * 0.02)
+            results.append(app.step())
+            sent = []  # this cycle's VAN_ESTIMATE as a receiver decodes it off the bus
+            while (frame := listener.recv(timeout=0)) is not None:
+                if frame.arbitration_id == ecu.db.get_message_by_name("VAN_ESTIMATE").frame_id:
+                    sent.append(ecu.db.decode_message(frame.arbitration_id, frame.data, decode_choices=False))
+            assert len(sent) == 1
+            wire.append(sent[0]["EstimateValid"])
+        valid = np.array([e.valid for e in results])
+        flagged = np.array([e.reason.startswith("input window outside the training envelope") for e in results])
+        z = [max(abs((e.model_input[i] - norm.offset[i]) / norm.scale[i]) for i in roll_window) for e in results]
+        # the case of issue 16: the roll-rate window features at 21 sigma and more of the training normalisation
+        hot = [k for k in injected if k >= injected.start + 10]  # the 10-sample window is full of the oscillation
+        assert min(z[k] for k in hot) >= 21
+        assert flagged[hot].all() and not valid[hot].any()
+        assert all(int(wire[k]) == 0 for k in hot)  # the DBC's EstimateValid says so on the wire
+        # in-family before it: valid once the windows are full; the count is in the app's stats
+        assert valid[WARM_UP + 5:injected.start].mean() >= 0.95
+        assert app.stats.out_of_envelope == int(flagged.sum()) >= len(hot)
+        assert app.stats.reasons["out of envelope"] == int(flagged.sum())
+        assert all(int(wire[k]) == 1 for k in range(WARM_UP + 5, injected.start) if valid[k])
