@@ -89,9 +89,9 @@ class RecipeConfig:
     held_out: dict[str, dict[str, Any]] | None = None    # None: HELD_OUT_GRID
     noise_seed: int = 1
     eval_noise_seed: int = 2
-    family_cars: int = 3                # draws of TRACTION_FAMILY trained on, next to FORMULA_STUDENT
+    family_cars: int = 4                # draws of TRACTION_FAMILY trained on, next to FORMULA_STUDENT
     family_seed: int = 16
-    train_window_cap: int | None = 20000    # training windows after GRIP undersampling (epoch time)
+    train_window_cap: int | None = 24000    # training windows after GRIP undersampling (epoch time)
     split_seed: int = 0
     torch_seed: int = 0
     val_fraction: float = 0.2
