@@ -11,11 +11,16 @@ the car's bus with ``formula_student.mapping.json``), its model(s) and its clock
    through :class:`~edge.apps.traction_features.TractionFeatures` (the training set's own code) into a
    preallocated ring of 20 rows; **a bad sample** empties the ring and restarts the features (their
    rate-of-change terms would otherwise span the gap);
-3. **a full window** (20 consecutive good samples, 1 s) runs the model: the single-stage GRU's
+3. **a full window** (20 consecutive good samples, 1 s) inside the bundle's training envelope
+   (:mod:`edge.runtime.envelope`: every row's Mahalanobis distance and per-feature range against the
+   training windows, checked by :class:`~edge.apps.can_estimator.CanEstimator` on the model it runs
+   first: the single stage or stage 1) runs the model: the single-stage GRU's
    softmax over GRIP + five events, or the two-stage pair — P(EVENT) from stage 1, which event from
    stage 2, P(GRIP) = 1 − P(EVENT), P(event k) = P(EVENT)·P₂(k) — and the live state machine
    (:class:`TractionStateMachine`) updates;
-4. **otherwise** (window not full, bad sample, model failure) no detection is claimed: the state is
+4. **otherwise** (window not full, bad sample, window outside the envelope — a car or a condition unlike
+   the training family's; counted in ``stats.out_of_envelope`` — model failure) no detection is claimed,
+   so an out-of-envelope window is never called an event: the state is
    ``UNKNOWN`` (0), ``StateValid`` = 0, probabilities 0 on CAN and NaN in the slot, and the state
    machine starts afresh once the window is full again.
 

@@ -358,3 +358,49 @@ def test_hot_reload_of_stage_1_from_a_flash_target_takes_over_between_cycles_wit
                 app.close()
                 app.close()
 
+
+
+class OffsetInjectingSource(NanInjectingSource):
+    """A real CanSource whose ``features()`` adds ``offset`` to one channel on chosen cycles."""
+
+    def __init__(self, inner, channel, cycles, offset):
+        super().__init__(inner, channel, cycles)
+        self.offset = offset
+
+    def features(self, out=None):
+        values, stale = self.inner.features(out)
+        if self.calls in self.cycles:
+            values[self.index] += self.offset
+        self.calls += 1
+        return values, stale
+
+
+@pytest.mark.slow
+def test_a_21_sigma_roll_rate_is_out_of_envelope_never_an_event_flagged_and_counted(models, can_root, recording):
+    from edge.drivers.can_source import CanSource
+    from edge.runtime.envelope import envelope_of
+    from hil_sim.clock import SimClock
+
+    assert envelope_of(models["single"]) is not None    # the shipped bundle carries one
+    scale = models["single"].inputs[0].normalisation.scale[list(models["single"].inputs[0].feature_names)
+                                                              .index("roll_rate_rads")]
+    clock = SimClock()
+    recorder = recording(models["single"])
+    injected = range(30, 33)      # three samples of a roll rate 21 sigma of the training normalisation off
+    with _powerover_ecu(clock, "envelope", can_root) as ecu:
+        can_source = CanSource(ecu.app_bus, ecu.db, ecu.mapping, clock=clock, stale_after_s=0.125)
+        app = TractionDetector(recorder, OffsetInjectingSource(can_source, "roll_rate_rads", injected, 21 * scale),
+                               clock=clock)
+        results = []
+        for _ in range(80):
+            results.append(app.step())
+            clock.sleep(0.05)
+        valid = np.array([d.valid for d in results])
+        flagged = np.array([d.reason.startswith("input window outside the training envelope") for d in results])
+        # every window holding an injected sample (cycles 30 … 32 + 19) is flagged and claims no state
+        assert flagged[30:52].all() and not valid[30:52].any()
+        assert all(results[k].state == 0 for k in range(30, 52))          # UNKNOWN, not an event
+        assert valid[21:30].all() and valid[52:].mean() >= 0.9
+        assert app.stats.out_of_envelope == int(flagged.sum()) and app.stats.reasons["out of envelope"] == flagged.sum()
+        assert len(recorder.calls) == int(valid.sum())                    # the model never saw those windows
+        app.close()
