@@ -91,26 +91,39 @@ class Detector:
     enter_threshold: float
 
 
+def detectors_in(models_dir: Path) -> tuple[str, ...]:
+    """The detectors whose bundles ``models_dir`` holds: ``single`` (traction_gru) and/or ``two_stage``
+    (stage 1 and stage 2 both)."""
+    from export.recipes.traction_loss import BUNDLES
+
+    present = {role for role, file in BUNDLES.items() if (models_dir / file).exists()}
+    return tuple(d for d, roles in (("single", {"single"}), ("two_stage", {"stage1", "stage2"})) if roles <= present)
+
+
 def _predictions(models_dir: Path, x: np.ndarray) -> dict[str, dict[str, Detector]]:
-    """Detector (single / two-stage) → precision → :class:`Detector`, every window through edge.runtime.
-    The probabilities are the app's (:meth:`edge.apps.traction_detector.TractionDetector._infer`)."""
+    """Detector (single / two-stage, those in ``models_dir``) → precision → :class:`Detector`, every window
+    through edge.runtime. The probabilities are the app's (:meth:`edge.apps.traction_detector.TractionDetector._infer`)."""
     from edge.bundle import read_bundle
     from edge.runtime import load
     from export.recipes.traction_loss import BUNDLES, runtime_logits, softmax, two_stage_predict
 
-    threshold = read_bundle(models_dir / BUNDLES["stage1"]).manifest.raw["training"]["two_stage"]["threshold"]
-    out: dict[str, dict[str, Detector]] = {"single": {}, "two_stage": {}}
+    detectors = detectors_in(models_dir)
+    out: dict[str, dict[str, Detector]] = {d: {} for d in detectors}
+    roles = [r for r, d in (("single", "single"), ("stage1", "two_stage"), ("stage2", "two_stage")) if d in detectors]
     for precision, artifact in ARTIFACTS.items():
         logits = {}
-        for role in ("single", "stage1", "stage2"):
+        for role in roles:
             with load(models_dir / BUNDLES[role], artifact=artifact) as model:
                 logits[role] = runtime_logits(model, x)
-        p_single = softmax(logits["single"])
-        out["single"][precision] = Detector(p_single, p_single.argmax(1), 0.5)
-        p_event = softmax(logits["stage1"])[:, 1:]
-        p_two = np.concatenate([1.0 - p_event, p_event * softmax(logits["stage2"])], axis=1)
-        out["two_stage"][precision] = Detector(p_two, two_stage_predict(logits["stage1"], logits["stage2"], threshold),
-                                               threshold)
+        if "single" in detectors:
+            p_single = softmax(logits["single"])
+            out["single"][precision] = Detector(p_single, p_single.argmax(1), 0.5)
+        if "two_stage" in detectors:
+            threshold = read_bundle(models_dir / BUNDLES["stage1"]).manifest.raw["training"]["two_stage"]["threshold"]
+            p_event = softmax(logits["stage1"])[:, 1:]
+            p_two = np.concatenate([1.0 - p_event, p_event * softmax(logits["stage2"])], axis=1)
+            out["two_stage"][precision] = Detector(
+                p_two, two_stage_predict(logits["stage1"], logits["stage2"], threshold), threshold)
     return out
 
 
@@ -151,8 +164,8 @@ def out_of_envelope(models_dir: Path, x: np.ndarray, role: str) -> np.ndarray | 
 
 def evaluate_cars(models_dir: str | Path, cars: Mapping[str, tuple[Any, str]], grid: Mapping[str, Any] | None = None,
                   noise_seed: int = 11, progress: Callable[[str], None] = lambda _m: None) -> dict[str, Any]:
-    """Every car of ``cars`` (name → (VehicleParams, role)) on ``grid`` (default HELD_OUT_GRID), both
-    detectors, FP32 and INT8; a noise seed no recipe trains or validates on (the recipe uses 1 and 2)."""
+    """Every car of ``cars`` (name → (VehicleParams, role)) on ``grid`` (default HELD_OUT_GRID), the
+    detectors whose bundles ``models_dir`` holds (:func:`detectors_in`), FP32 and INT8; a noise seed no recipe trains or validates on (the recipe uses 1 and 2)."""
     from hil_sim.scenarios.traction import HELD_OUT_GRID
 
     models_dir = Path(models_dir)
@@ -172,9 +185,10 @@ def evaluate_cars(models_dir: str | Path, cars: Mapping[str, tuple[Any, str]], g
                 m["published_state"] = per_car_report(np.maximum(state, 0), y, run_of, scenarios)
                 per["detectors"][detector][precision] = m
         report["cars"][name] = per
-        s = per["detectors"]["single"]["INT8"]
-        progress(f"[cross-car] {name} ({role}): single INT8 GRIP FP {s['grip_fp_rate']:.1%}, "
-                 f"recall {s['event_recall']:.3f}")
+        for detector, by_precision in per["detectors"].items():
+            s = by_precision["INT8"]
+            progress(f"[cross-car] {name} ({role}): {detector} INT8 GRIP FP {s['grip_fp_rate']:.1%}, "
+                     f"recall {s['event_recall']:.3f}")
     return report
 
 

@@ -630,13 +630,12 @@ def results_table(manifests: Mapping[str, Mapping[str, Any]]) -> str:
 
 
 def _cross_car(models_dir: str, json_path: str | None, say: Callable[[str], None]) -> int:
-    from export.recipes.traction_cross_car import cross_car_table, evaluate_cars
+    from export.recipes.traction_cross_car import cross_car_table, detectors_in, evaluate_cars
     from hil_sim.scenarios.traction import cross_car_set
 
-    missing = [v for v in BUNDLES.values() if not (Path(models_dir) / v).exists()]
-    if missing:
-        raise EdgeValueError(f"--cross-car needs the three traction bundles in {models_dir}; missing {missing}: "
-                             "build them first (--out-dir)")
+    if not detectors_in(Path(models_dir)):
+        raise EdgeValueError(f"--cross-car needs traction bundles in {models_dir} ({BUNDLES['single']}, or "
+                             f"{BUNDLES['stage1']} with {BUNDLES['stage2']}); found none: build them first (--out-dir)")
     report = evaluate_cars(models_dir, cross_car_set(), progress=say)
     if json_path:
         Path(json_path).write_text(json.dumps(jsonable(report), indent=1, sort_keys=True))

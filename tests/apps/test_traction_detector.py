@@ -375,17 +375,40 @@ class OffsetInjectingSource(NanInjectingSource):
         return values, stale
 
 
+@pytest.fixture(scope="module")
+def enveloped_single(tmp_path_factory):
+    """The shipped single-stage bundle with an envelope fitted as the export fits it
+    (:func:`edge.runtime.envelope.fit_envelope` on training windows: the training grid's FS runs with
+    their training noise seed), loaded with the INT8 TFLite artifact."""
+    from edge.runtime.envelope import fit_envelope
+    from hil_sim.scenarios.traction import TRAINING_GRID, simulate_runs, windows
+    from tests.model_factory import reversioned_bundle
+
+    grid = {k: TRAINING_GRID[k] for k in ("powerover", "lockup", "standstill")}
+    x, _, _ = windows(simulate_runs(grid, noise_seed=1))
+    rows = np.random.default_rng(0).choice(len(x), 1000, replace=False)
+    record = fit_envelope(x[rows], source="test: FS training windows")
+
+    def add(manifest):
+        manifest["inputs"][0]["envelope"] = record
+    path = reversioned_bundle(SINGLE, tmp_path_factory.mktemp("env") / "traction_gru.edgebundle", "9.9.9", edit=add)
+    model = edge.runtime.load(path, backend="tflite", num_threads=1)
+    yield model
+    model.close()
+
+
 @pytest.mark.slow
-def test_a_21_sigma_roll_rate_is_out_of_envelope_never_an_event_flagged_and_counted(models, can_root, recording):
+def test_a_21_sigma_roll_rate_is_out_of_envelope_never_an_event_flagged_and_counted(enveloped_single, can_root,
+                                                                                    recording):
     from edge.drivers.can_source import CanSource
     from edge.runtime.envelope import envelope_of
     from hil_sim.clock import SimClock
 
-    assert envelope_of(models["single"]) is not None    # the shipped bundle carries one
-    scale = models["single"].inputs[0].normalisation.scale[list(models["single"].inputs[0].feature_names)
-                                                              .index("roll_rate_rads")]
+    assert envelope_of(enveloped_single) is not None
+    spec = enveloped_single.inputs[0]
+    scale = spec.normalisation.scale[list(spec.feature_names).index("roll_rate_rads")]
     clock = SimClock()
-    recorder = recording(models["single"])
+    recorder = recording(enveloped_single)
     injected = range(30, 33)      # three samples of a roll rate 21 sigma of the training normalisation off
     with _powerover_ecu(clock, "envelope", can_root) as ecu:
         can_source = CanSource(ecu.app_bus, ecu.db, ecu.mapping, clock=clock, stale_after_s=0.125)
@@ -400,7 +423,7 @@ def test_a_21_sigma_roll_rate_is_out_of_envelope_never_an_event_flagged_and_coun
         # every window holding an injected sample (cycles 30 … 32 + 19) is flagged and claims no state
         assert flagged[30:52].all() and not valid[30:52].any()
         assert all(results[k].state == 0 for k in range(30, 52))          # UNKNOWN, not an event
-        assert valid[21:30].all() and valid[52:].mean() >= 0.9
+        assert valid[21:30].all() and valid[52:].mean() >= 0.9, [d.reason for d in results[52:]]
         assert app.stats.out_of_envelope == int(flagged.sum()) and app.stats.reasons["out of envelope"] == flagged.sum()
         assert len(recorder.calls) == int(valid.sum())                    # the model never saw those windows
         app.close()

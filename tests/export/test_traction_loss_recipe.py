@@ -72,6 +72,17 @@ def test_tiny_recipe_builds_three_bundles_with_the_threshold_and_evaluation(tmp_
                 assert 0 <= m["published_state"]["grip_fp_rate"] <= 1
     assert report["cars"]["fs"]["detectors"]["single"]["FP32"]["windows"] == 101
     assert "| saloon | held-out | two-stage | INT8 |" in cross_car_table(report)
+    # a directory with the single stage alone evaluates that detector alone
+    import shutil
+
+    from export.recipes.traction_cross_car import detectors_in
+
+    alone = tmp_path / "single_only"
+    alone.mkdir()
+    shutil.copy(result.bundles["single"], alone)
+    assert detectors_in(alone) == ("single",) and detectors_in(tmp_path) == ("single", "two_stage")
+    only = evaluate_cars(alone, {"fs": cars["fs"]}, grid={"lockup": TINY_GRID["lockup"]})
+    assert set(only["cars"]["fs"]["detectors"]) == {"single"}
 
 
 def test_per_car_report_counts_grip_false_alarms_per_scenario_recall_and_ttd():
