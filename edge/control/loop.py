@@ -406,3 +406,12 @@ class FixedRateLoop:
             except BaseException:
                 if exc[0] is None:
                     raise
+
+
+def wall_clock_exec_us(step_wall_s: np.ndarray) -> dict[str, float | int]:
+    """The app steps' wall-clock execution time: mean, p50, p99 and max in µs, and the step count."""
+    us = np.asarray(step_wall_s, dtype=np.float64) * 1e6
+    if us.size == 0:
+        return {"steps": 0, "mean": math.nan, "p50": math.nan, "p99": math.nan, "max": math.nan}
+    return {"steps": int(us.size), "mean": float(us.mean()), "p50": float(np.percentile(us, 50)),
+            "p99": float(np.percentile(us, 99)), "max": float(us.max())}

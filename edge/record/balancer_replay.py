@@ -34,6 +34,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from edge.control.loop import wall_clock_exec_us
 from edge.errors import EdgeValueError
 from edge.record.balancer import (
     ESTIMATE_TOPIC,
@@ -45,7 +46,7 @@ from edge.record.balancer import (
 )
 from edge.record.reading import _read_extras, _read_mcap, nan_from_json
 from edge.record.recorder import CAMERA_TOPIC, CYCLE_TOPIC, IMU_TOPIC, MCAP_NAME, PART_SUFFIX, finished_chunks, to_json
-from edge.record.replay import ReplayClock, _tick, wall_clock_exec_us
+from edge.record.replay import ReplayClock, _tick
 
 __all__ = ["BalancerReplay", "read_balancer_events", "replay_balancer"]
 

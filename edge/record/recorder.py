@@ -55,6 +55,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from edge.deploy.target.base import fsync_dir
 from edge.errors import EdgeValueError, OperationError, import_optional
 from edge.lifecycle import Closing
 
@@ -174,16 +175,8 @@ class _Chunk:
         with open(can_path, "rb") as fh:
             os.fsync(fh.fileno())
         os.rename(self.part, self.final)
-        _fsync_dir(os.path.dirname(self.final))
+        fsync_dir(os.path.dirname(self.final))
         return self.final
-
-
-def _fsync_dir(path: str) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def finished_chunks(directory: str) -> list[str]:

@@ -31,7 +31,7 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from edge.control.loop import Tick
+from edge.control.loop import Tick, wall_clock_exec_us
 from edge.errors import EdgeValueError
 from edge.record.reading import Recording, cycles_at_rate
 from edge.record.recorder import to_json
@@ -136,15 +136,6 @@ class ReplayResult:
         wall = wall_clock_exec_us(self.step_wall_s)
         yield (f"  wall-clock exec (the app's step on this CPU): mean {wall['mean']:.1f} us p50 {wall['p50']:.1f} us "
                f"p99 {wall['p99']:.1f} us max {wall['max']:.1f} us over {wall['steps']} steps")
-
-
-def wall_clock_exec_us(step_wall_s: np.ndarray) -> dict[str, float | int]:
-    """The app steps' wall-clock execution time: mean, p50, p99 and max in µs, and the step count."""
-    us = np.asarray(step_wall_s, dtype=np.float64) * 1e6
-    if us.size == 0:
-        return {"steps": 0, "mean": math.nan, "p50": math.nan, "p99": math.nan, "max": math.nan}
-    return {"steps": int(us.size), "mean": float(us.mean()), "p50": float(np.percentile(us, 50)),
-            "p99": float(np.percentile(us, 99)), "max": float(us.max())}
 
 
 def recorded_mapping(recording: Recording, mapping: Any = None, dbc: str | None = None,

@@ -51,6 +51,7 @@ from typing import Any, Callable, ClassVar, Iterable, Mapping, Sequence, TypedDi
 
 import numpy as np
 
+from edge.control.loop import wall_clock_exec_us
 from edge.drivers.can_units import manifest_units
 from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
@@ -112,15 +113,6 @@ class CanRigResult:
                 self.metrics_key: self.metrics, self.stats_key: self.app_stats, **self._summary_extra(),
                 "can": self.can_stats, "loop": str(self.loop),
                 "wall_clock_exec_us": wall_clock_exec_us(self.step_wall_s), "plot": self.plot_path}
-
-
-def wall_clock_exec_us(step_wall_s: np.ndarray) -> dict[str, float | int]:
-    """The app steps' wall-clock execution time: mean, p50, p99 and max in µs, and the step count."""
-    us = np.asarray(step_wall_s, dtype=np.float64) * 1e6
-    if us.size == 0:
-        return {"steps": 0, "mean": math.nan, "p50": math.nan, "p99": math.nan, "max": math.nan}
-    return {"steps": int(us.size), "mean": float(us.mean()), "p50": float(np.percentile(us, 50)),
-            "p99": float(np.percentile(us, 99)), "max": float(us.max())}
 
 
 @dataclass(kw_only=True)

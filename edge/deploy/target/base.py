@@ -73,7 +73,9 @@ def _safe(text: str, limit: int = 40) -> str:
     return (_UNSAFE.sub("_", str(text)).strip("._-") or "model")[:limit]
 
 
-def _fsync_dir(path: str) -> None:
+def fsync_dir(path: str) -> None:
+    """Make a rename or a new entry in the directory ``path`` durable (fsync of the directory itself):
+    without it a power cut can lose a rename whose file data was already fsynced."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -128,7 +130,7 @@ def _write_json_atomically(path: str, obj) -> None:
             os.unlink(tmp)
         _write_file_durably(tmp, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
         os.replace(tmp, path)
-        _fsync_dir(os.path.dirname(path) or ".")
+        fsync_dir(os.path.dirname(path) or ".")
     except BaseException:
         if os.path.lexists(tmp):
             os.unlink(tmp)

@@ -29,11 +29,11 @@ from .base import (
     OperationError,
     _create_file,
     _free_bytes,
-    _fsync_dir,
     _make_dir,
     _who,
     _write_json_atomically,
     checkpoint,
+    fsync_dir,
 )
 from .config import TargetConfig
 from .versions import InstalledVersion
@@ -264,7 +264,7 @@ class TargetDirectory:
             raise OperationError("%s is a real directory, not edge's link; move it away and flash again"
                                  % self.current_link)
         os.replace(tmp, self.current_link)
-        _fsync_dir(self.directory)
+        fsync_dir(self.directory)
         checkpoint("switched")
 
     # -- errors -----------------------------------------------------------------------------------

@@ -26,13 +26,13 @@ from .base import (
     OperationError,
     _create_file,
     _free_bytes,
-    _fsync_dir,
     _make_dir,
     _safe,
     _who,
     _write_all,
     _write_file_durably,
     checkpoint,
+    fsync_dir,
     stream_drain,
 )
 from .directory import TargetDirectory
@@ -139,12 +139,12 @@ class Target(TargetDirectory):
             }
             doing = "writing " + INSTALL_FILE
             _write_file_durably(os.path.join(stage_dir, INSTALL_FILE), (json.dumps(info, indent=2) + "\n").encode())
-            _fsync_dir(stage_dir)
+            fsync_dir(stage_dir)
             checkpoint("staged")
             doing = "moving the staged version into " + VERSIONS_DIR
             os.rename(stage_dir, final_dir)
-            _fsync_dir(self._p(VERSIONS_DIR))
-            _fsync_dir(self._p(STAGING_DIR))
+            fsync_dir(self._p(VERSIONS_DIR))
+            fsync_dir(self._p(STAGING_DIR))
             checkpoint("versioned")
             doing = "switching the current link"
             self._switch(vid)
@@ -212,7 +212,7 @@ class Target(TargetDirectory):
                 shutil.rmtree(v.path, ignore_errors=True)
                 removed.append(v.id)
         if removed:
-            _fsync_dir(self._p(VERSIONS_DIR))
+            fsync_dir(self._p(VERSIONS_DIR))
         return removed
 
     # -- rollback ---------------------------------------------------------------------------------
