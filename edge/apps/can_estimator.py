@@ -33,8 +33,7 @@ slot value. :func:`open_can_estimator` builds an app from a bundle path, a flash
 
 Example (a subclass: see the five apps)::
 
-    app = open_can_estimator(VanEstimator, "models/roll_sideslip.edgebundle", bus, "van.mapping.json")
-    app.run(duration_s=60)
+    app = open_can_estimator(VanEstimator, bundle, bus, "van.mapping.json"); app.run(duration_s=60)
 """
 
 from __future__ import annotations
@@ -62,8 +61,8 @@ class EstimatorStats:
     """Counters since construction: ``cycles``, ``estimates`` (model runs), ``invalid_cycles``,
     ``invalid_events`` (valid → invalid transitions, the first wait included), ``recoveries``
     (invalid → valid after having been valid), ``published`` / ``publish_failures`` (CAN sends),
-    ``model_errors``, ``model_swaps`` (hot reloads taken over), ``out_of_envelope`` (windows outside the
-    bundle's training envelope, :mod:`edge.runtime.envelope`) and the invalid cycles by reason."""
+    ``model_errors``, ``model_swaps`` (hot reloads), ``out_of_envelope`` (windows outside the training envelope,
+    :mod:`edge.runtime.envelope`) and the invalid cycles by reason."""
 
     cycles: int = 0
     estimates: int = 0
@@ -186,8 +185,7 @@ class CanEstimator:
         self._out_index = [out_names.index(n) for n in self.output_names]
 
     def _infer(self, x: Any) -> tuple[float, ...]:
-        """Run the model(s) on the model input; their values (checked finite by the caller, then
-        :meth:`_on_valid_cycle` makes them the published ones)."""
+        """The model(s)' values on the model input (checked finite, then :meth:`_on_valid_cycle` publishes them)."""
         y = self.model(x)
         return tuple(float(y[0, i]) for i in self._out_index)
 
@@ -196,8 +194,7 @@ class CanEstimator:
         return "", ""
 
     def _model_input(self, signals: np.ndarray) -> tuple[str, str, Any]:
-        """(kind, message, model input) from this cycle's good signals; a non-empty kind (e.g.
-        "warming up") means there is no estimate this cycle."""
+        """(kind, message, model input) from this cycle's good signals; a kind ("warming up"): no estimate."""
         raise NotImplementedError
 
     def _on_gap(self) -> None:
@@ -415,7 +412,8 @@ class WindowedFeatureEstimator(CanEstimator):
             raise EdgeValueError(f"{type(self).__name__}: the model's input has no feature_names (the bundle must name "
                                  "the signals and windows it was trained on)")
         self.features = WindowFeatures.from_names(names) if names else None
-        super().__init__(model, source, list(self.features.signals) if self.features is not None else [], **options)
+        derived = self._derived_signals(model)  # computed by the app, not read off the bus
+        super().__init__(model, source, [s for s in self.features.signals if s not in derived] if names else [], **options)
         manifest = getattr(model, "manifest", None)
         if (self.features.layout.longest_window > 1 and manifest is not None and manifest.rate_hz
                 and abs(self.rate_hz - manifest.rate_hz) > 1e-9):
@@ -425,12 +423,18 @@ class WindowedFeatureEstimator(CanEstimator):
         self._nan_features = np.full(len(self.features.names), np.nan, dtype=np.float32)
         self._features_now = self._nan_features
 
+    def _derived_signals(self, model: Any) -> tuple[str, ...]:  # the layout's last signals, computed by the app
+        return ()
+
+    def _with_derived(self, signals: np.ndarray) -> np.ndarray:  # the bus's signals and the derived ones appended
+        return signals
+
     def _on_gap(self) -> None:
         self.features.reset()  # a window of consecutive samples cannot span a gap: start afresh
         self._features_now = self._nan_features
 
     def _model_input(self, signals: np.ndarray) -> tuple[str, str, Any]:
-        features = self._features_now = self.features.push(signals)
+        features = self._features_now = self.features.push(self._with_derived(signals))
         if not self.features.ready:
             return ("warming up", f"warming up: {self.features.count}/{self.features.layout.longest_window} samples in the windows",
                     None)

@@ -66,6 +66,7 @@ from edge.apps.can_estimator import (  # noqa: F401  (EstimatorStats, VALID_OUTP
     WindowedFeatureEstimator,
     open_can_estimator,
 )
+from edge.apps.vehicle_baselines import BASELINE_SIGNALS, SOURCE_SIGNALS, BaselineSignals
 from edge.errors import EdgeValueError
 
 #: The mapping's output names this app publishes.
@@ -114,6 +115,7 @@ class VanEstimator(WindowedFeatureEstimator):
 
     def __init__(self, model: Any, source: Any, *, speed_range_mps: tuple[float, float] = (5.0, 35.0),
                  speed_feature: str = "vx_mps", **options: Any):
+        self.baselines = baselines_of(model)
         super().__init__(model, source, **options)
         lo, hi = speed_range_mps
         if not lo < hi:
@@ -124,6 +126,60 @@ class VanEstimator(WindowedFeatureEstimator):
             raise EdgeValueError(f"speed feature {speed_feature!r} is not a model input ({wanted})")
         self._speed_index = wanted.index(speed_feature)
         self.feature_names = self.signal_names  # the decoded signals (the model's row adds their windows)
+        self._bind_baselines()
+
+    # ---- the baselines (edge.apps.vehicle_baselines): model inputs and what residual outputs add to ----
+    def _derived_signals(self, model: Any) -> tuple[str, ...]:
+        return BASELINE_SIGNALS if self.baselines is not None and BASELINE_SIGNALS[0] in self.features.signals else ()
+
+    def _bind_baselines(self) -> None:
+        """Where the six signals the baselines need are, and which baseline each output adds to."""
+        self._full = np.empty(len(self.features.signals), dtype=np.float64)
+        derived = self._derived_signals(self.model)
+        if tuple(self.features.signals) != (*self.signal_names, *derived):
+            raise EdgeValueError(f"the model's signals {list(self.features.signals)} must be the CAN signals then the "
+                                 f"baselines {list(derived)}; re-export the bundle")
+        self._baseline_src = [self.signal_names.index(n) for n in SOURCE_SIGNALS] if self.baselines is not None else []
+        self._base_now = (0.0, 0.0, 0.0)
+
+    def _bind_outputs(self, model: Any) -> None:
+        names = list(model.outputs[0].feature_names or ())
+        residual_of = (baselines_record(model) or {}).get("residual_of")
+        if not residual_of:
+            self._adds = None
+            return super()._bind_outputs(model)
+        wanted = [f"{n[:-4]}_residual_rad" for n in self.output_names]  # roll_rad -> roll_residual_rad
+        if [n for n in wanted if n not in names] or baselines_of(model) is None:
+            raise EdgeValueError(f"the model's outputs {names} must include {wanted} (residuals) and its manifest "
+                                 "the baselines they correct")
+        self._out_index = [names.index(n) for n in wanted]
+        self._adds = [BASELINE_SIGNALS.index(residual_of[n]) for n in self.output_names]
+
+    def _with_derived(self, signals: np.ndarray) -> np.ndarray:
+        if self.baselines is None:
+            return signals
+        ay, r, steer, vx = (float(signals[i]) for i in self._baseline_src)
+        self._base_now = self.baselines.step(ay, r, steer, vx)
+        full = self._full
+        n = len(signals)
+        full[:n] = signals
+        full[n:] = self._base_now[:len(full) - n]
+        return full
+
+    def _infer(self, x: Any) -> tuple[float, ...]:
+        values = super()._infer(x)
+        if self._adds is None:
+            return values
+        return tuple(v + self._base_now[i] for v, i in zip(values, self._adds, strict=True))
+
+    def _on_gap(self) -> None:
+        super()._on_gap()
+        if self.baselines is not None:
+            self.baselines.reset()  # as each recorded run started from a fresh state
+
+    def _on_model_swap(self) -> None:
+        self.baselines = baselines_of(self.model)
+        self._bind_baselines()
 
     def _check_inputs(self, signals: np.ndarray, source: Any) -> tuple[str, str]:
         speed = float(signals[self._speed_index])
@@ -136,6 +192,19 @@ class VanEstimator(WindowedFeatureEstimator):
                   stale: np.ndarray, input_age_s: float) -> Estimate:
         return Estimate(now, values[0], values[1], valid, reason, signals.copy(), stale.copy(), input_age_s,
                         self._take_features())
+
+
+def baselines_record(model: Any) -> dict[str, Any] | None:
+    """The bundle's ``training.baselines`` record (None for a bundle without, e.g. version 2)."""
+    manifest = getattr(model, "manifest", None)
+    record = (manifest.raw.get("training") or {}).get("baselines") if manifest is not None else None
+    return record if isinstance(record, dict) else None
+
+
+def baselines_of(model: Any) -> BaselineSignals | None:
+    """The baselines the bundle was trained with (nominal constants, rate), or None."""
+    record = baselines_record(model)
+    return BaselineSignals.from_record(record) if record is not None else None
 
 
 def open_van_estimator(bundle: Any, bus: Any, mapping: Any, *, slot_label: str = "van_estimate", **options: Any) -> VanEstimator:

@@ -49,6 +49,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from edge.apps.brake_features import WindowFeatures, window_feature_name
+from edge.apps.vehicle_baselines import BASELINE_SIGNALS, BaselineSignals, baselines_over_runs
 from edge.errors import EdgeValueError
 from export.recipes.shared import (
     SplitData,
@@ -71,8 +72,13 @@ FEATURE_UNITS = ("m/s^2", "m/s^2", "rad/s", "rad/s", "rad", "m/s")
 #: Signals with running statistics (mean and std), and the windows in samples at 50 Hz (0.2 s, 0.5 s).
 WINDOWED = ("ay_mps2", "roll_rate_rads", "yaw_rate_rads", "road_wheel_angle_rad")
 WINDOWS = (10, 25)
+#: Units of every signal a model row may hold: the six CAN + IMU signals and the baselines the device computes from them.
+SIGNAL_UNITS = {**dict(zip(FEATURES, FEATURE_UNITS, strict=True)), **{b: "rad" for b in BASELINE_SIGNALS}}
 TARGETS = ("true_roll_rad", "true_sideslip_rad")
 OUTPUTS = ("roll_rad", "sideslip_rad")
+#: With ``residual``: the model's outputs are the corrections to these baselines (roll gradient, Kalman filter).
+RESIDUAL_OUTPUTS = ("roll_residual_rad", "sideslip_residual_rad")
+RESIDUAL_OF = ("roll_gradient_rad", "kf_sideslip_rad")
 SHORT = ("roll", "sideslip")
 
 #: Seed 000's figures (TruckSim van; Tables 2 and 3), degrees. Table 2 pools its training and test
@@ -84,6 +90,13 @@ SEED_FIGURES = {
                                        "sideslip": {"rmse_deg": 0.024, "max_abs_deg": 0.094, "norm_error": 0.040}},
     "real_van": {"roll": {"rmse_deg": 1.19, "max_abs_deg": 3.5, "norm_error": 1.14},
                  "sideslip": {"rmse_deg": 1.40, "max_abs_deg": 6.36, "norm_error": 0.48}},
+}
+
+#: The grid each drawn vehicle runs (a third of Table 1's runs, same span: speeds, steps and μ of every row;
+#: the machine's budget, not a choice on results). ``family_table=None`` runs Table 1 on each.
+FAMILY_TABLE: dict[str, Any] = {
+    "dlc": {0.3: (30, 50, 70), 0.5: (30, 50, 70, 90, 110), 1.0: (40, 60, 80, 100, 120)}, "dlc_missing": {},
+    "jturn_speeds_kmh": (30, 50, 70, 90, 110), "jturn_amplitudes_deg": (40, 90, 120), "jturn_mu": (0.3, 0.5, 1.0),
 }
 
 #: A grid small enough for a test to simulate in seconds (one DLC speed, one J-turn, no sine steer).
@@ -125,13 +138,24 @@ class RecipeConfig:
     parity_from_validation: bool = True          # half the parity set from the validation runs
     windowed: tuple[str, ...] = WINDOWED          # signals with running mean/std inputs
     windows: tuple[int, ...] = WINDOWS            # their windows in samples; () = the seed's six inputs
-    version: str = "2.0.0"
+    # Issue 16: train across vehicles. The project's VAN on the whole grid, plus ``family_vehicles``
+    # drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY (seed ``family_seed``), each on a random
+    # ``family_run_fraction`` of the grid's runs. ``baseline_inputs``: the baselines of
+    # edge.apps.vehicle_baselines (nominal: the VAN) as three more input signals.
+    family_vehicles: int = 6
+    family_seed: int = 16
+    family_run_fraction: float = 0.5
+    family_table: dict[str, Any] | None = dataclasses.field(default_factory=lambda: dict(FAMILY_TABLE))
+    baseline_inputs: bool = True
+    residual: bool = True                         # learn truth − baseline (needs baseline_inputs)
+    version: str = "3.0.0"
 
     @classmethod
     def tiny(cls) -> "RecipeConfig":
         """For tests: a four-run grid, one held-out J-turn, a few epochs."""
         return cls(table=dict(TINY_TABLE), evaluation=("jturn_left_75kmh_75deg_mu0.7",), epochs=4, batch_size=128,
-                   lr=3e-3, calibration_samples=200, parity_samples=64, version="0.0.1-tiny",
+                   lr=3e-3, calibration_samples=200, parity_samples=64, version="0.0.1-tiny", family_vehicles=1,
+                   family_run_fraction=1.0,
                    parity_from_validation=False)  # a four-run grid: the held-out run lies outside the others' range
 
     def to_dict(self) -> dict[str, Any]:
@@ -141,6 +165,7 @@ class RecipeConfig:
         out = dataclasses.asdict(self)
         out["table"] = jsonable({**TABLE1, **(self.table or {})})
         out["table_is_seed_table1"] = self.table is None
+        out["family_table"] = jsonable(self.family_table) if self.family_table is not None else None
         return out
 
     @classmethod
@@ -153,7 +178,11 @@ class RecipeConfig:
             table["dlc"] = {float(mu): tuple(v) for mu, v in table["dlc"].items()}
             table["dlc_missing"] = {(k.split("/")[0], float(k.split("/")[1])): tuple(v)
                                     for k, v in table.get("dlc_missing", {}).items()}
-        return config_from_record(cls, record, table=table)
+        family = record.get("family_table")
+        if family is not None:
+            family = {**{k: tuple(v) if isinstance(v, list) else v for k, v in family.items()},
+                      "dlc": {float(mu): tuple(v) for mu, v in family["dlc"].items()}, "dlc_missing": {}}
+        return config_from_record(cls, record, table=table, family_table=family)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -171,21 +200,47 @@ def features_of(data: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.stack([np.asarray(data[f], dtype=np.float64) for f in FEATURES], axis=1)
 
 
+def signals_of(cfg: "RecipeConfig") -> tuple[str, ...]:
+    """The signals a model row is computed from: the six, then (``baseline_inputs``) the baselines."""
+    return FEATURES + (BASELINE_SIGNALS if cfg.baseline_inputs else ())
+
+
+def nominal_baselines(cfg: "RecipeConfig") -> BaselineSignals:
+    """The baselines with the nominal vehicle's constants (the project's VAN: what the app is set up for)."""
+    from export.recipes.hybrid_estimator import vehicle_constants
+    from hil_sim.plants.vehicle import VAN
+
+    return BaselineSignals(vehicle_constants(VAN), 1.0 / cfg.rate_hz)
+
+
 def feature_names(cfg: "RecipeConfig") -> tuple[str, ...]:
-    """The model's input names: the six signals, then mean and std of each windowed signal per window
-    (an :mod:`edge.apps.brake_features` layout: the device rebuilds the computation from them)."""
+    """The model's input names: the signals (:func:`signals_of`), then mean and std of each windowed
+    signal per window (an :mod:`edge.apps.brake_features` layout: the device rebuilds the computation from them)."""
     unknown = [s for s in cfg.windowed if s not in FEATURES]
     if unknown:
         raise EdgeValueError(f"windowed signals must be among {list(FEATURES)}, got {unknown}")
-    return FEATURES + tuple(window_feature_name(s, stat, n) for s in cfg.windowed for n in cfg.windows
-                            for stat in ("mean", "std"))
+    return signals_of(cfg) + tuple(window_feature_name(s, stat, n) for s in cfg.windowed for n in cfg.windows
+                                   for stat in ("mean", "std"))
+
+
+def raw_signals(cfg: "RecipeConfig", data: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(N, len(signals_of(cfg))): the six signals of ``data`` and, with ``baseline_inputs``, the
+    baselines computed from them run by run (each run from a fresh state, as the device after a gap)."""
+    six = features_of(data)
+    if not cfg.baseline_inputs:
+        return six
+    b = nominal_baselines(cfg)
+    base = baselines_over_runs(b.constants, b.dt_s, data["run"], data)
+    extra = np.stack([base["roll"]["roll_gradient"], base["sideslip"]["kinematic"], base["sideslip"]["single_track_kf"]],
+                     axis=1)
+    return np.concatenate([six, extra], axis=1)
 
 
 def model_rows(names: Sequence[str], raw: np.ndarray, run: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(rows (N, len(names)) float64, ready (N,)): each run's raw signals streamed through
     :class:`~edge.apps.brake_features.WindowFeatures` from a reset, as the device computes them."""
     feats = WindowFeatures.from_names(names, batch=1)
-    assert feats.signals == FEATURES, feats.signals  # the raw signals come first, in order
+    assert feats.signals[:len(FEATURES)] == FEATURES, feats.signals  # the raw signals come first, in order
     rows = np.empty((len(raw), len(names)), dtype=np.float64)
     ready = np.zeros(len(raw), dtype=bool)
     run = np.asarray(run)
@@ -200,16 +255,64 @@ def targets_of(data: Mapping[str, np.ndarray]) -> np.ndarray:
     return np.stack([np.asarray(data[t], dtype=np.float64) for t in TARGETS], axis=1)
 
 
+def family_draws(cfg: RecipeConfig) -> list[Any]:
+    """The training family's vehicles of this config (VehicleParams), seeded by ``family_seed``."""
+    from hil_sim.scenarios.vehicle_family import TRAINING_FAMILY
+
+    return TRAINING_FAMILY.draw_many(cfg.family_vehicles, np.random.default_rng(cfg.family_seed))
+
+
+def vehicle_summary(v: Any) -> dict[str, Any]:
+    """The figures of a vehicle a reader of the manifest wants to see (SI units)."""
+    import math
+
+    return {"name": v.name, "mass_kg": round(v.mass_kg, 1), "wheelbase_m": round(v.wheelbase_m, 3),
+            "cg_height_m": round(v.cg_height_m, 3), "drive_front_share": v.drive_front_share,
+            "roll_gradient_deg_per_g": round(math.degrees(v.roll_gradient_rad_per_mps2() * v.gravity_mps2), 3),
+            "understeer_gradient_deg_per_g": round(math.degrees(v.understeer_gradient_rad_per_mps2() * v.gravity_mps2), 3)}
+
+
+def training_data(cfg: RecipeConfig, progress: Callable[[str], None]) -> tuple[dict[str, np.ndarray], list[dict[str, Any]]]:
+    """The noise-free training runs: the VAN on the whole grid, then the family's draws on a fraction
+    of it each (:func:`hil_sim.scenarios.van.family_dataset`); and the vehicles' summaries."""
+    from hil_sim.plants.vehicle import VAN
+    from hil_sim.scenarios.dataset import concatenate
+    from hil_sim.scenarios.van import family_dataset, seed000_dataset, training_manoeuvres
+
+    pieces = [seed000_dataset(training_manoeuvres(VAN, cfg.table), cfg.rate_hz)]
+    draws = family_draws(cfg)
+    for i, v in enumerate(draws):
+        t1 = time.perf_counter()
+        table = cfg.table if cfg.table is not None else cfg.family_table  # a test's tiny grid for every vehicle
+        pieces.append(family_dataset([v], table, cfg.rate_hz, cfg.family_run_fraction, seed=cfg.family_seed + i))
+        progress(f"[data] {v.name}: {len(np.unique(pieces[-1]['run']))} runs ({time.perf_counter() - t1:.0f} s)")
+    return concatenate(pieces), [vehicle_summary(v) for v in [VAN, *draws]]
+
+
+def output_names(cfg: RecipeConfig) -> tuple[str, ...]:
+    return RESIDUAL_OUTPUTS if cfg.residual else OUTPUTS
+
+
+def residual_base(cfg: RecipeConfig, names: Sequence[str], x: np.ndarray) -> np.ndarray:
+    """(N, 2) what the model's outputs are added to: the baselines' columns of the rows ``x`` with
+    ``residual``, else zeros (the outputs are the estimates)."""
+    if not cfg.residual:
+        return np.zeros((len(x), len(OUTPUTS)))
+    if not cfg.baseline_inputs:
+        raise EdgeValueError("residual=True needs baseline_inputs=True: the model adds to the baselines it is given")
+    return np.asarray(x, np.float64)[:, [list(names).index(n) for n in RESIDUAL_OF]]
+
+
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
     """Simulate the training grid and the held-out manoeuvres (see the module docstring)."""
     from hil_sim.plants.vehicle import VAN
-    from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset, training_manoeuvres
+    from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset
 
     t0 = time.perf_counter()
     names = feature_names(cfg)
-    clean = seed000_dataset(training_manoeuvres(VAN, cfg.table), cfg.rate_hz)
+    clean, vehicles = training_data(cfg, progress)
     noisy = add_sensor_noise(clean, cfg.noise, seed=cfg.noise_seed)
-    x, ready = model_rows(names, features_of(noisy), clean["run"])
+    x, ready = model_rows(names, raw_signals(cfg, noisy), clean["run"])
     y = targets_of(clean)
     runs = np.unique(clean["run"])
     rng = np.random.default_rng(cfg.split_seed)
@@ -219,6 +322,7 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     val_runs = np.sort(rng.choice(runs, n_val, replace=False))
     val = np.isin(clean["run"], val_runs)
     x, y, val, run_of_row = x[ready], y[ready], val[ready], np.asarray(clean["run"])[ready]
+    y = y - residual_base(cfg, names, x)
     progress(f"[data] training grid: {len(runs)} stable runs, {len(x)} samples at {cfg.rate_hz:g} Hz "
              f"({time.perf_counter() - t0:.0f} s)")
     evaluation = {}
@@ -226,9 +330,10 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
         t1 = time.perf_counter()
         e = seed000_dataset([m], cfg.rate_hz, stable_only=False)
         en = add_sensor_noise(e, cfg.noise, seed=cfg.eval_noise_seed + 1000 * i)
-        xe, ok = model_rows(names, features_of(en), e["run"])
-        xc, _ = model_rows(names, features_of(e), e["run"])
+        xe, ok = model_rows(names, raw_signals(cfg, en), e["run"])
+        xc, _ = model_rows(names, raw_signals(cfg, e), e["run"])
         evaluation[name] = {"x": xe[ok], "x_clean": xc[ok], "y": targets_of(e)[ok], "t_s": e["t_s"][ok],
+                            "base": residual_base(cfg, names, xe[ok]), "base_clean": residual_base(cfg, names, xc[ok]),
                             "stable": bool(e["run_stable"].all()),
                             "conditions": {k[5:]: float(v[0]) for k, v in e.items() if k.startswith("cond_")}}
         progress(f"[data] held out {name}: {len(e['t_s'])} samples ({time.perf_counter() - t1:.0f} s)")
@@ -237,7 +342,12 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     for a in (x, y):
         digest.update(np.ascontiguousarray(a).tobytes())
     info = {
-        "source": "hil_sim.scenarios.van.training_manoeuvres (seed 000 Table 1) on hil_sim.plants.vehicle.VAN",
+        "source": "hil_sim.scenarios.van.training_manoeuvres (seed 000 Table 1) on hil_sim.plants.vehicle.VAN"
+                  + (f" and on {len(vehicles) - 1} vehicles drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY "
+                     f"(seed {cfg.family_seed}, {cfg.family_run_fraction:g} of the grid's runs each)"
+                     if len(vehicles) > 1 else ""),
+        "vehicles": vehicles,
+        "samples_by_vehicle": {v["name"]: int(np.sum(clean["vehicle"][ready] == v["name"])) for v in vehicles},
         "rate_hz": cfg.rate_hz,
         "stable_runs": int(len(runs)),
         "samples": int(len(x)),
@@ -306,13 +416,15 @@ def make_evaluator(trained: Trained, data: Datasets) -> Callable[[Mapping[str, A
         for name, e in data.evaluation.items():
             entry: dict[str, Any] = {"samples": int(len(e["y"])), "duration_s": float(e["t_s"][-1]),
                                      "conditions": e["conditions"], "stable": e["stable"], "inputs": "with sensor noise",
-                                     "torch_fp32": error_metrics(torch_predict(trained, e["x"]), e["y"])}
+                                     "torch_fp32": error_metrics(torch_predict(trained, e["x"]) + e["base"], e["y"])}
             for file, model in models.items():
-                entry[file] = error_metrics(run_runtime_model(model, e["x"]), e["y"])
-            entry["noise_free_inputs"] = {"torch_fp32": error_metrics(torch_predict(trained, e["x_clean"]), e["y"])}
+                entry[file] = error_metrics(run_runtime_model(model, e["x"]) + e["base"], e["y"])
+            entry["noise_free_inputs"] = {"torch_fp32": error_metrics(torch_predict(trained, e["x_clean"]) + e["base_clean"],
+                                                                      e["y"])}
             for file in ("model_int8.tflite",):
                 if file in models:
-                    entry["noise_free_inputs"][file] = error_metrics(run_runtime_model(models[file], e["x_clean"]), e["y"])
+                    entry["noise_free_inputs"][file] = error_metrics(run_runtime_model(models[file], e["x_clean"])
+                                                                     + e["base_clean"], e["y"])
             per[name] = entry
         return {
             "units": "deg",
@@ -337,11 +449,12 @@ def make_evaluator(trained: Trained, data: Datasets) -> Callable[[Mapping[str, A
 
 def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, Any]:
     names = feature_names(cfg)
-    units = [FEATURE_UNITS[FEATURES.index(n.split(".")[0])] for n in names]
+    units = [SIGNAL_UNITS[n.split(".")[0]] for n in names]
     return {
         "model": {"name": "roll_sideslip", "version": cfg.version, "task": "regression",
                   "description": f"van roll + sideslip estimator (seed 000): MLP {len(names)}-30-60-90-180-90-2, ReLU, "
                                  "50 Hz; inputs: the six signals"
+                                 + (" and the baselines of edge.apps.vehicle_baselines" if cfg.baseline_inputs else "")
                                  + (f" and running mean/std over {list(cfg.windows)} samples of {list(cfg.windowed)}"
                                     if cfg.windows else "")},
         "rate_hz": cfg.rate_hz,
@@ -349,7 +462,7 @@ def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, 
                     "units": units, "normalisation": trained.norm_x,
                     "description": "SIGNAL, SIGNAL.mean[N], SIGNAL.std[N] over the last N samples at rate_hz "
                                    "(edge.apps.brake_features.WindowFeatures)"}],
-        "outputs": [{"name": "state", "shape": [1, len(OUTPUTS)], "feature_names": list(OUTPUTS), "units": ["rad", "rad"],
+        "outputs": [{"name": "state", "shape": [1, len(OUTPUTS)], "feature_names": list(output_names(cfg)), "units": ["rad", "rad"],
                      "normalisation": trained.norm_y}],
         "training": {
             "recipe": "export.recipes.roll_sideslip",
@@ -359,8 +472,22 @@ def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, 
                           "selected_epoch": trained.best_epoch + 1},
             "history": trained.history,
             "seconds": round(trained.seconds, 1),
+            "baselines": {**nominal_baselines(cfg).to_record(), "nominal_vehicle": "van",
+                          "inputs": cfg.baseline_inputs,
+                          "residual_of": dict(zip(OUTPUTS, RESIDUAL_OF, strict=True)) if cfg.residual else None},
+            "vehicle_envelope": vehicle_envelope(cfg),
         },
     }
+
+
+def vehicle_envelope(cfg: RecipeConfig) -> dict[str, Any]:
+    """What vehicles the model was trained on: the family's ranges (JSON) and the VAN, or the VAN only."""
+    from hil_sim.scenarios.vehicle_family import TRAINING_FAMILY
+
+    if not cfg.family_vehicles:
+        return {"vehicles": ["van"], "family": None}
+    return {"vehicles": ["van", f"{cfg.family_vehicles} draws of {TRAINING_FAMILY.name}"], "family": TRAINING_FAMILY.ranges(),
+            "road_mu_trained": "seed 000 Table 1: 0.3, 0.5, 0.85, 1.0"}
 
 
 def export_sets(cfg: RecipeConfig, data: Datasets) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -446,7 +573,14 @@ def results_table(manifest: Mapping[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import sys
+
     from export.recipes.cli import single_bundle_main
+
+    if "--cross-vehicle" in (sys.argv[1:] if argv is None else list(argv)):
+        from export.recipes.roll_sideslip_cross import main as cross_main
+
+        return cross_main(argv)
 
     return single_bundle_main(argv, module="export.recipes.roll_sideslip", doc=__doc__, default_out="models/roll_sideslip.edgebundle",
                               tiny_help="a four-run grid and a few epochs (tests, smoke runs)", config_class=RecipeConfig, build=build,

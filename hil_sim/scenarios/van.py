@@ -143,6 +143,33 @@ def seed000_dataset(
     return concatenate(pieces)
 
 
+def family_dataset(
+    vehicles: Sequence[VehicleParams],
+    table: Mapping[str, object] | None = None,
+    rate_hz: float = 50.0,
+    run_fraction: float = 1.0,
+    seed: int = 0,
+) -> dict[str, np.ndarray]:
+    """Table 1 (or ``table``) on every vehicle of ``vehicles`` (e.g. draws of a
+    :class:`~hil_sim.scenarios.vehicle_family.VehicleFamily`), pooled: each vehicle's stable runs, of
+    which a random ``run_fraction`` is kept (``np.random.default_rng(seed)``; at least one run per
+    vehicle). Rows carry the ``vehicle`` name and ``vehicle_index`` (position in ``vehicles``)."""
+    if not 0 < run_fraction <= 1:
+        raise EdgeValueError(f"run_fraction must be in (0, 1], got {run_fraction}")
+    rng = np.random.default_rng(seed)
+    pieces = []
+    for index, vehicle in enumerate(vehicles):
+        data = seed000_dataset(training_manoeuvres(vehicle, table), rate_hz)
+        runs = np.unique(data["run"])
+        keep_runs = runs if run_fraction >= 1 else rng.choice(runs, max(1, int(round(run_fraction * len(runs)))),
+                                                              replace=False)
+        keep = np.isin(data["run"], keep_runs)
+        piece = {k: v[keep] for k, v in data.items()}
+        piece["vehicle_index"] = np.full(int(keep.sum()), index, dtype=int)
+        pieces.append(piece)
+    return concatenate(pieces)
+
+
 def add_sensor_noise(
     dataset: Mapping[str, np.ndarray],
     noise: Mapping[str, float] | None = None,

@@ -32,6 +32,30 @@ ROLL_RMSE_BOUND_DEG = 0.12
 SIDESLIP_RMSE_BOUND_DEG = 0.35
 
 
+def _device_rows(model, data):
+    """(rows, ready, base) as the device computes them over one recorded run ``data``: the six signals,
+    the baselines of edge.apps.vehicle_baselines the bundle names (stepped from a fresh state), their
+    windows; ``base`` (N, 2) what the model's residual outputs add to (zeros for estimate outputs)."""
+    from edge.apps.van_estimator import baselines_of, baselines_record
+    from edge.apps.vehicle_baselines import BASELINE_SIGNALS, baselines_over_runs
+
+    names = list(model.inputs[0].feature_names)
+    raw = np.stack([data[f] for f in FEATURES], axis=1)
+    feats = WindowFeatures.from_names(names, batch=1)
+    if len(feats.signals) > len(FEATURES):
+        b = baselines_of(model)
+        base = baselines_over_runs(b.constants, b.dt_s, np.zeros(len(raw), int), data)
+        derived = np.stack([base["roll"]["roll_gradient"], base["sideslip"]["kinematic"],
+                            base["sideslip"]["single_track_kf"]], axis=1)
+        raw = np.concatenate([raw, derived], axis=1)
+    rows, ready = feats.compute(raw[None])
+    residual_of = (baselines_record(model) or {}).get("residual_of")
+    adds = np.zeros((len(raw), 2))
+    if residual_of:
+        adds = raw[:, [len(FEATURES) + BASELINE_SIGNALS.index(residual_of[o]) for o in ("roll_rad", "sideslip_rad")]]
+    return rows[0], ready[0], adds
+
+
 def test_app_module_imports_only_numpy_and_stdlib(heavy_imports):
     assert heavy_imports("edge.apps.van_estimator") == []
 
@@ -42,18 +66,18 @@ def test_shipped_bundle_meets_bound_on_a_fresh_held_out_manoeuvre(model):
 
     manifest = model.manifest.raw
     names = manifest["inputs"][0]["feature_names"]
-    assert names[:6] == FEATURES and len(names) == 6 + 4 * 2 * 2  # + mean/std over 10 and 25 samples of 4 signals
+    # the six signals, the three baselines, mean/std over 10 and 25 samples of 4 signals
+    assert names[:6] == FEATURES and len(names) == 6 + 3 + 4 * 2 * 2
     assert manifest["rate_hz"] == 50
     trained_on = manifest["training"]["evaluation"]["manoeuvres"]
     assert HELD_OUT in trained_on  # a held-out run of the recipe, never in the training grid
     clean = seed000_dataset(evaluation_manoeuvres(VAN, [HELD_OUT]).values(), 50.0, stable_only=False)
     data = add_sensor_noise(clean, seed=98765)  # a noise draw the recipe never used
-    raw = np.stack([data[f] for f in FEATURES], axis=1)
-    rows, ready = WindowFeatures.from_names(names, batch=1).compute(raw[None])  # the device's computation
-    assert int(ready.sum()) == len(raw) - (WARM_UP - 1)
-    x = rows[0][ready[0]].astype(np.float32)
-    y = np.stack([data["true_roll_rad"], data["true_sideslip_rad"]], axis=1)[ready[0]]
-    pred = np.array([np.array(model(x[i:i + 1]))[0] for i in range(len(x))])
+    rows, ready, adds = _device_rows(model, data)  # the device's computation
+    assert int(ready.sum()) == len(rows) - (WARM_UP - 1)
+    x = rows[ready].astype(np.float32)
+    y = np.stack([data["true_roll_rad"], data["true_sideslip_rad"]], axis=1)[ready]
+    pred = np.array([np.array(model(x[i:i + 1]))[0] for i in range(len(x))]) + adds[ready]
     m = angle_error_metrics(pred, y)
     assert m["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG, m
     assert m["sideslip"]["rmse_deg"] < SIDESLIP_RMSE_BOUND_DEG, m
@@ -67,13 +91,14 @@ def test_lockstep_hil_estimates_match_the_model_run_offline_on_the_decoded_featu
     assert len(r.t_s) == 300 and r.valid[WARM_UP:].all() and not r.valid[:WARM_UP].any()
     assert r.reasons[0].startswith("no frame yet")
     assert all(reason.startswith("warming up") for reason in r.reasons[1:WARM_UP])
-    # The windows the app computed are the recipe's computation over the signals it decoded off the bus.
-    rows, ready = WindowFeatures.from_names(model.inputs[0].feature_names, batch=1).compute(r.features[None, 1:])
-    np.testing.assert_allclose(r.model_inputs[1:][ready[0]], rows[0][ready[0]], rtol=1e-6, atol=1e-6)
+    # The windows (and baselines) the app computed are the recipe's computation over the signals it
+    # decoded off the bus.
+    rows, ready, adds = _device_rows(model, dict(zip(FEATURES, r.features[1:].T, strict=True)))
+    np.testing.assert_allclose(r.model_inputs[1:][ready], rows[ready], rtol=1e-6, atol=1e-6)
     # The same artifact loaded afresh, fed the rows the app fed its model.
     offline = edge.runtime.load(BUNDLE, artifact=r.artifact, num_threads=1)
     x = r.model_inputs[r.valid].astype(np.float32)
-    again = np.array([np.array(offline(x[i:i + 1]))[0] for i in range(len(x))])
+    again = np.array([np.array(offline(x[i:i + 1]))[0] for i in range(len(x))]) + adds[r.valid[1:]]
     np.testing.assert_allclose(r.estimate[r.valid], again, rtol=0, atol=1e-7)
     # What went on the wire (decoded by the ECU) and into the slot is that estimate.
     wire = r.wire[r.valid]
@@ -191,13 +216,12 @@ ENVELOPE_TABLE = {"dlc": {0.5: (60,), 1.0: (80,)}, "dlc_missing": {}, "jturn_spe
                   "jturn_amplitudes_deg": (60, 90), "jturn_mu": (0.5, 1.0), "sine_amplitudes_deg": ()}
 
 
-def _windows(names, data):
-    raw = np.stack([data[f] for f in FEATURES], axis=1)
+def _windows(model, data):
     run = np.asarray(data["run"])
     out = []
     for r in np.unique(run):
-        rows, ready = WindowFeatures.from_names(names, batch=1).compute(raw[None, run == r])
-        out.append(rows[0][ready[0]])
+        rows, ready, _ = _device_rows(model, {k: v[run == r] for k, v in data.items()})
+        out.append(rows[ready])
     return np.concatenate(out)
 
 
@@ -209,9 +233,9 @@ def enveloped_bundle(tmp_path_factory):
     from hil_sim.plants.vehicle import VAN
     from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset, training_manoeuvres
 
-    names = list(edge.runtime.load(BUNDLE, backend="onnx").inputs[0].feature_names)
     train = add_sensor_noise(seed000_dataset(training_manoeuvres(VAN, ENVELOPE_TABLE), 50.0), seed=4321)
-    record = fit_envelope(_windows(names, train), source="test: a slice of the training grid")
+    record = fit_envelope(_windows(edge.runtime.load(BUNDLE, backend="onnx"), train),
+                          source="test: a slice of the training grid")
 
     def add(manifest):
         manifest["inputs"][0]["envelope"] = record
