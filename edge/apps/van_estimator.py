@@ -30,6 +30,18 @@ recipe did. A gap in the inputs (stale, NaN, bus-off, speed outside the envelope
 estimates resume once 25 good samples are in (0.5 s), so no window spans the gap. A bundle of the six
 raw signals alone (no windows) runs from its first sample.
 
+**Baselines and residuals** (bundle 3.x, issue 16). A bundle whose ``training.baselines`` records the
+nominal vehicle's constants gets, beside the six signals, the baselines of
+:mod:`edge.apps.vehicle_baselines` as inputs (``roll_gradient_rad``, ``kinematic_sideslip_rad``,
+``kf_sideslip_rad``: the app steps them every good cycle and restarts them after a gap, as the recipe
+did per run), and its outputs ``roll_residual_rad`` / ``sideslip_residual_rad`` are corrections the app
+adds to the roll-gradient and Kalman-filter baselines before publishing ``roll_rad`` / ``sideslip_rad``.
+A bundle without them (2.x) runs as before.
+
+**Training envelope.** A bundle with an input envelope (:mod:`edge.runtime.envelope`) has every window
+checked before the model runs: outside it, the cycle is invalid ("out of envelope", ``EstimateValid``
+= 0, counted in ``stats.out_of_envelope``), the last valid estimate held.
+
 The loop's safe action (it runs on every exit: stop, signal, exception) publishes one last invalid
 frame and NaN slot value, so nothing downstream keeps using an estimate from a dead estimator.
 

@@ -77,7 +77,12 @@ def test_tiny_recipe_end_to_end(tmp_path):
     assert {a["file"] for a in raw["artifacts"]} >= set(MODEL_FILES)
     names = raw["inputs"][0]["feature_names"]
     assert names == list(feature_names(cfg)) and names[:6] == list(FEATURES) and raw["rate_hz"] == 50
-    assert "ay_mps2.mean[10]" in names and "road_wheel_angle_rad.std[25]" in names and len(names) == 22
+    assert "ay_mps2.mean[10]" in names and "road_wheel_angle_rad.std[25]" in names and len(names) == 25
+    assert names[6:9] == ["roll_gradient_rad", "kinematic_sideslip_rad", "kf_sideslip_rad"]
+    assert raw["outputs"][0]["feature_names"] == ["roll_residual_rad", "sideslip_residual_rad"]
+    assert raw["training"]["vehicle_envelope"]["family"]["axes"]["curb_mass_kg"] == [1100.0, 2600.0]
+    assert set(raw["training"]["dataset"]["samples_by_vehicle"]) == {"van", "road_vehicles_0"}
+    assert "envelope" in raw["inputs"][0]
     prov = raw["provenance"]
     assert prov["seeds"] == {"noise": 1, "evaluation_noise": 2, "split": 0, "torch": 0}
     assert prov["recipe"]["config"]["epochs"] == cfg.epochs and len(prov["dataset_sha256"]) == 64
@@ -92,13 +97,20 @@ def test_tiny_recipe_end_to_end(tmp_path):
     # the recipe's evaluation noise draw, run the bundle through the runtime.
     clean = seed000_dataset(evaluation_manoeuvres(VAN, [name]).values(), 50.0, stable_only=False)
     noisy = add_sensor_noise(clean, seed=cfg.eval_noise_seed)
-    # the device's window computation over the raw signals; only rows with full windows are scored
-    rows, ready = WindowFeatures.from_names(names, batch=1).compute(np.stack([noisy[f] for f in FEATURES], axis=1)[None])
+    # the device's baselines and window computation over the raw signals; only rows with full windows are scored
+    from edge.apps.vehicle_baselines import BaselineSignals, baselines_over_runs
+
+    b = BaselineSignals.from_record(raw["training"]["baselines"])
+    base = baselines_over_runs(b.constants, b.dt_s, noisy["run"], noisy)
+    signals = np.stack([*(noisy[f] for f in FEATURES), base["roll"]["roll_gradient"], base["sideslip"]["kinematic"],
+                        base["sideslip"]["single_track_kf"]], axis=1)
+    rows, ready = WindowFeatures.from_names(names, batch=1).compute(signals[None])
     x = rows[0][ready[0]].astype(np.float32)
     y = np.stack([clean["true_roll_rad"], clean["true_sideslip_rad"]], axis=1)[ready[0]]
     assert len(x) == entry["samples"] == len(clean["t_s"]) - 24
     model = edge.runtime.load(out, artifact="model_int8.tflite", num_threads=1)
-    pred = np.array([np.array(model(x[i:i + 1]))[0] for i in range(len(x))])
+    adds = np.stack([base["roll"]["roll_gradient"], base["sideslip"]["single_track_kf"]], axis=1)[ready[0]]
+    pred = np.array([np.array(model(x[i:i + 1]))[0] for i in range(len(x))]) + adds
     again = angle_error_metrics(pred, y)
     for out_name in ("roll", "sideslip"):
         assert again[out_name]["rmse_deg"] == pytest.approx(entry["model_int8.tflite"][out_name]["rmse_deg"], rel=1e-6)
@@ -111,7 +123,7 @@ def test_model_rows_restart_the_windows_at_every_run_and_match_a_direct_computat
 
     names = feature_names(RecipeConfig())
     rng = np.random.default_rng(4)
-    raw = rng.normal(size=(130, 6))
+    raw = rng.normal(size=(130, 9))  # the six signals and the three baselines
     run = np.repeat([3, 5], [70, 60])
     rows, ready = model_rows(names, raw, run)
     assert (ready == np.r_[np.arange(70) >= 24, np.arange(60) >= 24]).all()
@@ -123,6 +135,6 @@ def test_model_rows_restart_the_windows_at_every_run_and_match_a_direct_computat
     col = names.index("yaw_rate_rads.mean[25]")
     assert rows[-1, col] == pytest.approx(raw[-25:, FEATURES.index("yaw_rate_rads")].mean(), abs=1e-6)
     # the seed's instantaneous model: no windows, every row ready
-    six = feature_names(RecipeConfig(windows=()))
-    rows6, ready6 = model_rows(six, raw, run)
-    assert six == FEATURES and ready6.all() and np.allclose(rows6, raw, atol=1e-6)
+    six = feature_names(RecipeConfig(windows=(), baseline_inputs=False, residual=False))
+    rows6, ready6 = model_rows(six, raw[:, :6], run)
+    assert six == FEATURES and ready6.all() and np.allclose(rows6, raw[:, :6], atol=1e-6)
