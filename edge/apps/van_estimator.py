@@ -40,7 +40,9 @@ A bundle without them (2.x) runs as before.
 
 **Training envelope.** A bundle with an input envelope (:mod:`edge.runtime.envelope`) has every window
 checked before the model runs: outside it, the cycle is invalid ("out of envelope", ``EstimateValid``
-= 0, counted in ``stats.out_of_envelope``), the last valid estimate held.
+= 0, counted in ``stats.out_of_envelope``), and ``VAN_ESTIMATE`` carries the baselines' values (roll
+gradient, Kalman filter) instead of the held estimate — the fallback, for a receiver that accepts a
+degraded value; the slot gets NaN as on every invalid cycle.
 
 The loop's safe action (it runs on every exit: stop, signal, exception) publishes one last invalid
 frame and NaN slot value, so nothing downstream keeps using an estimate from a dead estimator.
@@ -192,6 +194,22 @@ class VanEstimator(WindowedFeatureEstimator):
     def _on_model_swap(self) -> None:
         self.baselines = baselines_of(self.model)
         self._bind_baselines()
+
+    # ---- out of the envelope: the baselines' values, flagged invalid ----------------------------------
+    def _invalid(self, now: float, kind: str, reason: str, *rest: Any) -> Estimate:
+        self._fallback = kind == "out of envelope" and self.baselines is not None and self._adds is not None
+        if self._fallback:
+            reason += "; CAN carries the baselines' values (roll gradient, Kalman filter), EstimateValid 0"
+        return super()._invalid(now, kind, reason, *rest)
+
+    def _invalid_outputs(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        if getattr(self, "_fallback", False):
+            return tuple(self._base_now[i] for i in self._adds), self._nan_outputs
+        return super()._invalid_outputs()
+
+    def publish_invalid(self) -> None:
+        self._fallback = False  # the loop's safe action: the last valid estimate, flagged invalid
+        super().publish_invalid()
 
     def _check_inputs(self, signals: np.ndarray, source: Any) -> tuple[str, str]:
         speed = float(signals[self._speed_index])

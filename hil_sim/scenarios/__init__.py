@@ -8,4 +8,6 @@
 - :mod:`hil_sim.scenarios.traction` — seed 001's dataset: event grids, held-out grid, 29 features, windows, TTD.
 - :mod:`hil_sim.scenarios.ev_cycles` — random urban braking cycles for the EV (seed 002).
 - :mod:`hil_sim.scenarios.bumps` — speed-bump tracks for the quarter car (seed 003).
+- :mod:`hil_sim.scenarios.vehicle_family` — families of road vehicles (seeded draws), held-out vehicles
+  outside them and the leave-one-vehicle-out split, for training and testing across vehicles (issue 16).
 """

@@ -281,7 +281,7 @@ def test_a_21_sigma_roll_rate_window_is_flagged_out_of_envelope_on_the_wire_and_
                 if frame.arbitration_id == ecu.db.get_message_by_name("VAN_ESTIMATE").frame_id:
                     sent.append(ecu.db.decode_message(frame.arbitration_id, frame.data, decode_choices=False))
             assert len(sent) == 1
-            wire.append(sent[0]["EstimateValid"])
+            wire.append((sent[0]["EstimateValid"], sent[0]["RollAngle"], sent[0]["SideslipAngle"]))
         valid = np.array([e.valid for e in results])
         flagged = np.array([e.reason.startswith("input window outside the training envelope") for e in results])
         z = [max(abs((e.model_input[i] - norm.offset[i]) / norm.scale[i]) for i in roll_window) for e in results]
@@ -289,9 +289,15 @@ def test_a_21_sigma_roll_rate_window_is_flagged_out_of_envelope_on_the_wire_and_
         hot = [k for k in injected if k >= injected.start + 10]  # the 10-sample window is full of the oscillation
         assert min(z[k] for k in hot) >= 21
         assert flagged[hot].all() and not valid[hot].any()
-        assert all(int(wire[k]) == 0 for k in hot)  # the DBC's EstimateValid says so on the wire
+        assert all(int(wire[k][0]) == 0 for k in hot)  # the DBC's EstimateValid says so on the wire
+        # and the values on it are the fallback: the roll-gradient and Kalman-filter baselines of that cycle
+        rg, kf = names.index("roll_gradient_rad"), names.index("kf_sideslip_rad")
+        for k in hot:
+            assert abs(wire[k][1] - results[k].model_input[rg]) <= DBC_STEP_RAD / 2 + 1e-6
+            assert abs(wire[k][2] - results[k].model_input[kf]) <= DBC_STEP_RAD / 2 + 1e-6
+        assert "baselines' values" in results[hot[0]].reason
         # in-family before it: valid once the windows are full; the count is in the app's stats
         assert valid[WARM_UP + 5:injected.start].mean() >= 0.95
         assert app.stats.out_of_envelope == int(flagged.sum()) >= len(hot)
         assert app.stats.reasons["out of envelope"] == int(flagged.sum())
-        assert all(int(wire[k]) == 1 for k in range(WARM_UP + 5, injected.start) if valid[k])
+        assert all(int(wire[k][0]) == 1 for k in range(WARM_UP + 5, injected.start) if valid[k])
