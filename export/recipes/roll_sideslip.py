@@ -142,20 +142,21 @@ class RecipeConfig:
     # drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY (seed ``family_seed``), each on a random
     # ``family_run_fraction`` of the grid's runs. ``baseline_inputs``: the baselines of
     # edge.apps.vehicle_baselines (nominal: the VAN) as three more input signals.
-    family_vehicles: int = 6
+    # The defaults are the shipped 2.0.0 (the VAN only); AcrossVehiclesConfig (--across-vehicles) is 3.0.0.
+    family_vehicles: int = 0
     family_seed: int = 16
     family_run_fraction: float = 0.5
     family_table: dict[str, Any] | None = dataclasses.field(default_factory=lambda: dict(FAMILY_TABLE))
-    baseline_inputs: bool = True
-    residual: bool = True                         # learn truth − baseline (needs baseline_inputs)
-    version: str = "3.0.0"
+    baseline_inputs: bool = False
+    residual: bool = False                        # learn truth − baseline (needs baseline_inputs)
+    version: str = "2.0.0"
 
     @classmethod
     def tiny(cls) -> "RecipeConfig":
         """For tests: a four-run grid, one held-out J-turn, a few epochs."""
         return cls(table=dict(TINY_TABLE), evaluation=("jturn_left_75kmh_75deg_mu0.7",), epochs=4, batch_size=128,
                    lr=3e-3, calibration_samples=200, parity_samples=64, version="0.0.1-tiny", family_vehicles=1,
-                   family_run_fraction=1.0,
+                   family_run_fraction=1.0, baseline_inputs=True, residual=True, int8_max_abs_rel=1.5,
                    parity_from_validation=False)  # a four-run grid: the held-out run lies outside the others' range
 
     def to_dict(self) -> dict[str, Any]:
@@ -183,6 +184,19 @@ class RecipeConfig:
             family = {**{k: tuple(v) if isinstance(v, list) else v for k, v in family.items()},
                       "dlc": {float(mu): tuple(v) for mu, v in family["dlc"].items()}, "dlc_missing": {}}
         return config_from_record(cls, record, table=table, family_table=family)
+
+
+@dataclasses.dataclass
+class AcrossVehiclesConfig(RecipeConfig):
+    """Issue 16's 3.0.0 (``--across-vehicles``; not shipped: see models/README.md): the VAN and 6 family
+    draws, the baselines as inputs, residual outputs. Its INT8 peak gate is 1.5 x the output's std: the
+    residuals' std is a quarter of the angles' (roll 0.47°), so one std is a tighter peak in degrees."""
+
+    family_vehicles: int = 6
+    baseline_inputs: bool = True
+    residual: bool = True
+    int8_max_abs_rel: float = 1.5
+    version: str = "3.0.0"
 
 
 # --------------------------------------------------------------------------------------------------
@@ -577,13 +591,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from export.recipes.cli import single_bundle_main
 
-    if "--cross-vehicle" in (sys.argv[1:] if argv is None else list(argv)):
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--cross-vehicle" in args:
         from export.recipes.roll_sideslip_cross import main as cross_main
 
-        return cross_main(argv)
+        return cross_main(args)
+    config_class: type = RecipeConfig
+    if "--across-vehicles" in args:  # issue 16's 3.0.0 config (AcrossVehiclesConfig)
+        args.remove("--across-vehicles")
+        config_class = AcrossVehiclesConfig
 
-    return single_bundle_main(argv, module="export.recipes.roll_sideslip", doc=__doc__, default_out="models/roll_sideslip.edgebundle",
-                              tiny_help="a four-run grid and a few epochs (tests, smoke runs)", config_class=RecipeConfig, build=build,
+    return single_bundle_main(args, module="export.recipes.roll_sideslip", doc=__doc__, default_out="models/roll_sideslip.edgebundle",
+                              tiny_help="a four-run grid and a few epochs (tests, smoke runs)", config_class=config_class, build=build,
                               results_table=results_table, requantize=requantize)
 
 

@@ -85,21 +85,40 @@ def score_run(cfg: Any, models: Mapping[str, Any], envelope: Any, data: Mapping[
     return out
 
 
-def cross_vehicle(bundle: str, *, noise_seed: int = 7, draw_seed: int = 1016, vehicles: Sequence[str] | None = None,
-                  manoeuvres: Sequence[str] | None = None, progress: Any = lambda _m: None) -> dict[str, Any]:
+def simulated_run(cfg: Any, manoeuvre: Any, seed: int, cache: str | None = None) -> dict[str, np.ndarray]:
+    """One manoeuvre simulated with the recipe's rate and its noise (draw ``seed``); with ``cache``
+    (a directory) kept as ``.npz`` and read back on the next call (the simulation is deterministic)."""
+    import os
+
+    from hil_sim.scenarios.dataset import load_npz, save_npz
+    from hil_sim.scenarios.van import add_sensor_noise, seed000_dataset
+
+    path = os.path.join(cache, f"{manoeuvre.vehicle.name}-{manoeuvre.name}-{manoeuvre.duration_s:g}-{seed}.npz") if cache else None
+    if path and os.path.exists(path):
+        return load_npz(path)
+    noisy = add_sensor_noise(seed000_dataset([manoeuvre], cfg.rate_hz, stable_only=False), cfg.noise, seed=seed)
+    if path:
+        os.makedirs(cache, exist_ok=True)
+        save_npz(noisy, path)
+    return noisy
+
+
+def cross_vehicle(bundle: str | None, *, noise_seed: int = 7, draw_seed: int = 1016, vehicles: Sequence[str] | None = None,
+                  manoeuvres: Sequence[str] | None = None, cache: str | None = None,
+                  progress: Any = lambda _m: None) -> dict[str, Any]:
     """The whole test on ``bundle`` (a roll_sideslip bundle): ``{group: {vehicle: {manoeuvre: figures}}}``;
-    ``vehicles``/``manoeuvres`` pick some (a smoke run)."""
+    ``vehicles``/``manoeuvres`` pick some (a smoke run); ``bundle`` None only simulates (into ``cache``)."""
     import edge.runtime
     from edge.bundle import read_bundle
     from edge.runtime.envelope import envelope_of
     from export.recipes.roll_sideslip import RecipeConfig
-    from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset
+    from hil_sim.scenarios.van import evaluation_manoeuvres
 
-    manifest = read_bundle(bundle).manifest.raw
-    cfg = RecipeConfig.from_record(manifest["provenance"]["recipe"]["config"])
+    manifest = read_bundle(bundle).manifest.raw if bundle else {"model": {"version": None}}
+    cfg = RecipeConfig.from_record(manifest["provenance"]["recipe"]["config"]) if bundle else RecipeConfig()
     models = {"int8": edge.runtime.load(bundle, artifact="model_int8.tflite", num_threads=1),
-              "fp32": edge.runtime.load(bundle, artifact="model.onnx", num_threads=1)}
-    envelope = envelope_of(models["fp32"])
+              "fp32": edge.runtime.load(bundle, artifact="model.onnx", num_threads=1)} if bundle else {}
+    envelope = envelope_of(models["fp32"]) if bundle else None
     results: dict[str, Any] = {}
     for group, group_vehicles in evaluation_vehicles(draw_seed).items():
         for k, (name, vehicle) in enumerate(group_vehicles.items()):
@@ -107,11 +126,13 @@ def cross_vehicle(bundle: str, *, noise_seed: int = 7, draw_seed: int = 1016, ve
                 continue
             per = {}
             for j, (m_name, m) in enumerate(evaluation_manoeuvres(vehicle, manoeuvres).items()):
-                clean = seed000_dataset([m], cfg.rate_hz, stable_only=False)
-                noisy = add_sensor_noise(clean, cfg.noise, seed=noise_seed + 100 * k + j + (50 if group == "held_out" else 0))
-                per[m_name] = score_run(cfg, models, envelope, noisy)
+                noisy = simulated_run(cfg, m, noise_seed + 100 * k + j + (50 if group == "held_out" else 0), cache)
+                if bundle:
+                    per[m_name] = score_run(cfg, models, envelope, noisy)
             results.setdefault(group, {})[name] = per
             progress(f"[cross-vehicle] {group} {name}: done")
+    if not bundle:
+        return {}
     return {"bundle": str(bundle), "version": manifest["model"]["version"], "noise_seed": noise_seed,
             "draw_seed": draw_seed, "units": "deg", "results": results, "goals": goals(results)}
 
@@ -166,15 +187,20 @@ def tables(report: Mapping[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m export.recipes.roll_sideslip --cross-vehicle",
                                      description=__doc__.split("\n\n")[0])
-    parser.add_argument("--cross-vehicle", metavar="BUNDLE", required=True, help="the roll_sideslip bundle to test")
+    parser.add_argument("--cross-vehicle", metavar="BUNDLE", required=True,
+                        help="the roll_sideslip bundle to test ('-': only simulate the runs into --cache)")
+    parser.add_argument("--cache", metavar="DIR", help="keep the simulated runs here (.npz) and reuse them")
     parser.add_argument("--json", metavar="OUT", help="write the figures as JSON here too")
     parser.add_argument("--noise-seed", type=int, default=7)
     parser.add_argument("--draw-seed", type=int, default=1016)
     parser.add_argument("--vehicles", nargs="+", help="only these vehicles (a smoke run)")
     parser.add_argument("--manoeuvres", nargs="+", help="only these manoeuvres (a smoke run)")
     args = parser.parse_args(argv)
-    report = cross_vehicle(args.cross_vehicle, noise_seed=args.noise_seed, draw_seed=args.draw_seed,
-                           vehicles=args.vehicles, manoeuvres=args.manoeuvres, progress=lambda m: print(m, flush=True))
+    report = cross_vehicle(None if args.cross_vehicle == "-" else args.cross_vehicle, noise_seed=args.noise_seed, draw_seed=args.draw_seed,
+                           vehicles=args.vehicles, manoeuvres=args.manoeuvres, cache=args.cache,
+                           progress=lambda m: print(m, flush=True))
+    if not report:
+        return 0
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1, default=lambda v: None if isinstance(v, float) and math.isnan(v) else v)

@@ -66,8 +66,7 @@ def test_shipped_bundle_meets_bound_on_a_fresh_held_out_manoeuvre(model):
 
     manifest = model.manifest.raw
     names = manifest["inputs"][0]["feature_names"]
-    # the six signals, the three baselines, mean/std over 10 and 25 samples of 4 signals
-    assert names[:6] == FEATURES and len(names) == 6 + 3 + 4 * 2 * 2
+    assert names[:6] == FEATURES and len(names) == 6 + 4 * 2 * 2  # + mean/std over 10 and 25 samples of 4 signals
     assert manifest["rate_hz"] == 50
     trained_on = manifest["training"]["evaluation"]["manoeuvres"]
     assert HELD_OUT in trained_on  # a held-out run of the recipe, never in the training grid
@@ -290,12 +289,9 @@ def test_a_21_sigma_roll_rate_window_is_flagged_out_of_envelope_on_the_wire_and_
         assert min(z[k] for k in hot) >= 21
         assert flagged[hot].all() and not valid[hot].any()
         assert all(int(wire[k][0]) == 0 for k in hot)  # the DBC's EstimateValid says so on the wire
-        # and the values on it are the fallback: the roll-gradient and Kalman-filter baselines of that cycle
-        rg, kf = names.index("roll_gradient_rad"), names.index("kf_sideslip_rad")
-        for k in hot:
-            assert abs(wire[k][1] - results[k].model_input[rg]) <= DBC_STEP_RAD / 2 + 1e-6
-            assert abs(wire[k][2] - results[k].model_input[kf]) <= DBC_STEP_RAD / 2 + 1e-6
-        assert "baselines' values" in results[hot[0]].reason
+        # the shipped 2.0.0 has no baselines: the last valid estimate is held, as on every invalid cycle
+        held = results[hot[0]].roll_rad
+        assert np.isfinite(held) and all(abs(wire[k][1] - held) <= DBC_STEP_RAD / 2 + 1e-6 for k in hot)
         # in-family before it: valid once the windows are full; the count is in the app's stats
         assert valid[WARM_UP + 5:injected.start].mean() >= 0.95
         assert app.stats.out_of_envelope == int(flagged.sum()) >= len(hot)

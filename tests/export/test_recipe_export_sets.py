@@ -69,7 +69,7 @@ def _requantize_sets(monkeypatch, module, path, **kwargs):
 
 
 @pytest.mark.parametrize("module, cfg, shape, targets", [
-    (roll_sideslip, roll_sideslip.RecipeConfig(calibration_samples=50, parity_samples=40), (25,), 2),
+    (roll_sideslip, roll_sideslip.RecipeConfig(calibration_samples=50, parity_samples=40), (22,), 2),
     (brake_pressure, brake_pressure.RecipeConfig(calibration_samples=50, parity_samples=40), (18,), 1),
     (hybrid_estimator, hybrid_estimator.RecipeConfig(calibration_samples=50, parity_samples=40, window=8), (8, 7), 2),
     (hybrid_estimator, hybrid_estimator.RecipeConfig(task="tyre_load", calibration_samples=50, parity_samples=40,

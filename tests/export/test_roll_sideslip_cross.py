@@ -6,16 +6,16 @@ from export.recipes.roll_sideslip_cross import evaluation_vehicles, goals, table
 
 
 def test_in_family_vehicles_are_fresh_draws_inside_the_family_and_held_out_ones_outside():
-    from export.recipes.roll_sideslip import RecipeConfig, family_draws
+    from export.recipes.roll_sideslip import AcrossVehiclesConfig, family_draws
     from hil_sim.scenarios.vehicle_family import HELD_OUT_VEHICLES, TRAINING_FAMILY
 
     sets = evaluation_vehicles()
     assert set(sets["held_out"]) == set(HELD_OUT_VEHICLES) and "van" in sets["in_family"]
-    trained = {v for v in family_draws(RecipeConfig())}
+    trained = family_draws(AcrossVehiclesConfig())
+    assert len(trained) == 6
     fresh = [v for name, v in sets["in_family"].items() if name != "van"]
     assert len(fresh) == 3 and not any(v in trained for v in fresh)
-    assert all(v.mass_kg <= sum(TRAINING_FAMILY.axes["curb_mass_kg"][1:]) + TRAINING_FAMILY.axes["payload_kg"][1]
-               for v in fresh)
+    assert all(v.mass_kg <= TRAINING_FAMILY.axes["curb_mass_kg"][1] + TRAINING_FAMILY.axes["payload_kg"][1] for v in fresh)
 
 
 def _run(int8_roll, int8_beta, truth_beta, kinematic, kf, stable=True):

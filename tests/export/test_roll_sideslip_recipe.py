@@ -119,9 +119,9 @@ def test_tiny_recipe_end_to_end(tmp_path):
 
 
 def test_model_rows_restart_the_windows_at_every_run_and_match_a_direct_computation():
-    from export.recipes.roll_sideslip import model_rows
+    from export.recipes.roll_sideslip import AcrossVehiclesConfig, model_rows
 
-    names = feature_names(RecipeConfig())
+    names = feature_names(AcrossVehiclesConfig())
     rng = np.random.default_rng(4)
     raw = rng.normal(size=(130, 9))  # the six signals and the three baselines
     run = np.repeat([3, 5], [70, 60])
