@@ -14,12 +14,17 @@ trained on exactly what the device computes.
 
   RK4, one step per sample, inputs held over the step. Below ``min_speed_mps`` the model is held
   at its kinematic state (β = δ·b/L, r = v·δ/L): the linear tyre model means nothing at walking pace.
-- :class:`YawMomentModel` — the yaw rate by integrating the yaw-moment balance alone (seed 003's
-  "equilibrium of momentum", medium accuracy): with the lateral force balance closed by the
-  *measured* lateral acceleration, F_yr = m·a_y − F_yf, so ``I_z·ṙ = L·F_yf − b·m·a_y``. F_yf comes
-  from the single-track model's slip angle; a_y is the IMU's, divided by ``ay_sensor_gain``
-  (1 + g·roll gradient: the sprung-mass IMU also reads g·sin φ in a steady turn). The integrated r
-  is never fed back, so the integration error sums up, as in the seed.
+- :class:`SingleTrackObserver` — the vehicle stage the device runs: a Kalman filter on the same
+  linear single-track model, stepped by δ and v_x and **corrected every sample by the measured
+  lateral acceleration** (closed loop, so nothing drifts). Its measurements are the IMU's a_y
+  (divided by ``ay_sensor_gain``: 1 + g·roll gradient, the sprung-mass IMU also reads g·sin φ in a
+  steady turn) through the model's ``a_y = (F_yf + F_yr)/m``, and the kinematic pseudo-measurement
+  ``r = a_y/v_x`` (exact in a steady turn, whatever the vehicle; its noise
+  ``kinematic_yaw_noise_rads`` stands for the transient's v·β̇ term). Because both use a measured
+  signal, a vehicle whose mass or tyres differ from the constants is pulled back towards what it
+  does rather than integrated away from it. (The version before issue 16 integrated the
+  yaw-moment balance open loop, as seed 003 did; its yaw rate drifted by up to 3 rad/s on a
+  J-turn of a vehicle other than its constants'.)
 - :class:`QuarterCarLoadModel` — the front-left tyre load (N) from a linear quarter car excited by
   the *measured* road height under the tyre (seed 003's low-accuracy model): no tyre damping, no
   lift-off, RK4 in 4 sub-steps per sample with the road interpolated linearly between the last two
@@ -31,8 +36,8 @@ trained on exactly what the device computes.
   see. Here its error is the road-height sensor's noise.)
 
 Units: SI throughout (kg, m, s, N, rad). Re-initialisation: :meth:`VehiclePhysics.reset` puts the
-single-track model into its steady state for the current δ and v and the yaw integrator at
-a_y/v (a steady turn's yaw rate), which is how the device app restarts after an input outage.
+observer into the single-track model's steady state for the current δ and v, with its yaw rate at
+a_y/v (a steady turn's), which is how the device app restarts after an input outage.
 
 Example::
 
@@ -66,7 +71,11 @@ class VehicleConstants:
     """What the single-track and yaw-moment models know of the vehicle: mass kg, yaw inertia kg·m²,
     CG to front/rear axle m, axle cornering stiffness N/rad (both tyres of the axle), the lateral
     IMU's gain in a steady turn (1 + g·roll gradient, dimensionless) and the speed below which the
-    linear tyre model is not used (m/s)."""
+    linear tyre model is not used (m/s); then the observer's noise densities: process noise on β̇
+    (rad/s per √s) and ṙ (rad/s² per √s), which stand for the model's error (nonlinear tyres, other
+    vehicles), and the measurement noise of a_y (m/s²) and of the kinematic r = a_y/v (rad/s). The
+    noise values were chosen on training-grid manoeuvres (slaloms and the ADAC-like lane change) of
+    three vehicles, never on the held-out ones."""
 
     mass_kg: float
     yaw_inertia_kgm2: float
@@ -76,6 +85,10 @@ class VehicleConstants:
     cornering_rear_n_per_rad: float
     ay_sensor_gain: float = 1.0
     min_speed_mps: float = 3.0
+    process_noise_sideslip: float = 0.01
+    process_noise_yaw_rate: float = 0.3
+    ay_noise_mps2: float = 0.5
+    kinematic_yaw_noise_rads: float = 0.1
 
     def __post_init__(self) -> None:
         _check_positive(self, *(f.name for f in dataclasses.fields(self)))
@@ -200,58 +213,77 @@ class SingleTrackModel:
         return self.beta_rad, self.yaw_rate_rads
 
 
-class YawMomentModel:
-    """Yaw rate (rad/s) from the integrated yaw-moment balance ``I_z·ṙ = L·F_yf − b·m·a_y/gain``
-    (forward Euler, never corrected by a measured yaw rate); see the module docstring."""
+class SingleTrackObserver:
+    """Kalman filter on the linear single-track model, corrected by the measured a_y and by the
+    kinematic r = a_y/v_x; see the module docstring. State (β rad, r rad/s), covariance ``P``."""
 
     def __init__(self, constants: VehicleConstants, dt_s: float):
         self.constants = constants
         self.dt_s = _check_dt(dt_s)
-        self.yaw_rate_rads = 0.0
+        c = constants
+        self._q = np.diag([c.process_noise_sideslip ** 2, c.process_noise_yaw_rate ** 2]) * self.dt_s
+        self._r = np.diag([c.ay_noise_mps2 ** 2, c.kinematic_yaw_noise_rads ** 2])
+        self.x = np.zeros(2)
+        self.p = np.array(self._q)
 
-    def reset(self, yaw_rate_rads: float = 0.0) -> None:
-        self.yaw_rate_rads = float(yaw_rate_rads)
+    def reset(self, beta_rad: float, yaw_rate_rads: float) -> None:
+        self.x = np.array([float(beta_rad), float(yaw_rate_rads)])
+        self.p = np.array(self._q)
 
-    def yaw_acceleration_radps2(self, front_force_n: float, ay_mps2: float) -> float:
+    def _matrices(self, vx_mps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(A, B, C, D) of ẋ = A·x + B·δ and a_y = C·x + D·δ at speed v."""
         c = self.constants
-        return (c.wheelbase_m * front_force_n - c.cg_to_rear_m * c.mass_kg * ay_mps2 / c.ay_sensor_gain) / c.yaw_inertia_kgm2
+        m, iz, a, b = c.mass_kg, c.yaw_inertia_kgm2, c.cg_to_front_m, c.cg_to_rear_m
+        cf, cr, v = c.cornering_front_n_per_rad, c.cornering_rear_n_per_rad, vx_mps
+        moment = b * cr - a * cf
+        big_a = np.array([[-(cf + cr) / (m * v), moment / (m * v * v) - 1.0],
+                          [moment / iz, -(a * a * cf + b * b * cr) / (iz * v)]])
+        return big_a, np.array([cf / (m * v), a * cf / iz]), np.array([-(cf + cr) / m, moment / (m * v)]), cf / m
 
-    def step(self, front_force_n: float, ay_mps2: float, vx_mps: float, steer_rad: float) -> float:
-        """Integrate one step; below ``min_speed_mps`` follow the kinematic r = v·δ/L instead."""
-        c = self.constants
-        if vx_mps < c.min_speed_mps:
-            self.yaw_rate_rads = vx_mps * steer_rad / c.wheelbase_m
-        else:
-            self.yaw_rate_rads += self.dt_s * self.yaw_acceleration_radps2(front_force_n, ay_mps2)
-        return self.yaw_rate_rads
+    def step(self, steer_rad: float, vx_mps: float, ay_mps2: float) -> tuple[float, float]:
+        """Predict one ``dt_s`` with δ, v held (second-order transition), then correct by this
+        sample's a_y (rad, rad/s out). Call only at v ≥ ``min_speed_mps``."""
+        h = self.dt_s
+        big_a, big_b, big_c, d = self._matrices(vx_mps)
+        ah = big_a * h
+        transition = np.eye(2) + ah + ah @ ah / 2.0
+        x = transition @ self.x + (np.eye(2) * h + ah * h / 2.0) @ big_b * steer_rad
+        p = transition @ self.p @ transition.T + self._q
+        ay = ay_mps2 / self.constants.ay_sensor_gain
+        big_h = np.array([big_c, [0.0, 1.0]])
+        innovation = np.array([ay - d * steer_rad, ay / vx_mps]) - big_h @ x
+        s = big_h @ p @ big_h.T + self._r
+        gain = p @ big_h.T @ np.linalg.inv(s)
+        self.x = x + gain @ innovation
+        self.p = (np.eye(2) - gain @ big_h) @ p
+        return float(self.x[0]), float(self.x[1])
 
 
 class VehiclePhysics:
-    """The vehicle's physical stage: :class:`SingleTrackModel` (sideslip) and :class:`YawMomentModel`
-    (yaw rate), stepped together from δ (rad), v_x (m/s) and the IMU's a_y (m/s²)."""
+    """The vehicle's physical stage: :class:`SingleTrackObserver` (sideslip and yaw rate), stepped
+    from δ (rad), v_x (m/s) and the IMU's a_y (m/s²); kinematic below ``min_speed_mps``."""
 
     def __init__(self, constants: VehicleConstants, dt_s: float):
         self.constants = constants
         self.single_track = SingleTrackModel(constants, dt_s)
-        self.yaw_moment = YawMomentModel(constants, dt_s)
+        self.observer = SingleTrackObserver(constants, dt_s)
 
     def reset(self, steer_rad: float = 0.0, vx_mps: float = 0.0, ay_mps2: float = 0.0) -> None:
-        """Steady state for the current inputs: the single-track model's (β, r) for δ and v, the yaw
-        integrator at a_y/(gain·v) (a steady turn; kinematic below ``min_speed_mps``)."""
+        """Steady state for the current inputs: the single-track model's β for δ and v, the yaw rate
+        at a_y/(gain·v) (a steady turn; kinematic below ``min_speed_mps``)."""
         self.single_track.reset(steer_rad, vx_mps)
         c = self.constants
-        if vx_mps < c.min_speed_mps:
-            self.yaw_moment.reset(vx_mps * steer_rad / c.wheelbase_m)
-        else:
-            self.yaw_moment.reset(ay_mps2 / c.ay_sensor_gain / vx_mps)
+        if vx_mps >= c.min_speed_mps:
+            self.single_track.yaw_rate_rads = ay_mps2 / c.ay_sensor_gain / vx_mps
+        self.observer.reset(self.single_track.beta_rad, self.single_track.yaw_rate_rads)
 
     def step(self, steer_rad: float, vx_mps: float, ay_mps2: float) -> tuple[float, float]:
-        """One sample: returns (sideslip β_PM rad, yaw rate r_PM rad/s). The yaw-moment balance uses
-        the front force of the single-track state *before* this step (a causal, explicit step)."""
-        front = self.single_track.front_force_n(steer_rad, vx_mps)
-        r = self.yaw_moment.step(front, ay_mps2, vx_mps, steer_rad)
-        beta, _ = self.single_track.step(steer_rad, vx_mps)
-        return beta, r
+        """One sample: returns (sideslip β_PM rad, yaw rate r_PM rad/s)."""
+        if vx_mps < self.constants.min_speed_mps:
+            beta, r = self.single_track.step(steer_rad, vx_mps)
+            self.observer.reset(beta, r)
+            return beta, r
+        return self.observer.step(steer_rad, vx_mps, ay_mps2)
 
 
 class QuarterCarLoadModel:
