@@ -10,11 +10,14 @@ of ``models/hybrid_estimator.edgebundle``) and its clock; :meth:`HybridEstimator
    read the sensor features with their stale flags;
 2. **valid inputs** (every one received within ``stale_after_s``, 2.5 periods by default, and
    finite; the bus not off): step the physical models of :mod:`edge.apps.hybrid_physics`
-   (single-track sideslip β_PM, yaw-moment-balance yaw rate r_PM) with this cycle's δ, v_x, a_y,
-   append the row [physics outputs, sensors] (in the bundle's feature order) to the model's window;
-   when the window is full and v_x is inside ``speed_range_mps`` (the trained envelope), run the LSTM
-   and publish ``HYBRID_ESTIMATE`` {SideslipAngle, YawRate, EstimateValid = 1} and the slot
-   (``sideslip_rad``, ``yaw_rate_rads``, ``sideslip_pm_rad``, ``yaw_rate_pm_rads``, ``valid`` = 1);
+   (a single-track Kalman observer corrected by the measured a_y: sideslip β_PM, yaw rate r_PM)
+   with this cycle's δ, v_x, a_y, append the row [physics outputs, sensors] (in the bundle's feature
+   order) to the model's window; when the window is full and v_x is inside ``speed_range_mps`` (the
+   trained envelope), run the LSTM, which outputs *corrections* to the physics (trained on truth −
+   physics), and publish physics + correction (:func:`blend_residual`: each correction bounded to
+   1.5 × the largest one trained on, ``training.physics.residual_limits``) on ``HYBRID_ESTIMATE``
+   {SideslipAngle, YawRate, EstimateValid = 1} and the slot (``sideslip_rad``, ``yaw_rate_rads``,
+   ``sideslip_pm_rad``, ``yaw_rate_pm_rads``, ``valid`` = 1);
 3. **otherwise the model is not run**: ``HYBRID_ESTIMATE`` carries the last valid estimate *held*
    with ``EstimateValid = 0``, the slot NaN estimates with ``valid`` = 0 (the physics values are
    kept in the slot while the models still run, e.g. while the window fills). After a stale or
@@ -62,6 +65,8 @@ from edge.errors import EdgeValueError
 SLOT_FIELDS = ("sideslip_rad", "yaw_rate_rads", "sideslip_pm_rad", "yaw_rate_pm_rads", "valid")
 #: The model's outputs (and the mapping's output names) this app publishes.
 OUTPUT_NAMES = ("sideslip_rad", "yaw_rate_rads")
+#: The model's outputs: the corrections it adds to the physical models' estimates (same order).
+RESIDUAL_NAMES = ("sideslip_residual_rad", "yaw_rate_residual_rads")
 #: Model input features computed on the device by the physical models, not read from CAN.
 PHYSICS_FEATURES = ("sideslip_pm_rad", "yaw_rate_pm_rads")
 #: The sensor features the physical models step on.
@@ -88,6 +93,16 @@ class HybridEstimate:
     stale: np.ndarray
     input_age_s: float
     window_fill: int
+
+
+def blend_residual(physics: Any, residual: Any, limits: Any, weight: Any = 1.0) -> np.ndarray:
+    """The cascade's estimate: ``physics + weight · clip(residual, −limits, +limits)``, per quantity
+    (arrays broadcast: (..., 2) physics and residual, (2,) limits, a scalar or (..., 1) weight in
+    [0, 1]). The limits bound what the network may ever add (1.5 × the largest correction it was
+    trained on); ``weight`` is the confidence in the correction (0: the physics alone)."""
+    limits = np.asarray(limits, dtype=np.float64)
+    weight = np.clip(np.asarray(weight, dtype=np.float64), 0.0, 1.0)
+    return np.asarray(physics, np.float64) + weight * np.clip(np.asarray(residual, np.float64), -limits, limits)
 
 
 def manifest_physics(model: Any, key: str, what: str) -> dict[str, Any]:
@@ -250,6 +265,29 @@ class HybridEstimator(CascadedEstimator):
 
     def _constants_from_model(self, model: Any) -> VehicleConstants:
         return physics_constants(model)
+
+    def _bind_outputs(self, model: Any) -> None:
+        """The model outputs :data:`RESIDUAL_NAMES`, the corrections; the manifest bounds them
+        (``training.physics.residual_limits``)."""
+        out_names = list(model.outputs[0].feature_names or ())
+        missing = [n for n in RESIDUAL_NAMES if n not in out_names]
+        if missing:
+            raise EdgeValueError(f"the model's outputs {out_names} must include the corrections {list(RESIDUAL_NAMES)}; "
+                                 "rebuild the bundle with export.recipes.hybrid_estimator")
+        self._out_index = [out_names.index(n) for n in RESIDUAL_NAMES]
+        limits = manifest_physics(model, "residual_limits", "the bound on the network's corrections")
+        self._residual_limits = np.array([float(limits[n]) for n in RESIDUAL_NAMES])
+
+    def _on_model_swap(self) -> None:
+        self._bind_outputs(self.model)  # a new bundle may bound its corrections differently
+        super()._on_model_swap()
+
+    def _infer(self, x: Any) -> tuple[float, ...]:
+        """This cycle's physics plus the network's bounded correction (:func:`blend_residual`)."""
+        y = self.model(x)
+        residual = np.array([float(y[0, i]) for i in self._out_index])
+        out = blend_residual(np.array(self._pm, dtype=np.float64), residual, self._residual_limits)
+        return float(out[0]), float(out[1])
 
     def _physics_from_constants(self, constants: VehicleConstants) -> VehiclePhysics:
         return VehiclePhysics(constants, self.period_s)

@@ -14,6 +14,7 @@ trained on exactly what the device computes.
 
   RK4, one step per sample, inputs held over the step. Below ``min_speed_mps`` the model is held
   at its kinematic state (β = δ·b/L, r = v·δ/L): the linear tyre model means nothing at walking pace.
+  The observer below runs this model; on its own it gives the steady states and the low-speed state.
 - :class:`SingleTrackObserver` — the vehicle stage the device runs: a Kalman filter on the same
   linear single-track model, stepped by δ and v_x and **corrected every sample by the measured
   lateral acceleration** (closed loop, so nothing drifts). Its measurements are the IMU's a_y
@@ -68,7 +69,7 @@ def _check_positive(obj: Any, *names: str) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class VehicleConstants:
-    """What the single-track and yaw-moment models know of the vehicle: mass kg, yaw inertia kg·m²,
+    """What the single-track model and its observer know of the vehicle: mass kg, yaw inertia kg·m²,
     CG to front/rear axle m, axle cornering stiffness N/rad (both tyres of the axle), the lateral
     IMU's gain in a steady turn (1 + g·roll gradient, dimensionless) and the speed below which the
     linear tyre model is not used (m/s); then the observer's noise densities: process noise on β̇

@@ -47,6 +47,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from edge.apps.hybrid_estimator import RESIDUAL_NAMES, blend_residual
 from edge.apps.hybrid_physics import (
     QuarterCarConstants,
     VehicleConstants,
@@ -74,8 +75,11 @@ RATE_HZ = 100.0
 VEHICLE_SENSORS = ("ax_mps2", "ay_mps2", "roll_rate_rads", "road_wheel_angle_rad", "vx_mps")
 VEHICLE_FEATURES = ("sideslip_pm_rad", "yaw_rate_pm_rads", *VEHICLE_SENSORS)
 VEHICLE_UNITS = ("rad", "rad/s", "m/s^2", "m/s^2", "rad/s", "rad", "m/s")
-VEHICLE_OUTPUTS = ("sideslip_rad", "yaw_rate_rads")
-VEHICLE_TARGETS = ("true_sideslip_rad", "true_yaw_rate_rads")
+#: The network learns the physical models' error (truth − physics), which the app adds back, bounded
+#: and weighted (:func:`edge.apps.hybrid_estimator.blend_residual`).
+VEHICLE_OUTPUTS = RESIDUAL_NAMES
+VEHICLE_TARGETS = ("residual_sideslip_rad", "residual_yaw_rate_rads")
+VEHICLE_TRUTH = ("true_sideslip_rad", "true_yaw_rate_rads")
 
 #: Tyre-load task (front-left corner of the quarter car).
 TYRE_SENSORS = ("body_accel_mps2", "suspension_deflection_m", "suspension_velocity_mps", "road_height_m", "speed_mps")
@@ -119,6 +123,12 @@ class RecipeConfig:
     int8_rmse_rel: float = 0.15
     int8_max_abs_rel: float = 1.0
     grid: dict[str, Any] | None = None   # None: the seed's grid (hil_sim.scenarios.hybrid.TABLE3, bumps)
+    family_vehicles: int = 6           # vehicle task: vehicles drawn from TRAINING_FAMILY, trained on with the VAN
+    family_seed: int = 16              # their draw; the in-family test vehicles are drawn after them
+    in_family_test_vehicles: int = 2   # drawn from the family, never trained on
+    cross_vehicles: tuple[str, ...] | None = None     # held-out vehicles to test on (None: all HELD_OUT_VEHICLES)
+    cross_manoeuvres: tuple[str, ...] | None = None   # of cross_vehicle_manoeuvres (None: all)
+    residual_limit_factor: float = 1.5  # the app bounds each correction to this × the largest trained one
     version: str = "1.0.0"
 
     @classmethod
@@ -127,7 +137,8 @@ class RecipeConfig:
         grid = ({"slalom18_kmh": (40,), "slalom36_kmh": (60,), "dlc_kmh": ()} if task == "vehicle"
                 else {"speeds_kmh": (7.0, 11.0), "heights_m": (0.04, 0.08)})
         return cls(task=task, window=8, hidden=8, fc=8, epochs=2, calibration_samples=64, parity_samples=32,
-                   grid=grid, train_stride=4, version="0.0.1-tiny")
+                   grid=grid, train_stride=4, version="0.0.1-tiny", family_vehicles=1, in_family_test_vehicles=1,
+                   cross_vehicles=("light_city_car",), cross_manoeuvres=("iso_dlc_90kmh", "j_turn_60kmh"))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -141,11 +152,11 @@ class RecipeConfig:
 def task_layout(task: str) -> dict[str, Any]:
     if task == "vehicle":
         return {"features": VEHICLE_FEATURES, "units": VEHICLE_UNITS, "outputs": VEHICLE_OUTPUTS,
-                "targets": VEHICLE_TARGETS, "output_units": ("rad", "rad/s"), "physics_columns": (0, 1),
+                "targets": VEHICLE_TARGETS, "output_units": ("rad", "rad/s"), "physics_columns": (0, 1), "residual": True,
                 "short": ("sideslip", "yaw_rate"), "report_scale": (1.0, 1.0), "report_units": ("rad", "rad/s")}
     if task == "tyre_load":
         return {"features": TYRE_FEATURES, "units": TYRE_UNITS, "outputs": TYRE_OUTPUTS, "targets": TYRE_TARGETS,
-                "output_units": ("N",), "physics_columns": (0,), "short": ("tyre_load",), "report_scale": (1e-3,),
+                "output_units": ("N",), "physics_columns": (0,), "residual": False, "short": ("tyre_load",), "report_scale": (1e-3,),
                 "report_units": ("kN",)}
     raise EdgeValueError(f"task must be 'vehicle' or 'tyre_load', got {task!r}")
 
@@ -191,7 +202,48 @@ def vehicle_table(manoeuvres: Sequence[Any], noise_seed: int, stable_only: bool 
     beta, yaw = vehicle_physics_over_runs(vehicle_constants(), 1 / RATE_HZ, data["run"], data["road_wheel_angle_rad"],
                                           data["vx_mps"], data["ay_mps2"])
     data["sideslip_pm_rad"], data["yaw_rate_pm_rads"] = beta, yaw
+    for target, truth, pm in zip(VEHICLE_TARGETS, VEHICLE_TRUTH, (beta, yaw), strict=True):
+        data[target] = data[truth] - pm
     return data
+
+
+def training_vehicles(cfg: RecipeConfig) -> list[Any]:
+    """The VAN and ``family_vehicles`` draws of :data:`~hil_sim.scenarios.vehicle_family.TRAINING_FAMILY`."""
+    from hil_sim.plants.vehicle import VAN
+    from hil_sim.scenarios.vehicle_family import TRAINING_FAMILY
+
+    return [VAN, *TRAINING_FAMILY.draw_many(cfg.family_vehicles, np.random.default_rng(cfg.family_seed))]
+
+
+def test_vehicles(cfg: RecipeConfig) -> dict[str, dict[str, Any]]:
+    """``{"held_out": {name: VehicleParams}, "in_family": {...}}``: the named vehicles outside the
+    family, and ``in_family_test_vehicles`` draws that follow the training draws in the same stream
+    (so never one of them)."""
+    from hil_sim.scenarios.vehicle_family import HELD_OUT_VEHICLES, TRAINING_FAMILY
+
+    names = cfg.cross_vehicles if cfg.cross_vehicles is not None else tuple(HELD_OUT_VEHICLES)
+    unknown = sorted(set(names) - set(HELD_OUT_VEHICLES))
+    if unknown:
+        raise EdgeValueError(f"cross_vehicles {unknown} are not held-out vehicles; expected some of {sorted(HELD_OUT_VEHICLES)}")
+    rng = np.random.default_rng(cfg.family_seed)
+    drawn = TRAINING_FAMILY.draw_many(cfg.family_vehicles + cfg.in_family_test_vehicles, rng)[cfg.family_vehicles:]
+    return {"held_out": {n: HELD_OUT_VEHICLES[n] for n in names},
+            "in_family": {f"family_test_{i}": v for i, v in enumerate(drawn)}}
+
+
+def cross_vehicle_tables(cfg: RecipeConfig) -> dict[str, dict[str, np.ndarray]]:
+    """``"group/vehicle/manoeuvre"`` -> the noisy table of each cross-vehicle test run (own noise draws)."""
+    from hil_sim.scenarios.hybrid import cross_vehicle_manoeuvres
+
+    out = {}
+    for g, (group, vehicles) in enumerate(test_vehicles(cfg).items()):
+        for i, (name, vehicle) in enumerate(vehicles.items()):
+            table = cross_vehicle_manoeuvres(vehicle)
+            wanted = cfg.cross_manoeuvres if cfg.cross_manoeuvres is not None else tuple(table)
+            for j, m in enumerate(wanted):
+                seed = cfg.eval_noise_seed + 10_000 * (g + 1) + 1000 * i + 10 * j
+                out[f"{group}/{name}/{m}"] = vehicle_table([table[m]], seed, stable_only=False)
+    return out
 
 
 def tyre_table(speeds_kmh: Sequence[float], heights_m: Sequence[Sequence[float]], noise_seed: int,
@@ -232,13 +284,19 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     t0 = time.perf_counter()
     if cfg.task == "vehicle":
         from hil_sim.scenarios.hybrid import test_manoeuvres, training_manoeuvres
+        from hil_sim.scenarios.vehicle_family import TRAINING_FAMILY
 
-        data = vehicle_table(training_manoeuvres(cfg.grid), cfg.noise_seed)
+        vehicles = training_vehicles(cfg)
+        data = vehicle_table([m for v in vehicles for m in training_manoeuvres(cfg.grid, v)], cfg.noise_seed)
         evals = {}
         for i, (name, m) in enumerate(test_manoeuvres().items()):
             evals[name] = (vehicle_table([m], cfg.eval_noise_seed + 1000 * i, stable_only=False),
                            vehicle_table([m], 0, stable_only=False, noise=False))
-        source = "seed 003 Table 3 on hil_sim.plants.vehicle.VAN (slaloms 18/36 m, ADAC-like DLC), 100 Hz"
+        evals.update({k: (v, None) for k, v in cross_vehicle_tables(cfg).items()})
+        source = (f"seed 003 Table 3 (slaloms 18/36 m, ADAC-like DLC) on hil_sim.plants.vehicle.VAN and "
+                  f"{cfg.family_vehicles} vehicles drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY "
+                  f"(seed {cfg.family_seed}), physics with the VAN's constants, 100 Hz")
+        family = {"vehicles": [v.name for v in vehicles], "envelope": TRAINING_FAMILY.ranges()}
     else:
         from hil_sim.scenarios.bumps import seed_003_training_grid
 
@@ -254,6 +312,7 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
         test = ([6.0], [(0.01, 0.07, 0.05)])
         evals = {"bumps_6kmh_1_7_5cm": (tyre_table(*test, cfg.eval_noise_seed), tyre_table(*test, 0, noise=False))}
         source = "seed 003 speed-bump grid on hil_sim.plants.quarter_car (5-11 km/h x 0-8 cm), 100 Hz"
+        family = None
     runs = np.unique(data["run"])
     rng = np.random.default_rng(cfg.split_seed)
     n_val = max(1, int(round(cfg.val_fraction * len(runs))))
@@ -266,8 +325,10 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     evaluation = {}
     for name, (noisy, clean) in evals.items():
         xe, ye, le = windows(noisy, layout["features"], layout["targets"], cfg.window)
-        xc, yc, _ = windows(clean, layout["features"], layout["targets"], cfg.window)
-        evaluation[name] = {"x": xe, "y": ye, "x_clean": xc, "y_clean": yc, "t_s": noisy["t_s"][le]}
+        evaluation[name] = {"x": xe, "y": ye, "t_s": noisy["t_s"][le]}
+        if clean is not None:
+            evaluation[name]["x_clean"], evaluation[name]["y_clean"], _ = windows(clean, layout["features"],
+                                                                                  layout["targets"], cfg.window)
         progress(f"[data] held out {name}: {len(ye)} windows")
     digest = hashlib.sha256()
     for a in (x, y):
@@ -278,6 +339,8 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
             "features": list(layout["features"]), "targets": list(layout["targets"]),
             "noise_std": "hil_sim.scenarios.dataset.DEFAULT_SENSOR_NOISE" if cfg.task == "vehicle" else TYRE_NOISE,
             "sha256_inputs_targets": digest.hexdigest(), "simulation_seconds": round(time.perf_counter() - t0, 1)}
+    if family is not None:
+        info["family"] = family
     progress(f"[data] {len(runs)} runs, {len(x)} windows of {cfg.window} ({time.perf_counter() - t0:.0f} s)")
     return Datasets(x[train_rows], y[train_rows], x[val], y[val], evaluation, info)
 
@@ -324,42 +387,70 @@ def rmse(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.sqrt(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2)))
 
 
-def compare(task: str, x: np.ndarray, y: np.ndarray, hybrid: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """Per output: RMSE of the physical model (its value at each window's last step) and of each
-    hybrid prediction, in the report units; the yaw rate also offset-corrected, as the seed did."""
+def residual_limits(cfg: RecipeConfig, y_train: np.ndarray) -> list[float]:
+    """Per output, the largest correction the app may add: ``residual_limit_factor`` × max |target|."""
+    return [float(cfg.residual_limit_factor * np.max(np.abs(y_train[:, j]))) for j in range(y_train.shape[1])]
+
+
+def compare(task: str, x: np.ndarray, y: np.ndarray, hybrid: Mapping[str, np.ndarray],
+            limits: Sequence[float] | None = None) -> dict[str, Any]:
+    """Per output: RMSE of the physical model (its value at each window's last step), of a constant
+    zero and of each hybrid prediction, in the report units; the yaw rate's physics also
+    offset-corrected, as the seed did. Vehicle task: ``y`` and the predictions are corrections, the
+    estimate is :func:`~edge.apps.hybrid_estimator.blend_residual` of them (the app's own code)."""
     layout = task_layout(task)
+    cols = list(layout["physics_columns"])
+    physics = x[:, -1, cols].astype(np.float64)
+    truth = physics + y if layout["residual"] else y
+    estimates = {name: blend_residual(physics, pred, limits) if layout["residual"] else pred
+                 for name, pred in hybrid.items()}
     out: dict[str, Any] = {}
-    for j, (short, col) in enumerate(zip(layout["short"], layout["physics_columns"], strict=True)):
+    for j, short in enumerate(layout["short"]):
         scale = layout["report_scale"][j]
-        physics = x[:, -1, col]
-        entry: dict[str, Any] = {"units": layout["report_units"][j], "physics": rmse(physics, y[:, j]) * scale}
+        entry: dict[str, Any] = {"units": layout["report_units"][j], "physics": rmse(physics[:, j], truth[:, j]) * scale,
+                                 "zero": rmse(truth[:, j], 0.0) * scale}
         if short == "yaw_rate":
-            err = physics - y[:, j]
+            err = physics[:, j] - truth[:, j]
             entry["physics_offset_corrected"] = rmse(err - err.mean(), 0.0) * scale
-        for name, pred in hybrid.items():
-            entry[name] = rmse(pred[:, j], y[:, j]) * scale
-        entry["truth_std"] = float(np.std(y[:, j]) * scale)
+        for name, est in estimates.items():
+            entry[name] = rmse(est[:, j], truth[:, j]) * scale
+        entry["truth_std"] = float(np.std(truth[:, j]) * scale)
         out[short] = entry
     return out
 
 
+def evaluate_models(cfg: RecipeConfig, evaluation: Mapping[str, Any], predictors: Mapping[str, Callable],
+                    limits: Sequence[float] | None) -> dict[str, Any]:
+    """``predictors`` (name -> windows -> predictions) over every evaluation set: ``runs`` (the VAN's
+    held-out runs, noisy and noise-free) and ``cross_vehicle[group][vehicle][manoeuvre]`` (noisy)."""
+    runs: dict[str, Any] = {}
+    cross: dict[str, Any] = {}
+    for name, e in evaluation.items():
+        noisy = compare(cfg.task, e["x"], e["y"], {k: f(e["x"]) for k, f in predictors.items()}, limits)
+        if "/" in name:
+            group, vehicle, manoeuvre = name.split("/")
+            cross.setdefault(group, {}).setdefault(vehicle, {})[manoeuvre] = noisy
+            continue
+        entry = {"windows": int(len(e["y"])), "with_sensor_noise": noisy}
+        if "x_clean" in e:
+            entry["noise_free"] = compare(cfg.task, e["x_clean"], e["y_clean"],
+                                          {k: f(e["x_clean"]) for k, f in predictors.items()}, limits)
+        runs[name] = entry
+    return {"runs": runs, "cross_vehicle": cross} if cross else {"runs": runs}
+
+
 def make_evaluator(cfg: RecipeConfig, trained: Trained, data: Datasets) -> Callable[[Mapping[str, Any]], dict[str, Any]]:
+    limits = residual_limits(cfg, data.y_train) if task_layout(cfg.task)["residual"] else None
+
     def evaluate(models: Mapping[str, Any]) -> dict[str, Any]:
-        per = {}
-        for name, e in data.evaluation.items():
-            preds = {"torch_fp32": torch_predict(trained, e["x"])}
-            for file, model in models.items():
-                preds[file] = run_runtime_model(model, e["x"])
-            clean = {"torch_fp32": torch_predict(trained, e["x_clean"])}
-            if "model_int8.tflite" in models:
-                clean["model_int8.tflite"] = run_runtime_model(models["model_int8.tflite"], e["x_clean"])
-            per[name] = {"windows": int(len(e["y"])), "with_sensor_noise": compare(cfg.task, e["x"], e["y"], preds),
-                         "noise_free": compare(cfg.task, e["x_clean"], e["y_clean"], clean)}
+        predictors = {"torch_fp32": lambda x: torch_predict(trained, x)}
+        predictors.update({file: (lambda x, m=model: run_runtime_model(m, x)) for file, model in models.items()})
         return {
-            "metrics": "RMSE against the plant's truth on held-out runs, physical model alone vs cascaded hybrid, "
-                       "same samples (each window's last step)",
-            "runs": per,
-            "validation_runs": compare(cfg.task, data.x_val, data.y_val, {"torch_fp32": torch_predict(trained, data.x_val)}),
+            "metrics": "RMSE against the plant's truth on held-out runs and vehicles: constant zero, physical model "
+                       "alone and cascaded hybrid (physics + bounded correction), same samples (each window's last step)",
+            **evaluate_models(cfg, data.evaluation, predictors, limits),
+            "validation_runs": compare(cfg.task, data.x_val, data.y_val, {"torch_fp32": torch_predict(trained, data.x_val)},
+                                       limits),
             "seed_figures": SEED_FIGURES,
         }
 
@@ -371,10 +462,11 @@ def make_evaluator(cfg: RecipeConfig, trained: Trained, data: Datasets) -> Calla
 # --------------------------------------------------------------------------------------------------
 
 
-def physics_record(task: str) -> dict[str, Any]:
-    if task == "vehicle":
+def physics_record(cfg: RecipeConfig, data: Datasets) -> dict[str, Any]:
+    if cfg.task == "vehicle":
         return {"vehicle": vehicle_constants().to_dict(), "dt_s": 1 / RATE_HZ,
-                "models": "edge.apps.hybrid_physics.VehiclePhysics (single-track sideslip, yaw-moment balance)"}
+                "models": "edge.apps.hybrid_physics.VehiclePhysics (single-track Kalman observer on a_y)",
+                "residual_limits": dict(zip(VEHICLE_OUTPUTS, residual_limits(cfg, data.y_train), strict=True))}
     return {"quarter_car": quarter_car_constants().to_dict(), "dt_s": 1 / RATE_HZ,
             "models": "edge.apps.hybrid_physics.QuarterCarLoadModel"}
 
@@ -395,7 +487,7 @@ def spec_dict(cfg: RecipeConfig, trained: Trained, data: Datasets) -> dict[str, 
                      "units": list(layout["output_units"]), "normalisation": trained.norm_y}],
         "training": {
             "recipe": "export.recipes.hybrid_estimator",
-            "physics": physics_record(cfg.task),
+            "physics": physics_record(cfg, data),
             "dataset": data.info,
             "optimiser": {"name": "Adam", "lr": cfg.lr, "schedule": "cosine", "batch_size": cfg.batch_size,
                           "epochs": cfg.epochs, "weight_decay": cfg.weight_decay, "grad_clip": cfg.grad_clip,
@@ -472,7 +564,55 @@ def results_table(manifest: Mapping[str, Any]) -> str:
     for q, s in SEED_FIGURES.items():
         if any(q in r["with_sensor_noise"] for r in ev["runs"].values()):
             rows.append(f"| seed 003 Table 11 | CarMaker | {q} | {s['physics']} | {s['hybrid']} | | |")
+    if "cross_vehicle" in ev:
+        rows += ["", cross_vehicle_table(ev["cross_vehicle"])]
     return "\n".join(rows)
+
+
+def cross_vehicle_table(cross: Mapping[str, Any], fp32: str = "model.onnx", int8: str = "model_int8.tflite") -> str:
+    """Markdown, one row per vehicle, manoeuvre and quantity: zero, physics, hybrid FP32 and INT8, and
+    whether INT8 is at or below the physics alone; then the count of rows where it is not."""
+    rows = ["| group | vehicle | manoeuvre | quantity | zero | physics | hybrid FP32 | hybrid INT8 | INT8 ≤ physics |",
+            "|---|---|---|---|---:|---:|---:|---:|:--:|"]
+    worse = total = 0
+    for group, vehicles in cross.items():
+        for vehicle, manoeuvres in vehicles.items():
+            for manoeuvre, per in manoeuvres.items():
+                for q, m in per.items():
+                    f, i = m.get(fp32, m.get("torch_fp32")), m.get(int8)
+                    ok = i is not None and i <= m["physics"]
+                    total += 1
+                    worse += not ok
+                    rows.append(f"| {group} | {vehicle} | {manoeuvre} | {q} [{m['units']}] | {m['zero']:.4f} | "
+                                f"{m['physics']:.4f} | {f:.4f} | {'-' if i is None else f'{i:.4f}'} | "
+                                f"{'yes' if ok else '**no**'} |")
+    rows.append(f"\nINT8 hybrid above its physics alone on {worse} of {total} rows.")
+    return "\n".join(rows)
+
+
+def cross_vehicle(bundle: str | Path, progress: Callable[[str], None] = lambda _m: None) -> dict[str, Any]:
+    """Re-run the cross-vehicle test on an existing bundle: its recorded config's test vehicles and
+    manoeuvres simulated afresh (same seeds), its FP32 ONNX and INT8 TFLite artifacts through
+    ``edge.runtime``, its manifest's residual limits; returns ``evaluate_models``' ``cross_vehicle``."""
+    from edge.bundle import read_bundle
+    from edge.runtime import load
+
+    raw = read_bundle(bundle).manifest.raw
+    cfg = RecipeConfig.from_record(raw["provenance"]["recipe"]["config"])
+    if cfg.task != "vehicle":
+        raise EdgeValueError(f"{bundle} is a {cfg.task} bundle; the cross-vehicle test is the vehicle task's")
+    limits = [raw["training"]["physics"]["residual_limits"][n] for n in VEHICLE_OUTPUTS]
+    layout = task_layout(cfg.task)
+    evaluation = {}
+    for name, table in cross_vehicle_tables(cfg).items():
+        x, y, _ = windows(table, layout["features"], layout["targets"], cfg.window)
+        evaluation[name] = {"x": x, "y": y}
+        progress(f"[cross] {name}: {len(y)} windows")
+    predictors = {}
+    for file in ("model.onnx", "model_int8.tflite"):
+        model = load(str(bundle), artifact=file)
+        predictors[file] = lambda x, m=model: run_runtime_model(m, x)
+    return evaluate_models(cfg, evaluation, predictors, limits)["cross_vehicle"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -485,11 +625,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--tiny", action="store_true", help="a tiny grid and model (tests, smoke runs)")
     parser.add_argument("--epochs", type=int)
     parser.add_argument("--table", metavar="BUNDLE", help="print the results table of an existing bundle and exit")
+    parser.add_argument("--cross-vehicle", metavar="BUNDLE",
+                        help="re-run the cross-vehicle test (held-out and in-family test vehicles, per manoeuvre) on "
+                             "an existing vehicle bundle and print its table")
     add_requantize_flag(parser)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if args.requantize:
         return requantize_each(args.requantize, requantize, args.quiet)
+    if args.cross_vehicle:
+        print(cross_vehicle_table(cross_vehicle(args.cross_vehicle, progress_printer(args.quiet))))
+        return 0
     if args.table:
         from edge.bundle import read_bundle
 
@@ -499,6 +645,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = RecipeConfig.tiny(args.task) if args.tiny else RecipeConfig(task=args.task)
     if args.task == "tyre_load" and not args.tiny:
         cfg.epochs, cfg.train_stride = 15, 2
+    if args.task == "vehicle" and not args.tiny:   # 6 vehicles' grids: every 3rd window keeps training ≈ 5 min
+        cfg.epochs, cfg.train_stride = 20, 3
     if args.epochs is not None:
         cfg.epochs = args.epochs
     say = progress_printer(args.quiet)

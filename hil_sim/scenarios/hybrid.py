@@ -19,7 +19,7 @@ from __future__ import annotations
 from typing import Any, Mapping
 
 from hil_sim.plants.vehicle import VAN, VehicleParams
-from hil_sim.scenarios.manoeuvres import Manoeuvre, double_lane_change, slalom
+from hil_sim.scenarios.manoeuvres import Manoeuvre, double_lane_change, sine_steer, slalom, step_steer
 
 #: Section lengths (entry, change, side lane, change back, exit), m, of the training lane change:
 #: shorter and sharper than ISO 3888-1's (15, 30, 25, 25, 30 m), like the ADAC course.
@@ -47,3 +47,16 @@ def test_manoeuvres(vehicle: VehicleParams = VAN) -> dict[str, Manoeuvre]:
     """Held out: ``iso_dlc_90kmh`` (the seed's test) and ``slalom36_70kmh``, one run each."""
     return {"iso_dlc_90kmh": double_lane_change(vehicle, speeds_kmh=(90,), mu=(1.0,), direction=("left",)),
             "slalom36_70kmh": slalom(vehicle, speeds_kmh=(70,), cone_spacing_m=36.0)}
+
+
+def cross_vehicle_manoeuvres(vehicle: VehicleParams = VAN) -> dict[str, Manoeuvre]:
+    """The cross-vehicle test set (issue 16), one run each, μ = 1: :func:`test_manoeuvres`, plus two
+    manoeuvre types the training grid never has — a sine steer (60° at the steering wheel, 0.5 Hz,
+    speed demand 30 → 60 km/h over 15 s) and a J-turn (a 60° steering-wheel step at 60 km/h) — so
+    the test is new in vehicle *and* in manoeuvre. Steering-wheel angles go through each vehicle's
+    own steering ratio."""
+    return {**test_manoeuvres(vehicle),
+            "sine_steer_60deg": sine_steer(vehicle, steering_wheel_deg=(60,), frequency_hz=(0.5,), mu=(1.0,),
+                                           duration_s=15.0),
+            "j_turn_60kmh": step_steer(vehicle, speeds_kmh=(60,), steering_wheel_deg=(60,), mu=(1.0,),
+                                       direction=("left",))}

@@ -17,7 +17,6 @@ from edge.apps.hybrid_physics import (
     SingleTrackModel,
     VehicleConstants,
     VehiclePhysics,
-    YawMomentModel,
     quarter_car_over_runs,
     vehicle_physics_over_runs,
 )
@@ -63,25 +62,47 @@ def test_single_track_below_min_speed_is_kinematic_and_reset_is_steady():
     np.testing.assert_allclose(after, before, rtol=1e-9)  # the reset state is a fixed point
 
 
-def test_yaw_moment_balance_holds_a_steady_turn_and_integrates_a_moment():
+def test_observer_holds_a_consistent_steady_turn():
     c = CAR
     steer, v = 0.02, 20.0
     physics = VehiclePhysics(c, DT)
     beta_ss, r_ss = c.steady_state(steer, v)
     ay_measured = v * r_ss * c.ay_sensor_gain        # steady turn: a_y = v·r, and the IMU reads it with its gain
     physics.reset(steer, v, ay_measured)
-    assert physics.yaw_moment.yaw_rate_rads == pytest.approx(r_ss)
+    assert tuple(physics.observer.x) == pytest.approx((beta_ss, r_ss))
     for _ in range(300):
         beta, r = physics.step(steer, v, ay_measured)
-    # L·F_yf = b·m·a_y in a steady turn: no moment, the integrator stays put
-    assert r == pytest.approx(r_ss, rel=1e-9) and beta == pytest.approx(beta_ss, rel=1e-9)
-    # an unbalanced moment integrates linearly (open loop, never fed back): ṙ = −b·m·Δa_y/(gain·I_z)
-    yaw = YawMomentModel(c, DT)
-    front = c.cg_to_rear_m * c.mass_kg * 1.0 / c.wheelbase_m   # balances a_y = gain·1 m/s²
-    for _ in range(100):
-        yaw.step(front, c.ay_sensor_gain * 1.0 + 0.5, v, steer)
-    expected = -1.0 * c.cg_to_rear_m * c.mass_kg * 0.5 / (c.ay_sensor_gain * c.yaw_inertia_kgm2)
-    assert yaw.yaw_rate_rads == pytest.approx(expected, rel=1e-9)
+    # the model and both measurements agree: nothing moves
+    assert r == pytest.approx(r_ss, rel=1e-9) and beta == pytest.approx(beta_ss, rel=1e-9, abs=1e-12)
+
+
+def test_observer_on_another_vehicle_follows_the_measured_turn_and_does_not_drift():
+    """A heavier vehicle with softer front tyres turns less for the same steer: the observer (told the
+    constants of CAR) settles near the measured a_y/v, not at its own model's steady state, and stays there."""
+    import dataclasses
+
+    steer, v = 0.02, 20.0
+    other = dataclasses.replace(CAR, mass_kg=2100.0, yaw_inertia_kgm2=3500.0, cornering_front_n_per_rad=60_000.0)
+    _, r_true = other.steady_state(steer, v)
+    _, r_model = CAR.steady_state(steer, v)
+    ay_measured = v * r_true * CAR.ay_sensor_gain
+    physics = VehiclePhysics(CAR, DT)
+    physics.reset(steer, v, ay_measured)
+    yaw = [physics.step(steer, v, ay_measured)[1] for _ in range(1000)]
+    assert abs(yaw[-1] - r_true) < 0.2 * abs(r_true) < abs(r_model - r_true)   # measured, not modelled
+    assert yaw[-1] == pytest.approx(yaw[499], rel=1e-6)                         # 5 s → 10 s: no drift
+
+
+def test_blend_bounds_and_weighs_the_correction():
+    from edge.apps.hybrid_estimator import blend_residual
+
+    physics = np.array([[0.01, 0.2], [0.01, 0.2]])
+    residual = np.array([[0.001, -0.5], [-0.02, 0.01]])
+    out = blend_residual(physics, residual, [0.005, 0.1])
+    np.testing.assert_allclose(out, [[0.011, 0.1], [0.005, 0.21]])
+    np.testing.assert_allclose(blend_residual(physics, residual, [0.005, 0.1], 0.0), physics)  # no confidence
+    np.testing.assert_allclose(blend_residual(physics, residual, [1.0, 1.0], np.array([[0.5], [2.0]])),
+                               [[0.0105, -0.05], [-0.01, 0.21]])                              # weight clipped to 1
 
 
 def test_quarter_car_static_load_and_step_response():
