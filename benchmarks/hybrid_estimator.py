@@ -5,7 +5,7 @@
    beside seed 003's Table 11 (which gives no units; ours are rad, rad/s, kN).
 2. **Cost of one 100 Hz cycle's compute**, timed in interleaved blocks in one process so machine noise
    hits all alike, for both bundles (vehicle and tyre load): the physical model's step (pure Python,
-   ``edge.apps.hybrid_physics``: single-track + yaw moment, or the quarter car's 4 RK4 sub-steps), and the
+   ``edge.apps.hybrid_physics``: the single-track Kalman observer, or the quarter car's 4 RK4 sub-steps), and the
    LSTM window through ``edge.runtime`` as INT8 TFLite (what the device runs), FP32 TFLite and FP32
    ONNX (onnxruntime) — the obvious alternatives — reported as medians and as ratios to INT8 TFLite.
    On this x86 machine INT8 need not be faster than FP32 (DESIGN: XNNPACK); the ratio is what is

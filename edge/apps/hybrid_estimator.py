@@ -17,7 +17,11 @@ of ``models/hybrid_estimator.edgebundle``) and its clock; :meth:`HybridEstimator
    physics), and publish physics + correction (:func:`blend_residual`: each correction bounded to
    1.5 × the largest one trained on, ``training.physics.residual_limits``) on ``HYBRID_ESTIMATE``
    {SideslipAngle, YawRate, EstimateValid = 1} and the slot (``sideslip_rad``, ``yaw_rate_rads``,
-   ``sideslip_pm_rad``, ``yaw_rate_pm_rads``, ``valid`` = 1);
+   ``sideslip_pm_rad``, ``yaw_rate_pm_rads``, ``valid`` = 1). A window outside the bundle's
+   training envelope (:mod:`edge.runtime.envelope`: Mahalanobis distance or a feature out of its
+   range) is not given to the network: ``HYBRID_ESTIMATE`` carries the **physics alone** with
+   ``EstimateValid = 0``, the slot NaN estimates, the physics fields and ``valid`` = 0, and
+   ``stats.out_of_envelope`` counts it — the cascade falls back to its baseline, never to a guess;
 3. **otherwise the model is not run**: ``HYBRID_ESTIMATE`` carries the last valid estimate *held*
    with ``EstimateValid = 0``, the slot NaN estimates with ``valid`` = 0 (the physics values are
    kept in the slot while the models still run, e.g. while the window fills). After a stale or
@@ -256,6 +260,7 @@ class HybridEstimator(CascadedEstimator):
     """
 
     app_name = "hybrid estimator"
+    _physics_fallback = False  # set while an out-of-envelope cycle publishes (see _invalid)
     output_names = OUTPUT_NAMES
     extra_slot_fields = PHYSICS_FEATURES
     physics_features = PHYSICS_FEATURES
@@ -277,6 +282,22 @@ class HybridEstimator(CascadedEstimator):
         self._out_index = [out_names.index(n) for n in RESIDUAL_NAMES]
         limits = manifest_physics(model, "residual_limits", "the bound on the network's corrections")
         self._residual_limits = np.array([float(limits[n]) for n in RESIDUAL_NAMES])
+
+    def _invalid(self, now: float, kind: str, reason: str, signals: np.ndarray, stale: np.ndarray,
+                 oldest_age: float) -> HybridEstimate:
+        # outside the training envelope the network is not trusted, but the physics ran on good inputs:
+        # CAN carries the physics alone (flagged invalid: not the trained estimate), not a held value
+        self._physics_fallback = kind == "out of envelope"
+        try:
+            return super()._invalid(now, kind, reason, signals, stale, oldest_age)
+        finally:
+            self._physics_fallback = False
+
+    def _invalid_outputs(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        on_can, in_slot = super()._invalid_outputs()
+        if getattr(self, "_physics_fallback", False):
+            return tuple(self._pm), in_slot
+        return on_can, in_slot
 
     def _on_model_swap(self) -> None:
         self._bind_outputs(self.model)  # a new bundle may bound its corrections differently

@@ -216,48 +216,77 @@ class SingleTrackModel:
 
 class SingleTrackObserver:
     """Kalman filter on the linear single-track model, corrected by the measured a_y and by the
-    kinematic r = a_y/v_x; see the module docstring. State (β rad, r rad/s), covariance ``P``."""
+    kinematic r = a_y/v_x; see the module docstring. State ``x`` (β rad, r rad/s), covariance ``p``.
+    Written out in scalars (2 states, 2 measurements): numpy's per-call cost on 2×2 arrays was ≈ 10×
+    this on the host."""
 
     def __init__(self, constants: VehicleConstants, dt_s: float):
         self.constants = constants
         self.dt_s = _check_dt(dt_s)
         c = constants
-        self._q = np.diag([c.process_noise_sideslip ** 2, c.process_noise_yaw_rate ** 2]) * self.dt_s
-        self._r = np.diag([c.ay_noise_mps2 ** 2, c.kinematic_yaw_noise_rads ** 2])
-        self.x = np.zeros(2)
-        self.p = np.array(self._q)
+        self._q = (c.process_noise_sideslip ** 2 * self.dt_s, c.process_noise_yaw_rate ** 2 * self.dt_s)
+        self._r = (c.ay_noise_mps2 ** 2, c.kinematic_yaw_noise_rads ** 2)
+        self.reset(0.0, 0.0)
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.array([self._beta, self._yaw])
+
+    @property
+    def p(self) -> np.ndarray:
+        return np.array([[self._p11, self._p12], [self._p12, self._p22]])
 
     def reset(self, beta_rad: float, yaw_rate_rads: float) -> None:
-        self.x = np.array([float(beta_rad), float(yaw_rate_rads)])
-        self.p = np.array(self._q)
-
-    def _matrices(self, vx_mps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """(A, B, C, D) of ẋ = A·x + B·δ and a_y = C·x + D·δ at speed v."""
-        c = self.constants
-        m, iz, a, b = c.mass_kg, c.yaw_inertia_kgm2, c.cg_to_front_m, c.cg_to_rear_m
-        cf, cr, v = c.cornering_front_n_per_rad, c.cornering_rear_n_per_rad, vx_mps
-        moment = b * cr - a * cf
-        big_a = np.array([[-(cf + cr) / (m * v), moment / (m * v * v) - 1.0],
-                          [moment / iz, -(a * a * cf + b * b * cr) / (iz * v)]])
-        return big_a, np.array([cf / (m * v), a * cf / iz]), np.array([-(cf + cr) / m, moment / (m * v)]), cf / m
+        """State (β, r); covariance one step's process noise (the reset state is trusted)."""
+        self._beta, self._yaw = float(beta_rad), float(yaw_rate_rads)
+        self._p11, self._p12, self._p22 = self._q[0], 0.0, self._q[1]
 
     def step(self, steer_rad: float, vx_mps: float, ay_mps2: float) -> tuple[float, float]:
-        """Predict one ``dt_s`` with δ, v held (second-order transition), then correct by this
-        sample's a_y (rad, rad/s out). Call only at v ≥ ``min_speed_mps``."""
-        h = self.dt_s
-        big_a, big_b, big_c, d = self._matrices(vx_mps)
-        ah = big_a * h
-        transition = np.eye(2) + ah + ah @ ah / 2.0
-        x = transition @ self.x + (np.eye(2) * h + ah * h / 2.0) @ big_b * steer_rad
-        p = transition @ self.p @ transition.T + self._q
-        ay = ay_mps2 / self.constants.ay_sensor_gain
-        big_h = np.array([big_c, [0.0, 1.0]])
-        innovation = np.array([ay - d * steer_rad, ay / vx_mps]) - big_h @ x
-        s = big_h @ p @ big_h.T + self._r
-        gain = p @ big_h.T @ np.linalg.inv(s)
-        self.x = x + gain @ innovation
-        self.p = (np.eye(2) - gain @ big_h) @ p
-        return float(self.x[0]), float(self.x[1])
+        """Predict one ``dt_s`` with δ, v held (second-order transition of ẋ = A·x + B·δ), then
+        correct by this sample's a_y, through ``a_y = C·x + D·δ`` and ``r = a_y/v`` (rad, rad/s
+        out). Call only at v ≥ ``min_speed_mps``."""
+        c, h, v, d = self.constants, self.dt_s, float(vx_mps), float(steer_rad)
+        m, iz, a, b = c.mass_kg, c.yaw_inertia_kgm2, c.cg_to_front_m, c.cg_to_rear_m
+        cf, cr = c.cornering_front_n_per_rad, c.cornering_rear_n_per_rad
+        moment = b * cr - a * cf
+        # A·h and the transition T = I + A·h + (A·h)²/2; input gain G = (I·h + A·h²/2)·B
+        x11, x12 = -(cf + cr) / (m * v) * h, (moment / (m * v * v) - 1.0) * h
+        x21, x22 = moment / iz * h, -(a * a * cf + b * b * cr) / (iz * v) * h
+        t11 = 1.0 + x11 + 0.5 * (x11 * x11 + x12 * x21)
+        t12 = x12 + 0.5 * (x11 * x12 + x12 * x22)
+        t21 = x21 + 0.5 * (x21 * x11 + x22 * x21)
+        t22 = 1.0 + x22 + 0.5 * (x21 * x12 + x22 * x22)
+        b1, b2 = cf / (m * v), a * cf / iz
+        g1 = h * (b1 + 0.5 * (x11 * b1 + x12 * b2))
+        g2 = h * (b2 + 0.5 * (x21 * b1 + x22 * b2))
+        beta = t11 * self._beta + t12 * self._yaw + g1 * d
+        yaw = t21 * self._beta + t22 * self._yaw + g2 * d
+        p11, p12, p22 = self._p11, self._p12, self._p22
+        q11 = t11 * p11 + t12 * p12          # (T·P) row 1
+        q12 = t11 * p12 + t12 * p22
+        q21 = t21 * p11 + t22 * p12          # (T·P) row 2
+        q22 = t21 * p12 + t22 * p22
+        p11 = q11 * t11 + q12 * t12 + self._q[0]
+        p12 = q11 * t21 + q12 * t22
+        p22 = q21 * t21 + q22 * t22 + self._q[1]
+        # measurements H = [[c1, c2], [0, 1]]: a_y (gain-corrected) and the kinematic r = a_y/v
+        c1, c2 = -(cf + cr) / m, moment / (m * v)
+        ay = ay_mps2 / c.ay_sensor_gain
+        e1 = ay - cf / m * d - (c1 * beta + c2 * yaw)
+        e2 = ay / v - yaw
+        u1, u2 = p11 * c1 + p12 * c2, p12 * c1 + p22 * c2          # P·Hᵀ, first column
+        s11, s12, s22 = c1 * u1 + c2 * u2 + self._r[0], u2, p22 + self._r[1]
+        det = s11 * s22 - s12 * s12
+        k11, k12 = (u1 * s22 - p12 * s12) / det, (p12 * s11 - u1 * s12) / det
+        k21, k22 = (u2 * s22 - p22 * s12) / det, (p22 * s11 - u2 * s12) / det
+        self._beta = beta + k11 * e1 + k12 * e2
+        self._yaw = yaw + k21 * e1 + k22 * e2
+        m11, m12 = 1.0 - k11 * c1, -(k11 * c2 + k12)               # I − K·H
+        m21, m22 = -k21 * c1, 1.0 - (k21 * c2 + k22)
+        self._p11 = m11 * p11 + m12 * p12
+        self._p12 = 0.5 * ((m11 * p12 + m12 * p22) + (m21 * p11 + m22 * p12))
+        self._p22 = m21 * p12 + m22 * p22
+        return self._beta, self._yaw
 
 
 class VehiclePhysics:

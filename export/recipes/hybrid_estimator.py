@@ -123,7 +123,7 @@ class RecipeConfig:
     int8_rmse_rel: float = 0.15
     int8_max_abs_rel: float = 1.0
     grid: dict[str, Any] | None = None   # None: the seed's grid (hil_sim.scenarios.hybrid.TABLE3, bumps)
-    family_vehicles: int = 6           # vehicle task: vehicles drawn from TRAINING_FAMILY, trained on with the VAN
+    family_vehicles: int = 4           # vehicle task: vehicles drawn from TRAINING_FAMILY, trained on with the VAN
     family_seed: int = 16              # their draw; the in-family test vehicles are drawn after them
     in_family_test_vehicles: int = 2   # drawn from the family, never trained on
     cross_vehicles: tuple[str, ...] | None = None     # held-out vehicles to test on (None: all HELD_OUT_VEHICLES)
@@ -393,16 +393,19 @@ def residual_limits(cfg: RecipeConfig, y_train: np.ndarray) -> list[float]:
 
 
 def compare(task: str, x: np.ndarray, y: np.ndarray, hybrid: Mapping[str, np.ndarray],
-            limits: Sequence[float] | None = None) -> dict[str, Any]:
+            limits: Sequence[float] | None = None, inside: np.ndarray | None = None) -> dict[str, Any]:
     """Per output: RMSE of the physical model (its value at each window's last step), of a constant
     zero and of each hybrid prediction, in the report units; the yaw rate's physics also
     offset-corrected, as the seed did. Vehicle task: ``y`` and the predictions are corrections, the
-    estimate is :func:`~edge.apps.hybrid_estimator.blend_residual` of them (the app's own code)."""
+    estimate is :func:`~edge.apps.hybrid_estimator.blend_residual` of them (the app's own code),
+    with weight 0 — the physics alone, as the app falls back — on windows outside the training
+    envelope (``inside`` False; their share is ``out_of_envelope``)."""
     layout = task_layout(task)
     cols = list(layout["physics_columns"])
     physics = x[:, -1, cols].astype(np.float64)
     truth = physics + y if layout["residual"] else y
-    estimates = {name: blend_residual(physics, pred, limits) if layout["residual"] else pred
+    weight = 1.0 if inside is None else np.asarray(inside, np.float64)[:, None]
+    estimates = {name: blend_residual(physics, pred, limits, weight) if layout["residual"] else pred
                  for name, pred in hybrid.items()}
     out: dict[str, Any] = {}
     for j, short in enumerate(layout["short"]):
@@ -415,18 +418,30 @@ def compare(task: str, x: np.ndarray, y: np.ndarray, hybrid: Mapping[str, np.nda
         for name, est in estimates.items():
             entry[name] = rmse(est[:, j], truth[:, j]) * scale
         entry["truth_std"] = float(np.std(truth[:, j]) * scale)
+        if inside is not None:
+            entry["out_of_envelope"] = round(float(1.0 - np.mean(inside)), 4)
         out[short] = entry
     return out
 
 
+def inside_envelope(envelope: Any, x: np.ndarray) -> np.ndarray | None:
+    """Per window, whether it is inside ``envelope`` (:mod:`edge.runtime.envelope`; None: no envelope)."""
+    if envelope is None:
+        return None
+    return np.array([envelope.inside(x[i:i + 1]) for i in range(len(x))], dtype=bool)
+
+
 def evaluate_models(cfg: RecipeConfig, evaluation: Mapping[str, Any], predictors: Mapping[str, Callable],
-                    limits: Sequence[float] | None) -> dict[str, Any]:
+                    limits: Sequence[float] | None, envelope: Any = None) -> dict[str, Any]:
     """``predictors`` (name -> windows -> predictions) over every evaluation set: ``runs`` (the VAN's
-    held-out runs, noisy and noise-free) and ``cross_vehicle[group][vehicle][manoeuvre]`` (noisy)."""
+    held-out runs, noisy and noise-free) and ``cross_vehicle[group][vehicle][manoeuvre]`` (noisy).
+    Vehicle task: windows outside ``envelope`` get the physics alone (the app's fallback)."""
     runs: dict[str, Any] = {}
     cross: dict[str, Any] = {}
+    envelope = envelope if task_layout(cfg.task)["residual"] else None
     for name, e in evaluation.items():
-        noisy = compare(cfg.task, e["x"], e["y"], {k: f(e["x"]) for k, f in predictors.items()}, limits)
+        noisy = compare(cfg.task, e["x"], e["y"], {k: f(e["x"]) for k, f in predictors.items()}, limits,
+                        inside_envelope(envelope, e["x"]))
         if "/" in name:
             group, vehicle, manoeuvre = name.split("/")
             cross.setdefault(group, {}).setdefault(vehicle, {})[manoeuvre] = noisy
@@ -434,7 +449,8 @@ def evaluate_models(cfg: RecipeConfig, evaluation: Mapping[str, Any], predictors
         entry = {"windows": int(len(e["y"])), "with_sensor_noise": noisy}
         if "x_clean" in e:
             entry["noise_free"] = compare(cfg.task, e["x_clean"], e["y_clean"],
-                                          {k: f(e["x_clean"]) for k, f in predictors.items()}, limits)
+                                          {k: f(e["x_clean"]) for k, f in predictors.items()}, limits,
+                                          inside_envelope(envelope, e["x_clean"]))
         runs[name] = entry
     return {"runs": runs, "cross_vehicle": cross} if cross else {"runs": runs}
 
@@ -443,12 +459,15 @@ def make_evaluator(cfg: RecipeConfig, trained: Trained, data: Datasets) -> Calla
     limits = residual_limits(cfg, data.y_train) if task_layout(cfg.task)["residual"] else None
 
     def evaluate(models: Mapping[str, Any]) -> dict[str, Any]:
+        from edge.runtime.envelope import envelope_of
+
+        envelope = next((e for e in map(envelope_of, models.values()) if e is not None), None)
         predictors = {"torch_fp32": lambda x: torch_predict(trained, x)}
         predictors.update({file: (lambda x, m=model: run_runtime_model(m, x)) for file, model in models.items()})
         return {
             "metrics": "RMSE against the plant's truth on held-out runs and vehicles: constant zero, physical model "
                        "alone and cascaded hybrid (physics + bounded correction), same samples (each window's last step)",
-            **evaluate_models(cfg, data.evaluation, predictors, limits),
+            **evaluate_models(cfg, data.evaluation, predictors, limits, envelope),
             "validation_runs": compare(cfg.task, data.x_val, data.y_val, {"torch_fp32": torch_predict(trained, data.x_val)},
                                        limits),
             "seed_figures": SEED_FIGURES,
@@ -572,8 +591,8 @@ def results_table(manifest: Mapping[str, Any]) -> str:
 def cross_vehicle_table(cross: Mapping[str, Any], fp32: str = "model.onnx", int8: str = "model_int8.tflite") -> str:
     """Markdown, one row per vehicle, manoeuvre and quantity: zero, physics, hybrid FP32 and INT8, and
     whether INT8 is at or below the physics alone; then the count of rows where it is not."""
-    rows = ["| group | vehicle | manoeuvre | quantity | zero | physics | hybrid FP32 | hybrid INT8 | INT8 ≤ physics |",
-            "|---|---|---|---|---:|---:|---:|---:|:--:|"]
+    rows = ["| group | vehicle | manoeuvre | quantity | zero | physics | hybrid FP32 | hybrid INT8 | INT8 ≤ physics "
+            "| outside envelope |", "|---|---|---|---|---:|---:|---:|---:|:--:|---:|"]
     worse = total = 0
     for group, vehicles in cross.items():
         for vehicle, manoeuvres in vehicles.items():
@@ -585,7 +604,7 @@ def cross_vehicle_table(cross: Mapping[str, Any], fp32: str = "model.onnx", int8
                     worse += not ok
                     rows.append(f"| {group} | {vehicle} | {manoeuvre} | {q} [{m['units']}] | {m['zero']:.4f} | "
                                 f"{m['physics']:.4f} | {f:.4f} | {'-' if i is None else f'{i:.4f}'} | "
-                                f"{'yes' if ok else '**no**'} |")
+                                f"{'yes' if ok else '**no**'} | {m.get('out_of_envelope', 0.0):.0%} |")
     rows.append(f"\nINT8 hybrid above its physics alone on {worse} of {total} rows.")
     return "\n".join(rows)
 
@@ -608,11 +627,13 @@ def cross_vehicle(bundle: str | Path, progress: Callable[[str], None] = lambda _
         x, y, _ = windows(table, layout["features"], layout["targets"], cfg.window)
         evaluation[name] = {"x": x, "y": y}
         progress(f"[cross] {name}: {len(y)} windows")
+    from edge.runtime.envelope import envelope_of
+
     predictors = {}
     for file in ("model.onnx", "model_int8.tflite"):
         model = load(str(bundle), artifact=file)
         predictors[file] = lambda x, m=model: run_runtime_model(m, x)
-    return evaluate_models(cfg, evaluation, predictors, limits)["cross_vehicle"]
+    return evaluate_models(cfg, evaluation, predictors, limits, envelope_of(model))["cross_vehicle"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -645,8 +666,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = RecipeConfig.tiny(args.task) if args.tiny else RecipeConfig(task=args.task)
     if args.task == "tyre_load" and not args.tiny:
         cfg.epochs, cfg.train_stride = 15, 2
-    if args.task == "vehicle" and not args.tiny:   # 6 vehicles' grids: every 3rd window keeps training ≈ 5 min
-        cfg.epochs, cfg.train_stride = 20, 3
+    if args.task == "vehicle" and not args.tiny:   # 5 vehicles' grids: every 4th window keeps training a few minutes
+        cfg.epochs, cfg.train_stride = 15, 4
     if args.epochs is not None:
         cfg.epochs = args.epochs
     say = progress_printer(args.quiet)

@@ -260,6 +260,48 @@ def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model, record
         assert abs(restart.yaw_rate_pm_rads - 2.0 / gain / 20.0) < 0.01
 
 
+def test_out_of_envelope_window_publishes_the_physics_alone_flagged_invalid_and_counted(model, recording):
+    """A roll-rate oscillation of ±1 rad/s (tens of σ of the training windows) in a steady turn: the
+    network is not run on those windows, HYBRID_ESTIMATE carries the physics alone with EstimateValid 0,
+    the slot NaN with the physics fields, the count is in the stats; the turn before it is valid."""
+    from edge.drivers.can_source import CanSource
+    from hil_sim.clock import SimClock
+
+    clock = SimClock()
+    recorder = recording(model)
+    shaking = (0.5, 1.0)
+
+    def roll_rate(t):
+        return 1.0 * (-1) ** round(t / DT) if shaking[0] <= t < shaking[1] else 0.0
+
+    with (_steady_turn_ecu(clock, "hybrid-envelope", roll_rate) as ecu,
+          can.Bus(interface="virtual", channel="hybrid-envelope") as listener,
+          HybridEstimator(recorder, CanSource(ecu.app_bus, ecu.db, ecu.mapping, clock=clock, stale_after_s=0.025),
+                          clock=clock) as app):
+        assert app.envelope is not None
+        frame_id = ecu.db.get_message_by_name("HYBRID_ESTIMATE").frame_id
+        results, wire = [], []
+        for k in range(150):
+            clock.advance_to(k * DT)
+            calls = len(recorder.calls)
+            results.append(app.step())
+            sent = [ecu.db.decode_message(f.arbitration_id, f.data, decode_choices=False)
+                    for f in iter(lambda: listener.recv(timeout=0), None) if f.arbitration_id == frame_id]
+            assert len(sent) == 1
+            wire.append((sent[0]["SideslipAngle"], sent[0]["YawRate"], sent[0]["EstimateValid"], len(recorder.calls) - calls))
+        wire = np.array(wire)
+        t = np.arange(150) * DT
+        out = np.array([e.reason.startswith("input window outside the training envelope") for e in results])
+        hot = (t >= shaking[0] + 0.05) & (t < shaking[1])
+        assert out[hot].all() and not any(e.valid for e, h in zip(results, hot, strict=True) if h)
+        assert np.all(wire[hot, 2] == 0) and np.all(wire[hot, 3] == 0)        # flagged; the network not run
+        pm = np.array([(e.sideslip_pm_rad, e.yaw_rate_pm_rads) for e in results])
+        assert np.max(np.abs(wire[hot, :2] - pm[hot])) <= DBC_STEP / 2 + 1e-9   # the physics alone on the wire
+        assert app.stats.out_of_envelope == int(out.sum()) and app.stats.reasons["out of envelope"] == int(out.sum())
+        steady = (t >= 0.3) & (t < shaking[0])
+        assert all(e.valid for e, s in zip(results, steady, strict=True) if s) and np.all(wire[steady, 2] == 1)
+
+
 def test_bus_off_flags_invalid_and_recovers(model, can_root):
     from hil_sim.faults import Fault, FaultSchedule
     from hil_sim.rigs.hybrid import run_hybrid_sim
@@ -357,14 +399,14 @@ def test_hot_reload_from_a_flash_target_swaps_between_cycles_and_restarts_physic
         assert not valid[swaps[1]:swaps[1] + window - 1].any() and valid[swaps[1] + window - 1:].all()
 
 
-def _steady_turn_ecu(clock, channel: str):
+def _steady_turn_ecu(clock, channel: str, roll_rate=lambda t: 0.0):
     """The van's ECU (:class:`~hil_sim.rigs.hybrid.HybridRig`'s frames) sending a steady 2 m/s² turn
-    at 20 m/s, and the app's bus, on a python-can ``virtual`` channel."""
+    at 20 m/s (``roll_rate(t)`` rad/s), and the app's bus, on a python-can ``virtual`` channel."""
     from hil_sim.rigs.hybrid import HybridRig
 
-    signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "roll_rate_rads": 0.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
-    return _can_app.virtual_ecu("hybrid", lambda t: dict(signals), clock, HybridRig.messages, channel=channel,
-                       node_name="van_ecu")
+    signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
+    return _can_app.virtual_ecu("hybrid", lambda t: {**signals, "roll_rate_rads": roll_rate(t)}, clock,
+                                HybridRig.messages, channel=channel, node_name="van_ecu")
 
 
 def _manifest_text(bundle) -> str:
