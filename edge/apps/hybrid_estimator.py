@@ -249,8 +249,9 @@ class HybridEstimator(CascadedEstimator):
     """Sideslip + yaw rate from CAN at the model's rate; see the module docstring for the cycle.
 
     ``model``: an ``edge.runtime`` model with one (1, window, F) input whose feature names are
-    :data:`PHYSICS_FEATURES` and features of the source's mapping, and one output with
-    :data:`OUTPUT_NAMES`. ``source``: a ``CanSource`` whose mapping has ``outputs`` for those and
+    :data:`PHYSICS_FEATURES` and features of the source's mapping, and one output with the
+    corrections :data:`RESIDUAL_NAMES` (bounded by the manifest's ``training.physics.residual_limits``).
+    ``source``: a ``CanSource`` whose mapping has ``outputs`` for :data:`OUTPUT_NAMES` and
     ``estimate_valid``; every feature of its mapping is an input (stale, NaN: no estimate).
     ``physics``: the :class:`~edge.apps.hybrid_physics.VehicleConstants` (default: the bundle's).
     ``writer``: an optional SlotWriter with :data:`SLOT_FIELDS`. ``speed_range_mps``: the envelope

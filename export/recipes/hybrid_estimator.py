@@ -4,30 +4,36 @@
 (the vehicle task: sideslip + yaw rate) and
 ``python -m export.recipes.hybrid_estimator --task tyre_load --out models/hybrid_tyre_load.edgebundle``.
 
-1. **Data** — the vehicle task drives the :data:`~hil_sim.plants.vehicle.VAN` plant through seed
-   003's Table 3 grid at 100 Hz: slaloms with 18 m (20–60 km/h) and 36 m (20–100 km/h) cone spacing
-   and an ADAC-like double lane change (20–100 km/h; :mod:`hil_sim.scenarios.hybrid`), unstable
-   runs dropped. The tyre-load task runs the quarter car
-   (:mod:`hil_sim.scenarios.bumps`) over the seed's grid (5–11 km/h × 0–8 cm, three equal bumps).
-   Sensor noise is added to the measured signals; the **physical models of**
-   :mod:`edge.apps.hybrid_physics` — the device's own code — then run causally over the noisy
-   signals of each run, and their outputs join the sensor signals as the LSTM's inputs. Targets are
-   the plants' truth. 30 % of the *runs* are held out for model selection (seed: 70:30).
+1. **Data** — the vehicle task drives the :data:`~hil_sim.plants.vehicle.VAN` plant and
+   ``family_vehicles`` vehicles drawn from :data:`~hil_sim.scenarios.vehicle_family.TRAINING_FAMILY`
+   through seed 003's Table 3 grid at 100 Hz: slaloms with 18 m (20–60 km/h) and 36 m (20–100 km/h)
+   cone spacing and an ADAC-like double lane change (20–100 km/h; :mod:`hil_sim.scenarios.hybrid`),
+   unstable runs dropped. The tyre-load task runs the quarter car (:mod:`hil_sim.scenarios.bumps`)
+   over the seed's grid (5–11 km/h × 0–8 cm, three equal bumps). Sensor noise is added to the
+   measured signals; the **physical models of** :mod:`edge.apps.hybrid_physics` — the device's own
+   code, with the VAN's constants for every vehicle — then run causally over the noisy signals of
+   each run, and their outputs join the sensor signals as the LSTM's inputs. Targets: for the
+   vehicle, the physics' error (truth − physics), which the app adds back bounded
+   (:func:`edge.apps.hybrid_estimator.blend_residual`); for the tyre load, the truth itself. 30 % of
+   the *runs* are held out for model selection (seed: 70:30).
 2. **Model** — :func:`export.models.recurrent.hybrid_lstm`: two LSTM layers with dropout, FC → ReLU
-   → FC, over a window of :attr:`RecipeConfig.window` samples; it outputs the estimate itself (not a
-   residual), as in the seed. Window and width are far below the seed's optimised 137–184 steps
-   and 83–124 units: the unrolled export form has one set of gate matmuls per step and layer, and
-   onnx2tf's conversion time grows with that op count (a 50-step, 2×96 LSTM took ≈ 6 min to
-   export); 20 steps (0.2 s) × 2×32 units converts in about a minute, and at 100 Hz 0.2 s spans the
-   van's yaw and roll transients (time constants ≈ 0.1–0.3 s) and several wheel-hop periods.
+   → FC, over a window of :attr:`RecipeConfig.window` samples. Window and width are far below the
+   seed's optimised 137–184 steps and 83–124 units: the unrolled export form has one set of gate
+   matmuls per step and layer, and onnx2tf's conversion time grows with that op count; 20 steps
+   (0.2 s) × 2×32 units converts in about a minute.
 3. **Export** — :func:`export.export_bundle` with the unrolled export form (FP32 ONNX, INT8 ONNX,
-   FP32 and full-INT8 TFLite, parity gates through the device runtime). The physical constants the
-   device models need are stored in the manifest under ``training.physics``.
-4. **Metrics** — held-out runs never in the grid (vehicle: seed 003's test, the ISO 3888-1 double
-   lane change at 90 km/h, and a 36 m slalom at 70 km/h; tyre load: the seed's test track, 6 km/h
-   over 1 / 7 / 5 cm bumps), simulated afresh with their own noise draw: RMSE of the physical model
-   alone and of the hybrid (torch and every artifact), on the same samples (those with a full
-   window), with and without sensor noise. Units: rad, rad/s and kN (the seed states none).
+   FP32 and full-INT8 TFLite, parity gates through the device runtime, the training envelope). The
+   physical constants and the correction bounds the device needs are in ``training.physics``.
+4. **Metrics** — held-out runs never in the grid, simulated afresh with their own noise draw: the
+   VAN's (seed 003's test, the ISO 3888-1 double lane change at 90 km/h, and a 36 m slalom at
+   70 km/h, with and without noise; tyre load: the seed's test track, 6 km/h over 1 / 7 / 5 cm
+   bumps) and, for the vehicle, the **cross-vehicle test**: the held-out vehicles outside the family
+   and in-family test vehicles never trained on, each over
+   :func:`~hil_sim.scenarios.hybrid.cross_vehicle_manoeuvres`. RMSE of a constant zero, of the
+   physical model alone and of the hybrid (torch and every artifact; the physics alone on windows
+   outside the envelope, as the app does), on the same samples (those with a full window). Units:
+   rad, rad/s and kN (the seed states none). ``--cross-vehicle BUNDLE`` runs that test again on a
+   built bundle.
 
 Example::
 
