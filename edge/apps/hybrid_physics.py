@@ -14,12 +14,18 @@ trained on exactly what the device computes.
 
   RK4, one step per sample, inputs held over the step. Below ``min_speed_mps`` the model is held
   at its kinematic state (β = δ·b/L, r = v·δ/L): the linear tyre model means nothing at walking pace.
-- :class:`YawMomentModel` — the yaw rate by integrating the yaw-moment balance alone (seed 003's
-  "equilibrium of momentum", medium accuracy): with the lateral force balance closed by the
-  *measured* lateral acceleration, F_yr = m·a_y − F_yf, so ``I_z·ṙ = L·F_yf − b·m·a_y``. F_yf comes
-  from the single-track model's slip angle; a_y is the IMU's, divided by ``ay_sensor_gain``
-  (1 + g·roll gradient: the sprung-mass IMU also reads g·sin φ in a steady turn). The integrated r
-  is never fed back, so the integration error sums up, as in the seed.
+  The observer below runs this model; on its own it gives the steady states and the low-speed state.
+- :class:`SingleTrackObserver` — the vehicle stage the device runs: a Kalman filter on the same
+  linear single-track model, stepped by δ and v_x and **corrected every sample by the measured
+  lateral acceleration** (closed loop, so nothing drifts). Its measurements are the IMU's a_y
+  (divided by ``ay_sensor_gain``: 1 + g·roll gradient, the sprung-mass IMU also reads g·sin φ in a
+  steady turn) through the model's ``a_y = (F_yf + F_yr)/m``, and the kinematic pseudo-measurement
+  ``r = a_y/v_x`` (exact in a steady turn, whatever the vehicle; its noise
+  ``kinematic_yaw_noise_rads`` stands for the transient's v·β̇ term). Because both use a measured
+  signal, a vehicle whose mass or tyres differ from the constants is pulled back towards what it
+  does rather than integrated away from it. (The version before issue 16 integrated the
+  yaw-moment balance open loop, as seed 003 did; its yaw rate drifted by up to 3 rad/s on a
+  J-turn of a vehicle other than its constants'.)
 - :class:`QuarterCarLoadModel` — the front-left tyre load (N) from a linear quarter car excited by
   the *measured* road height under the tyre (seed 003's low-accuracy model): no tyre damping, no
   lift-off, RK4 in 4 sub-steps per sample with the road interpolated linearly between the last two
@@ -31,8 +37,8 @@ trained on exactly what the device computes.
   see. Here its error is the road-height sensor's noise.)
 
 Units: SI throughout (kg, m, s, N, rad). Re-initialisation: :meth:`VehiclePhysics.reset` puts the
-single-track model into its steady state for the current δ and v and the yaw integrator at
-a_y/v (a steady turn's yaw rate), which is how the device app restarts after an input outage.
+observer into the single-track model's steady state for the current δ and v, with its yaw rate at
+a_y/v (a steady turn's), which is how the device app restarts after an input outage.
 
 Example::
 
@@ -63,10 +69,14 @@ def _check_positive(obj: Any, *names: str) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class VehicleConstants:
-    """What the single-track and yaw-moment models know of the vehicle: mass kg, yaw inertia kg·m²,
+    """What the single-track model and its observer know of the vehicle: mass kg, yaw inertia kg·m²,
     CG to front/rear axle m, axle cornering stiffness N/rad (both tyres of the axle), the lateral
     IMU's gain in a steady turn (1 + g·roll gradient, dimensionless) and the speed below which the
-    linear tyre model is not used (m/s)."""
+    linear tyre model is not used (m/s); then the observer's noise densities: process noise on β̇
+    (rad/s per √s) and ṙ (rad/s² per √s), which stand for the model's error (nonlinear tyres, other
+    vehicles), and the measurement noise of a_y (m/s²) and of the kinematic r = a_y/v (rad/s). The
+    noise values were chosen on training-grid manoeuvres (slaloms and the ADAC-like lane change) of
+    three vehicles, never on the held-out ones."""
 
     mass_kg: float
     yaw_inertia_kgm2: float
@@ -76,6 +86,10 @@ class VehicleConstants:
     cornering_rear_n_per_rad: float
     ay_sensor_gain: float = 1.0
     min_speed_mps: float = 3.0
+    process_noise_sideslip: float = 0.01
+    process_noise_yaw_rate: float = 0.3
+    ay_noise_mps2: float = 0.5
+    kinematic_yaw_noise_rads: float = 0.1
 
     def __post_init__(self) -> None:
         _check_positive(self, *(f.name for f in dataclasses.fields(self)))
@@ -200,58 +214,106 @@ class SingleTrackModel:
         return self.beta_rad, self.yaw_rate_rads
 
 
-class YawMomentModel:
-    """Yaw rate (rad/s) from the integrated yaw-moment balance ``I_z·ṙ = L·F_yf − b·m·a_y/gain``
-    (forward Euler, never corrected by a measured yaw rate); see the module docstring."""
+class SingleTrackObserver:
+    """Kalman filter on the linear single-track model, corrected by the measured a_y and by the
+    kinematic r = a_y/v_x; see the module docstring. State ``x`` (β rad, r rad/s), covariance ``p``.
+    Written out in scalars (2 states, 2 measurements): numpy's per-call cost on 2×2 arrays was ≈ 10×
+    this on the host."""
 
     def __init__(self, constants: VehicleConstants, dt_s: float):
         self.constants = constants
         self.dt_s = _check_dt(dt_s)
-        self.yaw_rate_rads = 0.0
+        c = constants
+        self._q = (c.process_noise_sideslip ** 2 * self.dt_s, c.process_noise_yaw_rate ** 2 * self.dt_s)
+        self._r = (c.ay_noise_mps2 ** 2, c.kinematic_yaw_noise_rads ** 2)
+        self.reset(0.0, 0.0)
 
-    def reset(self, yaw_rate_rads: float = 0.0) -> None:
-        self.yaw_rate_rads = float(yaw_rate_rads)
+    @property
+    def x(self) -> np.ndarray:
+        return np.array([self._beta, self._yaw])
 
-    def yaw_acceleration_radps2(self, front_force_n: float, ay_mps2: float) -> float:
-        c = self.constants
-        return (c.wheelbase_m * front_force_n - c.cg_to_rear_m * c.mass_kg * ay_mps2 / c.ay_sensor_gain) / c.yaw_inertia_kgm2
+    @property
+    def p(self) -> np.ndarray:
+        return np.array([[self._p11, self._p12], [self._p12, self._p22]])
 
-    def step(self, front_force_n: float, ay_mps2: float, vx_mps: float, steer_rad: float) -> float:
-        """Integrate one step; below ``min_speed_mps`` follow the kinematic r = v·δ/L instead."""
-        c = self.constants
-        if vx_mps < c.min_speed_mps:
-            self.yaw_rate_rads = vx_mps * steer_rad / c.wheelbase_m
-        else:
-            self.yaw_rate_rads += self.dt_s * self.yaw_acceleration_radps2(front_force_n, ay_mps2)
-        return self.yaw_rate_rads
+    def reset(self, beta_rad: float, yaw_rate_rads: float) -> None:
+        """State (β, r); covariance one step's process noise (the reset state is trusted)."""
+        self._beta, self._yaw = float(beta_rad), float(yaw_rate_rads)
+        self._p11, self._p12, self._p22 = self._q[0], 0.0, self._q[1]
+
+    def step(self, steer_rad: float, vx_mps: float, ay_mps2: float) -> tuple[float, float]:
+        """Predict one ``dt_s`` with δ, v held (second-order transition of ẋ = A·x + B·δ), then
+        correct by this sample's a_y, through ``a_y = C·x + D·δ`` and ``r = a_y/v`` (rad, rad/s
+        out). Call only at v ≥ ``min_speed_mps``."""
+        c, h, v, d = self.constants, self.dt_s, float(vx_mps), float(steer_rad)
+        m, iz, a, b = c.mass_kg, c.yaw_inertia_kgm2, c.cg_to_front_m, c.cg_to_rear_m
+        cf, cr = c.cornering_front_n_per_rad, c.cornering_rear_n_per_rad
+        moment = b * cr - a * cf
+        # A·h and the transition T = I + A·h + (A·h)²/2; input gain G = (I·h + A·h²/2)·B
+        x11, x12 = -(cf + cr) / (m * v) * h, (moment / (m * v * v) - 1.0) * h
+        x21, x22 = moment / iz * h, -(a * a * cf + b * b * cr) / (iz * v) * h
+        t11 = 1.0 + x11 + 0.5 * (x11 * x11 + x12 * x21)
+        t12 = x12 + 0.5 * (x11 * x12 + x12 * x22)
+        t21 = x21 + 0.5 * (x21 * x11 + x22 * x21)
+        t22 = 1.0 + x22 + 0.5 * (x21 * x12 + x22 * x22)
+        b1, b2 = cf / (m * v), a * cf / iz
+        g1 = h * (b1 + 0.5 * (x11 * b1 + x12 * b2))
+        g2 = h * (b2 + 0.5 * (x21 * b1 + x22 * b2))
+        beta = t11 * self._beta + t12 * self._yaw + g1 * d
+        yaw = t21 * self._beta + t22 * self._yaw + g2 * d
+        p11, p12, p22 = self._p11, self._p12, self._p22
+        q11 = t11 * p11 + t12 * p12          # (T·P) row 1
+        q12 = t11 * p12 + t12 * p22
+        q21 = t21 * p11 + t22 * p12          # (T·P) row 2
+        q22 = t21 * p12 + t22 * p22
+        p11 = q11 * t11 + q12 * t12 + self._q[0]
+        p12 = q11 * t21 + q12 * t22
+        p22 = q21 * t21 + q22 * t22 + self._q[1]
+        # measurements H = [[c1, c2], [0, 1]]: a_y (gain-corrected) and the kinematic r = a_y/v
+        c1, c2 = -(cf + cr) / m, moment / (m * v)
+        ay = ay_mps2 / c.ay_sensor_gain
+        e1 = ay - cf / m * d - (c1 * beta + c2 * yaw)
+        e2 = ay / v - yaw
+        u1, u2 = p11 * c1 + p12 * c2, p12 * c1 + p22 * c2          # P·Hᵀ, first column
+        s11, s12, s22 = c1 * u1 + c2 * u2 + self._r[0], u2, p22 + self._r[1]
+        det = s11 * s22 - s12 * s12
+        k11, k12 = (u1 * s22 - p12 * s12) / det, (p12 * s11 - u1 * s12) / det
+        k21, k22 = (u2 * s22 - p22 * s12) / det, (p22 * s11 - u2 * s12) / det
+        self._beta = beta + k11 * e1 + k12 * e2
+        self._yaw = yaw + k21 * e1 + k22 * e2
+        m11, m12 = 1.0 - k11 * c1, -(k11 * c2 + k12)               # I − K·H
+        m21, m22 = -k21 * c1, 1.0 - (k21 * c2 + k22)
+        self._p11 = m11 * p11 + m12 * p12
+        self._p12 = 0.5 * ((m11 * p12 + m12 * p22) + (m21 * p11 + m22 * p12))
+        self._p22 = m21 * p12 + m22 * p22
+        return self._beta, self._yaw
 
 
 class VehiclePhysics:
-    """The vehicle's physical stage: :class:`SingleTrackModel` (sideslip) and :class:`YawMomentModel`
-    (yaw rate), stepped together from δ (rad), v_x (m/s) and the IMU's a_y (m/s²)."""
+    """The vehicle's physical stage: :class:`SingleTrackObserver` (sideslip and yaw rate), stepped
+    from δ (rad), v_x (m/s) and the IMU's a_y (m/s²); kinematic below ``min_speed_mps``."""
 
     def __init__(self, constants: VehicleConstants, dt_s: float):
         self.constants = constants
         self.single_track = SingleTrackModel(constants, dt_s)
-        self.yaw_moment = YawMomentModel(constants, dt_s)
+        self.observer = SingleTrackObserver(constants, dt_s)
 
     def reset(self, steer_rad: float = 0.0, vx_mps: float = 0.0, ay_mps2: float = 0.0) -> None:
-        """Steady state for the current inputs: the single-track model's (β, r) for δ and v, the yaw
-        integrator at a_y/(gain·v) (a steady turn; kinematic below ``min_speed_mps``)."""
+        """Steady state for the current inputs: the single-track model's β for δ and v, the yaw rate
+        at a_y/(gain·v) (a steady turn; kinematic below ``min_speed_mps``)."""
         self.single_track.reset(steer_rad, vx_mps)
         c = self.constants
-        if vx_mps < c.min_speed_mps:
-            self.yaw_moment.reset(vx_mps * steer_rad / c.wheelbase_m)
-        else:
-            self.yaw_moment.reset(ay_mps2 / c.ay_sensor_gain / vx_mps)
+        if vx_mps >= c.min_speed_mps:
+            self.single_track.yaw_rate_rads = ay_mps2 / c.ay_sensor_gain / vx_mps
+        self.observer.reset(self.single_track.beta_rad, self.single_track.yaw_rate_rads)
 
     def step(self, steer_rad: float, vx_mps: float, ay_mps2: float) -> tuple[float, float]:
-        """One sample: returns (sideslip β_PM rad, yaw rate r_PM rad/s). The yaw-moment balance uses
-        the front force of the single-track state *before* this step (a causal, explicit step)."""
-        front = self.single_track.front_force_n(steer_rad, vx_mps)
-        r = self.yaw_moment.step(front, ay_mps2, vx_mps, steer_rad)
-        beta, _ = self.single_track.step(steer_rad, vx_mps)
-        return beta, r
+        """One sample: returns (sideslip β_PM rad, yaw rate r_PM rad/s)."""
+        if vx_mps < self.constants.min_speed_mps:
+            beta, r = self.single_track.step(steer_rad, vx_mps)
+            self.observer.reset(beta, r)
+            return beta, r
+        return self.observer.step(steer_rad, vx_mps, ay_mps2)
 
 
 class QuarterCarLoadModel:

@@ -17,7 +17,6 @@ from edge.apps.hybrid_physics import (
     SingleTrackModel,
     VehicleConstants,
     VehiclePhysics,
-    YawMomentModel,
     quarter_car_over_runs,
     vehicle_physics_over_runs,
 )
@@ -63,25 +62,47 @@ def test_single_track_below_min_speed_is_kinematic_and_reset_is_steady():
     np.testing.assert_allclose(after, before, rtol=1e-9)  # the reset state is a fixed point
 
 
-def test_yaw_moment_balance_holds_a_steady_turn_and_integrates_a_moment():
+def test_observer_holds_a_consistent_steady_turn():
     c = CAR
     steer, v = 0.02, 20.0
     physics = VehiclePhysics(c, DT)
     beta_ss, r_ss = c.steady_state(steer, v)
     ay_measured = v * r_ss * c.ay_sensor_gain        # steady turn: a_y = v·r, and the IMU reads it with its gain
     physics.reset(steer, v, ay_measured)
-    assert physics.yaw_moment.yaw_rate_rads == pytest.approx(r_ss)
+    assert tuple(physics.observer.x) == pytest.approx((beta_ss, r_ss))
     for _ in range(300):
         beta, r = physics.step(steer, v, ay_measured)
-    # L·F_yf = b·m·a_y in a steady turn: no moment, the integrator stays put
-    assert r == pytest.approx(r_ss, rel=1e-9) and beta == pytest.approx(beta_ss, rel=1e-9)
-    # an unbalanced moment integrates linearly (open loop, never fed back): ṙ = −b·m·Δa_y/(gain·I_z)
-    yaw = YawMomentModel(c, DT)
-    front = c.cg_to_rear_m * c.mass_kg * 1.0 / c.wheelbase_m   # balances a_y = gain·1 m/s²
-    for _ in range(100):
-        yaw.step(front, c.ay_sensor_gain * 1.0 + 0.5, v, steer)
-    expected = -1.0 * c.cg_to_rear_m * c.mass_kg * 0.5 / (c.ay_sensor_gain * c.yaw_inertia_kgm2)
-    assert yaw.yaw_rate_rads == pytest.approx(expected, rel=1e-9)
+    # the model and both measurements agree: nothing moves
+    assert r == pytest.approx(r_ss, rel=1e-9) and beta == pytest.approx(beta_ss, rel=1e-9, abs=1e-12)
+
+
+def test_observer_on_another_vehicle_follows_the_measured_turn_and_does_not_drift():
+    """A heavier vehicle with softer front tyres turns less for the same steer: the observer (told the
+    constants of CAR) settles near the measured a_y/v, not at its own model's steady state, and stays there."""
+    import dataclasses
+
+    steer, v = 0.02, 20.0
+    other = dataclasses.replace(CAR, mass_kg=2100.0, yaw_inertia_kgm2=3500.0, cornering_front_n_per_rad=60_000.0)
+    _, r_true = other.steady_state(steer, v)
+    _, r_model = CAR.steady_state(steer, v)
+    ay_measured = v * r_true * CAR.ay_sensor_gain
+    physics = VehiclePhysics(CAR, DT)
+    physics.reset(steer, v, ay_measured)
+    yaw = [physics.step(steer, v, ay_measured)[1] for _ in range(1000)]
+    assert abs(yaw[-1] - r_true) < 0.2 * abs(r_true) < abs(r_model - r_true)   # measured, not modelled
+    assert yaw[-1] == pytest.approx(yaw[499], rel=1e-6)                         # 5 s → 10 s: no drift
+
+
+def test_blend_bounds_and_weighs_the_correction():
+    from edge.apps.hybrid_estimator import blend_residual
+
+    physics = np.array([[0.01, 0.2], [0.01, 0.2]])
+    residual = np.array([[0.001, -0.5], [-0.02, 0.01]])
+    out = blend_residual(physics, residual, [0.005, 0.1])
+    np.testing.assert_allclose(out, [[0.011, 0.1], [0.005, 0.21]])
+    np.testing.assert_allclose(blend_residual(physics, residual, [0.005, 0.1], 0.0), physics)  # no confidence
+    np.testing.assert_allclose(blend_residual(physics, residual, [1.0, 1.0], np.array([[0.5], [2.0]])),
+                               [[0.0105, -0.05], [-0.01, 0.21]])                              # weight clipped to 1
 
 
 def test_quarter_car_static_load_and_step_response():
@@ -136,14 +157,27 @@ from tests.apps import _can_app  # noqa: E402
 DBC_STEP = 1e-4  # HYBRID_ESTIMATE's SideslipAngle / YawRate resolution
 
 
-def test_shipped_bundle_records_physics_beating_and_physics_constants(model):
+def test_shipped_bundle_records_corrections_their_bounds_the_family_and_the_cross_vehicle_test(model):
+    from edge.apps.hybrid_estimator import RESIDUAL_NAMES
+    from hil_sim.scenarios.hybrid import cross_vehicle_manoeuvres
+    from hil_sim.scenarios.vehicle_family import HELD_OUT_VEHICLES, TRAINING_FAMILY
+
     raw = model.manifest.raw
     assert raw["rate_hz"] == 100
     assert raw["inputs"][0]["feature_names"][:2] == ["sideslip_pm_rad", "yaw_rate_pm_rads"]
     assert "yaw_rate_rads" not in raw["inputs"][0]["feature_names"]  # the gyro is not an input
-    VehicleConstants.from_dict(raw["training"]["physics"]["vehicle"])
-    iso = raw["training"]["evaluation"]["runs"]["iso_dlc_90kmh"]["with_sensor_noise"]
-    assert iso["yaw_rate"]["model.onnx"] < 0.25 * iso["yaw_rate"]["physics"]
+    assert list(model.outputs[0].feature_names) == list(RESIDUAL_NAMES)
+    physics = raw["training"]["physics"]
+    VehicleConstants.from_dict(physics["vehicle"])
+    assert all(physics["residual_limits"][n] > 0 for n in RESIDUAL_NAMES)
+    assert raw["training"]["dataset"]["family"]["envelope"] == TRAINING_FAMILY.ranges()
+    assert raw["inputs"][0]["envelope"]["kind"] == "mahalanobis"
+    ev = raw["training"]["evaluation"]
+    assert set(ev["cross_vehicle"]["held_out"]) == set(HELD_OUT_VEHICLES)
+    assert all(set(per) == set(cross_vehicle_manoeuvres()) for per in ev["cross_vehicle"]["held_out"].values())
+    # the closed-loop physics does not drift: on the VAN's lane change its yaw rate is a tenth of the truth's RMS
+    iso = ev["runs"]["iso_dlc_90kmh"]["with_sensor_noise"]["yaw_rate"]
+    assert iso["physics"] < 0.1 * iso["zero"]
 
 
 def test_lockstep_hil_matches_the_model_and_the_physics_run_offline(model, can_root, recording):
@@ -172,13 +206,24 @@ def test_lockstep_hil_matches_the_model_and_the_physics_run_offline(model, can_r
     last = recorder.calls[-1][0]
     np.testing.assert_allclose(last[-1, :2], r.physics[-1], atol=1e-6)
     np.testing.assert_allclose(last[:, 0], r.physics[-window:, 0], atol=1e-6)
+    # the estimate is the physics plus the network's bounded correction, through blend_residual
+    from edge.apps.hybrid_estimator import RESIDUAL_NAMES, blend_residual
+
+    names = list(model.outputs[0].feature_names)
+    limits = [model.manifest.raw["training"]["physics"]["residual_limits"][n] for n in RESIDUAL_NAMES]
+    residual = np.array([np.asarray(model(c.astype(np.float32)))[0, [names.index(n) for n in RESIDUAL_NAMES]]
+                         for c in recorder.calls])
+    np.testing.assert_allclose(r.estimate[r.valid], blend_residual(r.physics[r.valid], residual, limits), atol=1e-9)
     # wire and slot carry that estimate
     wire = r.wire[r.valid]
     assert np.all(wire[:, 2] == 1) and np.max(np.abs(wire[:, :2] - r.estimate[r.valid])) <= DBC_STEP / 2 + 1e-9
     np.testing.assert_allclose(r.slot[r.valid][:, :2], r.estimate[r.valid], atol=1e-7)
-    # live: the hybrid's yaw rate beats the integrated yaw-moment balance by a wide margin
+    # live: the closed-loop physics holds the yaw rate to a tenth of the truth's RMS (no drift), and the
+    # hybrid stays far from answering zero (on this lane change it is worse than its physics: models/README.md)
     m = r.metrics
-    assert m["yaw_rate"]["hybrid_rmse"] < 0.5 * m["yaw_rate"]["physics_rmse"], m
+    truth_rms = float(np.sqrt(np.mean(r.truth[r.valid, 1] ** 2)))
+    assert m["yaw_rate"]["physics_rmse"] < 0.1 * truth_rms, m
+    assert m["yaw_rate"]["hybrid_rmse"] < 0.25 * truth_rms, m
     assert m["sideslip"]["hybrid_rmse"] < 0.004, m
     assert r.loop.overruns == 0
 
@@ -239,6 +284,48 @@ def test_nan_sensor_is_never_fed_to_the_model_and_physics_restarts(model, record
         assert abs(restart.yaw_rate_pm_rads - 2.0 / gain / 20.0) < 0.01
 
 
+def test_out_of_envelope_window_publishes_the_physics_alone_flagged_invalid_and_counted(model, recording):
+    """A roll-rate oscillation of ±1 rad/s (tens of σ of the training windows) in a steady turn: the
+    network is not run on those windows, HYBRID_ESTIMATE carries the physics alone with EstimateValid 0,
+    the slot NaN with the physics fields, the count is in the stats; the turn before it is valid."""
+    from edge.drivers.can_source import CanSource
+    from hil_sim.clock import SimClock
+
+    clock = SimClock()
+    recorder = recording(model)
+    shaking = (0.5, 1.0)
+
+    def roll_rate(t):
+        return 1.0 * (-1) ** round(t / DT) if shaking[0] <= t < shaking[1] else 0.0
+
+    with (_steady_turn_ecu(clock, "hybrid-envelope", roll_rate) as ecu,
+          can.Bus(interface="virtual", channel="hybrid-envelope") as listener,
+          HybridEstimator(recorder, CanSource(ecu.app_bus, ecu.db, ecu.mapping, clock=clock, stale_after_s=0.025),
+                          clock=clock) as app):
+        assert app.envelope is not None
+        frame_id = ecu.db.get_message_by_name("HYBRID_ESTIMATE").frame_id
+        results, wire = [], []
+        for k in range(150):
+            clock.advance_to(k * DT)
+            calls = len(recorder.calls)
+            results.append(app.step())
+            sent = [ecu.db.decode_message(f.arbitration_id, f.data, decode_choices=False)
+                    for f in iter(lambda: listener.recv(timeout=0), None) if f.arbitration_id == frame_id]
+            assert len(sent) == 1
+            wire.append((sent[0]["SideslipAngle"], sent[0]["YawRate"], sent[0]["EstimateValid"], len(recorder.calls) - calls))
+        wire = np.array(wire)
+        t = np.arange(150) * DT
+        out = np.array([e.reason.startswith("input window outside the training envelope") for e in results])
+        hot = (t >= shaking[0] + 0.05) & (t < shaking[1])
+        assert out[hot].all() and not any(e.valid for e, h in zip(results, hot, strict=True) if h)
+        assert np.all(wire[hot, 2] == 0) and np.all(wire[hot, 3] == 0)        # flagged; the network not run
+        pm = np.array([(e.sideslip_pm_rad, e.yaw_rate_pm_rads) for e in results])
+        assert np.max(np.abs(wire[hot, :2] - pm[hot])) <= DBC_STEP / 2 + 1e-9   # the physics alone on the wire
+        assert app.stats.out_of_envelope == int(out.sum()) and app.stats.reasons["out of envelope"] == int(out.sum())
+        steady = (t >= 0.3) & (t < shaking[0])
+        assert all(e.valid for e, s in zip(results, steady, strict=True) if s) and np.all(wire[steady, 2] == 1)
+
+
 def test_bus_off_flags_invalid_and_recovers(model, can_root):
     from hil_sim.faults import Fault, FaultSchedule
     from hil_sim.rigs.hybrid import run_hybrid_sim
@@ -285,7 +372,8 @@ def test_tiny_recipe_builds_a_bundle_the_app_runs(tmp_path, can_root):
     ev = result.manifest["training"]["evaluation"]["runs"]["iso_dlc_90kmh"]["with_sensor_noise"]
     assert set(ev) == {"sideslip", "yaw_rate"} and ev["yaw_rate"]["physics"] > 0
     r = run_hybrid_sim(str(out), can_root=can_root, duration_s=1.0, backend="onnx")
-    assert r.valid[-1] and r.valid.sum() == 100 - 8
+    # every cycle after the window filled ran the network or was held out of the tiny model's narrow envelope
+    assert r.valid.sum() + r.app_stats["out_of_envelope"] == 100 - 8  # 64 calibration windows: a tight envelope
 
 
 @pytest.mark.slow
@@ -336,14 +424,14 @@ def test_hot_reload_from_a_flash_target_swaps_between_cycles_and_restarts_physic
         assert not valid[swaps[1]:swaps[1] + window - 1].any() and valid[swaps[1] + window - 1:].all()
 
 
-def _steady_turn_ecu(clock, channel: str):
+def _steady_turn_ecu(clock, channel: str, roll_rate=lambda t: 0.0):
     """The van's ECU (:class:`~hil_sim.rigs.hybrid.HybridRig`'s frames) sending a steady 2 m/s² turn
-    at 20 m/s, and the app's bus, on a python-can ``virtual`` channel."""
+    at 20 m/s (``roll_rate(t)`` rad/s), and the app's bus, on a python-can ``virtual`` channel."""
     from hil_sim.rigs.hybrid import HybridRig
 
-    signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "roll_rate_rads": 0.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
-    return _can_app.virtual_ecu("hybrid", lambda t: dict(signals), clock, HybridRig.messages, channel=channel,
-                       node_name="van_ecu")
+    signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
+    return _can_app.virtual_ecu("hybrid", lambda t: {**signals, "roll_rate_rads": roll_rate(t)}, clock,
+                                HybridRig.messages, channel=channel, node_name="van_ecu")
 
 
 def _manifest_text(bundle) -> str:
