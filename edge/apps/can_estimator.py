@@ -475,18 +475,9 @@ def open_can_estimator(app_class: type, bundle: Any, bus: Any, mapping: Any, *, 
         if not mapping.dbc:
             raise EdgeValueError("the mapping names no 'dbc' file; pass db= (a cantools database) or add \"dbc\" to the mapping")
         db = load_database(mapping.dbc, strict=mapping.strict)
-    reloader = None
-    if isinstance(bundle, (str, os.PathLike)) and os.path.isdir(bundle):
-        from edge.deploy.reload import ModelReloader
+    from edge.deploy.reload import open_model
 
-        reloader = ModelReloader(bundle, backend=backend, num_threads=1, clock=clock, **(reload_options or {}))
-        model = reloader.model
-    elif isinstance(bundle, (str, os.PathLike)):
-        from edge.runtime import load
-
-        model = load(bundle, backend=backend, num_threads=1)
-    else:
-        model = bundle
+    model, reloader = open_model(bundle, backend=backend, clock=clock, **(reload_options or {}))
     source = writer = None
     try:
         rate = kwargs.get("rate_hz") or (model.manifest.rate_hz if getattr(model, "manifest", None) is not None else None)

@@ -418,3 +418,20 @@ class ModelReloader(Closing):
 
     def __repr__(self) -> str:
         return f"<ModelReloader {self.watch} running {self.version} ({self.state}, {self.swaps} swaps)>"
+
+
+def open_model(bundle: Any, *, backend: str = "auto", precision: str | None = None, clock: Any = None,
+               num_threads: int = 1, **reload_options: Any) -> tuple[Any, "ModelReloader | None"]:
+    """What an app runs from ``bundle``: a flash target directory gives a :class:`ModelReloader` over it
+    (hot reload: ``reload_options`` go to it) and its current model; a bundle path gives the loaded
+    model; anything else is taken as a loaded model. Returns ``(model, reloader or None)``; the caller
+    owns both."""
+    if isinstance(bundle, (str, os.PathLike)) and os.path.isdir(bundle):
+        reloader = ModelReloader(bundle, backend=backend, precision=precision, num_threads=num_threads, clock=clock,
+                                 **reload_options)
+        return reloader.model, reloader
+    if isinstance(bundle, (str, os.PathLike)):
+        from edge.runtime import load
+
+        return load(bundle, backend=backend, precision=precision, num_threads=num_threads), None
+    return bundle, None

@@ -62,19 +62,12 @@ def inference_process_main(slot_name: str, model_path: str, config: BalancerConf
     (:mod:`edge.record.balancer`; the control process records the rest)."""
     import signal
 
-    import edge.runtime
     from edge.control.handoff import SlotWriter
+    from edge.deploy.reload import open_model
     from edge.drivers.camera import Camera
 
     clock = clock_factory() if clock_factory is not None else MonotonicClock()
-    reloader = None
-    if os.path.isdir(model_path):
-        from edge.deploy.reload import ModelReloader
-
-        reloader = ModelReloader(model_path, backend=backend, precision=precision, num_threads=1, clock=clock)
-        model = reloader.model
-    else:
-        model = edge.runtime.load(model_path, backend=backend, precision=precision, num_threads=1)
+    model, reloader = open_model(model_path, backend=backend, precision=precision, clock=clock)
     camera = writer = recorder = None
     try:
         source = camera_factory(clock)
