@@ -27,7 +27,12 @@ test: $(VENV)/.installed peer-tests
 test-fast: $(VENV)/.installed peer-tests
 	$(PY) -m pytest -q -m "not slow"
 
+# Mutation score of the device core (a benchmark: about an hour, never part of `make test`); see
+# benchmarks/mutation_score.py. ARGS="--only control" or ARGS="--report" narrow it.
+mutation: $(VENV)/.installed
+	$(PY) benchmarks/mutation_score.py $(ARGS)
+
 demo: $(VENV)/.installed
 	$(VENV)/bin/edge run balancer --sim
 
-.PHONY: setup peer-tests test test-fast demo
+.PHONY: setup peer-tests test test-fast mutation demo
