@@ -1,0 +1,86 @@
+"""PID gain changes, manual output and the cascade's reset, each with the exact value it must give.
+
+Found by mutation testing (benchmarks/mutation_score.py): these paths were run by the cascade tests but
+their results were never compared with a number, so e.g. a reset that left the outer loop's divider count
+or its accumulated dt behind went unnoticed.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from edge.control.pid import PID, CascadePID
+
+
+def test_each_gain_can_be_changed_alone():
+    pid = PID(2.0, 1.0, 0.5)
+    pid.set_gains(kd=0.3)
+    assert pid.gains == (2.0, 1.0, 0.3)
+    pid.set_gains(ki=0.7)
+    assert pid.gains == (2.0, 0.7, 0.3)
+    pid.set_gains(kp=4.0)
+    assert pid.gains == (4.0, 0.7, 0.3)
+
+
+def test_a_gain_change_before_the_first_update_has_nothing_to_absorb():
+    pid = PID(2.0, 1.0)
+    pid.set_gains(kp=3.0)
+    assert pid.integral == 0.0
+    assert pid.update(0.0, 0.01, setpoint=1.0) == pytest.approx(3.0 + 1.0 * 1.0 * 0.01)
+
+
+def test_a_kp_change_is_absorbed_for_the_weighted_setpoint_even_when_ki_equals_the_old_kp():
+    # ki == old kp and setpoint != 1 with a weight != 1: the absorbed step is (kp - kp') * (b*r - y).
+    pid = PID(2.0, 2.0, setpoint_weight=0.5)
+    for _ in range(5):
+        u = pid.update(0.25, 0.01, setpoint=2.0)
+    pid.set_gains(kp=5.0)
+    # Same measurement next cycle: only the integrator moves (ki * e * dt), the kp step is absorbed.
+    assert pid.update(0.25, 0.01) == pytest.approx(u + 2.0 * 1.75 * 0.01, abs=1e-12)
+
+
+def test_a_kp_change_without_bumpless_steps_the_output():
+    pid = PID(2.0, 1.0)
+    for _ in range(5):
+        u = pid.update(0.25, 0.01, setpoint=1.0)
+    pid.set_gains(kp=5.0, bumpless=False)
+    assert pid.update(0.25, 0.01) == pytest.approx(u + 3.0 * 0.75 + 1.0 * 0.75 * 0.01, abs=1e-12)
+
+
+def test_manual_output_is_clamped_and_visible_at_once():
+    pid = PID(1.0, output_limits=(-1.0, 1.0))
+    pid.set_manual(0.4)
+    assert pid.output == 0.4  # before any update
+    pid.set_manual(7.0)
+    assert pid.output == 1.0
+
+
+def test_back_to_automatic_is_bumpless_with_a_feedforward():
+    pid = PID(2.0, 1.0, output_limits=(-5, 5))
+    for _ in range(10):
+        pid.update(0.5, 0.01, setpoint=1.0, feedforward=0.3)
+    pid.set_manual(0.7)
+    pid.update(0.5, 0.01, feedforward=0.3)
+    pid.set_auto()
+    # Same inputs: continues from 0.7 plus one integration step; the feedforward is not counted twice.
+    assert pid.update(0.5, 0.01, feedforward=0.3) == pytest.approx(0.7 + 1.0 * 0.5 * 0.01, abs=1e-12)
+
+
+def test_cascade_reset_restarts_the_divider_and_the_outer_dt():
+    outer = PID(0.5, 2.0, output_limits=(-0.2, 0.2), name="speed")
+    cas = CascadePID(outer, PID(10.0, name="angle"), outer_divider=3)
+    cas.update(1.0, 0.9, 0.0, 0.01)
+    cas.update(1.0, 0.9, 0.0, 0.01)  # mid-count, 0.01 s of outer dt accumulated
+    cas.reset()
+    cas.update(1.0, 0.8, 0.0, 0.01)
+    # The outer loop ran on the first update after the reset, over that update's dt alone.
+    assert outer.integral == pytest.approx(2.0 * 0.2 * 0.01)
+    assert cas.inner_setpoint == pytest.approx(0.5 * 0.2 + 2.0 * 0.2 * 0.01)
+
+
+def test_cascade_reset_in_manual_keeps_the_inner_setpoint_at_the_tracked_angle():
+    cas = CascadePID(PID(0.05, 0.02, output_limits=(-0.15, 0.15)), PID(3.0, 2.0), inner_offset=0.01)
+    cas.set_manual(0.0)
+    cas.update(0.0, 0.0, 0.05, 0.01)  # the outer loop tracks "hold 0.05 rad"
+    cas.reset()
+    assert cas.inner_setpoint == pytest.approx(0.05)
