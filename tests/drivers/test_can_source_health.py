@@ -1,0 +1,82 @@
+"""CanSource.health() and the bus-off restart hook, checked value by value (found by mutation testing:
+``health()`` was read for its stale list only, and the restart hook was never called in a test)."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+
+import can
+import pytest
+
+from edge.drivers.can_source import CanSource
+from hil_sim.clock import SimClock
+from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_mapping
+from hil_sim.faults import Fault, FaultSchedule
+
+
+@pytest.fixture
+def can_root():
+    root = tempfile.mkdtemp(prefix="es", dir="/tmp")  # a Unix socket path must fit in 107 bytes
+    yield root
+    shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def db():
+    return load_vehicle_db()
+
+
+def test_health_counts_frames_and_every_kind_of_drop(can_root, db):
+    clock = SimClock()
+    tx = can.Bus(interface="edge_sim", channel="veh", root=can_root)
+    rx = can.Bus(interface="edge_sim", channel="veh", root=can_root)
+    try:
+        src = CanSource(rx, db, vehicle_mapping("van"), clock=clock)
+        imu, chassis = db.get_message_by_name("VAN_IMU"), db.get_message_by_name("VAN_CHASSIS")
+        good = imu.encode({"AccelX": 1.0, "AccelY": 2.0, "RollRate": 0.1, "YawRate": 0.2})
+        bad_speed = chassis.encode({"SteeringAngle": 0.1, "VehicleSpeed": 0.0, "AliveCounter": 1})
+        bad_speed = bytes(bad_speed[:2]) + b"\xff\xff" + bytes(bad_speed[4:])  # 655.35 m/s: out of range
+        for frame_id, data in ((imu.frame_id, good), (0x7FF, bytes(8)), (imu.frame_id, good[:5]),
+                               (chassis.frame_id, bad_speed)):
+            tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        clock.sleep(0.001)
+        assert src.poll() == 4
+        health = src.health()
+        assert health == {
+            "bus_off": False,
+            "last_error": "",
+            "stale_features": ["vx_mps"],  # the only feature without a good value yet
+            "frames": 4,
+            "dropped": 3,  # unknown id + short frame + out of range
+        }
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+def test_the_restart_hook_gets_the_bus_in_bus_off_no_more_often_than_restart_after_s(can_root, db):
+    clock = SimClock()
+    mapping = vehicle_mapping("van")
+    ecu_bus = can.Bus(interface="edge_sim", channel="veh", root=can_root)
+    our_bus = can.Bus(interface="edge_sim", channel="veh", root=can_root)
+    try:
+        node = VirtualCanNode(ecu_bus, db, lambda t: {n: 0.0 for n in (*mapping.features, *mapping.targets)}, clock,
+                              messages=["VAN_IMU", "VAN_CHASSIS"], signal_map=mapping,
+                              faults=FaultSchedule([Fault("bus_off", onset_s=0.5, duration_s=0.3)]))
+        restarts = []
+        src = CanSource(our_bus, db, mapping, clock=clock, restart_after_s=0.1,
+                        restart=lambda bus: restarts.append((clock.now(), bus)))
+        src.start_periodic("VAN_ESTIMATE", {"RollAngle": 0.0, "SideslipAngle": 0.0, "EstimateValid": 1})
+        for _ in range(100):
+            clock.sleep(0.01)
+            src.poll()
+            node.poll_received()
+        assert src.stats.bus_off_events == 1 and not src.bus_off
+        assert len(restarts) >= 2 and all(bus is our_bus for _, bus in restarts)
+        times = [t for t, _ in restarts]
+        assert all(later - earlier >= 0.1 - 1e-9 for earlier, later in zip(times, times[1:]))
+        assert 0.5 < times[0] < 0.8 + 0.1
+    finally:
+        ecu_bus.shutdown()
+        our_bus.shutdown()
