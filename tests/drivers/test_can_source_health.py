@@ -7,6 +7,7 @@ import shutil
 import tempfile
 
 import can
+import numpy as np
 import pytest
 
 from edge.drivers.can_source import CanSource
@@ -75,7 +76,7 @@ def test_the_restart_hook_gets_the_bus_in_bus_off_no_more_often_than_restart_aft
         assert src.stats.bus_off_events == 1 and not src.bus_off
         assert len(restarts) >= 2 and all(bus is our_bus for _, bus in restarts)
         times = [t for t, _ in restarts]
-        assert all(later - earlier >= 0.1 - 1e-9 for earlier, later in zip(times, times[1:]))
+        assert all(np.diff(times) >= 0.1 - 1e-9)
         assert 0.5 < times[0] < 0.8 + 0.1
     finally:
         ecu_bus.shutdown()
