@@ -60,10 +60,16 @@ class Bundle:
         name = self.manifest.probe_file
         if name is None:
             return None
+        import zipfile
+
         import numpy as np
 
-        with np.load(io.BytesIO(self.file(name)), allow_pickle=False) as npz:
-            return {k: npz[k] for k in npz.files}
+        try:
+            with np.load(io.BytesIO(self.file(name)), allow_pickle=False) as npz:
+                return {k: npz[k] for k in npz.files}
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:  # object arrays, pickles, a torn zip
+            raise BundleError(f"probe file {name!r}: expected an .npz of plain numeric arrays, got one numpy cannot "
+                              f"load without unpickling ({exc}); re-export the bundle") from None
 
 
 def read_bundle(
