@@ -10,6 +10,7 @@ from __future__ import annotations
 import pytest
 
 from edge.control.pid import PID, CascadePID
+from edge.errors import EdgeValueError
 
 
 def test_each_gain_can_be_changed_alone():
@@ -84,3 +85,67 @@ def test_cascade_reset_in_manual_keeps_the_inner_setpoint_at_the_tracked_angle()
     cas.update(0.0, 0.0, 0.05, 0.01)  # the outer loop tracks "hold 0.05 rad"
     cas.reset()
     assert cas.inner_setpoint == pytest.approx(0.05)
+
+
+def _one_saturated_step(pid: PID, setpoint: float) -> tuple[float, float]:
+    """From rest, one update far from the setpoint: (the tentative integral, the unsaturated output)."""
+    pid.update(0.0, 0.01, setpoint=setpoint)
+    return pid.terms.i, pid.terms.unsaturated
+
+
+@pytest.mark.parametrize("kp, ki, kd, expected_gain", [
+    (2.0, 0.5, 0.02, 1 / (4.0 * 0.01) ** 0.5),  # PID: 1/sqrt(Ti*Td), Ti = kp/ki = 4 s, Td = kd/kp = 0.01 s
+    (0.8, 0.5, 0.0, 0.5 / 0.8),  # PI: 1/Ti
+])
+def test_back_calculation_bleeds_the_integrator_with_the_default_tracking_gain(kp, ki, kd, expected_gain):
+    pid = PID(kp, ki, kd, output_limits=(-1.0, 1.0))
+    i, v = _one_saturated_step(pid, setpoint=10.0)
+    assert v > 1.0
+    assert pid.integral == pytest.approx(i + min(1.0, expected_gain * 0.01) * (1.0 - v), abs=1e-12)
+
+
+def test_back_calculation_without_a_proportional_part_puts_the_integrator_at_the_limit():
+    pid = PID(0.0, 1.0, output_limits=(-1.0, 1.0))
+    _one_saturated_step(pid, setpoint=1000.0)
+    assert pid.integral == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("limits", [(float("nan"), 1.0), (-1.0, float("nan")), (1.0, 1.0)])
+def test_limits_must_be_numbers_with_lower_below_upper(limits):
+    with pytest.raises(EdgeValueError):
+        PID(1.0, output_limits=limits)
+
+
+def test_the_setpoint_defaults_to_zero():
+    assert PID(2.0).update(0.5, 0.01) == pytest.approx(-1.0)
+
+
+def test_a_new_cascade_runs_the_outer_loop_every_update_over_that_updates_dt():
+    outer = PID(0.5, 2.0, output_limits=(-0.2, 0.2))
+    cas = CascadePID(outer, PID(10.0), inner_offset=0.01)
+    assert cas.inner_setpoint == pytest.approx(0.01)  # before any update: the offset plus the outer output 0
+    cas.update(1.0, 0.8, 0.0, 0.01)
+    assert outer.integral == pytest.approx(2.0 * 0.2 * 0.01)
+    cas.update(1.0, 0.9, 0.0, 0.01)
+    assert outer.integral == pytest.approx(2.0 * 0.2 * 0.01 + 2.0 * 0.1 * 0.01)
+
+
+def test_a_cascade_built_on_a_manual_outer_loop_starts_from_its_output():
+    outer = PID(0.5, output_limits=(-0.2, 0.2))
+    outer.set_manual(0.1)
+    assert CascadePID(outer, PID(10.0), inner_offset=0.01).inner_setpoint == pytest.approx(0.11)
+
+
+def test_an_even_divider_runs_the_outer_loop_every_second_update_over_the_summed_dt():
+    outer = PID(0.5, 2.0, output_limits=(-0.2, 0.2))
+    cas = CascadePID(outer, PID(10.0), outer_divider=2)
+    for _ in range(3):
+        cas.update(1.0, 0.8, 0.0, 0.01)
+    # The outer loop ran on updates 1 and 3: the second time over the 0.02 s since its last run.
+    assert outer.integral == pytest.approx(2.0 * 0.2 * 0.01 + 2.0 * 0.2 * 0.02)
+
+
+@pytest.mark.parametrize("divider", [0, -1, 1.5])
+def test_the_divider_must_be_a_whole_number_of_at_least_one(divider):
+    with pytest.raises(EdgeValueError):
+        CascadePID(PID(1.0), PID(1.0), outer_divider=divider)
