@@ -139,9 +139,9 @@ def test_a_cascade_built_on_a_manual_outer_loop_starts_from_its_output():
 def test_an_even_divider_runs_the_outer_loop_every_second_update_over_the_summed_dt():
     outer = PID(0.5, 2.0, output_limits=(-0.2, 0.2))
     cas = CascadePID(outer, PID(10.0), outer_divider=2)
-    for _ in range(3):
-        cas.update(1.0, 0.8, 0.0, 0.01)
-    # The outer loop ran on updates 1 and 3: the second time over the 0.02 s since its last run.
+    for speed in (0.8, 0.6, 0.8):
+        cas.update(1.0, speed, 0.0, 0.01)
+    # The outer loop ran on updates 1 and 3 (never seeing 0.6): the second time over the 0.02 s since its last run.
     assert outer.integral == pytest.approx(2.0 * 0.2 * 0.01 + 2.0 * 0.2 * 0.02)
 
 
