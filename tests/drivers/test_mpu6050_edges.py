@@ -69,3 +69,25 @@ def test_an_overflow_returns_an_empty_batch_of_the_usual_shapes():
     batch = imu.read_fifo()
     assert batch.overflowed
     assert batch.t_s.shape == (0,) and batch.accel_mps2.shape == (0, 3) and batch.gyro_rads.shape == (0, 3)
+
+
+def test_a_failed_read_is_a_whole_invalid_sample_numbered_and_counted():
+    from edge.errors import OperationError
+    from hil_sim.clock import SimClock
+    from hil_sim.faults import Fault, FaultSchedule
+
+    clock = SimClock()
+    faults = FaultSchedule([Fault("sensor_off", onset_s=0.5, duration_s=0.1, target="imu")])
+    imu, _, _, _ = make(tilt_truth(0, 0), clock=clock, chip_kwargs={"faults": faults}, retries=0)
+    clock.sleep_until(0.45)
+    good = imu.try_read()
+    invalid_before = imu.stats.invalid
+    clock.sleep_until(0.55)
+    with pytest.raises(OperationError):
+        imu.read()  # raises: numbers no sample
+    bad = imu.try_read()
+    assert bad.status == "bus_error" and bad.valid is False and bad.seq == good.seq + 1
+    assert bad.t_s == clock.now() and "Errno 121" in bad.error  # the bus's own errno, passed on
+    assert bad.accel_mps2.shape == bad.gyro_rads.shape == (3,) and np.isnan(bad.gyro_rads).all()
+    assert np.isnan(bad.temp_c)
+    assert imu.stats.invalid == invalid_before + 1
