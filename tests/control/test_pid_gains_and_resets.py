@@ -149,3 +149,13 @@ def test_an_even_divider_runs_the_outer_loop_every_second_update_over_the_summed
 def test_the_divider_must_be_a_whole_number_of_at_least_one(divider):
     with pytest.raises(EdgeValueError):
         CascadePID(PID(1.0), PID(1.0), outer_divider=divider)
+
+
+@pytest.mark.parametrize("bad_dt", [float("inf"), 0.0])
+def test_a_refused_cascade_step_leaves_the_cascade_as_it_was(bad_dt):
+    outer = PID(0.5, 2.0, output_limits=(-0.2, 0.2))
+    cas = CascadePID(outer, PID(10.0), outer_divider=2)
+    with pytest.raises(EdgeValueError):
+        cas.update(1.0, 0.8, 0.0, bad_dt)
+    cas.update(1.0, 0.8, 0.0, 0.01)  # then a normal first step, over its own dt
+    assert outer.integral == pytest.approx(2.0 * 0.2 * 0.01)
