@@ -81,3 +81,32 @@ def test_the_restart_hook_gets_the_bus_in_bus_off_no_more_often_than_restart_aft
     finally:
         ecu_bus.shutdown()
         our_bus.shutdown()
+
+
+def test_error_frames_enter_and_end_bus_off_by_their_class_bits_and_every_event_is_counted(can_root, db):
+    from edge.drivers.can_source import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
+
+    clock = SimClock()
+    tx = can.Bus(interface="edge_sim", channel="veh", root=can_root)
+    rx = can.Bus(interface="edge_sim", channel="veh", root=can_root)
+    try:
+        src = CanSource(rx, db, vehicle_mapping("van"), clock=clock)
+
+        def error_frame(err_class: int) -> None:
+            tx.send(can.Message(arbitration_id=err_class, is_error_frame=True, data=bytes(8), is_extended_id=True))
+            clock.sleep(0.001)
+            src.poll()
+
+        for cycle in (1, 2):
+            error_frame(0x4)  # CAN_ERR_CRTL alone (controller problems): neither bus-off nor its end
+            assert not src.bus_off
+            error_frame(CAN_ERR_BUSOFF)
+            assert src.bus_off and src.last_error.startswith("bus-off")
+            error_frame(0x4)
+            assert src.bus_off  # only a restart (or data) ends it
+            error_frame(CAN_ERR_RESTARTED)
+            assert not src.bus_off and "recovered" in src.last_error
+            assert src.stats.bus_off_events == cycle and src.stats.recoveries == cycle
+    finally:
+        tx.shutdown()
+        rx.shutdown()
