@@ -5,6 +5,7 @@
     python benchmarks/mutation_score.py --only edge.control.handoff.slot  # one module
     python benchmarks/mutation_score.py --report                # the table of the last run(s), no run
     python benchmarks/mutation_score.py --report --survivors    # also list each unexplained survivor
+    python benchmarks/mutation_score.py --rerun-survivors --only control  # re-judge survivors after new tests
     make mutation                                             # the same as the first line
 
 The scope (issue 13, item 22) is ``edge/bundle``, ``edge/control``, ``edge/drivers`` and
@@ -29,6 +30,10 @@ The table, one row per module and a total per package:
 - ``score`` = (killed + timeout) / (judged - equiv), where judged excludes ``not run``. Goal: >= 90 %.
 
 Show one mutant's diff with ``mutmut show NAME`` (from the repository root).
+
+A partial run can be carried forward: ``--snapshot FILE`` saves every verdict; after adding tests, re-run
+only the survivors (``mutmut run NAME...``) and report with ``--baseline FILE``: a mutant mutmut reset to
+"not run" (its function's tests changed) keeps the baseline's kill, since added tests only add kills.
 """
 
 from __future__ import annotations
@@ -109,6 +114,17 @@ def load_equivalents() -> set[str]:
     return set(re.findall(r"^###\s+`([^`]+)`", EQUIVALENT_NOTES.read_text(encoding="utf-8"), flags=re.M))
 
 
+def with_baseline(verdicts: dict[str, int | None], baseline_path: Path) -> dict[str, int | None]:
+    """Fill the mutants not judged now with the baseline's kills and timeouts (a test added since cannot
+    make a killed mutant survive; a survivor must be judged again)."""
+    baseline = json.loads(baseline_path.read_text(encoding="utf-8"))
+    merged = dict(verdicts)
+    for name, code in baseline.items():
+        if name in merged and merged[name] is None and STATUS_BY_EXIT_CODE.get(code) in ("killed", "timeout"):
+            merged[name] = code
+    return merged
+
+
 def module_of(mutant_name: str) -> str:
     """``edge.control.pid.x_PID__mutmut_3`` -> ``edge.control.pid`` (the module is what precedes ``x_``)."""
     return re.split(r"\.(?:x_|x\u01c1)", mutant_name, maxsplit=1)[0]
@@ -173,12 +189,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report", action="store_true", help="only print the table of the cached verdicts")
     parser.add_argument("--survivors", action="store_true", help="list the survivors not explained as equivalent")
     parser.add_argument("--json", type=Path, help="also write the figures here")
+    parser.add_argument("--rerun-survivors", action="store_true",
+                        help="re-judge only the cached survivors not explained as equivalent (after adding tests)")
+    parser.add_argument("--snapshot", type=Path, help="save every mutant's verdict here (for --baseline)")
+    parser.add_argument("--baseline", type=Path, help="a --snapshot whose kills stand for mutants not judged now")
     args = parser.parse_args(argv)
 
     elapsed_s = None
-    if not args.report:
+    if args.rerun_survivors:
+        survivors = sorted(n for n, c in load_verdicts().items()
+                           if c == 0 and in_selection(module_of(n), args.only) and n not in load_equivalents())
+        if survivors:
+            elapsed_s = run_mutmut(survivors, args.max_children)
+    elif not args.report:
         elapsed_s = run_mutmut(mutmut_globs(args.only), args.max_children)
-    verdicts = {n: c for n, c in load_verdicts().items() if in_selection(module_of(n), args.only)}
+    verdicts = load_verdicts()
+    if args.snapshot:
+        args.snapshot.write_text(json.dumps(verdicts, indent=0, sort_keys=True) + "\n", encoding="utf-8")
+    if args.baseline:
+        verdicts = with_baseline(verdicts, args.baseline)
+    verdicts = {n: c for n, c in verdicts.items() if in_selection(module_of(n), args.only)}
     if not verdicts:
         raise SystemExit(f"no mutants in {MUTANTS} for {' '.join(args.only)}: expected a previous run; "
                          "run without --report first")
