@@ -33,7 +33,8 @@ Show one mutant's diff with ``mutmut show NAME`` (from the repository root).
 
 A partial run can be carried forward: ``--snapshot FILE`` saves every verdict; after adding tests, re-run
 only the survivors (``mutmut run NAME...``) and report with ``--baseline FILE``: a mutant mutmut reset to
-"not run" (its function's tests changed) keeps the baseline's kill, since added tests only add kills.
+"not run" (its function's tests changed) keeps the baseline's verdict: added tests only add kills, and a
+survivor not judged again still counts as a survivor.
 """
 
 from __future__ import annotations
@@ -115,12 +116,12 @@ def load_equivalents() -> set[str]:
 
 
 def with_baseline(verdicts: dict[str, int | None], baseline_path: Path) -> dict[str, int | None]:
-    """Fill the mutants not judged now with the baseline's kills and timeouts (a test added since cannot
-    make a killed mutant survive; a survivor must be judged again)."""
+    """Fill the mutants not judged now with the baseline's verdicts: a test added since cannot make a killed
+    mutant survive, and a survivor not judged again still counts as one (pessimistic, never flattering)."""
     baseline = json.loads(baseline_path.read_text(encoding="utf-8"))
     merged = dict(verdicts)
     for name, code in baseline.items():
-        if name in merged and merged[name] is None and STATUS_BY_EXIT_CODE.get(code) in ("killed", "timeout"):
+        if name in merged and merged[name] is None and STATUS_BY_EXIT_CODE.get(code) != "not run":
             merged[name] = code
     return merged
 
