@@ -28,3 +28,30 @@ def test_read_cell_counts_every_crc_reject():
                 assert read_cell(r._buf, r._off, r._body_slice, r.max_retries, r.stats, r.checksum,
                                  SEQ.unpack_from(r._buf, r._off)[0]) is None
             assert r.stats.as_dict() == {"reads": 0, "retries": 0, "crc_rejects": 6, "fallbacks": 2}
+
+
+def test_slot_read_new_returns_only_what_is_newer_than_asked():
+    with SlotWriter(("a", "b")) as w, SlotReader(w.name) as r:
+        assert r.read_new(0) is None  # nothing written yet
+        w.write_values((1.0, 2.0))
+        first = r.read_new(0)
+        assert first is not None and first.seq == 1 and first.values == (1.0, 2.0)
+        assert r.read_new(1) is None and r.read_new(5) is None
+        w.write_values((3.0, 4.0))
+        w.write_values((5.0, 6.0))
+        newest = r.read_new(1)
+        assert newest.seq == 3 and newest.values == (5.0, 6.0)  # the newest, not the next
+        w._seg.buf[w._off] |= 1  # a write of seq 4 in progress: not published yet
+        assert r.read_new(3) is None
+
+
+def test_slot_read_new_on_a_closed_reader_is_an_operation_error():
+    import pytest
+
+    from edge.errors import OperationError
+
+    with SlotWriter(("a",)) as w:
+        r = SlotReader(w.name)
+        r.close()
+        with pytest.raises(OperationError):
+            r.read_new(0)
