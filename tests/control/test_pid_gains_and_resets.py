@@ -159,3 +159,68 @@ def test_a_refused_cascade_step_leaves_the_cascade_as_it_was(bad_dt):
         cas.update(1.0, 0.8, 0.0, bad_dt)
     cas.update(1.0, 0.8, 0.0, 0.01)  # then a normal first step, over its own dt
     assert outer.integral == pytest.approx(2.0 * 0.2 * 0.01)
+
+
+def test_conditional_anti_windup_stops_integrating_only_further_into_saturation():
+    pid = PID(1.0, 10.0, output_limits=(-1.0, 1.0), anti_windup="conditional")
+    pid.update(0.0, 0.01, setpoint=5.0)  # high and pushing higher: the integrator holds
+    assert pid.integral == 0.0 and pid.terms.i == 0.0 and pid.terms.unsaturated == pytest.approx(5.0)
+    pid.update(0.0, 0.01, setpoint=-5.0)  # low and pushing lower: it holds too
+    assert pid.integral == 0.0
+    pid.update(0.5, 0.01, setpoint=0.0, feedforward=10.0)  # high, but the error pulls back: it integrates
+    assert pid.integral == pytest.approx(10.0 * -0.5 * 0.01)
+    pid.reset()
+    pid.update(-0.5, 0.01, setpoint=0.0, feedforward=-10.0)  # low, the error pulls back up by a little
+    assert pid.integral == pytest.approx(10.0 * 0.5 * 0.01)
+
+
+def test_conditional_anti_windup_terms_add_up_with_derivative_and_feedforward():
+    pid = PID(1.5, 8.0, 0.2, output_limits=(-0.5, 0.5), anti_windup="conditional")
+    held = 0
+    for k in range(60):
+        before = pid.integral
+        pid.update(0.4 * (k % 7) - 1.0, 0.01, setpoint=1.0, feedforward=0.3)
+        t = pid.terms
+        assert t.p + t.i + t.d + t.feedforward == pytest.approx(t.unsaturated, abs=1e-12)
+        held += t.saturated and pid.integral == before and t.i == before
+    assert held > 0  # the held-integrator branch ran
+
+
+def test_manual_terms_add_up_to_the_manual_output_and_say_manual():
+    pid = PID(2.0, 1.0, 0.3, output_limits=(-5, 5))
+    pid.update(0.1, 0.01, setpoint=1.0)
+    pid.set_manual(0.7)
+    pid.update(0.4, 0.01, setpoint=1.0, feedforward=0.2)  # moving: a derivative term, and a feedforward
+    t = pid.terms
+    assert t.d != 0.0 and t.manual and not t.saturated
+    assert t.p + t.i + t.d + t.feedforward == pytest.approx(0.7, abs=1e-12)
+    assert t.unsaturated == t.output == 0.7 and t.error == pytest.approx(0.6) and pid.integral == t.i
+    pid.set_auto()
+    pid.update(0.4, 0.01, setpoint=1.0, feedforward=0.2)
+    assert not pid.terms.manual and pid.terms.error == pytest.approx(0.6)
+
+
+@pytest.mark.parametrize("manual", [None, 0.4])
+def test_reset_terms_show_the_output_and_the_mode(manual):
+    pid = PID(2.0, 1.0, output_limits=(-1, 1))
+    if manual is not None:
+        pid.set_manual(manual)
+    pid.update(0.3, 0.01, setpoint=1.0)
+    pid.reset()
+    assert pid.terms.output == pid.output == (manual or 0.0)
+    assert pid.terms.manual is (manual is not None)
+
+
+@pytest.mark.parametrize("kwargs", [{"tracking_gain": 0.0}, {"tracking_gain": -1.0}, {"tracking_gain": float("inf")},
+                                    {"derivative_cutoff_hz": 0.0}, {"derivative_cutoff_hz": -5.0},
+                                    {"derivative_cutoff_hz": float("inf")}])
+def test_tracking_gain_and_cutoff_must_be_positive_and_finite(kwargs):
+    with pytest.raises(EdgeValueError):
+        PID(1.0, 1.0, **kwargs)
+
+
+def test_an_explicit_small_tracking_gain_and_cutoff_are_accepted_and_the_gain_is_used():
+    PID(1.0, 1.0, 0.1, derivative_cutoff_hz=0.5)
+    pid = PID(2.0, 0.5, output_limits=(-1.0, 1.0), tracking_gain=0.5)
+    i, v = _one_saturated_step(pid, setpoint=10.0)
+    assert pid.integral == pytest.approx(i + 0.5 * 0.01 * (1.0 - v), abs=1e-12)
