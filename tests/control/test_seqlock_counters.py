@@ -55,3 +55,15 @@ def test_slot_read_new_on_a_closed_reader_is_an_operation_error():
         r.close()
         with pytest.raises(OperationError):
             r.read_new(0)
+
+
+def test_slot_read_new_gives_nothing_when_the_newer_value_was_torn_by_a_dying_writer():
+    with SlotWriter(("a",)) as w, SlotReader(w.name, max_retries=2) as r:
+        w.write_values((1.0,))
+        assert r.read_new(0).seq == 1
+        w.write_values((2.0,))  # published, but not read before ...
+        w.write_values((3.0,))
+        w._seg.buf[w._off] = (w._seg.buf[w._off] & ~1) - 1  # ... the writer died writing seq 3: odd word 5
+        # The sequence word says 2 is out, but only seq 1 can be read back: nothing newer than 1.
+        assert r.read_new(1) is None
+        assert r.stats.fallbacks == 1
