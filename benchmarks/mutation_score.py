@@ -198,8 +198,11 @@ def main(argv: list[str] | None = None) -> int:
 
     elapsed_s = None
     if args.rerun_survivors:
-        survivors = sorted(n for n, c in load_verdicts().items()
-                           if c == 0 and in_selection(module_of(n), args.only) and n not in load_equivalents())
+        # Survivors now, and (with --baseline) the baseline's survivors mutmut has reset since: their tests changed.
+        current = load_verdicts()
+        known = with_baseline(current, args.baseline) if args.baseline else current
+        survivors = sorted(n for n, c in known.items() if c == 0 and current.get(n) in (0, None)
+                           and in_selection(module_of(n), args.only) and n not in load_equivalents())
         if survivors:
             elapsed_s = run_mutmut(survivors, args.max_children)
     elif not args.report:
