@@ -1,4 +1,5 @@
-"""Record a HIL run, train the van recipe from the recording alone, export it, run the bundle."""
+"""Record a HIL run, train a recipe from the recording alone, export it, run the bundle: the van (roll +
+sideslip) and the EV brake (brake pressure), each through the shared export.from_log."""
 
 from __future__ import annotations
 
@@ -10,46 +11,103 @@ import pytest
 pytest.importorskip("mcap")
 pytest.importorskip("torch")
 
-from edge.apps.van_estimator import DEFAULT_BUNDLE  # noqa: E402
+from edge.apps import brake_estimator, van_estimator  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-@pytest.fixture(scope="module")
-def recording(tmp_path_factory):
-    from hil_sim.rigs.van import run_van_sim
-
-    directory = tmp_path_factory.mktemp("rec") / "van"
-    live = run_van_sim(os.path.join(ROOT, DEFAULT_BUNDLE), duration_s=12.0, record=directory)
+def _record(tmp_path_factory, run_sim, default_bundle: str, name: str, duration_s: float):
+    """(the live run's result, its recording's directory) of one lockstep HIL run recorded as it ran."""
+    directory = tmp_path_factory.mktemp("rec") / name
+    live = run_sim(os.path.join(ROOT, default_bundle), duration_s=duration_s, record=directory)
     return live, str(directory)
 
 
-def test_log_signals_are_what_the_app_decoded(recording):
+@pytest.fixture(scope="module")
+def van_recording(tmp_path_factory):
+    from hil_sim.rigs.van import run_van_sim
+
+    return _record(tmp_path_factory, run_van_sim, van_estimator.DEFAULT_BUNDLE, "van", 12.0)
+
+
+@pytest.fixture(scope="module")
+def brake_recording(tmp_path_factory):
+    from hil_sim.rigs.ev_brake import run_ev_brake_sim
+
+    return _record(tmp_path_factory, run_ev_brake_sim, brake_estimator.DEFAULT_BUNDLE, "evb", 16.0)
+
+
+def _rows_at_live_cycles(live, data) -> np.ndarray:
+    """The live run's cycle of each logged row (the logged times are a subset of the live cycles')."""
+    at = np.searchsorted(np.round(live.t_s, 6), np.round(data["t_s"], 6))
+    assert np.array_equal(np.round(live.t_s[at], 6), np.round(data["t_s"], 6))
+    return at
+
+
+def _trained_from_log_alone(recipe, cfg, directory: str, out, n_inputs: int, n_outputs: int) -> dict:
+    """Build ``recipe`` on the recording alone, run the bundle once; returns the manifest's dataset record."""
+    from edge.runtime import load
+
+    cfg.from_log, cfg.simulate = (directory,), False
+    info = recipe.build(cfg, out).manifest["training"]["dataset"]
+    assert "recorded CAN logs" in info["source"]
+    with load(out, backend="tflite") as model:
+        y = model(np.zeros((1, n_inputs), dtype=np.float32) + 1.0)
+        assert y.shape == (1, n_outputs) and np.isfinite(y).all()
+    return info
+
+
+def test_log_signals_are_what_the_van_app_decoded(van_recording):
     from export.from_log import log_signals
     from export.recipes.roll_sideslip import FEATURES, OUTPUTS
 
-    live, directory = recording
+    live, directory = van_recording
     data = log_signals([directory], FEATURES + OUTPUTS, rate_hz=50.0, segment_s=4.0)
     assert len(np.unique(data["run"])) >= 3    # 12 s cut into 4 s runs
-    at = np.searchsorted(np.round(live.t_s, 6), np.round(data["t_s"], 6))
+    at = _rows_at_live_cycles(live, data)
     features = np.stack([data[f] for f in FEATURES], axis=1)
     np.testing.assert_array_equal(features.astype(np.float32), live.features[at])   # the device's own decode
     assert np.abs(np.stack([data[o] for o in OUTPUTS], axis=1) - live.truth[at]).max() <= 0.5e-4 + 1e-9
 
 
+def test_the_logged_rows_are_what_the_brake_app_decoded_and_the_device_features(brake_recording):
+    from edge.apps.brake_features import WindowFeatures
+    from export.from_log import log_signals
+    from export.recipes.brake_pressure import FEATURE_NAMES, OUTPUT, SIGNALS, logged_features
+
+    live, directory = brake_recording
+    data = log_signals([directory], SIGNALS + (OUTPUT,), rate_hz=100.0)   # 5 s runs, as logged_features cuts them
+    at = _rows_at_live_cycles(live, data)
+    assert len(at) > 1200
+    np.testing.assert_array_equal(np.stack([data[s] for s in SIGNALS], axis=1).astype(np.float32),
+                                  live.signals[at].astype(np.float32))    # the app's own decode (float32 in the app)
+    assert np.abs(data[OUTPUT] - live.truth[at]).max() <= 0.5e-4 + 1e-9     # the DBC's 1e-4 MPa step
+    rows = logged_features([directory], 100.0)
+    assert rows["x"].shape[1] == len(FEATURE_NAMES) and len(np.unique(rows["run"])) >= 3
+    first = rows["run"] == rows["run"][0]
+    wire = np.stack([data[s] for s in SIGNALS], axis=1)[data["run"] == rows["run"][0]]
+    x, ready = WindowFeatures.from_names(FEATURE_NAMES, batch=1).compute(wire[None])
+    np.testing.assert_array_equal(rows["x"][first], x[0][ready[0]])
+
+
 @pytest.mark.slow
-def test_the_van_recipe_trains_and_exports_from_a_recording_alone(recording, tmp_path):
-    from edge.runtime import load
+def test_the_van_recipe_trains_and_exports_from_a_recording_alone(van_recording, tmp_path):
     from export.recipes import roll_sideslip
 
-    _, directory = recording
     cfg = roll_sideslip.RecipeConfig.tiny()
-    cfg.from_log, cfg.simulate, cfg.epochs = (directory,), False, 3
-    out = tmp_path / "from_log.edgebundle"
-    result = roll_sideslip.build(cfg, out)
-    info = result.manifest["training"]["dataset"]
-    assert "recorded CAN logs" in info["source"] and "hil_sim.scenarios" not in info["source"]
+    cfg.epochs = 3
+    info = _trained_from_log_alone(roll_sideslip, cfg, van_recording[1], tmp_path / "from_log.edgebundle",
+                                   len(roll_sideslip.feature_names(cfg)), 2)
+    assert "hil_sim.scenarios" not in info["source"]
     assert set(info["samples_by_manoeuvre"]) == {"recorded"} and info["samples"] > 300
-    with load(out, backend="tflite") as model:
-        y = model(np.zeros((1, len(roll_sideslip.feature_names(cfg))), dtype=np.float32) + 1.0)
-        assert y.shape == (1, 2) and np.isfinite(y).all()
+
+
+@pytest.mark.slow
+def test_the_brake_recipe_trains_and_exports_from_a_recording_alone(brake_recording, tmp_path):
+    from export.recipes import brake_pressure
+
+    cfg = brake_pressure.RecipeConfig.tiny()
+    cfg.val_runs = 1
+    info = _trained_from_log_alone(brake_pressure, cfg, brake_recording[1], tmp_path / "from_log.edgebundle",
+                                   len(brake_pressure.FEATURE_NAMES), 1)
+    assert "run_ev_cycles" not in info["source"] and info["recorded_samples"] > 1000
