@@ -187,8 +187,14 @@ def _manoeuvre(default: str) -> Option:
     return ("--manoeuvre",), {"default": default, "help": "--sim: the held-out manoeuvre to drive"}
 
 
+#: ``--vehicle``: the simulated plant of the van and hybrid rigs (hil_sim.scenarios.vehicle_family.vehicle_named).
+VEHICLE_OPTION: Option = (("--vehicle",), {"default": "VAN", "help": "--sim: the vehicle that drives the manoeuvre: "
+                                           "VAN (default), nominal, a held-out vehicle (heavy_high_van, "
+                                           "light_city_car, soft_tyre_suv, sports_saloon) or family:SEED"})
+
+
 VAN = CanCommand("van", "edge.apps.van_estimator", "open_van_estimator", "hil_sim.rigs.van", "van", "VAN_IMU",
-                 "true vs estimated roll and sideslip", options=(_manoeuvre("sine_sweep_40kmh_mu0.85"),))
+                 "true vs estimated roll and sideslip", options=(_manoeuvre("sine_sweep_40kmh_mu0.85"), VEHICLE_OPTION))
 EV_BRAKE = CanCommand(
     "ev-brake", "edge.apps.brake_estimator", "open_brake_estimator", "hil_sim.rigs.ev_brake", "ev_dyno", "EV_DRIVE",
     "true vs estimated pressure", rig_note="EV on the dyno",
@@ -196,7 +202,7 @@ EV_BRAKE = CanCommand(
                                   "(default: the recipe's first held-out cycle)"}),))
 HYBRID = CanCommand("hybrid", "edge.apps.hybrid_estimator", "open_hybrid_estimator", "hil_sim.rigs.hybrid", "hybrid",
                     "HYBRID_IMU", "true vs physics vs hybrid sideslip and yaw rate",
-                    options=(_manoeuvre("iso_dlc_90kmh"),))
+                    options=(_manoeuvre("iso_dlc_90kmh"), VEHICLE_OPTION))
 TYRE_LOAD = CanCommand(
     "tyre-load", "edge.apps.tyre_load_estimator", "open_tyre_load_estimator", "hil_sim.rigs.tyre_load", "tyre_load",
     "CORNER_FL_SUSPENSION", "true vs quarter-car vs hybrid tyre load",

@@ -23,8 +23,9 @@ without replacement, seeded ``sample_seed``)::
 reproducing command is its argv verbatim. A group's ``duration_s`` overrides the campaign's; without
 either a run lasts its scenario's own length (the length its app's error figures were measured over).
 
-Vehicle families (the van issue's ``hil_sim.scenarios.vehicle_family``) join as one more option of
-the CAN rigs once they take one (``--vehicle``): a params axis here, nothing else to change.
+Vehicle families (``hil_sim.scenarios.vehicle_family``) are the van and hybrid rigs' ``vehicle`` option
+(``VAN``, a held-out vehicle's name or ``family:SEED``): a params axis like any other
+(``campaigns/vehicles.toml``).
 """
 
 from __future__ import annotations

@@ -40,6 +40,7 @@ from hil_sim.rigs import can_rig
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.hybrid import test_manoeuvres
 from hil_sim.scenarios.manoeuvres import Manoeuvre
+from hil_sim.scenarios.vehicle_family import vehicle_named
 
 if TYPE_CHECKING:
     from typing_extensions import Unpack  # typing's own from Python 3.11
@@ -68,9 +69,9 @@ class HybridRig(can_rig.VehicleRig):
     lost_message, default_noise, app_opener = "HYBRID_IMU", DEFAULT_SENSOR_NOISE, staticmethod(open_hybrid_estimator)
     hot_reload = False
 
-    def __init__(self, manoeuvre: str | Manoeuvre = "iso_dlc_90kmh"):
+    def __init__(self, manoeuvre: str | Manoeuvre = "iso_dlc_90kmh", vehicle: str = "VAN"):
         if isinstance(manoeuvre, str):
-            table = test_manoeuvres()
+            table = test_manoeuvres(vehicle_named(vehicle))   # the plant of the run (default: the VAN)
             if manoeuvre not in table:
                 raise EdgeValueError(f"unknown manoeuvre {manoeuvre!r}; the held-out ones are {sorted(table)}")
             super().__init__(table[manoeuvre], manoeuvre)
@@ -108,7 +109,7 @@ class HybridRig(can_rig.VehicleRig):
 
     @classmethod
     def from_args(cls, args: Any) -> "HybridRig":
-        return cls(args.manoeuvre)
+        return cls(args.manoeuvre, vehicle=args.vehicle)
 
 
 def run_hybrid_sim(bundle: Any = DEFAULT_BUNDLE, manoeuvre: str | Manoeuvre = "iso_dlc_90kmh", *,

@@ -38,11 +38,11 @@ from typing import TYPE_CHECKING, Any, Iterable
 import numpy as np
 
 from edge.apps.van_estimator import DEFAULT_BUNDLE, open_van_estimator
-from hil_sim.plants.vehicle import VAN
 from hil_sim.rigs import can_rig
 from hil_sim.scenarios.dataset import DEFAULT_SENSOR_NOISE
 from hil_sim.scenarios.manoeuvres import Manoeuvre
 from hil_sim.scenarios.van import angle_error_metrics, evaluation_manoeuvres
+from hil_sim.scenarios.vehicle_family import vehicle_named
 
 if TYPE_CHECKING:
     from typing_extensions import Unpack  # typing's own from Python 3.11
@@ -72,9 +72,11 @@ class VanRig(can_rig.VehicleRig):
     answer_message, answer_signals = "VAN_ESTIMATE", ("RollAngle", "SideslipAngle", "EstimateValid")
     lost_message, default_noise, app_opener = "VAN_IMU", DEFAULT_SENSOR_NOISE, staticmethod(open_van_estimator)
 
-    def __init__(self, manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85"):
+    def __init__(self, manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85", vehicle: str = "VAN"):
         if isinstance(manoeuvre, str):
-            super().__init__(evaluation_manoeuvres(VAN, [manoeuvre])[manoeuvre], manoeuvre)
+            # ``vehicle``: the plant driving the named manoeuvre (vehicle_family.vehicle_named: the VAN, a
+            # held-out vehicle or a family draw); the app still runs the bundle trained for the VAN.
+            super().__init__(evaluation_manoeuvres(vehicle_named(vehicle), [manoeuvre])[manoeuvre], manoeuvre)
         else:
             super().__init__(manoeuvre)
 
@@ -113,7 +115,7 @@ class VanRig(can_rig.VehicleRig):
 
     @classmethod
     def from_args(cls, args: Any) -> "VanRig":
-        return cls(args.manoeuvre)
+        return cls(args.manoeuvre, vehicle=args.vehicle)
 
 
 def run_van_sim(bundle: Any = DEFAULT_BUNDLE, manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85", *,

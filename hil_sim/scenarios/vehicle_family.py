@@ -243,6 +243,27 @@ HELD_OUT_VEHICLES: dict[str, VehicleParams] = {
 NOMINAL_VEHICLE: VehicleParams = TRAINING_FAMILY.build(NOMINAL_POINT, "road_vehicles_nominal")
 
 
+def vehicle_named(name: str) -> VehicleParams:
+    """A vehicle by the name ``edge run van|hybrid --sim --vehicle NAME`` takes: ``VAN`` (the project's van,
+    the default), ``nominal`` (:data:`NOMINAL_VEHICLE`), a :data:`HELD_OUT_VEHICLES` name, or
+    ``family:SEED`` (one :data:`TRAINING_FAMILY` vehicle drawn with ``np.random.default_rng(SEED)``)."""
+    if name == "VAN":
+        return VAN
+    if name == "nominal":
+        return NOMINAL_VEHICLE
+    if name in HELD_OUT_VEHICLES:
+        return HELD_OUT_VEHICLES[name]
+    if name.startswith("family:"):
+        try:
+            seed = int(name.split(":", 1)[1])
+        except ValueError:
+            seed = -1
+        if seed >= 0:
+            return TRAINING_FAMILY.draw(np.random.default_rng(seed), f"{TRAINING_FAMILY.name}_seed{seed}")
+    raise EdgeValueError(f"unknown vehicle {name!r}: expected VAN, nominal, one of {sorted(HELD_OUT_VEHICLES)} "
+                         "or family:SEED (a whole number >= 0: a draw from the training family)")
+
+
 def leave_one_out(items: Sequence[T]) -> Iterator[tuple[T, list[T]]]:
     """Leave-one-vehicle-out: for each item, ``(held_out, every other item)`` in order."""
     if len(items) < 2:

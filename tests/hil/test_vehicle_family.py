@@ -110,3 +110,25 @@ def test_a_family_must_name_every_axis_with_ordered_ranges():
         VehicleFamily("reversed", {**TRAINING_FAMILY.axes, "payload_kg": (10.0, 0.0)})
     with pytest.raises(EdgeValueError):
         dataclasses.replace(TRAINING_FAMILY, drivetrains=("hover",))
+
+
+def test_vehicle_named_gives_the_van_the_held_out_vehicles_and_seeded_family_draws():
+    from hil_sim.scenarios.vehicle_family import HELD_OUT_VEHICLES, vehicle_named
+
+    assert vehicle_named("VAN") is VAN
+    assert vehicle_named("light_city_car") is HELD_OUT_VEHICLES["light_city_car"]
+    a, b = vehicle_named("family:3"), vehicle_named("family:3")
+    assert a == b and a != vehicle_named("family:4") and a.mass_kg != VAN.mass_kg
+    for bad in ("bogus", "family:", "family:-1", "family:x"):
+        with pytest.raises(EdgeValueError, match="unknown vehicle"):
+            vehicle_named(bad)
+
+
+def test_the_van_rig_drives_the_vehicle_it_is_given():
+    # `edge run van --sim --vehicle NAME` (a campaign's params axis): the plant is that vehicle, not the VAN.
+    from hil_sim.rigs.van import VanRig
+    from hil_sim.scenarios.vehicle_family import HELD_OUT_VEHICLES
+
+    assert VanRig().plant.model.params is VAN
+    city = VanRig("dlc_left_40kmh_mu1.0", vehicle="light_city_car")
+    assert city.plant.model.params is HELD_OUT_VEHICLES["light_city_car"]
