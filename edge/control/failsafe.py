@@ -80,8 +80,15 @@ class Failsafe:
             return self.check_values(math.inf, ())
         return self.check_values(sample.age_s, sample.values)
 
-    def check_values(self, age_s: float, values: Iterable[float] = ()) -> bool:
-        """Check an estimate of age ``age_s`` (seconds) and its ``values``; True when it may be used."""
+    def check_values(self, age_s: float, values: Iterable[float] = (), *, max_age_s: float | None = None) -> bool:
+        """Check an estimate of age ``age_s`` (seconds) and its ``values``; True when it may be used.
+        ``max_age_s`` sets the limit from this check on (an estimator whose mode changes it, e.g.
+        fusion degraded to the camera alone); None keeps the current one."""
+        if max_age_s is not None and max_age_s != self.max_age_s:
+            if not (max_age_s > 0 and math.isfinite(max_age_s)):
+                raise EdgeValueError(f"max_age_s must be a finite age > 0 s, got {max_age_s!r}; pass None to keep "
+                                     f"the current {self.max_age_s} s")
+            self.max_age_s = float(max_age_s)
         if not (age_s <= self.max_age_s):  # NaN ages count as stale too
             bad = "stale"
         elif not all(map(math.isfinite, values)):

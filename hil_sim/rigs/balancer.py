@@ -589,6 +589,7 @@ class BalancerRun:
                      "stop_reason": self.loop.stop_reason},
             "failsafe": fs.counters(),
             "falls_detected": self.rig.control.fall_count,
+            "estimator_modes": getattr(self.rig.control.estimator, "counters", dict)(),
             "latency": latency_budget(tel),
             **self.extra,
         }
@@ -621,6 +622,9 @@ class BalancerRun:
             "  failsafe           " + ", ".join(f"{k} {v}" for k, v in m["failsafe"].items()) + f"; falls detected {m['falls_detected']}"
             + (f" ({rig.control.fall_reason})" if rig.control.fall_reason else ""),
         ]
+        if m["estimator_modes"]:
+            lines.append("  estimator modes    " + ", ".join(f"{k} {v}" for k, v in m["estimator_modes"].items())
+                         + f"; now {rig.control.estimator.mode}")
         if est != "imu":
             note = "simulated clock (lockstep): modelled, not measured" if self.mode == "lockstep" else "wall clock"
             lines += ["", "latency budget (per frame the controller used)",

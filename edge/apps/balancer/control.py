@@ -180,7 +180,8 @@ class ControlRole:
         c1 = _perf()
 
         age, values = self.estimator.measure(sample, new_frame, now, dt)
-        usable = self.failsafe.check_values(age, values)    # lost: it has run the safe action already
+        # The limit follows the estimator's mode (fusion degraded to the camera alone: the camera's limit).
+        usable = self.failsafe.check_values(age, values, max_age_s=self.estimator.max_age_s)  # lost: stopped
         if usable:
             self.angle_rad, self.rate_rads = self.estimator.accept()
         self._watch_for_a_fall(usable, now)
