@@ -120,3 +120,15 @@ def test_argument_checks():
         Failsafe(0.1, safe_action=None)
     with pytest.raises(EdgeValueError):
         Failsafe(0.1, safe_action=lambda: None, recover_after=0)
+
+
+def test_the_age_limit_can_change_per_check_and_a_bad_one_is_refused():
+    calls = []
+    guard = Failsafe(0.25, safe_action=lambda: calls.append(1))
+    assert guard.check_values(0.1, (0.1,))                          # within fusion's 250 ms
+    assert not guard.check_values(0.1, (0.1,), max_age_s=0.035)     # the camera alone's 35 ms: stale now
+    assert guard.stale_events == 1 and calls == [1] and guard.max_age_s == 0.035
+    assert guard.check_values(0.02, (0.1,)) and guard.max_age_s == 0.035   # None keeps the limit
+    with pytest.raises(EdgeValueError):
+        guard.check_values(0.02, (0.1,), max_age_s=math.nan)
+    assert guard.max_age_s == 0.035

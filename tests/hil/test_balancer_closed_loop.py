@@ -134,6 +134,20 @@ def test_fusion_rides_through_a_camera_gap_the_camera_alone_does_not(model):
     assert fusion["failsafe"]["lost_events"] == 0 and not fusion["fell"]   # the gyro carries the estimate
 
 
+@pytest.mark.parametrize("kind", ["sensor_off", "stuck"])
+def test_fusion_falls_back_to_the_camera_when_the_imu_fails_stays_upright_and_resumes(model, kind):
+    # The campaign's defect: a failed IMU made the fusion estimate NaN, the motors stopped and it fell.
+    faults = FaultSchedule([Fault(kind, onset_s=1.5, duration_s=0.5, target="imu")], seed=1)
+    with BalancerRig(BalancerConfig(estimator="fusion"), model=model, faults=faults) as rig:
+        run = rig.run(3.5)
+        m, estimator = run.metrics(), rig.control.estimator
+    assert not m["fell"] and m["failsafe"]["lost_events"] == 0 and m["falls_detected"] == 0
+    assert m["estimator_modes"]["camera_only_events"] == 1 and m["estimator_modes"]["fusion_resumes"] == 1
+    assert estimator.mode == "fusion"                           # back on the gyro after the fault
+    assert 10 < m["estimator_modes"]["camera_only_cycles"] < 100    # the fault's 50 cycles, less stuck's detection
+    assert np.isfinite(run.telemetry.cycles("angle_rad")[5:]).all()
+
+
 def test_lockstep_runs_are_deterministic(model):
     def once():
         run, _, events = run_rig(model, 1.5, pushes=[Push(0.5, angle_delta_rad=0.03)])
