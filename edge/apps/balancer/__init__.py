@@ -11,8 +11,9 @@ Two roles, each an object that is handed its devices (they never open hardware t
 * :class:`ControlRole` — the 100 Hz step of a :class:`~edge.control.loop.FixedRateLoop`: read the
   slot and the wheel encoders, estimate (``camera``: the slot's angle; ``imu``: a complementary filter
   on the MPU-6050; ``fusion``: a Kalman filter that integrates the gyro and fuses the delayed camera
-  angle at its capture time), run the cascade (speed loop → lean-angle setpoint → angle loop → motor
-  voltage, :class:`BalanceController`), turn volts into L298N commands with break-away compensation
+  angle at its capture time, and degrades to the camera alone, at the camera's age limit, while the
+  IMU's readings are invalid, stuck or stale), run the cascade (speed loop → lean-angle setpoint →
+  angle loop → motor voltage, :class:`BalanceController`), turn volts into L298N commands with break-away compensation
   in the driver's deadband, and drive both wheels.
 
 Failsafe (:class:`~edge.control.failsafe.Failsafe` plus a fall latch): an estimate older than
