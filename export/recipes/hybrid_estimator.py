@@ -53,7 +53,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from edge.apps.hybrid_estimator import RESIDUAL_NAMES, blend_residual
+from edge.apps.hybrid_estimator import LATERAL, RESIDUAL_NAMES, SPEED, ConsistencyGate, blend_residual
 from edge.apps.hybrid_physics import (
     QuarterCarConstants,
     VehicleConstants,
@@ -398,14 +398,37 @@ def residual_limits(cfg: RecipeConfig, y_train: np.ndarray) -> list[float]:
     return [float(cfg.residual_limit_factor * np.max(np.abs(y_train[:, j]))) for j in range(y_train.shape[1])]
 
 
+#: Suffix of the gated hybrid's entries (:class:`~edge.apps.hybrid_estimator.ConsistencyGate`) in the metrics.
+GATED = "+gate"
+
+
+def gate_weights(x: np.ndarray, physics: np.ndarray, corrected: np.ndarray, inside: np.ndarray | None) -> np.ndarray:
+    """(N, 2) confidence weights of the app's :class:`~edge.apps.hybrid_estimator.ConsistencyGate`
+    over one run's consecutive windows, stepped as the app steps it: on each window's last row
+    (float32, as the app's window holds it), reset on every window outside the envelope."""
+    ay, vx = VEHICLE_FEATURES.index(LATERAL), VEHICLE_FEATURES.index(SPEED)
+    last = np.asarray(x[:, -1, :], dtype=np.float32)
+    gate = ConsistencyGate(1 / RATE_HZ)
+    w = np.zeros_like(physics)
+    for i in range(len(x)):
+        if inside is not None and not inside[i]:
+            gate.reset()
+            continue
+        w[i] = gate.step(float(physics[i, 0]), float(physics[i, 1]), float(corrected[i, 0]), float(corrected[i, 1]),
+                         float(last[i, ay]), float(last[i, vx]))
+    return w
+
+
 def compare(task: str, x: np.ndarray, y: np.ndarray, hybrid: Mapping[str, np.ndarray],
-            limits: Sequence[float] | None = None, inside: np.ndarray | None = None) -> dict[str, Any]:
+            limits: Sequence[float] | None = None, inside: np.ndarray | None = None, gate: bool = True) -> dict[str, Any]:
     """Per output: RMSE of the physical model (its value at each window's last step), of a constant
     zero and of each hybrid prediction, in the report units; the yaw rate's physics also
     offset-corrected, as the seed did. Vehicle task: ``y`` and the predictions are corrections, the
     estimate is :func:`~edge.apps.hybrid_estimator.blend_residual` of them (the app's own code),
     with weight 0 — the physics alone, as the app falls back — on windows outside the training
-    envelope (``inside`` False; their share is ``out_of_envelope``)."""
+    envelope (``inside`` False; their share is ``out_of_envelope``); and each prediction again as
+    ``name + GATED``, weighted by the app's confidence gate (:func:`gate_weights`; ``x`` must then
+    be one run's consecutive windows, as every evaluation set is; ``gate=False`` for windows of many runs)."""
     layout = task_layout(task)
     cols = list(layout["physics_columns"])
     physics = x[:, -1, cols].astype(np.float64)
@@ -413,6 +436,10 @@ def compare(task: str, x: np.ndarray, y: np.ndarray, hybrid: Mapping[str, np.nda
     weight = 1.0 if inside is None else np.asarray(inside, np.float64)[:, None]
     estimates = {name: blend_residual(physics, pred, limits, weight) if layout["residual"] else pred
                  for name, pred in hybrid.items()}
+    if layout["residual"] and gate:
+        for name, pred in hybrid.items():
+            w = gate_weights(x, physics, blend_residual(physics, pred, limits), inside)
+            estimates[name + GATED] = blend_residual(physics, pred, limits, w * weight)
     out: dict[str, Any] = {}
     for j, short in enumerate(layout["short"]):
         scale = layout["report_scale"][j]
@@ -475,7 +502,7 @@ def make_evaluator(cfg: RecipeConfig, trained: Trained, data: Datasets) -> Calla
                        "alone and cascaded hybrid (physics + bounded correction), same samples (each window's last step)",
             **evaluate_models(cfg, data.evaluation, predictors, limits, envelope),
             "validation_runs": compare(cfg.task, data.x_val, data.y_val, {"torch_fp32": torch_predict(trained, data.x_val)},
-                                       limits),
+                                       limits, gate=False),
             "seed_figures": SEED_FIGURES,
         }
 
@@ -595,23 +622,34 @@ def results_table(manifest: Mapping[str, Any]) -> str:
 
 
 def cross_vehicle_table(cross: Mapping[str, Any], fp32: str = "model.onnx", int8: str = "model_int8.tflite") -> str:
-    """Markdown, one row per vehicle, manoeuvre and quantity: zero, physics, hybrid FP32 and INT8, and
-    whether INT8 is at or below the physics alone; then the count of rows where it is not."""
-    rows = ["| group | vehicle | manoeuvre | quantity | zero | physics | hybrid FP32 | hybrid INT8 | INT8 ≤ physics "
-            "| outside envelope |", "|---|---|---|---|---:|---:|---:|---:|:--:|---:|"]
-    worse = total = 0
+    """Markdown, one row per vehicle, manoeuvre and quantity: zero, physics, the hybrid FP32 and INT8
+    ungated and gated (:data:`GATED`), and whether each INT8 one is at or below the physics alone;
+    then the count of rows where it is not."""
+    rows = ["| group | vehicle | manoeuvre | quantity | zero | physics | hybrid FP32 | hybrid INT8 | gated FP32 "
+            "| gated INT8 | INT8 ≤ physics | gated INT8 ≤ physics | outside envelope |",
+            "|---|---|---|---|---:|---:|---:|---:|---:|---:|:--:|:--:|---:|"]
+    worse = {"": 0, GATED: 0}
+    total = 0
+
+    def cell(v: Any) -> str:
+        return "-" if v is None else f"{v:.4f}"
+
     for group, vehicles in cross.items():
         for vehicle, manoeuvres in vehicles.items():
             for manoeuvre, per in manoeuvres.items():
                 for q, m in per.items():
-                    f, i = m.get(fp32, m.get("torch_fp32")), m.get(int8)
-                    ok = i is not None and i <= m["physics"]
                     total += 1
-                    worse += not ok
+                    oks = {}
+                    for suffix in worse:
+                        i = m.get(int8 + suffix)
+                        oks[suffix] = i is not None and i <= m["physics"]
+                        worse[suffix] += not oks[suffix]
+                    flags = " | ".join("yes" if oks[s] else "**no**" for s in worse)
                     rows.append(f"| {group} | {vehicle} | {manoeuvre} | {q} [{m['units']}] | {m['zero']:.4f} | "
-                                f"{m['physics']:.4f} | {f:.4f} | {'-' if i is None else f'{i:.4f}'} | "
-                                f"{'yes' if ok else '**no**'} | {m.get('out_of_envelope', 0.0):.0%} |")
-    rows.append(f"\nINT8 hybrid above its physics alone on {worse} of {total} rows.")
+                                f"{m['physics']:.4f} | {cell(m.get(fp32, m.get('torch_fp32')))} | {cell(m.get(int8))} | "
+                                f"{cell(m.get(fp32 + GATED))} | {cell(m.get(int8 + GATED))} | {flags} | "
+                                f"{m.get('out_of_envelope', 0.0):.0%} |")
+    rows.append(f"\nINT8 hybrid above its physics alone on {worse['']} of {total} rows; gated, on {worse[GATED]}.")
     return "\n".join(rows)
 
 

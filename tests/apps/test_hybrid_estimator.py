@@ -206,14 +206,22 @@ def test_lockstep_hil_matches_the_model_and_the_physics_run_offline(model, can_r
     last = recorder.calls[-1][0]
     np.testing.assert_allclose(last[-1, :2], r.physics[-1], atol=1e-6)
     np.testing.assert_allclose(last[:, 0], r.physics[-window:, 0], atol=1e-6)
-    # the estimate is the physics plus the network's bounded correction, through blend_residual
-    from edge.apps.hybrid_estimator import RESIDUAL_NAMES, blend_residual
+    # the estimate is the physics plus the network's bounded correction weighted by the confidence gate,
+    # through blend_residual and ConsistencyGate stepped on each valid cycle (one unbroken run here)
+    from edge.apps.hybrid_estimator import RESIDUAL_NAMES, ConsistencyGate, blend_residual
 
     names = list(model.outputs[0].feature_names)
     limits = [model.manifest.raw["training"]["physics"]["residual_limits"][n] for n in RESIDUAL_NAMES]
     residual = np.array([np.asarray(model(c.astype(np.float32)))[0, [names.index(n) for n in RESIDUAL_NAMES]]
                          for c in recorder.calls])
-    np.testing.assert_allclose(r.estimate[r.valid], blend_residual(r.physics[r.valid], residual, limits), atol=1e-9)
+    physics = r.physics[r.valid]
+    corrected = blend_residual(physics, residual, limits)
+    features = list(model.inputs[0].feature_names)
+    gate = ConsistencyGate(DT)
+    weights = np.array([gate.step(*physics[i], *corrected[i], float(c[0, -1, features.index("ay_mps2")]),
+                                  float(c[0, -1, features.index("vx_mps")])) for i, c in enumerate(recorder.calls)])
+    assert weights.min() < 1.0  # the gate acted on this run, so the check below is not the ungated one
+    np.testing.assert_allclose(r.estimate[r.valid], blend_residual(physics, residual, limits, weights), atol=1e-9)
     # wire and slot carry that estimate
     wire = r.wire[r.valid]
     assert np.all(wire[:, 2] == 1) and np.max(np.abs(wire[:, :2] - r.estimate[r.valid])) <= DBC_STEP / 2 + 1e-9
