@@ -129,7 +129,9 @@ class ConsistencyGate:
     physics' yaw rate, and the other way round); its mean square is averaged over ``energy_time_s``.
     A quantity's weight (in [0, 1], a smoothstep of ``ratio = rms(corrected) / rms(physics)``, both
     floored at ``floor_rad``) is 1 while ``ratio ≤ ratio_full`` and 0 from ``ratio_none`` on: a
-    correction that makes the estimate less consistent with the measured a_y is shrunk away.
+    correction that makes the estimate less consistent with the measured a_y is shrunk away (with
+    ``ratio_full`` < 1, one only as consistent as the physics keeps a weight just below 1: 0.93 at
+    the defaults).
 
     :meth:`step` takes the physics (β_PM, r_PM) and the ungated corrected estimate (physics + the
     bounded correction) in rad and rad/s, a_y in m/s² and v_x in m/s; it returns (w_β, w_r). It is
@@ -164,8 +166,9 @@ class ConsistencyGate:
     def step(self, beta_pm: float, r_pm: float, beta_corr: float, r_corr: float, ay_mps2: float,
              vx_mps: float) -> tuple[float, float]:
         if self._prev is None:
-            self._prev = (beta_pm, beta_corr)
-            return 1.0, 1.0
+            self._prev = (beta_pm, beta_corr)  # no history yet: both as consistent as the physics
+            w = self._weight(0.0, 0.0)
+            return w, w
         kin = ay_mps2 / max(vx_mps, 1.0) * self.dt_s      # a_y/v dt: the kinematic β̇ + r
         d_pm, d_corr = beta_pm - self._prev[0], beta_corr - self._prev[1]
         self._prev = (beta_pm, beta_corr)

@@ -447,3 +447,68 @@ def _manifest_text(bundle) -> str:
 
     with tarfile.open(bundle) as tar:
         return tar.extractfile("manifest.json").read().decode()
+
+
+# ---- the confidence gate (ConsistencyGate) ----------------------------------------------------------------
+
+
+def _turn(seconds: float = 4.0, seed: int = 0) -> dict[str, np.ndarray]:
+    """A consistent sine-steer-like truth: r(t), β(t) and a_y = v (β̇ + r), with IMU-like noise on a_y."""
+    t = np.arange(0.0, seconds, DT)
+    v = np.full_like(t, 20.0)
+    r = 0.25 * np.sin(2 * math.pi * 0.5 * t)
+    beta = -0.01 * np.sin(2 * math.pi * 0.5 * t - 0.3)
+    ay = v * (np.gradient(beta, DT) + r) + np.random.default_rng(seed).normal(0.0, 0.05, t.shape)
+    return {"v": v, "r": r, "beta": beta, "ay": ay}
+
+
+def _gate_run(physics: np.ndarray, corrected: np.ndarray, turn: dict[str, np.ndarray]) -> np.ndarray:
+    from edge.apps.hybrid_estimator import ConsistencyGate
+
+    gate = ConsistencyGate(DT)
+    return np.array([gate.step(*physics[i], *corrected[i], turn["ay"][i], turn["v"][i]) for i in range(len(physics))])
+
+
+def test_gate_shrinks_a_correction_that_breaks_the_kinematic_consistency():
+    turn = _turn()
+    truth = np.stack([turn["beta"], turn["r"]], axis=1)
+    # the correction adds a wrong yaw-rate offset and a sideslip swing a_y does not support (a constant sideslip
+    # offset is beyond any kinematic check: a_y sees β̇, not β)
+    wrong_swing = 0.02 * np.sin(2 * math.pi * 0.5 * np.arange(len(truth)) * DT)
+    corrected = truth + np.stack([wrong_swing, np.full(len(truth), 0.06)], axis=1)
+    w = _gate_run(truth, corrected, turn)
+    assert np.all((w >= 0) & (w <= 1))
+    assert np.all(w[-100:] < 0.05)          # the last second: both corrections shrunk to (nearly) nothing
+
+
+def test_gate_keeps_a_correction_that_restores_the_consistency():
+    turn = _turn()
+    truth = np.stack([turn["beta"], turn["r"]], axis=1)
+    # the physics is off in one quantity (its sideslip scaled down, or its yaw rate lagging, as on a vehicle it
+    # has no constants of); the corrected one is the truth. Each weight judges its quantity with the other's physics.
+    beta_off = np.stack([0.4 * turn["beta"], turn["r"]], axis=1)
+    assert np.all(_gate_run(beta_off, truth, turn)[-300:, 0] > 0.95)
+    yaw_off = np.stack([turn["beta"], 0.8 * np.roll(turn["r"], 15)], axis=1)
+    assert np.all(_gate_run(yaw_off, truth, turn)[-300:, 1] > 0.95)
+
+
+def test_gate_is_smooth_and_forgets_on_reset():
+    from edge.apps.hybrid_estimator import ConsistencyGate
+
+    turn = _turn()
+    truth = np.stack([turn["beta"], turn["r"]], axis=1)
+    ramp = np.linspace(0.0, 0.06, len(truth))          # a yaw-rate correction error growing slowly
+    w = _gate_run(truth, truth + np.stack([np.zeros_like(ramp), ramp], axis=1), turn)[:, 1]
+    assert w[10] > 0.9 and w[-1] < 0.05
+    assert np.max(np.abs(np.diff(w))) < 0.1           # no jumps: the weight moves over many cycles
+    assert np.any((w > 0.2) & (w < 0.8))
+    gate = ConsistencyGate(DT)
+    for i in range(len(truth)):
+        gate.step(*truth[i], truth[i, 0], truth[i, 1] + 0.06, turn["ay"][i], turn["v"][i])
+    assert gate.step(*truth[0], truth[0, 0], truth[0, 1] + 0.06, turn["ay"][0], turn["v"][0])[1] < 0.05
+    fresh = ConsistencyGate(DT).step(*truth[0], truth[0, 0], truth[0, 1] + 0.06, turn["ay"][0], turn["v"][0])
+    assert fresh[1] > 0.9
+    gate.reset()
+    assert gate.step(*truth[0], truth[0, 0], truth[0, 1] + 0.06, turn["ay"][0], turn["v"][0]) == fresh
+    with pytest.raises(EdgeValueError):
+        ConsistencyGate(DT, ratio_full=2.0, ratio_none=1.0)
