@@ -14,8 +14,9 @@ of ``models/hybrid_estimator.edgebundle``) and its clock; :meth:`HybridEstimator
    with this cycle's δ, v_x, a_y, append the row [physics outputs, sensors] (in the bundle's feature
    order) to the model's window; when the window is full and v_x is inside ``speed_range_mps`` (the
    trained envelope), run the LSTM, which outputs *corrections* to the physics (trained on truth −
-   physics), and publish physics + correction (:func:`blend_residual`: each correction bounded to
-   1.5 × the largest one trained on, ``training.physics.residual_limits``) on ``HYBRID_ESTIMATE``
+   physics), and publish physics + w · correction (:func:`blend_residual`: each correction bounded to
+   1.5 × the largest one trained on, ``training.physics.residual_limits``; w per quantity from
+   :class:`ConsistencyGate`, the kinematic consistency with the measured a_y) on ``HYBRID_ESTIMATE``
    {SideslipAngle, YawRate, EstimateValid = 1} and the slot (``sideslip_rad``, ``yaw_rate_rads``,
    ``sideslip_pm_rad``, ``yaw_rate_pm_rads``, ``valid`` = 1). A window outside the bundle's
    training envelope (:mod:`edge.runtime.envelope`: Mahalanobis distance or a feature out of its
