@@ -40,7 +40,10 @@ from hil_sim.campaign.spec import RunSpec
 CAN_BOUNDS: dict[str, dict[str, tuple[float, str]]] = {
     "van": {"roll_rmse_deg": (0.12, "max"), "sideslip_rmse_deg": (0.35, "max")},
     "ev-brake": {"pressure_rmse_mpa": (0.09, "max")},
-    "hybrid": {"sideslip_rmse_rad": (0.004, "max"), "yaw_rate_hybrid_over_physics": (0.5, "ratio")},
+    # The hybrid's yaw rate against the truth's own RMS (tests/apps: < 0.25), not against its physics: since
+    # the physics became a closed-loop observer (issue 16) it no longer drifts, so "hybrid <= 0.5 x physics"
+    # (the old open-loop integrator's figure) stopped being the app's own figure.
+    "hybrid": {"sideslip_rmse_rad": (0.004, "max"), "yaw_rate_rmse_over_truth_rms": (0.25, "max")},
     "tyre-load": {"tyre_load_hybrid_over_physics": (0.35, "ratio")},
     "traction": {"state_error_rate": (0.15, "max")},
 }
@@ -77,9 +80,9 @@ def can_errors(app: str, result: Any, use: np.ndarray) -> dict[str, float]:
         return {"pressure_rmse_mpa": _rmse(result.estimate[use], result.truth[use])}
     if app == "hybrid":
         hybrid_yaw = _rmse(result.estimate[use, 1], result.truth[use, 1])
+        truth_rms = float(np.sqrt(np.mean(result.truth[use, 1] ** 2)))
         return {"sideslip_rmse_rad": _rmse(result.estimate[use, 0], result.truth[use, 0]),
-                "yaw_rate_hybrid_over_physics": hybrid_yaw / max(_rmse(result.physics[use, 1], result.truth[use, 1]),
-                                                                 1e-12)}
+                "yaw_rate_rmse_over_truth_rms": hybrid_yaw / max(truth_rms, 1e-12)}
     if app == "tyre-load":
         return {"tyre_load_hybrid_over_physics": _rmse(result.estimate[use], result.truth[use])
                 / max(_rmse(result.physics[use], result.truth[use]), 1e-12)}
