@@ -120,3 +120,92 @@ def test_argument_checks():
         Failsafe(0.1, safe_action=None)
     with pytest.raises(EdgeValueError):
         Failsafe(0.1, safe_action=lambda: None, recover_after=0)
+
+
+# Found by mutation testing (benchmarks/mutation_score.py): each test below guards a line whose mutants survived.
+
+
+def test_an_estimate_exactly_max_age_old_is_still_fresh_and_one_older_is_stale():
+    calls = []
+    guard = Failsafe(0.05, safe_action=lambda: calls.append(1))
+    assert guard.check_values(0.05, (0.1,)) and guard.state == "ok" and guard.reason == ""
+    assert not guard.check_values(math.nextafter(0.05, 1.0), (0.1,)) and calls == [1]
+    assert guard.state == "lost" and guard.reason.startswith("stale")
+    assert guard.counters() == {"lost_events": 1, "stale_events": 1, "nonfinite_events": 0, "recoveries": 0,
+                                "lost_cycles": 1, "safe_actions": 1}
+
+
+def test_a_non_finite_value_is_its_own_kind_of_loss():
+    guard = Failsafe(0.05, safe_action=lambda: None)
+    assert guard.check_values(0.0, (0.1, 0.2))
+    assert not guard.check_values(0.0, (0.1, math.inf))
+    assert guard.state == "lost" and guard.reason == "non-finite"
+    assert (guard.lost_events, guard.stale_events, guard.nonfinite_events, guard.lost_cycles) == (1, 0, 1, 1)
+    assert guard.check_values(0.0) and guard.ok and guard.reason == ""  # no values at all: nothing non-finite
+
+
+def test_a_sample_never_written_is_lost_whatever_its_age_says():
+    class Sample:  # the duck type check() reads: seq 0 is "nothing written yet"
+        def __init__(self, seq, age_s, values):
+            self.seq, self.age_s, self.values = seq, age_s, values
+
+    class SeqlessSample:  # a source without a sequence number: judged on age and values alone
+        age_s, values = 0.0, (1.0,)
+
+    calls = []
+    guard = Failsafe(0.05, safe_action=lambda: calls.append(1))
+    assert not guard.check(Sample(0, 0.0, (1.0,))) and guard.state == "waiting" and calls == [1]
+    assert guard.check(Sample(1, 0.0, (1.0,))) and guard.ok
+    assert not guard.check(Sample(2, 0.0, (math.nan,))) and guard.reason == "non-finite"
+    assert guard.check(SeqlessSample()) and guard.recoveries == 1
+
+
+def test_a_real_slot_is_waiting_until_its_first_write():
+    clock = SimClock()
+    writer = SlotWriter(("angle_rad",), clock=clock)
+    reader = SlotReader(writer.name, clock=clock, fields=("angle_rad",))
+    try:
+        guard = Failsafe(0.05, safe_action=lambda: None)
+        assert not guard.check(reader.read()) and guard.state == "waiting"
+        writer.write_values((0.01,))
+        assert guard.check(reader.read()) and guard.ok
+    finally:
+        reader.close()
+        writer.close()
+
+
+def test_waiting_then_fresh_is_no_recovery_but_resets_the_controllers():
+    resets = []
+    guard = Failsafe(0.05, safe_action=lambda: None, on_recover=lambda: resets.append(1))
+    assert guard.state == "waiting" and not guard.ok and guard.reason == "no data yet"
+    assert not guard.check_values(math.inf) and not guard.check_values(0.0, (math.nan,))
+    assert guard.state == "waiting" and guard.lost_events == guard.nonfinite_events == guard.stale_events == 0
+    assert guard.check_values(0.0, (1.0,)) and resets == [1] and guard.recoveries == 0
+    assert guard.check_values(0.0, (1.0,)) and resets == [1]  # once per return, not per cycle
+
+
+def test_without_repeat_the_safe_action_runs_once_per_loss_event():
+    calls = []
+    guard = Failsafe(0.05, safe_action=lambda: calls.append(1), repeat_safe_action=False)
+    assert guard.check_values(0.0, (1.0,))
+    for _ in range(3):
+        assert not guard.check_values(1.0, (1.0,))
+    assert calls == [1] and guard.safe_actions == 1 and guard.lost_cycles == 3
+    assert guard.check_values(0.0, (1.0,))
+    assert not guard.check_values(1.0, (1.0,)) and calls == [1, 1] and guard.lost_events == 2
+
+
+def test_an_unbounded_or_nan_max_age_is_refused():
+    for max_age_s in (math.inf, math.nan, -0.1):
+        with pytest.raises(EdgeValueError):
+            Failsafe(max_age_s, safe_action=lambda: None)
+    assert Failsafe(1, safe_action=lambda: None).max_age_s == 1.0
+    assert Failsafe(0.05, safe_action=lambda: None, recover_after=1).recover_after == 1
+
+
+def test_repr_names_the_guard_its_state_and_counters():
+    guard = Failsafe(0.05, safe_action=lambda: None, name="angle")
+    assert not guard.check_values(math.inf)
+    text = repr(guard)
+    assert text.startswith("Failsafe('angle', state='waiting'") and "'lost_cycles': 1" in text
+    assert repr(Failsafe(0.05, safe_action=lambda: None)).startswith("Failsafe('estimate',")  # the default name
