@@ -142,6 +142,7 @@ def test_a_non_finite_value_is_its_own_kind_of_loss():
     assert guard.state == "lost" and guard.reason == "non-finite"
     assert (guard.lost_events, guard.stale_events, guard.nonfinite_events, guard.lost_cycles) == (1, 0, 1, 1)
     assert guard.check_values(0.0) and guard.ok and guard.reason == ""  # no values at all: nothing non-finite
+    assert not guard.check_values(0.0, (math.nan,)) and guard.nonfinite_events == guard.lost_events == 2
 
 
 def test_a_sample_never_written_is_lost_whatever_its_age_says():
@@ -192,7 +193,7 @@ def test_without_repeat_the_safe_action_runs_once_per_loss_event():
         assert not guard.check_values(1.0, (1.0,))
     assert calls == [1] and guard.safe_actions == 1 and guard.lost_cycles == 3
     assert guard.check_values(0.0, (1.0,))
-    assert not guard.check_values(1.0, (1.0,)) and calls == [1, 1] and guard.lost_events == 2
+    assert not guard.check_values(1.0, (1.0,)) and calls == [1, 1] and guard.lost_events == guard.stale_events == 2
 
 
 def test_an_unbounded_or_nan_max_age_is_refused():

@@ -258,3 +258,39 @@ def test_classification_needs_class_labels():
     m["artifacts"][0].update(size_bytes=1, sha256="0" * 64)
     with pytest.raises(BundleError, match="class_labels"):
         Manifest.from_dict(m)
+
+
+# Found by mutation testing: the manifest's accessors that only the exporter and the apps called.
+
+
+def test_normalisation_to_dict_writes_back_what_the_schema_read():
+    from tests.runtime.hostile import real_manifest
+
+    m = real_manifest()
+    width = len(m["inputs"][0]["normalisation"]["min"])
+    minmax = {"kind": "minmax", "min": [-1.0, 0.5] * (width // 2), "max": [1.0, 2.5] * (width // 2)}
+    m["inputs"][0]["normalisation"] = minmax
+    m["outputs"][0]["normalisation"] = {"kind": "standard", "mean": [0.5], "std": [0.25]}
+    manifest = Manifest.from_dict(m)
+    assert manifest.inputs[0].normalisation.to_dict() == minmax
+    assert manifest.outputs[0].normalisation.to_dict() == {"kind": "standard", "mean": [0.5], "std": [0.25]}
+
+
+def test_manifest_artifact_finds_each_file_and_refuses_an_unknown_one():
+    from tests.runtime.hostile import REAL_BUNDLE
+
+    manifest = read_bundle(REAL_BUNDLE).manifest
+    assert [manifest.artifact(a.file).file for a in manifest.artifacts] == [a.file for a in manifest.artifacts]
+    assert manifest.artifact("probe.npz").role == "probe" and len(manifest.artifacts) > 1
+    with pytest.raises(BundleError, match="has no artifact"):
+        manifest.artifact("absent.onnx")
+
+
+def test_manifest_to_dict_is_a_deep_copy_of_what_was_read():
+    from tests.runtime.hostile import real_manifest
+
+    manifest = Manifest.from_dict(real_manifest())
+    exported = manifest.to_dict()
+    assert exported == real_manifest()
+    exported["artifacts"][0]["file"] = "renamed.onnx"  # editing the copy (as export/requantize.py does) ...
+    assert manifest.raw["artifacts"][0]["file"] == real_manifest()["artifacts"][0]["file"]  # ... not the read one
