@@ -130,7 +130,7 @@ def test_an_estimate_exactly_max_age_old_is_still_fresh_and_one_older_is_stale()
     guard = Failsafe(0.05, safe_action=lambda: calls.append(1))
     assert guard.check_values(0.05, (0.1,)) and guard.state == "ok" and guard.reason == ""
     assert not guard.check_values(math.nextafter(0.05, 1.0), (0.1,)) and calls == [1]
-    assert guard.state == "lost" and guard.reason.startswith("stale")
+    assert guard.state == "lost" and guard.reason == "stale (age 0.0500 s, limit 0.05 s)"  # how stale, for the log
     assert guard.counters() == {"lost_events": 1, "stale_events": 1, "nonfinite_events": 0, "recoveries": 0,
                                 "lost_cycles": 1, "safe_actions": 1}
 
