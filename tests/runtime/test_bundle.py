@@ -173,6 +173,18 @@ def test_links_and_directories_rejected(tmp_path):
         read_bundle(path)
 
 
+def test_hard_links_and_special_files_rejected_by_kind(tmp_path):
+    path = tmp_path / "kinds.edgebundle"
+    for kind, tar_type in (("link", tarfile.LNKTYPE), ("special file", tarfile.FIFOTYPE),
+                           ("special file", tarfile.CHRTYPE)):
+        info = tarfile.TarInfo("model.onnx")
+        info.type = tar_type
+        info.linkname = "manifest.json" if tar_type == tarfile.LNKTYPE else ""
+        _evil_tar(path, [(info, None)])
+        with pytest.raises(BundleError, match=f"is a {kind}; bundles hold only"):
+            read_bundle(path)
+
+
 def test_duplicate_and_oversized_members_rejected(tmp_path):
     path = tmp_path / "dup.edgebundle"
     _evil_tar(path, [(tarfile.TarInfo("model.onnx"), b"a"), (tarfile.TarInfo("model.onnx"), b"b")])

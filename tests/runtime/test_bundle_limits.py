@@ -73,3 +73,14 @@ def test_json_nesting_exactly_at_the_limit_passes_and_one_deeper_is_refused(tmp_
     assert "nested deeper" not in str(info.value)  # refused by the schema (no name, ...), not by the depth
     with pytest.raises(BundleError, match="nested deeper than"):
         read_bundle(with_manifest(tmp_path / "over.edgebundle", '{"parity": ' + deep + "}"))
+
+
+def test_a_pax_sparse_member_is_refused_as_sparse_from_its_header(tmp_path):
+    """A PAX (GNU 0.1) sparse member is a regular file by its type; only ``issparse`` tells it expands."""
+    info = tarfile.TarInfo("part.bin")
+    info.size = 512
+    info.pax_headers = {"GNU.sparse.map": "0,512", "GNU.sparse.size": str(100_000_000), "GNU.sparse.name": "part.bin"}
+    path = tmp_path / "pax-sparse.edgebundle"
+    path.write_bytes(info.tobuf(tarfile.PAX_FORMAT) + b"\x01" * 512 + b"\0" * 1024)
+    with pytest.raises(BundleError, match="is a sparse file"):
+        read_bundle(path)
