@@ -101,8 +101,7 @@ def test_waiting_for_first_data_brakes_but_is_no_loss_event():
 def test_recover_after_needs_consecutive_fresh_samples():
     calls = []
     guard = Failsafe(0.05, safe_action=lambda: calls.append(1), recover_after=3)
-    for _ in range(3):
-        guard.check_values(0.0, (1.0,))
+    assert [guard.check_values(0.0, (1.0,)) for _ in range(3)] == [False, False, True]  # from waiting too
     assert guard.ok
     assert not guard.check_values(1.0, (1.0,))
     assert not guard.check_values(0.0, (1.0,))
