@@ -96,12 +96,19 @@ class ExportOptions:
     signing_key: Any = None  # an Ed25519 private key object or a PEM path
     keep_logs: Path | None = None  # copy the stage logs here, success or failure
     export_tolerance_abs: float = 1e-4  # ONNX/TFLite FP32 vs torch, model units, plus 1e-3 relative
+    # Clip the quantisers' normalised calibration inputs to ±this (a standard normalisation: σ), so an
+    # input's one INT8 scale resolves ordinary values when a few features have heavy tails (tails beyond
+    # it saturate); None: the calibration set's own range. training_range and the envelope stay unclipped.
+    calibration_clip: float | None = None
 
     def __post_init__(self) -> None:
         if self.activations not in ("int8", "int16"):
             raise SpecError(f"activations must be 'int8' or 'int16', got {self.activations!r}")
         if self.edgetpu not in ("auto", "off"):
             raise SpecError(f"edgetpu must be 'auto' or 'off', got {self.edgetpu!r}")
+        if self.calibration_clip is not None and not self.calibration_clip > 0:
+            raise SpecError(f"calibration_clip must be a positive bound in normalised units (or None), "
+                            f"got {self.calibration_clip!r}")
 
     @property
     def quant_precision(self) -> str:

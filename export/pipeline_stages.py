@@ -114,7 +114,7 @@ class ExportRun:
     bundle: Any = None  # the final bundle, read back
 
     def __post_init__(self) -> None:
-        self.cal_user, self.cal_module = _to_model_side(self.spec, self.calib)
+        self.cal_user, self.cal_module = _to_model_side(self.spec, self.calib, self.options.calibration_clip)
         self.ev_user, self.ev_module = _to_model_side(self.spec, self.evalset)
 
     @property
@@ -238,7 +238,8 @@ def manifest_skeleton(run: ExportRun) -> None:
         "outputs": [{"name": t.name, "tensor": t.name, "perm": None} for t in spec.outputs],
     }
     quant_info = {"per_channel": options.per_channel, "activations": options.activations, "weights": "int8",
-                  "calibration_samples": len(calib), "calibration_source": calib.source}
+                  "calibration_samples": len(calib), "calibration_source": calib.source,
+                  **({} if options.calibration_clip is None else {"calibration_clip": options.calibration_clip})}
     onnx_quant = {**quant_info, **onnx_quantisation_record(options.activations)}
     fp32_stats = tflite_stats(run.tfl.fp32, activations="")
     fp32_stats.pop("integer", None)
@@ -337,11 +338,15 @@ def stage_bundle(run: ExportRun, out: Path) -> None:
 # --------------------------------------------------------------------------------------------------
 
 
-def _to_model_side(spec: ExportSpec, samples: SampleSet) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """(normalised in user layout, normalised in module layout) per input."""
+def _to_model_side(spec: ExportSpec, samples: SampleSet,
+                   clip: float | None = None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(normalised in user layout, normalised in module layout) per input; ``clip``: normalised values
+    clipped to ±clip (the quantisers' calibration, :attr:`ExportOptions.calibration_clip`)."""
     user, module = {}, {}
     for t in spec.inputs:
         x = normalise(samples.inputs[t.name], t.normalisation)
+        if clip is not None:
+            x = np.clip(x, -clip, clip)
         user[t.name] = x
         perm = t.module_perm
         module[t.name] = x if perm is None else np.ascontiguousarray(np.transpose(x, perm))

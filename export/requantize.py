@@ -102,7 +102,8 @@ def requantize_bundle(path: str | os.PathLike, calibration: SampleSet, evaluatio
         reference = _reference(spec, fp32, evaluation)
         _check_evaluation_is_the_exports(path, raw, spec, reference, evaluation)
         say(f"[requantize] {path.name}: the regenerated evaluation set reproduces {CHECK_ARTIFACT}'s recorded parity")
-        q_bytes = quantize_onnx(tmp / FP32_ONNX, tmp / INT8_ONNX, _model_side(spec, calibration), per_channel)
+        clip = quant.get("calibration_clip")  # the export's own clip (ExportOptions.calibration_clip)
+        q_bytes = quantize_onnx(tmp / FP32_ONNX, tmp / INT8_ONNX, _model_side(spec, calibration, clip), per_channel)
         files = {name: bundle.file(name) for name in bundle.files}
         files[INT8_ONNX] = q_bytes
         manifest = _requantised_manifest(raw, art, q_bytes, calibration, per_channel)
@@ -157,10 +158,13 @@ def _int8_onnx_entry(raw: Mapping[str, Any], signed: bool) -> dict[str, Any]:
     return art
 
 
-def _model_side(spec: ExportSpec, samples: SampleSet) -> dict[str, np.ndarray]:
+def _model_side(spec: ExportSpec, samples: SampleSet, clip: float | None = None) -> dict[str, np.ndarray]:
+    """Normalised, module layout; ``clip``: clipped to ±clip (a calibration set, as the export clipped it)."""
     out = {}
     for t in spec.inputs:
         x = normalise(samples.inputs[t.name], t.normalisation)
+        if clip is not None:
+            x = np.clip(x, -clip, clip)
         out[t.name] = x if t.module_perm is None else np.ascontiguousarray(np.transpose(x, t.module_perm))
     return out
 

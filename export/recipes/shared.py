@@ -136,13 +136,16 @@ def recipe_provenance(module: str, command: str, config: Mapping[str, Any], seed
             "dataset_sha256": dataset_sha256, "git_revision": git_revision}
 
 
-def recipe_options(calibration_samples: int, parity_samples: int, gates: Any = None):
-    """Export options that take every calibration sample given and accept small sets (tiny recipes)."""
+def recipe_options(calibration_samples: int, parity_samples: int, gates: Any = None,
+                   calibration_clip: float | None = None):
+    """Export options that take every calibration sample given and accept small sets (tiny recipes);
+    ``calibration_clip``: :attr:`export.ExportOptions.calibration_clip`."""
     from export import ExportOptions, Gates
 
     return ExportOptions(max_calibration_samples=calibration_samples,
                          min_calibration_samples=min(32, calibration_samples),
-                         min_eval_samples=min(16, parity_samples), gates=gates if gates is not None else Gates())
+                         min_eval_samples=min(16, parity_samples), gates=gates if gates is not None else Gates(),
+                         calibration_clip=calibration_clip)
 
 
 def export_trained(module: Any, weights_name: str, spec: Mapping[str, Any], calibration: Mapping[str, np.ndarray],

@@ -102,6 +102,8 @@ class RecipeConfig:
     lr: float = 3e-3
     threads: int = 1
     calibration_samples: int = 1000
+    # the INT8 input range, ±σ of the normalised features (ExportOptions.calibration_clip): see export_sets
+    calibration_clip_sigma: float = 8.0
     parity_samples: int = 1500
     thresholds: tuple[float, ...] = tuple(np.round(np.arange(0.05, 0.96, 0.05), 2))
     version: str = "1.0.0"
@@ -422,10 +424,15 @@ _SET_SEED_OFFSET = {"single": 1, "stage1": 2, "stage2": 3}
 
 def export_sets(cfg: RecipeConfig, data: Datasets, role: str) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """(calibration, parity) sets of the export of ``role``'s model, over its :func:`role_split`.
-    Calibration: random training windows. Not the extremes: the INT8 input is quantised per
-    tensor over all 29 normalised features, and the heavy tails (yaw gain, axle ratio, roll rate
-    reach 40–60 σ) would stretch the one scale so far that ordinary values get a few levels; a
-    classifier loses nothing when a 60 σ value saturates at the calibrated range instead.
+    Calibration: random training windows. The INT8 input is quantised per tensor over all 29
+    normalised features, and the heavy tails (axle ratio and yaw gain reach 40 σ in random
+    training windows: a launch's ratio over a speed just above 0.1 m/s) stretched that one scale
+    to 0.26 σ a level; the standstill before a launch then lost the small offsets that tell it from
+    wheelspin, and INT8 called three quarters of those GRIP windows an event (the FP32 model on
+    inputs so quantised does the same; it was why stage 1 failed its TFLite gate). So the export
+    clips the quantisers' calibration at ``cfg.calibration_clip_sigma`` (8 σ: 0.063 σ a level;
+    beyond it a feature saturates, which changed 0.3 % of held-out FP32 decisions): see
+    :attr:`export.ExportOptions.calibration_clip`. The envelope and training range stay unclipped.
     Parity: validation windows (never calibrated on), with their labels (the F1 check's truth)."""
     x, _, x_val, y_val = role_split(data, role)
     rng = np.random.default_rng(cfg.split_seed + _SET_SEED_OFFSET[role])
@@ -458,10 +465,11 @@ def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m:
 
 
 def _export(trained: Trained, out: Path, spec: dict[str, Any], calib, parity, evaluate, provenance: dict[str, Any],
-            progress) -> Any:
+            progress, clip_sigma: float) -> Any:
     from export import Gates
 
-    options = recipe_options(len(calib[INPUT_NAME]), len(parity["labels"]), Gates(int8_min_agreement=0.93))
+    options = recipe_options(len(calib[INPUT_NAME]), len(parity["labels"]), Gates(int8_min_agreement=0.93),
+                             calibration_clip=clip_sigma)
     return export_trained(trained.module, f"{trained.name}.safetensors", spec, calib, parity, out,
                           options=options, progress=progress, provenance=provenance, evaluate=evaluate)
 
@@ -533,7 +541,8 @@ def _build_single(b: _Build) -> dict[str, Any]:
     calib, parity = export_sets(cfg, data, "single")
     spec = spec_dict(cfg, single, data, "traction-loss detector (seed 001): GRU over 20 x 29 features at 20 Hz, "
                      "GRIP + 5 event types", {})
-    return _export(single, b.paths["single"], spec, calib, parity, evaluate_single, b.provenance, b.progress).manifest
+    return _export(single, b.paths["single"], spec, calib, parity, evaluate_single, b.provenance, b.progress,
+                   cfg.calibration_clip_sigma).manifest
 
 
 def _build_stage1(b: _Build) -> tuple[Trained, float, dict[str, Any]]:
@@ -558,7 +567,8 @@ def _build_stage1(b: _Build) -> tuple[Trained, float, dict[str, Any]]:
     spec1 = spec_dict(cfg, stage1, data, "traction-loss detector, two-stage GRU, stage 1: GRIP or EVENT",
                       {"two_stage": {"role": "stage1", "threshold": threshold, "threshold_on": "softmax P(EVENT)",
                                      "stage2_bundle": BUNDLES["stage2"], "validation_sweep": sweep}})
-    result = _export(stage1, b.paths["stage1"], spec1, calib1, parity1, evaluate_stage1, b.provenance, b.progress)
+    result = _export(stage1, b.paths["stage1"], spec1, calib1, parity1, evaluate_stage1, b.provenance, b.progress,
+                     cfg.calibration_clip_sigma)
     return stage1, threshold, result.manifest
 
 
@@ -597,7 +607,7 @@ def _build_stage2(b: _Build, stage1: Trained, threshold: float) -> dict[str, Any
     spec2 = spec_dict(cfg, stage2, data, "traction-loss detector, two-stage GRU, stage 2: which event",
                       {"two_stage": {"role": "stage2", "stage1_bundle": BUNDLES["stage1"], "threshold": threshold}})
     return _export(stage2, b.paths["stage2"], spec2, calib2, parity2, evaluate_stage2, b.provenance,
-                   b.progress).manifest
+                   b.progress, cfg.calibration_clip_sigma).manifest
 
 
 # --------------------------------------------------------------------------------------------------
