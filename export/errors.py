@@ -43,6 +43,7 @@ class ParityGateError(EdgeValueError):
 
     def __init__(self, failures: list[dict], hint: str) -> None:
         self.failures = failures
+        self.hint = hint
         lines = [f["message"] for f in failures]
         super().__init__(
             "parity gate failed, no bundle written:\n  " + "\n  ".join(lines) + "\n" + hint

@@ -499,6 +499,7 @@ def build(cfg: RecipeConfig, out_dir: str | Path, *, progress: Callable[[str], N
     """Data → three models → three bundles in ``out_dir`` (see the module docstring)."""
     import torch  # noqa: F401  (fail before the simulation when the export extra is missing)
 
+    from export.errors import ParityGateError
     from export.provenance import git_revision
     from export.train import fit_normalisation
 
@@ -515,10 +516,24 @@ def build(cfg: RecipeConfig, out_dir: str | Path, *, progress: Callable[[str], N
         data.info["sha256"], revision)
     b = _Build(cfg, data, norm, {k: out_dir / v for k, v in BUNDLES.items()}, provenance, progress)
     manifests = {"single": _build_single(b)}
-    stage1, threshold, manifests["stage1"] = _build_stage1(b)
-    manifests["stage2"] = _build_stage2(b, stage1, threshold)
+    try:
+        stage1, threshold, manifests["stage1"] = _build_stage1(b)
+        manifests["stage2"] = _build_stage2(b, stage1, threshold)
+    except ParityGateError as exc:
+        raise ParityGateError(exc.failures, exc.hint + _two_stage_failed_note(b)) from exc
     progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
     return BuildResult(b.paths, manifests)
+
+
+def _two_stage_failed_note(b: _Build) -> str:
+    """What a two-stage gate failure leaves behind, and what to do: appended to the gate's own hint."""
+    return (f"\nThe recipe stopped at the two-stage models: {b.paths['single']} (the single stage, the traction "
+            f"app's default) is written and passed its gates; {b.paths['stage1'].name} and "
+            f"{b.paths['stage2'].name} are not (a previous build's stay as they were, and no longer match the "
+            "single stage's data). Ship the single stage alone if it is what you need; otherwise look at the "
+            "INT8 input first (its range is calibration_clip_sigma, now "
+            f"{b.cfg.calibration_clip_sigma:g} σ: the FP32 model on inputs quantised that way must keep its "
+            "decisions) before loosening a gate.")
 
 
 def _build_single(b: _Build) -> dict[str, Any]:
