@@ -66,3 +66,56 @@ def test_feature_and_window_inputs_get_an_envelope_and_images_none():
     assert len(ntc["mean"]) == 3 and ntc["samples"] == 400  # one row per time step
     assert _envelope({"shape": [1, 32, 32, 3], "layout": "NHWC"}, rng.normal(size=(5, 1, 32, 32, 3))) == {}
     assert _envelope({"shape": [1, 8, 3], "layout": "NHWC"}, rng.normal(size=(5, 1, 8, 3))) == {}
+
+
+def test_calibration_clip_bounds_only_the_quantisers_calibration():
+    """ExportOptions.calibration_clip clips the normalised calibration the quantisers see (so one INT8
+    input scale suits features with heavy tails); the recorded training range and envelope use the raw
+    samples; a bound that is not positive is refused."""
+    import numpy as np
+
+    from export import ExportOptions
+    from export.errors import SpecError
+    from export.pipeline_stages import _to_model_side
+    from export.spec import ExportSpec
+    from tests.export.conftest import mlp_task
+
+    task = mlp_task(n=64)
+    spec = ExportSpec.from_dict(task.spec)
+    samples = type("S", (), {"inputs": {"features": task.x.copy()}})()
+    samples.inputs["features"][0, 5] = 1e4      # a 2000 σ speed: the heavy tail
+    raw, _ = _to_model_side(spec, samples)
+    user, module = _to_model_side(spec, samples, clip=3.0)
+    assert raw["features"].max() > 1000 and float(np.abs(user["features"]).max()) == 3.0
+    assert np.abs(module["features"]).max() == 3.0
+    inside = np.abs(raw["features"]) < 3.0
+    assert np.array_equal(user["features"][inside], raw["features"][inside])   # ordinary values untouched
+    for bad in (0.0, -1.0):
+        with pytest.raises(SpecError):
+            ExportOptions(calibration_clip=bad)
+
+
+@pytest.mark.slow
+def test_a_clipped_calibration_narrows_the_int8_input_scale(mlp, tmp_path):
+    import dataclasses
+    import tarfile
+
+    from ai_edge_litert.interpreter import Interpreter
+
+    from export import ExportOptions
+
+    x = mlp.x.copy()
+    x[3, 5] = 400.0     # one 77 σ speed in the calibration rows
+    # unclipped, that one value sets the input range (scale ~0.3 σ) and the export fails its parity gates
+    clipped = export_task(dataclasses.replace(mlp, x=x), tmp_path / "clip.edgebundle",
+                          options=ExportOptions(calibration_clip=4.0))
+
+    def input_scale(path):
+        with tarfile.open(path) as tar:
+            model = tar.extractfile("model_int8.tflite").read()
+        return Interpreter(model_content=model).get_input_details()[0]["quantization"][0]
+    assert input_scale(clipped.path) <= 8.0 / 255 * 1.001     # at most ±4 σ over the 255 steps
+    manifest = read_bundle(clipped.path).manifest.raw
+    tfl = next(a for a in manifest["artifacts"] if a["file"] == "model_int8.tflite")
+    assert tfl["quantisation"]["calibration_clip"] == 4.0
+    assert manifest["inputs"][0]["training_range"]["max"][5] == pytest.approx(400.0)   # recorded unclipped
