@@ -137,3 +137,31 @@ def test_train_classifier_scales_the_inverse_frequency_class_weights():
     assert plain.class_weights[1] / plain.class_weights[0] == pytest.approx(3.0)
     assert scaled.class_weights[1] / scaled.class_weights[0] == pytest.approx(15.0)
     assert np.mean(scaled.class_weights) == pytest.approx(1.0)
+
+
+def test_a_two_stage_gate_failure_keeps_the_gates_message_and_says_what_is_left(tmp_path, monkeypatch):
+    """When stage 1 or 2 misses a gate after the single stage was written, the error keeps the gate's
+    failures and hint and says which bundle exists and what to look at before loosening a gate."""
+    pytest.importorskip("torch")
+    from export.errors import ParityGateError
+    from export.recipes import traction_loss as recipe
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(8, 20, 29)).astype(np.float32)
+    data = recipe.Datasets(x, np.zeros(8, int), x, np.zeros(8, int), x, np.zeros(8, int), np.zeros(8, int),
+                           {"sha256": "0" * 64})
+    gate = ParityGateError([{"message": "model_int8.tflite: argmax agrees on 79.6%"}], "What to try: more data")
+
+    def fail_stage1(_b):
+        raise gate
+    monkeypatch.setattr(recipe, "build_datasets", lambda cfg, progress: data)
+    monkeypatch.setattr(recipe, "_build_single", lambda b: {})
+    monkeypatch.setattr(recipe, "_build_stage1", fail_stage1)
+    with pytest.raises(ParityGateError) as caught:
+        recipe.build(recipe.RecipeConfig.tiny(), tmp_path)
+    err = caught.value
+    assert err.failures == gate.failures and err.__cause__ is gate
+    text = str(err)
+    assert "79.6%" in text and "What to try: more data" in text
+    assert "(the single stage, the traction app's default) is written and passed its gates" in text
+    assert "calibration_clip_sigma" in text
