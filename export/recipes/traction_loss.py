@@ -103,7 +103,7 @@ class RecipeConfig:
     threads: int = 1
     calibration_samples: int = 1000
     # the INT8 input range, ±σ of the normalised features (ExportOptions.calibration_clip): see export_sets
-    calibration_clip_sigma: float = 8.0
+    calibration_clip_sigma: float | None = 8.0
     parity_samples: int = 1500
     thresholds: tuple[float, ...] = tuple(np.round(np.arange(0.05, 0.96, 0.05), 2))
     version: str = "1.0.0"
@@ -112,8 +112,9 @@ class RecipeConfig:
     def tiny(cls) -> "RecipeConfig":
         from hil_sim.scenarios.traction import TINY_GRID
 
+        # no input clip: one run per scenario gives no population σ (its parity windows lie mostly beyond 8 σ)
         return cls(grid=dict(TINY_GRID), held_out=dict(TINY_GRID), family_cars=1, hidden=8, epochs=2, val_fraction=0.5,
-                   calibration_samples=64, parity_samples=64, version="0.0.1-tiny")
+                   calibration_samples=64, parity_samples=64, calibration_clip_sigma=None, version="0.0.1-tiny")
 
     def to_dict(self) -> dict[str, Any]:
         from hil_sim.scenarios.traction import HELD_OUT_GRID, TRAINING_GRID
@@ -465,7 +466,7 @@ def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m:
 
 
 def _export(trained: Trained, out: Path, spec: dict[str, Any], calib, parity, evaluate, provenance: dict[str, Any],
-            progress, clip_sigma: float) -> Any:
+            progress, clip_sigma: float | None) -> Any:
     from export import Gates
 
     options = recipe_options(len(calib[INPUT_NAME]), len(parity["labels"]), Gates(int8_min_agreement=0.93),
@@ -532,7 +533,7 @@ def _two_stage_failed_note(b: _Build) -> str:
             f"{b.paths['stage2'].name} are not (a previous build's stay as they were, and no longer match the "
             "single stage's data). Ship the single stage alone if it is what you need; otherwise look at the "
             "INT8 input first (its range is calibration_clip_sigma, now "
-            f"{b.cfg.calibration_clip_sigma:g} σ: the FP32 model on inputs quantised that way must keep its "
+            f"{b.cfg.calibration_clip_sigma} σ: the FP32 model on inputs quantised that way must keep its "
             "decisions) before loosening a gate.")
 
 
