@@ -78,9 +78,10 @@ DEFAULT_BUNDLE = os.path.join("models", "traction_gru.edgebundle")
 #: Why :data:`DEFAULT_BUNDLE` is the single stage, in the figures that decided it (models/README.md,
 #: held-out table, INT8 TFLite): what ``edge run traction --help`` says.
 DEFAULT_BUNDLE_WHY = ("the single-stage GRU: on the held-out runs it misses fewer event windows than the two-stage "
-                      "pair (INT8 TFLite: 41 vs 112 false negatives, macro F1 0.925 vs 0.887, events detected 46/46 "
-                      "vs 43/46; models/README.md); the pair raises fewer false alarms (GRIP false-alarm rate "
-                      "0.4 % vs 2.7 % in FP32): pass models/traction_stage1.edgebundle to run it")
+                      "pair (INT8 TFLite: 73 vs 168 false negatives, events detected 50/50 vs 49/50; held-out cars' "
+                      "event recall 0.891 / 0.788 / 0.906 vs 0.835 / 0.629 / 0.851; models/README.md); the pair raises "
+                      "fewer false alarms (held-out cars' GRIP false-alarm rate 0.2-0.6 % vs 1.6-4.0 %): pass "
+                      "models/traction_stage1.edgebundle to run it")
 WINDOW = 20
 
 
