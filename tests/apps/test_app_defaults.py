@@ -31,7 +31,7 @@ def test_edge_run_traction_help_says_why_the_default_is_the_single_stage(capsys)
         main(["run", "traction", "--help"])
     help_text = " ".join(capsys.readouterr().out.split())
     assert "single-stage" in help_text and "traction_stage1.edgebundle" in help_text
-    assert "false negatives" in help_text and "41" in help_text and "112" in help_text
+    assert "73 vs 168 false negatives" in help_text   # the held-out table's figures (models/README.md)
 
 
 def test_the_default_traction_run_is_single_stage(tmp_path, can_root, monkeypatch, capsys):

@@ -195,8 +195,12 @@ def test_tiny_recipe_builds_a_bundle_the_app_runs(tmp_path, can_root):
     result = build(RecipeConfig.tiny("tyre_load"), out)
     ev = result.manifest["training"]["evaluation"]["runs"]["bumps_6kmh_1_7_5cm"]["with_sensor_noise"]
     assert set(ev) == {"tyre_load"} and ev["tyre_load"]["physics"] > 0
+    assert result.manifest["inputs"][0]["envelope"]["threshold"] > 0   # every export fits the training envelope
     r = run_tyre_load_sim(str(out), can_root=can_root, duration_s=1.0, backend="onnx")
-    assert r.valid[-1] and r.valid.sum() == 100 - 8  # no frame at 0 s, then the 8-row window fills
+    # No frame at 0 s, then the 8-row window fills; every later cycle is an estimate or, the tiny grid's
+    # envelope being narrow, flagged out of it (the guard: not run, published invalid, counted).
+    out_of_envelope = r.app_stats["out_of_envelope"]
+    assert r.valid.sum() + out_of_envelope == 100 - 8 and r.app_stats["invalid_cycles"] == 8 + out_of_envelope
     assert np.isfinite(r.estimate[r.valid]).all()
 
 
