@@ -41,7 +41,7 @@ NORMAL_DRIVING = ("braking", "cornering")
 def per_car_report(pred: np.ndarray, labels: np.ndarray, runs: np.ndarray, scenario_of_run: Sequence[str],
                    flagged: np.ndarray | None = None) -> dict[str, Any]:
     """GRIP FP rate (overall and per scenario), window event recall, TTD, from class-id predictions."""
-    from hil_sim.scenarios.traction import time_to_detect
+    from hil_sim.scenarios.traction import time_to_detect_summary
 
     grip = labels == 0
     event = ~grip
@@ -51,22 +51,13 @@ def per_car_report(pred: np.ndarray, labels: np.ndarray, runs: np.ndarray, scena
         sel = grip & (scenario == name)
         if sel.any():
             by_scenario[name] = {"grip_windows": int(sel.sum()), "grip_fp_rate": float(np.mean(pred[sel] != 0))}
-    ttd: list[float] = []
-    missed = 0
-    for r in np.unique(runs):
-        sel = runs == r
-        t, m = time_to_detect(pred[sel], labels[sel])
-        ttd += t
-        missed += m
     out = {
         "windows": int(len(labels)), "grip_windows": int(grip.sum()), "event_windows": int(event.sum()),
         "grip_fp_rate": float(np.mean(pred[grip] != 0)) if grip.any() else 0.0,
         "event_recall": float(np.mean(pred[event] != 0)) if event.any() else None,
         "class_accuracy_on_events": float(np.mean(pred[event] == labels[event])) if event.any() else None,
         "grip_fp_rate_by_scenario": by_scenario,
-        "time_to_detect": {"events": len(ttd) + missed, "detected": len(ttd),
-                           "mean_s": float(np.mean(ttd)) if ttd else None,
-                           "median_s": float(np.median(ttd)) if ttd else None},
+        "time_to_detect": time_to_detect_summary(pred, labels, runs),
     }
     if flagged is not None:
         out["out_of_envelope"] = float(np.mean(flagged))

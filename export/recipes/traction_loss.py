@@ -244,7 +244,7 @@ def classification_report(pred: np.ndarray, labels: np.ndarray, class_names: Seq
     """Accuracy, macro F1 (over classes present in labels or predictions), per-class F1, confusion
     (rows = truth), false negatives (event windows predicted GRIP), GRIP FP rate and — with ``runs`` —
     time-to-detect per event."""
-    from hil_sim.scenarios.traction import time_to_detect
+    from hil_sim.scenarios.traction import time_to_detect_summary
 
     n = len(class_names)
     cm = confusion(pred, labels, n)
@@ -266,16 +266,7 @@ def classification_report(pred: np.ndarray, labels: np.ndarray, class_names: Seq
         out["grip_fp_rate"] = float(np.mean(pred[~event] != 0)) if (~event).any() else 0.0
         out["event_detection_rate"] = float(np.mean(pred[event] != 0)) if event.any() else 1.0
     if runs is not None:
-        ttd: list[float] = []
-        missed = 0
-        for r in np.unique(runs):
-            sel = runs == r
-            t, m = time_to_detect(pred[sel], labels[sel])
-            ttd += t
-            missed += m
-        out["time_to_detect"] = {"events": len(ttd) + missed, "detected": len(ttd), "missed": missed,
-                                 "mean_s": float(np.mean(ttd)) if ttd else None,
-                                 "median_s": float(np.median(ttd)) if ttd else None}
+        out["time_to_detect"] = time_to_detect_summary(pred, labels, runs)
     return out
 
 

@@ -178,6 +178,20 @@ def time_to_detect(pred: np.ndarray, labels: np.ndarray, rate_hz: float = RATE_H
     return ttd, missed
 
 
+def time_to_detect_summary(pred: np.ndarray, labels: np.ndarray, runs: np.ndarray) -> dict[str, Any]:
+    """:func:`time_to_detect` over every run of ``runs`` (the run of each window): events, detected,
+    missed, and the mean and median TTD (s; None when nothing was detected)."""
+    ttd: list[float] = []
+    missed = 0
+    for r in np.unique(runs):
+        sel = runs == r
+        t, m = time_to_detect(pred[sel], labels[sel])
+        ttd += t
+        missed += m
+    return {"events": len(ttd) + missed, "detected": len(ttd), "missed": missed,
+            "mean_s": float(np.mean(ttd)) if ttd else None, "median_s": float(np.median(ttd)) if ttd else None}
+
+
 #: Seed of the in-family cars of the cross-car test (the recipe's training draws use another: RecipeConfig).
 CROSS_CAR_FAMILY_SEED = 1616
 

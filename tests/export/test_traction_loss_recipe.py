@@ -98,7 +98,7 @@ def test_per_car_report_counts_grip_false_alarms_per_scenario_recall_and_ttd():
                                              "lockup": {"grip_windows": 1, "grip_fp_rate": 0.0}}
     assert r["event_recall"] == pytest.approx(2 / 3)          # any event class counts as called
     assert r["class_accuracy_on_events"] == pytest.approx(1 / 3)
-    assert r["time_to_detect"] == {"events": 1, "detected": 1, "mean_s": pytest.approx(0.05),
+    assert r["time_to_detect"] == {"events": 1, "detected": 1, "missed": 0, "mean_s": pytest.approx(0.05),
                                    "median_s": pytest.approx(0.05)}
     assert r["out_of_envelope"] == pytest.approx(1 / 8)
 
