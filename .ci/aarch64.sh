@@ -68,7 +68,10 @@ FREEZE=$CACHE/host-freeze.txt
 "$HOST_PY" -m pip freeze --exclude-editable 2>/dev/null \
     | grep -v -i -E '^(torch|tensorflow|tf[-_]|tf_keras|keras|onnx2tf|onnxsim|onnx_graphsurgeon|sng4onnx|ruff|mutmut|ray)' \
     | grep -v ' @ ' > "$FREEZE"
-KEY=$(sha256sum "$FREEZE" | cut -c1-16)
+# What the device side installs, at the host's versions (the constraints); the key covers the list too.
+DEVICE_PACKAGES="numpy onnxruntime ai-edge-litert onnx cryptography smbus2 python-can cantools gpiozero pint mcap opendbc
+    opencv-python-headless matplotlib pytest pytest-timeout hypothesis scipy simple-pid filterpy psutil packaging"
+KEY=$( (cat "$FREEZE"; echo $DEVICE_PACKAGES) | sha256sum | cut -c1-16)
 SITE=$CACHE/site-$KEY
 if [ ! -d "$SITE" ]; then
     say "installing aarch64 wheels into $SITE"
@@ -76,9 +79,7 @@ if [ ! -d "$SITE" ]; then
     for v in $(seq 17 36); do PLATFORMS+=(--platform "manylinux_2_${v}_aarch64"); done
     rm -rf "$SITE.tmp"
     "$HOST_PY" -m pip install -q --disable-pip-version-check --target "$SITE.tmp" "${PLATFORMS[@]}" --only-binary=:all: --python-version 3.11 \
-        --implementation cp -c "$FREEZE" \
-        numpy onnxruntime ai-edge-litert onnx cryptography smbus2 python-can cantools gpiozero \
-        opencv-python-headless matplotlib pytest pytest-timeout hypothesis scipy simple-pid filterpy psutil packaging \
+        --implementation cp -c "$FREEZE" $DEVICE_PACKAGES \
         2> >(grep -v "^WARNING: Location" >&2)
     mv "$SITE.tmp" "$SITE"
 fi
