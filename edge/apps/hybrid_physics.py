@@ -60,15 +60,30 @@ from edge.errors import EdgeValueError
 GRAVITY_MPS2 = 9.80665
 
 
-def _check_positive(obj: Any, *names: str) -> None:
-    for name in names:
-        value = getattr(obj, name)
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            raise EdgeValueError(f"{type(obj).__name__}.{name} must be a finite number > 0, got {value!r}")
+class _PositiveConstants:
+    """What both constants dataclasses share: every field a finite number > 0, and a JSON round trip
+    (the manifest's ``physics`` block) that refuses unknown keys by name."""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise EdgeValueError(f"{type(self).__name__}.{f.name} must be a finite number > 0, got {value!r}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Any:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise EdgeValueError(f"{cls.__name__}: unknown keys {unknown}; expected some of {sorted(known)}")
+        return cls(**{k: float(v) for k, v in data.items()})
+
+    def to_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
 
 
 @dataclasses.dataclass(frozen=True)
-class VehicleConstants:
+class VehicleConstants(_PositiveConstants):
     """What the single-track model and its observer know of the vehicle: mass kg, yaw inertia kg·m²,
     CG to front/rear axle m, axle cornering stiffness N/rad (both tyres of the axle), the lateral
     IMU's gain in a steady turn (1 + g·roll gradient, dimensionless) and the speed below which the
@@ -90,9 +105,6 @@ class VehicleConstants:
     process_noise_yaw_rate: float = 0.3
     ay_noise_mps2: float = 0.5
     kinematic_yaw_noise_rads: float = 0.1
-
-    def __post_init__(self) -> None:
-        _check_positive(self, *(f.name for f in dataclasses.fields(self)))
 
     @property
     def wheelbase_m(self) -> float:
@@ -117,20 +129,9 @@ class VehicleConstants:
         return (steer_rad * (b - a * self.mass_kg * v * v / (self.cornering_rear_n_per_rad * L)) / denom,
                 v * steer_rad / denom)
 
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "VehicleConstants":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise EdgeValueError(f"VehicleConstants: unknown keys {unknown}; expected some of {sorted(known)}")
-        return cls(**{k: float(v) for k, v in data.items()})
-
-    def to_dict(self) -> dict[str, float]:
-        return dataclasses.asdict(self)
-
 
 @dataclasses.dataclass(frozen=True)
-class QuarterCarConstants:
+class QuarterCarConstants(_PositiveConstants):
     """The quarter car the tyre-load model assumes: sprung and unsprung mass kg, spring N/m, damper
     N·s/m, tyre vertical stiffness N/m (no tyre damping)."""
 
@@ -140,23 +141,9 @@ class QuarterCarConstants:
     damper_n_s_per_m: float
     tyre_n_per_m: float
 
-    def __post_init__(self) -> None:
-        _check_positive(self, *(f.name for f in dataclasses.fields(self)))
-
     @property
     def static_load_n(self) -> float:
         return (self.sprung_mass_kg + self.unsprung_mass_kg) * GRAVITY_MPS2
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "QuarterCarConstants":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise EdgeValueError(f"QuarterCarConstants: unknown keys {unknown}; expected some of {sorted(known)}")
-        return cls(**{k: float(v) for k, v in data.items()})
-
-    def to_dict(self) -> dict[str, float]:
-        return dataclasses.asdict(self)
 
 
 def _check_dt(dt_s: float) -> float:
