@@ -12,7 +12,7 @@ that wiring and the run once:
   the one run loop every rig's ``run_X_sim`` is; :meth:`CanRigSpec.run_from_args` is every rig's
   ``edge run X --sim``. :class:`VehicleRig` is the spec whose plant is a
   :class:`~hil_sim.plants.vehicle.VehiclePlant` driven through one manoeuvre (van, hybrid, traction);
-- :func:`noise_table` / :func:`noisy_sensors`: the ECU's seeded Gaussian sensor noise;
+- :func:`noisy_sensors`: the ECU's seeded Gaussian sensor noise (its table from the dataset's `noise_table`);
 - :func:`load_rig_model`: a bundle path loaded once for the run (a loaded model or a flash target
   directory passes through);
 - :class:`CanRig`: the medium, the ECU node, the app and a :class:`~edge.control.handoff.SlotReader`
@@ -24,7 +24,7 @@ that wiring and the run once:
   :class:`CascadeResult` (a cascaded hybrid app's physics estimates and restarts) the parts rigs share;
 - :func:`frame_loss_faults` and :func:`print_report`: the ``edge run X --sim`` command line's
   ``--frame-loss ONSET:DURATION[:P]`` and its printing; :func:`pyplot`, :func:`shade_invalid`,
-  :func:`save_figure` and :func:`or_dash` the plots' common steps; :func:`report_head` the report's
+  :func:`finish_figure`, :func:`save_figure` and :func:`or_dash` the plots' common steps; :func:`report_head` the report's
   first line and :func:`rmse` the figure the hybrid rigs report.
 
 Not modelled here: see each rig (no transport latency, arbitration or bus load).
@@ -57,6 +57,7 @@ from edge.errors import EdgeValueError
 from hil_sim.clock import SimClock
 from hil_sim.faults import Fault, FaultSchedule, fault_schedule
 from hil_sim.plants.vehicle import VehiclePlant
+from hil_sim.scenarios.dataset import noise_table
 
 _channels = itertools.count()
 
@@ -141,16 +142,6 @@ class CascadeResult(CanRigResult):
         return {"physics_resets": self.physics_resets}
 
 
-def noise_table(noise: Any, default: Mapping[str, float]) -> dict[str, float]:
-    """Sensor-noise standard deviations (signal name → std, in the signal's units): ``None`` for none,
-    ``"default"`` for ``default`` (the training set's), or a mapping."""
-    if noise is None:
-        return {}
-    if isinstance(noise, str):
-        if noise != "default":
-            raise EdgeValueError(f"noise must be None, 'default' or a dict signal -> std, got {noise!r}")
-        return dict(default)
-    return {k: float(v) for k, v in dict(noise).items()}
 
 
 def noisy_sensors(signals_at: Callable[[float], dict[str, float]], noise_std: Mapping[str, float],
@@ -615,6 +606,20 @@ def shade_invalid(ax: Any, t_s: np.ndarray, valid: np.ndarray, *, color: str = "
     if (~valid).any():
         ax.fill_between(t_s, 0, 1, where=~valid, transform=ax.get_xaxis_transform(), color=color, alpha=alpha,
                         step=step, label=label)
+
+
+def finish_figure(fig: Any, axes: Any, path: str | os.PathLike, title: str, *, title_size: int = 10) -> str:
+    """Every rig plot's last steps: a grid on each of ``axes`` and a legend on each that has labelled
+    artists and no legend yet, "time [s]" under the last, ``title`` over the figure, then
+    :func:`save_figure`."""
+    axes = list(np.atleast_1d(axes))
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        if ax.get_legend() is None and ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle(title, fontsize=title_size)
+    return save_figure(fig, path)
 
 
 def save_figure(fig: Any, path: str | os.PathLike) -> str:

@@ -212,15 +212,11 @@ def plot_ev_brake_sim(result: EvBrakeSimResult, path: str | os.PathLike) -> str:
         f"RMSE {m['rmse_mpa']:.4f} MPa, R² {m['r2']:.4f}, max error {m['max_abs_mpa']:.3f} MPa over valid cycles"
     ax.set_title(title, fontsize=10)
     ax.set_ylabel("brake pressure [MPa]")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8)
     speed = result.signals[:, list(result.signal_names).index("vehicle_speed_mps")] * 3.6
     ax_v.plot(t, speed, color="tab:blue", lw=1.0)
     ax_v.set_ylabel("speed (CAN) [km/h]")
-    ax_v.set_xlabel("time [s]")
-    ax_v.grid(alpha=0.3)
-    fig.suptitle(f"EV brake-pressure estimator, lockstep HIL over edge_sim CAN: cycle seed {result.seed}", fontsize=11)
-    return can_rig.save_figure(fig, path)
+    return can_rig.finish_figure(fig, (ax, ax_v), path, title_size=11,
+                                 title=f"EV brake-pressure estimator, lockstep HIL over edge_sim CAN: cycle seed {result.seed}")
 
 
 #: ``edge run ev-brake --sim``: the rig with the command line's options, its figures printed.

@@ -136,11 +136,8 @@ def plot_hybrid_sim(result: HybridSimResult, path: str | os.PathLike) -> str:
         ax.set_title(f"{q.replace('_', ' ')}: RMSE physics {can_rig.or_dash(m['physics_rmse'])}, "
                      f"hybrid {can_rig.or_dash(m['hybrid_rmse'])} "
                      f"{m['units']} over valid cycles", fontsize=10)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
-    axes[-1].set_xlabel("time [s]")
-    fig.suptitle(f"cascaded hybrid estimator, lockstep HIL over edge_sim CAN: {result.manoeuvre}", fontsize=11)
-    return can_rig.save_figure(fig, path)
+    return can_rig.finish_figure(fig, axes, path, title_size=11,
+                                 title=f"cascaded hybrid estimator, lockstep HIL over edge_sim CAN: {result.manoeuvre}")
 
 
 #: ``edge run hybrid --sim``: the rig with the command line's options, its figures printed.

@@ -199,16 +199,15 @@ def plot_traction_sim(result: TractionSimResult, path: str | os.PathLike) -> str
     for k, name in enumerate(CLASSES):
         axes[2].plot(t, result.probabilities[:, k], lw=1.0, label=name)
     axes[2].set_ylabel("probability")
-    axes[2].set_xlabel("time [s]")
     axes[2].legend(loc="upper right", fontsize=7, ncol=3)
     for ax in axes:
-        ax.grid(alpha=0.3)
         can_rig.shade_invalid(ax, t, result.valid, color="tab:red", alpha=0.12, step="post", label=None)
     m = result.metrics
     acc, ttd = can_rig.or_dash(m["state_accuracy"], ".3f"), can_rig.or_dash(m["time_to_detect_s"], "+.2f", " s")
-    fig.suptitle(f"traction detector ({'two-stage' if result.two_stage else 'single-stage'} {result.backend}), "
-                 f"lockstep HIL: {result.scenario}; state accuracy {acc}, TTD {ttd}", fontsize=10)
-    return can_rig.save_figure(fig, path)
+    return can_rig.finish_figure(fig, axes, path,
+                                 title=f"traction detector ({'two-stage' if result.two_stage else 'single-stage'} "
+                                       f"{result.backend}), lockstep HIL: {result.scenario}; state accuracy {acc}, "
+                                       f"TTD {ttd}")
 
 
 #: ``edge run traction --sim``: the rig with the command line's options, its figures printed.

@@ -191,14 +191,11 @@ def plot_tyre_load_sim(result: TyreLoadSimResult, path: str | os.PathLike) -> st
     ax.set_title(f"tyre load: RMSE quarter car {can_rig.or_dash(m['physics_rmse_kn'])}, "
                  f"hybrid {can_rig.or_dash(m['hybrid_rmse_kn'])} "
                  f"kN over valid cycles", fontsize=10)
-    ax.set_xlabel("time [s]")
     ax.set_ylabel("front-left tyre load [kN]")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=8)
     bumps = ", ".join(f"{h * 100:g}" for h in result.bumps_m)
-    fig.suptitle(f"cascaded hybrid tyre-load estimator, lockstep HIL over edge_sim CAN: {result.speed_kmh:g} km/h over "
-                 f"{bumps} cm bumps", fontsize=11)
-    return can_rig.save_figure(fig, path)
+    return can_rig.finish_figure(fig, ax, path, title_size=11,
+                                 title=f"cascaded hybrid tyre-load estimator, lockstep HIL over edge_sim CAN: "
+                                       f"{result.speed_kmh:g} km/h over {bumps} cm bumps")
 
 
 def parse_bumps_cm(text: str) -> tuple[float, ...]:

@@ -141,11 +141,8 @@ def plot_van_sim(result: VanSimResult, path: str | os.PathLike) -> str:
         ax.set_ylabel(f"{name} angle [deg]")
         ax.set_title(f"{name}: RMSE {can_rig.or_dash(m['rmse_deg'], '.3f', '°')}, max error "
                      f"{can_rig.or_dash(m['max_abs_deg'], '.3f', '°')} over valid cycles", fontsize=10)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
-    axes[-1].set_xlabel("time [s]")
-    fig.suptitle(f"van roll + sideslip estimator, lockstep HIL over edge_sim CAN: {result.manoeuvre}", fontsize=11)
-    return can_rig.save_figure(fig, path)
+    return can_rig.finish_figure(fig, axes, path, title_size=11,
+                                 title=f"van roll + sideslip estimator, lockstep HIL over edge_sim CAN: {result.manoeuvre}")
 
 
 #: ``edge run van --sim``: the rig with the command line's options, its figures printed.

@@ -63,7 +63,7 @@ def run_manoeuvre(
     """Simulate every run of ``manoeuvre`` and sample it at ``rate_hz``. See the module docstring."""
     if not (rate_hz > 0 and math.isfinite(rate_hz)):
         raise EdgeValueError(f"rate_hz must be a positive number, got {rate_hz}")
-    noise_std = _noise_table(noise)
+    noise_std = noise_table(noise)
     control_hz = control_rate_hz(rate_hz)
     per_sample = int(round(control_hz / rate_hz))
     dt = 1.0 / control_hz
@@ -162,13 +162,17 @@ def load_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
         return {name: archive[name] for name in archive.files}
 
 
-def _noise_table(noise: str | Mapping[str, float] | None) -> dict[str, float]:
+def noise_table(noise: str | Mapping[str, float] | None,
+                default: Mapping[str, float] = DEFAULT_SENSOR_NOISE) -> dict[str, float]:
+    """Sensor-noise standard deviations (channel → std, in the channel's units): ``None`` for none,
+    ``"default"`` for ``default`` (the training set's), or a mapping (each std finite and ≥ 0; never on a
+    ``true_`` column, which would corrupt the labels). The dataset and the CAN rigs' ECU both use it."""
     if noise is None:
         return {}
     if isinstance(noise, str):
         if noise != "default":
             raise EdgeValueError(f"noise must be None, 'default' or a dict of channel → std, got {noise!r}")
-        return dict(DEFAULT_SENSOR_NOISE)
+        return dict(default)
     table = {}
     for name, std in noise.items():
         if name.startswith("true_"):
