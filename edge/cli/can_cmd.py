@@ -85,8 +85,8 @@ class CanCommand:
                             help="shared-memory slot name for the estimate (default: a fresh name, printed)")
         parser.add_argument("--json", action="store_true", help="print the result as JSON")
         parser.add_argument("--frame-loss", default=None, metavar="ONSET:DURATION[:P]",
-                            help=f"--sim: drop {self.lost_message} frames from ONSET s for DURATION s with "
-                                 "probability P (default 1)")
+                            help=f"--sim: drop {self.lost_message} frames (under --mapping: the frames carrying its "
+                                 "features) from ONSET s for DURATION s with probability P (default 1)")
         parser.add_argument("--fault", action="append", default=None, metavar="KIND:ONSET:DURATION[:MAG[:TARGET]]",
                             help="--sim: inject a hil_sim.faults fault on the ECU's CAN side (can_frame_loss, "
                                  f"can_delay, bus_off; default target {self.lost_message} for the first two, the ECU "

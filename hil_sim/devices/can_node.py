@@ -90,6 +90,10 @@ def _takes_an_argument(fn: Callable[..., Any]) -> bool:
     return any(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD, p.VAR_POSITIONAL) for p in params)
 
 
+#: The fault kinds a CAN node injects (their targets: the node or one of its messages).
+_CAN_FAULT_KINDS = ("can_frame_loss", "can_delay", "bus_off")
+
+
 class VirtualCanNode:
     """Sends ``messages`` from ``signals(t_s)`` at their DBC cycle times (see the module docstring)."""
 
@@ -130,6 +134,7 @@ class VirtualCanNode:
                 raise EdgeValueError(f"message {m.name} has no GenMsgCycleTime in the DBC; the node cannot schedule it "
                                      "(pass cycle_times_s={name: period})")
             self.periods_s[m.name] = float(period_s)
+        self._check_fault_targets()
         self.sent = 0
         self.lost = 0
         self.received: dict[str, tuple[float, dict[str, float]]] = {}
@@ -205,6 +210,17 @@ class VirtualCanNode:
             self._held.append((t_s + delay_s, frame))
             return
         self._send(frame)
+
+    def _check_fault_targets(self) -> None:
+        """Refuse a CAN fault aimed at a message this node does not send: it would never fire, and a
+        fault run that injects nothing passes for a robust app (e.g. a rig's default target under a
+        foreign DBC, where the frames have other names)."""
+        known = {None, "can", self.name, *(m.name for m in self.messages)}
+        for fault in self.faults.faults:
+            if fault.kind in _CAN_FAULT_KINDS and fault.target not in known:
+                raise EdgeValueError(f"{fault.kind} fault targets {fault.target!r}, which node {self.name!r} does not "
+                                     f"send; its messages: {', '.join(m.name for m in self.messages)} (or the node "
+                                     f"{self.name!r} itself)")
 
     def encode(self, message: Any, t_s: float) -> bytes:
         """The frame's data bytes for the plant's state at ``t_s``."""

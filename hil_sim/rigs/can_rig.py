@@ -528,18 +528,37 @@ class CanRigSpec:
         options, ``--frame-loss`` and every ``--fault`` (:func:`hil_sim.faults.parse_fault`, CAN
         kinds targeting :attr:`lost_message` or, ``bus_off``, the ECU) on one schedule seeded
         ``--seed``; returns ``inspect(rig, result)``."""
-        seed = getattr(args, "seed", 7)
-        lost = frame_loss_faults(args.frame_loss, target=cls.lost_message, seed=seed).faults
-        faults = fault_schedule(getattr(args, "fault", None), cls.fault_targets(), seed, extra=lost)
+        seed, mapping = getattr(args, "seed", 7), getattr(args, "mapping", None)
+        lost = frame_loss_faults(args.frame_loss, target=cls.lost_message_under(mapping), seed=seed).faults
+        faults = fault_schedule(getattr(args, "fault", None), cls.fault_targets(mapping), seed, extra=lost)
         rig = cls.from_args(args)
         result = rig.run(args.bundle, duration_s=args.duration, faults=faults, backend=args.backend, plot=args.plot,
-                         seed=seed, record=getattr(args, "record", None), mapping=getattr(args, "mapping", None))
+                         seed=seed, record=getattr(args, "record", None), mapping=mapping)
         return inspect(rig, result)
 
     @classmethod
-    def fault_targets(cls) -> dict[str, str | None]:
-        """The fault devices this rig has → the default target of their faults (``--fault``)."""
-        return {"can": cls.lost_message, "bus_off": cls.node_name}
+    def fault_targets(cls, mapping: str | None = None) -> dict[str, str | None]:
+        """The fault devices this rig has → the default target of their faults (``--fault``), under
+        ``mapping`` (another mapping's JSON path; default the rig's own)."""
+        return {"can": cls.lost_message_under(mapping), "bus_off": cls.node_name}
+
+    @classmethod
+    def lost_message_under(cls, mapping: str | None) -> str:
+        """The message CAN faults drop by default: :attr:`lost_message`, or under another mapping (a
+        JSON path) the message of its DBC that carries the first feature :attr:`lost_message` carries
+        in the rig's own mapping (on ``van_vw_pq.mapping.json``: ``VAN_IMU``'s ``ax_mps2`` is ``Bremse_8``)."""
+        if mapping is None:
+            return cls.lost_message
+        from edge.drivers.can_mapping import load_mapping
+        from hil_sim.devices.can_node import vehicle_mapping
+
+        own, other = vehicle_mapping(cls.mapping).entries["features"], load_mapping(mapping).entries["features"]
+        for name, entry in own.items():
+            if entry.message_name == cls.lost_message and name in other:
+                return other[name].message_name
+        raise EdgeValueError(f"mapping {mapping} maps none of the features {cls.lost_message} carries in the "
+                             f"{cls.mapping} mapping ({', '.join(n for n, e in own.items() if e.message_name == cls.lost_message)}); "
+                             "name the message to drop: --fault can_frame_loss:ONSET:DURATION:P:MESSAGE")
 
 
 class VehicleRig(CanRigSpec):

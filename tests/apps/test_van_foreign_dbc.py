@@ -46,3 +46,24 @@ def test_van_on_vw_pq_matches_the_own_dbc_run_within_int8_resolution():
     # The estimate went back on the bus in the add-on DBC's degrees.
     sent = ~np.isnan(pq.wire[:, 0]) & pq.valid
     np.testing.assert_allclose(pq.wire[sent, :2], np.degrees(pq.estimate[sent]), atol=0.005 + 1e-9)
+
+
+def test_frame_loss_on_a_foreign_dbc_drops_the_frames_that_carry_the_imu_features():
+    """--frame-loss names the rig's own VAN_IMU; on vw_pq it must drop the frame that carries those
+    features there (before: it silently dropped nothing, so a fault run passed for a robust app)."""
+    from edge.errors import EdgeValueError
+    from hil_sim.faults import FaultSchedule
+    from hil_sim.rigs.can_rig import frame_loss_faults
+    from hil_sim.rigs.van import VanRig, run_van_sim
+
+    mapping = os.path.join(DATA_DIR, "van_vw_pq.mapping.json")
+    target = VanRig.lost_message_under(mapping)
+    assert target != "VAN_IMU" and target in {"Bremse_8", "ADDON_IMU", "Bremse_5", "Bremse_2"}
+    run = run_van_sim(BUNDLE, duration_s=3.0, backend="tflite", mapping=mapping,
+                      faults=frame_loss_faults("1.0:1.0", target=target))
+    lost = (run.t_s > 1.1) & (run.t_s < 2.0)
+    assert not run.valid[lost].any() and run.app_stats["reasons"].get("stale input", 0) > 0
+    with pytest.raises(EdgeValueError) as refused:
+        run_van_sim(BUNDLE, duration_s=0.5, backend="tflite", mapping=mapping,
+                    faults=FaultSchedule(frame_loss_faults("0.1:0.1", target="VAN_IMU").faults))
+    assert "does not send" in str(refused.value) and target in str(refused.value)
