@@ -7,10 +7,8 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
-import tempfile
 from typing import Any, Callable
 
 import numpy as np
@@ -19,14 +17,6 @@ import pytest
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 #: What an ``edge.apps`` module must not import at module level (device core: numpy + stdlib).
 HEAVY_MODULES = ("can", "cantools", "torch", "tensorflow", "onnxruntime", "hil_sim", "export")
-
-
-@pytest.fixture
-def can_root():
-    """A fresh directory for the ``edge_sim`` CAN medium, removed afterwards."""
-    root = tempfile.mkdtemp(prefix="can", dir="/tmp")  # Unix socket paths must stay short
-    yield root
-    shutil.rmtree(root, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")

@@ -6,10 +6,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
-import tempfile
 import textwrap
 import time
 
@@ -24,28 +22,6 @@ from hil_sim.devices.can_node import MAPPINGS, VirtualCanNode, load_vehicle_db, 
 from hil_sim.faults import Fault, FaultSchedule
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-
-@pytest.fixture
-def can_root():
-    # Short path: a Unix socket path must fit in 107 bytes, pytest's tmp_path may not.
-    root = tempfile.mkdtemp(prefix="es", dir="/tmp")
-    yield root
-    shutil.rmtree(root, ignore_errors=True)
-
-
-@pytest.fixture
-def buses(can_root):
-    made = []
-
-    def bus(channel="veh"):
-        b = can.Bus(interface="edge_sim", channel=channel, root=can_root)
-        made.append(b)
-        return b
-
-    yield bus
-    for b in made:
-        b.shutdown()
 
 
 @pytest.fixture(scope="module")

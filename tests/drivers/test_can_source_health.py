@@ -3,9 +3,6 @@
 
 from __future__ import annotations
 
-import shutil
-import tempfile
-
 import can
 import numpy as np
 import pytest
@@ -16,22 +13,6 @@ from hil_sim.devices.can_node import VirtualCanNode, load_vehicle_db, vehicle_ma
 from hil_sim.faults import Fault, FaultSchedule
 
 
-@pytest.fixture
-def can_root():
-    root = tempfile.mkdtemp(prefix="es", dir="/tmp")  # a Unix socket path must fit in 107 bytes
-    yield root
-    shutil.rmtree(root, ignore_errors=True)
-
-
-@pytest.fixture
-def buses(can_root):
-    """Two edge_sim buses on one channel (the sender's and the receiver's), shut down after the test."""
-    pair = [can.Bus(interface="edge_sim", channel="veh", root=can_root) for _ in range(2)]
-    yield pair
-    for bus in pair:
-        bus.shutdown()
-
-
 @pytest.fixture(scope="module")
 def db():
     return load_vehicle_db()
@@ -39,7 +20,7 @@ def db():
 
 def test_health_counts_frames_and_every_kind_of_drop(buses, db):
     clock = SimClock()
-    tx, rx = buses
+    tx, rx = buses(), buses()
     src = CanSource(rx, db, vehicle_mapping("van"), clock=clock)
     imu, chassis = db.get_message_by_name("VAN_IMU"), db.get_message_by_name("VAN_CHASSIS")
     good = imu.encode({"AccelX": 1.0, "AccelY": 2.0, "RollRate": 0.1, "YawRate": 0.2})
@@ -63,7 +44,7 @@ def test_health_counts_frames_and_every_kind_of_drop(buses, db):
 def test_the_restart_hook_gets_the_bus_in_bus_off_no_more_often_than_restart_after_s(buses, db):
     clock = SimClock()
     mapping = vehicle_mapping("van")
-    ecu_bus, our_bus = buses
+    ecu_bus, our_bus = buses(), buses()
     node = VirtualCanNode(ecu_bus, db, lambda t: {n: 0.0 for n in (*mapping.features, *mapping.targets)}, clock,
                           messages=["VAN_IMU", "VAN_CHASSIS"], signal_map=mapping,
                           faults=FaultSchedule([Fault("bus_off", onset_s=0.5, duration_s=0.3)]))
@@ -86,7 +67,7 @@ def test_error_frames_enter_and_end_bus_off_by_their_class_bits_and_every_event_
     from edge.drivers.can_source import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
 
     clock = SimClock()
-    tx, rx = buses
+    tx, rx = buses(), buses()
     src = CanSource(rx, db, vehicle_mapping("van"), clock=clock)
 
     def error_frame(err_class: int) -> None:

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
-import tempfile
 import time
 
 import pytest
@@ -19,13 +17,6 @@ from edge.record.reading import read_recording  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 VAN_MAPPING = os.path.join(ROOT, "hil_sim", "data", "van.mapping.json")
-
-
-@pytest.fixture
-def can_root():
-    root = tempfile.mkdtemp(prefix="er", dir="/tmp")   # short: a socket path must fit in 107 bytes
-    yield root
-    shutil.rmtree(root, ignore_errors=True)
 
 
 def test_edge_record_writes_every_frame_of_the_bus_with_the_mapping_and_dbc(tmp_path, can_root):
