@@ -57,7 +57,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -80,24 +80,31 @@ DEFAULT_BUNDLE = os.path.join("models", "hybrid_estimator.edgebundle")
 
 
 @dataclass
-class HybridEstimate:
-    """One cycle. ``sideslip_rad``/``yaw_rate_rads``: the LSTM's output when ``valid``, else the last
-    valid estimate held (NaN before the first). ``sideslip_pm_rad``/``yaw_rate_pm_rads``: the
-    physical models' outputs this cycle (NaN when they did not run). ``sensors``: the decoded CAN
-    features in the mapping's order, ``stale`` their flags, ``input_age_s`` the oldest input's age,
-    ``window_fill`` the rows in the window, ``reason`` why the cycle is invalid ("" when valid)."""
+class CascadeCycle:
+    """What every cascaded estimate records besides its values: ``t_s``; ``valid``; ``reason`` why
+    the cycle is invalid ("" when valid); ``sensors``: the decoded CAN features in the mapping's
+    order, ``stale`` their flags, ``input_age_s`` the oldest input's age, ``window_fill`` the rows in
+    the window. A subclass adds the outputs, then the physical models' outputs, in that order."""
 
     t_s: float
-    sideslip_rad: float
-    yaw_rate_rads: float
-    sideslip_pm_rad: float
-    yaw_rate_pm_rads: float
     valid: bool
     reason: str
     sensors: np.ndarray
     stale: np.ndarray
     input_age_s: float
     window_fill: int
+
+
+@dataclass
+class HybridEstimate(CascadeCycle):
+    """One cycle. ``sideslip_rad``/``yaw_rate_rads``: the LSTM's output when ``valid``, else the last
+    valid estimate held (NaN before the first). ``sideslip_pm_rad``/``yaw_rate_pm_rads``: the
+    physical models' outputs this cycle (NaN when they did not run). The rest: :class:`CascadeCycle`."""
+
+    sideslip_rad: float
+    yaw_rate_rads: float
+    sideslip_pm_rad: float
+    yaw_rate_pm_rads: float
 
 
 def blend_residual(physics: Any, residual: Any, limits: Any, weight: Any = 1.0) -> np.ndarray:
@@ -212,6 +219,8 @@ class CascadedEstimator(CanEstimator):
     physics_features: tuple[str, ...] = ()
     physics_inputs: tuple[str, ...] = ()
     speed_feature = ""
+    #: The app's :class:`CascadeCycle` subclass: its own fields are the outputs' values, then the physics'.
+    estimate_type: type = CascadeCycle
     default_speed_range_mps: tuple[float, float] = (0.0, math.inf)
 
     def __init__(self, model: Any, source: Any, *, physics: Any = None,
@@ -221,6 +230,7 @@ class CascadedEstimator(CanEstimator):
             if needed not in have:
                 raise EdgeValueError(f"the physical models need {needed!r} from the CAN mapping's features {have}")
         super().__init__(model, source, have, **options)
+        self._value_fields = [f.name for f in fields(self.estimate_type)][len(fields(CascadeCycle)):]
         lo, hi = speed_range_mps if speed_range_mps is not None else self.default_speed_range_mps
         if not lo < hi:
             raise EdgeValueError(f"speed_range_mps must be (low, high) with low < high, got {speed_range_mps}")
@@ -315,6 +325,11 @@ class CascadedEstimator(CanEstimator):
     def summary(self) -> dict[str, Any]:
         return {**super().summary(), "physics_resets": self.physics_resets}
 
+    def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,
+                  stale: np.ndarray, input_age_s: float) -> CascadeCycle:
+        return self.estimate_type(now, valid, reason, signals.astype(np.float64), stale.copy(), input_age_s, self._fill,
+                                  **dict(zip(self._value_fields, (*values, *self._pm), strict=True)))
+
 
 class HybridEstimator(CascadedEstimator):
     """Sideslip + yaw rate from CAN at the model's rate; see the module docstring for the cycle.
@@ -332,6 +347,7 @@ class HybridEstimator(CascadedEstimator):
     """
 
     app_name = "hybrid estimator"
+    estimate_type = HybridEstimate
     _physics_fallback = False  # set while an out-of-envelope cycle publishes (see _invalid)
     output_names = OUTPUT_NAMES
     extra_slot_fields = PHYSICS_FEATURES
@@ -408,10 +424,6 @@ class HybridEstimator(CascadedEstimator):
     def _step_physics(self, steer: float, speed: float, lat: float) -> tuple[float, float]:
         return self.physics.step(steer, speed, lat)
 
-    def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,
-                  stale: np.ndarray, input_age_s: float) -> HybridEstimate:
-        return HybridEstimate(now, values[0], values[1], self._pm[0], self._pm[1], valid, reason,
-                              signals.astype(np.float64), stale.copy(), input_age_s, self._fill)
 
 
 def open_hybrid_estimator(bundle: Any, bus: Any, mapping: Any, *, slot_label: str = "hybrid_estimate",

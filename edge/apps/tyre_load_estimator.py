@@ -42,10 +42,8 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from edge.apps.can_estimator import open_can_estimator
-from edge.apps.hybrid_estimator import CascadedEstimator, manifest_physics
+from edge.apps.hybrid_estimator import CascadeCycle, CascadedEstimator, manifest_physics
 from edge.apps.hybrid_physics import QuarterCarConstants, QuarterCarLoadModel
 
 #: The model's output (and the mapping's output name) this app publishes.
@@ -60,22 +58,13 @@ KMH = 1 / 3.6
 
 
 @dataclass
-class TyreLoadEstimate:
+class TyreLoadEstimate(CascadeCycle):
     """One cycle. ``tyre_load_n``: the LSTM's load when ``valid``, else the last valid one held (NaN
     before the first). ``tyre_load_pm_n``: the quarter car's load this cycle (NaN when it did not
-    run). ``sensors``: the decoded CAN features in the mapping's order, ``stale`` their flags,
-    ``input_age_s`` the oldest input's age, ``window_fill`` the rows in the window, ``reason`` why the
-    cycle is invalid ("" when valid)."""
+    run). The rest: :class:`~edge.apps.hybrid_estimator.CascadeCycle`."""
 
-    t_s: float
     tyre_load_n: float
     tyre_load_pm_n: float
-    valid: bool
-    reason: str
-    sensors: np.ndarray
-    stale: np.ndarray
-    input_age_s: float
-    window_fill: int
 
 
 def quarter_car_constants(model: Any) -> QuarterCarConstants:
@@ -95,6 +84,7 @@ class TyreLoadEstimator(CascadedEstimator):
     """
 
     app_name = "tyre-load estimator"
+    estimate_type = TyreLoadEstimate
     output_names = OUTPUT_NAMES
     extra_slot_fields = PHYSICS_FEATURES
     physics_features = PHYSICS_FEATURES
@@ -114,10 +104,6 @@ class TyreLoadEstimator(CascadedEstimator):
     def _step_physics(self, road_height_m: float) -> tuple[float]:
         return (self.physics.step(road_height_m),)
 
-    def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,
-                  stale: np.ndarray, input_age_s: float) -> TyreLoadEstimate:
-        return TyreLoadEstimate(now, values[0], self._pm[0], valid, reason, signals.astype(np.float64), stale.copy(),
-                                input_age_s, self._fill)
 
 
 def open_tyre_load_estimator(bundle: Any, bus: Any, mapping: Any, *, slot_label: str = "tyre_load_estimate",
