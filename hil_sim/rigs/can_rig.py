@@ -576,6 +576,11 @@ class VehicleRig(CanRigSpec):
         self.plant = VehiclePlant(m.vehicle, road=m.road, initial_speed_mps=float(np.ravel(m.initial_speed_mps)[0]),
                                   driver=m.driver, control_period_s=0.01)
 
+    @classmethod
+    def from_args(cls, args: Any) -> "VehicleRig":
+        """``edge run X --sim --manoeuvre NAME --vehicle NAME`` (a rig whose options differ overrides this)."""
+        return cls(args.manoeuvre, vehicle=args.vehicle)
+
     def attach(self, clock: SimClock) -> None:
         self.plant.attach(clock)
 

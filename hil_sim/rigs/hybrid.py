@@ -107,10 +107,6 @@ class HybridRig(can_rig.VehicleRig):
                 yield f"  {q:9s} RMSE physics {m['physics_rmse']:.4f}  hybrid {m['hybrid_rmse']:.4f} {m['units']}"
         yield f"  estimator: {result.app_stats}  physics resets: {result.physics_resets}"
 
-    @classmethod
-    def from_args(cls, args: Any) -> "HybridRig":
-        return cls(args.manoeuvre, vehicle=args.vehicle)
-
 
 def run_hybrid_sim(bundle: Any = DEFAULT_BUNDLE, manoeuvre: str | Manoeuvre = "iso_dlc_90kmh", *,
                    duration_s: float | None = None, **options: Unpack[can_rig.RigOptions]) -> HybridSimResult:

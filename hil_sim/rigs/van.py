@@ -113,10 +113,6 @@ class VanRig(can_rig.VehicleRig):
                        f"E_t {m[name]['norm_error']:.4f}")
         yield f"  estimator: {result.app_stats}"
 
-    @classmethod
-    def from_args(cls, args: Any) -> "VanRig":
-        return cls(args.manoeuvre, vehicle=args.vehicle)
-
 
 def run_van_sim(bundle: Any = DEFAULT_BUNDLE, manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85", *,
                 duration_s: float | None = None, **options: Unpack[can_rig.RigOptions]) -> VanSimResult:
