@@ -134,6 +134,15 @@ class RecipeConfig:
     # extremes (a roll estimator must not clip near rollover). These say what INT8 may add.
     int8_rmse_rel: float = 0.15
     int8_max_abs_rel: float = 1.0
+    # The INT8 input range, ±σ of the normalised features (ExportOptions.calibration_clip). The 22
+    # features share one per-tensor INT8 input scale, and the window std features' tails (a J-turn's
+    # roll-rate std reaches 14.7 σ in the calibration rows) stretched it to 0.115 σ a level: U8U8 then
+    # missed the sideslip peak gate (max 0.0236 rad against 0.0236). At 8 σ (0.063 σ a level, as the
+    # traction recipe) 0.3 % of validation rows saturate in some feature, and the FP32 model on inputs so
+    # clipped moves its validation RMSE by 0.0004° roll, 0.0005° sideslip; 6 σ cost 4× that. Chosen on the
+    # parity set and validation runs, never on the held-out manoeuvres (models/README.md has the figures).
+    # The envelope and training range stay unclipped. None: the calibration set's own range.
+    calibration_clip_sigma: float | None = 8.0
     parity_samples: int = 1000
     parity_from_validation: bool = True          # half the parity set from the validation runs
     windowed: tuple[str, ...] = WINDOWED          # signals with running mean/std inputs
@@ -142,14 +151,14 @@ class RecipeConfig:
     # drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY (seed ``family_seed``), each on a random
     # ``family_run_fraction`` of the grid's runs. ``baseline_inputs``: the baselines of
     # edge.apps.vehicle_baselines (nominal: the VAN) as three more input signals.
-    # The defaults are the shipped 2.0.0 (the VAN only); AcrossVehiclesConfig (--across-vehicles) is 3.0.0.
+    # The defaults are the shipped 2.1.0 (the VAN only); AcrossVehiclesConfig (--across-vehicles) is 3.0.0.
     family_vehicles: int = 0
     family_seed: int = 16
     family_run_fraction: float = 0.5
     family_table: dict[str, Any] | None = dataclasses.field(default_factory=lambda: dict(FAMILY_TABLE))
     baseline_inputs: bool = False
     residual: bool = False                        # learn truth − baseline (needs baseline_inputs)
-    version: str = "2.0.0"
+    version: str = "2.1.0"
     from_log: tuple[str, ...] = ()               # recordings / CAN logs to train on (export.from_log), with
     simulate: bool = True                        # or without the simulated grid
 
@@ -158,6 +167,7 @@ class RecipeConfig:
         """For tests: a four-run grid, one held-out J-turn, a few epochs."""
         return cls(table=dict(TINY_TABLE), evaluation=("jturn_left_75kmh_75deg_mu0.7",), epochs=4, batch_size=128,
                    lr=3e-3, calibration_samples=200, parity_samples=64, version="0.0.1-tiny", family_vehicles=1,
+                   calibration_clip_sigma=None,
                    family_run_fraction=1.0, baseline_inputs=True, residual=True, int8_max_abs_rel=1.5,
                    parity_from_validation=False)  # a four-run grid: the held-out run lies outside the others' range
 
@@ -198,6 +208,7 @@ class AcrossVehiclesConfig(RecipeConfig):
     baseline_inputs: bool = True
     residual: bool = True
     int8_max_abs_rel: float = 1.5
+    calibration_clip_sigma: float | None = None  # as measured in models/README.md (unclipped calibration)
     version: str = "3.0.0"
 
 
@@ -574,7 +585,8 @@ def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None]
         data.info["sha256_inputs_targets"], revision)
     result = export_trained(trained.module, "roll_sideslip.safetensors", spec_dict(cfg, trained, data),
                             calib, parity, out, keep=keep,
-                            options=recipe_options(len(calib["features"]), len(parity["features"]), gates),
+                            options=recipe_options(len(calib["features"]), len(parity["features"]), gates,
+                                                   calibration_clip=cfg.calibration_clip_sigma),
                             progress=progress,
                             provenance=provenance, evaluate=make_evaluator(trained, data))
     progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")

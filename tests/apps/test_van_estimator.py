@@ -210,38 +210,16 @@ def test_a_model_flashed_mid_run_takes_over_between_cycles_and_a_wrong_one_is_re
 
 # ---- the training envelope (issue 16) ------------------------------------------------------------------
 
-#: A small slice of seed 000's training grid: the in-family windows the test's envelope is fitted on.
-ENVELOPE_TABLE = {"dlc": {0.5: (60,), 1.0: (80,)}, "dlc_missing": {}, "jturn_speeds_kmh": (70, 90),
-                  "jturn_amplitudes_deg": (60, 90), "jturn_mu": (0.5, 1.0), "sine_amplitudes_deg": ()}
-
-
-def _windows(model, data):
-    run = np.asarray(data["run"])
-    out = []
-    for r in np.unique(run):
-        rows, ready, _ = _device_rows(model, {k: v[run == r] for k, v in data.items()})
-        out.append(rows[ready])
-    return np.concatenate(out)
-
-
 @pytest.fixture(scope="module")
-def enveloped_bundle(tmp_path_factory):
-    """The shipped van bundle with an envelope fitted as the export fits it (fit_envelope) on noisy
-    windows of a slice of the training grid, plus a fresh noisy replay of the held-out J-turn."""
-    from edge.runtime.envelope import fit_envelope
+def enveloped_bundle():
+    """The shipped van bundle, which carries the envelope its export fitted (on its calibration rows,
+    drawn from the training data), plus a fresh noisy replay of the held-out J-turn."""
     from hil_sim.plants.vehicle import VAN
-    from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset, training_manoeuvres
+    from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset
 
-    train = add_sensor_noise(seed000_dataset(training_manoeuvres(VAN, ENVELOPE_TABLE), 50.0), seed=4321)
-    record = fit_envelope(_windows(edge.runtime.load(BUNDLE, backend="onnx"), train),
-                          source="test: a slice of the training grid")
-
-    def add(manifest):
-        manifest["inputs"][0]["envelope"] = record
-    path = reversioned_bundle(BUNDLE, tmp_path_factory.mktemp("env") / "van.edgebundle", "9.9.9", edit=add)
     replay = add_sensor_noise(seed000_dataset(evaluation_manoeuvres(VAN, [HELD_OUT]).values(), 50.0,
                                               stable_only=False), seed=98765)
-    return path, replay
+    return BUNDLE, replay
 
 
 def test_a_21_sigma_roll_rate_window_is_flagged_out_of_envelope_on_the_wire_and_counted(enveloped_bundle, can_root):
@@ -252,6 +230,7 @@ def test_a_21_sigma_roll_rate_window_is_flagged_out_of_envelope_on_the_wire_and_
 
     path, replay = enveloped_bundle
     model = edge.runtime.load(path, backend="tflite", num_threads=1)
+    assert model.manifest.raw["inputs"][0]["envelope"]["kind"] == "mahalanobis"  # the export's, not the test's
     norm = model.inputs[0].normalisation
     names = list(model.inputs[0].feature_names)
     roll_window = [i for i, n in enumerate(names) if n.startswith("roll_rate_rads.")]
@@ -289,7 +268,7 @@ def test_a_21_sigma_roll_rate_window_is_flagged_out_of_envelope_on_the_wire_and_
         assert min(z[k] for k in hot) >= 21
         assert flagged[hot].all() and not valid[hot].any()
         assert all(int(wire[k][0]) == 0 for k in hot)  # the DBC's EstimateValid says so on the wire
-        # the shipped 2.0.0 has no baselines: the last valid estimate is held, as on every invalid cycle
+        # the shipped 2.1.0 has no baselines: the last valid estimate is held, as on every invalid cycle
         held = results[hot[0]].roll_rad
         assert np.isfinite(held) and all(abs(wire[k][1] - held) <= DBC_STEP_RAD / 2 + 1e-6 for k in hot)
         # in-family before it: valid once the windows are full; the count is in the app's stats
