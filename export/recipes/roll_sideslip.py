@@ -22,7 +22,9 @@
    validation loss is kept.
 3. **Export** — :func:`export.export_bundle` (FP32 ONNX, INT8 ONNX, FP32 TFLite, full-INT8 TFLite,
    parity gates through the device runtime). Calibration: random training samples plus the rows that
-   hold every feature's and target's extremes, so INT8 ranges cover the whole operating range.
+   hold every feature's and target's extremes, its normalised inputs clipped at
+   ``calibration_clip_sigma`` (8 σ: the one INT8 input scale resolves ordinary values; see
+   :class:`RecipeConfig`); the bundle's envelope and training ranges are fitted on them unclipped.
 4. **Metrics** — on held-out manoeuvres the grid never contains (the seed's own sine-sweep validation
    at 40 km/h μ 0.85, the Table-1 gap, and intermediate speed/amplitude/μ), simulated afresh with
    their own noise draw: RMSE, max error and the seed's norm error E_t per output, in degrees, for

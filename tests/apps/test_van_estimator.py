@@ -26,7 +26,7 @@ DBC_STEP_RAD = 1e-4  # VAN_ESTIMATE's RollAngle / SideslipAngle resolution
 WARM_UP = 25  # the shipped model's longest running window (samples): estimates start on the 25th good one
 
 # Bounds on a fresh noise draw of the held-out J-turn, INT8 TFLite through edge.runtime. The shipped
-# bundle measured roll 0.072 deg / sideslip 0.236 deg here (models/README.md); the bounds leave room for
+# bundle (2.1.0) measured roll 0.055 deg / sideslip 0.192 deg here (models/README.md); the bounds leave room for
 # another noise draw, and a model that learnt nothing (the tiny recipe's: > 1 deg) fails them.
 ROLL_RMSE_BOUND_DEG = 0.12
 SIDESLIP_RMSE_BOUND_DEG = 0.35
