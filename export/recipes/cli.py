@@ -38,6 +38,21 @@ def add_requantize_flag(parser: argparse.ArgumentParser) -> None:
                              "config the bundle records (no training; every other artifact kept); in place")
 
 
+def add_from_log_flags(parser: argparse.ArgumentParser) -> None:
+    """``--from-log LOG [LOG...]`` and ``--no-sim``: a recipe whose config has ``from_log`` and ``simulate``."""
+    parser.add_argument("--from-log", nargs="+", metavar="LOG", default=(),
+                        help="train on these recordings (edge record / --record) or CAN logs too, features and "
+                             "targets through each one's mapping (export.from_log)")
+    parser.add_argument("--no-sim", action="store_true", help="with --from-log: train on the logs only")
+
+
+def apply_from_log(cfg: Any, args: argparse.Namespace) -> list[str]:
+    """Set ``cfg.from_log`` / ``cfg.simulate`` from :func:`add_from_log_flags`' options; returns those
+    options as command-line words for the provenance's command."""
+    cfg.from_log, cfg.simulate = tuple(args.from_log), not args.no_sim
+    return (["--from-log", *args.from_log] if args.from_log else []) + (["--no-sim"] if args.no_sim else [])
+
+
 def requantize_each(bundles: Sequence[str], requantize: Callable[..., Any], quiet: bool) -> int:
     """``requantize(bundle, progress=)`` on each bundle in turn (the ``--requantize`` flag). A bundle
     that cannot be re-quantised (its data or gates refuse it; nothing is written) is reported on
@@ -75,10 +90,7 @@ def single_bundle_main(argv: Sequence[str] | None, *, module: str, doc: str, def
     parser.add_argument("--quiet", action="store_true")
     from_logs = "from_log" in {f.name for f in dataclasses.fields(config_class)}
     if from_logs:
-        parser.add_argument("--from-log", nargs="+", metavar="LOG", default=(),
-                            help="train on these recordings (edge record / --record) or CAN logs too, features and "
-                                 "targets through each one's mapping (export.from_log)")
-        parser.add_argument("--no-sim", action="store_true", help="with --from-log: train on the logs only")
+        add_from_log_flags(parser)
     args = parser.parse_args(argv)
     if getattr(args, "requantize", None):
         return requantize_each(args.requantize, requantize, args.quiet)
@@ -92,11 +104,8 @@ def single_bundle_main(argv: Sequence[str] | None, *, module: str, doc: str, def
         cfg.epochs = args.epochs
     if args.threads is not None:
         cfg.threads = args.threads
-    if from_logs:
-        cfg.from_log, cfg.simulate = tuple(args.from_log), not args.no_sim
     parts = ["python", "-m", module, "--out", str(args.out)]
-    parts += (["--from-log", *args.from_log] if args.from_log else []) + (["--no-sim"] if args.no_sim else []) \
-        if from_logs else []
+    parts += apply_from_log(cfg, args) if from_logs else []
     parts += ["--tiny"] if args.tiny else []
     parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
     parts += ["--threads", str(args.threads)] if args.threads is not None else []

@@ -15,7 +15,9 @@
    each run, and their outputs join the sensor signals as the LSTM's inputs. Targets: for the
    vehicle, the physics' error (truth − physics), which the app adds back bounded
    (:func:`edge.apps.hybrid_estimator.blend_residual`); for the tyre load, the truth itself. 30 % of
-   the *runs* are held out for model selection (seed: 70:30).
+   the *runs* are held out for model selection (seed: 70:30). ``--from-log LOG...`` (``--no-sim``: those
+   alone) trains on recorded CAN logs too (:func:`logged_table`: the sensors and the truth of each
+   log's mapping targets, the same physical models run over them); the held-out runs stay simulated.
 2. **Model** — :func:`export.models.recurrent.hybrid_lstm`: two LSTM layers with dropout, FC → ReLU
    → FC, over a window of :attr:`RecipeConfig.window` samples. Window and width are far below the
    seed's optimised 137–184 steps and 83–124 units: the unrolled export form has one set of gate
@@ -135,6 +137,8 @@ class RecipeConfig:
     cross_vehicles: tuple[str, ...] | None = None     # held-out vehicles to test on (None: all HELD_OUT_VEHICLES)
     cross_manoeuvres: tuple[str, ...] | None = None   # of cross_vehicle_manoeuvres (None: all)
     residual_limit_factor: float = 1.5  # the app bounds each correction to this × the largest trained one
+    from_log: tuple[str, ...] = ()     # recordings / CAN logs to train on too (export.from_log, logged_table),
+    simulate: bool = True              # or without the simulated runs (the held-out runs stay simulated)
     version: str = "1.0.0"
 
     @classmethod
@@ -285,40 +289,102 @@ class Datasets(SplitData):
     ``evaluation``: held-out run name -> x, y, x_clean, y_clean (windows)."""
 
 
+def _simulated_vehicle(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray] | None, dict[str, Any], str, dict]:
+    """The vehicle task's simulated training table (None without ``cfg.simulate``), its held-out runs
+    (always simulated: name -> (noisy, noise-free or None)), the source's description and the family."""
+    from hil_sim.scenarios.hybrid import test_manoeuvres, training_manoeuvres
+    from hil_sim.scenarios.vehicle_family import TRAINING_FAMILY
+
+    vehicles = training_vehicles(cfg)
+    data = (vehicle_table([m for v in vehicles for m in training_manoeuvres(cfg.grid, v)], cfg.noise_seed)
+            if cfg.simulate else None)
+    evals = {}
+    for i, (name, m) in enumerate(test_manoeuvres().items()):
+        evals[name] = (vehicle_table([m], cfg.eval_noise_seed + 1000 * i, stable_only=False),
+                       vehicle_table([m], 0, stable_only=False, noise=False))
+    evals.update({k: (v, None) for k, v in cross_vehicle_tables(cfg).items()})
+    source = (f"seed 003 Table 3 (slaloms 18/36 m, ADAC-like DLC) on hil_sim.plants.vehicle.VAN and "
+              f"{cfg.family_vehicles} vehicles drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY "
+              f"(seed {cfg.family_seed}), physics with the VAN's constants, 100 Hz")
+    family = {"vehicles": [v.name for v in vehicles] if cfg.simulate else [], "envelope": TRAINING_FAMILY.ranges()}
+    return data, evals, source, family
+
+
+def _simulated_tyre(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray] | None, dict[str, Any], str, None]:
+    """The tyre-load task's simulated training table (None without ``cfg.simulate``), its held-out test
+    track (always simulated) and the source's description."""
+    from hil_sim.scenarios.bumps import seed_003_training_grid
+
+    if cfg.grid is None:
+        speeds, heights = seed_003_training_grid()
+    else:
+        speeds, heights = [], []
+        for v in cfg.grid["speeds_kmh"]:
+            for h in cfg.grid["heights_m"]:
+                speeds.append(float(v))
+                heights.append((h, h, h))
+    data = tyre_table(speeds, heights, cfg.noise_seed) if cfg.simulate else None
+    test = ([6.0], [(0.01, 0.07, 0.05)])
+    evals = {"bumps_6kmh_1_7_5cm": (tyre_table(*test, cfg.eval_noise_seed), tyre_table(*test, 0, noise=False))}
+    return data, evals, "seed 003 speed-bump grid on hil_sim.plants.quarter_car (5-11 km/h x 0-8 cm), 100 Hz", None
+
+
+def logged_table(paths: Sequence[str], task: str) -> dict[str, np.ndarray]:
+    """The recorded logs' rows as :func:`vehicle_table` / :func:`tyre_table` give the simulated ones.
+
+    The sensor features and the truth come through each log's mapping (:func:`export.from_log.log_signals`,
+    the device's CanSource): the sensors as the app holds them (float32), the truth from the mapping's
+    ``targets``, which a user must record beside the sensors: for the vehicle task ``true_sideslip_rad``
+    (an optical sideslip sensor) and ``true_yaw_rate_rads`` (a reference gyro or INS), for the tyre-load
+    task ``true_tyre_load_n`` (a wheel-force transducer), in any unit the mapping converts. The physical
+    models (:mod:`edge.apps.hybrid_physics`, the app's code, the VAN's constants as for the simulated
+    runs) run over each gap-free stretch, re-initialised after every gap as the app re-initialises
+    them; windows and the validation split go by the log's ``run`` (pieces of a stretch)."""
+    from export.from_log import log_signals
+
+    sensors, truth = (VEHICLE_SENSORS, VEHICLE_TRUTH) if task == "vehicle" else (TYRE_SENSORS, TYRE_TARGETS)
+    logged = log_signals(paths, sensors + truth, rate_hz=RATE_HZ)
+    data = {n: logged[n].astype(np.float32).astype(np.float64) for n in sensors}
+    data.update({n: logged[n] for n in (*truth, "run", "stretch", "t_s")})
+    if task == "vehicle":
+        beta, yaw = vehicle_physics_over_runs(vehicle_constants(), 1 / RATE_HZ, data["stretch"],
+                                              data["road_wheel_angle_rad"], data["vx_mps"], data["ay_mps2"])
+        data["sideslip_pm_rad"], data["yaw_rate_pm_rads"] = beta, yaw
+        for target, true, pm in zip(VEHICLE_TARGETS, VEHICLE_TRUTH, (beta, yaw), strict=True):
+            data[target] = data[true] - pm
+    else:
+        data["tyre_load_pm_n"] = quarter_car_over_runs(quarter_car_constants(), 1 / RATE_HZ, data["stretch"],
+                                                       data["road_height_m"])
+    return data
+
+
+def training_table(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray], dict[str, Any], str, dict | None, int]:
+    """(the training rows of the simulated runs (``cfg.simulate``) then of the recorded logs
+    (``cfg.from_log``, each log run numbered after the simulated ones), the held-out runs, the source's
+    description, the vehicle family, how many rows came from the logs)."""
+    if not cfg.simulate and not cfg.from_log:
+        raise EdgeValueError("nothing to train on: simulate=False needs from_log (recordings or CAN logs)")
+    layout = task_layout(cfg.task)
+    simulated, evals, source, family = (_simulated_vehicle if cfg.task == "vehicle" else _simulated_tyre)(cfg)
+    columns = (*layout["features"], *layout["targets"], "run", "t_s")
+    parts = [{k: np.asarray(simulated[k]) for k in columns}] if simulated is not None else []
+    sources = [source] if simulated is not None else []
+    logged_rows = 0
+    if cfg.from_log:
+        logged = logged_table(cfg.from_log, cfg.task)
+        logged["run"] = logged["run"] + (int(parts[0]["run"].max()) + 1 if parts else 0)
+        logged_rows = len(logged["run"])
+        parts.append({k: logged[k] for k in columns})
+        sources.append(f"recorded CAN logs {list(cfg.from_log)} through their mappings (targets "
+                       f"{list(VEHICLE_TRUTH if cfg.task == 'vehicle' else TYRE_TARGETS)})")
+    data = {k: np.concatenate([p[k] for p in parts]) for k in columns}
+    return data, evals, "; ".join(sources), family, logged_rows
+
+
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
     layout = task_layout(cfg.task)
     t0 = time.perf_counter()
-    if cfg.task == "vehicle":
-        from hil_sim.scenarios.hybrid import test_manoeuvres, training_manoeuvres
-        from hil_sim.scenarios.vehicle_family import TRAINING_FAMILY
-
-        vehicles = training_vehicles(cfg)
-        data = vehicle_table([m for v in vehicles for m in training_manoeuvres(cfg.grid, v)], cfg.noise_seed)
-        evals = {}
-        for i, (name, m) in enumerate(test_manoeuvres().items()):
-            evals[name] = (vehicle_table([m], cfg.eval_noise_seed + 1000 * i, stable_only=False),
-                           vehicle_table([m], 0, stable_only=False, noise=False))
-        evals.update({k: (v, None) for k, v in cross_vehicle_tables(cfg).items()})
-        source = (f"seed 003 Table 3 (slaloms 18/36 m, ADAC-like DLC) on hil_sim.plants.vehicle.VAN and "
-                  f"{cfg.family_vehicles} vehicles drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY "
-                  f"(seed {cfg.family_seed}), physics with the VAN's constants, 100 Hz")
-        family = {"vehicles": [v.name for v in vehicles], "envelope": TRAINING_FAMILY.ranges()}
-    else:
-        from hil_sim.scenarios.bumps import seed_003_training_grid
-
-        if cfg.grid is None:
-            speeds, heights = seed_003_training_grid()
-        else:
-            speeds, heights = [], []
-            for v in cfg.grid["speeds_kmh"]:
-                for h in cfg.grid["heights_m"]:
-                    speeds.append(float(v))
-                    heights.append((h, h, h))
-        data = tyre_table(speeds, heights, cfg.noise_seed)
-        test = ([6.0], [(0.01, 0.07, 0.05)])
-        evals = {"bumps_6kmh_1_7_5cm": (tyre_table(*test, cfg.eval_noise_seed), tyre_table(*test, 0, noise=False))}
-        source = "seed 003 speed-bump grid on hil_sim.plants.quarter_car (5-11 km/h x 0-8 cm), 100 Hz"
-        family = None
+    data, evals, source, family, logged_rows = training_table(cfg)
     runs = np.unique(data["run"])
     rng = np.random.default_rng(cfg.split_seed)
     n_val = max(1, int(round(cfg.val_fraction * len(runs))))
@@ -340,6 +406,7 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     for a in (x, y):
         digest.update(np.ascontiguousarray(a).tobytes())
     info = {"source": source, "rate_hz": RATE_HZ, "runs": int(len(runs)), "samples": int(len(data["run"])),
+            "recorded_samples": logged_rows,
             "windows": int(len(x)), "window": cfg.window, "validation_runs": [int(r) for r in val_runs],
             "train_windows": int(len(train_rows)), "validation_windows": int(val.sum()),
             "features": list(layout["features"]), "targets": list(layout["targets"]),
@@ -681,7 +748,13 @@ def cross_vehicle(bundle: str | Path, progress: Callable[[str], None] = lambda _
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from export.recipes.cli import add_requantize_flag, progress_printer, requantize_each
+    from export.recipes.cli import (
+        add_from_log_flags,
+        add_requantize_flag,
+        apply_from_log,
+        progress_printer,
+        requantize_each,
+    )
 
     parser = argparse.ArgumentParser(prog="python -m export.recipes.hybrid_estimator", description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="vehicle", choices=("vehicle", "tyre_load"))
@@ -694,6 +767,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="re-run the cross-vehicle test (held-out and in-family test vehicles, per manoeuvre) on "
                              "an existing vehicle bundle and print its table")
     add_requantize_flag(parser)
+    add_from_log_flags(parser)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if args.requantize:
@@ -716,6 +790,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg.epochs = args.epochs
     say = progress_printer(args.quiet)
     parts = ["python", "-m", "export.recipes.hybrid_estimator", "--task", args.task, "--out", str(out)]
+    parts += apply_from_log(cfg, args)
     parts += ["--tiny"] if args.tiny else []
     parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
     result = build(cfg, out, progress=say, command=shlex.join(parts))

@@ -33,6 +33,10 @@
    stage 2's bundle carries the two-stage pipeline's figures and its false-negative change against
    the single-stage model of the same precision.
 
+Recordings: ``--from-log LOG...`` (``--no-sim``: those alone) trains on recorded CAN logs too
+(:func:`logged_runs`: each log's raw channels and its ``traction_class`` target, a reference
+labeller's class id per cycle, through the log's mapping); the held-out scenarios stay simulated.
+
 Other cars: ``--cross-car DIR`` (:mod:`export.recipes.traction_cross_car`) runs the built bundles on
 in-family draws and held-out cars outside the family, per car.
 
@@ -107,6 +111,8 @@ class RecipeConfig:
     parity_samples: int = 1500
     thresholds: tuple[float, ...] = tuple(np.round(np.arange(0.05, 0.96, 0.05), 2))
     version: str = "1.0.0"
+    from_log: tuple[str, ...] = ()      # recordings / CAN logs to train on too (export.from_log, logged_runs),
+    simulate: bool = True               # or without the simulated runs (the held-out runs stay simulated)
 
     @classmethod
     def tiny(cls) -> "RecipeConfig":
@@ -172,14 +178,61 @@ def _cap_windows(rng: np.random.Generator, keep: np.ndarray, cap: int | None) ->
     return np.sort(rng.choice(keep, cap, replace=False))
 
 
+#: The mapping target a recording must carry for :func:`logged_runs`: the class id of each cycle.
+LABEL_TARGET = "traction_class"
+
+
+def logged_runs(paths: Sequence[str], rate_hz: float = 20.0) -> list[Any]:
+    """The recorded logs as the simulator's runs (:class:`~hil_sim.scenarios.traction.TractionRun`,
+    scenario ``"recorded"``): the raw channels (:data:`~edge.apps.traction_features.RAW_CHANNELS`)
+    through each log's mapping (:func:`export.from_log.log_signals`, the device's CanSource), the
+    features by :class:`~edge.apps.traction_features.TractionFeatures` (the device's code) over each
+    gap-free stretch, restarted after every gap as the app restarts them, then cut into the log's runs.
+
+    The labels come from the mapping's target :data:`LABEL_TARGET`, which a user must record beside
+    the sensors: each cycle's class id (0 GRIP, 1 STANDSTILL, 2 LOCKUP, 3 POWEROVER, 4 LIFTOFF,
+    5 UNDERSTEER), e.g. seed 001's slip hysteresis run on a logger from a ground-speed reference (an
+    optical sensor) and the wheel speeds, as the HIL's ``FS_REFERENCE`` carries it."""
+    from edge.apps.traction_features import RAW_CHANNELS, features_of_run
+    from export.from_log import log_signals
+    from hil_sim.scenarios.traction import CLASSES, TractionRun
+
+    logged = log_signals(paths, RAW_CHANNELS + (LABEL_TARGET,), rate_hz=rate_hz)
+    labels = logged[LABEL_TARGET]
+    bad = ~np.isin(labels, np.arange(len(CLASSES)))
+    if bad.any():
+        raise EdgeValueError(f"{LABEL_TARGET} must be a class id 0..{len(CLASSES) - 1} ({', '.join(CLASSES)}) each "
+                             f"cycle; {int(bad.sum())} cycles carry others (e.g. {labels[bad][0]!r}): check the mapping's "
+                             f"target {LABEL_TARGET!r} against the log (`edge can check`)")
+    raw = np.stack([logged[c] for c in RAW_CHANNELS], axis=1)
+    features = np.empty((len(raw), len(FEATURES)), np.float64)
+    for stretch in np.unique(logged["stretch"]):
+        rows = logged["stretch"] == stretch
+        features[rows] = features_of_run(raw[rows])
+    return [TractionRun("recorded", {}, logged["t_s"][rows], raw[rows], features[rows], labels[rows].astype(np.int64),
+                        np.full(int(rows.sum()), np.nan), vehicle="recorded")
+            for rows in (logged["run"] == run for run in np.unique(logged["run"]))]
+
+
+def training_runs(cfg: RecipeConfig) -> tuple[list[Any], list[Any]]:
+    """(the training-grid runs: simulated on the training cars with ``cfg.simulate``, then the recorded
+    logs' (``cfg.from_log``, :func:`logged_runs`); the cars simulated)."""
+    from hil_sim.scenarios.traction import TRAINING_GRID, simulate_runs
+
+    if not cfg.simulate and not cfg.from_log:
+        raise EdgeValueError("nothing to train on: simulate=False needs from_log (recordings or CAN logs)")
+    cars = training_cars(cfg) if cfg.simulate else []
+    runs = [run for i, car in enumerate(cars)
+            for run in simulate_runs(cfg.grid or TRAINING_GRID, noise_seed=cfg.noise_seed + 104729 * i, vehicle=car)]
+    return runs + (logged_runs(cfg.from_log) if cfg.from_log else []), cars
+
+
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
-    from hil_sim.scenarios.traction import HELD_OUT_GRID, TRAINING_GRID, class_counts, simulate_runs, windows
+    from hil_sim.scenarios.traction import HELD_OUT_GRID, class_counts, simulate_runs, windows
     from hil_sim.scenarios.vehicle_family import TRACTION_FAMILY
 
     t0 = time.perf_counter()
-    cars = training_cars(cfg)
-    runs = [run for i, car in enumerate(cars)
-            for run in simulate_runs(cfg.grid or TRAINING_GRID, noise_seed=cfg.noise_seed + 104729 * i, vehicle=car)]
+    runs, cars = training_runs(cfg)
     held = simulate_runs(cfg.held_out or HELD_OUT_GRID, noise_seed=cfg.eval_noise_seed)
     rng = np.random.default_rng(cfg.split_seed)
     val_ids: list[int] = []
@@ -206,11 +259,14 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     digest = hashlib.sha256()
     for a in (x_tr, y_tr, x_te, y_te):
         digest.update(np.ascontiguousarray(a).tobytes())
+    sources = (["hil_sim.scenarios.traction (seed 001 events + normal driving) on hil_sim.plants.vehicle."
+                "FORMULA_STUDENT and draws of hil_sim.scenarios.vehicle_family.TRACTION_FAMILY, 20 Hz, "
+                "DEFAULT_SENSOR_NOISE"] if cfg.simulate else []) + \
+        ([f"recorded CAN logs {list(cfg.from_log)} through their mappings (target {LABEL_TARGET})"] if cfg.from_log else [])
     info = {
-        "source": "hil_sim.scenarios.traction (seed 001 events + normal driving) on hil_sim.plants.vehicle."
-                  "FORMULA_STUDENT and draws of hil_sim.scenarios.vehicle_family.TRACTION_FAMILY, 20 Hz, "
-                  "DEFAULT_SENSOR_NOISE; features edge.apps.traction_features; held out: FORMULA_STUDENT",
-        "vehicles": [car.name for car in cars],
+        "source": "; ".join(sources) + "; features edge.apps.traction_features; held out: FORMULA_STUDENT",
+        "vehicles": [car.name for car in cars] + (["recorded"] if cfg.from_log else []),
+        "recorded_runs": sum(r.scenario == "recorded" for r in runs),
         "vehicle_family": TRACTION_FAMILY.ranges(),
         "runs": {"train": len(train_runs), "validation": len(val_runs), "held_out": len(held)},
         "windows": {"train": int(len(y_tr)), "validation": int(len(y_val)), "held_out": int(len(y_te))},
@@ -661,7 +717,13 @@ def _cross_car(models_dir: str, json_path: str | None, say: Callable[[str], None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from export.recipes.cli import add_requantize_flag, progress_printer, requantize_each
+    from export.recipes.cli import (
+        add_from_log_flags,
+        add_requantize_flag,
+        apply_from_log,
+        progress_printer,
+        requantize_each,
+    )
 
     parser = argparse.ArgumentParser(prog="python -m export.recipes.traction_loss", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out-dir", default="models", help="directory for the three bundles")
@@ -672,6 +734,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="evaluate the bundles in DIR on other cars (in-family and held-out), print the table, exit")
     parser.add_argument("--json", metavar="PATH", help="with --cross-car: also write the full report here")
     add_requantize_flag(parser)
+    add_from_log_flags(parser)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if args.requantize:  # one simulation for the bundles of one config
@@ -692,6 +755,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg.epochs = args.epochs
     say = progress_printer(args.quiet)
     parts = ["python", "-m", "export.recipes.traction_loss", "--out-dir", str(args.out_dir)]
+    parts += apply_from_log(cfg, args)
     parts += ["--tiny"] if args.tiny else []
     parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
     result = build(cfg, args.out_dir, progress=say, command=shlex.join(parts))

@@ -8,7 +8,9 @@
 - a :class:`~hil_sim.devices.can_node.VirtualCanNode` (the van's ECU) that encodes the plant's
   sensor signals, with the training set's Gaussian sensor noise (seeded), into ``HYBRID_IMU`` and
   ``HYBRID_CHASSIS`` every 10 ms on ``can.Bus(interface="edge_sim")``, with faults from a
-  :class:`~hil_sim.faults.FaultSchedule`;
+  :class:`~hil_sim.faults.FaultSchedule`, and the plant's true sideslip and yaw rate in
+  ``HYBRID_REFERENCE`` (a test vehicle's reference sensors: the mapping's targets, what a recording
+  trains the recipe on, ``--from-log``);
 - the device app, :class:`edge.apps.hybrid_estimator.HybridEstimator`, on its own ``edge_sim`` bus
   object with the shipped hybrid mapping, publishing ``HYBRID_ESTIMATE`` back and writing its slot.
 
@@ -64,7 +66,9 @@ class HybridRig(can_rig.VehicleRig):
     """The hybrid rig (see the module docstring): ``manoeuvre`` a name of
     :func:`~hil_sim.scenarios.hybrid.test_manoeuvres` or a Manoeuvre of batch 1. No hot reload."""
 
-    messages, mapping, node_name, channel_prefix = ("HYBRID_IMU", "HYBRID_CHASSIS"), "hybrid", "van_ecu", "hybrid"
+    # HYBRID_REFERENCE carries the plant's truth as a test vehicle's reference sensors would (the mapping's targets)
+    messages = ("HYBRID_IMU", "HYBRID_CHASSIS", "HYBRID_REFERENCE")
+    mapping, node_name, channel_prefix = "hybrid", "van_ecu", "hybrid"
     answer_message, answer_signals = "HYBRID_ESTIMATE", ("SideslipAngle", "YawRate", "EstimateValid")
     lost_message, default_noise, app_opener = "HYBRID_IMU", DEFAULT_SENSOR_NOISE, staticmethod(open_hybrid_estimator)
     hot_reload = False

@@ -7,7 +7,9 @@
 - a :class:`~hil_sim.devices.can_node.VirtualCanNode` (the car's ECU) encoding the plant's sensor
   signals with seeded Gaussian noise (the training set's :data:`~hil_sim.scenarios.dataset.DEFAULT_SENSOR_NOISE`)
   into ``FS_WHEEL_SPEEDS``, ``FS_IMU_ACCEL``, ``FS_IMU_GYRO`` (10 ms) and ``FS_POWERTRAIN`` (20 ms),
-  with faults from a :class:`~hil_sim.faults.FaultSchedule`;
+  with faults from a :class:`~hil_sim.faults.FaultSchedule`, and the truth label in ``FS_REFERENCE``
+  (10 ms; a test car's reference labeller: the mapping's target ``traction_class``, what a recording
+  trains the recipe on, ``--from-log``);
 - the device app :class:`edge.apps.traction_detector.TractionDetector` on its own ``edge_sim`` bus,
   decoding with the same DBC and the shipped ``formula_student`` mapping, answering ``FS_TRACTION_STATE``.
 
@@ -49,6 +51,8 @@ if TYPE_CHECKING:
 
 WIRE_SIGNALS = ("State", "StateValid", "ProbGrip", "ProbStandstill", "ProbLockup", "ProbPowerover", "ProbLiftoff",
                 "ProbUndersteer", "AliveCounter")
+#: The labels' rate: the app's and the training set's (seed 001's 20 Hz).
+REFERENCE_RATE_HZ = 20.0
 #: One run per event, at held-out conditions (:data:`hil_sim.scenarios.traction.HELD_OUT_GRID`).
 SIM_SCENARIOS: dict[str, dict[str, Any]] = {
     "standstill": {"throttle": [0.75], "mu": [0.6]},
@@ -114,7 +118,8 @@ class TractionRig(can_rig.VehicleRig):
     """The traction rig (see the module docstring): ``scenario`` a name of :data:`SIM_SCENARIOS` or a
     traction Manoeuvre of batch 1; ``stage2``/``threshold`` as the app's. No hot reload."""
 
-    messages = ("FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN")
+    # FS_REFERENCE carries the truth label as a test car's reference labeller would (the mapping's target)
+    messages = ("FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN", "FS_REFERENCE")
     mapping, node_name, channel_prefix = "formula_student", "fs_ecu", "fs"
     answer_message, answer_signals, lost_message = "FS_TRACTION_STATE", WIRE_SIGNALS, "FS_WHEEL_SPEEDS"
     default_noise = DEFAULT_SENSOR_NOISE
@@ -130,6 +135,10 @@ class TractionRig(can_rig.VehicleRig):
         self.event = event = m.traction_event
         self.labeller = SlipHysteresisLabeller(event.threshold_mps, event.exit_multiplier, event.label, event.history)
         self.event_class = CLASSES.index(event.label)
+        # FS_REFERENCE's labeller: the same hysteresis fed the same true slips at the same 20 Hz instants
+        # as the truth record() keeps, stepped where the ECU encodes (its frames go out before the app's cycle)
+        self.reference = SlipHysteresisLabeller(event.threshold_mps, event.exit_multiplier, event.label, event.history)
+        self.reference_class = 0
 
     def load_models(self, bundle: Any, backend: str) -> tuple[Any, tuple]:
         model, self.stage2, loaded = load_traction_models(bundle, stage2=self.stage2, backend=backend)
@@ -138,6 +147,14 @@ class TractionRig(can_rig.VehicleRig):
     def open_app(self, model: Any, rig: Any, *, backend: str, reload_options: dict[str, Any]) -> Any:
         return open_traction_detector(model, rig.app_bus, rig.mapping, stage2=self.stage2, db=rig.db, clock=rig.clock,
                                       threshold=self.threshold)
+
+    def signals_at(self, t_s: float) -> dict[str, float]:
+        s = super().signals_at(t_s)
+        if abs(t_s * REFERENCE_RATE_HZ - round(t_s * REFERENCE_RATE_HZ)) < 1e-6:   # a 20 Hz labelling instant
+            slip = max(abs(s[f"true_slip_{w}_mps"]) for w in WHEELS)
+            self.reference_class = self.event_class if self.reference.update(slip) == self.event.label else 0
+        s["traction_class"] = self.reference_class
+        return s
 
     def record(self, det: Any, tick: Any) -> dict[str, Any]:
         truth = self.plant.signals(tick.start_s)

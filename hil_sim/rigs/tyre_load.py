@@ -9,7 +9,8 @@
 - a :class:`~hil_sim.devices.can_node.VirtualCanNode` (the corner's ECU) that encodes the corner's
   signals with the training set's Gaussian sensor noise (seeded) into ``CORNER_FL_SUSPENSION`` and
   ``CORNER_FL_WHEEL`` every 10 ms on ``can.Bus(interface="edge_sim")``, with faults from a
-  :class:`~hil_sim.faults.FaultSchedule`;
+  :class:`~hil_sim.faults.FaultSchedule`, and the true tyre load in ``CORNER_FL_REFERENCE`` (a
+  wheel-force transducer: the mapping's target, what a recording trains the recipe on, ``--from-log``);
 - the device app, :class:`edge.apps.tyre_load_estimator.TyreLoadEstimator`, on its own ``edge_sim``
   bus object with the shipped ``tyre_load`` mapping, publishing ``TYRE_LOAD_ESTIMATE`` back and
   writing its slot.
@@ -119,7 +120,8 @@ class TyreLoadRig(can_rig.CanRigSpec):
     """The tyre-load rig (see the module docstring): the corner at ``speed_kmh`` over ``bumps_m``,
     by default until 6 m past the last bump. The plant advances on demand (no ticker of its own)."""
 
-    messages, mapping = ("CORNER_FL_SUSPENSION", "CORNER_FL_WHEEL"), "tyre_load"
+    # CORNER_FL_REFERENCE carries the truth as a wheel-force transducer would (the mapping's target)
+    messages, mapping = ("CORNER_FL_SUSPENSION", "CORNER_FL_WHEEL", "CORNER_FL_REFERENCE"), "tyre_load"
     node_name, channel_prefix, answer_message = "corner_ecu", "tyre", "TYRE_LOAD_ESTIMATE"
     answer_signals, lost_message = ("TyreLoad", "EstimateValid"), "CORNER_FL_SUSPENSION"
     default_noise, app_opener = DEFAULT_BUMP_NOISE, staticmethod(open_tyre_load_estimator)

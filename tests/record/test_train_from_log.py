@@ -1,5 +1,6 @@
 """Record a HIL run, train a recipe from the recording alone, export it, run the bundle: the van (roll +
-sideslip) and the EV brake (brake pressure), each through the shared export.from_log."""
+sideslip), the EV brake (brake pressure), the traction detector (classes), the hybrid (a residual on its
+physics observer) and the hybrid tyre load, each through the shared export.from_log."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 pytest.importorskip("mcap")
 pytest.importorskip("torch")
 
-from edge.apps import brake_estimator, van_estimator  # noqa: E402
+from edge.apps import brake_estimator, hybrid_estimator, traction_detector, tyre_load_estimator, van_estimator  # noqa: E402,I001
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -37,6 +38,29 @@ def brake_recording(tmp_path_factory):
     return _record(tmp_path_factory, run_ev_brake_sim, brake_estimator.DEFAULT_BUNDLE, "evb", 16.0)
 
 
+@pytest.fixture(scope="module")
+def traction_recordings(tmp_path_factory):
+    """Two events (a lock-up and a power oversteer), each a recorded lockstep run of the traction rig."""
+    from hil_sim.rigs.traction import run_traction_sim
+
+    return [_record(tmp_path_factory, lambda b, s=scenario, **kw: run_traction_sim(b, s, **kw),
+                    traction_detector.DEFAULT_BUNDLE, f"fs-{scenario}", None) for scenario in ("lockup", "powerover")]
+
+
+@pytest.fixture(scope="module")
+def hybrid_recording(tmp_path_factory):
+    from hil_sim.rigs.hybrid import run_hybrid_sim
+
+    return _record(tmp_path_factory, run_hybrid_sim, hybrid_estimator.DEFAULT_BUNDLE, "hybrid", 8.0)
+
+
+@pytest.fixture(scope="module")
+def tyre_recording(tmp_path_factory):
+    from hil_sim.rigs.tyre_load import run_tyre_load_sim
+
+    return _record(tmp_path_factory, run_tyre_load_sim, tyre_load_estimator.DEFAULT_BUNDLE, "tyre", 10.0)
+
+
 def _rows_at_live_cycles(live, data) -> np.ndarray:
     """The live run's cycle of each logged row (the logged times are a subset of the live cycles')."""
     at = np.searchsorted(np.round(live.t_s, 6), np.round(data["t_s"], 6))
@@ -44,15 +68,17 @@ def _rows_at_live_cycles(live, data) -> np.ndarray:
     return at
 
 
-def _trained_from_log_alone(recipe, cfg, directory: str, out, n_inputs: int, n_outputs: int) -> dict:
-    """Build ``recipe`` on the recording alone, run the bundle once; returns the manifest's dataset record."""
+def _trained_from_log_alone(recipe, cfg, directory: str, out, n_inputs: int | tuple, n_outputs: int) -> dict:
+    """Build ``recipe`` on the recording alone, run the bundle once; returns the manifest's dataset record.
+    ``n_inputs``: the features of one input row, or the input's whole shape."""
     from edge.runtime import load
 
     cfg.from_log, cfg.simulate = (directory,), False
     info = recipe.build(cfg, out).manifest["training"]["dataset"]
     assert "recorded CAN logs" in info["source"]
     with load(out, backend="tflite") as model:
-        y = model(np.zeros((1, n_inputs), dtype=np.float32) + 1.0)
+        shape = n_inputs if isinstance(n_inputs, tuple) else (1, n_inputs)
+        y = model(np.zeros(shape, dtype=np.float32) + 1.0)
         assert y.shape == (1, n_outputs) and np.isfinite(y).all()
     return info
 
@@ -111,3 +137,76 @@ def test_the_brake_recipe_trains_and_exports_from_a_recording_alone(brake_record
     info = _trained_from_log_alone(brake_pressure, cfg, brake_recording[1], tmp_path / "from_log.edgebundle",
                                    len(brake_pressure.FEATURE_NAMES), 1)
     assert "run_ev_cycles" not in info["source"] and info["recorded_samples"] > 1000
+
+
+def test_the_logged_traction_runs_are_the_apps_raw_channels_the_devices_features_and_the_rigs_labels(
+        traction_recordings):
+    from edge.apps.traction_features import features_of_run
+    from export.recipes.traction_loss import logged_runs
+
+    labels = []
+    for live, directory in traction_recordings:
+        runs = logged_runs([directory])
+        assert {r.scenario for r in runs} == {"recorded"} and len(runs) >= 1
+        for run in runs:
+            at = _rows_at_live_cycles(live, {"t_s": run.t_s})
+            np.testing.assert_array_equal(run.raw, live.raw[at])          # the app's own decode
+            np.testing.assert_array_equal(run.labels, live.truth[at])     # FS_REFERENCE: the rig's truth label
+        stretch = _rows_at_live_cycles(live, {"t_s": np.concatenate([r.t_s for r in runs])})
+        np.testing.assert_array_equal(np.concatenate([r.features for r in runs]),   # one gap-free stretch: the
+                                      features_of_run(live.raw[stretch]))          # device's features over it
+        labels += [r.labels for r in runs]
+    runs = logged_runs([d for _live, d in traction_recordings])
+    assert len(runs) == sum(len(logged_runs([d])) for _live, d in traction_recordings)
+    labels = np.concatenate(labels)
+    assert set(np.unique(labels)) == {0, 2, 3}                            # GRIP, LOCKUP, POWEROVER
+
+
+@pytest.mark.parametrize("task", ["vehicle", "tyre_load"])
+def test_the_logged_hybrid_rows_carry_the_apps_own_physics_and_the_reference_truth(task, hybrid_recording,
+                                                                                    tyre_recording):
+    from export.recipes.hybrid_estimator import logged_table, task_layout
+
+    live, directory = hybrid_recording if task == "vehicle" else tyre_recording
+    data = logged_table([directory], task)
+    at = _rows_at_live_cycles(live, data)
+    assert len(np.unique(data["run"])) >= 2 and len(at) > 700
+    physics = [c for c in task_layout(task)["features"] if c.endswith(("_pm_rad", "_pm_rads", "_pm_n"))]
+    # the physical models stepped over the decoded float32 sensors exactly as the app stepped them
+    np.testing.assert_array_equal(np.stack([data[c] for c in physics], axis=1), live.physics[at].reshape(len(at), -1))
+    truth = live.truth[at].reshape(len(at), -1)
+    if task == "vehicle":
+        pm = np.stack([data["sideslip_pm_rad"], data["yaw_rate_pm_rads"]], axis=1)
+        residual = np.stack([data["residual_sideslip_rad"], data["residual_yaw_rate_rads"]], axis=1)
+        assert np.abs(pm + residual - truth).max() <= 0.5e-4 + 1e-9        # the DBC's 1e-4 rad step
+    else:
+        assert np.abs(data["true_tyre_load_n"] - truth[:, 0]).max() <= 0.25 + 1e-9   # the DBC's 0.5 N step
+
+
+@pytest.mark.slow
+def test_the_traction_recipe_trains_and_exports_three_bundles_from_recordings_alone(traction_recordings, tmp_path):
+    from edge.runtime import load
+    from export.recipes import traction_loss
+
+    cfg = traction_loss.RecipeConfig.tiny()
+    cfg.from_log, cfg.simulate = tuple(d for _live, d in traction_recordings), False
+    result = traction_loss.build(cfg, tmp_path)
+    info = result.manifests["single"]["training"]["dataset"]
+    assert "recorded CAN logs" in info["source"] and "hil_sim.scenarios.traction (" not in info["source"]
+    assert info["vehicles"] == ["recorded"] and info["recorded_runs"] >= 2
+    with load(result.bundles["single"], backend="tflite") as model:
+        logits = model(np.ones((1, 20, 29), dtype=np.float32))
+        assert logits.shape == (1, 6) and np.isfinite(logits).all()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["vehicle", "tyre_load"])
+def test_the_hybrid_recipe_trains_and_exports_from_a_recording_alone(task, hybrid_recording, tyre_recording, tmp_path):
+    from export.recipes import hybrid_estimator
+
+    cfg = hybrid_estimator.RecipeConfig.tiny(task)
+    layout = hybrid_estimator.task_layout(task)
+    info = _trained_from_log_alone(hybrid_estimator, cfg, (hybrid_recording if task == "vehicle" else tyre_recording)[1],
+                                   tmp_path / "from_log.edgebundle", (1, cfg.window, len(layout["features"])),
+                                   len(layout["outputs"]))
+    assert "seed 003" not in info["source"] and info["recorded_samples"] == info["samples"] > 700
