@@ -38,19 +38,16 @@ import dataclasses
 import hashlib
 import math
 import time
-from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from edge.apps.brake_features import WindowFeatures, window_feature_name
 from export.recipes.shared import (
+    FromLogConfig,
+    RegressionRecipe,
     SplitData,
     config_from_record,
-    export_trained,
-    recipe_options,
-    recipe_provenance,
-    requantize_recipe,
     split_export_sets,
     train_regression,
 )
@@ -77,10 +74,11 @@ BRAKING_MPA = 0.05
 
 
 @dataclasses.dataclass
-class RecipeConfig:
+class RecipeConfig(FromLogConfig):
     """Everything that decides the bundle. Seeds: ``cycle_seed`` (training cycles and their noise),
     ``eval_seed`` (held-out cycles, a different draw), ``split_seed`` (validation runs,
-    calibration rows), ``torch_seed`` (initial weights, dropout, batch order)."""
+    calibration rows), ``torch_seed`` (initial weights, dropout, batch order). Recordings to train on
+    too: :class:`~export.recipes.shared.FromLogConfig` (the held-out cycles stay simulated)."""
 
     rate_hz: float = 100.0
     runs: int = 24
@@ -105,8 +103,6 @@ class RecipeConfig:
     parity_samples: int = 1000
     parity_from_validation: bool = True
     version: str = "1.0.0"
-    from_log: tuple[str, ...] = ()        # recordings / CAN logs to train on too (export.from_log), with
-    simulate: bool = True                 # or without the simulated cycles (the held-out cycles stay simulated)
 
     @classmethod
     def tiny(cls) -> "RecipeConfig":
@@ -174,14 +170,14 @@ def cycle_features(runs: int, duration_s: float, seed: int, cfg: RecipeConfig, s
             "speed_kmh": np.asarray(data["vehicle_speed_kmh"])[keep]}
 
 
-def logged_features(paths: Sequence[str], rate_hz: float) -> dict[str, np.ndarray]:
+def logged_features(paths: Sequence[str], rate_hz: float, segment_s: float = 5.0) -> dict[str, np.ndarray]:
     """The recorded logs' rows as :func:`cycle_features` gives the simulated ones (``x``, ``y``,
     ``run``, ``t_s``; ready rows only): the mapping's :data:`SIGNALS` and its ``brake_pressure_mpa``
     target decoded by the device's CanSource (:func:`export.from_log.log_signals`), then the device's
-    :class:`~edge.apps.brake_features.WindowFeatures` streamed through each run of the logs."""
+    :class:`~edge.apps.brake_features.WindowFeatures` streamed through each run of the logs (``segment_s`` long)."""
     from export.from_log import log_signals
 
-    logged = log_signals(paths, SIGNALS + (OUTPUT,), rate_hz=rate_hz)
+    logged = log_signals(paths, SIGNALS + (OUTPUT,), rate_hz=rate_hz, segment_s=segment_s)
     wire = np.stack([logged[s] for s in SIGNALS], axis=1)
     parts: dict[str, list] = {"x": [], "y": [], "run": [], "t_s": []}
     for run in np.unique(logged["run"]):
@@ -202,15 +198,14 @@ def logged_features(paths: Sequence[str], rate_hz: float) -> dict[str, np.ndarra
 def training_rows(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray], int]:
     """(the training rows x, y, run of the simulated cycles (``cfg.simulate``) then of the recorded logs
     (``cfg.from_log``, each log run numbered after the cycles), how many rows came from the logs)."""
-    if not cfg.simulate and not cfg.from_log:
-        raise ValueError("nothing to train on: simulate=False needs from_log (recordings or CAN logs)")
+    cfg.check_training_source()
     parts = []
     if cfg.simulate:
         socs = np.random.default_rng(cfg.cycle_seed).permutation(np.linspace(*cfg.soc_train, cfg.runs))
         parts.append(cycle_features(cfg.runs, cfg.duration_s, cfg.cycle_seed, cfg, socs))
     logged_rows = 0
     if cfg.from_log:
-        logged = logged_features(cfg.from_log, cfg.rate_hz)
+        logged = logged_features(cfg.from_log, cfg.rate_hz, cfg.log_segment_s)
         logged["run"] = logged["run"] + (int(parts[0]["run"].max()) + 1 if parts else 0)
         logged_rows = len(logged["y"])
         parts.append(logged)
@@ -248,8 +243,7 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
         "source": " + ".join(
             (["hil_sim.scenarios.ev_cycles.run_ev_cycles on hil_sim.plants.ev_brake.EvOnDyno, CAN-quantised (DBC)"]
              if cfg.simulate else [])
-            + ([f"recorded CAN logs {list(cfg.from_log)} through their mappings (target {OUTPUT})"]
-               if cfg.from_log else [])),
+            + cfg.logged_source([OUTPUT])),
         "recorded_samples": logged_rows,
         "rate_hz": cfg.rate_hz,
         "training_cycles": cfg.runs, "cycle_duration_s": cfg.duration_s,
@@ -370,43 +364,26 @@ def export_sets(cfg: RecipeConfig, data: Datasets) -> tuple[dict[str, np.ndarray
     return split_export_sets(cfg, data, "features")
 
 
-def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m: None) -> Path:
-    """Rebuild ``path``'s INT8 ONNX artifact with the current scheme from its own FP32 ONNX over the
-    :func:`export_sets` of the cycles simulated again from the config the bundle records (no training;
-    :func:`export.recipes.shared.requantize_recipe`)."""
-    return requantize_recipe(path, "export.recipes.brake_pressure", RecipeConfig.from_record,
-                             lambda cfg: export_sets(cfg, build_datasets(cfg, progress)), progress=progress)
-
-
-def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
-          command: str | None = None, keep: str | Path | None = None):
-    """Data → training → export → metrics; returns the :class:`export.ExportResult`."""
-    import torch  # noqa: F401  (fail before the simulation when the export extra is missing)
-
-    from export.provenance import git_revision
-
-    t0 = time.perf_counter()
-    revision = git_revision()
-    data = build_datasets(cfg, progress)
-    trained = train(cfg, data, progress)
-    calib, parity = export_sets(cfg, data)
-    provenance = recipe_provenance(
-        "export.recipes.brake_pressure", command or f"python -m export.recipes.brake_pressure --out {out}",
-        cfg.to_dict(),
-        {"cycles": cfg.cycle_seed, "evaluation": cfg.eval_seed, "split": cfg.split_seed, "torch": cfg.torch_seed},
-        data.info["sha256"], revision)
+def _evaluator(cfg: RecipeConfig, trained: Trained, data: Datasets) -> Callable[[Mapping[str, Any]], dict[str, Any]]:
+    """The export's evaluation (:func:`make_evaluator`), recording the held-out cycles' seed."""
     evaluate = make_evaluator(trained, data)
-    result = export_trained(trained.module, "brake_pressure.safetensors", spec_dict(cfg, trained, data),
-                            calib, parity, out, keep=keep,
-                            options=recipe_options(len(calib["features"]), len(parity["features"])), progress=progress,
-                            provenance=provenance, evaluate=lambda models: _with_seed(evaluate(models), cfg.eval_seed))
-    progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
-    return result
+    return lambda models: _with_seed(evaluate(models), cfg.eval_seed)
 
 
 def _with_seed(ev: dict[str, Any], seed: int) -> dict[str, Any]:
     ev["held_out_cycles"]["seed"] = seed
     return ev
+
+
+#: The recipe's steps (:class:`~export.recipes.shared.RegressionRecipe`).
+RECIPE = RegressionRecipe(
+    "export.recipes.brake_pressure", RecipeConfig, "brake_pressure.safetensors", "features", build_datasets, train,
+    export_sets, spec_dict, _evaluator,
+    lambda cfg: {"cycles": cfg.cycle_seed, "evaluation": cfg.eval_seed, "split": cfg.split_seed,
+                 "torch": cfg.torch_seed})
+
+
+build, requantize = RECIPE.build, RECIPE.requantize   # data → bundle, and --requantize (RegressionRecipe's)
 
 
 # --------------------------------------------------------------------------------------------------

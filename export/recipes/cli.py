@@ -6,6 +6,10 @@
 manifest's provenance. :func:`add_requantize_flag` and :func:`requantize_each` are the
 ``--requantize`` flag of every recipe with its own command line.
 :func:`progress_printer` is the recipes' progress sink (stderr, flushed; nothing with ``quiet``).
+The recipes with their own command line (traction, hybrid) build it from the same pieces:
+:func:`add_build_flags` (``--tiny``, ``--epochs``, ``--table``), :func:`add_from_log_flags`
+(``--from-log``, ``--no-sim``), :func:`configure` (the options applied to the config, and the command
+line the provenance records) and :func:`print_bundle_table`.
 
 Example (a recipe module's ``main``)::
 
@@ -18,7 +22,6 @@ Example (a recipe module's ``main``)::
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shlex
 import sys
@@ -70,46 +73,69 @@ def requantize_each(bundles: Sequence[str], requantize: Callable[..., Any], quie
     return 1 if refused else 0
 
 
+def add_build_flags(parser: argparse.ArgumentParser, *, tiny_help: str, table_metavar: str = "BUNDLE",
+                    table_help: str = "print the results table of an existing bundle and exit") -> None:
+    """The options every recipe's build takes: ``--tiny`` (``tiny_help``: what the tiny config is),
+    ``--epochs`` and ``--table``."""
+    parser.add_argument("--tiny", action="store_true", help=tiny_help)
+    parser.add_argument("--epochs", type=int, help="override the number of epochs")
+    parser.add_argument("--table", metavar=table_metavar, help=table_help)
+
+
+def configure(cfg: Any, args: argparse.Namespace, module: str, *words: str) -> str:
+    """Apply the command line's ``--epochs``, ``--threads`` and ``--from-log``/``--no-sim`` (those the
+    parser has) to ``cfg``; returns the command line to record in the provenance:
+    ``python -m MODULE WORDS...`` (the recipe's own, e.g. ``--out PATH``) and those options."""
+    parts = ["python", "-m", module, *words]
+    if hasattr(args, "from_log"):
+        parts += apply_from_log(cfg, args)
+    parts += ["--tiny"] if args.tiny else []
+    if args.epochs is not None:
+        cfg.epochs = args.epochs
+        parts += ["--epochs", str(args.epochs)]
+    if getattr(args, "threads", None) is not None:
+        cfg.threads = args.threads
+        parts += ["--threads", str(args.threads)]
+    return shlex.join(parts)
+
+
+def print_bundle_table(bundle: str, results_table: Callable[[Any], str]) -> int:
+    """``--table BUNDLE``: print ``results_table`` of the bundle's manifest. Returns the exit code 0."""
+    from edge.bundle import read_bundle
+
+    print(results_table(read_bundle(bundle).manifest.raw))
+    return 0
+
+
 def single_bundle_main(argv: Sequence[str] | None, *, module: str, doc: str, default_out: str, tiny_help: str,
                        config_class: Any, build: Callable[..., Any], results_table: Callable[[Any], str],
                        requantize: Callable[..., Any] | None = None) -> int:
     """Run a recipe that builds one bundle: ``config_class()`` (``.tiny()`` with ``--tiny``) given to
     ``build(cfg, out, progress=, command=, keep=)``; prints ``results_table(manifest)`` or the export
     summary as JSON. With ``requantize`` (``requantize(bundle, progress=)``), ``--requantize BUNDLE...``
-    runs it on those bundles instead. Returns the exit code 0."""
+    runs it on those bundles instead. A config with recordings (:class:`~export.recipes.shared.FromLogConfig`)
+    takes ``--from-log``/``--no-sim``. Returns the exit code 0."""
+    from export.recipes.shared import FromLogConfig
+
     parser = argparse.ArgumentParser(prog=f"python -m {module}", description=doc.split("\n\n")[0])
     parser.add_argument("--out", default=default_out, help="bundle to write")
-    parser.add_argument("--tiny", action="store_true", help=tiny_help)
-    parser.add_argument("--epochs", type=int, help="override the number of epochs")
+    add_build_flags(parser, tiny_help=tiny_help)
     parser.add_argument("--threads", type=int, help="torch threads (default 1)")
     parser.add_argument("--keep", metavar="DIR", help="keep the trained weights (safetensors) here")
-    parser.add_argument("--table", metavar="BUNDLE", help="print the results table of an existing bundle and exit")
     if requantize is not None:
         add_requantize_flag(parser)
     parser.add_argument("--json", action="store_true", help="print the export summary as JSON on stdout")
     parser.add_argument("--quiet", action="store_true")
-    from_logs = "from_log" in {f.name for f in dataclasses.fields(config_class)}
-    if from_logs:
+    if issubclass(config_class, FromLogConfig):
         add_from_log_flags(parser)
     args = parser.parse_args(argv)
     if getattr(args, "requantize", None):
         return requantize_each(args.requantize, requantize, args.quiet)
     if args.table:
-        from edge.bundle import read_bundle
-
-        print(results_table(read_bundle(args.table).manifest.raw))
-        return 0
+        return print_bundle_table(args.table, results_table)
     cfg = config_class.tiny() if args.tiny else config_class()
-    if args.epochs is not None:
-        cfg.epochs = args.epochs
-    if args.threads is not None:
-        cfg.threads = args.threads
-    parts = ["python", "-m", module, "--out", str(args.out)]
-    parts += apply_from_log(cfg, args) if from_logs else []
-    parts += ["--tiny"] if args.tiny else []
-    parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
-    parts += ["--threads", str(args.threads)] if args.threads is not None else []
-    result = build(cfg, args.out, progress=progress_printer(args.quiet), command=shlex.join(parts), keep=args.keep)
+    command = configure(cfg, args, module, "--out", str(args.out))
+    result = build(cfg, args.out, progress=progress_printer(args.quiet), command=command, keep=args.keep)
     if args.json:
         print(json.dumps(result.summary(), indent=2))
     else:

@@ -48,7 +48,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
-import shlex
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -64,13 +63,12 @@ from edge.apps.hybrid_physics import (
 )
 from edge.errors import EdgeValueError
 from export.recipes.shared import (
+    RegressionRecipe,
+    SimulatedConfig,
     SplitData,
     calibration_picks,
     config_from_record,
-    export_trained,
-    recipe_options,
-    recipe_provenance,
-    requantize_recipe,
+    int8_gates,
     train_regression,
 )
 from export.train import Trained
@@ -105,8 +103,9 @@ SEED_FIGURES = {"sideslip": {"physics": 0.0004, "hybrid": 0.0023},
                 "tyre_load": {"physics": 0.0389, "hybrid": 0.0174}}
 
 @dataclasses.dataclass
-class RecipeConfig:
-    """Everything that decides a bundle. ``task`` is ``"vehicle"`` or ``"tyre_load"``."""
+class RecipeConfig(SimulatedConfig):
+    """Everything that decides a bundle. ``task`` is ``"vehicle"`` or ``"tyre_load"``. The seeds and the
+    recordings to train on too: :class:`~export.recipes.shared.SimulatedConfig`."""
 
     task: str = "vehicle"
     window: int = 20
@@ -120,11 +119,6 @@ class RecipeConfig:
     grad_clip: float = 2.0           # the seed's gradient threshold (≈ 1.7–4.4)
     train_stride: int = 1            # use every n-th window for training
     val_fraction: float = 0.3
-    noise_seed: int = 1
-    eval_noise_seed: int = 2
-    split_seed: int = 0
-    torch_seed: int = 0
-    threads: int = 1
     calibration_samples: int = 600
     calibration_extremes: bool = True  # add each feature's / target's extreme rows to the calibration set
     parity_samples: int = 300
@@ -137,8 +131,6 @@ class RecipeConfig:
     cross_vehicles: tuple[str, ...] | None = None     # held-out vehicles to test on (None: all HELD_OUT_VEHICLES)
     cross_manoeuvres: tuple[str, ...] | None = None   # of cross_vehicle_manoeuvres (None: all)
     residual_limit_factor: float = 1.5  # the app bounds each correction to this × the largest trained one
-    from_log: tuple[str, ...] = ()     # recordings / CAN logs to train on too (export.from_log, logged_table),
-    simulate: bool = True              # or without the simulated runs (the held-out runs stay simulated)
     version: str = "1.0.0"
 
     @classmethod
@@ -329,7 +321,7 @@ def _simulated_tyre(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray] | None, di
     return data, evals, "seed 003 speed-bump grid on hil_sim.plants.quarter_car (5-11 km/h x 0-8 cm), 100 Hz", None
 
 
-def logged_table(paths: Sequence[str], task: str) -> dict[str, np.ndarray]:
+def logged_table(paths: Sequence[str], task: str, segment_s: float = 5.0) -> dict[str, np.ndarray]:
     """The recorded logs' rows as :func:`vehicle_table` / :func:`tyre_table` give the simulated ones.
 
     The sensor features and the truth come through each log's mapping (:func:`export.from_log.log_signals`,
@@ -339,11 +331,11 @@ def logged_table(paths: Sequence[str], task: str) -> dict[str, np.ndarray]:
     task ``true_tyre_load_n`` (a wheel-force transducer), in any unit the mapping converts. The physical
     models (:mod:`edge.apps.hybrid_physics`, the app's code, the VAN's constants as for the simulated
     runs) run over each gap-free stretch, re-initialised after every gap as the app re-initialises
-    them; windows and the validation split go by the log's ``run`` (pieces of a stretch)."""
+    them; windows and the validation split go by the log's ``run`` (pieces of a stretch, ``segment_s`` long)."""
     from export.from_log import log_signals
 
     sensors, truth = (VEHICLE_SENSORS, VEHICLE_TRUTH) if task == "vehicle" else (TYRE_SENSORS, TYRE_TARGETS)
-    logged = log_signals(paths, sensors + truth, rate_hz=RATE_HZ)
+    logged = log_signals(paths, sensors + truth, rate_hz=RATE_HZ, segment_s=segment_s)
     data = {n: logged[n].astype(np.float32).astype(np.float64) for n in sensors}
     data.update({n: logged[n] for n in (*truth, "run", "stretch", "t_s")})
     if task == "vehicle":
@@ -362,8 +354,7 @@ def training_table(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray], dict[str, 
     """(the training rows of the simulated runs (``cfg.simulate``) then of the recorded logs
     (``cfg.from_log``, each log run numbered after the simulated ones), the held-out runs, the source's
     description, the vehicle family, how many rows came from the logs)."""
-    if not cfg.simulate and not cfg.from_log:
-        raise EdgeValueError("nothing to train on: simulate=False needs from_log (recordings or CAN logs)")
+    cfg.check_training_source()
     layout = task_layout(cfg.task)
     simulated, evals, source, family = (_simulated_vehicle if cfg.task == "vehicle" else _simulated_tyre)(cfg)
     columns = (*layout["features"], *layout["targets"], "run", "t_s")
@@ -371,12 +362,11 @@ def training_table(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray], dict[str, 
     sources = [source] if simulated is not None else []
     logged_rows = 0
     if cfg.from_log:
-        logged = logged_table(cfg.from_log, cfg.task)
+        logged = logged_table(cfg.from_log, cfg.task, cfg.log_segment_s)
         logged["run"] = logged["run"] + (int(parts[0]["run"].max()) + 1 if parts else 0)
         logged_rows = len(logged["run"])
         parts.append({k: logged[k] for k in columns})
-        sources.append(f"recorded CAN logs {list(cfg.from_log)} through their mappings (targets "
-                       f"{list(VEHICLE_TRUTH if cfg.task == 'vehicle' else TYRE_TARGETS)})")
+        sources += cfg.logged_source(VEHICLE_TRUTH if cfg.task == "vehicle" else TYRE_TARGETS)
     data = {k: np.concatenate([p[k] for p in parts]) for k in columns}
     return data, evals, "; ".join(sources), family, logged_rows
 
@@ -629,40 +619,14 @@ def export_sets(cfg: RecipeConfig, data: Datasets) -> tuple[dict[str, np.ndarray
     return {"window": calib.astype(np.float32)}, {"window": parity.astype(np.float32)}
 
 
-def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m: None) -> Path:
-    """Rebuild ``path``'s INT8 ONNX artifact with the current scheme from its own FP32 ONNX over the
-    :func:`export_sets` of the runs simulated again from the config (and task) the bundle records (no
-    training; :func:`export.recipes.shared.requantize_recipe`)."""
-    return requantize_recipe(path, "export.recipes.hybrid_estimator", RecipeConfig.from_record,
-                             lambda cfg: export_sets(cfg, build_datasets(cfg, progress)), progress=progress)
+#: The recipe's steps (:class:`~export.recipes.shared.RegressionRecipe`).
+RECIPE = RegressionRecipe(
+    "export.recipes.hybrid_estimator", RecipeConfig, "hybrid.safetensors", "window", build_datasets, train, export_sets,
+    spec_dict, make_evaluator, SimulatedConfig.seeds, digest_key="sha256_inputs_targets", gates=int8_gates,
+    command_words=lambda cfg: ("--task", cfg.task))
 
 
-def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
-          command: str | None = None):
-    """Data → training → export → metrics; returns the :class:`export.ExportResult`."""
-    import torch  # noqa: F401  (fail early when the export extra is missing)
-
-    from export import Gates
-    from export.provenance import git_revision
-
-    t0 = time.perf_counter()
-    revision = git_revision()
-    data = build_datasets(cfg, progress)
-    trained = train(cfg, data, progress)
-    calib, parity = export_sets(cfg, data)
-    gates = Gates(int8_rmse_rel=cfg.int8_rmse_rel, int8_max_abs_rel=cfg.int8_max_abs_rel)
-    provenance = recipe_provenance(
-        "export.recipes.hybrid_estimator",
-        command or f"python -m export.recipes.hybrid_estimator --task {cfg.task} --out {out}", cfg.to_dict(),
-        {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
-         "torch": cfg.torch_seed},
-        data.info["sha256_inputs_targets"], revision)
-    result = export_trained(trained.module, "hybrid.safetensors", spec_dict(cfg, trained, data), calib, parity, out,
-                            options=recipe_options(len(calib["window"]), len(parity["window"]), gates),
-                            progress=progress,
-                            provenance=provenance, evaluate=make_evaluator(cfg, trained, data))
-    progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
-    return result
+build, requantize = RECIPE.build, RECIPE.requantize   # data → bundle, and --requantize (RegressionRecipe's)
 
 
 def results_table(manifest: Mapping[str, Any]) -> str:
@@ -749,9 +713,11 @@ def cross_vehicle(bundle: str | Path, progress: Callable[[str], None] = lambda _
 
 def main(argv: Sequence[str] | None = None) -> int:
     from export.recipes.cli import (
+        add_build_flags,
         add_from_log_flags,
         add_requantize_flag,
-        apply_from_log,
+        configure,
+        print_bundle_table,
         progress_printer,
         requantize_each,
     )
@@ -760,9 +726,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--task", default="vehicle", choices=("vehicle", "tyre_load"))
     parser.add_argument("--out", default=None, help="bundle to write (default models/hybrid_estimator.edgebundle "
                                                     "or models/hybrid_tyre_load.edgebundle)")
-    parser.add_argument("--tiny", action="store_true", help="a tiny grid and model (tests, smoke runs)")
-    parser.add_argument("--epochs", type=int)
-    parser.add_argument("--table", metavar="BUNDLE", help="print the results table of an existing bundle and exit")
+    add_build_flags(parser, tiny_help="a tiny grid and model (tests, smoke runs)")
     parser.add_argument("--cross-vehicle", metavar="BUNDLE",
                         help="re-run the cross-vehicle test (held-out and in-family test vehicles, per manoeuvre) on "
                              "an existing vehicle bundle and print its table")
@@ -776,24 +740,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(cross_vehicle_table(cross_vehicle(args.cross_vehicle, progress_printer(args.quiet))))
         return 0
     if args.table:
-        from edge.bundle import read_bundle
-
-        print(results_table(read_bundle(args.table).manifest.raw))
-        return 0
+        return print_bundle_table(args.table, results_table)
     out = args.out or ("models/hybrid_estimator.edgebundle" if args.task == "vehicle" else "models/hybrid_tyre_load.edgebundle")
     cfg = RecipeConfig.tiny(args.task) if args.tiny else RecipeConfig(task=args.task)
     if args.task == "tyre_load" and not args.tiny:
         cfg.epochs, cfg.train_stride = 15, 2
     if args.task == "vehicle" and not args.tiny:   # 5 vehicles' grids: every 4th window keeps training a few minutes
         cfg.epochs, cfg.train_stride = 15, 4
-    if args.epochs is not None:
-        cfg.epochs = args.epochs
-    say = progress_printer(args.quiet)
-    parts = ["python", "-m", "export.recipes.hybrid_estimator", "--task", args.task, "--out", str(out)]
-    parts += apply_from_log(cfg, args)
-    parts += ["--tiny"] if args.tiny else []
-    parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
-    result = build(cfg, out, progress=say, command=shlex.join(parts))
+    command = configure(cfg, args, "export.recipes.hybrid_estimator", "--task", args.task, "--out", str(out))
+    result = build(cfg, out, progress=progress_printer(args.quiet), command=command)
     print(results_table(result.manifest))
     return 0
 

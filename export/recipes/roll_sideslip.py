@@ -43,7 +43,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import time
-from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
@@ -52,14 +51,13 @@ from edge.apps.brake_features import WindowFeatures, window_feature_name
 from edge.apps.vehicle_baselines import BASELINE_SIGNALS, BaselineSignals, baselines_over_runs
 from edge.errors import EdgeValueError
 from export.recipes.shared import (
+    RegressionRecipe,
+    SimulatedConfig,
     SplitData,
     calibration_rows,  # noqa: F401  (the recipe's calibration rows, public here)
     config_from_record,
-    export_trained,
+    int8_gates,
     jsonable,
-    recipe_options,
-    recipe_provenance,
-    requantize_recipe,
     split_export_sets,
     train_regression,
 )
@@ -108,25 +106,21 @@ TINY_TABLE: dict[str, Any] = {
 
 
 @dataclasses.dataclass
-class RecipeConfig:
-    """Everything that decides the bundle. Seeds: ``noise_seed`` (training noise), ``eval_noise_seed``
-    (evaluation noise, a different draw), ``split_seed`` (validation runs, calibration rows),
-    ``torch_seed`` (initial weights, batch order)."""
+class RecipeConfig(SimulatedConfig):
+    """Everything that decides the bundle. Seeds (:class:`~export.recipes.shared.SimulatedConfig`, with
+    the recordings to train on): ``noise_seed`` (training noise), ``eval_noise_seed`` (evaluation noise,
+    a different draw), ``split_seed`` (validation runs, calibration rows), ``torch_seed`` (initial
+    weights, batch order)."""
 
     rate_hz: float = 50.0
     table: dict[str, Any] | None = None          # None: seed 000's Table 1 (hil_sim.scenarios.van.TABLE1)
     evaluation: tuple[str, ...] | None = None    # None: every held-out manoeuvre
     noise: dict[str, float] | None = None        # None: DEFAULT_SENSOR_NOISE
-    noise_seed: int = 1
-    eval_noise_seed: int = 2
-    split_seed: int = 0
-    torch_seed: int = 0
     val_fraction: float = 0.15
     epochs: int = 60
     batch_size: int = 512
     lr: float = 2e-3
     weight_decay: float = 0.0
-    threads: int = 1
     calibration_samples: int = 1500
     # INT8 against the torch module, relative to each output's std (sideslip ≈ 1.3°, roll ≈ 1.8°).
     # The default gates (5 % RMS, 50 % peak) fail: per-tensor INT8 activations of this five-hidden-
@@ -150,8 +144,6 @@ class RecipeConfig:
     baseline_inputs: bool = False
     residual: bool = False                        # learn truth − baseline (needs baseline_inputs)
     version: str = "2.0.0"
-    from_log: tuple[str, ...] = ()               # recordings / CAN logs to train on (export.from_log), with
-    simulate: bool = True                        # or without the simulated grid
 
     @classmethod
     def tiny(cls) -> "RecipeConfig":
@@ -325,8 +317,7 @@ def training_rows(cfg: RecipeConfig, names: Sequence[str],
     training set: the simulated grid on the VAN and the family's draws (with ``cfg.simulate``,
     :func:`training_data`) then the recorded logs (``cfg.from_log``: the mapping's features and its targets
     named like the outputs, :func:`export.from_log.log_signals`), each log run numbered after the grid's."""
-    if not cfg.simulate and not cfg.from_log:
-        raise EdgeValueError("nothing to train on: simulate=False needs from_log (recordings or CAN logs)")
+    cfg.check_training_source()
     parts, counts, vehicles = [], {}, []
     if cfg.simulate:
         from hil_sim.scenarios.van import add_sensor_noise
@@ -339,7 +330,7 @@ def training_rows(cfg: RecipeConfig, names: Sequence[str],
     if cfg.from_log:
         from export.from_log import log_signals
 
-        logged = log_signals(cfg.from_log, FEATURES + OUTPUTS, rate_hz=cfg.rate_hz)
+        logged = log_signals(cfg.from_log, FEATURES + OUTPUTS, rate_hz=cfg.rate_hz, segment_s=cfg.log_segment_s)
         first = int(parts[0][2].max()) + 1 if parts else 0
         x, ready = model_rows(names, raw_signals(cfg, logged), logged["run"])
         parts.append((x, np.stack([logged[o] for o in OUTPUTS], axis=1), logged["run"] + first, ready,
@@ -390,8 +381,7 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
                + (f" and on {len(vehicles) - 1} vehicles drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY "
                   f"(seed {cfg.family_seed}, {cfg.family_run_fraction:g} of the grid's runs each)"
                   if cfg.family_vehicles else ""))] if cfg.simulate else [])
-            + ([f"recorded CAN logs {list(cfg.from_log)} through their mappings (targets {list(OUTPUTS)})"]
-               if cfg.from_log else [])),
+            + cfg.logged_source(OUTPUTS)),
         "vehicles": vehicles,
         "samples_by_vehicle": {v["name"]: int(np.sum(vehicle_of[ready] == v["name"])) for v in vehicles},
         "rate_hz": cfg.rate_hz,
@@ -544,41 +534,14 @@ def export_sets(cfg: RecipeConfig, data: Datasets) -> tuple[dict[str, np.ndarray
     return split_export_sets(cfg, data, "features")
 
 
-def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m: None) -> Path:
-    """Rebuild ``path``'s INT8 ONNX artifact with the current scheme from its own FP32 ONNX over the
-    :func:`export_sets` of the data simulated again from the config the bundle records (no training;
-    :func:`export.recipes.shared.requantize_recipe`)."""
-    return requantize_recipe(path, "export.recipes.roll_sideslip", RecipeConfig.from_record,
-                             lambda cfg: export_sets(cfg, build_datasets(cfg, progress)), progress=progress)
+#: The recipe's steps (:class:`~export.recipes.shared.RegressionRecipe`).
+RECIPE = RegressionRecipe(
+    "export.recipes.roll_sideslip", RecipeConfig, "roll_sideslip.safetensors", "features", build_datasets, train,
+    export_sets, spec_dict, lambda _cfg, trained, data: make_evaluator(trained, data), SimulatedConfig.seeds,
+    digest_key="sha256_inputs_targets", gates=int8_gates)
 
 
-def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
-          command: str | None = None, keep: str | Path | None = None):
-    """Data → training → export → metrics. Returns the :class:`export.ExportResult`. ``keep``: a
-    directory to keep the trained weights (safetensors) in."""
-    import torch  # noqa: F401  (fail early, before minutes of simulation, when the export extra is missing)
-
-    from export import Gates
-    from export.provenance import git_revision
-
-    t0 = time.perf_counter()
-    revision = git_revision()  # now, before this run's own output makes the work tree look dirty
-    data = build_datasets(cfg, progress)
-    trained = train(cfg, data, progress)
-    calib, parity = export_sets(cfg, data)
-    gates = Gates(int8_rmse_rel=cfg.int8_rmse_rel, int8_max_abs_rel=cfg.int8_max_abs_rel)
-    provenance = recipe_provenance(
-        "export.recipes.roll_sideslip", command or f"python -m export.recipes.roll_sideslip --out {out}", cfg.to_dict(),
-        {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
-         "torch": cfg.torch_seed},
-        data.info["sha256_inputs_targets"], revision)
-    result = export_trained(trained.module, "roll_sideslip.safetensors", spec_dict(cfg, trained, data),
-                            calib, parity, out, keep=keep,
-                            options=recipe_options(len(calib["features"]), len(parity["features"]), gates),
-                            progress=progress,
-                            provenance=provenance, evaluate=make_evaluator(trained, data))
-    progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
-    return result
+build, requantize = RECIPE.build, RECIPE.requantize   # data → bundle, and --requantize (RegressionRecipe's)
 
 
 # --------------------------------------------------------------------------------------------------

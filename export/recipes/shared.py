@@ -16,6 +16,10 @@
 - :func:`config_from_record`, :func:`requantize_recipe` — a recipe's configuration read back from a
   bundle's provenance, and a bundle's INT8 ONNX artifact rebuilt over the export's own sets,
   regenerated from that configuration without training (:mod:`export.requantize`).
+- :class:`FromLogConfig`, :class:`SimulatedConfig` — the configuration fields the vehicle recipes
+  share: the recordings they train on (``--from-log``) and the seeds and threads of a simulating recipe.
+- :class:`RegressionRecipe` — the build (data → training → export → metrics) and the re-quantisation
+  of a regression recipe (van, EV brake, hybrid), from the recipe's own steps.
 
 Example::
 
@@ -29,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -218,3 +223,117 @@ def requantize_recipe(path: str | Path, module: str, config_of: Callable[[Mappin
         raise StageError("requantize", f"the regenerated calibration set has {len(calib)} samples, the export's had "
                                        f"{want}: it is not the export's data")
     return requantize_bundle(path, calib, evalset, progress=progress)
+
+
+@dataclasses.dataclass
+class FromLogConfig:
+    """The recordings a vehicle recipe trains on (``--from-log LOG...``, ``--no-sim``): ``from_log``
+    the recordings / CAN logs (:mod:`export.from_log`, features and targets through each one's
+    mapping), ``simulate`` False to train on them alone (the held-out sets stay simulated),
+    ``log_segment_s`` the length of the pieces the logs' gap-free stretches are cut into (the
+    validation split holds whole pieces out: shorter pieces interleave it with training in a short log)."""
+
+    from_log: tuple[str, ...] = ()
+    simulate: bool = True
+    log_segment_s: float = 5.0
+
+    def check_training_source(self) -> None:
+        """Refuse a config with nothing to train on (no simulation and no recording)."""
+        from edge.errors import EdgeValueError
+
+        if not self.simulate and not self.from_log:
+            raise EdgeValueError("nothing to train on: simulate=False needs from_log (recordings or CAN logs): pass "
+                                 "--from-log LOG..., or drop --no-sim")
+
+    def logged_source(self, targets: Sequence[str]) -> list[str]:
+        """The dataset description's part for the recordings (none without ``from_log``)."""
+        return [f"recorded CAN logs {list(self.from_log)} through their mappings (targets {list(targets)})"] \
+            if self.from_log else []
+
+
+@dataclasses.dataclass
+class SimulatedConfig(FromLogConfig):
+    """A simulating recipe's seeds (the training runs' sensor noise, the held-out runs' own noise draw,
+    the run-wise split and calibration draws, torch's initial weights and batch order), torch's
+    threads and the recordings it trains on too (:class:`FromLogConfig`)."""
+
+    noise_seed: int = 1
+    eval_noise_seed: int = 2
+    split_seed: int = 0
+    torch_seed: int = 0
+    threads: int = 1
+
+    def seeds(self) -> dict[str, int]:
+        """The seeds as the manifest's provenance records them."""
+        return {"noise": self.noise_seed, "evaluation_noise": self.eval_noise_seed, "split": self.split_seed,
+                "torch": self.torch_seed}
+
+
+def int8_gates(cfg: Any) -> Any:
+    """The export's :class:`export.Gates` of a recipe whose config says what INT8 may add: within
+    ``cfg.int8_rmse_rel`` (RMS) and ``cfg.int8_max_abs_rel`` (peak) of each output's std."""
+    from export import Gates
+
+    return Gates(int8_rmse_rel=cfg.int8_rmse_rel, int8_max_abs_rel=cfg.int8_max_abs_rel)
+
+
+@dataclasses.dataclass
+class RegressionRecipe:
+    """One regression recipe's steps, and its :meth:`build` and :meth:`requantize` from them.
+
+    ``module`` the recipe's module (``export.recipes.x``, recorded in the provenance); ``config_class``
+    its config (``from_record``, ``to_dict``); ``weights_name`` the safetensors file; ``input_name``
+    the model's input; ``build_datasets(cfg, progress)`` → :class:`SplitData` (its ``info`` holds the
+    dataset digest under ``digest_key``); ``train(cfg, data, progress)`` → :class:`~export.train.Trained`;
+    ``export_sets(cfg, data)`` → (calibration, parity); ``spec_dict(cfg, trained, data)``;
+    ``evaluator(cfg, trained, data)`` → the export's ``evaluate(models)``; ``seeds(cfg)`` the provenance's
+    seeds; ``gates(cfg)`` the export's :class:`export.Gates` (None: the default gates);
+    ``command_words(cfg)`` the recipe's options before ``--out`` in the default command line.
+    A recipe module names them once (``RECIPE = RegressionRecipe(...)``, ``build = RECIPE.build``).
+    """
+
+    module: str
+    config_class: Any
+    weights_name: str
+    input_name: str
+    build_datasets: Callable[[Any, Callable[[str], None]], SplitData]
+    train: Callable[[Any, SplitData, Callable[[str], None]], Trained]
+    export_sets: Callable[[Any, SplitData], tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]
+    spec_dict: Callable[[Any, Trained, SplitData], dict[str, Any]]
+    evaluator: Callable[[Any, Trained, SplitData], Callable[[Mapping[str, Any]], dict[str, Any]]]
+    seeds: Callable[[Any], Mapping[str, int]]
+    digest_key: str = "sha256"
+    gates: Callable[[Any], Any] = lambda _cfg: None
+    command_words: Callable[[Any], Sequence[str]] = lambda _cfg: ()
+
+    def build(self, cfg: Any, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
+              command: str | None = None, keep: str | Path | None = None):
+        """Data → training → export → metrics; returns the :class:`export.ExportResult`. ``command``: the
+        command line recorded in the provenance (default ``python -m MODULE [command_words] --out OUT``);
+        ``keep``: a directory to keep the trained weights (safetensors) in."""
+        import torch  # noqa: F401  (fail early, before minutes of simulation, when the export extra is missing)
+
+        from export.provenance import git_revision
+
+        t0 = time.perf_counter()
+        revision = git_revision()  # now, before this run's own output makes the work tree look dirty
+        data = self.build_datasets(cfg, progress)
+        trained = self.train(cfg, data, progress)
+        calib, parity = self.export_sets(cfg, data)
+        command = command or " ".join(["python", "-m", self.module, *self.command_words(cfg), "--out", str(out)])
+        provenance = recipe_provenance(self.module, command, cfg.to_dict(), self.seeds(cfg), data.info[self.digest_key],
+                                       revision)
+        options = recipe_options(len(calib[self.input_name]), len(parity[self.input_name]), self.gates(cfg))
+        result = export_trained(trained.module, self.weights_name, self.spec_dict(cfg, trained, data), calib, parity,
+                                out, keep=keep, options=options, progress=progress, provenance=provenance,
+                                evaluate=self.evaluator(cfg, trained, data))
+        progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
+        return result
+
+    def requantize(self, path: str | Path, *, progress: Callable[[str], None] = lambda _m: None) -> Path:
+        """Rebuild ``path``'s INT8 ONNX artifact with the current scheme from its own FP32 ONNX over the
+        ``export_sets`` of the data made again from the config the bundle records (no training;
+        :func:`requantize_recipe`)."""
+        return requantize_recipe(path, self.module, self.config_class.from_record,
+                                 lambda cfg: self.export_sets(cfg, self.build_datasets(cfg, progress)),
+                                 progress=progress)

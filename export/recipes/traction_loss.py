@@ -55,7 +55,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import shlex
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -65,6 +64,7 @@ import numpy as np
 from edge.apps.traction_features import FEATURE_UNITS, FEATURES
 from edge.errors import EdgeValueError
 from export.recipes.shared import (
+    SimulatedConfig,
     config_from_record,
     export_trained,
     jsonable,
@@ -86,33 +86,30 @@ OUTPUT_NAME = "logits"
 
 
 @dataclasses.dataclass
-class RecipeConfig:
-    """Everything that decides the bundles."""
+class RecipeConfig(SimulatedConfig):
+    """Everything that decides the bundles. The seeds and the recordings to train on too:
+    :class:`~export.recipes.shared.SimulatedConfig`."""
 
     grid: dict[str, dict[str, Any]] | None = None        # None: TRAINING_GRID
     held_out: dict[str, dict[str, Any]] | None = None    # None: HELD_OUT_GRID
-    noise_seed: int = 1
-    eval_noise_seed: int = 2
     family_cars: int = 4                # draws of TRACTION_FAMILY trained on, next to FORMULA_STUDENT
     family_seed: int = 16
     train_window_cap: int | None = 24000    # training windows after GRIP undersampling (epoch time)
-    split_seed: int = 0
-    torch_seed: int = 0
     val_fraction: float = 0.2
     grip_ratio: float = 1.0
     hidden: int = 64
     epochs: int = 16
     batch_size: int = 128
     lr: float = 3e-3
-    threads: int = 1
     calibration_samples: int = 1000
     # the INT8 input range, ±σ of the normalised features (ExportOptions.calibration_clip): see export_sets
     calibration_clip_sigma: float | None = 8.0
     parity_samples: int = 1500
+    # the export's classification gates on every artifact against torch (export.Gates)
+    int8_min_agreement: float = 0.93
+    max_f1_drop: float = 0.03
     thresholds: tuple[float, ...] = tuple(np.round(np.arange(0.05, 0.96, 0.05), 2))
     version: str = "1.0.0"
-    from_log: tuple[str, ...] = ()      # recordings / CAN logs to train on too (export.from_log, logged_runs),
-    simulate: bool = True               # or without the simulated runs (the held-out runs stay simulated)
 
     @classmethod
     def tiny(cls) -> "RecipeConfig":
@@ -182,12 +179,13 @@ def _cap_windows(rng: np.random.Generator, keep: np.ndarray, cap: int | None) ->
 LABEL_TARGET = "traction_class"
 
 
-def logged_runs(paths: Sequence[str], rate_hz: float = 20.0) -> list[Any]:
+def logged_runs(paths: Sequence[str], rate_hz: float = 20.0, segment_s: float = 5.0) -> list[Any]:
     """The recorded logs as the simulator's runs (:class:`~hil_sim.scenarios.traction.TractionRun`,
     scenario ``"recorded"``): the raw channels (:data:`~edge.apps.traction_features.RAW_CHANNELS`)
     through each log's mapping (:func:`export.from_log.log_signals`, the device's CanSource), the
     features by :class:`~edge.apps.traction_features.TractionFeatures` (the device's code) over each
-    gap-free stretch, restarted after every gap as the app restarts them, then cut into the log's runs.
+    gap-free stretch, restarted after every gap as the app restarts them, then cut into the log's runs
+    (``segment_s`` long).
 
     The labels come from the mapping's target :data:`LABEL_TARGET`, which a user must record beside
     the sensors: each cycle's class id (0 GRIP, 1 STANDSTILL, 2 LOCKUP, 3 POWEROVER, 4 LIFTOFF,
@@ -197,13 +195,13 @@ def logged_runs(paths: Sequence[str], rate_hz: float = 20.0) -> list[Any]:
     from export.from_log import log_signals
     from hil_sim.scenarios.traction import CLASSES, TractionRun
 
-    logged = log_signals(paths, RAW_CHANNELS + (LABEL_TARGET,), rate_hz=rate_hz)
+    logged = log_signals(paths, RAW_CHANNELS + (LABEL_TARGET,), rate_hz=rate_hz, segment_s=segment_s)
     labels = logged[LABEL_TARGET]
     bad = ~np.isin(labels, np.arange(len(CLASSES)))
     if bad.any():
         raise EdgeValueError(f"{LABEL_TARGET} must be a class id 0..{len(CLASSES) - 1} ({', '.join(CLASSES)}) each "
-                             f"cycle; {int(bad.sum())} cycles carry others (e.g. {labels[bad][0]!r}): check the mapping's "
-                             f"target {LABEL_TARGET!r} against the log (`edge can check`)")
+                             f"cycle; {int(bad.sum())} cycles carry others (e.g. {labels[bad][0]!r}): check the "
+                             f"mapping's target {LABEL_TARGET!r} against the log (`edge can check`)")
     raw = np.stack([logged[c] for c in RAW_CHANNELS], axis=1)
     features = np.empty((len(raw), len(FEATURES)), np.float64)
     for stretch in np.unique(logged["stretch"]):
@@ -219,12 +217,11 @@ def training_runs(cfg: RecipeConfig) -> tuple[list[Any], list[Any]]:
     logs' (``cfg.from_log``, :func:`logged_runs`); the cars simulated)."""
     from hil_sim.scenarios.traction import TRAINING_GRID, simulate_runs
 
-    if not cfg.simulate and not cfg.from_log:
-        raise EdgeValueError("nothing to train on: simulate=False needs from_log (recordings or CAN logs)")
+    cfg.check_training_source()
     cars = training_cars(cfg) if cfg.simulate else []
     runs = [run for i, car in enumerate(cars)
             for run in simulate_runs(cfg.grid or TRAINING_GRID, noise_seed=cfg.noise_seed + 104729 * i, vehicle=car)]
-    return runs + (logged_runs(cfg.from_log) if cfg.from_log else []), cars
+    return runs + (logged_runs(cfg.from_log, segment_s=cfg.log_segment_s) if cfg.from_log else []), cars
 
 
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
@@ -262,7 +259,7 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     sources = (["hil_sim.scenarios.traction (seed 001 events + normal driving) on hil_sim.plants.vehicle."
                 "FORMULA_STUDENT and draws of hil_sim.scenarios.vehicle_family.TRACTION_FAMILY, 20 Hz, "
                 "DEFAULT_SENSOR_NOISE"] if cfg.simulate else []) + \
-        ([f"recorded CAN logs {list(cfg.from_log)} through their mappings (target {LABEL_TARGET})"] if cfg.from_log else [])
+        cfg.logged_source([LABEL_TARGET])
     info = {
         "source": "; ".join(sources) + "; features edge.apps.traction_features; held out: FORMULA_STUDENT",
         "vehicles": [car.name for car in cars] + (["recorded"] if cfg.from_log else []),
@@ -513,11 +510,12 @@ def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m:
 
 
 def _export(trained: Trained, out: Path, spec: dict[str, Any], calib, parity, evaluate, provenance: dict[str, Any],
-            progress, clip_sigma: float | None) -> Any:
+            progress, cfg: RecipeConfig) -> Any:
     from export import Gates
 
-    options = recipe_options(len(calib[INPUT_NAME]), len(parity["labels"]), Gates(int8_min_agreement=0.93),
-                             calibration_clip=clip_sigma)
+    gates = Gates(int8_min_agreement=cfg.int8_min_agreement, max_f1_drop=cfg.max_f1_drop)
+    options = recipe_options(len(calib[INPUT_NAME]), len(parity["labels"]), gates,
+                             calibration_clip=cfg.calibration_clip_sigma)
     return export_trained(trained.module, f"{trained.name}.safetensors", spec, calib, parity, out,
                           options=options, progress=progress, provenance=provenance, evaluate=evaluate)
 
@@ -558,10 +556,7 @@ def build(cfg: RecipeConfig, out_dir: str | Path, *, progress: Callable[[str], N
     norm = fit_normalisation(data.x_train)
     provenance = recipe_provenance(
         "export.recipes.traction_loss", command or f"python -m export.recipes.traction_loss --out-dir {out_dir}",
-        cfg.to_dict(),
-        {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
-         "torch": cfg.torch_seed},
-        data.info["sha256"], revision)
+        cfg.to_dict(), cfg.seeds(), data.info["sha256"], revision)
     b = _Build(cfg, data, norm, {k: out_dir / v for k, v in BUNDLES.items()}, provenance, progress)
     manifests = {"single": _build_single(b)}
     try:
@@ -605,7 +600,7 @@ def _build_single(b: _Build) -> dict[str, Any]:
     spec = spec_dict(cfg, single, data, "traction-loss detector (seed 001): GRU over 20 x 29 features at 20 Hz, "
                      "GRIP + 5 event types", {})
     return _export(single, b.paths["single"], spec, calib, parity, evaluate_single, b.provenance, b.progress,
-                   cfg.calibration_clip_sigma).manifest
+                   cfg).manifest
 
 
 def _build_stage1(b: _Build) -> tuple[Trained, float, dict[str, Any]]:
@@ -631,7 +626,7 @@ def _build_stage1(b: _Build) -> tuple[Trained, float, dict[str, Any]]:
                       {"two_stage": {"role": "stage1", "threshold": threshold, "threshold_on": "softmax P(EVENT)",
                                      "stage2_bundle": BUNDLES["stage2"], "validation_sweep": sweep}})
     result = _export(stage1, b.paths["stage1"], spec1, calib1, parity1, evaluate_stage1, b.provenance, b.progress,
-                     cfg.calibration_clip_sigma)
+                     cfg)
     return stage1, threshold, result.manifest
 
 
@@ -670,7 +665,7 @@ def _build_stage2(b: _Build, stage1: Trained, threshold: float) -> dict[str, Any
     spec2 = spec_dict(cfg, stage2, data, "traction-loss detector, two-stage GRU, stage 2: which event",
                       {"two_stage": {"role": "stage2", "stage1_bundle": BUNDLES["stage1"], "threshold": threshold}})
     return _export(stage2, b.paths["stage2"], spec2, calib2, parity2, evaluate_stage2, b.provenance,
-                   b.progress, cfg.calibration_clip_sigma).manifest
+                   b.progress, cfg).manifest
 
 
 # --------------------------------------------------------------------------------------------------
@@ -718,18 +713,18 @@ def _cross_car(models_dir: str, json_path: str | None, say: Callable[[str], None
 
 def main(argv: Sequence[str] | None = None) -> int:
     from export.recipes.cli import (
+        add_build_flags,
         add_from_log_flags,
         add_requantize_flag,
-        apply_from_log,
+        configure,
         progress_printer,
         requantize_each,
     )
 
     parser = argparse.ArgumentParser(prog="python -m export.recipes.traction_loss", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out-dir", default="models", help="directory for the three bundles")
-    parser.add_argument("--tiny", action="store_true", help="one run per scenario, a tiny GRU (tests, smoke runs)")
-    parser.add_argument("--epochs", type=int, help="override the number of epochs")
-    parser.add_argument("--table", metavar="DIR", help="print the results table of existing bundles in DIR and exit")
+    add_build_flags(parser, tiny_help="one run per scenario, a tiny GRU (tests, smoke runs)", table_metavar="DIR",
+                    table_help="print the results table of existing bundles in DIR and exit")
     parser.add_argument("--cross-car", metavar="DIR",
                         help="evaluate the bundles in DIR on other cars (in-family and held-out), print the table, exit")
     parser.add_argument("--json", metavar="PATH", help="with --cross-car: also write the full report here")
@@ -751,14 +746,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(results_table(found))
         return 0
     cfg = RecipeConfig.tiny() if args.tiny else RecipeConfig()
-    if args.epochs is not None:
-        cfg.epochs = args.epochs
-    say = progress_printer(args.quiet)
-    parts = ["python", "-m", "export.recipes.traction_loss", "--out-dir", str(args.out_dir)]
-    parts += apply_from_log(cfg, args)
-    parts += ["--tiny"] if args.tiny else []
-    parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
-    result = build(cfg, args.out_dir, progress=say, command=shlex.join(parts))
+    command = configure(cfg, args, "export.recipes.traction_loss", "--out-dir", str(args.out_dir))
+    result = build(cfg, args.out_dir, progress=progress_printer(args.quiet), command=command)
     print(results_table(result.manifests))
     return 0
 

@@ -13,7 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from export.recipes import brake_pressure, hybrid_estimator, roll_sideslip, traction_loss
+from export.recipes import brake_pressure, hybrid_estimator, roll_sideslip, shared, traction_loss
 from export.recipes.shared import config_from_record, jsonable, requantize_recipe
 from export.train import Trained
 
@@ -78,15 +78,16 @@ def _requantize_sets(monkeypatch, module, path, **kwargs):
 def test_regression_build_and_requantize_take_export_sets_output(monkeypatch, tmp_path, module, cfg, shape, targets):
     pytest.importorskip("torch")
     data = _regression_data(module, shape, targets)
-    monkeypatch.setattr(module, "build_datasets", lambda c, progress=None: data)
-    monkeypatch.setattr(module, "train", lambda c, d, progress=None: Trained(None, {}, {}, {}, 0, 0.0))
-    calls = _spy_export(monkeypatch, module)
+    # the recipe's build and requantize are its RegressionRecipe's, from its own steps
+    monkeypatch.setattr(module.RECIPE, "build_datasets", lambda c, progress=None: data)
+    monkeypatch.setattr(module.RECIPE, "train", lambda c, d, progress=None: Trained(None, {}, {}, {}, 0, 0.0))
+    calls = _spy_export(monkeypatch, shared)
     want = module.export_sets(cfg, data)
     module.build(cfg, tmp_path / "b.edgebundle")
     assert len(calls) == 1
     _assert_same_sets((calls[0]["calibration"], calls[0]["evaluation"]), want)
 
-    seen = _requantize_sets(monkeypatch, module, tmp_path / "b.edgebundle")
+    seen = _requantize_sets(monkeypatch, shared, tmp_path / "b.edgebundle")
     seen["cfg"] = cfg
     module.requantize(tmp_path / "b.edgebundle")
     assert seen["module"] == module.__name__

@@ -4,6 +4,7 @@ physics observer) and the hybrid tyre load, each through the shared export.from_
 
 from __future__ import annotations
 
+import importlib
 import os
 
 import numpy as np
@@ -12,53 +13,49 @@ import pytest
 pytest.importorskip("mcap")
 pytest.importorskip("torch")
 
-from edge.apps import brake_estimator, hybrid_estimator, traction_detector, tyre_load_estimator, van_estimator  # noqa: E402,I001
+from edge.apps import (  # noqa: E402
+    brake_estimator,
+    hybrid_estimator,
+    traction_detector,
+    tyre_load_estimator,
+    van_estimator,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def _record(tmp_path_factory, run_sim, default_bundle: str, name: str, duration_s: float):
-    """(the live run's result, its recording's directory) of one lockstep HIL run recorded as it ran."""
-    directory = tmp_path_factory.mktemp("rec") / name
-    live = run_sim(os.path.join(ROOT, default_bundle), duration_s=duration_s, record=directory)
-    return live, str(directory)
+#: The recordings the tests train on: name -> (the rig's run, its app's default bundle, simulated seconds
+#: (None: the scenario's own), the run's own options).
+RECORDINGS = {
+    "van": ("hil_sim.rigs.van:run_van_sim", van_estimator.DEFAULT_BUNDLE, 12.0, {}),
+    "evb": ("hil_sim.rigs.ev_brake:run_ev_brake_sim", brake_estimator.DEFAULT_BUNDLE, 16.0, {}),
+    "fs-lockup": ("hil_sim.rigs.traction:run_traction_sim", traction_detector.DEFAULT_BUNDLE, None,
+                  {"scenario": "lockup"}),
+    "fs-powerover": ("hil_sim.rigs.traction:run_traction_sim", traction_detector.DEFAULT_BUNDLE, None,
+                     {"scenario": "powerover"}),
+    "vehicle": ("hil_sim.rigs.hybrid:run_hybrid_sim", hybrid_estimator.DEFAULT_BUNDLE, 8.0, {}),
+    "tyre_load": ("hil_sim.rigs.tyre_load:run_tyre_load_sim", tyre_load_estimator.DEFAULT_BUNDLE, 10.0, {}),
+}
+TRACTION = ("fs-lockup", "fs-powerover")
 
 
 @pytest.fixture(scope="module")
-def van_recording(tmp_path_factory):
-    from hil_sim.rigs.van import run_van_sim
+def recorded(tmp_path_factory):
+    """``recorded(name)``: (the live run's result, its recording's directory) of the lockstep HIL run
+    :data:`RECORDINGS` names, recorded as it ran, once per module."""
+    done: dict[str, tuple] = {}
 
-    return _record(tmp_path_factory, run_van_sim, van_estimator.DEFAULT_BUNDLE, "van", 12.0)
+    def get(name: str) -> tuple:
+        if name not in done:
+            target, bundle, duration_s, options = RECORDINGS[name]
+            module, function = target.split(":")
+            run_sim = getattr(importlib.import_module(module), function)
+            directory = tmp_path_factory.mktemp("rec") / name
+            live = run_sim(os.path.join(ROOT, bundle), duration_s=duration_s, record=directory, **options)
+            done[name] = (live, str(directory))
+        return done[name]
 
-
-@pytest.fixture(scope="module")
-def brake_recording(tmp_path_factory):
-    from hil_sim.rigs.ev_brake import run_ev_brake_sim
-
-    return _record(tmp_path_factory, run_ev_brake_sim, brake_estimator.DEFAULT_BUNDLE, "evb", 16.0)
-
-
-@pytest.fixture(scope="module")
-def traction_recordings(tmp_path_factory):
-    """Two events (a lock-up and a power oversteer), each a recorded lockstep run of the traction rig."""
-    from hil_sim.rigs.traction import run_traction_sim
-
-    return [_record(tmp_path_factory, lambda b, s=scenario, **kw: run_traction_sim(b, s, **kw),
-                    traction_detector.DEFAULT_BUNDLE, f"fs-{scenario}", None) for scenario in ("lockup", "powerover")]
-
-
-@pytest.fixture(scope="module")
-def hybrid_recording(tmp_path_factory):
-    from hil_sim.rigs.hybrid import run_hybrid_sim
-
-    return _record(tmp_path_factory, run_hybrid_sim, hybrid_estimator.DEFAULT_BUNDLE, "hybrid", 8.0)
-
-
-@pytest.fixture(scope="module")
-def tyre_recording(tmp_path_factory):
-    from hil_sim.rigs.tyre_load import run_tyre_load_sim
-
-    return _record(tmp_path_factory, run_tyre_load_sim, tyre_load_estimator.DEFAULT_BUNDLE, "tyre", 10.0)
+    return get
 
 
 def _rows_at_live_cycles(live, data) -> np.ndarray:
@@ -83,11 +80,11 @@ def _trained_from_log_alone(recipe, cfg, directory: str, out, n_inputs: int | tu
     return info
 
 
-def test_log_signals_are_what_the_van_app_decoded(van_recording):
+def test_log_signals_are_what_the_van_app_decoded(recorded):
     from export.from_log import log_signals
     from export.recipes.roll_sideslip import FEATURES, OUTPUTS
 
-    live, directory = van_recording
+    live, directory = recorded("van")
     data = log_signals([directory], FEATURES + OUTPUTS, rate_hz=50.0, segment_s=4.0)
     assert len(np.unique(data["run"])) >= 3    # 12 s cut into 4 s runs
     at = _rows_at_live_cycles(live, data)
@@ -96,12 +93,12 @@ def test_log_signals_are_what_the_van_app_decoded(van_recording):
     assert np.abs(np.stack([data[o] for o in OUTPUTS], axis=1) - live.truth[at]).max() <= 0.5e-4 + 1e-9
 
 
-def test_the_logged_rows_are_what_the_brake_app_decoded_and_the_device_features(brake_recording):
+def test_the_logged_rows_are_what_the_brake_app_decoded_and_the_device_features(recorded):
     from edge.apps.brake_features import WindowFeatures
     from export.from_log import log_signals
     from export.recipes.brake_pressure import FEATURE_NAMES, OUTPUT, SIGNALS, logged_features
 
-    live, directory = brake_recording
+    live, directory = recorded("evb")
     data = log_signals([directory], SIGNALS + (OUTPUT,), rate_hz=100.0)   # 5 s runs, as logged_features cuts them
     at = _rows_at_live_cycles(live, data)
     assert len(at) > 1200
@@ -117,35 +114,35 @@ def test_the_logged_rows_are_what_the_brake_app_decoded_and_the_device_features(
 
 
 @pytest.mark.slow
-def test_the_van_recipe_trains_and_exports_from_a_recording_alone(van_recording, tmp_path):
+def test_the_van_recipe_trains_and_exports_from_a_recording_alone(recorded, tmp_path):
     from export.recipes import roll_sideslip
 
     cfg = roll_sideslip.RecipeConfig.tiny()
     cfg.epochs = 3
-    info = _trained_from_log_alone(roll_sideslip, cfg, van_recording[1], tmp_path / "from_log.edgebundle",
+    info = _trained_from_log_alone(roll_sideslip, cfg, recorded("van")[1], tmp_path / "from_log.edgebundle",
                                    len(roll_sideslip.feature_names(cfg)), 2)
     assert "hil_sim.scenarios" not in info["source"]
     assert set(info["samples_by_manoeuvre"]) == {"recorded"} and info["samples"] > 300
 
 
 @pytest.mark.slow
-def test_the_brake_recipe_trains_and_exports_from_a_recording_alone(brake_recording, tmp_path):
+def test_the_brake_recipe_trains_and_exports_from_a_recording_alone(recorded, tmp_path):
     from export.recipes import brake_pressure
 
     cfg = brake_pressure.RecipeConfig.tiny()
     cfg.val_runs = 1
-    info = _trained_from_log_alone(brake_pressure, cfg, brake_recording[1], tmp_path / "from_log.edgebundle",
+    info = _trained_from_log_alone(brake_pressure, cfg, recorded("evb")[1], tmp_path / "from_log.edgebundle",
                                    len(brake_pressure.FEATURE_NAMES), 1)
     assert "run_ev_cycles" not in info["source"] and info["recorded_samples"] > 1000
 
 
 def test_the_logged_traction_runs_are_the_apps_raw_channels_the_devices_features_and_the_rigs_labels(
-        traction_recordings):
+        recorded):
     from edge.apps.traction_features import features_of_run
     from export.recipes.traction_loss import logged_runs
 
     labels = []
-    for live, directory in traction_recordings:
+    for live, directory in map(recorded, TRACTION):
         runs = logged_runs([directory])
         assert {r.scenario for r in runs} == {"recorded"} and len(runs) >= 1
         for run in runs:
@@ -156,18 +153,17 @@ def test_the_logged_traction_runs_are_the_apps_raw_channels_the_devices_features
         np.testing.assert_array_equal(np.concatenate([r.features for r in runs]),   # one gap-free stretch: the
                                       features_of_run(live.raw[stretch]))          # device's features over it
         labels += [r.labels for r in runs]
-    runs = logged_runs([d for _live, d in traction_recordings])
-    assert len(runs) == sum(len(logged_runs([d])) for _live, d in traction_recordings)
+    runs = logged_runs([recorded(n)[1] for n in TRACTION])
+    assert len(runs) == sum(len(logged_runs([recorded(n)[1]])) for n in TRACTION)
     labels = np.concatenate(labels)
     assert set(np.unique(labels)) == {0, 2, 3}                            # GRIP, LOCKUP, POWEROVER
 
 
 @pytest.mark.parametrize("task", ["vehicle", "tyre_load"])
-def test_the_logged_hybrid_rows_carry_the_apps_own_physics_and_the_reference_truth(task, hybrid_recording,
-                                                                                    tyre_recording):
+def test_the_logged_hybrid_rows_carry_the_apps_own_physics_and_the_reference_truth(task, recorded):
     from export.recipes.hybrid_estimator import logged_table, task_layout
 
-    live, directory = hybrid_recording if task == "vehicle" else tyre_recording
+    live, directory = recorded(task)
     data = logged_table([directory], task)
     at = _rows_at_live_cycles(live, data)
     assert len(np.unique(data["run"])) >= 2 and len(at) > 700
@@ -184,12 +180,16 @@ def test_the_logged_hybrid_rows_carry_the_apps_own_physics_and_the_reference_tru
 
 
 @pytest.mark.slow
-def test_the_traction_recipe_trains_and_exports_three_bundles_from_recordings_alone(traction_recordings, tmp_path):
+def test_the_traction_recipe_trains_and_exports_three_bundles_from_recordings_alone(recorded, tmp_path):
     from edge.runtime import load
     from export.recipes import traction_loss
 
     cfg = traction_loss.RecipeConfig.tiny()
-    cfg.from_log, cfg.simulate = tuple(d for _live, d in traction_recordings), False
+    cfg.from_log, cfg.simulate = tuple(recorded(n)[1] for n in TRACTION), False
+    cfg.log_segment_s, cfg.val_fraction = 1.5, 0.25   # 13 s of driving: validation pieces between training ones
+    # an 8-unit GRU trained for 2 epochs on 13 s: its INT8 agreement is no claim here (the shipped gates are the
+    # config's defaults); the pipeline is: record -> train -> export -> load -> run
+    cfg.int8_min_agreement, cfg.max_f1_drop = 0.0, 1.0
     result = traction_loss.build(cfg, tmp_path)
     info = result.manifests["single"]["training"]["dataset"]
     assert "recorded CAN logs" in info["source"] and "hil_sim.scenarios.traction (" not in info["source"]
@@ -201,12 +201,13 @@ def test_the_traction_recipe_trains_and_exports_three_bundles_from_recordings_al
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["vehicle", "tyre_load"])
-def test_the_hybrid_recipe_trains_and_exports_from_a_recording_alone(task, hybrid_recording, tyre_recording, tmp_path):
+def test_the_hybrid_recipe_trains_and_exports_from_a_recording_alone(task, recorded, tmp_path):
     from export.recipes import hybrid_estimator
 
     cfg = hybrid_estimator.RecipeConfig.tiny(task)
+    cfg.cross_vehicles, cfg.cross_manoeuvres, cfg.in_family_test_vehicles = (), (), 0   # the held-out runs suffice
     layout = hybrid_estimator.task_layout(task)
-    info = _trained_from_log_alone(hybrid_estimator, cfg, (hybrid_recording if task == "vehicle" else tyre_recording)[1],
+    info = _trained_from_log_alone(hybrid_estimator, cfg, recorded(task)[1],
                                    tmp_path / "from_log.edgebundle", (1, cfg.window, len(layout["features"])),
                                    len(layout["outputs"]))
     assert "seed 003" not in info["source"] and info["recorded_samples"] == info["samples"] > 700
