@@ -392,6 +392,9 @@ class CanRigSpec:
 
     #: The frames the ECU sends, the shipped mapping's name, the ECU node's name, the channel's prefix.
     messages: ClassVar[tuple[str, ...]] = ()
+    #: The frames it sends beside them carrying the plant's truth, as a test vehicle's reference sensors
+    #: would: the mapping's ``targets``, what a recording of the run trains a recipe on (``--from-log``).
+    reference_messages: ClassVar[tuple[str, ...]] = ()
     mapping: ClassVar[str] = ""
     node_name: ClassVar[str] = ""
     channel_prefix: ClassVar[str] = ""
@@ -489,9 +492,10 @@ class CanRigSpec:
         recorder = None
         try:
             units = manifest_units(model) if getattr(model, "manifest", None) is not None else None
-            with CanRig(clock, sensors, messages=self.messages, mapping=mapping or self.mapping,
-                        node_name=self.node_name, channel_prefix=self.channel_prefix, faults=faults,
-                        channel=channel, can_root=can_root, units=units) as rig:
+            with CanRig(clock, sensors, messages=self.messages + self.reference_messages,
+                        mapping=mapping or self.mapping, node_name=self.node_name,
+                        channel_prefix=self.channel_prefix, faults=faults, channel=channel, can_root=can_root,
+                        units=units) as rig:
                 if record is not None:
                     recorder = self._start_recording(record, rig, bundle)
                 app = rig.attach(self.open_app(model, rig, backend=backend, reload_options=dict(reload_options or {})))

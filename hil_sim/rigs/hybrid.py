@@ -66,8 +66,7 @@ class HybridRig(can_rig.VehicleRig):
     """The hybrid rig (see the module docstring): ``manoeuvre`` a name of
     :func:`~hil_sim.scenarios.hybrid.test_manoeuvres` or a Manoeuvre of batch 1. No hot reload."""
 
-    # HYBRID_REFERENCE carries the plant's truth as a test vehicle's reference sensors would (the mapping's targets)
-    messages = ("HYBRID_IMU", "HYBRID_CHASSIS", "HYBRID_REFERENCE")
+    messages, reference_messages = ("HYBRID_IMU", "HYBRID_CHASSIS"), ("HYBRID_REFERENCE",)
     mapping, node_name, channel_prefix = "hybrid", "van_ecu", "hybrid"
     answer_message, answer_signals = "HYBRID_ESTIMATE", ("SideslipAngle", "YawRate", "EstimateValid")
     lost_message, default_noise, app_opener = "HYBRID_IMU", DEFAULT_SENSOR_NOISE, staticmethod(open_hybrid_estimator)

@@ -118,8 +118,8 @@ class TractionRig(can_rig.VehicleRig):
     """The traction rig (see the module docstring): ``scenario`` a name of :data:`SIM_SCENARIOS` or a
     traction Manoeuvre of batch 1; ``stage2``/``threshold`` as the app's. No hot reload."""
 
-    # FS_REFERENCE carries the truth label as a test car's reference labeller would (the mapping's target)
-    messages = ("FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN", "FS_REFERENCE")
+    messages = ("FS_WHEEL_SPEEDS", "FS_IMU_ACCEL", "FS_IMU_GYRO", "FS_POWERTRAIN")
+    reference_messages = ("FS_REFERENCE",)   # the truth label, as a test car's reference labeller sends it
     mapping, node_name, channel_prefix = "formula_student", "fs_ecu", "fs"
     answer_message, answer_signals, lost_message = "FS_TRACTION_STATE", WIRE_SIGNALS, "FS_WHEEL_SPEEDS"
     default_noise = DEFAULT_SENSOR_NOISE

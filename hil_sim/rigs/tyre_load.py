@@ -120,8 +120,8 @@ class TyreLoadRig(can_rig.CanRigSpec):
     """The tyre-load rig (see the module docstring): the corner at ``speed_kmh`` over ``bumps_m``,
     by default until 6 m past the last bump. The plant advances on demand (no ticker of its own)."""
 
-    # CORNER_FL_REFERENCE carries the truth as a wheel-force transducer would (the mapping's target)
-    messages, mapping = ("CORNER_FL_SUSPENSION", "CORNER_FL_WHEEL", "CORNER_FL_REFERENCE"), "tyre_load"
+    messages, mapping = ("CORNER_FL_SUSPENSION", "CORNER_FL_WHEEL"), "tyre_load"
+    reference_messages = ("CORNER_FL_REFERENCE",)   # the truth, as a wheel-force transducer sends it
     node_name, channel_prefix, answer_message = "corner_ecu", "tyre", "TYRE_LOAD_ESTIMATE"
     answer_signals, lost_message = ("TyreLoad", "EstimateValid"), "CORNER_FL_SUSPENSION"
     default_noise, app_opener = DEFAULT_BUMP_NOISE, staticmethod(open_tyre_load_estimator)

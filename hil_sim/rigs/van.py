@@ -68,7 +68,8 @@ class VanRig(can_rig.VehicleRig):
     """The van rig (see the module docstring): ``manoeuvre`` a name from
     :func:`~hil_sim.scenarios.van.evaluation_manoeuvres` or a Manoeuvre of batch 1."""
 
-    messages, mapping, node_name, channel_prefix = ("VAN_IMU", "VAN_CHASSIS", "VAN_REFERENCE"), "van", "van_ecu", "van"
+    messages, reference_messages = ("VAN_IMU", "VAN_CHASSIS"), ("VAN_REFERENCE",)
+    mapping, node_name, channel_prefix = "van", "van_ecu", "van"
     answer_message, answer_signals = "VAN_ESTIMATE", ("RollAngle", "SideslipAngle", "EstimateValid")
     lost_message, default_noise, app_opener = "VAN_IMU", DEFAULT_SENSOR_NOISE, staticmethod(open_van_estimator)
 
