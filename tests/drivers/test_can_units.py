@@ -72,6 +72,29 @@ def test_vw_pq_sign_bits_and_units_reach_the_model_in_si():
     tx.shutdown(), rx.shutdown()
 
 
+@pytest.mark.parametrize("negative_when", [1, 0])
+def test_publish_writes_a_negative_output_as_magnitude_and_sign_bit_in_the_dbcs_units(negative_when):
+    """An output whose DBC signal is a magnitude in deg/s (VW PQ's Bremse_5.BR5_Giergeschw, unsigned)
+    with its sign in a separate bit (BR5_Vorzeichen): the app's publish path (CanSource.publish, what
+    every CAN estimator calls) on a virtual bus, the frame decoded by cantools on the other end."""
+    db = load_database(VW_PQ, strict=False)
+    mapping = SignalMapping.from_dict({"features": {}, "outputs": {"yaw_rate_rads": {
+        "signal": "Bremse_5.BR5_Giergeschw", "sign": {"signal": "BR5_Vorzeichen", "negative_when": negative_when}}}})
+    tx, rx = _bus(f"pq-publish-{negative_when}"), _bus(f"pq-publish-{negative_when}")
+    try:
+        src = CanSource(tx, db, mapping, clock=SimClock(), units={"yaw_rate_rads": "rad/s"})
+        b5 = db.get_message_by_name("Bremse_5")
+        for yaw_rate_rads in (-0.2, 0.35):
+            assert src.publish({"yaw_rate_rads": yaw_rate_rads})
+            frame = rx.recv(timeout=1.0)
+            assert frame is not None and frame.arbitration_id == b5.frame_id
+            decoded = db.decode_message(frame.arbitration_id, frame.data, decode_choices=False)
+            assert decoded["BR5_Giergeschw"] == pytest.approx(abs(np.degrees(yaw_rate_rads)), abs=0.005 + 1e-9)
+            assert decoded["BR5_Vorzeichen"] == (negative_when if yaw_rate_rads < 0 else 1 - negative_when)
+    finally:
+        tx.shutdown(), rx.shutdown()
+
+
 def test_an_unconvertible_unit_is_an_error_at_start_up_naming_entry_signal_and_units():
     db = load_database(VW_PQ, strict=False)
     mapping = SignalMapping.from_dict({"features": {"vx_mps": "Bremse_5.BR5_Bremsdruck"}})
