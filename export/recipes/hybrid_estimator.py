@@ -15,7 +15,9 @@
    each run, and their outputs join the sensor signals as the LSTM's inputs. Targets: for the
    vehicle, the physics' error (truth − physics), which the app adds back bounded
    (:func:`edge.apps.hybrid_estimator.blend_residual`); for the tyre load, the truth itself. 30 % of
-   the *runs* are held out for model selection (seed: 70:30).
+   the *runs* are held out for model selection (seed: 70:30). ``--from-log LOG...`` (``--no-sim``: those
+   alone) trains on recorded CAN logs too (:func:`logged_table`: the sensors and the truth of each
+   log's mapping targets, the same physical models run over them); the held-out runs stay simulated.
 2. **Model** — :func:`export.models.recurrent.hybrid_lstm`: two LSTM layers with dropout, FC → ReLU
    → FC, over a window of :attr:`RecipeConfig.window` samples. Window and width are far below the
    seed's optimised 137–184 steps and 83–124 units: the unrolled export form has one set of gate
@@ -46,7 +48,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
-import shlex
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -62,13 +63,12 @@ from edge.apps.hybrid_physics import (
 )
 from edge.errors import EdgeValueError
 from export.recipes.shared import (
+    RegressionRecipe,
+    SimulatedConfig,
     SplitData,
     calibration_picks,
     config_from_record,
-    export_trained,
-    recipe_options,
-    recipe_provenance,
-    requantize_recipe,
+    int8_gates,
     train_regression,
 )
 from export.train import Trained
@@ -103,8 +103,9 @@ SEED_FIGURES = {"sideslip": {"physics": 0.0004, "hybrid": 0.0023},
                 "tyre_load": {"physics": 0.0389, "hybrid": 0.0174}}
 
 @dataclasses.dataclass
-class RecipeConfig:
-    """Everything that decides a bundle. ``task`` is ``"vehicle"`` or ``"tyre_load"``."""
+class RecipeConfig(SimulatedConfig):
+    """Everything that decides a bundle. ``task`` is ``"vehicle"`` or ``"tyre_load"``. The seeds and the
+    recordings to train on too: :class:`~export.recipes.shared.SimulatedConfig`."""
 
     task: str = "vehicle"
     window: int = 20
@@ -118,11 +119,6 @@ class RecipeConfig:
     grad_clip: float = 2.0           # the seed's gradient threshold (≈ 1.7–4.4)
     train_stride: int = 1            # use every n-th window for training
     val_fraction: float = 0.3
-    noise_seed: int = 1
-    eval_noise_seed: int = 2
-    split_seed: int = 0
-    torch_seed: int = 0
-    threads: int = 1
     calibration_samples: int = 600
     calibration_extremes: bool = True  # add each feature's / target's extreme rows to the calibration set
     parity_samples: int = 300
@@ -285,40 +281,100 @@ class Datasets(SplitData):
     ``evaluation``: held-out run name -> x, y, x_clean, y_clean (windows)."""
 
 
+def _simulated_vehicle(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray] | None, dict[str, Any], str, dict]:
+    """The vehicle task's simulated training table (None without ``cfg.simulate``), its held-out runs
+    (always simulated: name -> (noisy, noise-free or None)), the source's description and the family."""
+    from hil_sim.scenarios.hybrid import test_manoeuvres, training_manoeuvres
+    from hil_sim.scenarios.vehicle_family import TRAINING_FAMILY
+
+    vehicles = training_vehicles(cfg)
+    data = (vehicle_table([m for v in vehicles for m in training_manoeuvres(cfg.grid, v)], cfg.noise_seed)
+            if cfg.simulate else None)
+    evals = {}
+    for i, (name, m) in enumerate(test_manoeuvres().items()):
+        evals[name] = (vehicle_table([m], cfg.eval_noise_seed + 1000 * i, stable_only=False),
+                       vehicle_table([m], 0, stable_only=False, noise=False))
+    evals.update({k: (v, None) for k, v in cross_vehicle_tables(cfg).items()})
+    source = (f"seed 003 Table 3 (slaloms 18/36 m, ADAC-like DLC) on hil_sim.plants.vehicle.VAN and "
+              f"{cfg.family_vehicles} vehicles drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY "
+              f"(seed {cfg.family_seed}), physics with the VAN's constants, 100 Hz")
+    family = {"vehicles": [v.name for v in vehicles] if cfg.simulate else [], "envelope": TRAINING_FAMILY.ranges()}
+    return data, evals, source, family
+
+
+def _simulated_tyre(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray] | None, dict[str, Any], str, None]:
+    """The tyre-load task's simulated training table (None without ``cfg.simulate``), its held-out test
+    track (always simulated) and the source's description."""
+    from hil_sim.scenarios.bumps import seed_003_training_grid
+
+    if cfg.grid is None:
+        speeds, heights = seed_003_training_grid()
+    else:
+        speeds, heights = [], []
+        for v in cfg.grid["speeds_kmh"]:
+            for h in cfg.grid["heights_m"]:
+                speeds.append(float(v))
+                heights.append((h, h, h))
+    data = tyre_table(speeds, heights, cfg.noise_seed) if cfg.simulate else None
+    test = ([6.0], [(0.01, 0.07, 0.05)])
+    evals = {"bumps_6kmh_1_7_5cm": (tyre_table(*test, cfg.eval_noise_seed), tyre_table(*test, 0, noise=False))}
+    return data, evals, "seed 003 speed-bump grid on hil_sim.plants.quarter_car (5-11 km/h x 0-8 cm), 100 Hz", None
+
+
+def logged_table(paths: Sequence[str], task: str, segment_s: float = 5.0) -> dict[str, np.ndarray]:
+    """The recorded logs' rows as :func:`vehicle_table` / :func:`tyre_table` give the simulated ones.
+
+    The sensor features and the truth come through each log's mapping (:func:`export.from_log.log_signals`,
+    the device's CanSource): the sensors as the app holds them (float32), the truth from the mapping's
+    ``targets``, which a user must record beside the sensors: for the vehicle task ``true_sideslip_rad``
+    (an optical sideslip sensor) and ``true_yaw_rate_rads`` (a reference gyro or INS), for the tyre-load
+    task ``true_tyre_load_n`` (a wheel-force transducer), in any unit the mapping converts. The physical
+    models (:mod:`edge.apps.hybrid_physics`, the app's code, the VAN's constants as for the simulated
+    runs) run over each gap-free stretch, re-initialised after every gap as the app re-initialises
+    them; windows and the validation split go by the log's ``run`` (pieces of a stretch, ``segment_s`` long)."""
+    from export.from_log import log_signals
+
+    sensors, truth = (VEHICLE_SENSORS, VEHICLE_TRUTH) if task == "vehicle" else (TYRE_SENSORS, TYRE_TARGETS)
+    logged = log_signals(paths, sensors + truth, rate_hz=RATE_HZ, segment_s=segment_s)
+    data = {n: logged[n].astype(np.float32).astype(np.float64) for n in sensors}
+    data.update({n: logged[n] for n in (*truth, "run", "stretch", "t_s")})
+    if task == "vehicle":
+        beta, yaw = vehicle_physics_over_runs(vehicle_constants(), 1 / RATE_HZ, data["stretch"],
+                                              data["road_wheel_angle_rad"], data["vx_mps"], data["ay_mps2"])
+        data["sideslip_pm_rad"], data["yaw_rate_pm_rads"] = beta, yaw
+        for target, true, pm in zip(VEHICLE_TARGETS, VEHICLE_TRUTH, (beta, yaw), strict=True):
+            data[target] = data[true] - pm
+    else:
+        data["tyre_load_pm_n"] = quarter_car_over_runs(quarter_car_constants(), 1 / RATE_HZ, data["stretch"],
+                                                       data["road_height_m"])
+    return data
+
+
+def training_table(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray], dict[str, Any], str, dict | None, int]:
+    """(the training rows of the simulated runs (``cfg.simulate``) then of the recorded logs
+    (``cfg.from_log``, each log run numbered after the simulated ones), the held-out runs, the source's
+    description, the vehicle family, how many rows came from the logs)."""
+    cfg.check_training_source()
+    layout = task_layout(cfg.task)
+    simulated, evals, source, family = (_simulated_vehicle if cfg.task == "vehicle" else _simulated_tyre)(cfg)
+    columns = (*layout["features"], *layout["targets"], "run", "t_s")
+    parts = [{k: np.asarray(simulated[k]) for k in columns}] if simulated is not None else []
+    sources = [source] if simulated is not None else []
+    logged_rows = 0
+    if cfg.from_log:
+        logged = logged_table(cfg.from_log, cfg.task, cfg.log_segment_s)
+        logged["run"] = logged["run"] + (int(parts[0]["run"].max()) + 1 if parts else 0)
+        logged_rows = len(logged["run"])
+        parts.append({k: logged[k] for k in columns})
+        sources += cfg.logged_source(VEHICLE_TRUTH if cfg.task == "vehicle" else TYRE_TARGETS)
+    data = {k: np.concatenate([p[k] for p in parts]) for k in columns}
+    return data, evals, "; ".join(sources), family, logged_rows
+
+
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
     layout = task_layout(cfg.task)
     t0 = time.perf_counter()
-    if cfg.task == "vehicle":
-        from hil_sim.scenarios.hybrid import test_manoeuvres, training_manoeuvres
-        from hil_sim.scenarios.vehicle_family import TRAINING_FAMILY
-
-        vehicles = training_vehicles(cfg)
-        data = vehicle_table([m for v in vehicles for m in training_manoeuvres(cfg.grid, v)], cfg.noise_seed)
-        evals = {}
-        for i, (name, m) in enumerate(test_manoeuvres().items()):
-            evals[name] = (vehicle_table([m], cfg.eval_noise_seed + 1000 * i, stable_only=False),
-                           vehicle_table([m], 0, stable_only=False, noise=False))
-        evals.update({k: (v, None) for k, v in cross_vehicle_tables(cfg).items()})
-        source = (f"seed 003 Table 3 (slaloms 18/36 m, ADAC-like DLC) on hil_sim.plants.vehicle.VAN and "
-                  f"{cfg.family_vehicles} vehicles drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY "
-                  f"(seed {cfg.family_seed}), physics with the VAN's constants, 100 Hz")
-        family = {"vehicles": [v.name for v in vehicles], "envelope": TRAINING_FAMILY.ranges()}
-    else:
-        from hil_sim.scenarios.bumps import seed_003_training_grid
-
-        if cfg.grid is None:
-            speeds, heights = seed_003_training_grid()
-        else:
-            speeds, heights = [], []
-            for v in cfg.grid["speeds_kmh"]:
-                for h in cfg.grid["heights_m"]:
-                    speeds.append(float(v))
-                    heights.append((h, h, h))
-        data = tyre_table(speeds, heights, cfg.noise_seed)
-        test = ([6.0], [(0.01, 0.07, 0.05)])
-        evals = {"bumps_6kmh_1_7_5cm": (tyre_table(*test, cfg.eval_noise_seed), tyre_table(*test, 0, noise=False))}
-        source = "seed 003 speed-bump grid on hil_sim.plants.quarter_car (5-11 km/h x 0-8 cm), 100 Hz"
-        family = None
+    data, evals, source, family, logged_rows = training_table(cfg)
     runs = np.unique(data["run"])
     rng = np.random.default_rng(cfg.split_seed)
     n_val = max(1, int(round(cfg.val_fraction * len(runs))))
@@ -340,6 +396,7 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     for a in (x, y):
         digest.update(np.ascontiguousarray(a).tobytes())
     info = {"source": source, "rate_hz": RATE_HZ, "runs": int(len(runs)), "samples": int(len(data["run"])),
+            "recorded_samples": logged_rows,
             "windows": int(len(x)), "window": cfg.window, "validation_runs": [int(r) for r in val_runs],
             "train_windows": int(len(train_rows)), "validation_windows": int(val.sum()),
             "features": list(layout["features"]), "targets": list(layout["targets"]),
@@ -562,40 +619,14 @@ def export_sets(cfg: RecipeConfig, data: Datasets) -> tuple[dict[str, np.ndarray
     return {"window": calib.astype(np.float32)}, {"window": parity.astype(np.float32)}
 
 
-def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m: None) -> Path:
-    """Rebuild ``path``'s INT8 ONNX artifact with the current scheme from its own FP32 ONNX over the
-    :func:`export_sets` of the runs simulated again from the config (and task) the bundle records (no
-    training; :func:`export.recipes.shared.requantize_recipe`)."""
-    return requantize_recipe(path, "export.recipes.hybrid_estimator", RecipeConfig.from_record,
-                             lambda cfg: export_sets(cfg, build_datasets(cfg, progress)), progress=progress)
+#: The recipe's steps (:class:`~export.recipes.shared.RegressionRecipe`).
+RECIPE = RegressionRecipe(
+    "export.recipes.hybrid_estimator", RecipeConfig, "hybrid.safetensors", "window", build_datasets, train, export_sets,
+    spec_dict, make_evaluator, SimulatedConfig.seeds, digest_key="sha256_inputs_targets", gates=int8_gates,
+    command_words=lambda cfg: ("--task", cfg.task))
 
 
-def build(cfg: RecipeConfig, out: str | Path, *, progress: Callable[[str], None] = lambda _m: None,
-          command: str | None = None):
-    """Data → training → export → metrics; returns the :class:`export.ExportResult`."""
-    import torch  # noqa: F401  (fail early when the export extra is missing)
-
-    from export import Gates
-    from export.provenance import git_revision
-
-    t0 = time.perf_counter()
-    revision = git_revision()
-    data = build_datasets(cfg, progress)
-    trained = train(cfg, data, progress)
-    calib, parity = export_sets(cfg, data)
-    gates = Gates(int8_rmse_rel=cfg.int8_rmse_rel, int8_max_abs_rel=cfg.int8_max_abs_rel)
-    provenance = recipe_provenance(
-        "export.recipes.hybrid_estimator",
-        command or f"python -m export.recipes.hybrid_estimator --task {cfg.task} --out {out}", cfg.to_dict(),
-        {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
-         "torch": cfg.torch_seed},
-        data.info["sha256_inputs_targets"], revision)
-    result = export_trained(trained.module, "hybrid.safetensors", spec_dict(cfg, trained, data), calib, parity, out,
-                            options=recipe_options(len(calib["window"]), len(parity["window"]), gates),
-                            progress=progress,
-                            provenance=provenance, evaluate=make_evaluator(cfg, trained, data))
-    progress(f"[recipe] done in {time.perf_counter() - t0:.0f} s")
-    return result
+build, requantize = RECIPE.build, RECIPE.requantize   # data → bundle, and --requantize (RegressionRecipe's)
 
 
 def results_table(manifest: Mapping[str, Any]) -> str:
@@ -681,19 +712,26 @@ def cross_vehicle(bundle: str | Path, progress: Callable[[str], None] = lambda _
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from export.recipes.cli import add_requantize_flag, progress_printer, requantize_each
+    from export.recipes.cli import (
+        add_build_flags,
+        add_from_log_flags,
+        add_requantize_flag,
+        configure,
+        print_bundle_table,
+        progress_printer,
+        requantize_each,
+    )
 
     parser = argparse.ArgumentParser(prog="python -m export.recipes.hybrid_estimator", description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="vehicle", choices=("vehicle", "tyre_load"))
     parser.add_argument("--out", default=None, help="bundle to write (default models/hybrid_estimator.edgebundle "
                                                     "or models/hybrid_tyre_load.edgebundle)")
-    parser.add_argument("--tiny", action="store_true", help="a tiny grid and model (tests, smoke runs)")
-    parser.add_argument("--epochs", type=int)
-    parser.add_argument("--table", metavar="BUNDLE", help="print the results table of an existing bundle and exit")
+    add_build_flags(parser, tiny_help="a tiny grid and model (tests, smoke runs)")
     parser.add_argument("--cross-vehicle", metavar="BUNDLE",
                         help="re-run the cross-vehicle test (held-out and in-family test vehicles, per manoeuvre) on "
                              "an existing vehicle bundle and print its table")
     add_requantize_flag(parser)
+    add_from_log_flags(parser)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if args.requantize:
@@ -702,23 +740,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(cross_vehicle_table(cross_vehicle(args.cross_vehicle, progress_printer(args.quiet))))
         return 0
     if args.table:
-        from edge.bundle import read_bundle
-
-        print(results_table(read_bundle(args.table).manifest.raw))
-        return 0
+        return print_bundle_table(args.table, results_table)
     out = args.out or ("models/hybrid_estimator.edgebundle" if args.task == "vehicle" else "models/hybrid_tyre_load.edgebundle")
     cfg = RecipeConfig.tiny(args.task) if args.tiny else RecipeConfig(task=args.task)
     if args.task == "tyre_load" and not args.tiny:
         cfg.epochs, cfg.train_stride = 15, 2
     if args.task == "vehicle" and not args.tiny:   # 5 vehicles' grids: every 4th window keeps training a few minutes
         cfg.epochs, cfg.train_stride = 15, 4
-    if args.epochs is not None:
-        cfg.epochs = args.epochs
-    say = progress_printer(args.quiet)
-    parts = ["python", "-m", "export.recipes.hybrid_estimator", "--task", args.task, "--out", str(out)]
-    parts += ["--tiny"] if args.tiny else []
-    parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
-    result = build(cfg, out, progress=say, command=shlex.join(parts))
+    command = configure(cfg, args, "export.recipes.hybrid_estimator", "--task", args.task, "--out", str(out))
+    result = build(cfg, out, progress=progress_printer(args.quiet), command=command)
     print(results_table(result.manifest))
     return 0
 

@@ -33,6 +33,10 @@
    stage 2's bundle carries the two-stage pipeline's figures and its false-negative change against
    the single-stage model of the same precision.
 
+Recordings: ``--from-log LOG...`` (``--no-sim``: those alone) trains on recorded CAN logs too
+(:func:`logged_runs`: each log's raw channels and its ``traction_class`` target, a reference
+labeller's class id per cycle, through the log's mapping); the held-out scenarios stay simulated.
+
 Other cars: ``--cross-car DIR`` (:mod:`export.recipes.traction_cross_car`) runs the built bundles on
 in-family draws and held-out cars outside the family, per car.
 
@@ -51,7 +55,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import shlex
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -61,6 +64,7 @@ import numpy as np
 from edge.apps.traction_features import FEATURE_UNITS, FEATURES
 from edge.errors import EdgeValueError
 from export.recipes.shared import (
+    SimulatedConfig,
     config_from_record,
     export_trained,
     jsonable,
@@ -82,29 +86,28 @@ OUTPUT_NAME = "logits"
 
 
 @dataclasses.dataclass
-class RecipeConfig:
-    """Everything that decides the bundles."""
+class RecipeConfig(SimulatedConfig):
+    """Everything that decides the bundles. The seeds and the recordings to train on too:
+    :class:`~export.recipes.shared.SimulatedConfig`."""
 
     grid: dict[str, dict[str, Any]] | None = None        # None: TRAINING_GRID
     held_out: dict[str, dict[str, Any]] | None = None    # None: HELD_OUT_GRID
-    noise_seed: int = 1
-    eval_noise_seed: int = 2
     family_cars: int = 4                # draws of TRACTION_FAMILY trained on, next to FORMULA_STUDENT
     family_seed: int = 16
     train_window_cap: int | None = 24000    # training windows after GRIP undersampling (epoch time)
-    split_seed: int = 0
-    torch_seed: int = 0
     val_fraction: float = 0.2
     grip_ratio: float = 1.0
     hidden: int = 64
     epochs: int = 16
     batch_size: int = 128
     lr: float = 3e-3
-    threads: int = 1
     calibration_samples: int = 1000
     # the INT8 input range, ±σ of the normalised features (ExportOptions.calibration_clip): see export_sets
     calibration_clip_sigma: float | None = 8.0
     parity_samples: int = 1500
+    # the export's classification gates on every artifact against torch (export.Gates)
+    int8_min_agreement: float = 0.93
+    max_f1_drop: float = 0.03
     thresholds: tuple[float, ...] = tuple(np.round(np.arange(0.05, 0.96, 0.05), 2))
     version: str = "1.0.0"
 
@@ -172,14 +175,61 @@ def _cap_windows(rng: np.random.Generator, keep: np.ndarray, cap: int | None) ->
     return np.sort(rng.choice(keep, cap, replace=False))
 
 
+#: The mapping target a recording must carry for :func:`logged_runs`: the class id of each cycle.
+LABEL_TARGET = "traction_class"
+
+
+def logged_runs(paths: Sequence[str], rate_hz: float = 20.0, segment_s: float = 5.0) -> list[Any]:
+    """The recorded logs as the simulator's runs (:class:`~hil_sim.scenarios.traction.TractionRun`,
+    scenario ``"recorded"``): the raw channels (:data:`~edge.apps.traction_features.RAW_CHANNELS`)
+    through each log's mapping (:func:`export.from_log.log_signals`, the device's CanSource), the
+    features by :class:`~edge.apps.traction_features.TractionFeatures` (the device's code) over each
+    gap-free stretch, restarted after every gap as the app restarts them, then cut into the log's runs
+    (``segment_s`` long).
+
+    The labels come from the mapping's target :data:`LABEL_TARGET`, which a user must record beside
+    the sensors: each cycle's class id (0 GRIP, 1 STANDSTILL, 2 LOCKUP, 3 POWEROVER, 4 LIFTOFF,
+    5 UNDERSTEER), e.g. seed 001's slip hysteresis run on a logger from a ground-speed reference (an
+    optical sensor) and the wheel speeds, as the HIL's ``FS_REFERENCE`` carries it."""
+    from edge.apps.traction_features import RAW_CHANNELS, features_of_run
+    from export.from_log import log_signals
+    from hil_sim.scenarios.traction import CLASSES, TractionRun
+
+    logged = log_signals(paths, RAW_CHANNELS + (LABEL_TARGET,), rate_hz=rate_hz, segment_s=segment_s)
+    labels = logged[LABEL_TARGET]
+    bad = ~np.isin(labels, np.arange(len(CLASSES)))
+    if bad.any():
+        raise EdgeValueError(f"{LABEL_TARGET} must be a class id 0..{len(CLASSES) - 1} ({', '.join(CLASSES)}) each "
+                             f"cycle; {int(bad.sum())} cycles carry others (e.g. {labels[bad][0]!r}): check the "
+                             f"mapping's target {LABEL_TARGET!r} against the log (`edge can check`)")
+    raw = np.stack([logged[c] for c in RAW_CHANNELS], axis=1)
+    features = np.empty((len(raw), len(FEATURES)), np.float64)
+    for stretch in np.unique(logged["stretch"]):
+        rows = logged["stretch"] == stretch
+        features[rows] = features_of_run(raw[rows])
+    return [TractionRun("recorded", {}, logged["t_s"][rows], raw[rows], features[rows], labels[rows].astype(np.int64),
+                        np.full(int(rows.sum()), np.nan), vehicle="recorded")
+            for rows in (logged["run"] == run for run in np.unique(logged["run"]))]
+
+
+def training_runs(cfg: RecipeConfig) -> tuple[list[Any], list[Any]]:
+    """(the training-grid runs: simulated on the training cars with ``cfg.simulate``, then the recorded
+    logs' (``cfg.from_log``, :func:`logged_runs`); the cars simulated)."""
+    from hil_sim.scenarios.traction import TRAINING_GRID, simulate_runs
+
+    cfg.check_training_source()
+    cars = training_cars(cfg) if cfg.simulate else []
+    runs = [run for i, car in enumerate(cars)
+            for run in simulate_runs(cfg.grid or TRAINING_GRID, noise_seed=cfg.noise_seed + 104729 * i, vehicle=car)]
+    return runs + (logged_runs(cfg.from_log, segment_s=cfg.log_segment_s) if cfg.from_log else []), cars
+
+
 def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _m: None) -> Datasets:
-    from hil_sim.scenarios.traction import HELD_OUT_GRID, TRAINING_GRID, class_counts, simulate_runs, windows
+    from hil_sim.scenarios.traction import HELD_OUT_GRID, class_counts, simulate_runs, windows
     from hil_sim.scenarios.vehicle_family import TRACTION_FAMILY
 
     t0 = time.perf_counter()
-    cars = training_cars(cfg)
-    runs = [run for i, car in enumerate(cars)
-            for run in simulate_runs(cfg.grid or TRAINING_GRID, noise_seed=cfg.noise_seed + 104729 * i, vehicle=car)]
+    runs, cars = training_runs(cfg)
     held = simulate_runs(cfg.held_out or HELD_OUT_GRID, noise_seed=cfg.eval_noise_seed)
     rng = np.random.default_rng(cfg.split_seed)
     val_ids: list[int] = []
@@ -206,11 +256,14 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     digest = hashlib.sha256()
     for a in (x_tr, y_tr, x_te, y_te):
         digest.update(np.ascontiguousarray(a).tobytes())
+    sources = (["hil_sim.scenarios.traction (seed 001 events + normal driving) on hil_sim.plants.vehicle."
+                "FORMULA_STUDENT and draws of hil_sim.scenarios.vehicle_family.TRACTION_FAMILY, 20 Hz, "
+                "DEFAULT_SENSOR_NOISE"] if cfg.simulate else []) + \
+        cfg.logged_source([LABEL_TARGET])
     info = {
-        "source": "hil_sim.scenarios.traction (seed 001 events + normal driving) on hil_sim.plants.vehicle."
-                  "FORMULA_STUDENT and draws of hil_sim.scenarios.vehicle_family.TRACTION_FAMILY, 20 Hz, "
-                  "DEFAULT_SENSOR_NOISE; features edge.apps.traction_features; held out: FORMULA_STUDENT",
-        "vehicles": [car.name for car in cars],
+        "source": "; ".join(sources) + "; features edge.apps.traction_features; held out: FORMULA_STUDENT",
+        "vehicles": [car.name for car in cars] + (["recorded"] if cfg.from_log else []),
+        "recorded_runs": sum(r.scenario == "recorded" for r in runs),
         "vehicle_family": TRACTION_FAMILY.ranges(),
         "runs": {"train": len(train_runs), "validation": len(val_runs), "held_out": len(held)},
         "windows": {"train": int(len(y_tr)), "validation": int(len(y_val)), "held_out": int(len(y_te))},
@@ -457,11 +510,12 @@ def requantize(path: str | Path, *, progress: Callable[[str], None] = lambda _m:
 
 
 def _export(trained: Trained, out: Path, spec: dict[str, Any], calib, parity, evaluate, provenance: dict[str, Any],
-            progress, clip_sigma: float | None) -> Any:
+            progress, cfg: RecipeConfig) -> Any:
     from export import Gates
 
-    options = recipe_options(len(calib[INPUT_NAME]), len(parity["labels"]), Gates(int8_min_agreement=0.93),
-                             calibration_clip=clip_sigma)
+    gates = Gates(int8_min_agreement=cfg.int8_min_agreement, max_f1_drop=cfg.max_f1_drop)
+    options = recipe_options(len(calib[INPUT_NAME]), len(parity["labels"]), gates,
+                             calibration_clip=cfg.calibration_clip_sigma)
     return export_trained(trained.module, f"{trained.name}.safetensors", spec, calib, parity, out,
                           options=options, progress=progress, provenance=provenance, evaluate=evaluate)
 
@@ -502,10 +556,7 @@ def build(cfg: RecipeConfig, out_dir: str | Path, *, progress: Callable[[str], N
     norm = fit_normalisation(data.x_train)
     provenance = recipe_provenance(
         "export.recipes.traction_loss", command or f"python -m export.recipes.traction_loss --out-dir {out_dir}",
-        cfg.to_dict(),
-        {"noise": cfg.noise_seed, "evaluation_noise": cfg.eval_noise_seed, "split": cfg.split_seed,
-         "torch": cfg.torch_seed},
-        data.info["sha256"], revision)
+        cfg.to_dict(), cfg.seeds(), data.info["sha256"], revision)
     b = _Build(cfg, data, norm, {k: out_dir / v for k, v in BUNDLES.items()}, provenance, progress)
     manifests = {"single": _build_single(b)}
     try:
@@ -549,7 +600,7 @@ def _build_single(b: _Build) -> dict[str, Any]:
     spec = spec_dict(cfg, single, data, "traction-loss detector (seed 001): GRU over 20 x 29 features at 20 Hz, "
                      "GRIP + 5 event types", {})
     return _export(single, b.paths["single"], spec, calib, parity, evaluate_single, b.provenance, b.progress,
-                   cfg.calibration_clip_sigma).manifest
+                   cfg).manifest
 
 
 def _build_stage1(b: _Build) -> tuple[Trained, float, dict[str, Any]]:
@@ -575,7 +626,7 @@ def _build_stage1(b: _Build) -> tuple[Trained, float, dict[str, Any]]:
                       {"two_stage": {"role": "stage1", "threshold": threshold, "threshold_on": "softmax P(EVENT)",
                                      "stage2_bundle": BUNDLES["stage2"], "validation_sweep": sweep}})
     result = _export(stage1, b.paths["stage1"], spec1, calib1, parity1, evaluate_stage1, b.provenance, b.progress,
-                     cfg.calibration_clip_sigma)
+                     cfg)
     return stage1, threshold, result.manifest
 
 
@@ -614,7 +665,7 @@ def _build_stage2(b: _Build, stage1: Trained, threshold: float) -> dict[str, Any
     spec2 = spec_dict(cfg, stage2, data, "traction-loss detector, two-stage GRU, stage 2: which event",
                       {"two_stage": {"role": "stage2", "stage1_bundle": BUNDLES["stage1"], "threshold": threshold}})
     return _export(stage2, b.paths["stage2"], spec2, calib2, parity2, evaluate_stage2, b.provenance,
-                   b.progress, cfg.calibration_clip_sigma).manifest
+                   b.progress, cfg).manifest
 
 
 # --------------------------------------------------------------------------------------------------
@@ -661,17 +712,24 @@ def _cross_car(models_dir: str, json_path: str | None, say: Callable[[str], None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from export.recipes.cli import add_requantize_flag, progress_printer, requantize_each
+    from export.recipes.cli import (
+        add_build_flags,
+        add_from_log_flags,
+        add_requantize_flag,
+        configure,
+        progress_printer,
+        requantize_each,
+    )
 
     parser = argparse.ArgumentParser(prog="python -m export.recipes.traction_loss", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out-dir", default="models", help="directory for the three bundles")
-    parser.add_argument("--tiny", action="store_true", help="one run per scenario, a tiny GRU (tests, smoke runs)")
-    parser.add_argument("--epochs", type=int, help="override the number of epochs")
-    parser.add_argument("--table", metavar="DIR", help="print the results table of existing bundles in DIR and exit")
+    add_build_flags(parser, tiny_help="one run per scenario, a tiny GRU (tests, smoke runs)", table_metavar="DIR",
+                    table_help="print the results table of existing bundles in DIR and exit")
     parser.add_argument("--cross-car", metavar="DIR",
                         help="evaluate the bundles in DIR on other cars (in-family and held-out), print the table, exit")
     parser.add_argument("--json", metavar="PATH", help="with --cross-car: also write the full report here")
     add_requantize_flag(parser)
+    add_from_log_flags(parser)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
     if args.requantize:  # one simulation for the bundles of one config
@@ -688,13 +746,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(results_table(found))
         return 0
     cfg = RecipeConfig.tiny() if args.tiny else RecipeConfig()
-    if args.epochs is not None:
-        cfg.epochs = args.epochs
-    say = progress_printer(args.quiet)
-    parts = ["python", "-m", "export.recipes.traction_loss", "--out-dir", str(args.out_dir)]
-    parts += ["--tiny"] if args.tiny else []
-    parts += ["--epochs", str(args.epochs)] if args.epochs is not None else []
-    result = build(cfg, args.out_dir, progress=say, command=shlex.join(parts))
+    command = configure(cfg, args, "export.recipes.traction_loss", "--out-dir", str(args.out_dir))
+    result = build(cfg, args.out_dir, progress=progress_printer(args.quiet), command=command)
     print(results_table(result.manifests))
     return 0
 
