@@ -3,6 +3,8 @@ deterministic, and the seed-000 scenario grid as the table gives it."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -138,3 +140,32 @@ def test_model_rows_restart_the_windows_at_every_run_and_match_a_direct_computat
     six = feature_names(RecipeConfig(windows=(), baseline_inputs=False, residual=False))
     rows6, ready6 = model_rows(six, raw[:, :6], run)
     assert six == FEATURES and ready6.all() and np.allclose(rows6, raw[:, :6], atol=1e-6)
+
+
+def test_the_recipe_build_hands_the_configs_calibration_clip_to_the_export(monkeypatch, tmp_path):
+    """RegressionRecipe.build passes cfg.calibration_clip_sigma to ExportOptions (the van's 2.1.0 gate
+    depends on it: unclipped, its U8U8 sideslip peak misses the gate), and the shipped bundle records it."""
+    import export.recipes.shared as shared
+    from edge.bundle import read_bundle
+    from export.recipes.roll_sideslip import RECIPE
+
+    seen = {}
+
+    def export_trained(*_args, options, **_kwargs):
+        seen["clip"] = options.calibration_clip
+        return "exported"
+
+    monkeypatch.setattr(shared, "export_trained", export_trained)
+    data = small_datasets()
+    data.info["sha256_inputs_targets"] = "0" * 64
+    stubs = dict(build_datasets=lambda cfg, progress: data, train=lambda cfg, d, progress: type("T", (), {"module": None}),
+                 export_sets=lambda cfg, d: ({"features": d.x_train[:64]}, {"features": d.x_val[:32]}),
+                 spec_dict=lambda cfg, trained, d: {}, evaluator=lambda cfg, trained, d: None)
+    recipe = dataclasses.replace(RECIPE, **stubs)
+    for clip in (8.0, None):
+        assert recipe.build(RecipeConfig(calibration_clip_sigma=clip), tmp_path / "b.edgebundle") == "exported"
+        assert seen["clip"] == clip
+    assert RecipeConfig().calibration_clip_sigma == 8.0
+    artifacts = read_bundle("models/roll_sideslip.edgebundle").manifest.raw["artifacts"]
+    assert {a["file"]: a["quantisation"].get("calibration_clip") for a in artifacts if "quantisation" in a} == {
+        "model_int8.onnx": 8.0, "model_int8.tflite": 8.0}
