@@ -38,6 +38,18 @@ did per run), and its outputs ``roll_residual_rad`` / ``sideslip_residual_rad`` 
 adds to the roll-gradient and Kalman-filter baselines before publishing ``roll_rad`` / ``sideslip_rad``.
 A bundle without them (2.x) runs as before.
 
+**Sideslip fallback** (issue 16, item 3; any bundle whose ``training.baselines`` records the nominal
+constants: 2.1.0 and 3.x). The learnt sideslip loses to the single-track Kalman filter wherever the
+linear nominal model is the vehicle (low lateral slip, the nominal van), and beats it where the tyres
+saturate or the vehicle is another. The app cannot see the manoeuvre; it sees the filter's
+innovations: while their averaged NIS (:attr:`~edge.apps.vehicle_baselines.SingleTrackKalman.nis_mean`)
+is under :data:`~edge.apps.vehicle_baselines.KF_HOLDS_BELOW_NIS`, a valid cycle publishes the filter's
+sideslip instead of the network's (:class:`~edge.apps.vehicle_baselines.SideslipFallback`) and says so:
+``sideslip_source`` (0 network, 1 baseline) in the estimate record and the slot, ``SideslipSource``
+on ``VAN_ESTIMATE`` when the mapping has the ``sideslip_source`` output, and
+``stats.sideslip_from_baseline`` counts those cycles. ``EstimateValid`` stays 1: the estimate is valid,
+its source named. ``sideslip_fallback=False`` (``edge run van --no-sideslip-fallback``) turns it off.
+
 **Training envelope.** A bundle with an input envelope (:mod:`edge.runtime.envelope`) has every window
 checked before the model runs: outside it, the cycle is invalid ("out of envelope", ``EstimateValid``
 = 0, counted in ``stats.out_of_envelope``), and ``VAN_ESTIMATE`` carries the baselines' values (roll
@@ -80,13 +92,30 @@ from edge.apps.can_estimator import (  # noqa: F401  (EstimatorStats, VALID_OUTP
     WindowedFeatureEstimator,
     open_can_estimator,
 )
-from edge.apps.vehicle_baselines import BASELINE_SIGNALS, SOURCE_SIGNALS, BaselineSignals
+from edge.apps.vehicle_baselines import (
+    BASELINE_SIGNALS,
+    KF_HOLDS_BELOW_NIS,
+    SOURCE_SIGNALS,
+    BaselineSignals,
+    SideslipFallback,
+)
 from edge.errors import EdgeValueError
 
 #: The mapping's output names this app publishes.
 OUTPUT_NAMES = ("roll_rad", "sideslip_rad")
+#: Where the published sideslip came from (the slot's field and the optional CAN mapping output):
+#: ``SideslipFallback.NETWORK`` (0) or ``SideslipFallback.BASELINE`` (1, the Kalman filter).
+SOURCE_FIELD = "sideslip_source"
 #: The estimate's slot fields (SlotWriter), in order.
-SLOT_FIELDS = (*OUTPUT_NAMES, "valid")
+SLOT_FIELDS = (*OUTPUT_NAMES, SOURCE_FIELD, "valid")
+
+
+@dataclass
+class VanEstimatorStats(EstimatorStats):
+    """:class:`~edge.apps.can_estimator.EstimatorStats` plus ``sideslip_from_baseline``: the valid
+    cycles whose published sideslip is the Kalman filter's (the fallback)."""
+
+    sideslip_from_baseline: int = 0
 DEFAULT_BUNDLE = os.path.join("models", "roll_sideslip.edgebundle")
 
 
@@ -97,7 +126,8 @@ class Estimate:
     app's ``signal_names`` order (NaN before a signal's first frame), ``stale`` their stale flags,
     ``input_age_s`` the oldest input's age, ``reason`` why the cycle is invalid ("" when valid),
     ``model_input`` this cycle's feature row in the bundle's order (signals and window statistics;
-    NaN when the model had none)."""
+    NaN when the model had none), ``sideslip_source`` where ``sideslip_rad`` came from (0 the network,
+    1 the Kalman filter: the fallback)."""
 
     t_s: float
     roll_rad: float
@@ -108,6 +138,7 @@ class Estimate:
     stale: np.ndarray
     input_age_s: float
     model_input: np.ndarray | None = None
+    sideslip_source: int = SideslipFallback.NETWORK
 
 
 class VanEstimator(WindowedFeatureEstimator):
@@ -121,16 +152,28 @@ class VanEstimator(WindowedFeatureEstimator):
     bundle's rate. ``speed_range_mps``: the envelope of valid estimates, on the ``vx_mps`` feature.
     ``reloader``: a :class:`~edge.deploy.reload.ModelReloader` whose model is ``model``; each cycle
     starts with its ``update()`` (never blocks), so a newly flashed model takes over between cycles.
+    ``sideslip_fallback``: publish the Kalman filter's sideslip where its NIS is under
+    ``fallback_nis_threshold`` (module docstring); None: on when the bundle records the baselines.
     The other options are :class:`~edge.apps.can_estimator.CanEstimator`'s.
     """
 
     app_name = "van estimator"
     output_names = OUTPUT_NAMES
+    extra_slot_fields = (SOURCE_FIELD,)
 
     def __init__(self, model: Any, source: Any, *, speed_range_mps: tuple[float, float] = (5.0, 35.0),
-                 speed_feature: str = "vx_mps", **options: Any):
+                 speed_feature: str = "vx_mps", sideslip_fallback: bool | None = None,
+                 fallback_nis_threshold: float = KF_HOLDS_BELOW_NIS, **options: Any):
         self.baselines = baselines_of(model)
+        if sideslip_fallback and self.baselines is None:
+            raise EdgeValueError("sideslip_fallback=True needs a bundle whose training.baselines records the nominal "
+                                 "vehicle's constants (2.1.0 or later); this one has none: pass None or False")
+        self._fallback_wanted = sideslip_fallback is not False
+        self._fallback_rule = SideslipFallback(fallback_nis_threshold)
+        self._source_now = self._held_source = SideslipFallback.NETWORK
         super().__init__(model, source, **options)
+        self.stats = VanEstimatorStats()
+        self._publish_source = SOURCE_FIELD in source.mapping.outputs
         lo, hi = speed_range_mps
         if not lo < hi:
             raise EdgeValueError(f"speed_range_mps must be (low, high) with low < high, got {speed_range_mps}")
@@ -155,6 +198,7 @@ class VanEstimator(WindowedFeatureEstimator):
                                  f"baselines {list(derived)}; re-export the bundle")
         self._baseline_src = [self.signal_names.index(n) for n in SOURCE_SIGNALS] if self.baselines is not None else []
         self._base_now = (0.0, 0.0, 0.0)
+        self.fallback = self._fallback_rule if self._fallback_wanted and self.baselines is not None else None
 
     def _bind_outputs(self, model: Any) -> None:
         names = list(model.outputs[0].feature_names or ())
@@ -182,9 +226,30 @@ class VanEstimator(WindowedFeatureEstimator):
 
     def _infer(self, x: Any) -> tuple[float, ...]:
         values = super()._infer(x)
-        if self._adds is None:
+        if self._adds is not None:
+            values = tuple(v + self._base_now[i] for v, i in zip(values, self._adds, strict=True))
+        if self.fallback is None:
             return values
-        return tuple(v + self._base_now[i] for v, i in zip(values, self._adds, strict=True))
+        sideslip, self._source_now = self.fallback.choose(values[1], self._base_now[2], self.baselines.kf.nis_mean)
+        return values[0], sideslip
+
+    # ---- the sideslip's source: counted, in the slot and (if the mapping has it) on CAN -----------------
+    def _on_valid_cycle(self, values: tuple[float, ...], resumed: bool) -> tuple[float, ...]:
+        self._held_source = self._source_now
+        if self._source_now == SideslipFallback.BASELINE:
+            self.stats.sideslip_from_baseline += 1
+        return values
+
+    def _slot_extras(self) -> tuple[float, ...]:
+        return (float(self._source_now),) if self._valid else self._nan_extras
+
+    def _can_message(self, values: tuple[float, ...], valid: bool) -> dict[str, float]:
+        message = super()._can_message(values, valid)
+        if self._publish_source:  # the source of the sideslip this frame carries (held, or the baselines')
+            fallback = not valid and getattr(self, "_fallback", False)
+            held = SideslipFallback.BASELINE if fallback else self._held_source
+            message[SOURCE_FIELD] = float(self._source_now if valid else held)
+        return message
 
     def _on_gap(self) -> None:
         super()._on_gap()
@@ -211,6 +276,10 @@ class VanEstimator(WindowedFeatureEstimator):
         self._fallback = False  # the loop's safe action: the last valid estimate, flagged invalid
         super().publish_invalid()
 
+    def _model_input(self, signals: np.ndarray) -> tuple[str, str, Any]:
+        self._source_now = SideslipFallback.NETWORK  # until this cycle's fallback decides otherwise
+        return super()._model_input(signals)
+
     def _check_inputs(self, signals: np.ndarray, source: Any) -> tuple[str, str]:
         speed = float(signals[self._speed_index])
         lo, hi = self.speed_range_mps  # the trained envelope: sideslip means nothing at walking pace
@@ -221,7 +290,7 @@ class VanEstimator(WindowedFeatureEstimator):
     def _estimate(self, now: float, values: tuple[float, ...], valid: bool, reason: str, signals: np.ndarray,
                   stale: np.ndarray, input_age_s: float) -> Estimate:
         return Estimate(now, values[0], values[1], valid, reason, signals.copy(), stale.copy(), input_age_s,
-                        self._take_features())
+                        self._take_features(), self._source_now if valid else self._held_source)
 
 
 def baselines_record(model: Any) -> dict[str, Any] | None:

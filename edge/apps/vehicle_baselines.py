@@ -42,6 +42,15 @@ from edge.errors import EdgeValueError
 ROLL_BASELINES = ("zero", "roll_gradient")
 SIDESLIP_BASELINES = ("zero", "kinematic", "single_track_kf")
 
+# The van app's sideslip fallback (issue 16, item 3; :class:`SideslipFallback`): the Kalman filter's
+# sideslip replaces the network's while the filter's NIS, averaged with NIS_TIME_CONSTANT_S, is under
+# KF_HOLDS_BELOW_NIS. Both chosen by ``python -m export.recipes.roll_sideslip_fallback`` on training-family
+# data only (4 TRAINING_FAMILY draws, seed 2716, on the recipe's family training grid; never the
+# cross-vehicle test's vehicles or manoeuvres): the lowest mean over runs of the fallback's sideslip RMSE
+# relative to the better of network and filter. Figures in models/README.md.
+NIS_TIME_CONSTANT_S = 0.5
+KF_HOLDS_BELOW_NIS = 0.7
+
 
 def _dt(dt_s: float) -> float:
     dt = float(dt_s)
@@ -98,17 +107,35 @@ class SingleTrackKalman:
     ``ay_noise_mps2`` on the measurements (sensor noise plus the model's error in a_y)."""
 
     def __init__(self, constants: VehicleConstants, dt_s: float, *, process_beta_rad: float = 0.02,
-                 process_yaw_rate_rads: float = 0.05, yaw_rate_noise_rads: float = 0.003, ay_noise_mps2: float = 0.4):
+                 process_yaw_rate_rads: float = 0.05, yaw_rate_noise_rads: float = 0.003, ay_noise_mps2: float = 0.4,
+                 nis_time_constant_s: float = NIS_TIME_CONSTANT_S):
         self.c = constants
         self.dt = _dt(dt_s)
         self.q = (process_beta_rad**2 * self.dt, process_yaw_rate_rads**2 * self.dt)
         self.r_noise = (yaw_rate_noise_rads**2, ay_noise_mps2**2)
+        if not (math.isfinite(nis_time_constant_s) and nis_time_constant_s > 0):
+            raise EdgeValueError(f"nis_time_constant_s must be a time constant > 0 in seconds, got {nis_time_constant_s!r}")
+        self.nis_decay = math.exp(-self.dt / nis_time_constant_s)
         self.reset()
 
     def reset(self) -> None:
         self.x = [0.0, 0.0]
         self.p = [[1e-4, 0.0], [0.0, 1e-4]]
         self._running = False
+        self._restart_nis()
+
+    def _restart_nis(self) -> None:
+        #: This step's normalised innovation squared ν_r²/S_r + ν_a²/S_a (NaN while the filter is not running).
+        self.nis = math.nan
+        self._nis_sum = self._nis_weight = 0.0
+
+    @property
+    def nis_mean(self) -> float:
+        """The NIS averaged causally with the time constant ``nis_time_constant_s`` (an exponential
+        average, normalised by its weight so the first steps after a start are not biased to 0); NaN
+        before the first update. Small: the linear nominal model explains the measured yaw rate and
+        a_y; large: it does not (saturating tyres, another vehicle's cornering stiffness)."""
+        return self._nis_sum / self._nis_weight if self._nis_weight > 0 else math.nan
 
     def _matrices(self, v: float) -> tuple[list[list[float]], list[float], list[float], float]:
         """A (2×2), B (2), the a_y row H_a (2) and its δ term at speed v."""
@@ -127,13 +154,16 @@ class SingleTrackKalman:
         if v < c.min_speed_mps:
             self.x = [delta * c.cg_to_rear_m / c.wheelbase_m, v * delta / c.wheelbase_m]
             self._running = False
+            self._restart_nis()
             return self.x[0]
         A, B, Ha, da = self._matrices(v)
         if not self._running:  # start (or restart) in the model's steady state for this δ and v
             self.x = list(_steady_state(c, delta, v))
             self._running = True
         self._predict(A, B, delta)
-        self._update(Ha, da, delta, float(yaw_rate_rads), float(ay_mps2) / c.ay_sensor_gain)
+        self.nis = self._update(Ha, da, delta, float(yaw_rate_rads), float(ay_mps2) / c.ay_sensor_gain)
+        self._nis_sum = self.nis_decay * self._nis_sum + (1.0 - self.nis_decay) * self.nis
+        self._nis_weight = self.nis_decay * self._nis_weight + (1.0 - self.nis_decay)
         return self.x[0]
 
     def _predict(self, A: list[list[float]], B: list[float], delta: float) -> None:
@@ -148,8 +178,10 @@ class SingleTrackKalman:
         self.p = [[fp[i][0] * F[j][0] + fp[i][1] * F[j][1] + (self.q[i] if i == j else 0.0) for j in range(2)]
                   for i in range(2)]
 
-    def _update(self, Ha: list[float], da: float, delta: float, r_meas: float, ay_meas: float) -> None:
-        # the two measurements one after the other (they are uncorrelated): two scalar updates
+    def _update(self, Ha: list[float], da: float, delta: float, r_meas: float, ay_meas: float) -> float:
+        """Both measurements, one after the other (they are uncorrelated): two scalar updates. Returns the
+        NIS, the sum of each innovation's square over its variance (that sum is the joint ν'·S⁻¹·ν)."""
+        nis = 0.0
         for h, z, noise in (([0.0, 1.0], r_meas, self.r_noise[0]), (Ha, ay_meas - da * delta, self.r_noise[1])):
             p, x = self.p, self.x
             ph = [p[0][0] * h[0] + p[0][1] * h[1], p[1][0] * h[0] + p[1][1] * h[1]]
@@ -158,6 +190,8 @@ class SingleTrackKalman:
             innovation = z - (h[0] * x[0] + h[1] * x[1])
             self.x = [x[0] + k[0] * innovation, x[1] + k[1] * innovation]
             self.p = [[p[i][j] - k[i] * ph[j] for j in range(2)] for i in range(2)]
+            nis += innovation * innovation / s
+        return nis
 
 
 def _steady_state(c: VehicleConstants, delta: float, v: float) -> tuple[float, float]:
@@ -173,15 +207,43 @@ BASELINE_SIGNALS = ("roll_gradient_rad", "kinematic_sideslip_rad", "kf_sideslip_
 SOURCE_SIGNALS = ("ay_mps2", "yaw_rate_rads", "road_wheel_angle_rad", "vx_mps")
 
 
+class SideslipFallback:
+    """Which sideslip the van app publishes: the network's (source :attr:`NETWORK`) or the single-track
+    Kalman filter's (:attr:`BASELINE`) while the filter's averaged NIS (:attr:`SingleTrackKalman.nis_mean`)
+    is under ``threshold``: there the linear nominal model explains the measured yaw rate and a_y, and its
+    sideslip beats the network's on the training family's low-slip runs. A NaN NIS (the filter not
+    running) keeps the network. Works on floats (the device, per cycle) and arrays (the recipe's tables)."""
+
+    NETWORK, BASELINE = 0, 1
+
+    def __init__(self, threshold: float = KF_HOLDS_BELOW_NIS):
+        if not (math.isfinite(threshold) and threshold > 0):
+            raise EdgeValueError(f"the fallback's NIS threshold must be a finite number > 0, got {threshold!r}")
+        self.threshold = float(threshold)
+
+    def source(self, nis_mean: Any) -> Any:
+        """:attr:`BASELINE` where ``nis_mean`` < threshold, else :attr:`NETWORK` (an int, or an int array)."""
+        if np.ndim(nis_mean):
+            return (np.asarray(nis_mean, float) < self.threshold).astype(int)
+        return self.BASELINE if float(nis_mean) < self.threshold else self.NETWORK
+
+    def choose(self, network_rad: Any, kf_rad: Any, nis_mean: Any) -> tuple[Any, Any]:
+        """(the sideslip published, its source) for the network's and the filter's sideslip, in rad."""
+        source = self.source(nis_mean)
+        if np.ndim(source):
+            return np.where(source == self.BASELINE, kf_rad, network_rad), source
+        return (float(kf_rad) if source == self.BASELINE else float(network_rad)), source
+
+
 class BaselineSignals:
     """The baselines stepped together on the device, as extra model inputs or as a fallback: from
     ``record`` = a bundle's ``baselines`` entry ``{"vehicle": VehicleConstants dict, "dt_s": ...}``."""
 
-    def __init__(self, constants: VehicleConstants, dt_s: float):
+    def __init__(self, constants: VehicleConstants, dt_s: float, nis_time_constant_s: float = NIS_TIME_CONSTANT_S):
         self.constants, self.dt_s = constants, _dt(dt_s)
         self.roll = RollGradient(constants)
         self.kinematic = KinematicSideslip(constants, dt_s)
-        self.kf = SingleTrackKalman(constants, dt_s)
+        self.kf = SingleTrackKalman(constants, dt_s, nis_time_constant_s=nis_time_constant_s)
 
     @classmethod
     def from_record(cls, record: Mapping[str, Any]) -> "BaselineSignals":
@@ -205,20 +267,24 @@ class BaselineSignals:
                 self.kf.step(steer_rad, vx_mps, yaw_rate_rads, ay_mps2))
 
 
-def baselines_over_runs(constants: VehicleConstants, dt_s: float, run: np.ndarray,
-                        signals: Mapping[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+def baselines_over_runs(constants: VehicleConstants, dt_s: float, run: np.ndarray, signals: Mapping[str, np.ndarray],
+                        nis_time_constant_s: float = NIS_TIME_CONSTANT_S) -> dict[str, dict[str, np.ndarray]]:
     """Every baseline over pooled runs (each run from a fresh state): ``{"roll": {name: (N,)},
-    "sideslip": {name: (N,)}}`` in rad. ``signals``: ``ay_mps2``, ``yaw_rate_rads``,
-    ``road_wheel_angle_rad``, ``vx_mps`` arrays (N,), as the device decodes them."""
+    "sideslip": {name: (N,)}, "kf_nis": {"nis": (N,), "nis_mean": (N,)}}``, angles in rad, the Kalman
+    filter's NIS per step and averaged (:attr:`SingleTrackKalman.nis_mean`). ``signals``: ``ay_mps2``,
+    ``yaw_rate_rads``, ``road_wheel_angle_rad``, ``vx_mps`` arrays (N,), as the device decodes them."""
     ay, r = np.asarray(signals["ay_mps2"], float), np.asarray(signals["yaw_rate_rads"], float)
     delta, vx = np.asarray(signals["road_wheel_angle_rad"], float), np.asarray(signals["vx_mps"], float)
     run = np.asarray(run)
     n = len(run)
-    out = np.empty((n, len(BASELINE_SIGNALS)))
+    out = np.empty((n, len(BASELINE_SIGNALS) + 2))
     starts = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
     for a, b in zip(starts, np.r_[starts[1:], n], strict=True):
-        stepper = BaselineSignals(constants, dt_s)  # the device's own code, from a fresh state per run
+        stepper = BaselineSignals(constants, dt_s, nis_time_constant_s)  # the device's own code, fresh per run
+        kf = stepper.kf
         for i in range(a, b):
-            out[i] = stepper.step(ay[i], r[i], delta[i], vx[i])
+            out[i, :3] = stepper.step(ay[i], r[i], delta[i], vx[i])
+            out[i, 3:] = kf.nis, kf.nis_mean
     return {"roll": {"zero": np.zeros(n), "roll_gradient": out[:, 0]},
-            "sideslip": {"zero": np.zeros(n), "kinematic": out[:, 1], "single_track_kf": out[:, 2]}}
+            "sideslip": {"zero": np.zeros(n), "kinematic": out[:, 1], "single_track_kf": out[:, 2]},
+            "kf_nis": {"nis": out[:, 3], "nis_mean": out[:, 4]}}

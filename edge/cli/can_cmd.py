@@ -194,7 +194,13 @@ VEHICLE_OPTION: Option = (("--vehicle",), {"default": "VAN", "help": "--sim: the
 
 
 VAN = CanCommand("van", "edge.apps.van_estimator", "open_van_estimator", "hil_sim.rigs.van", "van", "VAN_IMU",
-                 "true vs estimated roll and sideslip", options=(_manoeuvre("sine_sweep_40kmh_mu0.85"), VEHICLE_OPTION))
+                 "true vs estimated roll and sideslip",
+                 options=(_manoeuvre("sine_sweep_40kmh_mu0.85"), VEHICLE_OPTION,
+                          (("--no-sideslip-fallback",), {"dest": "sideslip_fallback", "action": "store_false",
+                                                         "default": None,
+                                                         "help": "publish the network's sideslip always, never the "
+                                                                 "Kalman filter's where its innovations are small"})),
+                 opener_options=("sideslip_fallback",))
 EV_BRAKE = CanCommand(
     "ev-brake", "edge.apps.brake_estimator", "open_brake_estimator", "hil_sim.rigs.ev_brake", "ev_dyno", "EV_DRIVE",
     "true vs estimated pressure", rig_note="EV on the dyno",

@@ -21,7 +21,11 @@ Per (vehicle, manoeuvre): RMSE of roll and sideslip in degrees for ``model_int8.
 ``model.onnx`` through ``edge.runtime`` (one call per row, the device's way), the truth's own RMS, the
 baselines of :mod:`edge.apps.vehicle_baselines` with the nominal (VAN) constants the bundle records
 (zero; roll gradient; kinematic; single-track Kalman filter), all on the same rows, and the fraction
-of windows outside the bundle's envelope (:mod:`edge.runtime.envelope`).
+of windows outside the bundle's envelope (:mod:`edge.runtime.envelope`). For a bundle that records the
+baselines (2.1.0 on), also what the van app publishes with its sideslip fallback on (``int8+fallback``:
+the INT8 sideslip, or the Kalman filter's where its averaged NIS is under the threshold, by the app's
+own :class:`~edge.apps.vehicle_baselines.SideslipFallback`) and the fraction of rows on the baseline;
+the goals are counted for INT8 and for INT8 with the fallback.
 """
 
 from __future__ import annotations
@@ -59,8 +63,13 @@ def _run_model(model: Any, x: np.ndarray) -> np.ndarray:
     return run_runtime_model(model, x)
 
 
-def score_run(cfg: Any, models: Mapping[str, Any], envelope: Any, data: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    """Every figure of one simulated run (noisy ``data``, one run): see the module docstring."""
+FALLBACK = "int8+fallback"
+
+
+def score_run(cfg: Any, models: Mapping[str, Any], envelope: Any, data: Mapping[str, np.ndarray],
+              fallback: Any = None) -> dict[str, Any]:
+    """Every figure of one simulated run (noisy ``data``, one run): see the module docstring.
+    ``fallback``: the app's :class:`~edge.apps.vehicle_baselines.SideslipFallback` (None: no such row)."""
     from edge.apps.vehicle_baselines import baselines_over_runs
     from export.recipes.roll_sideslip import feature_names, model_rows, nominal_baselines, raw_signals, residual_base
 
@@ -80,6 +89,11 @@ def score_run(cfg: Any, models: Mapping[str, Any], envelope: Any, data: Mapping[
     for label, model in models.items():
         pred = _run_model(model, x) + adds
         out[label] = {"roll": _rmse_deg(pred[:, 0], truth[:, 0]), "sideslip": _rmse_deg(pred[:, 1], truth[:, 1])}
+        if label == "int8" and fallback is not None:
+            sideslip, source = fallback.choose(pred[:, 1], base["sideslip"]["single_track_kf"][ready],
+                                               base["kf_nis"]["nis_mean"][ready])
+            out[FALLBACK] = {"roll": out[label]["roll"], "sideslip": _rmse_deg(sideslip, truth[:, 1]),
+                             "on_baseline": float(np.mean(source))}
     if envelope is not None:
         out["out_of_envelope"] = float(np.mean([not envelope.inside(row[None]) for row in x.astype(np.float32)]))
     return out
@@ -119,6 +133,11 @@ def cross_vehicle(bundle: str | None, *, noise_seed: int = 7, draw_seed: int = 1
     models = {"int8": edge.runtime.load(bundle, artifact="model_int8.tflite", num_threads=1),
               "fp32": edge.runtime.load(bundle, artifact="model.onnx", num_threads=1)} if bundle else {}
     envelope = envelope_of(models["fp32"]) if bundle else None
+    fallback = None
+    if bundle and manifest.get("training", {}).get("baselines"):  # the app falls back there by default
+        from edge.apps.vehicle_baselines import SideslipFallback
+
+        fallback = SideslipFallback()
     results: dict[str, Any] = {}
     for group, group_vehicles in evaluation_vehicles(draw_seed).items():
         for k, (name, vehicle) in enumerate(group_vehicles.items()):
@@ -128,19 +147,23 @@ def cross_vehicle(bundle: str | None, *, noise_seed: int = 7, draw_seed: int = 1
             for j, (m_name, m) in enumerate(evaluation_manoeuvres(vehicle, manoeuvres).items()):
                 noisy = simulated_run(cfg, m, noise_seed + 100 * k + j + (50 if group == "held_out" else 0), cache)
                 if bundle:
-                    per[m_name] = score_run(cfg, models, envelope, noisy)
+                    per[m_name] = score_run(cfg, models, envelope, noisy, fallback)
             results.setdefault(group, {})[name] = per
             progress(f"[cross-vehicle] {group} {name}: done")
     if not bundle:
         return {}
-    return {"bundle": str(bundle), "version": manifest["model"]["version"], "noise_seed": noise_seed,
-            "draw_seed": draw_seed, "units": "deg", "results": results, "goals": goals(results)}
+    report = {"bundle": str(bundle), "version": manifest["model"]["version"], "noise_seed": noise_seed,
+              "draw_seed": draw_seed, "units": "deg", "results": results, "goals": goals(results)}
+    if fallback is not None:
+        report["fallback"] = {"nis_threshold": fallback.threshold, "goals": goals(results, FALLBACK)}
+    return report
 
 
-def goals(results: Mapping[str, Any]) -> dict[str, Any]:
-    """Per (group, vehicle, manoeuvre) of the stable runs: does INT8 meet roll ≤ 0.15°, sideslip ≤ half
-    the truth's RMS and below the best sideslip baseline (zero, kinematic, Kalman)?"""
-    misses, checked = [], 0
+def goals(results: Mapping[str, Any], label: str = "int8") -> dict[str, Any]:
+    """Per (group, vehicle, manoeuvre) of the stable runs: does ``label`` (INT8, or INT8 with the
+    fallback) meet roll ≤ 0.15°, sideslip ≤ half the truth's RMS and below the best sideslip baseline
+    (zero, kinematic, Kalman)? Also counted: the runs below the best baseline, all and the VAN's own."""
+    misses, checked, below, van_below, van_runs, not_worse, van_not_worse = [], 0, 0, 0, 0, 0, 0
     for group, vehicles in results.items():
         for vehicle, per in vehicles.items():
             for m, r in per.items():
@@ -148,39 +171,56 @@ def goals(results: Mapping[str, Any]) -> dict[str, Any]:
                     continue
                 checked += 1
                 best = min(r["baselines"]["sideslip"].values())
+                e = r[label]
+                below += e["sideslip"] < best
+                van_runs += vehicle == "van"
+                van_below += vehicle == "van" and e["sideslip"] < best
+                not_worse += e["sideslip"] <= best  # a tie: the fallback published the best baseline itself
+                van_not_worse += vehicle == "van" and e["sideslip"] <= best
                 why = []
-                if not r["int8"]["roll"] <= GOAL_ROLL_RMSE_DEG:
-                    why.append(f"roll {r['int8']['roll']:.3f} > {GOAL_ROLL_RMSE_DEG}")
-                if not r["int8"]["sideslip"] <= 0.5 * r["truth_rms_deg"]["sideslip"]:
-                    why.append(f"sideslip {r['int8']['sideslip']:.3f} > half the truth's RMS "
+                if not e["roll"] <= GOAL_ROLL_RMSE_DEG:
+                    why.append(f"roll {e['roll']:.3f} > {GOAL_ROLL_RMSE_DEG}")
+                if not e["sideslip"] <= 0.5 * r["truth_rms_deg"]["sideslip"]:
+                    why.append(f"sideslip {e['sideslip']:.3f} > half the truth's RMS "
                                f"{0.5 * r['truth_rms_deg']['sideslip']:.3f}")
-                if not r["int8"]["sideslip"] < best:
-                    why.append(f"sideslip {r['int8']['sideslip']:.3f} >= best baseline {best:.3f}")
+                if not e["sideslip"] < best:
+                    why.append(f"sideslip {e['sideslip']:.3f} >= best baseline {best:.3f}")
                 if why:
                     misses.append({"group": group, "vehicle": vehicle, "manoeuvre": m, "why": why})
-    return {"runs_checked": checked, "runs_missed": len(misses), "misses": misses}
+    return {"estimate": label, "runs_checked": checked, "runs_missed": len(misses), "runs_below_best_baseline": below,
+            "runs_not_worse_than_best_baseline": not_worse, "van_runs": van_runs,
+            "van_runs_below_best_baseline": van_below, "van_runs_not_worse_than_best_baseline": van_not_worse,
+            "misses": misses}
 
 
 def tables(report: Mapping[str, Any]) -> str:
     """Markdown: one row per (vehicle, manoeuvre), grouped in-family / held-out."""
+    with_fallback = "fallback" in report
     head = ("| group | vehicle | manoeuvre | roll RMSE ° INT8 / FP32 | roll: gradient / zero (truth RMS) | "
-            "sideslip RMSE ° INT8 / FP32 | sideslip: kinematic / Kalman / zero (truth RMS) | out of envelope |")
-    rows = [head, "|---|---|---|---|---|---|---|---:|"]
+            "sideslip RMSE ° INT8 / FP32 | " + ("sideslip INT8+fallback (rows on the baseline) | " if with_fallback else "")
+            + "sideslip: kinematic / Kalman / zero (truth RMS) | out of envelope |")
+    rows = [head, "|---|---|---|---|---|---|" + ("---|" if with_fallback else "") + "---|---:|"]
     for group, vehicles in report["results"].items():
         for vehicle, per in vehicles.items():
             for m, r in per.items():
                 b = r["baselines"]
                 env = f"{100 * r['out_of_envelope']:.1f} %" if "out_of_envelope" in r else "-"
                 mark = "" if r["stable"] else " (unstable: not scored in the goals)"
+                fb = r.get(FALLBACK)
+                fb_cell = f"{fb['sideslip']:.3f} ({100 * fb['on_baseline']:.0f} %) | " if with_fallback and fb else ""
                 rows.append(f"| {group} | {vehicle} | {m}{mark} | {r['int8']['roll']:.3f} / {r['fp32']['roll']:.3f} | "
                             f"{b['roll']['roll_gradient']:.3f} / {b['roll']['zero']:.3f} | "
-                            f"{r['int8']['sideslip']:.3f} / {r['fp32']['sideslip']:.3f} | "
+                            f"{r['int8']['sideslip']:.3f} / {r['fp32']['sideslip']:.3f} | {fb_cell}"
                             f"{b['sideslip']['kinematic']:.3f} / {b['sideslip']['single_track_kf']:.3f} / "
                             f"{b['sideslip']['zero']:.3f} | {env} |")
-    g = report["goals"]
-    rows.append("")
-    rows.append(f"Goals (INT8, stable runs): {g['runs_checked'] - g['runs_missed']} of {g['runs_checked']} met.")
-    rows += [f"- missed: {x['group']} / {x['vehicle']} / {x['manoeuvre']}: {'; '.join(x['why'])}" for x in g["misses"]]
+    for g in [report["goals"]] + ([report["fallback"]["goals"]] if with_fallback else []):
+        rows.append("")
+        rows.append(f"Goals ({g['estimate'].upper()}, stable runs): {g['runs_checked'] - g['runs_missed']} of "
+                    f"{g['runs_checked']} met; sideslip below the best baseline on {g['runs_below_best_baseline']}, "
+                    f"at or below it on {g['runs_not_worse_than_best_baseline']} (the VAN's own: "
+                    f"{g['van_runs_below_best_baseline']} and {g['van_runs_not_worse_than_best_baseline']} of "
+                    f"{g['van_runs']}).")
+        rows += [f"- missed: {x['group']} / {x['vehicle']} / {x['manoeuvre']}: {'; '.join(x['why'])}" for x in g["misses"]]
     return "\n".join(rows)
 
 

@@ -52,8 +52,9 @@ class VanSimResult(can_rig.ManoeuvreResult):
     """The van rig's run (:class:`~hil_sim.rigs.can_rig.ManoeuvreResult` plus): ``truth``/``estimate``
     (N, 2) rad, roll and sideslip; ``features`` (N, 6) the app's decoded signals
     (``feature_names``); ``model_inputs`` (N, F) the row the model was fed (the signals and their
-    window statistics in the bundle's order; NaN when none); ``wire`` (N, 3) ``VAN_ESTIMATE`` (roll,
-    sideslip, EstimateValid); ``slot`` (N, 3) roll, sideslip, valid. ``metrics``: RMSE / max / E_t in
+    window statistics in the bundle's order; NaN when none); ``wire`` (N, 4) ``VAN_ESTIMATE`` (roll,
+    sideslip, EstimateValid, SideslipSource); ``slot`` (N, 4) roll, sideslip, sideslip_source, valid;
+    ``sideslip_source`` (N,) the estimate record's (0 the network, 1 the Kalman filter). ``metrics``: RMSE / max / E_t in
     degrees over the valid cycles (:func:`~hil_sim.scenarios.van.angle_error_metrics`).
     """
 
@@ -62,6 +63,7 @@ class VanSimResult(can_rig.ManoeuvreResult):
     features: np.ndarray
     feature_names: tuple[str, ...] = ()
     model_inputs: np.ndarray | None = None
+    sideslip_source: np.ndarray | None = None
 
 
 class VanRig(can_rig.VehicleRig):
@@ -69,16 +71,24 @@ class VanRig(can_rig.VehicleRig):
     :func:`~hil_sim.scenarios.van.evaluation_manoeuvres` or a Manoeuvre of batch 1."""
 
     messages, mapping, node_name, channel_prefix = ("VAN_IMU", "VAN_CHASSIS", "VAN_REFERENCE"), "van", "van_ecu", "van"
-    answer_message, answer_signals = "VAN_ESTIMATE", ("RollAngle", "SideslipAngle", "EstimateValid")
+    answer_message, answer_signals = "VAN_ESTIMATE", ("RollAngle", "SideslipAngle", "EstimateValid",
+                                                      "SideslipSource")
     lost_message, default_noise, app_opener = "VAN_IMU", DEFAULT_SENSOR_NOISE, staticmethod(open_van_estimator)
 
-    def __init__(self, manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85", vehicle: str = "VAN"):
+    def __init__(self, manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85", vehicle: str = "VAN",
+                 sideslip_fallback: bool | None = None):
+        self.sideslip_fallback = sideslip_fallback  # the app's option (None: on for a bundle with the baselines)
         if isinstance(manoeuvre, str):
             # ``vehicle``: the plant driving the named manoeuvre (vehicle_family.vehicle_named: the VAN, a
             # held-out vehicle or a family draw); the app still runs the bundle trained for the VAN.
             super().__init__(evaluation_manoeuvres(vehicle_named(vehicle), [manoeuvre])[manoeuvre], manoeuvre)
         else:
             super().__init__(manoeuvre)
+
+    def open_app(self, model: Any, rig: Any, *, backend: str, reload_options: dict[str, Any]) -> Any:
+        reload = {"backend": backend, "reload_options": reload_options} if self.hot_reload else {}
+        return self.app_opener(model, rig.app_bus, rig.mapping, db=rig.db, clock=rig.clock,
+                               sideslip_fallback=self.sideslip_fallback, **reload)
 
     def signals_at(self, t_s: float) -> dict[str, float]:
         # VAN_REFERENCE carries the truth as a test vehicle's reference sensors would (the mapping's targets).
@@ -90,7 +100,7 @@ class VanRig(can_rig.VehicleRig):
         truth = self.plant.signals(tick.start_s)
         return {"t": est.t_s, "truth": (truth["true_roll_rad"], truth["true_sideslip_rad"]),
                 "est": (est.roll_rad, est.sideslip_rad), "valid": est.valid, "reason": est.reason,
-                "x": est.features, "xin": est.model_input}
+                "x": est.features, "xin": est.model_input, "src": est.sideslip_source}
 
     def result(self, app: Any, rows: dict[str, list], common: dict[str, Any]) -> VanSimResult:
         valid = common["valid"]
@@ -99,7 +109,8 @@ class VanRig(can_rig.VehicleRig):
         metrics["valid_fraction"] = can_rig.valid_fraction(valid)
         return VanSimResult(**common, metrics=metrics, manoeuvre=self.manoeuvre_name, truth=truth, estimate=est,
                             features=can_rig.rows_array(rows, "x", -1), feature_names=app.feature_names,
-                            model_inputs=can_rig.rows_array(rows, "xin", -1))
+                            model_inputs=can_rig.rows_array(rows, "xin", -1),
+                            sideslip_source=can_rig.rows_array(rows, "src", dtype=int))
 
     def plot(self, result: VanSimResult, path: str | os.PathLike) -> str:
         return plot_van_sim(result, path)
@@ -115,17 +126,18 @@ class VanRig(can_rig.VehicleRig):
 
     @classmethod
     def from_args(cls, args: Any) -> "VanRig":
-        return cls(args.manoeuvre, vehicle=args.vehicle)
+        return cls(args.manoeuvre, vehicle=args.vehicle, sideslip_fallback=getattr(args, "sideslip_fallback", None))
 
 
 def run_van_sim(bundle: Any = DEFAULT_BUNDLE, manoeuvre: str | Manoeuvre = "sine_sweep_40kmh_mu0.85", *,
-                duration_s: float | None = None, **options: Unpack[can_rig.RigOptions]) -> VanSimResult:
+                duration_s: float | None = None, sideslip_fallback: bool | None = None,
+                **options: Unpack[can_rig.RigOptions]) -> VanSimResult:
     """Run the app against the plant in lockstep (see the module docstring). ``bundle``: a path, a
     loaded ``edge.runtime`` model or a flash target directory (hot reload). ``manoeuvre``: a name from
     :func:`~hil_sim.scenarios.van.evaluation_manoeuvres` or a Manoeuvre of batch 1; ``duration_s``
     defaults to its own. ``options`` (noise, seed, faults, backend, plot, channel, can_root, at,
-    reload_options): :meth:`~hil_sim.rigs.can_rig.CanRigSpec.run`'s."""
-    return VanRig(manoeuvre).run(bundle, duration_s=duration_s, **options)
+    reload_options): :meth:`~hil_sim.rigs.can_rig.CanRigSpec.run`'s; ``sideslip_fallback`` the app's."""
+    return VanRig(manoeuvre, sideslip_fallback=sideslip_fallback).run(bundle, duration_s=duration_s, **options)
 
 
 def plot_van_sim(result: VanSimResult, path: str | os.PathLike) -> str:

@@ -14,6 +14,7 @@ pytest.importorskip("cantools")
 import edge.runtime  # noqa: E402
 from edge.apps.brake_features import WindowFeatures  # noqa: E402
 from edge.apps.van_estimator import SLOT_FIELDS, VanEstimator, open_van_estimator  # noqa: E402
+from edge.apps.vehicle_baselines import KF_HOLDS_BELOW_NIS  # noqa: E402
 from hil_sim.faults import Fault, FaultSchedule  # noqa: E402
 from tests.apps import _can_app  # noqa: E402
 from tests.model_factory import reversioned_bundle, wait_until_settled  # noqa: E402
@@ -94,21 +95,60 @@ def test_lockstep_hil_estimates_match_the_model_run_offline_on_the_decoded_featu
     # decoded off the bus.
     rows, ready, adds = _device_rows(model, dict(zip(FEATURES, r.features[1:].T, strict=True)))
     np.testing.assert_allclose(r.model_inputs[1:][ready], rows[ready], rtol=1e-6, atol=1e-6)
-    # The same artifact loaded afresh, fed the rows the app fed its model.
+    # The same artifact loaded afresh, fed the rows the app fed its model; the sideslip is the network's
+    # or, where the app says so (the fallback), the Kalman filter's stepped over the same decoded signals.
     offline = edge.runtime.load(BUNDLE, artifact=r.artifact, num_threads=1)
     x = r.model_inputs[r.valid].astype(np.float32)
     again = np.array([np.array(offline(x[i:i + 1]))[0] for i in range(len(x))]) + adds[r.valid[1:]]
+    source = r.sideslip_source[r.valid]
+    kf = {k: v[r.valid[1:]] for k, v in _kf_over(model, r.features[1:]).items()}
+    again[:, 1] = np.where(source == 1, kf["sideslip"], again[:, 1])
     np.testing.assert_allclose(r.estimate[r.valid], again, rtol=0, atol=1e-7)
-    # What went on the wire (decoded by the ECU) and into the slot is that estimate.
+    np.testing.assert_array_equal(source, kf["nis_mean"] < KF_HOLDS_BELOW_NIS)
+    # What went on the wire (decoded by the ECU) and into the slot is that estimate, and its source.
     wire = r.wire[r.valid]
-    assert np.all(wire[:, 2] == 1)
+    assert np.all(wire[:, 2] == 1)  # valid, whichever the source
     assert np.max(np.abs(wire[:, :2] - r.estimate[r.valid])) <= DBC_STEP_RAD / 2 + 1e-9
+    np.testing.assert_array_equal(wire[:, 3], source)
     np.testing.assert_allclose(r.slot[r.valid][:, :2], r.estimate[r.valid], atol=1e-7)
-    assert np.all(r.slot[r.valid][:, 2] == 1.0)
+    np.testing.assert_array_equal(r.slot[r.valid][:, 2], source)
+    assert np.all(r.slot[r.valid][:, 3] == 1.0)
+    assert r.app_stats["sideslip_from_baseline"] == int(source.sum())
     # Live accuracy against the plant's truth within the offline bound.
     assert r.metrics["roll"]["rmse_deg"] < ROLL_RMSE_BOUND_DEG
     assert r.metrics["sideslip"]["rmse_deg"] < SIDESLIP_RMSE_BOUND_DEG
     assert r.app_stats["estimates"] == int(r.valid.sum()) and r.loop.overruns == 0
+
+
+def _kf_over(model, features):
+    """The bundle's Kalman filter over one run of decoded signals (N, 6): sideslip and averaged NIS."""
+    from edge.apps.van_estimator import baselines_of
+    from edge.apps.vehicle_baselines import baselines_over_runs
+
+    b = baselines_of(model)
+    base = baselines_over_runs(b.constants, b.dt_s, np.zeros(len(features), int), dict(zip(FEATURES, features.T, strict=True)))
+    return {"sideslip": base["sideslip"]["single_track_kf"], "nis_mean": base["kf_nis"]["nis_mean"]}
+
+
+def test_the_sideslip_falls_back_to_the_kalman_filter_where_its_innovations_are_small_and_says_so(model, can_root):
+    """Straight on, the linear nominal model explains the van (the filter's sideslip, source 1); in the
+    J-turn's saturated tyres it does not (the network's, source 0): both on one run, named on the wire,
+    in the slot and counted; ``sideslip_fallback=False`` keeps the network throughout."""
+    from hil_sim.rigs.van import run_van_sim
+
+    r = run_van_sim(model, HELD_OUT, can_root=can_root, seed=3)
+    valid = r.valid
+    source = r.sideslip_source[valid]
+    assert source.min() == 0 and source.max() == 1
+    t_step = r.t_s[valid][source == 0].min()  # the network takes over once the van turns in
+    assert (source[r.t_s[valid] < t_step] == 1).all() and r.t_s[valid][0] < t_step
+    assert r.app_stats["sideslip_from_baseline"] == int(source.sum()) > 0
+    np.testing.assert_array_equal(r.wire[valid][:, 3], source)
+    off = run_van_sim(model, HELD_OUT, can_root=can_root, seed=3, sideslip_fallback=False)
+    assert (off.sideslip_source[off.valid] == 0).all() and (off.wire[off.valid][:, 3] == 0).all()
+    assert off.app_stats["sideslip_from_baseline"] == 0
+    network_only = np.abs(off.estimate[valid][:, 1] - r.estimate[valid][:, 1]) > 1e-9
+    np.testing.assert_array_equal(network_only, source == 1)  # the two runs differ exactly where the source does
 
 
 def test_frame_loss_flags_the_estimate_invalid_holds_it_and_recovers(model, can_root, recording):
@@ -135,7 +175,7 @@ def test_frame_loss_flags_the_estimate_invalid_holds_it_and_recovers(model, can_
     held = r.wire[lost]
     assert np.all(held[:, 2] == 0)
     assert np.max(np.abs(held[:, :2] - r.estimate[before])) <= DBC_STEP_RAD / 2 + 1e-9
-    assert np.isnan(r.slot[lost][:, :2]).all() and np.all(r.slot[lost][:, 2] == 0.0)
+    assert np.isnan(r.slot[lost][:, :3]).all() and np.all(r.slot[lost][:, 3] == 0.0)  # roll, sideslip, source: NaN
     # And back: once the windows are full again the estimate is valid.
     after = np.flatnonzero(t == round(2.5 + (WARM_UP - 1) * 0.02, 6))[0]
     assert r.valid[after] and not r.valid[after - 1] and r.wire[after, 2] == 1 and np.isfinite(r.slot[after]).all()

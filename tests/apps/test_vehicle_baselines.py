@@ -118,3 +118,53 @@ def test_the_measurements_hold_the_filter_to_the_vehicle_when_its_constants_are_
         return float(np.sqrt(np.mean((np.array(est) - truth) ** 2)))
     open_loop = yaw_rate_rmse(yaw_rate_noise_rads=1e3, ay_noise_mps2=1e3)  # measurements ignored: the model alone
     assert yaw_rate_rmse() < 0.3 * open_loop
+
+
+def _nis_mean_over(constants, data, **options):
+    from edge.apps.vehicle_baselines import SingleTrackKalman
+
+    kf = SingleTrackKalman(constants, 0.02, **options)
+    out = []
+    for i in range(len(data["run"])):
+        kf.step(data["road_wheel_angle_rad"][i], data["vx_mps"][i], data["yaw_rate_rads"][i], data["ay_mps2"][i])
+        out.append((kf.nis, kf.nis_mean))
+    return np.array(out)
+
+
+def test_the_innovations_are_small_on_the_nominal_vehicle_and_large_on_one_with_half_its_cornering_stiffness(van):
+    import dataclasses
+
+    from edge.apps.vehicle_baselines import KF_HOLDS_BELOW_NIS
+    from hil_sim.scenarios.van import add_sensor_noise
+
+    params, constants = van
+    half = dataclasses.replace(params, tyre=dataclasses.replace(params.tyre, b_lat=params.tyre.b_lat / 2), name="half")
+    nominal = _nis_mean_over(constants, add_sensor_noise(_dlc(params, 60), seed=5))
+    softer = _nis_mean_over(constants, add_sensor_noise(_dlc(half, 60), seed=5))
+    settled = slice(25, None)  # past the first 0.5 s (the app's windows fill in the same time)
+    assert np.isfinite(nominal[settled]).all()
+    # the linear nominal model explains the nominal van: the averaged NIS stays well under the threshold
+    assert nominal[settled, 1].max() < 0.5 * KF_HOLDS_BELOW_NIS
+    # half the cornering stiffness: the model's yaw rate and a_y are wrong once it steers
+    steering = np.abs(_dlc(half, 60)["road_wheel_angle_rad"][settled]) > 0.005
+    assert np.median(softer[settled, 1][steering]) > 5 * np.median(nominal[settled, 1][steering])
+    assert softer[settled, 1].max() > 1.5 * KF_HOLDS_BELOW_NIS and np.mean(softer[settled, 1][steering] > KF_HOLDS_BELOW_NIS) > 0.3
+    # the average is the NIS's own exponential average, normalised by its weight (not biased to 0 at start)
+    decay = math.exp(-0.02 / 0.5)
+    s = w = 0.0
+    for k in range(40):
+        s, w = decay * s + (1 - decay) * nominal[k, 0], decay * w + (1 - decay)
+    assert nominal[39, 1] == pytest.approx(s / w, rel=1e-12)
+
+
+def test_the_fallback_picks_the_filter_below_the_threshold_and_the_network_otherwise():
+    from edge.apps.vehicle_baselines import SideslipFallback
+
+    rule = SideslipFallback(0.2)
+    assert rule.choose(0.05, 0.01, 0.1) == (0.01, SideslipFallback.BASELINE)
+    assert rule.choose(0.05, 0.01, 0.3) == (0.05, SideslipFallback.NETWORK)
+    assert rule.choose(0.05, 0.01, math.nan) == (0.05, SideslipFallback.NETWORK)  # the filter not running
+    values, source = rule.choose(np.array([0.05, 0.05, 0.05]), np.array([0.01, 0.01, 0.01]), np.array([0.1, 0.3, np.nan]))
+    np.testing.assert_array_equal(values, [0.01, 0.05, 0.05]) and np.testing.assert_array_equal(source, [1, 0, 0])
+    with pytest.raises(EdgeValueError):
+        SideslipFallback(0.0)
