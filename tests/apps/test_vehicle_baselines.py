@@ -134,7 +134,7 @@ def _nis_mean_over(constants, data, **options):
 def test_the_innovations_are_small_on_the_nominal_vehicle_and_large_on_one_with_half_its_cornering_stiffness(van):
     import dataclasses
 
-    from edge.apps.vehicle_baselines import KF_HOLDS_BELOW_NIS
+    from edge.apps.vehicle_baselines import KF_HOLDS_BELOW_NIS, NIS_TIME_CONSTANT_S
     from hil_sim.scenarios.van import add_sensor_noise
 
     params, constants = van
@@ -143,14 +143,14 @@ def test_the_innovations_are_small_on_the_nominal_vehicle_and_large_on_one_with_
     softer = _nis_mean_over(constants, add_sensor_noise(_dlc(half, 60), seed=5))
     settled = slice(25, None)  # past the first 0.5 s (the app's windows fill in the same time)
     assert np.isfinite(nominal[settled]).all()
-    # the linear nominal model explains the nominal van: the averaged NIS stays well under the threshold
-    assert nominal[settled, 1].max() < 0.5 * KF_HOLDS_BELOW_NIS
+    # the linear nominal model explains the nominal van: the averaged NIS stays under the threshold
+    assert nominal[settled, 1].max() < KF_HOLDS_BELOW_NIS
     # half the cornering stiffness: the model's yaw rate and a_y are wrong once it steers
     steering = np.abs(_dlc(half, 60)["road_wheel_angle_rad"][settled]) > 0.005
     assert np.median(softer[settled, 1][steering]) > 5 * np.median(nominal[settled, 1][steering])
-    assert softer[settled, 1].max() > 1.5 * KF_HOLDS_BELOW_NIS and np.mean(softer[settled, 1][steering] > KF_HOLDS_BELOW_NIS) > 0.3
+    assert np.median(softer[settled, 1][steering]) > 2 * KF_HOLDS_BELOW_NIS
     # the average is the NIS's own exponential average, normalised by its weight (not biased to 0 at start)
-    decay = math.exp(-0.02 / 0.5)
+    decay = math.exp(-0.02 / NIS_TIME_CONSTANT_S)
     s = w = 0.0
     for k in range(40):
         s, w = decay * s + (1 - decay) * nominal[k, 0], decay * w + (1 - decay)

@@ -154,7 +154,7 @@ def test_bus_off_is_reported_sends_held_and_recovery_counted(buses, db):
     ecu_bus = buses()
     node = VirtualCanNode(ecu_bus, db, plant_signals(mapping), clock, messages=SENT["van"], signal_map=mapping, faults=faults)
     src = CanSource(buses(), db, mapping, clock=clock, restart_after_s=0.1)
-    src.start_periodic("VAN_ESTIMATE", {"RollAngle": 0.01, "SideslipAngle": -0.02, "EstimateValid": 1})
+    src.start_periodic("VAN_ESTIMATE", {"RollAngle": 0.01, "SideslipAngle": -0.02, "EstimateValid": 1, "SideslipSource": 0})
     seen_bus_off = False
     for _ in range(100):
         clock.sleep(0.01)
@@ -295,7 +295,7 @@ def test_round_trip_across_two_processes(can_root, db):
         out, err = child.communicate(timeout=15 * DEADLINE_SCALE)
         assert child.returncode == 0, err
         echoed = json.loads(out.strip().splitlines()[-1])
-        assert echoed == {"RollAngle": pytest.approx(0.0123), "SideslipAngle": pytest.approx(-0.0045), "EstimateValid": 1}
+        assert echoed == {"RollAngle": pytest.approx(0.0123), "SideslipAngle": pytest.approx(-0.0045), "EstimateValid": 1, "SideslipSource": 0}
     finally:
         if child.poll() is None:
             child.kill()
@@ -397,13 +397,13 @@ def test_send_and_publish_refuse_a_value_that_is_not_a_finite_number(bad, db):
     with can.Bus(interface="virtual", channel="nan") as tx, can.Bus(interface="virtual", channel="nan") as rx:
         src = CanSource(tx, db, vehicle_mapping("van"), clock=SimClock())
         with pytest.raises(EdgeValueError) as info:
-            src.send("VAN_ESTIMATE", {"RollAngle": bad, "SideslipAngle": 0.0, "EstimateValid": 1})
+            src.send("VAN_ESTIMATE", {"RollAngle": bad, "SideslipAngle": 0.0, "EstimateValid": 1, "SideslipSource": 0})
         assert "VAN_ESTIMATE.RollAngle" in str(info.value) and repr(bad) in str(info.value)
         with pytest.raises(EdgeValueError) as info:
             src.publish({"roll_rad": 0.1, "sideslip_rad": bad})
         assert "VAN_ESTIMATE.SideslipAngle" in str(info.value) and repr(bad) in str(info.value)
         assert rx.recv(0.01) is None  # nothing half-sent
-        assert src.send("VAN_ESTIMATE", {"RollAngle": 5.0, "SideslipAngle": -5.0, "EstimateValid": 1})  # finite: clipped
+        assert src.send("VAN_ESTIMATE", {"RollAngle": 5.0, "SideslipAngle": -5.0, "EstimateValid": 1, "SideslipSource": 0})  # finite: clipped
         decoded = db.decode_message(800, rx.recv(1.0).data, decode_choices=False)
         assert decoded["RollAngle"] == pytest.approx(1.0) and decoded["SideslipAngle"] == pytest.approx(-1.0)
 
@@ -412,7 +412,7 @@ def test_a_periodic_send_of_a_bad_value_is_counted_and_poll_goes_on(db):
     clock = SimClock()
     with can.Bus(interface="virtual", channel="nanp") as tx, can.Bus(interface="virtual", channel="nanp") as rx:
         src = CanSource(tx, db, vehicle_mapping("van"), clock=clock)
-        estimate = {"RollAngle": float("nan"), "SideslipAngle": 0.0, "EstimateValid": 1}
+        estimate = {"RollAngle": float("nan"), "SideslipAngle": 0.0, "EstimateValid": 1, "SideslipSource": 0}
         src.start_periodic("VAN_ESTIMATE", lambda: estimate, period_s=0.01)
         src.poll()
         assert src.stats.refused_sends == 1 and "RollAngle" in src.last_error and rx.recv(0.01) is None
@@ -466,7 +466,7 @@ def test_the_frame_cap_also_defers_and_periodic_sends_still_go_out(db):
     clock = SimClock()
     with can.Bus(interface="virtual", channel="cap") as tx, can.Bus(interface="virtual", channel="cap") as rx:
         src = CanSource(SlowBus(rx, clock, 0.001), db, vehicle_mapping("van"), clock=clock, max_poll_s=0.002)
-        src.start_periodic("VAN_ESTIMATE", {"RollAngle": 0.0, "SideslipAngle": 0.0, "EstimateValid": 1}, period_s=0.01)
+        src.start_periodic("VAN_ESTIMATE", {"RollAngle": 0.0, "SideslipAngle": 0.0, "EstimateValid": 1, "SideslipSource": 0}, period_s=0.01)
         send_imu_frames(tx, db, 20)
         assert src.poll(max_frames=2) == 2 and src.stats.deferred_polls == 1
         assert src.stats.sent == 1  # the periodic estimate is not starved by the backlog

@@ -68,7 +68,7 @@ def test_the_restart_hook_gets_the_bus_in_bus_off_no_more_often_than_restart_aft
         restarts = []
         src = CanSource(our_bus, db, mapping, clock=clock, restart_after_s=0.1,
                         restart=lambda bus: restarts.append((clock.now(), bus)))
-        src.start_periodic("VAN_ESTIMATE", {"RollAngle": 0.0, "SideslipAngle": 0.0, "EstimateValid": 1})
+        src.start_periodic("VAN_ESTIMATE", {"RollAngle": 0.0, "SideslipAngle": 0.0, "EstimateValid": 1, "SideslipSource": 0})
         for _ in range(100):
             clock.sleep(0.01)
             src.poll()

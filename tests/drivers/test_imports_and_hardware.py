@@ -41,7 +41,7 @@ def test_hardware_can_interface_round_trip():
     bus = open_can_bus("socketcan", "can0", receive_own_messages=True)
     try:
         src = CanSource(bus, load_vehicle_db(), vehicle_mapping("van"))
-        assert src.send("VAN_ESTIMATE", {"RollAngle": 0.01, "SideslipAngle": 0.0, "EstimateValid": 1})
+        assert src.send("VAN_ESTIMATE", {"RollAngle": 0.01, "SideslipAngle": 0.0, "EstimateValid": 1, "SideslipSource": 0})
     finally:
         bus.shutdown()
 
