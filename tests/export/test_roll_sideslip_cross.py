@@ -35,3 +35,29 @@ def test_goals_count_each_miss_and_skip_unstable_runs():
     assert by[("x", "a")] == ["sideslip 0.300 > half the truth's RMS 0.250"]
     text = tables({"results": results, "goals": g})
     assert "unstable: not scored" in text and "2 of 3 met" not in text and "1 of 3 met" in text
+
+
+def test_the_fallback_row_is_the_network_or_the_filter_by_the_apps_rule_and_its_goals_count_ties():
+    import os
+
+    import edge.runtime
+    from edge.apps.vehicle_baselines import SideslipFallback
+    from export.recipes.roll_sideslip import RecipeConfig
+    from export.recipes.roll_sideslip_cross import FALLBACK, score_run
+    from hil_sim.plants.vehicle import VAN
+    from hil_sim.scenarios.van import add_sensor_noise, evaluation_manoeuvres, seed000_dataset
+
+    bundle = os.path.join(os.path.dirname(__file__), "..", "..", "models", "roll_sideslip.edgebundle")
+    model = edge.runtime.load(bundle, artifact="model_int8.tflite", num_threads=1)
+    data = add_sensor_noise(seed000_dataset(evaluation_manoeuvres(VAN, ["dlc_left_40kmh_mu1.0"]).values(), 50.0,
+                                            stable_only=False), seed=4321)
+    cfg = RecipeConfig()
+    always = score_run(cfg, {"int8": model}, None, data, SideslipFallback(1e9))
+    never = score_run(cfg, {"int8": model}, None, data, SideslipFallback(1e-12))
+    chosen = score_run(cfg, {"int8": model}, None, data, SideslipFallback())
+    assert always[FALLBACK]["on_baseline"] == 1.0 and never[FALLBACK]["on_baseline"] == 0.0
+    assert always[FALLBACK]["sideslip"] == always["baselines"]["sideslip"]["single_track_kf"]
+    assert never[FALLBACK]["sideslip"] == never["int8"]["sideslip"]
+    assert 0.0 < chosen[FALLBACK]["on_baseline"] and chosen[FALLBACK]["roll"] == chosen["int8"]["roll"]
+    g = goals({"in_family": {"van": {"dlc": always}}}, FALLBACK)
+    assert g["runs_below_best_baseline"] == 0 and g["runs_not_worse_than_best_baseline"] == 1  # a tie: the baseline
