@@ -17,7 +17,9 @@ inertia, axle positions, axle cornering stiffness at μ = 1 and the lateral IMU'
 - :class:`SingleTrackKalman` — a linear single-track (bicycle) model observer: a Kalman filter on
   x = (β, r) with the model ẋ = A(v)·x + B·δ from the nominal constants, measuring the yaw rate and
   the lateral acceleration a_y = (F_yf + F_yr)/m. Discretised per sample (second-order series of
-  e^{A·dt}); below ``min_speed_mps`` it holds the kinematic state (β = δ·b/L, r = v·δ/L).
+  e^{A·dt}); below ``min_speed_mps`` it holds the kinematic state (β = δ·b/L, r = v·δ/L). Its
+  normalised innovation squared (``nis``, and ``nis_mean`` averaged over about a second) says whether
+  the linear nominal model explains the measurements; :class:`SideslipFallback` reads it.
 
 :func:`baselines_over_runs` runs all of them over pooled runs (a new run restarts every state).
 
