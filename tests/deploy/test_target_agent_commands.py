@@ -57,6 +57,7 @@ def test_status_init_install_list_and_rollback(tmp_path, capsys, monkeypatch):
     assert listing["directory"] == os.path.abspath(robot)
     code, back = _run(capsys, "rollback", robot)
     assert code == 0 and back["installed"]["id"] == ids[0] and back["previous"]["id"] == ids[1]
+    assert back["directory"] == os.path.abspath(robot)
     assert Target(robot).current_id() == ids[0]
 
 

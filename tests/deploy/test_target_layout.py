@@ -352,8 +352,10 @@ def test_the_config_file_round_trips_and_allows_a_comment(tmp_path):
     t = Target(tmp_path / "dev")
     assert t.config() == TargetConfig() and not t.has_config()
     t.write_config(TargetConfig(True, [" " + KEY.upper() + "\n"], 4))
-    assert t.has_config() and json.loads((tmp_path / "dev" / "edge-target.json").read_text()) == {
-        "require_signature": True, "trusted_keys": [KEY], "keep_versions": 4}
+    written = {"require_signature": True, "trusted_keys": [KEY], "keep_versions": 4}
+    # Edited by hand on the robot: one key per line, sorted, a final newline.
+    assert (tmp_path / "dev" / "edge-target.json").read_text() == json.dumps(written, indent=2, sort_keys=True) + "\n"
+    assert t.has_config()
     assert t.config() == TargetConfig(True, [KEY], 4) and t.config() != TargetConfig(True, [KEY], 3)
     assert TargetConfig.from_dict({"comment": "lab robots", "keep_versions": 2}).keep_versions == 2
     assert TargetConfig() != {"require_signature": False, "trusted_keys": [], "keep_versions": 3}
@@ -397,6 +399,29 @@ def test_a_config_file_that_is_not_json_is_refused(tmp_path):
     os.mkdir(tmp_path / "dev" / "edge-target.json")
     with pytest.raises(OperationError, match="reading"):
         t.config()
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="names descriptors through /proc")
+def test_a_config_write_is_renamed_into_place_and_its_directory_fsynced(tmp_path, monkeypatch):
+    t = Target(tmp_path / "dev")
+    t._ensure_dirs()
+    log = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        log.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        return real_fsync(fd)
+
+    def replace(src, dst):
+        log.append(("replace", os.fspath(dst)))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    t.write_config(TargetConfig(keep_versions=2))
+    path = os.path.join(t.directory, "edge-target.json")
+    tmp = "%s.tmp-%d" % (path, os.getpid())
+    assert log == [("fsync", tmp), ("replace", path), ("fsync", t.directory)]
 
 
 def test_a_config_write_that_fails_leaves_no_temporary_file(tmp_path, monkeypatch):
