@@ -67,6 +67,27 @@ def test_init_without_a_config_writes_the_defaults(tmp_path, capsys):
     assert code == 0 and status["has_config"] is True and status["config"]["keep_versions"] == 3
 
 
+def test_help_names_the_program_every_command_and_option(capsys):
+    with pytest.raises(SystemExit) as info:
+        agent_main(["--help"])
+    assert info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps to the terminal's width
+    assert text.startswith("usage: edge-target-agent ")
+    assert "{status,list,install,rollback,init}" in text
+    for option, words in (("--meta META", "JSON: name, version, signed_by, source"),
+                          ("--upload UPLOAD", "install DIR/.uploads/<name> instead of stdin"),
+                          ("--config CONFIG", "JSON config for init"),
+                          ("--prepare-upload", "status: also create the uploads directory")):
+        assert f"{option} {words}" in text
+
+
+def test_an_unknown_command_is_refused_by_the_parser(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        agent_main(["erase", str(tmp_path / "robot")])
+    assert info.value.code == 2 and "invalid choice: 'erase'" in capsys.readouterr().err
+    assert not (tmp_path / "robot").exists()
+
+
 def test_install_of_an_upload_hashes_it_and_removes_it(tmp_path, capsys):
     robot = tmp_path / "robot"
     Target(robot)._ensure_dirs()
@@ -75,7 +96,13 @@ def test_install_of_an_upload_hashes_it_and_removes_it(tmp_path, capsys):
     code, out = _run(capsys, "install", str(robot), "--upload", upload.name, "--meta", json.dumps({"name": "m"}))
     assert code == 0 and out["installed"]["sha256"] == SHA and out["installed"]["size_bytes"] == len(DATA)
     assert not upload.exists()  # installed: the upload is gone
-    assert Target(robot).current().sha256 == SHA
+    assert Target(robot).current().sha256 == SHA and Target(robot).current().name == "m"
+    # An upload under another name, its hash given on the command line.
+    data = DATA + b"2"
+    sha = hashlib.sha256(data).hexdigest()
+    (robot / ".uploads" / "bundle.edgebundle").write_bytes(data)
+    code, out = _run(capsys, "install", str(robot), "--upload", "bundle.edgebundle", "--sha256", sha)
+    assert code == 0 and out["installed"]["sha256"] == sha and out["previous"]["sha256"] == SHA
 
 
 @pytest.mark.parametrize("argv, kind, words", [
@@ -103,3 +130,4 @@ def test_an_os_error_outside_edges_classes_still_reports_an_operation_error(tmp_
 def test_a_bad_config_for_init_is_a_value_error(tmp_path, capsys):
     code, out = _run(capsys, "init", str(tmp_path / "robot"), "--config", json.dumps({"keep_versions": 0}))
     assert code == 1 and out["error"]["type"] == "EdgeValueError" and "keep_versions" in out["error"]["message"]
+    assert out["error"]["message"].startswith("--config: ")  # names where the bad value came from

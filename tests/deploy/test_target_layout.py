@@ -198,7 +198,7 @@ def test_an_upload_is_installed_under_its_hash_and_then_removed(tmp_path):
     upload = tmp_path / "dev" / ".uploads" / f"{sha}.edgebundle"
     upload.write_bytes(data)
     out = t.install_upload(upload.name, {"name": "up"})  # the hash is the upload's name
-    assert out["installed"]["sha256"] == sha and not upload.exists()
+    assert out["installed"]["sha256"] == sha and out["installed"]["name"] == "up" and not upload.exists()
     upload.write_bytes(data + b"!")
     with pytest.raises(IntegrityError):  # an explicit hash wins over the name
         t.install_upload(upload.name, {}, sha256=hashlib.sha256(b"announced").hexdigest())
@@ -511,6 +511,23 @@ def test_os_errors_are_explained_by_their_errno(tmp_path, code, words):
     assert "The installed version 0007-x is unchanged." in str(t._os_error(OSError(code, "x"), "copying", kept))
 
 
+def test_each_os_error_message_says_what_to_do(tmp_path):
+    t = Target(tmp_path / "dev")
+    d = t.directory
+
+    def message(code: int) -> str:
+        return str(t._os_error(OSError(code, os.strerror(code)), "copying"))
+
+    assert message(errno.ENOSPC).startswith(f"{d}: no space left on the device while copying (")
+    assert message(errno.ENOSPC).endswith(" bytes free). Free space, or lower keep_versions in edge-target.json.")
+    assert message(errno.EACCES).startswith(f"{d}: permission denied while copying (")
+    assert message(errno.EACCES).endswith(f". Make the directory writable for this user (sudo chown -R <user> {d}) "
+                                          "or choose a target directory the user owns.")
+    assert message(errno.EROFS) == (f"{d}: the file system is read-only (copying). Remount it read-write or choose "
+                                    "another directory.")
+    assert message(errno.EIO) == f"{d}: copying failed: [Errno {errno.EIO}] {os.strerror(errno.EIO)}."
+
+
 def test_the_no_space_message_gives_the_free_bytes(tmp_path, monkeypatch):
     t = Target(tmp_path / "dev")
     monkeypatch.setattr("edge.deploy.target.directory._free_bytes", lambda path: 1234)
@@ -523,6 +540,22 @@ def test_a_permission_error_names_the_file_and_the_user(tmp_path):
     t = Target(tmp_path / "dev")
     message = str(t._os_error(PermissionError(errno.EACCES, "denied", "/x/file"), "copying"))
     assert "(/x/file) as " in message and "uid %d" % os.geteuid() in message and "chown -R <user>" in message
+
+
+def test_a_stream_is_drained_a_chunk_at_a_time(tmp_path):
+    """Flashing the current bundle again reads the sender's stream to its end, in bounded pieces."""
+    from edge.deploy.target import CHUNK_BYTES, stream_drain
+
+    class Recording(io.BytesIO):
+        asked: list = []
+
+        def read(self, size=-1):
+            self.asked.append(size)
+            return super().read(size)
+
+    stream = Recording(b"x" * (2 * CHUNK_BYTES + 5))
+    stream_drain(stream)
+    assert stream.read() == b"" and all(0 < n <= CHUNK_BYTES for n in stream.asked[:-1])
 
 
 # ---- the test hook -------------------------------------------------------------------------------------
