@@ -38,6 +38,16 @@ def make_bundle(path: Path, mlp: Mlp, version: str = "1.0.0", *, probe: str | No
     return write_bundle(path, manifest, files, signing_key=signing_key)
 
 
+# The tests that run `edge flash` or the agent in a child process (about 2 s each) run after the in-process ones:
+# under `pytest -x`, and in a mutation run (mutmut runs each mutant's tests with -x, in no set order), a broken
+# install is then reported by a fast test first. A stable sort: everything else keeps its order.
+CHILD_PROCESS_MODULES = ("test_flash_interrupted.py", "test_target_agent.py", "test_flash_remote.py")
+
+
+def pytest_collection_modifyitems(items):
+    items.sort(key=lambda item: item.path.name in CHILD_PROCESS_MODULES)
+
+
 @pytest.fixture(scope="session")
 def mlps() -> dict[str, Mlp]:
     """Three versions of one interface (6 -> 2), each with different weights, and one with 7 inputs."""
