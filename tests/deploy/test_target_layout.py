@@ -463,6 +463,25 @@ def test_check_bundle_refuses_a_shorter_or_longer_or_missing_bundle(tmp_path):
         v.check_bundle()
 
 
+def test_check_bundle_reads_the_stored_bundle_a_chunk_at_a_time(tmp_path, monkeypatch):
+    """A rollback re-hashes a bundle of up to hundreds of MB on a small robot: in bounded pieces."""
+    from edge.deploy.target import CHUNK_BYTES
+    from edge.deploy.target import versions as versions_module
+
+    t = Target(tmp_path / "dev")
+    _install(t, os.urandom(2 * CHUNK_BYTES + 99))
+    asked = []
+
+    class Recording(io.FileIO):
+        def read(self, size=-1):
+            asked.append(size)
+            return super().read(size)
+
+    monkeypatch.setattr(versions_module, "open", lambda path, mode: Recording(path, "r"), raising=False)
+    t.current().check_bundle()
+    assert len(asked) == 4 and all(n == CHUNK_BYTES for n in asked)
+
+
 # ---- rollback's refusals -------------------------------------------------------------------------------
 
 def test_rollback_refuses_without_a_directory_or_an_install(tmp_path):
