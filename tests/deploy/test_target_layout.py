@@ -293,6 +293,19 @@ def test_status_says_what_a_flasher_needs(tmp_path):
     assert status["current"] is None and "missing" in status["current_problem"]
 
 
+def test_status_asks_for_the_free_space_where_the_bundle_would_go(tmp_path, monkeypatch):
+    """The target's own file system once it exists (it may be a mount), its parent's before."""
+    from edge.deploy.target import directory as directory_module
+
+    asked = []
+    monkeypatch.setattr(directory_module, "_free_bytes", lambda path: asked.append(path) or 77)
+    t = Target(tmp_path / "dev")
+    assert t.status()["free_bytes"] == 77 and t.status()["directory"] == str(tmp_path / "dev")
+    t._ensure_dirs()
+    t.status()
+    assert asked == [str(tmp_path), str(tmp_path), str(tmp_path / "dev")]
+
+
 def _free(path) -> int:
     st = os.statvfs(path)
     return st.f_bavail * st.f_frsize
