@@ -112,6 +112,7 @@ def test_the_same_bundle_again_is_drained_and_reported_as_already_current(tmp_pa
     again = t.install(stream, len(data), hashlib.sha256(data).hexdigest(), {})
     assert again["already_current"] is True and again["installed"]["id"] == first["installed"]["id"]
     assert again["previous"] is None and again["pruned"] == [] and stream.read() == b""
+    assert again["swept"] == [] and again["warnings"] == [] and again["directory"] == t.directory
 
 
 @pytest.mark.parametrize("sha, size", [("A" * 64, 10), ("0" * 63, 10), ("0" * 64, 0), ("0" * 64, True),
@@ -327,7 +328,11 @@ def test_the_space_check_wants_the_bundle_plus_64_kib(tmp_path, monkeypatch):
     with pytest.raises(OperationError, match=r"\(66536 bytes needed, 66535 free\)"):
         _install(t, data)
     monkeypatch.setattr(target_install, "_free_bytes", lambda path: 1000 + 64 * 1024)
-    assert _install(t, data)["installed"]["size_bytes"] == 1000
+    first = _install(t, data)["installed"]
+    assert first["size_bytes"] == 1000
+    monkeypatch.setattr(target_install, "_free_bytes", lambda path: 0)
+    with pytest.raises(OperationError, match=f"the installed version {first['id']} is unchanged"):
+        _install(t, _payload("b", 1000))
 
 
 def test_a_target_whose_parent_is_missing_is_not_created(tmp_path):
