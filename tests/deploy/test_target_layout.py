@@ -100,8 +100,28 @@ def test_a_failed_prune_is_a_warning_and_the_install_stands(tmp_path, monkeypatc
 
     monkeypatch.setattr(Target, "_prune", refuse)
     out = _install(t, _payload("b"))
-    assert out["pruned"] == [] and len(out["warnings"]) == 1 and "pruning refused" in out["warnings"][0]
+    assert out["pruned"] == [] and len(out["warnings"]) == 1
+    assert out["warnings"][0].startswith("could not remove old versions: ") and "pruning refused" in out["warnings"][0]
     assert t.current_id() == out["installed"]["id"] and len(t.versions()) == 2
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="names descriptors through /proc")
+def test_a_full_disk_while_writing_install_json_says_so_and_keeps_the_version(tmp_path, monkeypatch):
+    t = Target(tmp_path / "dev")
+    first = _install(t, _payload("a"))["installed"]
+    real_write = os.write
+
+    def write(fd, data):
+        if os.readlink(f"/proc/self/fd/{fd}").endswith("install.json"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", write)
+    with pytest.raises(OperationError, match=f"while writing install.json .*version {first['id']} is unchanged"):
+        _install(t, _payload("b"))
+    monkeypatch.undo()
+    assert t.current_id() == first["id"] and [v.id for v in t.versions()] == [first["id"]]
+    assert os.listdir(os.path.join(t.directory, ".staging")) == []
 
 
 def test_the_same_bundle_again_is_drained_and_reported_as_already_current(tmp_path):
