@@ -246,11 +246,13 @@ def test_versions_lists_complete_versions_by_sequence_number(tmp_path):
     ids = [_install(t, _payload(tag))["installed"]["id"] for tag in "abc"]
     assert [v.id for v in t.versions()] == ids
     versions = tmp_path / "dev" / "versions"
-    os.rename(versions / ids[0], versions / ("0010" + ids[0][4:]))  # seq 10 by name, seq 1 by install.json
+    info_path = versions / ids[0] / "install.json"
+    info = json.loads(info_path.read_text())
+    info_path.write_text(json.dumps({**info, "seq": 99}))  # install.json's seq orders them, not the name
     (versions / "0005-incomplete").mkdir()  # no install.json
     (versions / "0006-garbled").mkdir()
     (versions / "0006-garbled" / "install.json").write_text("{not json")
-    assert [v.id for v in t.versions()] == [ids[0], ids[1], ids[2]]  # install.json's seq orders them
+    assert [v.id for v in t.versions()] == [ids[1], ids[2], ids[0]]
     assert t.version("0005-incomplete") is None and t.version("0006-garbled") is None
     assert t.version(ids[1]).seq == 2
 
@@ -375,10 +377,12 @@ def test_the_lock_file_names_its_holder_and_is_reused(tmp_path):
     finally:
         t._unlock()
     t._unlock()  # a second unlock is harmless
+    (tmp_path / "dev" / ".lock").write_text("pid 1 on a-host-with-a-much-longer-name-than-this-one since 1970\n" * 3)
     other = Target(tmp_path / "dev")
-    other._lock()  # the existing lock file is opened again, its old holder line replaced
+    other._lock()  # the existing lock file is opened again, its old holder lines replaced
     other._unlock()
-    assert (tmp_path / "dev" / ".lock").read_text().count("pid ") == 1
+    holder = (tmp_path / "dev" / ".lock").read_text()
+    assert holder.count("pid ") == 1 and holder.startswith("pid %d on " % os.getpid())
 
 
 # ---- the configuration --------------------------------------------------------------------------------
