@@ -43,3 +43,11 @@ def test_a_probe_that_needs_unpickling_or_is_torn_is_a_bundle_error(tmp_path, pr
     bundle = _bundle_with_probe(tmp_path, probe_bytes)
     with pytest.raises(BundleError):  # numpy's own ValueError is not one
         bundle.probe()
+
+
+def test_a_bundle_without_a_probe_has_none_and_no_file_by_that_name(tmp_path):
+    bundle = read_bundle(write_bundle(tmp_path / "n.edgebundle", small_manifest(), {"model.onnx": b"x"}))
+    assert bundle.probe() is None
+    assert bundle.file("model.onnx") == b"x"
+    with pytest.raises(BundleError, match="bundle has no file 'probe.npz'"):
+        bundle.file("probe.npz")
