@@ -46,7 +46,9 @@ def test_a_version_id_is_seq_name_version_and_hash_with_unsafe_characters_replac
     sha = hashlib.sha256(data).hexdigest()
     out = _install(t, data, name="../My Model/ü", version="1.0 beta;rm", signed_by="k1", source="lab", installed_by="ci")
     assert out["installed"]["id"] == f"0001-My_Model-1.0_beta_rm-{sha[:12]}"  # then stripped of ._-
-    info = json.loads((tmp_path / "dev" / "versions" / out["installed"]["id"] / "install.json").read_text())
+    text = (tmp_path / "dev" / "versions" / out["installed"]["id"] / "install.json").read_text()
+    info = json.loads(text)
+    assert text == json.dumps(info, indent=2) + "\n"  # read by people on the robot: indented, a final newline
     assert (info["seq"], info["name"], info["version"], info["sha256"], info["size_bytes"]) == (
         1, "../My Model/ü", "1.0 beta;rm", sha, len(data))
     assert (info["previous"], info["signed_by"], info["source"], info["installed_by"]) == (None, "k1", "lab", "ci")
@@ -118,6 +120,21 @@ def test_a_full_disk_while_writing_install_json_says_so_and_keeps_the_version(tm
 
     monkeypatch.setattr(os, "write", write)
     with pytest.raises(OperationError, match=f"while writing install.json .*version {first['id']} is unchanged"):
+        _install(t, _payload("b"))
+    monkeypatch.undo()
+    assert t.current_id() == first["id"] and [v.id for v in t.versions()] == [first["id"]]
+    assert os.listdir(os.path.join(t.directory, ".staging")) == []
+
+
+def test_a_failed_move_into_versions_says_so_and_leaves_no_debris(tmp_path, monkeypatch):
+    t = Target(tmp_path / "dev")
+    first = _install(t, _payload("a"))["installed"]
+
+    def rename(src, dst):
+        raise OSError(errno.EIO, "I/O error")
+
+    monkeypatch.setattr(os, "rename", rename)
+    with pytest.raises(OperationError, match="moving the staged version into versions failed"):
         _install(t, _payload("b"))
     monkeypatch.undo()
     assert t.current_id() == first["id"] and [v.id for v in t.versions()] == [first["id"]]
