@@ -108,7 +108,7 @@ def test_install_of_an_upload_hashes_it_and_removes_it(tmp_path, capsys):
 @pytest.mark.parametrize("argv, kind, words", [
     (["--size", str(len(DATA)), "--sha256", "0" * 64], "IntegrityError", "damaged in transfer"),
     (["--size", "0", "--sha256", SHA], "EdgeValueError", "positive integer"),
-    (["--upload", "missing.edgebundle", "--sha256", SHA], "OperationError", "missing"),
+    (["--upload", "absent.edgebundle", "--sha256", SHA], "OperationError", "the copy did not complete"),
 ])
 def test_an_install_refused_names_the_role_of_its_error(tmp_path, capsys, monkeypatch, argv, kind, words):
     robot = str(tmp_path / "robot")
