@@ -141,6 +141,21 @@ def test_a_failed_move_into_versions_says_so_and_leaves_no_debris(tmp_path, monk
     assert os.listdir(os.path.join(t.directory, ".staging")) == []
 
 
+def test_a_failed_switch_of_current_says_so_and_keeps_the_version(tmp_path, monkeypatch):
+    t = Target(tmp_path / "dev")
+    first = _install(t, _payload("a"))["installed"]
+
+    def replace(src, dst):
+        raise OSError(errno.EIO, "I/O error")
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(OperationError, match="switching the current link failed"):
+        _install(t, _payload("b"))
+    monkeypatch.undo()
+    assert t.current_id() == first["id"] and [v.id for v in t.versions()] == [first["id"]]
+    assert not [n for n in os.listdir(t.directory) if n.endswith(".tmp")]
+
+
 def test_the_same_bundle_again_is_drained_and_reported_as_already_current(tmp_path):
     t = Target(tmp_path / "dev")
     data = _payload("a", 3 * 1024 * 1024)  # over one chunk: the whole stream must be read
