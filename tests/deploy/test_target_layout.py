@@ -126,33 +126,22 @@ def test_a_full_disk_while_writing_install_json_says_so_and_keeps_the_version(tm
     assert os.listdir(os.path.join(t.directory, ".staging")) == []
 
 
-def test_a_failed_move_into_versions_says_so_and_leaves_no_debris(tmp_path, monkeypatch):
+@pytest.mark.parametrize("call, step", [("rename", "moving the staged version into versions failed"),
+                                        ("replace", "switching the current link failed")],
+                         ids=["move_into_versions", "switch_current"])
+def test_a_failed_install_step_says_which_and_keeps_the_version_without_debris(tmp_path, monkeypatch, call, step):
     t = Target(tmp_path / "dev")
     first = _install(t, _payload("a"))["installed"]
 
-    def rename(src, dst):
+    def fail(src, dst):
         raise OSError(errno.EIO, "I/O error")
 
-    monkeypatch.setattr(os, "rename", rename)
-    with pytest.raises(OperationError, match="moving the staged version into versions failed"):
+    monkeypatch.setattr(os, call, fail)
+    with pytest.raises(OperationError, match=step):
         _install(t, _payload("b"))
     monkeypatch.undo()
     assert t.current_id() == first["id"] and [v.id for v in t.versions()] == [first["id"]]
     assert os.listdir(os.path.join(t.directory, ".staging")) == []
-
-
-def test_a_failed_switch_of_current_says_so_and_keeps_the_version(tmp_path, monkeypatch):
-    t = Target(tmp_path / "dev")
-    first = _install(t, _payload("a"))["installed"]
-
-    def replace(src, dst):
-        raise OSError(errno.EIO, "I/O error")
-
-    monkeypatch.setattr(os, "replace", replace)
-    with pytest.raises(OperationError, match="switching the current link failed"):
-        _install(t, _payload("b"))
-    monkeypatch.undo()
-    assert t.current_id() == first["id"] and [v.id for v in t.versions()] == [first["id"]]
     assert not [n for n in os.listdir(t.directory) if n.endswith(".tmp")]
 
 
