@@ -107,6 +107,31 @@ def test_a_failed_prune_is_a_warning_and_the_install_stands(tmp_path, monkeypatc
     assert t.current_id() == out["installed"]["id"] and len(t.versions()) == 2
 
 
+def test_an_old_version_that_cannot_be_removed_is_not_reported_pruned_but_warned_and_kept(tmp_path, monkeypatch):
+    """Before: rmtree(ignore_errors=True) reported a version pruned although its files stayed on the disk."""
+    import shutil
+
+    t = Target(tmp_path / "dev")
+    t.write_config(TargetConfig(keep_versions=1))
+    first = _install(t, _payload("a"))["installed"]
+    real_rmtree = shutil.rmtree
+
+    def rmtree(path, *args, **kwargs):
+        if os.path.basename(str(path)) == first["id"]:
+            raise PermissionError(errno.EACCES, "Permission denied", str(path))
+        return real_rmtree(path, *args, **kwargs)
+
+    monkeypatch.setattr(shutil, "rmtree", rmtree)
+    out = _install(t, _payload("b"))
+    assert out["pruned"] == [] and len(out["warnings"]) == 1
+    assert out["warnings"][0].startswith(f"could not remove old version {first['id']} (")
+    assert [v.id for v in t.versions()] == [first["id"], out["installed"]["id"]]
+    assert t.current_id() == out["installed"]["id"]
+    monkeypatch.undo()
+    third = _install(t, _payload("c"))  # the next install removes both older versions
+    assert sorted(third["pruned"]) == sorted([first["id"], out["installed"]["id"]]) and third["warnings"] == []
+
+
 @pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="names descriptors through /proc")
 def test_a_full_disk_while_writing_install_json_says_so_and_keeps_the_version(tmp_path, monkeypatch):
     t = Target(tmp_path / "dev")

@@ -101,7 +101,8 @@ class Target(TargetDirectory):
         self._install_version(stream, vid, seq, size_bytes, sha256, meta, previous)
         warnings = []
         try:
-            pruned = self._prune()
+            pruned, not_removed = self._prune()
+            warnings.extend(not_removed)
         except OSError as exc:  # the install itself is complete; old versions simply stay for now
             pruned = []
             warnings.append("could not remove old versions: %s" % exc)
@@ -202,18 +203,25 @@ class Target(TargetDirectory):
         finally:
             os.close(fd)
 
-    def _prune(self) -> list:
-        """Keep the current version and its predecessors up to ``keep_versions``; remove the rest."""
+    def _prune(self) -> tuple:
+        """Keep the current version and its predecessors up to ``keep_versions``; remove the rest.
+        Returns (the ids removed, a warning for each version that could not be removed entirely: it is
+        not reported as removed, stays listed and is tried again at the next install)."""
         keep = max(1, self.config().keep_versions)
         kept = {v.id for v in self.chain()[:keep]}
-        removed = []
+        removed, not_removed = [], []
         for v in self.versions():
             if v.id not in kept:
-                shutil.rmtree(v.path, ignore_errors=True)
+                try:
+                    shutil.rmtree(v.path)
+                except OSError as exc:
+                    not_removed.append("could not remove old version %s (%s); it stays and the next install "
+                                       "tries again" % (v.id, exc))
+                    continue
                 removed.append(v.id)
         if removed:
             fsync_dir(self._p(VERSIONS_DIR))
-        return removed
+        return removed, not_removed
 
     # -- rollback ---------------------------------------------------------------------------------
 
