@@ -15,8 +15,12 @@ of ``models/hybrid_estimator.edgebundle``) and its clock; :meth:`HybridEstimator
    order) to the model's window; when the window is full and v_x is inside ``speed_range_mps`` (the
    trained envelope), run the LSTM, which outputs *corrections* to the physics (trained on truth −
    physics), and publish physics + w · correction (:func:`blend_residual`: each correction bounded to
-   1.5 × the largest one trained on, ``training.physics.residual_limits``; w per quantity from
-   :class:`ConsistencyGate`, the kinematic consistency with the measured a_y) on ``HYBRID_ESTIMATE``
+   1.5 × the largest one trained on, ``training.physics.residual_limits``; w per quantity the
+   smaller of two gates' (:mod:`edge.apps.hybrid_gates`): :class:`ConsistencyGate`, the kinematic
+   consistency with the measured a_y, and :class:`InnovationGate`, the observer's normalised
+   innovation squared averaged over about 1 s (updated on every cycle the physics steps): while it
+   is small the linear nominal model explains this vehicle and the **physics alone** is published,
+   so the network corrects only where the physics is seen to miss) on ``HYBRID_ESTIMATE``
    {SideslipAngle, YawRate, EstimateValid = 1} and the slot (``sideslip_rad``, ``yaw_rate_rads``,
    ``sideslip_pm_rad``, ``yaw_rate_pm_rads``, ``valid`` = 1). A window outside the bundle's
    training envelope (:mod:`edge.runtime.envelope`: Mahalanobis distance or a feature out of its
@@ -63,6 +67,7 @@ from typing import Any
 import numpy as np
 
 from edge.apps.can_estimator import VALID_OUTPUT, CanEstimator, open_can_estimator  # noqa: F401
+from edge.apps.hybrid_gates import ConsistencyGate, InnovationGate  # noqa: F401  (re-exported: the app's gates)
 from edge.apps.hybrid_physics import VehicleConstants, VehiclePhysics
 from edge.errors import EdgeValueError
 
@@ -115,76 +120,6 @@ def blend_residual(physics: Any, residual: Any, limits: Any, weight: Any = 1.0) 
     limits = np.asarray(limits, dtype=np.float64)
     weight = np.clip(np.asarray(weight, dtype=np.float64), 0.0, 1.0)
     return np.asarray(physics, np.float64) + weight * np.clip(np.asarray(residual, np.float64), -limits, limits)
-
-
-#: The confidence gate's constants (:class:`ConsistencyGate`). Chosen on validation vehicles only:
-#: three fresh draws of ``TRAINING_FAMILY`` (seed 1616, never trained on, never ``HELD_OUT_VEHICLES``)
-#: over the cross-vehicle manoeuvres, FP32 and INT8 (48 rows), grid-searched for the fewest rows where
-#: the gated hybrid is above its physics (2 of 48, ungated 4), then the lowest mean RMSE / physics.
-GATE_LEAK_TIME_S = 0.5        # the kinematic integral forgets with this time constant
-GATE_ENERGY_TIME_S = 0.5      # the mean square of its residual is averaged over about this long
-GATE_FLOOR_RAD = 0.002        # residuals below this (sensor noise) count as consistent
-GATE_RATIO_FULL = 0.8         # w = 1 while the corrected residual is at most this × the physics'
-GATE_RATIO_NONE = 2.0         # w = 0 from this ratio on (smoothstep between)
-
-
-class ConsistencyGate:
-    """The confidence in the network's corrections, from signals the device has.
-
-    Kinematics gives ``a_y = v_x (β̇ + r)`` for any vehicle, so ``∫(a_y/v_x − r) dt − Δβ`` is zero for
-    a consistent estimate (β, r). Each step this integral is kept, leaking with ``leak_time_s``, for
-    the physics alone and for each quantity corrected on its own (the corrected sideslip with the
-    physics' yaw rate, and the other way round); its mean square is averaged over ``energy_time_s``.
-    A quantity's weight (in [0, 1], a smoothstep of ``ratio = rms(corrected) / rms(physics)``, both
-    floored at ``floor_rad``) is 1 while ``ratio ≤ ratio_full`` and 0 from ``ratio_none`` on: a
-    correction that makes the estimate less consistent with the measured a_y is shrunk away (with
-    ``ratio_full`` < 1, one only as consistent as the physics keeps a weight just below 1: 0.93 at
-    the defaults).
-
-    :meth:`step` takes the physics (β_PM, r_PM) and the ungated corrected estimate (physics + the
-    bounded correction) in rad and rad/s, a_y in m/s² and v_x in m/s; it returns (w_β, w_r). It is
-    causal, numpy-free and deterministic; :meth:`reset` after any cycle without a network output.
-    """
-
-    def __init__(self, dt_s: float, leak_time_s: float = GATE_LEAK_TIME_S, energy_time_s: float = GATE_ENERGY_TIME_S,
-                 floor_rad: float = GATE_FLOOR_RAD, ratio_full: float = GATE_RATIO_FULL,
-                 ratio_none: float = GATE_RATIO_NONE):
-        if not (dt_s > 0 and leak_time_s > 0 and energy_time_s > 0 and floor_rad > 0 and 0 < ratio_full < ratio_none):
-            raise EdgeValueError(f"ConsistencyGate needs dt_s, leak_time_s, energy_time_s, floor_rad > 0 and "
-                                 f"0 < ratio_full < ratio_none; got {dt_s}, {leak_time_s}, {energy_time_s}, "
-                                 f"{floor_rad}, {ratio_full}, {ratio_none}")
-        self.dt_s = float(dt_s)
-        self._leak = math.exp(-dt_s / leak_time_s)
-        self._avg = 1.0 - math.exp(-dt_s / energy_time_s)
-        self._floor2 = float(floor_rad) ** 2
-        self.ratio_full, self.ratio_none = float(ratio_full), float(ratio_none)
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the history (the next step starts the integrals afresh)."""
-        self._prev: tuple[float, float] | None = None
-        self._int = [0.0, 0.0, 0.0]   # leaky integrals: physics, corrected β with physics r, physics β with corrected r
-        self._energy = [0.0, 0.0, 0.0]
-
-    def _weight(self, energy: float, energy_pm: float) -> float:
-        ratio = math.sqrt((energy + self._floor2) / (energy_pm + self._floor2))
-        u = min(max((self.ratio_none - ratio) / (self.ratio_none - self.ratio_full), 0.0), 1.0)
-        return u * u * (3.0 - 2.0 * u)
-
-    def step(self, beta_pm: float, r_pm: float, beta_corr: float, r_corr: float, ay_mps2: float,
-             vx_mps: float) -> tuple[float, float]:
-        if self._prev is None:
-            self._prev = (beta_pm, beta_corr)  # no history yet: both as consistent as the physics
-            w = self._weight(0.0, 0.0)
-            return w, w
-        kin = ay_mps2 / max(vx_mps, 1.0) * self.dt_s      # a_y/v dt: the kinematic β̇ + r
-        d_pm, d_corr = beta_pm - self._prev[0], beta_corr - self._prev[1]
-        self._prev = (beta_pm, beta_corr)
-        terms = (kin - r_pm * self.dt_s - d_pm, kin - r_pm * self.dt_s - d_corr, kin - r_corr * self.dt_s - d_pm)
-        for k, term in enumerate(terms):
-            self._int[k] = self._leak * self._int[k] + term
-            self._energy[k] += self._avg * (self._int[k] * self._int[k] - self._energy[k])
-        return self._weight(self._energy[1], self._energy[0]), self._weight(self._energy[2], self._energy[0])
 
 
 def manifest_physics(model: Any, key: str, what: str) -> dict[str, Any]:
@@ -359,7 +294,8 @@ class HybridEstimator(CascadedEstimator):
     def __init__(self, model: Any, source: Any, **options: Any):
         super().__init__(model, source, **options)
         self.gate = ConsistencyGate(self.period_s)
-        self.gate_weights = (1.0, 1.0)  # the last cycle's (w_β, w_r)
+        self.innovation_gate = InnovationGate(self.period_s)
+        self.gate_weights = (1.0, 1.0)  # the last cycle's (w_β, w_r): the smaller of the two gates' weights
         self._gate_ay, self._gate_vx = self.model_features.index(LATERAL), self.model_features.index(SPEED)
 
     def _constants_from_model(self, model: Any) -> VehicleConstants:
@@ -399,15 +335,18 @@ class HybridEstimator(CascadedEstimator):
         super()._on_model_swap()
 
     def _infer(self, x: Any) -> tuple[float, ...]:
-        """This cycle's physics plus the network's bounded correction weighted by the confidence gate
-        (:func:`blend_residual`, :class:`ConsistencyGate` on this cycle's a_y and v_x)."""
+        """This cycle's physics plus the network's bounded correction weighted by the confidence gates
+        (:func:`blend_residual`; per quantity the smaller weight of :class:`ConsistencyGate` on this
+        cycle's a_y and v_x and of :class:`InnovationGate` on the observer's averaged NIS)."""
         y = self.model(x)
         residual = np.array([float(y[0, i]) for i in self._out_index])
         physics = np.array(self._pm, dtype=np.float64)
         corrected = blend_residual(physics, residual, self._residual_limits)
         row = x[0, -1]
-        self.gate_weights = self.gate.step(self._pm[0], self._pm[1], float(corrected[0]), float(corrected[1]),
-                                           float(row[self._gate_ay]), float(row[self._gate_vx]))
+        consistency = self.gate.step(self._pm[0], self._pm[1], float(corrected[0]), float(corrected[1]),
+                                     float(row[self._gate_ay]), float(row[self._gate_vx]))
+        innovation = self.innovation_gate.weights()
+        self.gate_weights = (min(consistency[0], innovation[0]), min(consistency[1], innovation[1]))
         out = blend_residual(physics, residual, self._residual_limits, np.array(self.gate_weights))
         return float(out[0]), float(out[1])
 
@@ -420,9 +359,12 @@ class HybridEstimator(CascadedEstimator):
 
     def _reset_physics(self, steer: float, speed: float, lat: float) -> None:
         self.physics.reset(steer, speed, lat)
+        self.innovation_gate.reset()  # the NIS average belongs to the observer's run: it restarts with it
 
     def _step_physics(self, steer: float, speed: float, lat: float) -> tuple[float, float]:
-        return self.physics.step(steer, speed, lat)
+        out = self.physics.step(steer, speed, lat)
+        self.innovation_gate.update(self.physics.nis)  # every cycle the physics steps, network or not
+        return out
 
 
 

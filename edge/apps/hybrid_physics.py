@@ -204,7 +204,9 @@ class SingleTrackModel:
 class SingleTrackObserver:
     """Kalman filter on the linear single-track model, corrected by the measured a_y and by the
     kinematic r = a_y/v_x; see the module docstring. State ``x`` (β rad, r rad/s), covariance ``p``.
-    Written out in scalars (2 states, 2 measurements): numpy's per-call cost on 2×2 arrays was ≈ 10×
+    ``nis``: the last step's normalised innovation squared ``eᵀ·S⁻¹·e`` of both measurements (small
+    while the linear model explains the vehicle; NaN before the first step after a reset): the
+    hybrid's innovation gate (:class:`edge.apps.hybrid_estimator.InnovationGate`) reads it. Written out in scalars (2 states, 2 measurements): numpy's per-call cost on 2×2 arrays was ≈ 10×
     this on the host."""
 
     def __init__(self, constants: VehicleConstants, dt_s: float):
@@ -227,6 +229,7 @@ class SingleTrackObserver:
         """State (β, r); covariance one step's process noise (the reset state is trusted)."""
         self._beta, self._yaw = float(beta_rad), float(yaw_rate_rads)
         self._p11, self._p12, self._p22 = self._q[0], 0.0, self._q[1]
+        self.nis = math.nan
 
     def step(self, steer_rad: float, vx_mps: float, ay_mps2: float) -> tuple[float, float]:
         """Predict one ``dt_s`` with δ, v held (second-order transition of ẋ = A·x + B·δ), then
@@ -264,6 +267,7 @@ class SingleTrackObserver:
         u1, u2 = p11 * c1 + p12 * c2, p12 * c1 + p22 * c2          # P·Hᵀ, first column
         s11, s12, s22 = c1 * u1 + c2 * u2 + self._r[0], u2, p22 + self._r[1]
         det = s11 * s22 - s12 * s12
+        self.nis = (e1 * e1 * s22 - 2.0 * e1 * e2 * s12 + e2 * e2 * s11) / det
         k11, k12 = (u1 * s22 - p12 * s12) / det, (p12 * s11 - u1 * s12) / det
         k21, k22 = (u2 * s22 - p22 * s12) / det, (p22 * s11 - u2 * s12) / det
         self._beta = beta + k11 * e1 + k12 * e2
@@ -301,6 +305,12 @@ class VehiclePhysics:
             self.observer.reset(beta, r)
             return beta, r
         return self.observer.step(steer_rad, vx_mps, ay_mps2)
+
+    @property
+    def nis(self) -> float:
+        """The observer's normalised innovation squared of the last step (NaN below ``min_speed_mps``
+        or before the first step after a reset)."""
+        return self.observer.nis
 
 
 class QuarterCarLoadModel:
@@ -363,9 +373,11 @@ def _runs(run: np.ndarray) -> list[np.ndarray]:
 
 
 def vehicle_physics_over_runs(constants: VehicleConstants, dt_s: float, run: np.ndarray, steer_rad: np.ndarray,
-                              vx_mps: np.ndarray, ay_mps2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                              vx_mps: np.ndarray, ay_mps2: np.ndarray, nis: np.ndarray | None = None,
+                              ) -> tuple[np.ndarray, np.ndarray]:
     """(β_PM, r_PM) for rows grouped by ``run`` (contiguous), each run started from rest in its own
-    first sample's steady state, stepped sample by sample exactly as the device does."""
+    first sample's steady state, stepped sample by sample exactly as the device does; ``nis``, an
+    optional (N,) array, receives the observer's :attr:`VehiclePhysics.nis` of each step."""
     beta = np.empty(len(run))
     yaw = np.empty(len(run))
     for rows in _runs(run):
@@ -374,6 +386,8 @@ def vehicle_physics_over_runs(constants: VehicleConstants, dt_s: float, run: np.
         physics.reset(float(steer_rad[i0]), float(vx_mps[i0]), float(ay_mps2[i0]))
         for i in rows:
             beta[i], yaw[i] = physics.step(float(steer_rad[i]), float(vx_mps[i]), float(ay_mps2[i]))
+            if nis is not None:
+                nis[i] = physics.nis
     return beta, yaw
 
 

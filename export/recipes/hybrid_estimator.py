@@ -54,7 +54,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from edge.apps.hybrid_estimator import LATERAL, RESIDUAL_NAMES, SPEED, ConsistencyGate, blend_residual
+from edge.apps.hybrid_estimator import LATERAL, RESIDUAL_NAMES, SPEED, blend_residual
+from edge.apps.hybrid_gates import ConsistencyGate, InnovationGate
 from edge.apps.hybrid_physics import (
     QuarterCarConstants,
     VehicleConstants,
@@ -86,6 +87,8 @@ VEHICLE_UNITS = ("rad", "rad/s", "m/s^2", "m/s^2", "rad/s", "rad", "m/s")
 VEHICLE_OUTPUTS = RESIDUAL_NAMES
 VEHICLE_TARGETS = ("residual_sideslip_rad", "residual_yaw_rate_rads")
 VEHICLE_TRUTH = ("true_sideslip_rad", "true_yaw_rate_rads")
+#: The observer's normalised innovation squared per step (:attr:`edge.apps.hybrid_physics.VehiclePhysics.nis`).
+OBSERVER_NIS = "observer_nis"
 
 #: Tyre-load task (front-left corner of the quarter car).
 TYRE_SENSORS = ("body_accel_mps2", "suspension_deflection_m", "suspension_velocity_mps", "road_height_m", "speed_mps")
@@ -192,7 +195,8 @@ def quarter_car_constants(params: Any = None) -> QuarterCarConstants:
 def vehicle_table(manoeuvres: Sequence[Any], noise_seed: int, stable_only: bool = True,
                   noise: bool = True) -> dict[str, np.ndarray]:
     """Simulate at 100 Hz (sensor noise on the inputs), run the device's physical models over each
-    run, return the columns the model needs plus ``run``/``t_s``."""
+    run, return the columns the model needs plus ``run``/``t_s`` and the observer's NIS per step
+    (:data:`OBSERVER_NIS`, for the app's innovation gate)."""
     from hil_sim.scenarios.dataset import concatenate, run_manoeuvre
 
     parts = [run_manoeuvre(m, RATE_HZ, noise="default" if noise else None, seed=noise_seed + 100 * i)
@@ -201,8 +205,9 @@ def vehicle_table(manoeuvres: Sequence[Any], noise_seed: int, stable_only: bool 
     if stable_only:
         keep = data["run_stable"].astype(bool)
         data = {k: v[keep] for k, v in data.items()}
+    data[OBSERVER_NIS] = np.empty(len(data["run"]))
     beta, yaw = vehicle_physics_over_runs(vehicle_constants(), 1 / RATE_HZ, data["run"], data["road_wheel_angle_rad"],
-                                          data["vx_mps"], data["ay_mps2"])
+                                          data["vx_mps"], data["ay_mps2"], nis=data[OBSERVER_NIS])
     data["sideslip_pm_rad"], data["yaw_rate_pm_rads"] = beta, yaw
     for target, truth, pm in zip(VEHICLE_TARGETS, VEHICLE_TRUTH, (beta, yaw), strict=True):
         data[target] = data[truth] - pm
@@ -281,19 +286,41 @@ class Datasets(SplitData):
     ``evaluation``: held-out run name -> x, y, x_clean, y_clean (windows)."""
 
 
+def van_test_tables(cfg: RecipeConfig) -> dict[str, tuple[dict[str, np.ndarray], dict[str, np.ndarray]]]:
+    """The VAN's held-out runs (seed 003's test): name -> (noisy table, noise-free table)."""
+    from hil_sim.scenarios.hybrid import test_manoeuvres
+
+    return {name: (vehicle_table([m], cfg.eval_noise_seed + 1000 * i, stable_only=False),
+                   vehicle_table([m], 0, stable_only=False, noise=False))
+            for i, (name, m) in enumerate(test_manoeuvres().items())}
+
+
+def evaluation_entry(layout: Mapping[str, Any], window: int, noisy: Mapping[str, np.ndarray],
+                     clean: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """One evaluation set's windows (``x``, ``y``, ``t_s``; ``x_clean``, ``y_clean`` of a noise-free
+    table) and, for the vehicle task, the app's innovation-gate weights at each window's last row
+    (``innovation``, ``innovation_clean``)."""
+    x, y, last = windows(noisy, layout["features"], layout["targets"], window)
+    entry = {"x": x, "y": y, "t_s": noisy["t_s"][last]}
+    if layout["residual"]:
+        entry["innovation"] = innovation_weights(innovation_means(noisy)[last])
+    if clean is not None:
+        entry["x_clean"], entry["y_clean"], last_clean = windows(clean, layout["features"], layout["targets"], window)
+        if layout["residual"]:
+            entry["innovation_clean"] = innovation_weights(innovation_means(clean)[last_clean])
+    return entry
+
+
 def _simulated_vehicle(cfg: RecipeConfig) -> tuple[dict[str, np.ndarray] | None, dict[str, Any], str, dict]:
     """The vehicle task's simulated training table (None without ``cfg.simulate``), its held-out runs
     (always simulated: name -> (noisy, noise-free or None)), the source's description and the family."""
-    from hil_sim.scenarios.hybrid import test_manoeuvres, training_manoeuvres
+    from hil_sim.scenarios.hybrid import training_manoeuvres
     from hil_sim.scenarios.vehicle_family import TRAINING_FAMILY
 
     vehicles = training_vehicles(cfg)
     data = (vehicle_table([m for v in vehicles for m in training_manoeuvres(cfg.grid, v)], cfg.noise_seed)
             if cfg.simulate else None)
-    evals = {}
-    for i, (name, m) in enumerate(test_manoeuvres().items()):
-        evals[name] = (vehicle_table([m], cfg.eval_noise_seed + 1000 * i, stable_only=False),
-                       vehicle_table([m], 0, stable_only=False, noise=False))
+    evals = van_test_tables(cfg)
     evals.update({k: (v, None) for k, v in cross_vehicle_tables(cfg).items()})
     source = (f"seed 003 Table 3 (slaloms 18/36 m, ADAC-like DLC) on hil_sim.plants.vehicle.VAN and "
               f"{cfg.family_vehicles} vehicles drawn from hil_sim.scenarios.vehicle_family.TRAINING_FAMILY "
@@ -386,12 +413,8 @@ def build_datasets(cfg: RecipeConfig, progress: Callable[[str], None] = lambda _
     train_rows = np.flatnonzero(~val)[::cfg.train_stride]
     evaluation = {}
     for name, (noisy, clean) in evals.items():
-        xe, ye, le = windows(noisy, layout["features"], layout["targets"], cfg.window)
-        evaluation[name] = {"x": xe, "y": ye, "t_s": noisy["t_s"][le]}
-        if clean is not None:
-            evaluation[name]["x_clean"], evaluation[name]["y_clean"], _ = windows(clean, layout["features"],
-                                                                                  layout["targets"], cfg.window)
-        progress(f"[data] held out {name}: {len(ye)} windows")
+        evaluation[name] = evaluation_entry(layout, cfg.window, noisy, clean)
+        progress(f"[data] held out {name}: {len(evaluation[name]['y'])} windows")
     digest = hashlib.sha256()
     for a in (x, y):
         digest.update(np.ascontiguousarray(a).tobytes())
@@ -455,8 +478,10 @@ def residual_limits(cfg: RecipeConfig, y_train: np.ndarray) -> list[float]:
     return [float(cfg.residual_limit_factor * np.max(np.abs(y_train[:, j]))) for j in range(y_train.shape[1])]
 
 
-#: Suffix of the gated hybrid's entries (:class:`~edge.apps.hybrid_estimator.ConsistencyGate`) in the metrics.
+#: Suffix of the gated hybrid's entries in the metrics: both gates of :mod:`edge.apps.hybrid_gates`, as the app
+#: weighs; and of the consistency gate alone (the app before the innovation gate), beside it.
 GATED = "+gate"
+CONSISTENCY_ONLY = "+consistency"
 
 
 def gate_weights(x: np.ndarray, physics: np.ndarray, corrected: np.ndarray, inside: np.ndarray | None) -> np.ndarray:
@@ -476,16 +501,40 @@ def gate_weights(x: np.ndarray, physics: np.ndarray, corrected: np.ndarray, insi
     return w
 
 
+def innovation_means(table: Mapping[str, np.ndarray], time_constant_s: float | None = None) -> np.ndarray:
+    """(N,) the app's :class:`~edge.apps.hybrid_gates.InnovationGate` average of the observer's NIS over
+    every row of ``table`` (:data:`OBSERVER_NIS`), updated on every row as the app updates it on every
+    cycle the physics steps, restarted at each run's first row (the app's physics restarts there)."""
+    gate = InnovationGate(1 / RATE_HZ) if time_constant_s is None else InnovationGate(1 / RATE_HZ, time_constant_s)
+    run, nis = np.asarray(table["run"]), np.asarray(table[OBSERVER_NIS], np.float64)
+    out = np.empty(len(nis))
+    for i in range(len(nis)):
+        if i == 0 or run[i] != run[i - 1]:
+            gate.reset()
+        gate.update(float(nis[i]))
+        out[i] = gate.nis_mean
+    return out
+
+
+def innovation_weights(nis_mean: np.ndarray, gate: Any = None) -> np.ndarray:
+    """(N, 2) the innovation gate's (w_β, w_r) for averaged NIS values (default: the app's gate)."""
+    gate = gate if gate is not None else InnovationGate(1 / RATE_HZ)
+    return np.array([gate.weights_at(float(m)) for m in nis_mean], dtype=np.float64).reshape(-1, 2)
+
+
 def compare(task: str, x: np.ndarray, y: np.ndarray, hybrid: Mapping[str, np.ndarray],
-            limits: Sequence[float] | None = None, inside: np.ndarray | None = None, gate: bool = True) -> dict[str, Any]:
+            limits: Sequence[float] | None = None, inside: np.ndarray | None = None, gate: bool = True,
+            innovation: np.ndarray | None = None) -> dict[str, Any]:
     """Per output: RMSE of the physical model (its value at each window's last step), of a constant
     zero and of each hybrid prediction, in the report units; the yaw rate's physics also
     offset-corrected, as the seed did. Vehicle task: ``y`` and the predictions are corrections, the
     estimate is :func:`~edge.apps.hybrid_estimator.blend_residual` of them (the app's own code),
     with weight 0 — the physics alone, as the app falls back — on windows outside the training
     envelope (``inside`` False; their share is ``out_of_envelope``); and each prediction again as
-    ``name + GATED``, weighted by the app's confidence gate (:func:`gate_weights`; ``x`` must then
-    be one run's consecutive windows, as every evaluation set is; ``gate=False`` for windows of many runs)."""
+    ``name + GATED``, weighted by the app's confidence gates: the smaller of the consistency gate's
+    weight (:func:`gate_weights`; ``x`` must then be one run's consecutive windows, as every
+    evaluation set is; ``gate=False`` for windows of many runs) and the innovation gate's
+    (``innovation``: (N, 2) :func:`innovation_weights` at each window's last row; None: not applied)."""
     layout = task_layout(task)
     cols = list(layout["physics_columns"])
     physics = x[:, -1, cols].astype(np.float64)
@@ -496,6 +545,9 @@ def compare(task: str, x: np.ndarray, y: np.ndarray, hybrid: Mapping[str, np.nda
     if layout["residual"] and gate:
         for name, pred in hybrid.items():
             w = gate_weights(x, physics, blend_residual(physics, pred, limits), inside)
+            if innovation is not None:
+                estimates[name + CONSISTENCY_ONLY] = blend_residual(physics, pred, limits, w * weight)
+                w = np.minimum(w, innovation)
             estimates[name + GATED] = blend_residual(physics, pred, limits, w * weight)
     out: dict[str, Any] = {}
     for j, short in enumerate(layout["short"]):
@@ -531,7 +583,7 @@ def evaluate_models(cfg: RecipeConfig, evaluation: Mapping[str, Any], predictors
     envelope = envelope if task_layout(cfg.task)["residual"] else None
     for name, e in evaluation.items():
         noisy = compare(cfg.task, e["x"], e["y"], {k: f(e["x"]) for k, f in predictors.items()}, limits,
-                        inside_envelope(envelope, e["x"]))
+                        inside_envelope(envelope, e["x"]), innovation=e.get("innovation"))
         if "/" in name:
             group, vehicle, manoeuvre = name.split("/")
             cross.setdefault(group, {}).setdefault(vehicle, {})[manoeuvre] = noisy
@@ -540,7 +592,7 @@ def evaluate_models(cfg: RecipeConfig, evaluation: Mapping[str, Any], predictors
         if "x_clean" in e:
             entry["noise_free"] = compare(cfg.task, e["x_clean"], e["y_clean"],
                                           {k: f(e["x_clean"]) for k, f in predictors.items()}, limits,
-                                          inside_envelope(envelope, e["x_clean"]))
+                                          inside_envelope(envelope, e["x_clean"]), innovation=e.get("innovation_clean"))
         runs[name] = entry
     return {"runs": runs, "cross_vehicle": cross} if cross else {"runs": runs}
 
@@ -684,10 +736,27 @@ def cross_vehicle_table(cross: Mapping[str, Any], fp32: str = "model.onnx", int8
     return "\n".join(rows)
 
 
-def cross_vehicle(bundle: str | Path, progress: Callable[[str], None] = lambda _m: None) -> dict[str, Any]:
+def van_test_table(runs: Mapping[str, Any], fp32: str = "model.onnx", int8: str = "model_int8.tflite") -> str:
+    """Markdown, one row per VAN held-out run, inputs and quantity: physics, then FP32 and INT8 each
+    ungated, with the consistency gate alone and with both gates (the app)."""
+    rows = ["| held-out run | inputs | quantity | physics | FP32 | FP32 consistency | FP32 gated | INT8 | "
+            "INT8 consistency | INT8 gated | truth std |", "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in runs.items():
+        for inputs, key in (("noisy", "with_sensor_noise"), ("noise-free", "noise_free")):
+            for q, m in r.get(key, {}).items():
+                cells = " | ".join("-" if m.get(a + s) is None else f"{m[a + s]:.4f}"
+                                   for a in (fp32, int8) for s in ("", CONSISTENCY_ONLY, GATED))
+                rows.append(f"| {name} | {inputs} | {q} [{m['units']}] | {m['physics']:.4f} | {cells} | {m['truth_std']:.4f} |")
+    return "\n".join(rows)
+
+
+def cross_vehicle(bundle: str | Path, progress: Callable[[str], None] = lambda _m: None,
+                  van_only: bool = False) -> dict[str, Any]:
     """Re-run the cross-vehicle test on an existing bundle: its recorded config's test vehicles and
     manoeuvres simulated afresh (same seeds), its FP32 ONNX and INT8 TFLite artifacts through
-    ``edge.runtime``, its manifest's residual limits; returns ``evaluate_models``' ``cross_vehicle``."""
+    ``edge.runtime``, its manifest's residual limits, the app's gates as they are now; returns
+    ``evaluate_models``' ``cross_vehicle``. ``van_only``: the VAN's own held-out runs instead (the
+    build's seeds, noisy and noise-free), returning ``evaluate_models``' ``runs``."""
     from edge.bundle import read_bundle
     from edge.runtime import load
 
@@ -698,17 +767,17 @@ def cross_vehicle(bundle: str | Path, progress: Callable[[str], None] = lambda _
     limits = [raw["training"]["physics"]["residual_limits"][n] for n in VEHICLE_OUTPUTS]
     layout = task_layout(cfg.task)
     evaluation = {}
-    for name, table in cross_vehicle_tables(cfg).items():
-        x, y, _ = windows(table, layout["features"], layout["targets"], cfg.window)
-        evaluation[name] = {"x": x, "y": y}
-        progress(f"[cross] {name}: {len(y)} windows")
+    tables = {k: (v, None) for k, v in cross_vehicle_tables(cfg).items()} if not van_only else van_test_tables(cfg)
+    for name, (table, clean) in tables.items():
+        evaluation[name] = evaluation_entry(layout, cfg.window, table, clean)
+        progress(f"[cross] {name}: {len(evaluation[name]['y'])} windows")
     from edge.runtime.envelope import envelope_of
 
     predictors = {}
     for file in ("model.onnx", "model_int8.tflite"):
         model = load(str(bundle), artifact=file)
         predictors[file] = lambda x, m=model: run_runtime_model(m, x)
-    return evaluate_models(cfg, evaluation, predictors, limits, envelope_of(model))["cross_vehicle"]
+    return evaluate_models(cfg, evaluation, predictors, limits, envelope_of(model))["runs" if van_only else "cross_vehicle"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -730,6 +799,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--cross-vehicle", metavar="BUNDLE",
                         help="re-run the cross-vehicle test (held-out and in-family test vehicles, per manoeuvre) on "
                              "an existing vehicle bundle and print its table")
+    parser.add_argument("--van-test", metavar="BUNDLE",
+                        help="re-run the VAN's own held-out runs on an existing vehicle bundle with the app's gates "
+                             "as they are now and print physics, ungated, consistency-gated and gated RMSE")
     add_requantize_flag(parser)
     add_from_log_flags(parser)
     parser.add_argument("--quiet", action="store_true")
@@ -738,6 +810,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return requantize_each(args.requantize, requantize, args.quiet)
     if args.cross_vehicle:
         print(cross_vehicle_table(cross_vehicle(args.cross_vehicle, progress_printer(args.quiet))))
+        return 0
+    if args.van_test:
+        print(van_test_table(cross_vehicle(args.van_test, progress_printer(args.quiet), van_only=True)))
         return 0
     if args.table:
         return print_bundle_table(args.table, results_table)

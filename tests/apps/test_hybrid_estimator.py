@@ -197,9 +197,10 @@ def test_lockstep_hil_matches_the_model_and_the_physics_run_offline(model, can_r
 
     feats = list(vehicle_mapping("hybrid").features)
     s = r.sensors[1:]
+    nis = np.empty(len(s))
     beta, yaw = vehicle_physics_over_runs(
         VehicleConstants.from_dict(model.manifest.raw["training"]["physics"]["vehicle"]), DT, np.zeros(len(s)),
-        s[:, feats.index("road_wheel_angle_rad")], s[:, feats.index("vx_mps")], s[:, feats.index("ay_mps2")])
+        s[:, feats.index("road_wheel_angle_rad")], s[:, feats.index("vx_mps")], s[:, feats.index("ay_mps2")], nis=nis)
     np.testing.assert_allclose(r.physics[1:, 0], beta, rtol=0, atol=1e-12)
     np.testing.assert_allclose(r.physics[1:, 1], yaw, rtol=0, atol=1e-12)
     # the model saw exactly the window of [physics, sensors] rows, the last row being this cycle's
@@ -208,7 +209,7 @@ def test_lockstep_hil_matches_the_model_and_the_physics_run_offline(model, can_r
     np.testing.assert_allclose(last[:, 0], r.physics[-window:, 0], atol=1e-6)
     # the estimate is the physics plus the network's bounded correction weighted by the confidence gate,
     # through blend_residual and ConsistencyGate stepped on each valid cycle (one unbroken run here)
-    from edge.apps.hybrid_estimator import RESIDUAL_NAMES, ConsistencyGate, blend_residual
+    from edge.apps.hybrid_estimator import RESIDUAL_NAMES, ConsistencyGate, InnovationGate, blend_residual
 
     names = list(model.outputs[0].feature_names)
     limits = [model.manifest.raw["training"]["physics"]["residual_limits"][n] for n in RESIDUAL_NAMES]
@@ -221,6 +222,14 @@ def test_lockstep_hil_matches_the_model_and_the_physics_run_offline(model, can_r
     weights = np.array([gate.step(*physics[i], *corrected[i], float(c[0, -1, features.index("ay_mps2")]),
                                   float(c[0, -1, features.index("vx_mps")])) for i, c in enumerate(recorder.calls)])
     assert weights.min() < 1.0  # the gate acted on this run, so the check below is not the ungated one
+    # ... and the innovation gate, its NIS average updated on every cycle the physics stepped: the smaller weight
+    innovation_gate, innovation = InnovationGate(DT), []
+    for k in range(len(s)):
+        innovation_gate.update(float(nis[k]))
+        innovation.append(innovation_gate.weights())
+    innovation = np.array(innovation)[r.valid[1:]]
+    assert np.any(innovation < weights)  # the innovation gate decides on this run (the VAN: its physics knows it)
+    weights = np.minimum(weights, innovation)
     np.testing.assert_allclose(r.estimate[r.valid], blend_residual(physics, residual, limits, weights), atol=1e-9)
     # wire and slot carry that estimate
     wire = r.wire[r.valid]
@@ -432,12 +441,13 @@ def test_hot_reload_from_a_flash_target_swaps_between_cycles_and_restarts_physic
         assert not valid[swaps[1]:swaps[1] + window - 1].any() and valid[swaps[1] + window - 1:].all()
 
 
-def _steady_turn_ecu(clock, channel: str, roll_rate=lambda t: 0.0):
-    """The van's ECU (:class:`~hil_sim.rigs.hybrid.HybridRig`'s frames) sending a steady 2 m/s² turn
-    at 20 m/s (``roll_rate(t)`` rad/s), and the app's bus, on a python-can ``virtual`` channel."""
+def _steady_turn_ecu(clock, channel: str, roll_rate=lambda t: 0.0, ay_mps2: float = 2.0):
+    """The van's ECU (:class:`~hil_sim.rigs.hybrid.HybridRig`'s frames) sending a steady ``ay_mps2``
+    turn at 20 m/s and δ = 0.01 rad (``roll_rate(t)`` rad/s), and the app's bus, on a python-can
+    ``virtual`` channel."""
     from hil_sim.rigs.hybrid import HybridRig
 
-    signals = {"ax_mps2": 0.1, "ay_mps2": 2.0, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
+    signals = {"ax_mps2": 0.1, "ay_mps2": ay_mps2, "road_wheel_angle_rad": 0.01, "vx_mps": 20.0}
     return _can_app.virtual_ecu("hybrid", lambda t: {**signals, "roll_rate_rads": roll_rate(t)}, clock,
                                 HybridRig.messages, channel=channel, node_name="van_ecu")
 
@@ -512,3 +522,87 @@ def test_gate_is_smooth_and_forgets_on_reset():
     assert gate.step(*truth[0], truth[0, 0], truth[0, 1] + 0.06, turn["ay"][0], turn["v"][0]) == fresh
     with pytest.raises(EdgeValueError):
         ConsistencyGate(DT, ratio_full=2.0, ratio_none=1.0)
+
+
+# ---- the innovation gate (InnovationGate) -----------------------------------------------------------------
+
+
+def _nis_mean_on_sine_steer(truth: VehicleConstants) -> np.ndarray:
+    """The innovation gate's averaged NIS of an observer told ``CAR`` while ``truth`` (a linear single-track
+    vehicle) drives a 0.5 Hz sine steer (0.03 rad road wheel) at 20 m/s; a_y with its IMU gain and noise."""
+    from edge.apps.hybrid_estimator import InnovationGate
+
+    t = np.arange(0.0, 6.0, DT)
+    steer, v = 0.03 * np.sin(2 * math.pi * 0.5 * t), 20.0
+    plant = SingleTrackModel(truth, DT)
+    plant.reset(0.0, v)
+    states = np.array([plant.step(d, v) for d in steer])
+    ay = v * (np.gradient(states[:, 0], DT) + states[:, 1]) * truth.ay_sensor_gain
+    ay = ay + np.random.default_rng(0).normal(0.0, 0.05, len(t))
+    physics, gate, means = VehiclePhysics(CAR, DT), InnovationGate(DT), []
+    physics.reset(0.0, v, 0.0)
+    for d, a in zip(steer, ay, strict=True):
+        physics.step(d, v, a)
+        gate.update(physics.nis)
+        means.append(gate.nis_mean)
+    return np.array(means)
+
+
+def test_observer_nis_is_small_on_its_own_vehicle_and_large_on_half_the_cornering_stiffness():
+    import dataclasses
+
+    from edge.apps.hybrid_estimator import InnovationGate
+
+    nominal = _nis_mean_on_sine_steer(CAR)[-300:]
+    soft = _nis_mean_on_sine_steer(dataclasses.replace(CAR, cornering_front_n_per_rad=40_000.0,
+                                                       cornering_rear_n_per_rad=45_000.0))[-300:]
+    assert np.mean(soft) > 1.8 * np.mean(nominal)
+    # what the gate makes of it (the app's constants): the sideslip correction nearly off on the vehicle the
+    # physics knows, about half on one with half its tyres' stiffness
+    gate = InnovationGate(DT)
+    w_nominal = np.array([gate.weights_at(m) for m in nominal])
+    w_soft = np.array([gate.weights_at(m) for m in soft])
+    assert np.mean(w_nominal[:, 0]) < 0.1 < 0.3 < np.mean(w_soft[:, 0])
+    assert np.mean(w_soft[:, 1]) > np.mean(w_nominal[:, 1])
+
+
+def test_innovation_gate_weights_average_and_restart():
+    from edge.apps.hybrid_estimator import InnovationGate
+
+    gate = InnovationGate(DT, time_constant_s=0.5, sideslip_nis=(0.1, 0.3), yaw_rate_nis=(0.0, 1.0))
+    assert gate.weights() == (0.0, 0.0) and math.isnan(gate.nis_mean)     # nothing averaged yet: the physics alone
+    gate.update(0.2)
+    assert gate.nis_mean == pytest.approx(0.2)                             # normalised: no bias towards 0 at the start
+    assert gate.weights() == pytest.approx((0.5, 0.2 ** 2 * (3 - 0.4)))    # smoothstep inside each range
+    for _ in range(400):
+        gate.update(5.0)
+    assert gate.nis_mean == pytest.approx(5.0, rel=1e-3) and gate.weights() == (1.0, 1.0)
+    assert gate.weights_at(0.05) == (0.0, pytest.approx(0.05 ** 2 * (3 - 0.1)))
+    gate.update(math.nan)                                                  # the observer restarted
+    assert math.isnan(gate.nis_mean) and gate.weights() == (0.0, 0.0)
+    with pytest.raises(EdgeValueError):
+        InnovationGate(DT, sideslip_nis=(0.3, 0.1))
+
+
+def test_app_publishes_the_physics_alone_while_the_innovation_is_small():
+    """A steady turn the bundle's own single-track constants explain (a_y = gain · v · r_ss at δ, v): the
+    observer's NIS falls to nothing, the gate's weights to 0, and the app publishes its physics alone
+    (the consistency gate alone would keep about 0.93 of the correction here)."""
+    pytest.importorskip("ai_edge_litert")
+    from hil_sim.clock import SimClock
+
+    constants = VehicleConstants.from_dict(json.loads(_manifest_text(BUNDLE))["training"]["physics"]["vehicle"])
+    ay_mps2 = 20.0 * constants.steady_state(0.01, 20.0)[1] * constants.ay_sensor_gain
+    clock = SimClock()
+    with (_steady_turn_ecu(clock, "hybrid-innovation", ay_mps2=ay_mps2) as ecu,
+          open_hybrid_estimator(BUNDLE, ecu.app_bus, ecu.mapping, db=ecu.db, clock=clock, backend="tflite") as app):
+        results = []
+        for k in range(400):
+            clock.advance_to(k * DT)
+            results.append(app.step())
+        last = results[-1]
+        assert all(e.valid for e in results[-200:])
+        assert app.innovation_gate.nis_mean < 1e-3
+        assert max(app.gate_weights) < 1e-9       # the yaw rate's NIS range starts at 0: only nearly 0
+        assert last.sideslip_rad == pytest.approx(last.sideslip_pm_rad, rel=0, abs=1e-12)
+        assert last.yaw_rate_rads == pytest.approx(last.yaw_rate_pm_rads, rel=0, abs=1e-12)
