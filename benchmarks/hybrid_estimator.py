@@ -32,6 +32,7 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 import edge.runtime as rt  # noqa: E402
 from edge.apps.hybrid_estimator import physics_constants  # noqa: E402
+from edge.apps.hybrid_gates import ConsistencyGate, InnovationGate  # noqa: E402
 from edge.apps.hybrid_physics import QuarterCarLoadModel, VehiclePhysics  # noqa: E402
 from edge.apps.tyre_load_estimator import quarter_car_constants  # noqa: E402
 from edge.bundle import read_bundle  # noqa: E402
@@ -102,6 +103,10 @@ def cost(path: Path, calls: int, blocks: int) -> None:
     norm = first.manifest.raw["inputs"][0]["normalisation"]
     x = (rng.normal(size=shape) * np.asarray(norm["std"]) + np.asarray(norm["mean"])).astype(np.float32)
     candidates = {"physics step (Python)": physics_step(first)}
+    if "vehicle" in first.manifest.raw["training"]["physics"]:  # the app's two confidence gates, per cycle
+        consistency, innovation = ConsistencyGate(0.01), InnovationGate(0.01)
+        candidates["consistency gate step (Python)"] = lambda: consistency.step(0.001, 0.05, 0.0012, 0.051, 1.0, 20.0)
+        candidates["innovation gate update + weights (Python)"] = lambda: (innovation.update(0.05), innovation.weights())
     for label, model in models.items():
         candidates[f"LSTM {label}"] = (lambda m=model: m(x))
     for fn in candidates.values():  # warm-up

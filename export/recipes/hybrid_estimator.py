@@ -706,12 +706,14 @@ def results_table(manifest: Mapping[str, Any]) -> str:
 
 def cross_vehicle_table(cross: Mapping[str, Any], fp32: str = "model.onnx", int8: str = "model_int8.tflite") -> str:
     """Markdown, one row per vehicle, manoeuvre and quantity: zero, physics, the hybrid FP32 and INT8
-    ungated and gated (:data:`GATED`), and whether each INT8 one is at or below the physics alone;
-    then the count of rows where it is not."""
-    rows = ["| group | vehicle | manoeuvre | quantity | zero | physics | hybrid FP32 | hybrid INT8 | gated FP32 "
-            "| gated INT8 | INT8 ≤ physics | gated INT8 ≤ physics | outside envelope |",
-            "|---|---|---|---|---:|---:|---:|---:|---:|---:|:--:|:--:|---:|"]
-    worse = {"": 0, GATED: 0}
+    ungated, with the consistency gate alone (:data:`CONSISTENCY_ONLY`, "-" in metrics from before it)
+    and with both gates (:data:`GATED`, the app), and whether each INT8 one is at or below the physics
+    alone; then the count of rows where it is not."""
+    rows = ["| group | vehicle | manoeuvre | quantity | zero | physics | hybrid FP32 | hybrid INT8 | consistency FP32 "
+            "| consistency INT8 | gated FP32 | gated INT8 | INT8 ≤ physics | consistency INT8 ≤ physics "
+            "| gated INT8 ≤ physics | outside envelope |",
+            "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|:--:|:--:|:--:|---:|"]
+    worse = {"": 0, CONSISTENCY_ONLY: 0, GATED: 0}
     total = 0
 
     def cell(v: Any) -> str:
@@ -730,9 +732,11 @@ def cross_vehicle_table(cross: Mapping[str, Any], fp32: str = "model.onnx", int8
                     flags = " | ".join("yes" if oks[s] else "**no**" for s in worse)
                     rows.append(f"| {group} | {vehicle} | {manoeuvre} | {q} [{m['units']}] | {m['zero']:.4f} | "
                                 f"{m['physics']:.4f} | {cell(m.get(fp32, m.get('torch_fp32')))} | {cell(m.get(int8))} | "
+                                f"{cell(m.get(fp32 + CONSISTENCY_ONLY))} | {cell(m.get(int8 + CONSISTENCY_ONLY))} | "
                                 f"{cell(m.get(fp32 + GATED))} | {cell(m.get(int8 + GATED))} | {flags} | "
                                 f"{m.get('out_of_envelope', 0.0):.0%} |")
-    rows.append(f"\nINT8 hybrid above its physics alone on {worse['']} of {total} rows; gated, on {worse[GATED]}.")
+    rows.append(f"\nINT8 hybrid above its physics alone on {worse['']} of {total} rows; with the consistency gate "
+                f"alone, on {worse[CONSISTENCY_ONLY]}; gated (both gates, the app), on {worse[GATED]}.")
     return "\n".join(rows)
 
 
