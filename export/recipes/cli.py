@@ -56,6 +56,16 @@ def apply_from_log(cfg: Any, args: argparse.Namespace) -> list[str]:
     return (["--from-log", *args.from_log] if args.from_log else []) + (["--no-sim"] if args.no_sim else [])
 
 
+def selection_parser(module: str, doc: str, bundle_help: str, cache_help: str) -> argparse.ArgumentParser:
+    """The command line of a selection command (choosing an app-side constant on validation runs): the
+    bundle, ``--cache DIR`` for the simulated runs and ``--json OUT`` for every figure."""
+    parser = argparse.ArgumentParser(prog=f"python -m {module}", description=doc.split("\n\n")[0])
+    parser.add_argument("bundle", help=bundle_help)
+    parser.add_argument("--cache", metavar="DIR", help=cache_help)
+    parser.add_argument("--json", metavar="OUT", help="write every figure as JSON here too")
+    return parser
+
+
 def requantize_each(bundles: Sequence[str], requantize: Callable[..., Any], quiet: bool) -> int:
     """``requantize(bundle, progress=)`` on each bundle in turn (the ``--requantize`` flag). A bundle
     that cannot be re-quantised (its data or gates refuse it; nothing is written) is reported on

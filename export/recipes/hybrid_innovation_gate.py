@@ -27,7 +27,6 @@ this command's figures in models/README.md.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from typing import Any, Callable, Sequence
@@ -206,12 +205,10 @@ def nis_summary(runs: dict[str, dict[str, np.ndarray]], time_constant_s: float) 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m export.recipes.hybrid_innovation_gate",
-                                     description=__doc__.split("\n\n")[0])
-    parser.add_argument("bundle", help="the hybrid_estimator bundle")
-    parser.add_argument("--cache", metavar="DIR", help="keep the simulated and scored runs here (.npz) and reuse them")
-    parser.add_argument("--json", metavar="OUT", help="write every figure as JSON here too")
-    args = parser.parse_args(argv)
+    from export.recipes.cli import selection_parser
+
+    args = selection_parser("export.recipes.hybrid_innovation_gate", __doc__, "the hybrid_estimator bundle",
+                            "keep the simulated and scored runs here (.npz) and reuse them").parse_args(argv)
     runs = selection_runs(args.bundle, args.cache, progress=lambda m: print(m, flush=True))
     print(json.dumps({"nis_percentiles_10_50_90_at_0.5s": nis_summary(runs, 0.5)}, indent=1), flush=True)
     report = choose(runs, progress=lambda m: print(m, flush=True))

@@ -35,7 +35,6 @@ after seeing that, so the cross-vehicle figures of the second choice are not bli
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from typing import Any, Mapping, Sequence
@@ -83,12 +82,11 @@ def selection_runs(cfg: Any, vehicle: Any, index: int, cache: str | None, noise_
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m export.recipes.roll_sideslip_fallback",
-                                     description=__doc__.split("\n\n")[0])
-    parser.add_argument("bundle", help="the roll_sideslip bundle ('-': only simulate the runs into --cache)")
-    parser.add_argument("--cache", metavar="DIR", help="keep the simulated runs here (.npz) and reuse them")
-    parser.add_argument("--json", metavar="OUT", help="write the figures as JSON here too")
-    args = parser.parse_args(argv)
+    from export.recipes.cli import selection_parser
+
+    args = selection_parser("export.recipes.roll_sideslip_fallback", __doc__,
+                            "the roll_sideslip bundle ('-': only simulate the runs into --cache)",
+                            "keep the simulated runs here (.npz) and reuse them").parse_args(argv)
     from export.recipes.roll_sideslip import RecipeConfig
 
     cfg = RecipeConfig()
