@@ -689,3 +689,44 @@ def test_the_checkpoint_writes_its_marker_then_waits(monkeypatch, tmp_path, caps
         checkpoint("staged")
     assert (tmp_path / "marker").read_text() == "staged" and not (tmp_path / "marker.tmp").exists()
     assert "paused at stage 'staged'" in capsys.readouterr().err
+
+
+class _CountingStream(io.BytesIO):
+    """A stream that records the size of every read it is asked for."""
+
+    def __init__(self, data: bytes):
+        super().__init__(data)
+        self.asked: list = []
+
+    def read(self, size=-1):
+        self.asked.append(size)
+        return super().read(size)
+
+
+@pytest.mark.parametrize("size", [5000, 2 * target_install.CHUNK_BYTES + 7])
+def test_the_copying_checkpoint_fires_once_exactly_halfway_and_reads_stay_bounded(tmp_path, monkeypatch, size):
+    """The "copying" hook (the kill tests pause there) is hit once, with exactly half the stream read; no read
+    asks for more than a chunk, none for nothing, and the check for extra data reads one byte."""
+    t, data = Target(tmp_path / "dev"), _payload("h", size)
+    stream, seen = _CountingStream(data), []
+    monkeypatch.setattr(target_install, "checkpoint", lambda stage: seen.append((stage, stream.tell())))
+    t.install(stream, size, hashlib.sha256(data).hexdigest(), {})
+    assert [pos for stage, pos in seen if stage == "copying"] == [size // 2]
+    assert all(0 < n <= target_install.CHUNK_BYTES for n in stream.asked[:-1]) and stream.asked[-1] == 1
+    assert sum(stream.asked[:-1]) == size
+
+
+def test_extra_data_after_the_announced_size_is_refused_reading_one_byte_past_it(tmp_path):
+    t, data = Target(tmp_path / "dev"), _payload("x")
+    stream = _CountingStream(data + b"tail" * 100)
+    with pytest.raises(IntegrityError) as refused:
+        t.install(stream, len(data), hashlib.sha256(data).hexdigest(), {})
+    assert f"received more than {len(data)} bytes" in str(refused.value)
+    assert stream.tell() == len(data) + 1 and t.current_id() is None
+
+
+def test_a_one_byte_stream_is_received_whole(tmp_path):
+    """halfway is 0 for a 1-byte stream: the halfway stop must not become a read of nothing (a cut-short refusal)."""
+    t = Target(tmp_path / "dev")
+    out = _install(t, b"z")
+    assert t.current_id() == out["installed"]["id"] and out["installed"]["size_bytes"] == 1
