@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 
+from edge.control.filters import WeightedAverage
 from edge.errors import EdgeValueError
 
 #: The confidence gate's constants (:class:`ConsistencyGate`). Chosen on validation vehicles only:
@@ -125,25 +126,23 @@ class InnovationGate:
         if not (dt_s > 0 and time_constant_s > 0 and all(len(r) == 2 and 0 <= r[0] < r[1] for r in ranges)):
             raise EdgeValueError(f"InnovationGate needs dt_s, time_constant_s > 0 and NIS ranges (low, high) with "
                                  f"0 <= low < high; got {dt_s}, {time_constant_s}, {sideslip_nis}, {yaw_rate_nis}")
-        self._decay = math.exp(-dt_s / time_constant_s)
+        self._average = WeightedAverage(time_constant_s, dt_s)
         self.ranges = ranges
-        self.reset()
 
     def reset(self) -> None:
         """Forget the average (after the physics restarted)."""
-        self._sum = self._weight = 0.0
+        self._average.reset()
 
     def update(self, nis: float) -> None:
         if not math.isfinite(nis):
             self.reset()
             return
-        self._sum = self._decay * self._sum + (1.0 - self._decay) * nis
-        self._weight = self._decay * self._weight + (1.0 - self._decay)
+        self._average.update(nis)
 
     @property
     def nis_mean(self) -> float:
         """The averaged NIS (NaN before the first update)."""
-        return self._sum / self._weight if self._weight > 0 else math.nan
+        return self._average.value
 
     def weights(self) -> tuple[float, float]:
         """(w_β, w_r) for the current average."""

@@ -38,6 +38,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from edge.apps.hybrid_physics import GRAVITY_MPS2, VehicleConstants
+from edge.control.filters import WeightedAverage
 from edge.errors import EdgeValueError
 
 #: The baselines :func:`baselines_over_runs` computes, per output.
@@ -121,7 +122,7 @@ class SingleTrackKalman:
         self.r_noise = (yaw_rate_noise_rads**2, ay_noise_mps2**2)
         if not (math.isfinite(nis_time_constant_s) and nis_time_constant_s > 0):
             raise EdgeValueError(f"nis_time_constant_s must be a time constant > 0 in seconds, got {nis_time_constant_s!r}")
-        self.nis_decay = math.exp(-self.dt / nis_time_constant_s)
+        self._nis_average = WeightedAverage(nis_time_constant_s, self.dt)
         self.reset()
 
     def reset(self) -> None:
@@ -133,7 +134,7 @@ class SingleTrackKalman:
     def _restart_nis(self) -> None:
         #: This step's normalised innovation squared ν_r²/S_r + ν_a²/S_a (NaN while the filter is not running).
         self.nis = math.nan
-        self._nis_sum = self._nis_weight = 0.0
+        self._nis_average.reset()
 
     @property
     def nis_mean(self) -> float:
@@ -141,7 +142,7 @@ class SingleTrackKalman:
         average, normalised by its weight so the first steps after a start are not biased to 0); NaN
         before the first update. Small: the linear nominal model explains the measured yaw rate and
         a_y; large: it does not (saturating tyres, another vehicle's cornering stiffness)."""
-        return self._nis_sum / self._nis_weight if self._nis_weight > 0 else math.nan
+        return self._nis_average.value
 
     def _matrices(self, v: float) -> tuple[list[list[float]], list[float], list[float], float]:
         """A (2×2), B (2), the a_y row H_a (2) and its δ term at speed v."""
@@ -168,8 +169,7 @@ class SingleTrackKalman:
             self._running = True
         self._predict(A, B, delta)
         self.nis = self._update(Ha, da, delta, float(yaw_rate_rads), float(ay_mps2) / c.ay_sensor_gain)
-        self._nis_sum = self.nis_decay * self._nis_sum + (1.0 - self.nis_decay) * self.nis
-        self._nis_weight = self.nis_decay * self._nis_weight + (1.0 - self.nis_decay)
+        self._nis_average.update(self.nis)
         return self.x[0]
 
     def _predict(self, A: list[list[float]], B: list[float], delta: float) -> None:

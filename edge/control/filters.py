@@ -3,6 +3,9 @@
 * :class:`LowPassFilter` — ``y += α·(x − y)`` with ``α = 1 − exp(−2π·f_c/f_s)`` (:func:`lowpass_alpha`),
   the exact discretisation of a first-order RC filter for a sampled step, so the filter's step
   response equals the analogue ``1 − exp(−t/RC)`` at the sample instants.
+* :class:`WeightedAverage` — an exponential moving average normalised by its weight (``s/w`` with
+  ``s ← d·s + (1 − d)·x``, ``w ← d·w + (1 − d)``), so the first samples after a start are not pulled
+  towards 0 as a low-pass started at 0 would be.
 * :class:`ComplementaryFilter` — IMU tilt: integrate the gyro (high-passed) and blend in the
   accelerometer angle (low-passed) with time constant τ: ``θ = a·(θ + ω·dt) + (1 − a)·θ_acc``,
   ``a = τ/(τ + dt)``.
@@ -29,7 +32,8 @@ import numpy as np
 
 from edge.errors import EdgeValueError
 
-__all__ = ["lowpass_alpha", "LowPassFilter", "ComplementaryFilter", "accel_tilt_rad", "AngleKalmanFilter"]
+__all__ = ["lowpass_alpha", "LowPassFilter", "WeightedAverage", "ComplementaryFilter", "accel_tilt_rad",
+           "AngleKalmanFilter"]
 
 _isfinite = math.isfinite
 
@@ -106,6 +110,31 @@ class LowPassFilter:
         return self._y
 
     __call__ = update
+
+
+class WeightedAverage:
+    """Causal exponential average with time constant ``time_constant_s`` over samples ``dt_s`` apart,
+    normalised by its weight (see the module docstring); :attr:`value` is NaN before the first sample.
+    The caller decides what a non-finite sample means (it enters the sums as it is)."""
+
+    def __init__(self, time_constant_s: float, dt_s: float):
+        if not (_isfinite(time_constant_s) and time_constant_s > 0 and _isfinite(dt_s) and dt_s > 0):
+            raise EdgeValueError(f"WeightedAverage needs a time constant and a step > 0 s, got {time_constant_s!r} "
+                                 f"and {dt_s!r}")
+        self.decay = math.exp(-dt_s / time_constant_s)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every sample."""
+        self._sum = self._weight = 0.0
+
+    def update(self, x: float) -> None:
+        self._sum = self.decay * self._sum + (1.0 - self.decay) * x
+        self._weight = self.decay * self._weight + (1.0 - self.decay)
+
+    @property
+    def value(self) -> float:
+        return self._sum / self._weight if self._weight > 0 else math.nan
 
 
 def accel_tilt_rad(a_along: float, a_up: float) -> float:
